@@ -1,0 +1,131 @@
+"""Command line: argument parsing, then one call into the library per command.
+
+Heavy imports live inside the handlers so that ``qrgraph --help`` is instant. Known errors
+(:class:`qrgraph.errors.QrgraphError`, a missing input file) become one line on stderr and
+exit code 1; anything else keeps its traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from qrgraph import __version__
+from qrgraph.errors import QrgraphError
+
+
+def _add_topic_overrides(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group(
+        "topic overrides", "qrgraph finds topics by message type; these flags override a choice"
+    )
+    group.add_argument(
+        "--image-topic", action="append", metavar="TOPIC", help="camera image topic (repeatable)"
+    )
+    group.add_argument(
+        "--camera-info-topic", action="append", metavar="TOPIC", help="CameraInfo topic"
+    )
+    group.add_argument(
+        "--detection-topic", action="append", metavar="TOPIC", help="recorded detections topic"
+    )
+    group.add_argument("--odom-topic", metavar="TOPIC", help="nav_msgs/Odometry topic")
+    group.add_argument(
+        "--online-topic", action="append", metavar="TOPIC", help="robot's online pose topic"
+    )
+    group.add_argument("--base-frame", default="base_link", help="robot body frame in tf")
+
+
+def _cmd_inspect(args: argparse.Namespace) -> int:
+    from qrgraph.io.atomic import atomic_write_text  # noqa: PLC0415
+    from qrgraph.io.session import format_inspect, inspect_recording  # noqa: PLC0415
+
+    report = inspect_recording(
+        args.recording,
+        image_topics=args.image_topic,
+        info_topics=args.camera_info_topic,
+        detection_topics=args.detection_topic,
+        odom_topic=args.odom_topic,
+        online_topics=args.online_topic,
+        base_frame=args.base_frame,
+    )
+    print(format_inspect(report))
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(args.json, json.dumps(report.to_json(), indent=2) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from qrgraph.sim.scenarios import SCENARIOS, get_scenario  # noqa: PLC0415
+    from qrgraph.sim.session import simulate  # noqa: PLC0415
+
+    if args.list:
+        for name in sorted(SCENARIOS):
+            print(name)
+        return 0
+    if args.out is None:
+        msg = "simulate needs --out DIR (or --list)"
+        raise QrgraphError(msg)
+    overrides = {
+        key: value
+        for key, value in (("duration_s", args.duration_s), ("camera_rate_hz", args.rate_hz))
+        if value is not None
+    }
+    scenario = get_scenario(args.scenario, **overrides)
+    result = simulate(scenario, args.out, seed=args.seed, force=args.force)
+    print(result.summary())
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``qrgraph`` argument parser."""
+    parser = argparse.ArgumentParser(
+        prog="qrgraph",
+        description="Offline batch estimation of robot trajectories and QR landmark maps "
+        "from ROS 2 recordings.",
+    )
+    parser.add_argument("--version", action="version", version=f"qrgraph {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    inspect = sub.add_parser(
+        "inspect",
+        help="summarise a recording and what qrgraph will use from it",
+        description="Print the duration, topics with types, counts and rates, the cameras "
+        "with their calibration, and what qrgraph will use for what.",
+    )
+    inspect.add_argument("recording", type=Path, help="an .mcap file or a rosbag2 folder")
+    inspect.add_argument("--json", type=Path, metavar="FILE", help="also write the report here")
+    _add_topic_overrides(inspect)
+    inspect.set_defaults(handler=_cmd_inspect)
+
+    simulate = sub.add_parser(
+        "simulate",
+        help="render a session with known ground truth",
+        description="Render a named scenario into DIR/session.mcap, with ground truth in "
+        "DIR/truth/.",
+    )
+    simulate.add_argument("--scenario", default="demo", help="scenario name (see --list)")
+    simulate.add_argument("--out", type=Path, metavar="DIR", help="output folder")
+    simulate.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    simulate.add_argument("--duration-s", type=float, help="override the scenario's duration")
+    simulate.add_argument("--rate-hz", type=float, help="override the camera frame rate")
+    simulate.add_argument("--force", action="store_true", help="overwrite existing outputs")
+    simulate.add_argument("--list", action="store_true", help="list the scenarios and exit")
+    simulate.set_defaults(handler=_cmd_simulate)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``qrgraph`` console script."""
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.handler(args))
+    except (QrgraphError, FileNotFoundError) as err:
+        print(f"qrgraph {args.command}: error: {err}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

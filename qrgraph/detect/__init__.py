@@ -1,0 +1,1 @@
+"""Images to detections: QR decoding, corner ordering and payload parsing."""

@@ -1,0 +1,1 @@
+"""Recordings in (MCAP, rosbag2) and files out (TUM, map JSON, MCAP)."""

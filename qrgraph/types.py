@@ -1,0 +1,222 @@
+"""Frozen records passed between the stages of qrgraph.
+
+Every array documents its shape and frame, and each record checks shapes where it is made.
+Poses are 4x4 homogeneous matrices named ``T_a_b``; quaternions are xyzw (ROS order); time
+is integer nanoseconds; lengths are metres; image coordinates are pixels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from qrgraph.geometry import DISTORTION_MODELS
+
+F64 = npt.NDArray[np.float64]
+I64 = npt.NDArray[np.int64]
+
+
+def _check_shape(name: str, array: npt.NDArray[np.generic], shape: tuple[int | None, ...]) -> None:
+    ok = array.ndim == len(shape) and all(
+        want is None or have == want for have, want in zip(array.shape, shape, strict=True)
+    )
+    if not ok:
+        want_text = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+        msg = f"{name} must have shape {want_text}, found {array.shape}"
+        raise ValueError(msg)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class CameraCalibration:
+    """Intrinsics of one camera, as in ``sensor_msgs/CameraInfo``.
+
+    ``K`` (3, 3) maps the camera optical frame (x right, y down, z forward) to pixels.
+    ``D`` holds the coefficients of ``distortion_model`` in ROS order (see
+    :func:`qrgraph.geometry.distort_normalized`).
+    """
+
+    frame_id: str
+    width_px: int
+    height_px: int
+    K: F64
+    distortion_model: str
+    D: F64
+
+    def __post_init__(self) -> None:
+        _check_shape("K", self.K, (3, 3))
+        _check_shape("D", self.D, (None,))
+        if self.distortion_model not in DISTORTION_MODELS:
+            msg = (
+                f"distortion model {self.distortion_model!r} of camera {self.frame_id!r} is not"
+                f" supported; expected one of {list(DISTORTION_MODELS)}"
+            )
+            raise ValueError(msg)
+        if not (self.K[0, 0] > 0 and self.K[1, 1] > 0):
+            msg = f"camera {self.frame_id!r} has non-positive focal lengths in K: {self.K.tolist()}"
+            raise ValueError(msg)
+
+    @property
+    def fx(self) -> float:
+        """Focal length along x (px)."""
+        return float(self.K[0, 0])
+
+    @property
+    def fy(self) -> float:
+        """Focal length along y (px)."""
+        return float(self.K[1, 1])
+
+    @property
+    def cx(self) -> float:
+        """Principal point x (px)."""
+        return float(self.K[0, 2])
+
+    @property
+    def cy(self) -> float:
+        """Principal point y (px)."""
+        return float(self.K[1, 2])
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Camera:
+    """One camera of a recording: where its data is and how it is calibrated.
+
+    ``frame_id`` is the camera's optical frame in tf. Either ``image_topic`` or
+    ``detection_topic`` (recorded detections) is set.
+    """
+
+    name: str
+    frame_id: str
+    image_topic: str | None
+    image_type: str | None
+    detection_topic: str | None
+    info_topic: str | None
+    calibration: CameraCalibration | None
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ImageFrame:
+    """One decoded camera image.
+
+    ``image`` is (H, W) uint8 grey, row 0 at the top; ``stamp_ns`` is the header stamp.
+    """
+
+    stamp_ns: int
+    topic: str
+    frame_id: str
+    image: npt.NDArray[np.uint8]
+
+    def __post_init__(self) -> None:
+        _check_shape("image", self.image, (None, None))
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Detection:
+    """One landmark seen in one image.
+
+    ``corners_px`` (4, 2) are pixel coordinates of the symbol corners in the order TL, TR, BR,
+    BL of the landmark frame (see ``docs/conventions.md``), whatever the detector returned.
+    ``payload`` is the raw payload bytes (None for recorded AprilTag detections).
+    ``sigma_px`` is the standard deviation of each corner coordinate.
+    """
+
+    stamp_ns: int
+    camera: str
+    family: str
+    landmark_id: str
+    corners_px: F64
+    payload: bytes | None = None
+    sigma_px: float = 1.0
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        _check_shape("corners_px", self.corners_px, (4, 2))
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Trajectory:
+    """Poses of ``child_frame_id`` in ``frame_id`` over time.
+
+    ``stamps_ns`` (N,) int64, increasing; ``positions_xyz`` (N, 3) metres in ``frame_id``;
+    ``orientations_quat_xyzw`` (N, 4). ``covariances`` (N, 6, 6), when known, is in ROS order:
+    x, y, z, rotation about x, y, z (translation first, unlike GTSAM's tangent order).
+    """
+
+    frame_id: str
+    child_frame_id: str
+    stamps_ns: I64
+    positions_xyz: F64
+    orientations_quat_xyzw: F64
+    covariances: F64 | None = None
+
+    def __post_init__(self) -> None:
+        _check_shape("stamps_ns", self.stamps_ns, (None,))
+        n = self.stamps_ns.shape[0]
+        _check_shape("positions_xyz", self.positions_xyz, (n, 3))
+        _check_shape("orientations_quat_xyzw", self.orientations_quat_xyzw, (n, 4))
+        if self.covariances is not None:
+            _check_shape("covariances", self.covariances, (n, 6, 6))
+
+    def __len__(self) -> int:
+        return int(self.stamps_ns.shape[0])
+
+
+Mount = Literal["wall", "floor", "ceiling"]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class PayloadFacts:
+    """What a QR payload says about its landmark; None means unknown, to be estimated.
+
+    Positions are metres in ``map``. ``yaw_rad`` is, for a wall code, the direction its face
+    points, counter-clockwise from map +x; for floor and ceiling codes the direction of the
+    code's up edge. ``kind`` names the payload format that was recognised.
+    """
+
+    landmark_id: str
+    kind: Literal["json", "paper", "text"]
+    size_m: float | None = None
+    x_m: float | None = None
+    y_m: float | None = None
+    z_m: float | None = None
+    yaw_rad: float | None = None
+    mount: Mount | None = None
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class MapLandmark:
+    """One landmark of a map file; every field but ``landmark_id`` may be unknown.
+
+    ``position_m`` (3,) is the symbol centre in the map frame; ``orientation_xyzw`` (4,) is the
+    landmark frame's rotation in the map frame, so together they are ``T_map_landmark``.
+    """
+
+    landmark_id: str
+    family: str = "qr"
+    size_m: float | None = None
+    position_m: F64 | None = None
+    orientation_xyzw: F64 | None = None
+    position_sigma_m: float | None = None
+    orientation_sigma_rad: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.position_m is not None:
+            _check_shape("position_m", self.position_m, (3,))
+        if self.orientation_xyzw is not None:
+            _check_shape("orientation_xyzw", self.orientation_xyzw, (4,))
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class LandmarkMap:
+    """A landmark map: known facts per landmark id, in frame ``frame_id``."""
+
+    frame_id: str = "map"
+    default_size_m: float | None = None
+    ignore_ids: frozenset[str] = field(default_factory=frozenset)
+    landmarks: tuple[MapLandmark, ...] = ()
+
+    def by_id(self) -> dict[str, MapLandmark]:
+        """Landmarks keyed by id."""
+        return {lm.landmark_id: lm for lm in self.landmarks}

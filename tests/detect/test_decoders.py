@@ -1,0 +1,48 @@
+"""ZBar and OpenCV decoders on zxing's real QR photographs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import pytest
+
+from qrgraph.detect.decoders import decode, decode_opencv, decode_zbar, zbar_problem
+
+PHOTOS = Path(__file__).parents[1] / "data" / "qr_photos"
+
+
+def _decoded_exactly(decoder: str, folder: str) -> tuple[int, int]:
+    images = sorted((PHOTOS / folder).glob("*.png"))
+    hits = 0
+    for image_path in images:
+        gray = cv2.imread(str(image_path), cv2.IMREAD_GRAYSCALE)
+        expected = image_path.with_suffix(".txt").read_bytes()
+        codes = decode_zbar(gray) if decoder == "zbar" else decode_opencv(gray)
+        hits += any(code.payload == expected for code in codes)
+    return hits, len(images)
+
+
+def test_zbar_is_installed() -> None:
+    # scripts/setup.sh installs libzbar0; the tests run on a machine it has set up.
+    assert zbar_problem() is None
+
+
+@pytest.mark.parametrize(("folder", "at_least"), [("qrcode-1", 15), ("qrcode-6", 15)])
+def test_zbar_decodes_real_photos(folder: str, at_least: int) -> None:
+    # SOURCES.md: ZBar 0.23.92 decodes 15/20 of qrcode-1 and 15/15 of qrcode-6 exactly.
+    hits, total = _decoded_exactly("zbar", folder)
+    assert hits >= at_least, f"ZBar decoded {hits}/{total} of {folder}"
+
+
+def test_opencv_decodes_real_photos() -> None:
+    # SOURCES.md: OpenCV 5.1 decodes 10/15 of qrcode-6.
+    hits, total = _decoded_exactly("opencv", "qrcode-6")
+    assert hits >= 8, f"OpenCV decoded {hits}/{total} of qrcode-6"
+
+
+def test_zbar_finds_several_codes_in_one_photo() -> None:
+    gray = cv2.imread(str(PHOTOS / "multi-qrcode-1" / "1.png"), cv2.IMREAD_GRAYSCALE)
+    codes = decode(gray, "zbar")
+    assert len(codes) >= 2
+    assert all(code.polygon_px.shape[1] == 2 for code in codes)

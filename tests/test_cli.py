@@ -1,0 +1,57 @@
+"""The console script: help, versions and one-line errors with exit code 1."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from qrgraph import __version__
+from qrgraph.cli import main
+
+
+def test_help_lists_the_commands() -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", "qrgraph.cli", "--help"],
+        capture_output=True, text=True, check=True, timeout=60,
+    ).stdout
+    for command in ("inspect", "simulate"):
+        assert command in out
+
+
+def test_help_does_not_import_heavy_modules() -> None:
+    code = ("import sys; from qrgraph.cli import build_parser; build_parser(); "
+            "print(sorted(m for m in ('cv2', 'gtsam', 'mcap', 'pyzbar') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, timeout=60).stdout
+    assert out.strip() == "[]"
+
+
+def test_version(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    assert __version__ in capsys.readouterr().out
+
+
+def test_missing_recording_is_one_line_and_exit_1(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    missing = tmp_path / "nope.mcap"
+    assert main(["inspect", str(missing)]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1
+    assert "qrgraph inspect: error:" in err
+    assert "nope.mcap" in err
+
+
+def test_unknown_scenario_is_one_line_and_exit_1(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["simulate", "--scenario", "no_such_scene", "--out", str(tmp_path / "o")]) == 1
+    err = capsys.readouterr().err
+    assert "no_such_scene" in err
+    assert "demo" in err  # the known names are listed
+    assert not (tmp_path / "o").exists()
