@@ -81,7 +81,8 @@ def decode_opencv(gray: npt.NDArray[np.uint8]) -> list[RawCode]:
         if not (ok and points is not None and any(texts)):
             # The multi-code path misses codes that the single-code path reads.
             text, quad, _ = detector.detectAndDecode(gray)
-            ok, texts, points = bool(text), [text], None if quad is None else [quad[0]]
+            ok, texts = bool(text), [text]
+            points = None if quad is None else quad[:1]
     except UnicodeDecodeError:
         return []
     if not ok or points is None:

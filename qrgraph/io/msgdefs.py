@@ -76,8 +76,8 @@ _BASE: Final[dict[str, str]] = {
 }
 
 _PRIMITIVES: Final = frozenset(
-    "bool byte char float32 float64 int8 uint8 int16 uint16 int32 uint32 int64 uint64 "
-    "string wstring".split()
+    {"bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16"}
+    | {"int32", "uint32", "int64", "uint64", "string", "wstring"}
 )
 
 

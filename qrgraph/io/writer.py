@@ -95,7 +95,7 @@ class RecordingWriter:
         tb: TracebackType | None,
     ) -> None:
         if exc_type is None and self._writer is not None:
-            self._writer.finish()
+            self._writer.finish()  # type: ignore[no-untyped-call]
         self._writer = None
         self._stack.__exit__(exc_type, exc, tb)
 
@@ -193,7 +193,7 @@ class RecordingWriter:
         """Write a raw ``sensor_msgs/Image``; ``image`` must match ``encoding``'s layout."""
         data = np.ascontiguousarray(image)
         channels = 1 if data.ndim == 2 else data.shape[2]
-        want = 1 if encoding in ("mono16",) or encoding.startswith("bayer_") else None
+        want = 1 if encoding == "mono16" or encoding.startswith("bayer_") else None
         want = _IMAGE_CHANNELS.get(encoding, want)
         if want is None or want != channels:
             msg = f"image of shape {data.shape} does not match encoding {encoding!r}"

@@ -84,7 +84,8 @@ def test_round_trip_of_every_message_kind(tmp_path: Path) -> None:
     np.testing.assert_allclose(q, np.array([0.1, 0.2, 0.3, 0.9]) / np.linalg.norm([.1, .2, .3, .9]))
     info = msgs["/cam/camera_info"][2]
     assert (info.width, info.height, info.distortion_model) == (64, 48, "plumb_bob")
-    assert info.k[0] == 50.0 and info.p[3] == 0.0
+    assert info.k[0] == 50.0
+    assert info.p[3] == 0.0
     png = msgs["/cam/image_raw/compressed"][2]
     assert png.format == "png"
     raw = msgs["/cam/image_raw"][2]
@@ -111,9 +112,13 @@ def test_existing_output_needs_force(tmp_path: Path) -> None:
     assert path.read_bytes() == b"keep me"
 
 
+def _write_then_fail(path: Path) -> None:
+    with RecordingWriter(path) as writer:
+        writer.write_tf(1, [("a", "b", np.eye(4))])
+        writer.write_image("/img", 2, "cam", np.zeros((4, 4, 3), np.uint8), "mono8")
+
+
 def test_failed_write_leaves_no_file(tmp_path: Path) -> None:
-    path = tmp_path / "out.mcap"
-    with pytest.raises(ValueError, match="does not match encoding"), RecordingWriter(path) as w:
-        w.write_tf(1, [("a", "b", np.eye(4))])
-        w.write_image("/img", 2, "cam", np.zeros((4, 4, 3), np.uint8), "mono8")
+    with pytest.raises(ValueError, match="does not match encoding"):
+        _write_then_fail(tmp_path / "out.mcap")
     assert list(tmp_path.iterdir()) == []
