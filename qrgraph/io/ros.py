@@ -1,0 +1,511 @@
+"""Converters from decoded ROS 2 messages to qrgraph records.
+
+Each converter takes the object ``mcap_ros2`` decoded and the topic it came from, and raises
+:class:`RecordingError` naming the topic and the field when the data is unusable.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any, Final, NamedTuple
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from qrgraph.errors import RecordingError
+from qrgraph.geometry import T_from_xyz_quat_xyzw
+from qrgraph.types import CameraCalibration, Detection, Trajectory
+
+if TYPE_CHECKING:
+    from qrgraph.io.recording import Recording
+
+F64 = npt.NDArray[np.float64]
+U8 = npt.NDArray[np.uint8]
+
+COMPRESSED_IMAGE: Final = "sensor_msgs/msg/CompressedImage"
+IMAGE: Final = "sensor_msgs/msg/Image"
+CAMERA_INFO: Final = "sensor_msgs/msg/CameraInfo"
+TF_MESSAGE: Final = "tf2_msgs/msg/TFMessage"
+ODOMETRY: Final = "nav_msgs/msg/Odometry"
+POSE_STAMPED: Final = "geometry_msgs/msg/PoseStamped"
+POSE_WITH_COVARIANCE_STAMPED: Final = "geometry_msgs/msg/PoseWithCovarianceStamped"
+APRILTAG_DETECTIONS: Final = "apriltag_msgs/msg/AprilTagDetectionArray"
+POSE_TYPES: Final = (ODOMETRY, POSE_STAMPED, POSE_WITH_COVARIANCE_STAMPED)
+IMAGE_TYPES: Final = (COMPRESSED_IMAGE, IMAGE)
+
+_MODEL_ALIASES: Final = {
+    "plumb_bob": "plumb_bob",
+    "radtan": "plumb_bob",
+    "rational_polynomial": "rational_polynomial",
+    "equidistant": "equidistant",
+    "fisheye": "equidistant",
+}
+_MODEL_SIZES: Final = {"plumb_bob": 5, "rational_polynomial": 8, "equidistant": 4}
+
+
+def _bayer_code(pattern: str) -> int:
+    # OpenCV >= 4.x names codes after the pattern (COLOR_BayerRGGB2GRAY); its legacy names are
+    # shifted by one row (legacy BG == RGGB), as in cv_bridge.
+    legacy = {"RGGB": "BG", "BGGR": "RG", "GBRG": "GR", "GRBG": "GB"}[pattern]
+    code = getattr(cv2, f"COLOR_Bayer{pattern}2GRAY", None)
+    return int(code if code is not None else getattr(cv2, f"COLOR_Bayer{legacy}2GRAY"))
+
+
+# encoding -> (bytes per pixel, conversion to grey: None, a cv2 code, or a special name)
+_ENCODINGS: Final[dict[str, tuple[int, int | str | None]]] = {
+    "mono8": (1, None),
+    "8UC1": (1, None),
+    "mono16": (2, "mono16"),
+    "16UC1": (2, "mono16"),
+    "bgr8": (3, cv2.COLOR_BGR2GRAY),
+    "8UC3": (3, cv2.COLOR_BGR2GRAY),
+    "rgb8": (3, cv2.COLOR_RGB2GRAY),
+    "bgra8": (4, cv2.COLOR_BGRA2GRAY),
+    "8UC4": (4, cv2.COLOR_BGRA2GRAY),
+    "rgba8": (4, cv2.COLOR_RGBA2GRAY),
+    "bayer_rggb8": (1, _bayer_code("RGGB")),
+    "bayer_bggr8": (1, _bayer_code("BGGR")),
+    "bayer_gbrg8": (1, _bayer_code("GBRG")),
+    "bayer_grbg8": (1, _bayer_code("GRBG")),
+    "yuv422": (2, cv2.COLOR_YUV2GRAY_UYVY),
+    "uyvy": (2, cv2.COLOR_YUV2GRAY_UYVY),
+    "yuv422_yuy2": (2, cv2.COLOR_YUV2GRAY_YUY2),
+    "yuyv": (2, cv2.COLOR_YUV2GRAY_YUY2),
+}
+IMAGE_ENCODINGS: Final = tuple(_ENCODINGS)
+"""``sensor_msgs/Image`` encodings that :func:`decode_image` converts to grey."""
+
+
+class StampedTransform(NamedTuple):
+    """One tf edge: ``T_parent_child`` (4, 4) at header stamp ``stamp_ns``."""
+
+    stamp_ns: int
+    parent_frame: str
+    child_frame: str
+    T_parent_child: F64
+
+
+class PoseSample(NamedTuple):
+    """One pose message: ``child_frame_id`` in ``frame_id`` at ``stamp_ns``.
+
+    ``position_xyz`` (3,) metres; ``orientation_xyzw`` (4,) unit quaternion; ``covariance``
+    (6, 6) in ROS order (x, y, z, rx, ry, rz), or None when the type has none.
+    """
+
+    stamp_ns: int
+    frame_id: str
+    child_frame_id: str
+    position_xyz: F64
+    orientation_xyzw: F64
+    covariance: F64 | None
+
+
+def frame_name(frame_id: str) -> str:
+    """A tf frame id without the leading ``/`` that ROS 1 allowed."""
+    return frame_id.lstrip("/")
+
+
+def _get(msg: object, path: str, topic: str) -> Any:  # noqa: ANN401 - messages are dynamic
+    value = msg
+    for name in path.split("."):
+        try:
+            value = getattr(value, name)
+        except AttributeError as err:
+            msg_text = f"{topic}: message has no field {path!r} ({type(msg).__name__})"
+            raise RecordingError(msg_text) from err
+    return value
+
+
+def stamp_ns_of(header: object, topic: str) -> int:
+    """Integer nanoseconds of a ``std_msgs/Header``'s stamp."""
+    sec = int(_get(header, "stamp.sec", topic))
+    nanosec = int(_get(header, "stamp.nanosec", topic))
+    if not 0 <= nanosec < 1_000_000_000:
+        msg = f"{topic}: header.stamp.nanosec is {nanosec}, expected 0 <= nanosec < 1e9"
+        raise RecordingError(msg)
+    return sec * 1_000_000_000 + nanosec
+
+
+def header_of(msg: object, topic: str) -> tuple[int, str]:
+    """``(stamp_ns, frame_id)`` of a message's ``header``, the frame without a leading ``/``."""
+    header = _get(msg, "header", topic)
+    return stamp_ns_of(header, topic), frame_name(str(_get(header, "frame_id", topic)))
+
+
+def _floats(msg: object, path: str, topic: str, size: int | None = None) -> F64:
+    try:
+        values = np.asarray(list(_get(msg, path, topic)), dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        msg_text = f"{topic}: field {path!r} is not a list of numbers: {err}"
+        raise RecordingError(msg_text) from err
+    if size is not None and values.shape != (size,):
+        msg_text = f"{topic}: field {path!r} has {values.size} values, expected {size}"
+        raise RecordingError(msg_text)
+    if not np.all(np.isfinite(values)):
+        msg_text = f"{topic}: field {path!r} holds non-finite values: {values.tolist()}"
+        raise RecordingError(msg_text)
+    return values
+
+
+# --------------------------------------------------------------------------- CameraInfo
+
+
+def _distortion(model_text: str, D: F64, topic: str) -> tuple[str, F64]:
+    model_key = model_text.strip().lower()
+    if model_key == "":
+        if np.any(D != 0):
+            msg = (
+                f"{topic}: distortion_model is empty but d holds {D.tolist()}; expected a model"
+                f" name, one of {sorted(_MODEL_ALIASES)}"
+            )
+            raise RecordingError(msg)
+        return "plumb_bob", np.zeros(5)
+    model = _MODEL_ALIASES.get(model_key)
+    if model is None:
+        msg = (
+            f"{topic}: distortion_model {model_text!r} is not supported; expected one of"
+            f" {sorted(_MODEL_ALIASES)}"
+        )
+        raise RecordingError(msg)
+    size = _MODEL_SIZES[model]
+    if D.size > size:
+        if np.any(D[size:] != 0):
+            msg = (
+                f"{topic}: distortion model {model_text!r} takes {size} coefficients in d,"
+                f" found {D.size}: {D.tolist()}"
+            )
+            raise RecordingError(msg)
+        D = D[:size]
+    padded = np.zeros(size)
+    padded[: D.size] = D
+    return model, padded
+
+
+def calibration_from_camera_info(
+    msg: object, topic: str, *, rectified: bool = False
+) -> CameraCalibration:
+    """The :class:`CameraCalibration` of a ``sensor_msgs/CameraInfo`` message.
+
+    ``fisheye`` is read as ``equidistant`` and ``radtan`` as ``plumb_bob``; an empty model
+    with an empty or all-zero ``d`` is ``plumb_bob`` without distortion. ``d`` is padded
+    with zeros to the model's size (5, 8 or 4). With ``rectified``, the calibration is that
+    of the rectified image (``image_rect``): ``K`` from ``P`` and no distortion.
+    """
+    field_name = "p" if rectified else "k"
+    if rectified:
+        K = _floats(msg, "p", topic, 12).reshape(3, 4)[:, :3].copy()
+    else:
+        K = _floats(msg, "k", topic, 9).reshape(3, 3)
+    if not np.any(K):
+        msg_text = (
+            f"{topic}: the camera is uncalibrated: its CameraInfo {field_name} is all zeros;"
+            " calibrate it or give a calibration file (--camera-info FILE)"
+        )
+        raise RecordingError(msg_text)
+    if not np.allclose(K[2], [0.0, 0.0, 1.0]) or K[1, 0] != 0:
+        msg_text = f"{topic}: field {field_name!r} is not a camera matrix: {K.tolist()}"
+        raise RecordingError(msg_text)
+    width, height = int(_get(msg, "width", topic)), int(_get(msg, "height", topic))
+    if width <= 0 or height <= 0:
+        msg_text = f"{topic}: image size is {width}x{height} (width x height), expected > 0"
+        raise RecordingError(msg_text)
+    for name in ("binning_x", "binning_y"):
+        binning = int(getattr(msg, name, 0) or 0)
+        if binning > 1:
+            msg_text = f"{topic}: field {name!r} is {binning}; binned images are not supported"
+            raise RecordingError(msg_text)
+    roi = getattr(msg, "roi", None)
+    if roi is not None and (int(roi.width) or int(roi.height)):
+        msg_text = (
+            f"{topic}: field 'roi' selects {roi.width}x{roi.height} at ({roi.x_offset},"
+            f" {roi.y_offset}); cropped images are not supported"
+        )
+        raise RecordingError(msg_text)
+    model_text = str(_get(msg, "distortion_model", topic))
+    model, D = _distortion(model_text, _floats(msg, "d", topic), topic)
+    if rectified:
+        model, D = "plumb_bob", np.zeros(5)
+    frame_id = frame_name(str(_get(msg, "header.frame_id", topic)))
+    try:
+        return CameraCalibration(
+            frame_id=frame_id, width_px=width, height_px=height, K=K, distortion_model=model, D=D
+        )
+    except ValueError as err:
+        msg_text = f"{topic}: {err}"
+        raise RecordingError(msg_text) from err
+
+
+# --------------------------------------------------------------------------- images
+
+
+def _decode_compressed(msg: object, topic: str) -> U8:
+    image_format = str(_get(msg, "format", topic))
+    data = _get(msg, "data", topic)
+    if "compresseddepth" in image_format.lower():
+        text = f"{topic}: format {image_format!r} (a depth image) is not supported"
+        raise RecordingError(text)
+    if len(data) == 0:
+        text = f"{topic}: compressed image data is empty (format {image_format!r})"
+        raise RecordingError(text)
+    buffer = np.frombuffer(bytes(data), dtype=np.uint8)
+    try:
+        image = cv2.imdecode(buffer, cv2.IMREAD_GRAYSCALE)
+    except cv2.error as err:
+        text = f"{topic}: cannot decode the {image_format!r} image ({len(data)} bytes): {err}"
+        raise RecordingError(text) from err
+    if image is None or image.ndim != 2 or image.size == 0:
+        text = (
+            f"{topic}: cannot decode the {image_format!r} compressed image ({len(data)} bytes);"
+            " expected JPEG or PNG data"
+        )
+        raise RecordingError(text)
+    return np.ascontiguousarray(image, dtype=np.uint8)
+
+
+def _raw_layout(msg: object, topic: str) -> tuple[str, int, int, int, bytes]:
+    encoding = str(_get(msg, "encoding", topic))
+    height, width = int(_get(msg, "height", topic)), int(_get(msg, "width", topic))
+    step = int(_get(msg, "step", topic))
+    data = bytes(_get(msg, "data", topic))
+    if encoding not in _ENCODINGS:
+        text = (
+            f"{topic}: image encoding {encoding!r} is not supported; expected one of"
+            f" {list(_ENCODINGS)}"
+        )
+        raise RecordingError(text)
+    if height <= 0 or width <= 0:
+        text = f"{topic}: image size is {width}x{height} (width x height), expected > 0"
+        raise RecordingError(text)
+    row_bytes = width * _ENCODINGS[encoding][0]
+    if step < row_bytes:
+        text = f"{topic}: step is {step} bytes, less than width*{row_bytes // width} = {row_bytes}"
+        raise RecordingError(text)
+    if len(data) != height * step:
+        text = (
+            f"{topic}: image data is {len(data)} bytes, expected {height}*{step} = {height * step}"
+        )
+        raise RecordingError(text)
+    return encoding, height, width, step, data
+
+
+def _decode_raw(msg: object, topic: str) -> U8:
+    encoding, height, width, step, data = _raw_layout(msg, topic)
+    channels_bytes, conversion = _ENCODINGS[encoding]
+    rows = np.frombuffer(data, dtype=np.uint8).reshape(height, step)[:, : width * channels_bytes]
+    if conversion is None:
+        return rows.copy()
+    if conversion == "mono16":
+        big = bool(int(getattr(msg, "is_bigendian", 0) or 0))
+        values = np.ascontiguousarray(rows).view(">u2" if big else "<u2")
+        return (values >> 8).astype(np.uint8)
+    pixels = np.ascontiguousarray(rows).reshape(height, width, channels_bytes)
+    if channels_bytes == 1:
+        pixels = pixels[:, :, 0]
+    try:
+        grey = cv2.cvtColor(pixels, int(conversion))
+    except cv2.error as err:
+        text = f"{topic}: cannot convert the {width}x{height} {encoding} image to grey: {err}"
+        raise RecordingError(text) from err
+    return np.ascontiguousarray(grey, dtype=np.uint8)
+
+
+def decode_image(msg: object, msg_type: str, topic: str) -> U8:
+    """The (H, W) uint8 grey image of a ``CompressedImage`` or ``Image`` message.
+
+    Compressed images may be JPEG or PNG, whatever their ``format`` string says beyond that
+    (``"jpeg"``, ``"bgr8; jpeg compressed bgr8"``, ``"rgb8; png compressed"``). Raw images
+    may have any encoding in :data:`IMAGE_ENCODINGS`; row padding (``step``) is honoured and
+    16-bit images keep their high byte.
+    """
+    if msg_type == COMPRESSED_IMAGE:
+        return _decode_compressed(msg, topic)
+    if msg_type == IMAGE:
+        return _decode_raw(msg, topic)
+    text = f"{topic}: type {msg_type!r} is not an image; expected one of {list(IMAGE_TYPES)}"
+    raise RecordingError(text)
+
+
+# --------------------------------------------------------------------------- tf
+
+
+def _pose_T(translation: F64, quat_xyzw: F64, topic: str, what: str) -> F64:
+    try:
+        return T_from_xyz_quat_xyzw(translation, quat_xyzw)
+    except ValueError as err:
+        text = f"{topic}: {what}: {err}"
+        raise RecordingError(text) from err
+
+
+def _xyz(msg: object, path: str, topic: str) -> F64:
+    values = np.array([float(_get(msg, f"{path}.{axis}", topic)) for axis in "xyz"])
+    if not np.all(np.isfinite(values)):
+        text = f"{topic}: field {path!r} is not finite: {values.tolist()}"
+        raise RecordingError(text)
+    return values
+
+
+def _xyzw(msg: object, path: str, topic: str) -> F64:
+    values = np.array([float(_get(msg, f"{path}.{axis}", topic)) for axis in "xyzw"])
+    norm = float(np.linalg.norm(values))
+    if not np.isfinite(norm) or norm < 1e-9:
+        text = f"{topic}: field {path!r} is not a rotation quaternion (xyzw {values.tolist()})"
+        raise RecordingError(text)
+    return values / norm
+
+
+def transforms_from_tf(msg: object, topic: str = "/tf") -> list[StampedTransform]:
+    """The edges of a ``tf2_msgs/TFMessage``, frame ids without a leading ``/``."""
+    out: list[StampedTransform] = []
+    for i, item in enumerate(_get(msg, "transforms", topic)):
+        where = f"transforms[{i}]"
+        t_xyz = _xyz(item, "transform.translation", f"{topic} {where}")
+        q_xyzw = _xyzw(item, "transform.rotation", f"{topic} {where}")
+        parent = frame_name(str(_get(item, "header.frame_id", topic)))
+        child = frame_name(str(_get(item, "child_frame_id", topic)))
+        if not parent or not child or parent == child:
+            text = f"{topic}: {where} links {parent!r} to {child!r}; expected two frame names"
+            raise RecordingError(text)
+        out.append(
+            StampedTransform(
+                stamp_ns=stamp_ns_of(_get(item, "header", topic), topic),
+                parent_frame=parent,
+                child_frame=child,
+                T_parent_child=_pose_T(t_xyz, q_xyzw, topic, where),
+            )
+        )
+    return out
+
+
+# --------------------------------------------------------------------------- poses
+
+
+def pose_sample(msg: object, msg_type: str, topic: str) -> PoseSample:
+    """One :class:`PoseSample` of an Odometry, PoseStamped or PoseWithCovarianceStamped.
+
+    The child frame is ``""`` unless the type names one (Odometry).
+    """
+    if msg_type not in POSE_TYPES:
+        text = f"{topic}: type {msg_type!r} is not a pose; expected one of {list(POSE_TYPES)}"
+        raise RecordingError(text)
+    header = _get(msg, "header", topic)
+    covariance = None
+    child = ""
+    pose_path = "pose"
+    if msg_type == ODOMETRY:
+        child = frame_name(str(_get(msg, "child_frame_id", topic)))
+    if msg_type != POSE_STAMPED:
+        pose_path = "pose.pose"
+        covariance = _floats(msg, "pose.covariance", topic, 36).reshape(6, 6)
+    return PoseSample(
+        stamp_ns=stamp_ns_of(header, topic),
+        frame_id=frame_name(str(_get(header, "frame_id", topic))),
+        child_frame_id=child,
+        position_xyz=_xyz(msg, f"{pose_path}.position", topic),
+        orientation_xyzw=_xyzw(msg, f"{pose_path}.orientation", topic),
+        covariance=covariance,
+    )
+
+
+def _one_frame(samples: list[PoseSample], attribute: str, topic: str) -> str:
+    names = [getattr(s, attribute) for s in samples]
+    first = names[0]
+    for sample, name in zip(samples, names, strict=True):
+        if name != first:
+            text = (
+                f"{topic}: {attribute} changes from {first!r} to {name!r} at stamp"
+                f" {sample.stamp_ns} ns; a pose stream must keep one frame"
+            )
+            raise RecordingError(text)
+    return str(first)
+
+
+def read_pose_stream(
+    recording: Recording, topic: str, *, child_frame_id: str | None = None
+) -> Trajectory:
+    """The :class:`Trajectory` of a pose topic, ordered by header stamp.
+
+    Messages with a stamp already seen are dropped; the number dropped (and of messages out
+    of stamp order) is added to ``recording.warnings``. ``child_frame_id`` names the child
+    frame for types without one (``PoseStamped``, ``PoseWithCovarianceStamped``), or
+    overrides the odometry's. Covariances are kept when the type has them and any is nonzero.
+    """
+    info = recording.topics.get(topic)
+    if info is None or info.msg_type not in POSE_TYPES:
+        present = recording.topics_of_type(*POSE_TYPES)
+        found = "missing" if info is None else f"of type {info.msg_type!r}"
+        text = (
+            f"pose topic {topic!r} is {found} in {recording.path}; pose topics present: {present}"
+        )
+        raise RecordingError(text)
+    samples = [pose_sample(m.message, m.msg_type, topic) for m in recording.messages([topic])]
+    if not samples:
+        text = f"pose topic {topic!r} in {recording.path} has no messages"
+        raise RecordingError(text)
+    stamps = np.array([s.stamp_ns for s in samples], dtype=np.int64)
+    unordered = int(np.count_nonzero(np.diff(stamps) < 0))
+    order = np.argsort(stamps, kind="stable")
+    keep = np.ones(order.size, dtype=bool)
+    keep[1:] = np.diff(stamps[order]) != 0
+    ordered = [samples[i] for i in order[keep]]
+    dropped = len(samples) - len(ordered)
+    if unordered:
+        recording.warnings.append(
+            f"{topic}: {unordered} messages were out of header-stamp order; they were sorted"
+        )
+    if dropped:
+        recording.warnings.append(
+            f"{topic}: {dropped} messages repeat an earlier header stamp and were dropped"
+        )
+    covariances = None
+    if ordered[0].covariance is not None:
+        stacked = np.stack([s.covariance for s in ordered if s.covariance is not None])
+        covariances = stacked if np.any(stacked) else None
+    if child_frame_id is None:
+        child_frame_id = _one_frame(ordered, "child_frame_id", topic)
+    return Trajectory(
+        frame_id=_one_frame(ordered, "frame_id", topic),
+        child_frame_id=child_frame_id,
+        stamps_ns=np.array([s.stamp_ns for s in ordered], dtype=np.int64),
+        positions_xyz=np.stack([s.position_xyz for s in ordered]),
+        orientations_quat_xyzw=np.stack([s.orientation_xyzw for s in ordered]),
+        covariances=covariances,
+    )
+
+
+# --------------------------------------------------------------------------- detections
+
+
+def detections_from_apriltag(msg: object, topic: str, camera: str) -> list[Detection]:
+    """The detections of an ``apriltag_msgs/AprilTagDetectionArray`` (apriltag_msgs 2.x).
+
+    apriltag_msgs orders corners BL, BR, TR, TL (the images of (-s/2, -s/2), (s/2, -s/2),
+    (s/2, s/2), (-s/2, s/2) in the tag frame); they are returned in :class:`Detection`'s
+    order TL, TR, BR, BL. ``family`` is ``"apriltag"`` and ``source`` names the tag family.
+    """
+    stamp_ns = stamp_ns_of(_get(msg, "header", topic), topic)
+    out: list[Detection] = []
+    for i, det in enumerate(_get(msg, "detections", topic)):
+        where = f"{topic} detections[{i}]"
+        corners = list(_get(det, "corners", where))
+        if len(corners) != 4:
+            text = f"{where}: corners has {len(corners)} points, expected 4"
+            raise RecordingError(text)
+        recorded = np.array(
+            [[float(_get(p, "x", where)), float(_get(p, "y", where))] for p in corners]
+        )
+        if not np.all(np.isfinite(recorded)):
+            text = f"{where}: corners are not finite: {recorded.tolist()}"
+            raise RecordingError(text)
+        family = str(_get(det, "family", where))
+        out.append(
+            Detection(
+                stamp_ns=stamp_ns,
+                camera=camera,
+                family="apriltag",
+                landmark_id=str(int(_get(det, "id", where))),
+                corners_px=recorded[[3, 2, 1, 0]],
+                sigma_px=1.0,
+                source=f"apriltag_msgs:{family}",
+            )
+        )
+    return out
