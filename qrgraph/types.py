@@ -54,6 +54,12 @@ class CameraCalibration:
                 f" supported; expected one of {list(DISTORTION_MODELS)}"
             )
             raise ValueError(msg)
+        if self.width_px <= 0 or self.height_px <= 0:
+            msg = (
+                f"camera {self.frame_id!r} has image size {self.width_px}x{self.height_px};"
+                " expected positive width and height"
+            )
+            raise ValueError(msg)
         if not (self.K[0, 0] > 0 and self.K[1, 1] > 0):
             msg = f"camera {self.frame_id!r} has non-positive focal lengths in K: {self.K.tolist()}"
             raise ValueError(msg)
@@ -83,8 +89,8 @@ class CameraCalibration:
 class Camera:
     """One camera of a recording: where its data is and how it is calibrated.
 
-    ``frame_id`` is the camera's optical frame in tf. Either ``image_topic`` or
-    ``detection_topic`` (recorded detections) is set.
+    ``frame_id`` is the camera's optical frame in tf. At least one of ``image_topic`` and
+    ``detection_topic`` (recorded detections) is set; discovery may set both.
     """
 
     name: str
