@@ -76,9 +76,8 @@ def _case_simulate(frames: int, out: Path) -> dict[str, float]:
     from qrgraph.sim.scenarios import get_scenario  # noqa: PLC0415
     from qrgraph.sim.session import simulate  # noqa: PLC0415
 
-    scenario = get_scenario("demo")
-    duration_s = frames / scenario.camera_rate_hz
-    scenario = get_scenario("demo", duration_s=duration_s)
+    rate_hz = 5.0
+    scenario = get_scenario("demo", duration_s=frames / rate_hz, camera_rate_hz=rate_hz)
     start = time.perf_counter()
     simulate(scenario, out, seed=0, force=True)
     elapsed = time.perf_counter() - start
