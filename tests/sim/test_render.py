@@ -203,7 +203,9 @@ def test_qr_texture_orientation_follows_the_landmark_frame():
     assert texture.half_width_m == pytest.approx(0.14 / n * (n + 10) / 2)
 
 
-def _render_close_frontal(payload: str, size_m: float, seed: int, model: str = "plumb_bob"):
+def _render_close_frontal(
+    payload: str, size_m: float, seed: int, model: str = "plumb_bob", roll_rad: float = 0.0
+):
     cal = _calibration(model, 480, 360)
     rays = build_camera_rays(cal, supersampling=3)
     room = Room(x_min_m=0.0, x_max_m=4.0, y_min_m=0.0, y_max_m=3.0, height_m=2.5)
@@ -211,7 +213,7 @@ def _render_close_frontal(payload: str, size_m: float, seed: int, model: str = "
         7, "json", mount="wall", position_m=(4.0, 1.5, 0.8), yaw_deg=180.0, size_m=size_m
     )
     # camera 0.8 m in front of the code, looking at it along map +x, turned a little
-    T_map_cam = make_T(rot_z(0.05) @ R_BASE_OPTICAL, (3.2, 1.52, 0.78))
+    T_map_cam = make_T(rot_z(0.05) @ R_BASE_OPTICAL @ rot_z(roll_rad), (3.2, 1.52, 0.78))
     T_cam_landmark = invert_T(T_map_cam) @ landmark.T_map_landmark
     radiance = render_background(
         rays, make_room_appearance(room, np.random.default_rng(seed)), T_map_cam
@@ -252,6 +254,17 @@ def test_close_frontal_code_decodes_with_zbar(payload):
     # each truth corner has a ZBar polygon corner within 1.5 px (ZBar's order is its own)
     distances = np.hypot(*(polygon[None, :, :] - view.corners_px[:, None, :]).transpose(2, 0, 1))
     assert distances.min(axis=1).max() < 1.5
+
+
+@pytest.mark.parametrize("roll_deg", [0, 90, 180, 270])
+def test_rendered_corners_keep_their_order_under_roll(roll_deg):
+    """OpenCV's detector returns TL, TR, BR, BL; the rendered code must agree in order, so
+    the texture is neither mirrored nor turned against the landmark frame."""
+    image, view = _render_close_frontal(PAYLOADS[2], 0.16, seed=7, roll_rad=math.radians(roll_deg))
+    assert view is not None
+    ok, points = cv2.QRCodeDetector().detect(image)
+    assert ok
+    assert np.abs(points.reshape(4, 2) - view.corners_px).max() < 2.0
 
 
 def test_fisheye_close_code_decodes():
