@@ -11,6 +11,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 from qrgraph import __version__
 from qrgraph.errors import QrgraphError
@@ -34,6 +35,25 @@ def _add_topic_overrides(parser: argparse.ArgumentParser) -> None:
         "--online-topic", action="append", metavar="TOPIC", help="robot's online pose topic"
     )
     group.add_argument("--base-frame", default="base_link", help="robot body frame in tf")
+    group.add_argument(
+        "--camera-info",
+        action="append",
+        metavar="[CAMERA=]FILE",
+        help="ROS camera_info YAML replacing a camera's recorded calibration (repeatable)",
+    )
+
+
+def _calibrations(args: argparse.Namespace) -> dict[str, Any]:
+    """``--camera-info [CAMERA=]FILE`` values, loaded, keyed by camera name ('' = the only one)."""
+    from qrgraph.io.camera_info import load_camera_info_yaml  # noqa: PLC0415
+
+    out: dict[str, Any] = {}
+    for value in args.camera_info or ():
+        name, sep, file = value.partition("=")
+        if not sep or "/" in name:
+            name, file = "", value
+        out[name] = load_camera_info_yaml(Path(file))
+    return out
 
 
 def _cmd_inspect(args: argparse.Namespace) -> int:
@@ -48,6 +68,7 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
         odom_topic=args.odom_topic,
         online_topics=args.online_topic,
         base_frame=args.base_frame,
+        calibrations=_calibrations(args),
     )
     print(format_inspect(report))
     if args.json is not None:
@@ -76,6 +97,38 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     scenario = get_scenario(args.scenario, **overrides)
     result = simulate(scenario, args.out, seed=args.seed, force=args.force)
     print(result.summary())
+    return 0
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from qrgraph.calib.calibrate import run_calibrate  # noqa: PLC0415
+    from qrgraph.detect.board import parse_board  # noqa: PLC0415
+
+    result, written = run_calibrate(
+        args.source,
+        parse_board(args.board),
+        args.out,
+        model=args.model,
+        fix_aspect_ratio=args.fix_aspect_ratio,
+        method=args.corners,
+        image_topic=args.image_topic,
+        force=args.force,
+    )
+    cal = result.calibration
+    print(
+        f"{cal.distortion_model} {cal.width_px}x{cal.height_px}: fx {cal.fx:.2f} fy {cal.fy:.2f}"
+        f" cx {cal.cx:.2f} cy {cal.cy:.2f} D {[round(float(v), 5) for v in cal.D]}"
+    )
+    print(
+        f"RMS {result.rms_px:.3f} px over {len(result.per_view_rms_px)} views,"
+        f" image coverage {result.coverage:.0%}"
+    )
+    for name, rms in result.per_view_rms_px:
+        print(f"  {name}: {rms:.3f} px")
+    for name, reason in result.rejected:
+        print(f"  rejected {name}: {reason}")
+    for path in written:
+        print(f"wrote {path}")
     return 0
 
 
@@ -114,6 +167,36 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--force", action="store_true", help="overwrite existing outputs")
     simulate.add_argument("--list", action="store_true", help="list the scenarios and exit")
     simulate.set_defaults(handler=_cmd_simulate)
+
+    calibrate = sub.add_parser(
+        "calibrate",
+        help="camera intrinsics from views of a calibration board",
+        description="Calibrate a camera from a folder of images or a recording's camera topic"
+        " and write a ROS camera_info YAML, with OUT.report.json and OUT.coverage.png beside it.",
+    )
+    calibrate.add_argument("source", type=Path, help="image folder, .mcap file or rosbag2 folder")
+    calibrate.add_argument(
+        "--board",
+        required=True,
+        help="chessboard:COLSxROWS:SQUARE_M (inner corners) or "
+        "charuco:SQUARESXxSQUARESY:SQUARE_M:MARKER_M:DICT",
+    )
+    calibrate.add_argument("--out", type=Path, required=True, help="camera_info YAML to write")
+    calibrate.add_argument(
+        "--model",
+        choices=["plumb_bob", "rational_polynomial", "equidistant"],
+        default="plumb_bob",
+    )
+    calibrate.add_argument(
+        "--corners",
+        choices=["classic", "sb"],
+        default="classic",
+        help="chessboard corner finder: OpenCV's classic one with cornerSubPix, or the SB one",
+    )
+    calibrate.add_argument("--fix-aspect-ratio", action="store_true", help="hold fx = fy")
+    calibrate.add_argument("--image-topic", metavar="TOPIC", help="camera topic of a recording")
+    calibrate.add_argument("--force", action="store_true", help="overwrite existing outputs")
+    calibrate.set_defaults(handler=_cmd_calibrate)
     return parser
 
 

@@ -10,7 +10,7 @@ decoding any image.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
 
@@ -270,6 +270,7 @@ def discover(
     online_topics: Sequence[str] | None = None,
     base_frame: str = BASE_FRAME,
     tf: TfTree | None = None,
+    calibrations: Mapping[str, CameraCalibration] | None = None,
 ) -> SessionLayout:
     """Find the cameras, odometry and online pose topics of a recording.
 
@@ -277,6 +278,8 @@ def discover(
     every topic named must exist with the right type. ``info_topics`` is either the CameraInfo
     topics to pair from, or a mapping from image/detection topic to its CameraInfo topic.
     ``odom_topic=""`` means no odometry. ``tf`` saves reading the tf topics again.
+    ``calibrations`` replaces the recorded calibration of the cameras it names (a
+    ``--camera-info FILE``); the key ``""`` names the only camera.
     """
     state = _Discovery(recording, frame_name(base_frame))
     images = (
@@ -302,6 +305,8 @@ def discover(
     cameras = tuple(
         state.camera(names[ns], topics, pairs[ns]) for ns, topics in sorted(groups.items())
     )
+    if calibrations:
+        cameras = _override_calibrations(cameras, calibrations, state.warnings)
     if not cameras:
         state.warnings.append(
             f"{recording.path} has no image ({', '.join(IMAGE_TYPES)}) or detection"
@@ -323,6 +328,38 @@ def discover(
 
 
 _DATA_TYPES: Final = (*IMAGE_TYPES, APRILTAG_DETECTIONS)
+
+
+def _override_calibrations(
+    cameras: tuple[Camera, ...],
+    calibrations: Mapping[str, CameraCalibration],
+    warnings: list[str],
+) -> tuple[Camera, ...]:
+    names = [c.name for c in cameras]
+    wanted = dict(calibrations)
+    if "" in wanted:
+        if len(cameras) != 1:
+            msg = f"--camera-info without a camera name needs one camera; cameras: {names}"
+            raise RecordingError(msg)
+        wanted[names[0]] = wanted.pop("")
+    unknown = sorted(set(wanted) - set(names))
+    if unknown:
+        msg = f"--camera-info names cameras {unknown} that are not in the recording; cameras: {names}"
+        raise RecordingError(msg)
+    out = []
+    for camera in cameras:
+        calibration = wanted.get(camera.name)
+        if calibration is None:
+            out.append(camera)
+            continue
+        if camera.info_topic is not None:
+            warnings.append(
+                f"camera {camera.name!r}: the given calibration replaces {camera.info_topic!r}"
+            )
+        warnings[:] = [w for w in warnings if not w.startswith(f"camera {camera.name!r} (")]
+        calibration = replace(calibration, frame_id=camera.frame_id or calibration.frame_id)
+        out.append(replace(camera, calibration=calibration))
+    return tuple(out)
 
 
 # --------------------------------------------------------------------------- inspect
@@ -629,6 +666,7 @@ def inspect_recording(
     odom_topic: str | None = None,
     online_topics: Sequence[str] | None = None,
     base_frame: str = BASE_FRAME,
+    calibrations: Mapping[str, CameraCalibration] | None = None,
 ) -> InspectReport:
     """Open a recording and describe what qrgraph finds and would use in it.
 
@@ -647,6 +685,7 @@ def inspect_recording(
         online_topics=online_topics,
         base_frame=base_frame,
         tf=tf,
+        calibrations=calibrations,
     )
     stats = _detection_stats(recording, layout.cameras)
     cameras = tuple(

@@ -483,3 +483,21 @@ def test_one_camera_info_serves_topics_of_the_same_frame(tmp_path: Path) -> None
         ("cam0", "/cam0/camera_info"),
     ]
     assert layout.warnings == ("tf has no frame 'base_link'; frames present: []",)
+
+
+def test_given_calibration_replaces_the_recorded_one() -> None:
+    recording = open_recording(TAGSLAM / "test_16" / "session.mcap")
+    recorded = discover(recording).cameras[0].calibration
+    assert recorded is not None
+    given = CameraCalibration(
+        frame_id="from_file", width_px=1280, height_px=1024, K=recorded.K * [[1.02], [1.02], [1]],
+        distortion_model="plumb_bob", D=np.zeros(5),
+    )
+    layout = discover(recording, calibrations={"": given})
+    camera = layout.cameras[0]
+    assert camera.calibration is not None
+    assert camera.calibration.frame_id == camera.frame_id == "cam0"
+    assert camera.calibration.fx == pytest.approx(1.02 * recorded.fx)
+    assert any("the given calibration replaces '/cam0/camera_info'" in w for w in layout.warnings)
+    with pytest.raises(RecordingError, match=r"names cameras \['cam7'\] that are not in"):
+        discover(recording, calibrations={"cam7": given})

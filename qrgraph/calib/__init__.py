@@ -1,0 +1,1 @@
+"""Sensor calibration: camera intrinsics from calibration boards."""
