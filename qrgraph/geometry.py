@@ -121,6 +121,25 @@ def landmark_corners(size_m: float) -> F64:
     return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
 
 
+def landmark_rotation(mount: str, yaw_rad: float) -> F64:
+    """Rotation (3, 3) of a landmark frame in map for a mount and a yaw (conventions.md).
+
+    Wall: z horizontal towards ``yaw_rad``, y = map +z. Floor: z = map +z, y towards
+    ``yaw_rad``. Ceiling: z = map -z, y towards ``yaw_rad``. In each case x = y cross z.
+    """
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    if mount == "wall":
+        z_axis, y_axis = np.array([c, s, 0.0]), np.array([0.0, 0.0, 1.0])
+    elif mount == "floor":
+        z_axis, y_axis = np.array([0.0, 0.0, 1.0]), np.array([c, s, 0.0])
+    elif mount == "ceiling":
+        z_axis, y_axis = np.array([0.0, 0.0, -1.0]), np.array([c, s, 0.0])
+    else:
+        msg = f"unknown mount {mount!r}; expected 'wall', 'floor' or 'ceiling'"
+        raise ValueError(msg)
+    return np.stack([np.cross(y_axis, z_axis), y_axis, z_axis], axis=1)
+
+
 def slerp_xyzw(q0_xyzw: npt.ArrayLike, q1_xyzw: npt.ArrayLike, alpha: float) -> F64:
     """Spherical interpolation between two unit quaternions (xyzw), ``alpha`` in [0, 1]."""
     q0 = np.asarray(q0_xyzw, dtype=np.float64)

@@ -34,7 +34,14 @@ import numpy as np
 import numpy.typing as npt
 
 from qrgraph.errors import PayloadError
-from qrgraph.geometry import invert_T, landmark_corners, make_T, quat_xyzw_to_matrix, rot_z
+from qrgraph.geometry import (
+    invert_T,
+    landmark_corners,
+    landmark_rotation,
+    make_T,
+    quat_xyzw_to_matrix,
+    rot_z,
+)
 from qrgraph.types import Trajectory
 
 if TYPE_CHECKING:
@@ -85,18 +92,6 @@ class BaselineResult:
 
     trajectory: Trajectory
     stats: BaselineStats
-
-
-def landmark_rotation(mount: str, yaw_rad: float) -> F64:
-    """Rotation (3, 3) of a landmark frame in map for a mount and yaw (conventions.md)."""
-    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    if mount == "wall":
-        z_axis, y_axis = np.array([c, s, 0.0]), np.array([0.0, 0.0, 1.0])
-    elif mount == "floor":
-        z_axis, y_axis = np.array([0.0, 0.0, 1.0]), np.array([c, s, 0.0])
-    else:
-        z_axis, y_axis = np.array([0.0, 0.0, -1.0]), np.array([c, s, 0.0])
-    return np.stack([np.cross(y_axis, z_axis), y_axis, z_axis], axis=1)
 
 
 def known_landmarks(

@@ -16,6 +16,7 @@ from typing import Final, Literal
 import numpy as np
 import numpy.typing as npt
 
+from qrgraph import geometry
 from qrgraph.errors import SimulationError
 from qrgraph.geometry import invert_T, make_T, rot_y, rot_z
 from qrgraph.types import CameraCalibration, Mount
@@ -121,26 +122,11 @@ class LandmarkSpec:
 
 
 def landmark_rotation(mount: Mount, yaw_rad: float) -> F64:
-    """Rotation (3, 3) of the landmark frame in map for a mount and yaw (conventions.md).
-
-    Wall: z horizontal towards ``yaw``, y = map +z. Floor: z = map +z, y towards ``yaw``.
-    Ceiling: z = map -z, y towards ``yaw``. In each case x = y cross z.
-    """
-    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    if mount == "wall":
-        z_axis = np.array([c, s, 0.0])
-        y_axis = np.array([0.0, 0.0, 1.0])
-    elif mount == "floor":
-        z_axis = np.array([0.0, 0.0, 1.0])
-        y_axis = np.array([c, s, 0.0])
-    elif mount == "ceiling":
-        z_axis = np.array([0.0, 0.0, -1.0])
-        y_axis = np.array([c, s, 0.0])
-    else:
-        msg = f"unknown mount {mount!r}; expected 'wall', 'floor' or 'ceiling'"
-        raise SimulationError(msg)
-    x_axis = np.cross(y_axis, z_axis)
-    return np.stack([x_axis, y_axis, z_axis], axis=1)
+    """Rotation (3, 3) of the landmark frame in map (:func:`qrgraph.geometry.landmark_rotation`)."""
+    try:
+        return geometry.landmark_rotation(mount, yaw_rad)
+    except ValueError as err:
+        raise SimulationError(str(err)) from err
 
 
 def _round_number(value: float, decimals: int) -> float | int:

@@ -8,14 +8,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from qrgraph.baseline.paper import (
-    BaselineCamera,
-    landmark_rotation,
-    run_baseline,
-    solve_code,
-)
+from qrgraph.baseline.paper import BaselineCamera, run_baseline, solve_code
 from qrgraph.detect.payload import parse_payload
-from qrgraph.geometry import invert_T, landmark_corners, make_T, project_points, transform_points
+from qrgraph.geometry import (
+    invert_T,
+    landmark_corners,
+    landmark_rotation,
+    make_T,
+    project_points,
+    transform_points,
+)
 from qrgraph.sim.truth import load_truth
 from qrgraph.types import CameraCalibration, Detection
 
