@@ -132,6 +132,25 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from qrgraph.audit.evaluate_files import evaluate_files, format_evaluation  # noqa: PLC0415
+
+    result = evaluate_files(
+        args.estimate,
+        args.reference,
+        align=args.align,
+        max_diff_s=args.max_diff_s,
+        rpe_delta=args.rpe_delta,
+        rpe_unit=args.rpe_unit,
+        align_origin=args.align_origin,
+    )
+    if args.json:
+        print(json.dumps(result.to_json(), indent=2, allow_nan=False))
+    else:
+        print(format_evaluation(result), end="")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``qrgraph`` argument parser."""
     parser = argparse.ArgumentParser(
@@ -197,6 +216,46 @@ def build_parser() -> argparse.ArgumentParser:
     calibrate.add_argument("--image-topic", metavar="TOPIC", help="camera topic of a recording")
     calibrate.add_argument("--force", action="store_true", help="overwrite existing outputs")
     calibrate.set_defaults(handler=_cmd_calibrate)
+
+    evaluate = sub.add_parser(
+        "evaluate",
+        help="compare a trajectory or landmark map with a reference",
+        description="Compare an estimate with a reference, with evo's definitions. TUM "
+        "trajectories (.tum, .txt) give ATE, RPE and heading error; landmark maps (.json, "
+        ".yaml) give position, orientation and size errors per landmark.",
+    )
+    evaluate.add_argument("estimate", type=Path, help="estimated trajectory or landmark map")
+    evaluate.add_argument(
+        "--reference", type=Path, required=True, help="reference of the same kind"
+    )
+    evaluate.add_argument(
+        "--align",
+        choices=("none", "se3", "sim3"),
+        default="none",
+        help="Umeyama alignment of the estimate to the reference (maps: none or se3)",
+    )
+    evaluate.add_argument(
+        "--align-origin",
+        action="store_true",
+        help="instead, move the estimate so that its first pose is the reference's",
+    )
+    evaluate.add_argument(
+        "--max-diff-s",
+        type=float,
+        default=0.01,
+        help="largest time difference of associated poses (default 0.01 s)",
+    )
+    evaluate.add_argument(
+        "--rpe-delta", type=float, default=1.0, help="RPE pose spacing (default 1)"
+    )
+    evaluate.add_argument(
+        "--rpe-unit",
+        choices=("frames", "m"),
+        default="frames",
+        help="unit of --rpe-delta: associated poses or metres of reference path",
+    )
+    evaluate.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    evaluate.set_defaults(handler=_cmd_evaluate)
     return parser
 
 

@@ -344,7 +344,8 @@ def _override_calibrations(
         wanted[names[0]] = wanted.pop("")
     unknown = sorted(set(wanted) - set(names))
     if unknown:
-        msg = f"--camera-info names cameras {unknown} that are not in the recording; cameras: {names}"
+        msg = f"--camera-info names cameras {unknown} that are not in the recording;"
+        msg += f" cameras: {names}"
         raise RecordingError(msg)
     out = []
     for camera in cameras:

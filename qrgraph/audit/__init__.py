@@ -1,0 +1,1 @@
+"""Metrics, comparisons and reports: trajectory and landmark map evaluation."""

@@ -1,0 +1,185 @@
+"""``qrgraph evaluate`` on files: read, dispatch on the file type, and format the text table.
+
+The math lives in :mod:`qrgraph.audit.evaluate`, which never reads files; this module is the
+file-level front end. ``.tum`` and ``.txt`` files are TUM trajectories, ``.json``, ``.yaml``
+and ``.yml`` files are landmark maps.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Final, Literal
+
+from qrgraph.audit.evaluate import (
+    MAP_ALIGN_MODES,
+    AlignMode,
+    ErrorStats,
+    MapComparison,
+    RpeUnit,
+    TrajectoryEvaluation,
+    compare_maps,
+    evaluate_trajectories,
+)
+from qrgraph.errors import QrgraphError
+from qrgraph.io.mapfile import load_map
+from qrgraph.io.tum import read_tum
+
+if TYPE_CHECKING:
+    from pathlib import Path
+
+TRAJECTORY_SUFFIXES: Final = frozenset({".tum", ".txt"})
+MAP_SUFFIXES: Final = frozenset({".json", ".yaml", ".yml"})
+FileKind = Literal["trajectory", "map"]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class EvaluationResult:
+    """What ``qrgraph evaluate`` found: exactly one of ``trajectory`` and ``landmarks`` is set."""
+
+    estimate_path: Path
+    reference_path: Path
+    trajectory: TrajectoryEvaluation | None = None
+    landmarks: MapComparison | None = None
+
+    def __post_init__(self) -> None:
+        if (self.trajectory is None) == (self.landmarks is None):
+            msg = "an EvaluationResult holds exactly one of trajectory and landmarks"
+            raise ValueError(msg)
+
+    @property
+    def kind(self) -> FileKind:
+        """``"trajectory"`` or ``"map"``."""
+        return "trajectory" if self.trajectory is not None else "map"
+
+    def to_json(self) -> dict[str, Any]:
+        """The result as JSON-ready data (lists, numbers, strings)."""
+        return {
+            "kind": self.kind,
+            "estimate": str(self.estimate_path),
+            "reference": str(self.reference_path),
+            "trajectory": None if self.trajectory is None else self.trajectory.to_json(),
+            "landmarks": None if self.landmarks is None else self.landmarks.to_json(),
+        }
+
+
+def file_kind(path: Path) -> FileKind:
+    """Whether ``path`` holds a trajectory or a landmark map, from its suffix."""
+    suffix = path.suffix.lower()
+    if suffix in TRAJECTORY_SUFFIXES:
+        return "trajectory"
+    if suffix in MAP_SUFFIXES:
+        return "map"
+    msg = (
+        f"cannot tell what {path} holds from its suffix {path.suffix!r}; expected"
+        f" {sorted(TRAJECTORY_SUFFIXES)} (TUM trajectory) or {sorted(MAP_SUFFIXES)}"
+        " (landmark map)"
+    )
+    raise QrgraphError(msg)
+
+
+def evaluate_files(
+    estimate: Path,
+    reference: Path,
+    *,
+    align: AlignMode = "none",
+    max_diff_s: float = 0.01,
+    rpe_delta: float = 1,
+    rpe_unit: RpeUnit = "frames",
+    align_origin: bool = False,
+) -> EvaluationResult:
+    """Compare the trajectory or landmark map in ``estimate`` with the one in ``reference``.
+
+    Trajectory options (``max_diff_s``, ``rpe_*``, ``align_origin``) are ignored for maps,
+    which take ``align`` ``"none"`` or ``"se3"``. Raises :class:`~qrgraph.errors.QrgraphError`
+    (or a subclass) naming both files when their kinds differ, and for unreadable files or
+    impossible comparisons; a missing file raises :class:`FileNotFoundError`.
+    """
+    kind = file_kind(estimate)
+    reference_kind = file_kind(reference)
+    if kind != reference_kind:
+        msg = (
+            f"estimate {estimate} is a {_KIND_TEXT[kind]} but reference {reference} is a"
+            f" {_KIND_TEXT[reference_kind]}; compare a trajectory with a trajectory or a map"
+            " with a map"
+        )
+        raise QrgraphError(msg)
+    if kind == "map":
+        if align not in MAP_ALIGN_MODES:
+            msg = (
+                f"--align {align} applies to trajectories; landmark maps take"
+                f" {' or '.join(MAP_ALIGN_MODES)}"
+            )
+            raise QrgraphError(msg)
+        comparison = compare_maps(
+            load_map(estimate), load_map(reference), align="se3" if align == "se3" else "none"
+        )
+        return EvaluationResult(
+            estimate_path=estimate, reference_path=reference, landmarks=comparison
+        )
+    if not (math.isfinite(max_diff_s) and max_diff_s >= 0):
+        msg = f"--max-diff-s must be a finite number >= 0, found {max_diff_s!r}"
+        raise QrgraphError(msg)
+    evaluation = evaluate_trajectories(
+        read_tum(estimate),
+        read_tum(reference),
+        align=align,
+        align_origin=align_origin,
+        max_diff_ns=round(max_diff_s * 1e9),
+        rpe_delta=rpe_delta,
+        rpe_unit=rpe_unit,
+    )
+    return EvaluationResult(estimate_path=estimate, reference_path=reference, trajectory=evaluation)
+
+
+_KIND_TEXT: Final = {"trajectory": "trajectory (TUM)", "map": "landmark map"}
+
+_STAT_HEADER: Final = f"{'':<18}{'n':>6}" + "".join(
+    f"{name:>10}" for name in ("rmse", "mean", "median", "std", "max")
+)
+
+
+def _stat_row(label: str, stats: ErrorStats | None, digits: int) -> str:
+    if stats is None:
+        return f"{label:<18}{0:>6}" + f"{'-':>10}" * 5
+    values = (stats.rmse, stats.mean, stats.median, stats.std, stats.max)
+    return f"{label:<18}{stats.count:>6}" + "".join(f"{v:>10.{digits}f}" for v in values)
+
+
+def _optional(value: float | None, digits: int) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def format_evaluation(result: EvaluationResult) -> str:
+    """The text table ``qrgraph evaluate`` prints."""
+    lines = [f"estimate:  {result.estimate_path}", f"reference: {result.reference_path}"]
+    traj, lms = result.trajectory, result.landmarks
+    if traj is not None:
+        a = traj.association
+        lines.append(
+            f"poses: {traj.estimate_pose_count} estimate, {traj.reference_pose_count} reference,"
+            f" {len(a)} associated within {a.max_diff_ns * 1e-9:g} s"
+        )
+        lines.append(f"alignment: {traj.alignment} (scale {traj.S_ref_est.scale:.6f})")
+        lines.append(_STAT_HEADER)
+        lines.append(_stat_row("ATE (m)", traj.ate_m, 4))
+        if traj.rpe is not None:
+            unit = "frames" if traj.rpe.unit == "frames" else "m"
+            lines.append(_stat_row(f"RPE {traj.rpe.delta:g} {unit} (m)", traj.rpe.stats_m, 4))
+        lines.append(_stat_row("heading (deg)", traj.heading_deg, 3))
+        lines.extend(f"note: {note}" for note in traj.notes)
+    elif lms is not None:
+        lines.append(f"alignment: {lms.alignment}")
+        lines.append(f"{'id':<12}{'position_m':>12}{'orient_deg':>12}{'size_m':>12}")
+        lines.extend(
+            f"{e.landmark_id:<12}{_optional(e.position_error_m, 4):>12}"
+            f"{_optional(e.orientation_error_deg, 3):>12}{_optional(e.size_error_m, 4):>12}"
+            for e in lms.landmarks
+        )
+        lines.append(_STAT_HEADER)
+        lines.append(_stat_row("position (m)", lms.position_m, 4))
+        lines.append(_stat_row("orientation (deg)", lms.orientation_deg, 3))
+        lines.append(_stat_row("|size| (m)", lms.size_m, 4))
+        lines.append(f"only in estimate: {' '.join(lms.only_in_estimate) or '-'}")
+        lines.append(f"only in reference: {' '.join(lms.only_in_reference) or '-'}")
+    return "\n".join(lines) + "\n"
