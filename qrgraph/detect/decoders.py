@@ -1,7 +1,10 @@
-"""QR decoders behind one interface: ZBar (pyzbar) and OpenCV.
+"""QR decoders behind one interface: zxing-cpp, ZBar (pyzbar) and OpenCV.
 
-ZBar needs the system library libzbar0. Where it is missing, :func:`zbar_problem` says how to
-install it, and ``decoder="auto"`` falls back to OpenCV's decoder with a warning.
+zxing-cpp is the fastest and finds the most codes (see ``docs/accuracy.md``); ``auto`` runs
+it, then ZBar, and keeps every code either found (a code both found is kept once, as
+zxing-cpp's). ZBar needs the system library libzbar0. Where it is missing,
+:func:`zbar_problem` says how to install it, and ``auto`` runs zxing-cpp alone, with a
+warning.
 
 Polygons are returned as the library gives them; putting corners into the TL, TR, BR, BL
 order of ``docs/conventions.md`` is the detector's job, not this module's.
@@ -11,7 +14,7 @@ from __future__ import annotations
 
 import functools
 import warnings
-from typing import TYPE_CHECKING, Literal, NamedTuple
+from typing import TYPE_CHECKING, Final, Literal, NamedTuple
 
 import cv2
 import numpy as np
@@ -23,7 +26,8 @@ if TYPE_CHECKING:
 
     import numpy.typing as npt
 
-DecoderName = Literal["auto", "zbar", "opencv"]
+DecoderName = Literal["auto", "zxing", "zbar", "opencv"]
+DECODERS: Final = ("auto", "zxing", "zbar", "opencv")
 
 ZBAR_INSTALL_HINT = (
     "install the ZBar library: 'sudo apt-get install libzbar0' (Debian/Ubuntu), "
@@ -32,11 +36,15 @@ ZBAR_INSTALL_HINT = (
 
 
 class RawCode(NamedTuple):
-    """One decoded symbol: payload bytes and its outline (N, 2) in pixels, library order."""
+    """One decoded symbol: payload bytes and its outline (N, 2) in pixels, library order.
+
+    ``modules`` is the symbol's module count when the decoder reports its version.
+    """
 
     payload: bytes
     polygon_px: npt.NDArray[np.float64]
     decoder: str
+    modules: int | None = None
 
 
 @functools.cache
@@ -94,16 +102,78 @@ def decode_opencv(gray: npt.NDArray[np.uint8]) -> list[RawCode]:
     ]
 
 
+def decode_zxing(gray: npt.NDArray[np.uint8]) -> list[RawCode]:
+    """Decode every QR code in a grey image with zxing-cpp.
+
+    Inverted (light on dark) and downscaled searches are off: printed labels are dark on
+    light, and the full-resolution pass reads smaller modules. The outline is zxing-cpp's
+    TL, TR, BR, BL, and ``modules`` comes from the decoded version.
+    """
+    import zxingcpp  # noqa: PLC0415 (heavy import, only where zxing-cpp is used)
+
+    found = zxingcpp.read_barcodes(
+        np.ascontiguousarray(gray),
+        formats=zxingcpp.BarcodeFormats(zxingcpp.BarcodeFormat.QRCode),
+        try_rotate=True,
+        try_downscale=False,
+        try_invert=False,
+    )
+    out = []
+    for code in found:
+        p = code.position
+        corners = (p.top_left, p.top_right, p.bottom_right, p.bottom_left)
+        version = str(code.extra.get("Version", "")) if isinstance(code.extra, dict) else ""
+        out.append(
+            RawCode(
+                payload=bytes(code.bytes),
+                polygon_px=np.array([(c.x, c.y) for c in corners], dtype=np.float64),
+                decoder="zxing",
+                modules=17 + 4 * int(version) if version.isdigit() else None,
+            )
+        )
+    return out
+
+
+def _same_code(a: RawCode, b: RawCode) -> bool:
+    """Whether two decoder results are one symbol: their outlines' centres are close."""
+    ca, cb = a.polygon_px.mean(axis=0), b.polygon_px.mean(axis=0)
+    size = float(np.ptp(a.polygon_px, axis=0).max())
+    return bool(np.hypot(*(ca - cb)) < 0.25 * size)
+
+
+def merge_codes(first: list[RawCode], second: list[RawCode]) -> list[RawCode]:
+    """``first`` plus every code of ``second`` at a place where ``first`` found none.
+
+    A code found by both at the same place is kept once, from ``first``, even when the
+    payloads differ; the detector compares payloads itself (:func:`disagreements`).
+    """
+    extra = [b for b in second if not any(_same_code(a, b) for a in first)]
+    return [*first, *extra]
+
+
+def disagreements(first: list[RawCode], second: list[RawCode]) -> list[tuple[RawCode, RawCode]]:
+    """Pairs of codes found at the same place by two decoders with different payloads."""
+    return [(a, b) for a in first for b in second if _same_code(a, b) and a.payload != b.payload]
+
+
 def decode(gray: npt.NDArray[np.uint8], decoder: DecoderName = "auto") -> list[RawCode]:
-    """Decode QR codes with the chosen decoder; ``auto`` is ZBar, else OpenCV with a warning."""
+    """Decode QR codes with the chosen decoder (see the module docstring for ``auto``)."""
     if decoder == "opencv":
         return decode_opencv(gray)
-    if decoder == "zbar" or zbar_problem() is None:
+    if decoder == "zbar":
         return decode_zbar(gray)
-    _warn_fallback()
-    return decode_opencv(gray)
+    if decoder == "zxing":
+        return decode_zxing(gray)
+    if decoder != "auto":
+        msg = f"unknown decoder {decoder!r}; expected one of {list(DECODERS)}"
+        raise QrgraphError(msg)
+    found = decode_zxing(gray)
+    if zbar_problem() is not None:
+        _warn_fallback()
+        return found
+    return merge_codes(found, decode_zbar(gray))
 
 
 @functools.cache
 def _warn_fallback() -> None:
-    warnings.warn(f"{zbar_problem()}; falling back to OpenCV's QR decoder", stacklevel=3)
+    warnings.warn(f"{zbar_problem()}; decoder 'auto' runs zxing-cpp alone", stacklevel=3)
