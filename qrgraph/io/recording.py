@@ -14,6 +14,15 @@ The framing of MCAP records is read here rather than through ``mcap.reader``: it
 reader cannot report byte offsets or survive a cut-off record, and for files without chunk
 indexes its log-time ordering loads every message into memory. Records themselves are parsed
 with ``mcap.records``.
+
+Damage is skipped and counted, never fatal while anything is left to read: a chunk whose CRC,
+compression or records are wrong is skipped; a message that cannot be decoded is skipped; a
+rosbag2 split file that is missing or not MCAP is left out. Each such place is a
+:class:`Damage` in :attr:`Recording.damage` (a :class:`DamageReport`, with counters) and a line
+in :attr:`Recording.warnings`. ``open_recording(path, strict=True)`` raises
+:class:`RecordingError` at the first unreadable chunk or message instead. A chunk compression
+other than '', zstd or lz4 is not damage: it raises :class:`RecordingError` naming the file and
+the compression.
 """
 
 from __future__ import annotations
@@ -44,6 +53,7 @@ from qrgraph.errors import RecordingError
 if TYPE_CHECKING:
     from collections.abc import Callable, Generator, Iterable, Iterator
 
+    from mcap.records import ChunkIndex
     from mcap.summary import Summary
 
 MCAP_MAGIC: Final = b"\x89MCAP0\r\n"
@@ -61,6 +71,152 @@ _CORRUPT: Final = (
     zstandard.ZstdError,
 )
 """What parsing damaged bytes raises; every length and offset is checked before reading."""
+_COMPRESSIONS: Final = ("", "zstd", "lz4")
+_KNOWN_OPCODES: Final = frozenset(int(op) for op in Opcode)
+_MAX_DAMAGE_ITEMS: Final = 200
+"""Damage places listed per recording; the counters of :class:`DamageReport` stay exact."""
+_WARNED_MESSAGES: Final = 3
+"""Undecodable messages warned about one by one per file and topic; the rest are counted."""
+
+DAMAGE_KINDS: Final = (
+    "truncated",
+    "framing_lost",
+    "chunk_skipped",
+    "record_skipped",
+    "message_skipped",
+    "summary_unusable",
+    "file_missing",
+    "file_unreadable",
+)
+"""The kinds of :class:`Damage`.
+
+``truncated``: the file ends inside a record, or without its summary and footer.
+``framing_lost``: a record's length runs past the end of a file that is not truncated, so
+nothing after it can be framed. ``chunk_skipped``: a chunk's CRC, compression or records are
+wrong. ``record_skipped``: a record with an unknown opcode or unreadable contents, or a file
+magic with one or two damaged bytes (the file is read anyway).
+``message_skipped``: a message that refers to an undefined channel or cannot be decoded.
+``summary_unusable``: the summary section is damaged and the file was scanned instead (no data
+is lost). ``file_missing``: a split file that ``metadata.yaml`` lists is absent.
+``file_unreadable``: a split file is not MCAP. A chunk compression name one character away
+from a known one ('zstc') is damage; any other unknown name raises.
+"""
+
+
+class _UnknownCompressionError(ValueError):
+    """A chunk compression qrgraph cannot read (not damage unless the file says otherwise)."""
+
+    def __init__(self, compression: str) -> None:
+        super().__init__(
+            f"chunk compression {compression!r} is not supported (expected '', zstd or lz4)"
+        )
+        self.compression = compression
+
+
+class _NotMcapError(RecordingError):
+    """A file that does not start with the MCAP magic."""
+
+
+class Damage(NamedTuple):
+    """One damaged place in a recording.
+
+    ``offset`` is the byte offset in ``file`` where the damage starts (0 for a whole file);
+    ``kind`` is one of :data:`DAMAGE_KINDS`. ``bytes_unreadable`` counts the bytes of the
+    records that were skipped or cut off (a cut-off chunk counts whole, although its complete
+    messages are read). ``messages_lost`` is the number of messages known to be lost (from the
+    message indexes), None when the file does not say.
+    """
+
+    file: Path
+    offset: int
+    kind: str
+    reason: str
+    bytes_unreadable: int = 0
+    messages_lost: int | None = None
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class DamageReport:
+    """Counts of what could not be read in a recording, and where.
+
+    ``messages_lost`` is a lower bound: the messages of a skipped chunk count only when the
+    file's message indexes give their number. ``items`` lists the first
+    ``_MAX_DAMAGE_ITEMS`` places; the counters are exact.
+    """
+
+    files_missing: int = 0
+    files_unreadable: int = 0
+    files_truncated: int = 0
+    chunks_skipped: int = 0
+    records_skipped: int = 0
+    messages_skipped: int = 0
+    messages_lost: int = 0
+    bytes_unreadable: int = 0
+    summaries_unusable: int = 0
+    items: tuple[Damage, ...] = ()
+
+    @classmethod
+    def of(cls, damage: Iterable[Damage]) -> DamageReport:
+        """The report of a list of damaged places."""
+        items = list(damage)
+        counts = dict.fromkeys(DAMAGE_KINDS, 0)
+        for item in items:
+            counts[item.kind] += 1
+        return cls(
+            files_missing=counts["file_missing"],
+            files_unreadable=counts["file_unreadable"],
+            files_truncated=counts["truncated"],
+            chunks_skipped=counts["chunk_skipped"],
+            records_skipped=counts["record_skipped"] + counts["framing_lost"],
+            messages_skipped=sum(
+                item.messages_lost or 1 for item in items if item.kind == "message_skipped"
+            ),
+            messages_lost=sum(item.messages_lost or 0 for item in items),
+            bytes_unreadable=sum(item.bytes_unreadable for item in items),
+            summaries_unusable=counts["summary_unusable"],
+            items=tuple(items[:_MAX_DAMAGE_ITEMS]),
+        )
+
+    @property
+    def damaged(self) -> bool:
+        """Whether anything was found damaged (an unusable summary loses no data, but counts)."""
+        return bool(self.items)
+
+    def counts(self) -> dict[str, int]:
+        """The counters by name."""
+        return {
+            "files_missing": self.files_missing,
+            "files_unreadable": self.files_unreadable,
+            "files_truncated": self.files_truncated,
+            "chunks_skipped": self.chunks_skipped,
+            "records_skipped": self.records_skipped,
+            "messages_skipped": self.messages_skipped,
+            "messages_lost": self.messages_lost,
+            "bytes_unreadable": self.bytes_unreadable,
+            "summaries_unusable": self.summaries_unusable,
+        }
+
+    def summary(self) -> str:
+        """One line: the nonzero counters, or ``no damage``."""
+        parts = [f"{name.replace('_', ' ')} {n}" for name, n in self.counts().items() if n]
+        return ", ".join(parts) if parts else "no damage"
+
+    def to_json(self) -> dict[str, Any]:
+        """The report as JSON-ready data."""
+        return {
+            **self.counts(),
+            "items": [
+                {
+                    "file": str(item.file),
+                    "offset": item.offset,
+                    "kind": item.kind,
+                    "reason": item.reason,
+                    "bytes_unreadable": item.bytes_unreadable,
+                    "messages_lost": item.messages_lost,
+                }
+                for item in self.items
+            ],
+        }
 
 
 class TopicInfo(NamedTuple):
@@ -104,6 +260,8 @@ class _Segment(NamedTuple):
     length: int
     is_chunk: bool
     channel_ids: frozenset[int]
+    message_count: int | None = None
+    cut_off: bool = False
 
 
 class _Item(NamedTuple):
@@ -125,6 +283,23 @@ class _FileIndex:
     first_ns: dict[int, int] = field(default_factory=dict)
     last_ns: dict[int, int] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    damage: list[Damage] = field(default_factory=list)
+    bad_offsets: set[int] = field(default_factory=set)
+    reported: set[tuple[int, int]] = field(default_factory=set)
+    scanned: bool = False
+
+    def damaged(  # noqa: PLR0917 - one call per damaged place
+        self,
+        offset: int,
+        kind: str,
+        reason: str,
+        bytes_unreadable: int = 0,
+        messages_lost: int | None = None,
+        warning: str | None = None,
+    ) -> None:
+        """Record a damaged place, and its warning (``warning``, else one made of ``reason``)."""
+        self.damage.append(Damage(self.path, offset, kind, reason, bytes_unreadable, messages_lost))
+        self.warnings.append(warning if warning is not None else f"{self.path}: {reason}")
 
     def add(self, channel_id: int, log_time_ns: int) -> None:
         self.counts[channel_id] = self.counts.get(channel_id, 0) + 1
@@ -170,14 +345,24 @@ def _stream(body: memoryview) -> ReadDataStream:
     return ReadDataStream(io.BytesIO(bytes(body)))
 
 
-def _chunk_payload(body: memoryview) -> tuple[int, int, bytes, bool]:
-    """``(start_ns, end_ns, records, complete)`` of a Chunk record body, maybe cut off."""
+def _chunk_payload(body: memoryview, *, cut_off: bool = False) -> tuple[int, int, bytes, bool]:
+    """``(start_ns, end_ns, records, complete)`` of a Chunk record body.
+
+    Only a chunk ``cut_off`` by the end of its file may hold fewer bytes than its header says;
+    then the records are what its readable part decompresses to, unchecked.
+    """
     start_ns, end_ns, uncompressed_size, crc, name_length = struct.unpack_from("<QQQII", body, 0)
     pos = 32 + name_length
     compression = bytes(body[32:pos]).decode()
     (records_length,) = struct.unpack_from("<Q", body, pos)
     data = bytes(body[pos + 8 : pos + 8 + records_length])
     complete = len(data) == records_length
+    if not cut_off and (not complete or pos + 8 + records_length != len(body)):
+        msg = (
+            f"chunk records length is {records_length} bytes, its record holds"
+            f" {len(body) - pos - 8}"
+        )
+        raise ValueError(msg)
     if compression == "":
         records = data
     elif compression == "zstd":
@@ -185,9 +370,11 @@ def _chunk_payload(body: memoryview) -> tuple[int, int, bytes, bool]:
         records = zstandard.ZstdDecompressor().decompressobj().decompress(data)
     elif compression == "lz4":
         records = lz4.frame.LZ4FrameDecompressor().decompress(data)
-    else:
-        msg = f"chunk compression {compression!r} is not supported (expected '', zstd or lz4)"
+    elif _looks_damaged(compression):
+        msg = f"chunk compression {compression!r} is a damaged name"
         raise ValueError(msg)
+    else:
+        raise _UnknownCompressionError(compression)
     if complete and len(records) != uncompressed_size:
         msg = f"chunk decompressed to {len(records)} bytes, its header says {uncompressed_size}"
         raise ValueError(msg)
@@ -197,11 +384,33 @@ def _chunk_payload(body: memoryview) -> tuple[int, int, bytes, bool]:
     return start_ns, end_ns, records, complete
 
 
-def _read_magic(stream: IO[bytes], path: Path) -> None:
+def _looks_damaged(compression: str) -> bool:
+    """Whether a compression name is a known one with one character changed, or not text."""
+    if not compression.isprintable() or not compression.isascii():
+        return True
+    return any(
+        len(compression) == len(known)
+        and sum(a != b for a, b in zip(compression, known, strict=True)) == 1
+        for known in _COMPRESSIONS
+    )
+
+
+def _read_magic(stream: IO[bytes], index: _FileIndex) -> None:
+    """Check the magic; one or two damaged bytes of it are damage, not another format."""
+    path = index.path
     magic = stream.read(8)
-    if magic != MCAP_MAGIC:
-        msg = f"{path} is not an MCAP file: it starts with {magic!r}, expected {MCAP_MAGIC!r}"
-        raise RecordingError(msg)
+    if magic == MCAP_MAGIC:
+        return
+    if len(magic) == 8 and sum(a == b for a, b in zip(magic, MCAP_MAGIC, strict=True)) >= 6:
+        index.damaged(
+            0,
+            "record_skipped",
+            f"its magic is damaged ({magic!r}, expected {MCAP_MAGIC!r}); read as MCAP",
+            bytes_unreadable=8,
+        )
+        return
+    msg = f"{path} is not an MCAP file: it starts with {magic!r}, expected {MCAP_MAGIC!r}"
+    raise _NotMcapError(msg)
 
 
 # --------------------------------------------------------------------------- indexing
@@ -211,16 +420,17 @@ def _index_file(path: Path) -> _FileIndex:
     size = path.stat().st_size
     index = _FileIndex(path=path, size=size)
     with path.open("rb") as stream:
-        _read_magic(stream, path)
+        _read_magic(stream, index)
         summary = _read_summary(stream, index)
         if summary is not None:
             try:
                 if _index_from_summary(stream, summary, index):
                     return index
             except _CORRUPT as err:
-                index.warnings.append(
-                    f"{index.path}: its summary section is inconsistent ({err}); the file was"
-                    " scanned"
+                index.damaged(
+                    0,
+                    "summary_unusable",
+                    f"its summary section is inconsistent ({err}); the file was scanned",
                 )
         index.schemas.clear()
         index.channels.clear()
@@ -228,6 +438,7 @@ def _index_file(path: Path) -> _FileIndex:
         index.counts.clear()
         index.first_ns.clear()
         index.last_ns.clear()
+        index.bad_offsets.clear()
         _Scanner(stream, index).scan()
     return index
 
@@ -240,23 +451,78 @@ def _read_summary(stream: IO[bytes], index: _FileIndex) -> Summary | None:
     if stream.read(8) != MCAP_MAGIC:
         return None
     stream.seek(index.size - 8 - _FOOTER_SIZE)
-    opcode, _length, summary_start = struct.unpack("<BQQ", stream.read(17))
+    opcode, _length, summary_start, _offsets, summary_crc = struct.unpack(
+        "<BQQQI", stream.read(_FOOTER_SIZE)
+    )
     if opcode != Opcode.FOOTER or summary_start == 0:
         return None
-    if summary_start >= index.size:
-        index.warnings.append(
-            f"{index.path}: its footer puts the summary at byte {summary_start}, past the end"
-            " of the file; the file was scanned"
-        )
+    if not _summary_usable(stream, index, summary_start, summary_crc):
         return None
     stream.seek(0)
     try:
         return SeekingReader(stream, record_size_limit=index.size).get_summary()
     except Exception as err:  # noqa: BLE001 - damaged bytes: any failure means "scan instead"
-        index.warnings.append(
-            f"{index.path}: its summary section is unreadable ({err}); the file was scanned"
+        index.damaged(
+            summary_start,
+            "summary_unusable",
+            f"its summary section is unreadable ({err}); the file was scanned",
         )
         return None
+
+
+def _summary_usable(
+    stream: IO[bytes], index: _FileIndex, summary_start: int, summary_crc: int
+) -> bool:
+    """Check where the footer puts the summary, and its CRC (0 means none); report damage."""
+    if summary_start >= index.size - 8 - _FOOTER_SIZE:
+        index.damaged(
+            index.size - 8 - _FOOTER_SIZE,
+            "summary_unusable",
+            f"its footer puts the summary at byte {summary_start}, past the end of the file;"
+            " the file was scanned",
+        )
+        return False
+    if summary_crc == 0:
+        return True
+    stream.seek(summary_start)
+    crc = zlib.crc32(stream.read(index.size - 8 - 4 - summary_start))
+    if crc == summary_crc:
+        return True
+    index.damaged(
+        summary_start,
+        "summary_unusable",
+        f"its summary section at byte {summary_start} has CRC {crc:#010x}, its footer says"
+        f" {summary_crc:#010x}; the file was scanned",
+    )
+    return False
+
+
+def _check_chunk_index(stream: IO[bytes], chunk: ChunkIndex, index: _FileIndex) -> None:
+    """Raise ValueError unless a chunk index points to a whole chunk.
+
+    A compression qrgraph cannot read raises :class:`RecordingError`.
+    """
+    if chunk.compression not in _COMPRESSIONS:
+        if _looks_damaged(chunk.compression):
+            msg = f"a chunk index gives a damaged compression name {chunk.compression!r}"
+            raise ValueError(msg)
+        msg = (
+            f"{index.path}: the chunk at byte {chunk.chunk_start_offset} uses compression"
+            f" {chunk.compression!r}, which qrgraph cannot read (expected '', 'zstd' or 'lz4')"
+        )
+        raise RecordingError(msg)
+    end = chunk.chunk_start_offset + chunk.chunk_length
+    if chunk.chunk_start_offset < 8 or end > index.size:
+        msg = f"a chunk index points to bytes {chunk.chunk_start_offset} to {end}"
+        raise ValueError(msg)
+    stream.seek(chunk.chunk_start_offset)
+    opcode, length = struct.unpack("<BQ", stream.read(9))
+    if opcode != Opcode.CHUNK or 9 + length != chunk.chunk_length:
+        msg = (
+            f"a chunk index points to byte {chunk.chunk_start_offset}, which holds no chunk of"
+            f" {chunk.chunk_length} bytes"
+        )
+        raise ValueError(msg)
 
 
 def _index_from_summary(stream: IO[bytes], summary: Summary, index: _FileIndex) -> bool:
@@ -269,10 +535,17 @@ def _index_from_summary(stream: IO[bytes], summary: Summary, index: _FileIndex) 
     index.schemas.update(summary.schemas)
     index.channels.update(summary.channels)
     for chunk in summary.chunk_indexes:
-        end = chunk.chunk_start_offset + chunk.chunk_length
-        if chunk.chunk_start_offset < 8 or end > index.size:
-            msg = f"a chunk index points to bytes {chunk.chunk_start_offset} to {end}"
-            raise ValueError(msg)
+        _check_chunk_index(stream, chunk, index)
+        try:
+            count = _read_message_indexes(stream, chunk.message_index_offsets, index)
+        except _CORRUPT as err:
+            index.damaged(
+                chunk.chunk_start_offset,
+                "summary_unusable",
+                f"message index of the chunk at byte {chunk.chunk_start_offset} is unreadable"
+                f" ({err}); the file was scanned",
+            )
+            return False
         index.segments.append(
             _Segment(
                 start_ns=chunk.message_start_time,
@@ -281,16 +554,9 @@ def _index_from_summary(stream: IO[bytes], summary: Summary, index: _FileIndex) 
                 length=chunk.chunk_length,
                 is_chunk=True,
                 channel_ids=frozenset(chunk.message_index_offsets),
+                message_count=count,
             )
         )
-        try:
-            _read_message_indexes(stream, chunk.message_index_offsets, index)
-        except _CORRUPT as err:
-            index.warnings.append(
-                f"{index.path}: message index of the chunk at byte {chunk.chunk_start_offset}"
-                f" is unreadable ({err}); the file was scanned"
-            )
-            return False
     if stats is not None:
         stated = {k: v for k, v in stats.channel_message_counts.items() if v}
         indexed = {k: v for k, v in index.counts.items() if v}
@@ -302,8 +568,12 @@ def _index_from_summary(stream: IO[bytes], summary: Summary, index: _FileIndex) 
     return True
 
 
-def _read_message_indexes(stream: IO[bytes], offsets: dict[int, int], index: _FileIndex) -> None:
-    """Count messages and find first/last log time per channel from one chunk's indexes."""
+def _read_message_indexes(stream: IO[bytes], offsets: dict[int, int], index: _FileIndex) -> int:
+    """Count messages and find first/last log time per channel from one chunk's indexes.
+
+    Returns the number of messages in the chunk.
+    """
+    total = 0
     for channel_id, offset in offsets.items():
         if offset >= index.size:
             msg = f"a message index is at byte {offset}, past the end of the file"
@@ -322,40 +592,47 @@ def _read_message_indexes(stream: IO[bytes], offsets: dict[int, int], index: _Fi
         times = entries[0::2]
         if times.size == 0:
             continue
+        total += int(times.size)
         index.counts[channel_id] = index.counts.get(channel_id, 0) + int(times.size)
         lo, hi = int(times.min()), int(times.max())
         index.first_ns[channel_id] = min(index.first_ns.get(channel_id, lo), lo)
         index.last_ns[channel_id] = max(index.last_ns.get(channel_id, hi), hi)
+    return total
 
 
 class _Scanner:
-    """Reads a file without a summary record by record, building its index."""
+    """Reads a file without a summary record by record, building its index.
+
+    Damaged records whose length still frames them (a chunk with a wrong CRC or compressed
+    data, an unreadable schema or channel) are skipped and counted; a record whose length runs
+    past the end of the file ends the scan.
+    """
 
     def __init__(self, stream: IO[bytes], index: _FileIndex) -> None:
         self.stream = stream
         self.index = index
         self.loose: list[tuple[int, int, int, int]] = []  # (offset, end, channel, log_time)
+        self.known_compression = False
+        self.undefined: dict[int, list[int]] = {}  # channel id -> [first offset, count, bytes]
 
     def scan(self) -> None:
         stream, index = self.stream, self.index
+        index.scanned = True
         stream.seek(8)
         pos = 8
         while True:
             header = stream.read(9)
             if len(header) < 9:
                 self._truncated(
+                    pos,
                     f"file ends after the record before byte {pos}"
                     if not header
-                    else f"record header at byte {pos} is incomplete"
+                    else f"record header at byte {pos} is incomplete",
                 )
                 break
             opcode, length = struct.unpack("<BQ", header)
             if pos + 9 + length > index.size:
-                what = f"record at byte {pos} is incomplete"
-                if opcode == Opcode.CHUNK:
-                    n = self._partial_chunk(pos, stream.read())
-                    what = f"chunk at byte {pos} is incomplete ({n} messages read from it)"
-                self._truncated(what)
+                self._cut_off(pos, opcode, length)
                 break
             if opcode in (Opcode.DATA_END, Opcode.FOOTER):
                 self._check_end(pos)
@@ -363,30 +640,76 @@ class _Scanner:
             body = stream.read(length)
             try:
                 self._record(pos, opcode, memoryview(body))
+            except _UnknownCompressionError as err:
+                if not self.known_compression:
+                    msg = (
+                        f"{index.path}: the chunk at byte {pos} uses compression"
+                        f" {err.compression!r}, which qrgraph cannot read (expected '', 'zstd'"
+                        " or 'lz4')"
+                    )
+                    raise RecordingError(msg) from err
+                self._skipped(pos, opcode, length, err)
             except _CORRUPT as err:
-                index.warnings.append(
-                    f"{index.path}: corrupt record (opcode {opcode:#04x}) at byte {pos}: {err};"
-                    " reading stopped there"
-                )
-                break
+                self._skipped(pos, opcode, length, err)
             pos += 9 + length
         self._close_loose()
+        self._report_undefined()
+
+    def _skipped(self, pos: int, opcode: int, length: int, err: Exception) -> None:
+        kind = "chunk_skipped" if opcode == Opcode.CHUNK else "record_skipped"
+        what = "chunk" if opcode == Opcode.CHUNK else f"record (opcode {opcode:#04x})"
+        self.index.damaged(
+            pos,
+            kind,
+            f"corrupt {what} at byte {pos} ({9 + length} bytes) skipped: {err}",
+            bytes_unreadable=9 + length,
+        )
+
+    def _cut_off(self, pos: int, opcode: int, length: int) -> None:
+        """A record runs past the end of the file: truncated, or its length is damaged."""
+        stream, index = self.stream, self.index
+        n = 0
+        if opcode == Opcode.CHUNK:
+            n = self._partial_chunk(pos, stream.read())
+        stream.seek(index.size - 8)
+        if index.size >= 16 and stream.read(8) == MCAP_MAGIC:
+            total = sum(index.counts.values())
+            from_chunk = f" ({n} messages read from it)" if opcode == Opcode.CHUNK else ""
+            index.damaged(
+                pos,
+                "framing_lost",
+                f"the record at byte {pos} (opcode {opcode:#04x}) claims {length} bytes, past"
+                f" the end of the file at byte {index.size}{from_chunk}; nothing after it can"
+                f" be read; kept {total} complete messages",
+                bytes_unreadable=index.size - pos,
+            )
+            return
+        what = f"record at byte {pos} is incomplete"
+        if opcode == Opcode.CHUNK:
+            what = f"chunk at byte {pos} is incomplete ({n} messages read from it)"
+        self._truncated(pos, what)
 
     def _check_end(self, pos: int) -> None:
         """Warn when the file ends without its footer although the data section is complete."""
         self.stream.seek(self.index.size - 8)
         if self.stream.read(8) != MCAP_MAGIC:
             total = sum(self.index.counts.values())
-            self.index.warnings.append(
-                f"{self.index.path}: truncated at byte {self.index.size}, after its data section"
-                f" ended at byte {pos}; all {total} messages are complete"
+            self.index.damaged(
+                self.index.size,
+                "truncated",
+                f"truncated at byte {self.index.size}, after its data section ended at byte"
+                f" {pos}; all {total} messages are complete",
+                messages_lost=0,
             )
 
-    def _truncated(self, what: str) -> None:
+    def _truncated(self, pos: int, what: str) -> None:
         total = sum(self.index.counts.values())
-        self.index.warnings.append(
-            f"{self.index.path}: truncated at byte {self.index.size} (no footer): the {what};"
-            f" kept {total} complete messages"
+        self.index.damaged(
+            pos,
+            "truncated",
+            f"truncated at byte {self.index.size} (no footer): the {what}; kept {total}"
+            " complete messages",
+            bytes_unreadable=self.index.size - pos,
         )
 
     def _record(self, pos: int, opcode: int, body: memoryview) -> None:
@@ -398,7 +721,8 @@ class _Scanner:
             self.index.channels[channel.id] = channel
         elif opcode == Opcode.MESSAGE:
             channel_id, log_time, _data = _message(body)
-            self._check_channel(channel_id, pos)
+            if self._undefined(channel_id, pos, 9 + len(body)):
+                return
             self.index.add(channel_id, log_time)
             self.loose.append((pos, pos + 9 + len(body), channel_id, log_time))
             if len(self.loose) >= _LOOSE_SEGMENT_MESSAGES or (
@@ -407,21 +731,43 @@ class _Scanner:
                 self._close_loose()
         elif opcode == Opcode.CHUNK:
             self._close_loose()
-            self._chunk(pos, 9 + len(body), _chunk_payload(body)[2])
-
-    def _check_channel(self, channel_id: int, pos: int) -> None:
-        if channel_id not in self.index.channels:
-            msg = f"message at byte {pos} refers to channel {channel_id}, which is not defined"
+            records = _chunk_payload(body)[2]
+            self.known_compression = True
+            self._chunk(pos, 9 + len(body), records)
+        elif opcode not in _KNOWN_OPCODES:
+            msg = f"unknown opcode {opcode:#04x}"
             raise ValueError(msg)
 
-    def _chunk(self, pos: int, length: int, records: bytes) -> int:
+    def _undefined(self, channel_id: int, pos: int, size: int) -> bool:
+        """Count a message of an undefined channel (reported once per channel at the end)."""
+        if channel_id in self.index.channels:
+            return False
+        entry = self.undefined.setdefault(channel_id, [pos, 0, 0])
+        entry[1] += 1
+        entry[2] += size
+        return True
+
+    def _report_undefined(self) -> None:
+        for channel_id, (pos, count, size) in sorted(self.undefined.items()):
+            self.index.damaged(
+                pos,
+                "message_skipped",
+                f"{count} messages from byte {pos} refer to channel {channel_id}, which is not"
+                " defined; they were skipped",
+                bytes_unreadable=size,
+                messages_lost=count,
+            )
+
+    def _chunk(self, pos: int, length: int, records: bytes, *, cut_off: bool = False) -> int:
         messages: list[tuple[int, int]] = []
-        for _offset, opcode, body in _iter_records(records):
+        parsed = list(_iter_records(records))
+        for _offset, opcode, body in parsed:
             self._record_in_chunk(opcode, body)
+        for _offset, opcode, body in parsed:
             if opcode == Opcode.MESSAGE:
                 channel_id, log_time, _data = _message(body)
-                self._check_channel(channel_id, pos)
-                messages.append((channel_id, log_time))
+                if not self._undefined(channel_id, pos, 9 + len(body)):
+                    messages.append((channel_id, log_time))
         if not messages:
             return 0
         for channel_id, log_time in messages:
@@ -435,6 +781,8 @@ class _Scanner:
                 length=length,
                 is_chunk=True,
                 channel_ids=frozenset(channel for channel, _time in messages),
+                message_count=len(messages),
+                cut_off=cut_off,
             )
         )
         return len(messages)
@@ -451,7 +799,19 @@ class _Scanner:
         """Keep the complete messages of a chunk cut off by the end of the file."""
         self._close_loose()
         try:
-            return self._chunk(pos, 9 + len(body), _chunk_payload(memoryview(body))[2])
+            records = _chunk_payload(memoryview(body), cut_off=True)[2]
+        except _UnknownCompressionError as err:
+            if self.known_compression:
+                return 0
+            msg = (
+                f"{self.index.path}: the chunk at byte {pos} uses compression"
+                f" {err.compression!r}, which qrgraph cannot read (expected '', 'zstd' or 'lz4')"
+            )
+            raise RecordingError(msg) from err
+        except _CORRUPT:
+            return 0
+        try:
+            return self._chunk(pos, 9 + len(body), records, cut_off=True)
         except _CORRUPT:
             return 0
 
@@ -477,8 +837,8 @@ class _Scanner:
 
 def _segment_messages(
     stream: IO[bytes], path: Path, segment: _Segment
-) -> Iterator[tuple[int, int, int, bytes]]:
-    """``(index, channel_id, log_time, data)`` of each message of one segment, in file order."""
+) -> list[tuple[int, int, bytes]]:
+    """``(channel_id, log_time, data)`` of each message of one segment, in file order."""
     stream.seek(segment.offset)
     buffer = stream.read(segment.length)
     try:
@@ -487,17 +847,62 @@ def _segment_messages(
             if opcode != Opcode.CHUNK:
                 msg = f"expected a chunk record, found opcode {opcode:#04x}"
                 raise ValueError(msg)
-            records = _chunk_payload(memoryview(buffer)[9:])[2]
+            records = _chunk_payload(memoryview(buffer)[9:], cut_off=segment.cut_off)[2]
         else:
             records = buffer
-        messages = [
+        return [
             _message(body) for _, opcode, body in _iter_records(records) if opcode == Opcode.MESSAGE
         ]
     except _CORRUPT as err:
         msg = f"{path}: cannot read the records at byte {segment.offset}: {err}"
         raise RecordingError(msg) from err
-    for i, (channel_id, log_time, data) in enumerate(messages):
-        yield i, channel_id, log_time, data
+
+
+def _read_segment(
+    stream: IO[bytes],
+    index: _FileIndex,
+    segment: _Segment,
+    on_damage: Callable[[Damage, str], None] | None,
+) -> list[tuple[int, int, bytes]]:
+    """The messages of a segment; a damaged one is reported once and yields nothing.
+
+    With ``on_damage`` None (strict reading) damage raises :class:`RecordingError`.
+    """
+    if segment.offset in index.bad_offsets:
+        return []
+    try:
+        messages = _segment_messages(stream, index.path, segment)
+    except RecordingError as err:
+        if on_damage is None:
+            raise
+        index.bad_offsets.add(segment.offset)
+        kind = "chunk_skipped" if segment.is_chunk else "record_skipped"
+        lost = segment.message_count
+        known = "" if lost is None else f" ({lost} messages lost)"
+        damage = Damage(index.path, segment.offset, kind, str(err), segment.length, lost)
+        on_damage(damage, f"{err}; {segment.length} bytes skipped{known}")
+        return []
+    undefined = [m for m in messages if m[0] not in index.channels]
+    if not undefined:
+        return messages
+    first = undefined[0][0]
+    text = (
+        f"{index.path}: {len(undefined)} messages in the records at byte {segment.offset} refer"
+        f" to channels {sorted({m[0] for m in undefined})}, which are not defined"
+    )
+    if on_damage is None:
+        msg = (
+            f"{index.path}: a message in the records at byte {segment.offset} refers to channel"
+            f" {first}, which is not defined"
+        )
+        raise RecordingError(msg)
+    key = (segment.offset, -1)
+    if not index.scanned and key not in index.reported:  # a scan reported them already
+        index.reported.add(key)
+        size = sum(len(m[2]) + 31 for m in undefined)
+        damage = Damage(index.path, segment.offset, "message_skipped", text, size, len(undefined))
+        on_damage(damage, f"{text}; they were skipped")
+    return [m for m in messages if m[0] in index.channels]
 
 
 def _iter_file(
@@ -505,8 +910,13 @@ def _iter_file(
     channel_ids: frozenset[int] | None,
     start_ns: int | None,
     end_ns: int | None,
+    on_damage: Callable[[Damage, str], None] | None = None,
 ) -> Iterator[_Item]:
-    """Messages of one file in log-time order, loading segments only as the merge reaches them."""
+    """Messages of one file in log-time order, loading segments only as the merge reaches them.
+
+    A damaged segment is skipped and passed to ``on_damage`` (once per segment); with
+    ``on_damage`` None it raises :class:`RecordingError`.
+    """
     segments = sorted(
         (
             s
@@ -526,13 +936,8 @@ def _iter_file(
             ):
                 segment = segments[next_segment]
                 next_segment += 1
-                for i, channel_id, log_time, data in _segment_messages(stream, index.path, segment):
-                    if channel_id not in index.channels:
-                        msg = (
-                            f"{index.path}: a message in the records at byte {segment.offset}"
-                            f" refers to channel {channel_id}, which is not defined"
-                        )
-                        raise RecordingError(msg)
+                messages = _read_segment(stream, index, segment, on_damage)
+                for i, (channel_id, log_time, data) in enumerate(messages):
                     if channel_ids is not None and channel_id not in channel_ids:
                         continue
                     if (start_ns is not None and log_time < start_ns) or (
@@ -569,10 +974,11 @@ def _read_metadata(path: Path) -> dict[str, Any]:
     return info
 
 
-def _bag_files(folder: Path) -> tuple[list[Path], dict[str, Any] | None, list[str]]:
-    """Files of a rosbag2 folder, its metadata (if any) and warnings."""
+def _bag_files(
+    folder: Path,
+) -> tuple[list[Path], dict[str, Any] | None, list[str], list[Damage]]:
+    """Files of a rosbag2 folder, its metadata (if any), warnings and the files it lacks."""
     metadata_path = folder / "metadata.yaml"
-    warnings: list[str] = []
     if not metadata_path.exists():
         files = sorted(folder.glob("*.mcap"), key=_natural_key)
         if not files:
@@ -581,7 +987,7 @@ def _bag_files(folder: Path) -> tuple[list[Path], dict[str, Any] | None, list[st
                 raise _sqlite_error(folder, db3)
             msg = f"{folder} holds neither metadata.yaml nor any .mcap file"
             raise RecordingError(msg)
-        return files, None, warnings
+        return files, None, [], []
     info = _read_metadata(metadata_path)
     storage = str(info.get("storage_identifier", ""))
     listed = info.get("relative_file_paths") or []
@@ -604,19 +1010,45 @@ def _bag_files(folder: Path) -> tuple[list[Path], dict[str, Any] | None, list[st
         )
         raise RecordingError(msg)
     if not relative:
-        warnings.append(f"{metadata_path} lists no relative_file_paths; using every *.mcap file")
-        return sorted(folder.glob("*.mcap"), key=_natural_key), info, warnings
-    files = [_resolve_bag_file(folder, name, metadata_path) for name in relative]
-    return files, info, warnings
+        warning = f"{metadata_path} lists no relative_file_paths; using every *.mcap file"
+        return sorted(folder.glob("*.mcap"), key=_natural_key), info, [warning], []
+    files, missing = _listed_files(folder, relative, metadata_path)
+    return files, info, [], missing
 
 
-def _resolve_bag_file(folder: Path, name: str, metadata_path: Path) -> Path:
+def _listed_files(
+    folder: Path, relative: list[str], metadata_path: Path
+) -> tuple[list[Path], list[Damage]]:
+    """The listed files that exist, and the missing ones as damage (all missing raises)."""
+    resolved = {name: _resolve_bag_file(folder, name) for name in relative}
+    files = [path for path in resolved.values() if path is not None]
+    missing = [name for name, path in resolved.items() if path is None]
+    if not missing:
+        return files, []
+    present = sorted(p.name for p in folder.iterdir())
+    if not files:
+        msg = (
+            f"{metadata_path} lists {missing[0]!r}, which is not in {folder}; files present:"
+            f" {present}"
+        )
+        raise RecordingError(msg)
+    return files, [
+        Damage(
+            folder / name,
+            0,
+            "file_missing",
+            f"{metadata_path} lists {name!r}, which is not in {folder}; reading the other"
+            f" {len(files)} files (files present: {present})",
+        )
+        for name in missing
+    ]
+
+
+def _resolve_bag_file(folder: Path, name: str) -> Path | None:
     for candidate in (folder / name, folder.parent / name):
         if candidate.is_file():
             return candidate
-    present = sorted(p.name for p in folder.iterdir())
-    msg = f"{metadata_path} lists {name!r}, which is not in {folder}; files present: {present}"
-    raise RecordingError(msg)
+    return None
 
 
 def _metadata_warnings(
@@ -648,12 +1080,26 @@ class Recording:
 
     ``topics`` maps topic name to :class:`TopicInfo`; ``warnings`` collects what was found
     wrong with the files (truncation, undecodable topics) and grows while messages are read.
+    :attr:`damage` counts what could not be read, and grows likewise. ``strict`` recordings
+    raise :class:`RecordingError` at a damaged chunk or message instead of skipping it.
     """
 
-    def __init__(self, path: Path, indexes: list[_FileIndex], warnings: list[str]) -> None:
+    def __init__(
+        self,
+        path: Path,
+        indexes: list[_FileIndex],
+        warnings: list[str],
+        damage: Iterable[Damage] = (),
+        *,
+        strict: bool = False,
+    ) -> None:
         self.path = path
         self.files: tuple[Path, ...] = tuple(index.path for index in indexes)
         self.warnings: list[str] = warnings
+        self.strict = strict
+        self._damage: list[Damage] = list(damage)
+        self._undecodable_warned: dict[tuple[int, str], int] = {}
+        self._more_undecodable: dict[tuple[int, str], list[int]] = {}
         self._indexes = indexes
         self._decoders: dict[tuple[str, str, bytes], Callable[[bytes], Any]] = {}
         self._undecodable: dict[tuple[int, int], str] = {}
@@ -661,6 +1107,7 @@ class Recording:
         self._msg_types: dict[tuple[int, int], str] = {}
         for file_number, index in enumerate(indexes):
             self.warnings.extend(index.warnings)
+            self._damage.extend(index.damage)
             for channel_id, channel in index.channels.items():
                 self._add_channel(file_number, index, channel_id, channel)
 
@@ -698,6 +1145,27 @@ class Recording:
 
     def __repr__(self) -> str:
         return f"Recording({str(self.path)!r}, files={len(self.files)}, topics={len(self.topics)})"
+
+    @property
+    def damage(self) -> DamageReport:
+        """What could not be read so far: found when opening, and while reading messages."""
+        more = [
+            Damage(
+                self.files[file_number],
+                offset,
+                "message_skipped",
+                f"{count} more messages on {topic!r} cannot be decoded (the first in the"
+                f" records at byte {offset})",
+                size,
+                count,
+            )
+            for (file_number, topic), (offset, count, size) in self._more_undecodable.items()
+        ]
+        return DamageReport.of([*self._damage, *more])
+
+    def _on_damage(self, damage: Damage, warning: str) -> None:
+        self._damage.append(damage)
+        self.warnings.append(warning)
 
     @property
     def start_ns(self) -> int | None:
@@ -747,7 +1215,8 @@ class Recording:
                 ids = frozenset(i for i, c in index.channels.items() if c.topic in wanted)
                 if not ids:
                     return
-            for item in _iter_file(index, ids, start_ns, end_ns):
+            on_damage = None if self.strict else self._on_damage
+            for item in _iter_file(index, ids, start_ns, end_ns, on_damage):
                 yield file_number, item
 
         streams = [tagged(n, index) for n, index in enumerate(self._indexes)]
@@ -798,8 +1267,34 @@ class Recording:
                     f"{self.files[file_number]}: cannot decode the {msg_type} message on"
                     f" {channel.topic!r} logged at {item.log_time_ns} ns: {err!r}"
                 )
-                raise RecordingError(msg) from err
+                if self.strict:
+                    raise RecordingError(msg) from err
+                self._undecodable_message(file_number, channel.topic, item, msg)
+                continue
             yield RawMessage(channel.topic, msg_type, item.log_time_ns, message)
+
+    def _undecodable_message(self, file_number: int, topic: str, item: _Item, text: str) -> None:
+        """Skip and count a message that does not decode; warn for the first few per topic."""
+        index = self._indexes[file_number]
+        key = (item.offset, item.position)
+        if key in index.reported:
+            return
+        index.reported.add(key)
+        size = len(item.data) + 31  # the record header and the message header
+        warned = self._undecodable_warned.get((file_number, topic), 0)
+        self._undecodable_warned[file_number, topic] = warned + 1
+        if warned < _WARNED_MESSAGES:
+            self._damage.append(Damage(index.path, item.offset, "message_skipped", text, size, 1))
+            self.warnings.append(f"{text}; skipped (in the records at byte {item.offset})")
+            return
+        if warned == _WARNED_MESSAGES:
+            self.warnings.append(
+                f"{index.path}: more messages on {topic!r} cannot be decoded; they are skipped"
+                " and counted in the damage report"
+            )
+        more = self._more_undecodable.setdefault((file_number, topic), [item.offset, 0, 0])
+        more[1] += 1
+        more[2] += size
 
     def first_message(self, topic: str) -> RawMessage | None:
         """The first decoded message of ``topic`` (None when it has none), read lazily."""
@@ -854,11 +1349,14 @@ def _undecodable_reason(channel: Channel, schema: Schema | None) -> str | None:
     return None
 
 
-def open_recording(path: Path) -> Recording:
+def open_recording(path: Path, *, strict: bool = False) -> Recording:
     """Open an MCAP file or a rosbag2 folder (with or without ``metadata.yaml``).
 
     Only MCAP storage is read; an sqlite3 bag raises :class:`RecordingError` saying how to
-    convert it. A missing path raises :class:`FileNotFoundError`.
+    convert it. A missing path raises :class:`FileNotFoundError`. Damage is skipped and
+    counted in :attr:`Recording.damage` (see the module docstring); a split file of a rosbag2
+    folder that is missing or not MCAP is left out, unless no file is left. With ``strict``,
+    a damaged chunk or message raises :class:`RecordingError` when it is read.
     """
     path = Path(path)
     if not path.exists():
@@ -868,14 +1366,29 @@ def open_recording(path: Path) -> Recording:
         path = path.parent
     info: dict[str, Any] | None = None
     warnings: list[str] = []
+    damage: list[Damage] = []
     if path.is_dir():
-        files, info, warnings = _bag_files(path)
+        files, info, warnings, damage = _bag_files(path)
     elif path.suffix == ".db3":
         raise _sqlite_error(path, [path.name])
     else:
         files = [path]
-    indexes = [_index_file(file) for file in files]
-    recording = Recording(path, indexes, warnings)
+    warnings.extend(d.reason for d in damage)
+    indexes: list[_FileIndex] = []
+    for file in files:
+        try:
+            indexes.append(_index_file(file))
+        except _NotMcapError as err:
+            if len(files) == 1:
+                raise
+            size = file.stat().st_size
+            text = f"{err}; the split file was left out"
+            damage.append(Damage(file, 0, "file_unreadable", text, size))
+            warnings.append(text)
+    if not indexes:
+        msg = f"none of the files of {path} is an MCAP file: {[f.name for f in files]}"
+        raise RecordingError(msg)
+    recording = Recording(path, indexes, warnings, damage, strict=strict)
     if info is not None:
         recording.warnings.extend(
             _metadata_warnings(path / "metadata.yaml", info, recording.topics)

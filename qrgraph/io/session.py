@@ -2,15 +2,17 @@
 
 :func:`discover` finds the topics by message type, pairs each image or detection topic with
 its CameraInfo topic, and checks every override against the recording, so that a mistyped
-topic name fails loudly instead of producing an empty run. :func:`inspect_recording` and
-:func:`format_inspect` report it all for ``qrgraph inspect``, streaming the recording without
-decoding any image.
+topic name fails loudly instead of producing an empty run. :func:`require_observations`,
+:func:`require_calibrations` and :func:`require_camera_frames` raise when a run cannot go on.
+:func:`inspect_recording` and :func:`format_inspect` report it all for ``qrgraph inspect``,
+with the damage counts and the time problems (:mod:`qrgraph.io.timing`), streaming the
+recording without decoding any image.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
 
@@ -19,7 +21,7 @@ import numpy.typing as npt
 
 from qrgraph.errors import RecordingError
 from qrgraph.geometry import BASE_FRAME
-from qrgraph.io.recording import open_recording
+from qrgraph.io.recording import DamageReport, open_recording
 from qrgraph.io.ros import (
     APRILTAG_DETECTIONS,
     CAMERA_INFO,
@@ -35,6 +37,7 @@ from qrgraph.io.ros import (
     header_of,
 )
 from qrgraph.io.tf import TfTree
+from qrgraph.io.timing import TimingReport, check_timing, format_timing
 from qrgraph.types import Camera, CameraCalibration
 
 if TYPE_CHECKING:
@@ -330,6 +333,82 @@ def discover(
 _DATA_TYPES: Final = (*IMAGE_TYPES, APRILTAG_DETECTIONS)
 
 
+# --------------------------------------------------------------------------- requirements
+
+
+def require_observations(layout: SessionLayout, recording: Recording) -> None:
+    """Raise :class:`RecordingError` unless some camera has images or detections to read.
+
+    The message names the types looked for and every topic present, with its type and count.
+    """
+    topics = [t for c in layout.cameras for t in (c.image_topic, c.detection_topic) if t]
+    counts = {t: recording.topics[t].message_count for t in topics if t in recording.topics}
+    if any(counts.values()):
+        return
+    present = [
+        f"{name} ({info.msg_type}, {info.message_count} msgs)"
+        for name, info in sorted(recording.topics.items())
+    ]
+    wanted = f"images ({', '.join(IMAGE_TYPES)}) or detections ({APRILTAG_DETECTIONS})"
+    if topics:
+        msg = (
+            f"{recording.path} has no {wanted}: its camera topics {sorted(counts)} have no"
+            f" messages; topics present: {present}"
+        )
+    else:
+        msg = f"{recording.path} has no topic of {wanted}; topics present: {present}"
+    raise RecordingError(msg)
+
+
+def require_calibrations(layout: SessionLayout) -> None:
+    """Raise :class:`RecordingError` naming the cameras that have no calibration.
+
+    A camera is calibrated by its CameraInfo topic or by ``--camera-info FILE`` (a ROS
+    camera_info YAML, see :func:`discover`'s ``calibrations``).
+    """
+    lacking = [c for c in layout.cameras if c.calibration is None]
+    if not lacking:
+        return
+    described = [
+        f"{c.name!r} ({c.image_topic or c.detection_topic}; CameraInfo {c.info_topic or 'none'})"
+        for c in lacking
+    ]
+    msg = (
+        f"cameras without a calibration: {', '.join(described)}; give each a calibration with"
+        " --camera-info FILE (a ROS camera_info YAML; CAMERA=FILE when there are several"
+        " cameras)"
+    )
+    raise RecordingError(msg)
+
+
+def require_camera_frames(layout: SessionLayout, tf: TfTree) -> None:
+    """Raise :class:`RecordingError` unless tf links every camera's frame to the base frame.
+
+    The message names the camera, its frame, the base frame and the frames tf has.
+    """
+    base = layout.base_frame
+    frames = sorted(tf.frames())
+    for camera in layout.cameras:
+        frame = camera.frame_id
+        if frame == base:
+            continue
+        if not frame:
+            problem = "has no frame_id in its messages"
+        elif not tf.has_frame(frame):
+            problem = f"is in frame {frame!r}, which is not in tf"
+        elif not tf.has_frame(base):
+            problem = f"is in frame {frame!r}, but tf has no base frame {base!r}"
+        elif not tf.connected(base, frame):
+            problem = f"is in frame {frame!r}, which tf does not link to {base!r}"
+        else:
+            continue
+        msg = (
+            f"camera {camera.name!r} {problem}; the camera mounting T_{base}_{frame or 'cam'}"
+            f" is needed (base frame {base!r}); tf frames present: {frames}"
+        )
+        raise RecordingError(msg)
+
+
 def _override_calibrations(
     cameras: tuple[Camera, ...],
     calibrations: Mapping[str, CameraCalibration],
@@ -409,7 +488,11 @@ class OdometryReport:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class InspectReport:
-    """Everything ``qrgraph inspect`` prints."""
+    """Everything ``qrgraph inspect`` prints.
+
+    ``damage`` counts what could not be read; ``timing`` holds the time problems (None when
+    they were not checked).
+    """
 
     path: Path
     files: tuple[Path, ...]
@@ -421,6 +504,8 @@ class InspectReport:
     odometry: OdometryReport | None
     uses: tuple[str, ...]
     warnings: tuple[str, ...]
+    damage: DamageReport = field(default_factory=DamageReport)
+    timing: TimingReport | None = None
 
     def to_json(self) -> dict[str, Any]:
         """The report as JSON-ready data (lists, numbers, strings)."""
@@ -454,6 +539,8 @@ class InspectReport:
             "tf_frames": list(self.layout.tf_frames),
             "uses": list(self.uses),
             "warnings": list(self.warnings),
+            "damage": self.damage.to_json(),
+            "timing": None if self.timing is None else self.timing.to_json(),
         }
 
 
@@ -668,12 +755,15 @@ def inspect_recording(
     online_topics: Sequence[str] | None = None,
     base_frame: str = BASE_FRAME,
     calibrations: Mapping[str, CameraCalibration] | None = None,
+    timing: bool = True,
 ) -> InspectReport:
     """Open a recording and describe what qrgraph finds and would use in it.
 
     The topic overrides are those of :func:`discover`. Reads the tf topics, one message of
     each camera and CameraInfo topic, and the recorded detections; images are counted from
-    the file indexes, never decoded.
+    the file indexes, never decoded. With ``timing``, the header stamps of the camera,
+    odometry and online pose topics are read too (from the CDR bytes, see
+    :func:`~qrgraph.io.timing.check_timing`).
     """
     recording = open_recording(Path(path))
     tf = TfTree.from_recording(recording)
@@ -696,6 +786,7 @@ def inspect_recording(
         for c in layout.cameras
     )
     odometry = _odometry_report(recording, layout.odom_topic, tf, layout.base_frame)
+    timing_report = check_timing(recording, layout) if timing else None
     warnings = [*recording.warnings, *layout.warnings]
     for report in cameras:
         warnings.extend(_camera_warnings(report, layout.base_frame))
@@ -725,6 +816,8 @@ def inspect_recording(
         odometry=odometry,
         uses=tuple(_uses(layout, odometry)),
         warnings=tuple(warnings),
+        damage=recording.damage,
+        timing=timing_report,
     )
 
 
@@ -780,6 +873,8 @@ def format_inspect(report: InspectReport) -> str:
         lines.extend(f"  file: {f}" for f in report.files)
     start = "-" if report.start_ns is None else f"{report.start_ns} ns"
     lines.append(f"start: {start}, duration: {_format_duration(report.duration_ns)}")
+    if report.damage.damaged:
+        lines.append(f"damage: {report.damage.summary()} (details under warnings)")
     lines.append("topics:")
     width = max((len(t.name) for t in report.topics), default=0)
     for t in report.topics:
@@ -805,6 +900,8 @@ def format_inspect(report: InspectReport) -> str:
     online = ", ".join(report.layout.online_topics) or "none"
     lines.append(f"online poses: {online}")
     lines.append(f"tf frames: {', '.join(report.layout.tf_frames) or 'none'}")
+    if report.timing is not None:
+        lines.extend(format_timing(report.timing))
     lines.append("qrgraph will use:")
     lines.extend(f"  {line}" for line in report.uses)
     if report.warnings:

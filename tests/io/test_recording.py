@@ -444,7 +444,7 @@ def test_corrupt_chunk_raises_naming_the_file_and_offset(tmp_path: Path) -> None
     data = bytearray(TAGSLAM_16.read_bytes())
     data[2000:2100] = bytes(100)  # inside the zstd data of the only chunk, at byte 44
     path.write_bytes(bytes(data))
-    recording = open_recording(path)  # the summary is intact
+    recording = open_recording(path, strict=True)  # the summary is intact
     with pytest.raises(RecordingError, match=r"bad\.mcap: cannot read the records at byte 44:"):
         list(recording.messages())
 
@@ -462,7 +462,7 @@ def test_corrupt_message_bytes_raise_naming_topic_and_time(tmp_path: Path) -> No
         RecordingError,
         match=r"cannot decode the std_msgs/msg/String message on '/s' logged at 7 ns",
     ):
-        list(open_recording(path).messages())
+        list(open_recording(path, strict=True).messages())
 
 
 def test_reading_is_lazy(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
