@@ -11,10 +11,15 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from qrgraph import __version__
 from qrgraph.errors import QrgraphError
+
+if TYPE_CHECKING:
+    from qrgraph.pipeline import SessionInputs
+
+    Subparsers = argparse._SubParsersAction[argparse.ArgumentParser]  # noqa: SLF001
 
 
 def _add_topic_overrides(parser: argparse.ArgumentParser) -> None:
@@ -100,6 +105,24 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_detect(args: argparse.Namespace) -> int:
+    from qrgraph.detect.detector import run_detect  # noqa: PLC0415
+
+    report = run_detect(
+        args.recording,
+        args.out,
+        decoder=args.decoder,
+        image_topics=args.image_topic,
+        info_topics=args.camera_info_topic,
+        detection_topics=args.detection_topic,
+        force=args.force,
+        workers=args.workers,
+    )
+    print(report.summary())
+    print(f"wrote {args.out / 'detections.csv'} and {args.out / 'detect_summary.json'}")
+    return 0
+
+
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     from qrgraph.calib.calibrate import run_calibrate  # noqa: PLC0415
     from qrgraph.detect.board import parse_board  # noqa: PLC0415
@@ -151,16 +174,45 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The ``qrgraph`` argument parser."""
-    parser = argparse.ArgumentParser(
-        prog="qrgraph",
-        description="Offline batch estimation of robot trajectories and QR landmark maps "
-        "from ROS 2 recordings.",
-    )
-    parser.add_argument("--version", action="version", version=f"qrgraph {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+def _session_inputs(args: argparse.Namespace) -> SessionInputs:
+    from qrgraph.pipeline import SessionInputs  # noqa: PLC0415
 
+    return SessionInputs(
+        recording_path=args.recording,
+        image_topics=args.image_topic,
+        info_topics=args.camera_info_topic,
+        detection_topics=args.detection_topic,
+        odom_topic=args.odom_topic,
+        online_topics=args.online_topic,
+        base_frame=args.base_frame,
+        calibrations=_calibrations(args),
+    )
+
+
+def _cmd_baseline(args: argparse.Namespace) -> int:
+    from qrgraph.pipeline import run_baseline_recording  # noqa: PLC0415
+
+    report = run_baseline_recording(
+        _session_inputs(args),
+        args.out,
+        map_path=args.map,
+        pnp=args.pnp,
+        decoder=args.decoder,
+        force=args.force,
+    )
+    stats = report.stats
+    print(
+        f"baseline (Li, Yu and Sheng 2023): {report.poses} poses from {stats.frames} frames"
+        f" with codes, {stats.codes_used} codes used, skipped {stats.skipped or 'none'}"
+    )
+    for warning in report.warnings:
+        print(f"warning: {warning}")
+    for path in report.outputs:
+        print(f"wrote {path}")
+    return 0
+
+
+def _add_inspect(sub: Subparsers) -> None:
     inspect = sub.add_parser(
         "inspect",
         help="summarise a recording and what qrgraph will use from it",
@@ -172,6 +224,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_topic_overrides(inspect)
     inspect.set_defaults(handler=_cmd_inspect)
 
+
+def _add_simulate(sub: Subparsers) -> None:
     simulate = sub.add_parser(
         "simulate",
         help="render a session with known ground truth",
@@ -187,6 +241,29 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--list", action="store_true", help="list the scenarios and exit")
     simulate.set_defaults(handler=_cmd_simulate)
 
+
+def _add_detect(sub: Subparsers) -> None:
+    detect = sub.add_parser(
+        "detect",
+        help="detect QR codes in a recording's images (and read recorded AprilTag detections)",
+        description="Decode every QR code in every camera image, order its corners TL, TR, BR, "
+        "BL and refine them, and write DIR/detections.csv and DIR/detect_summary.json.",
+    )
+    detect.add_argument("recording", type=Path, help="an .mcap file or a rosbag2 folder")
+    detect.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    detect.add_argument(
+        "--decoder",
+        choices=["auto", "all", "zxing", "zbar", "opencv"],
+        default="auto",
+        help="auto: zxing-cpp, two binarizers (default); all: also ZBar (slower, more recall)",
+    )
+    detect.add_argument("--workers", type=int, default=1, help="detection processes (default 1)")
+    detect.add_argument("--force", action="store_true", help="overwrite existing outputs")
+    _add_topic_overrides(detect)
+    detect.set_defaults(handler=_cmd_detect)
+
+
+def _add_calibrate(sub: Subparsers) -> None:
     calibrate = sub.add_parser(
         "calibrate",
         help="camera intrinsics from views of a calibration board",
@@ -217,6 +294,8 @@ def build_parser() -> argparse.ArgumentParser:
     calibrate.add_argument("--force", action="store_true", help="overwrite existing outputs")
     calibrate.set_defaults(handler=_cmd_calibrate)
 
+
+def _add_evaluate(sub: Subparsers) -> None:
     evaluate = sub.add_parser(
         "evaluate",
         help="compare a trajectory or landmark map with a reference",
@@ -256,6 +335,52 @@ def build_parser() -> argparse.ArgumentParser:
     )
     evaluate.add_argument("--json", action="store_true", help="print JSON instead of a table")
     evaluate.set_defaults(handler=_cmd_evaluate)
+
+
+def _add_baseline(sub: Subparsers) -> None:
+    baseline = sub.add_parser(
+        "baseline",
+        help="the founding paper's per-frame method (Li, Yu and Sheng 2023)",
+        description="Position every frame on its own, as the founding paper does: PnP per "
+        "code, the payload's partition, depth-weighted fusion, heading from travel. Writes "
+        "DIR/trajectory.tum like refine, so the two compare with the same tools.",
+    )
+    baseline.add_argument("recording", type=Path, help="an .mcap file or a rosbag2 folder")
+    baseline.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    baseline.add_argument("--map", type=Path, help="landmark map overriding the payloads")
+    baseline.add_argument(
+        "--pnp",
+        choices=("ippe", "epnp"),
+        default="ippe",
+        help="IPPE_SQUARE (default, a fair baseline) or EPnP (the paper's literal choice, "
+        "degenerate on one code's 4 coplanar corners)",
+    )
+    baseline.add_argument(
+        "--decoder",
+        choices=("auto", "all", "zxing", "zbar", "opencv"),
+        default="auto",
+        help="QR decoder; auto is refine's, so that the two differ only in estimation",
+    )
+    baseline.add_argument("--force", action="store_true", help="overwrite existing outputs")
+    _add_topic_overrides(baseline)
+    baseline.set_defaults(handler=_cmd_baseline)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``qrgraph`` argument parser."""
+    parser = argparse.ArgumentParser(
+        prog="qrgraph",
+        description="Offline batch estimation of robot trajectories and QR landmark maps "
+        "from ROS 2 recordings.",
+    )
+    parser.add_argument("--version", action="version", version=f"qrgraph {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_inspect(sub)
+    _add_simulate(sub)
+    _add_detect(sub)
+    _add_calibrate(sub)
+    _add_evaluate(sub)
+    _add_baseline(sub)
     return parser
 
 

@@ -2,6 +2,15 @@
 
     .venv/bin/python scripts/bench.py read [--frames 3000] [--repeats 3]
     .venv/bin/python scripts/bench.py simulate [--frames 30] [--repeats 3]
+    .venv/bin/python scripts/bench.py solve [--frames 1000 10000 50000] [--landmarks 20]
+    .venv/bin/python scripts/bench.py detect [--frames 200] [--repeats 3]
+    .venv/bin/python scripts/bench.py detect --what decoders|accuracy|photos [--frames N]
+
+``detect`` measures frames/s per stage (read, JPEG decode, decode, order and refine, end to
+end) on rendered 640x480 and 1280x720 JPEG sessions with 2-4 codes per frame. ``--what
+decoders`` compares the decoders' speed and recall on rendered frames, ``--what accuracy``
+measures corner error against the renderer's truth per px-per-module and viewing-angle bin,
+and ``--what photos`` counts exact decodes on the real photos in tests/data/qr_photos.
 
 Each case runs in a fresh subprocess so that its peak RSS is its own. Times are medians over
 the repeats; quote them together with ratios from the same run, since the machine is shared.
@@ -85,6 +94,333 @@ def _case_simulate(frames: int, out: Path) -> dict[str, float]:
             "peak_rss_mib": _peak_rss_mib()}
 
 
+# --------------------------------------------------------------------------- detect
+
+_SIZES = {"640x480": (640, 480), "1280x720": (1280, 720)}
+_LENS_D = (-0.11, 0.045, 0.0006, -0.0004, -0.008)
+
+
+def _camera(width: int, height: int):  # noqa: ANN202
+    from qrgraph.sim.scene import make_calibration  # noqa: PLC0415
+
+    return make_calibration(
+        "camera", width_px=width, height_px=height, hfov_deg=70.0, D=_LENS_D,
+        principal_offset_px=(3.1, -2.4),
+    )
+
+
+def _axis_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    import cv2  # noqa: PLC0415
+
+    rotation, _ = cv2.Rodrigues(np.asarray(axis, dtype=np.float64) * angle)
+    return np.asarray(rotation)
+
+
+def _scene_frame(rng, cal, rays, *, n_codes, ppm_range, angle_range_deg, jpeg_quality=85):  # noqa: ANN001, ANN202
+    """A rendered JPEG frame with ``n_codes`` codes, and each code's (id, LabelView)."""
+    import cv2  # noqa: PLC0415
+
+    from qrgraph.geometry import make_T, rot_z  # noqa: PLC0415
+    from qrgraph.sim.render import (  # noqa: PLC0415
+        Photometry,
+        PlacedLabel,
+        finish_image,
+        label_view,
+        qr_label_texture,
+        render_labels,
+    )
+
+    facing = np.diag([1.0, -1.0, -1.0])
+    placed, truth, boxes = [], [], []
+    for _ in range(60 * n_codes):
+        if len(placed) == n_codes:
+            break
+        landmark_id = str(int(rng.integers(1, 100_000)))
+        size_m = float(rng.uniform(0.12, 0.2))
+        payload = json.dumps({"id": int(landmark_id), "x": round(float(rng.uniform(0, 20)), 2),
+                              "y": round(float(rng.uniform(0, 20)), 2), "z": 0.8,
+                              "yaw": 90, "size": round(size_m, 3)}, separators=(",", ":"))
+        texture = qr_label_texture(payload, size_m)
+        ppm = rng.uniform(*ppm_range)
+        angle = np.radians(rng.uniform(*angle_range_deg))
+        depth = cal.fx * size_m / (texture.modules * ppm) * np.cos(angle)
+        u, v = rng.uniform(0.1, 0.9) * cal.width_px, rng.uniform(0.1, 0.9) * cal.height_px
+        centre = depth * np.array([(u - cal.cx) / cal.fx, (v - cal.cy) / cal.fy, 1.0])
+        phi = rng.uniform(0, 2 * np.pi)
+        tilt = _axis_rotation(np.array([np.cos(phi), np.sin(phi), 0.0]), angle)
+        T = make_T(tilt @ facing @ rot_z(rng.uniform(0, 2 * np.pi)), centre)
+        view = label_view(cal, T, size_m, texture.modules, r_limit=rays.fov_limit)
+        if view is None or not view.in_image.all():
+            continue
+        margin = 6 * view.px_per_module
+        box = (*(view.corners_px.min(axis=0) - margin), *(view.corners_px.max(axis=0) + margin))
+        if any(box[0] < b[2] and b[0] < box[2] and box[1] < b[3] and b[1] < box[3]
+               for b in boxes):
+            continue
+        boxes.append(box)
+        placed.append(PlacedLabel(T_cam_landmark=T, texture=texture, gain=rng.uniform(0.85, 1.0),
+                                  gradient_x=rng.uniform(-0.1, 0.1)))
+        truth.append((landmark_id, view))
+    radiance = (0.4 + 0.08 * rng.standard_normal((cal.height_px, cal.width_px))).astype(np.float32)
+    radiance = np.asarray(cv2.GaussianBlur(radiance, (0, 0), 5), dtype=np.float32)
+    render_labels(rays, radiance, placed)
+    photometry = Photometry(gain=0.95, defocus_sigma_px=0.5, read_noise_dn=1.2,
+                            shot_noise_dn=0.04, vignetting=0.2,
+                            motion_blur_px=tuple(rng.uniform(-0.8, 0.8, 2)))
+    image = finish_image(rays, radiance, photometry, rng)
+    _, jpeg = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+    return bytes(jpeg), truth
+
+
+def _render_frames(size: str, frames: int, seed: int, hard: bool = False):  # noqa: ANN202
+    from qrgraph.sim.render import build_camera_rays  # noqa: PLC0415
+
+    cal = _camera(*_SIZES[size])
+    rays = build_camera_rays(cal, supersampling=2)
+    rng = np.random.default_rng(seed)
+    ppm, angles = ((1.8, 3.0), (0.0, 70.0)) if hard else ((3.0, 8.0), (0.0, 55.0))
+    out = [_scene_frame(rng, cal, rays, n_codes=int(rng.integers(2, 5)), ppm_range=ppm,
+                        angle_range_deg=angles)
+           for _ in range(frames)]
+    return cal, out
+
+
+def _write_detect_session(path: Path, size: str, frames: int, distinct: int = 20) -> None:
+    """A session of ``frames`` rendered JPEG frames (``distinct`` renders, cycled) at 10 Hz."""
+    from qrgraph.io.writer import RecordingWriter  # noqa: PLC0415
+
+    cal, rendered = _render_frames(size, min(frames, distinct), seed=1)
+    t0 = 1_700_000_000_000_000_000
+    with RecordingWriter(path, force=True) as writer:
+        writer.write_camera_info("/camera/camera_info", t0, cal)
+        for i in range(frames):
+            jpeg = rendered[i % len(rendered)][0]
+            stamp = t0 + i * 100_000_000
+            writer.write("/camera/image_raw/compressed", "sensor_msgs/msg/CompressedImage",
+                         {"header": {"stamp": {"sec": stamp // 10**9,
+                                               "nanosec": stamp % 10**9},
+                                     "frame_id": "camera_optical_frame"},
+                          "format": "jpeg", "data": jpeg}, stamp)
+
+
+def _case_detect(path: Path, decoder: str) -> dict[str, float]:
+    import cv2  # noqa: PLC0415
+
+    from qrgraph.detect.decoders import decode  # noqa: PLC0415
+    from qrgraph.detect.detector import detect_frame, run_detect  # noqa: PLC0415
+    from qrgraph.io.recording import open_recording  # noqa: PLC0415
+    from qrgraph.io.ros import decode_image  # noqa: PLC0415
+    from qrgraph.io.session import discover  # noqa: PLC0415
+
+    recording = open_recording(path)
+    cal = discover(recording).cameras[0].calibration
+    start = time.perf_counter()
+    messages = list(recording.messages(["/camera/image_raw/compressed"]))
+    read = time.perf_counter()
+    images = [decode_image(m.message, m.msg_type, m.topic) for m in messages]
+    decoded = time.perf_counter()
+    codes = sum(len(decode(image, decoder)) for image in images)  # type: ignore[arg-type]
+    detected = time.perf_counter()
+    detections = sum(len(detect_frame(image, stamp_ns=0, camera="c", decoder=decoder,  # type: ignore[arg-type]
+                                      calibration=cal).detections) for image in images)
+    full = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        run_detect(path, Path(tmp), decoder=decoder, progress=False)  # type: ignore[arg-type]
+        end = time.perf_counter()
+        run_detect(path, Path(tmp), decoder=decoder, progress=False, force=True,  # type: ignore[arg-type]
+                   workers=2)
+        end2 = time.perf_counter()
+    n = len(images)
+    del cv2
+    return {
+        "frames": n,
+        "read_fps": n / (read - start),
+        "jpeg_decode_fps": n / (decoded - read),
+        "decode_fps": n / (detected - decoded),
+        "order_refine_ms_per_frame": 1000 * ((full - detected) - (detected - decoded)) / n,
+        "detect_frame_fps": n / (full - detected),
+        "end_to_end_fps": n / (end - full),
+        "end_to_end_2_workers_fps": n / (end2 - end),
+        "codes_per_frame": codes / n,
+        "detections_per_frame": detections / n,
+        "peak_rss_mib": _peak_rss_mib(),
+    }
+
+
+def _match(truth, found):  # noqa: ANN001, ANN202
+    """Per true code: the outline (4, 2) of the found code with its id near it, or None.
+
+    Near means the outline's centre lies within a quarter of the symbol's size of the true
+    centre; the decoders' corners themselves are not judged here (see --what accuracy).
+    """
+    out = []
+    for landmark_id, view in truth:
+        centre = view.corners_px.mean(axis=0)
+        size = float(np.ptp(view.corners_px, axis=0).max())
+        hit = None
+        for f_id, corners in found:
+            if f_id == landmark_id and np.hypot(*(corners.mean(axis=0) - centre)) < 0.25 * size:
+                hit = corners
+        out.append(hit)
+    return out
+
+
+def _bench_decoders(frames: int) -> None:
+    import cv2  # noqa: PLC0415
+
+    from qrgraph.detect.decoders import decode  # noqa: PLC0415
+    from qrgraph.detect.payload import parse_payload  # noqa: PLC0415
+
+    print(f"decoders: {frames} rendered 1280x720 JPEG frames with 2-4 codes per set; "
+          "decode only (no ordering or refinement)")
+    print("| frames | decoder | ms per frame | codes found | wrong payloads |")
+    print("|---|---|---|---|---|")
+    for label, hard in (("easy: 3-8 px/module, <= 55 deg", False),
+                        ("hard: 1.8-3 px/module, <= 70 deg", True)):
+        _, rendered = _render_frames("1280x720", frames, seed=7 if hard else 3, hard=hard)
+        images = [cv2.imdecode(np.frombuffer(j, np.uint8), cv2.IMREAD_GRAYSCALE)
+                  for j, _ in rendered]
+        total = sum(len(t) for _, t in rendered)
+        for decoder in ("zxing", "zbar", "opencv", "auto", "all"):
+            hits = wrong = 0
+            start = time.perf_counter()
+            results = [decode(image, decoder) for image in images]  # type: ignore[arg-type]
+            elapsed = time.perf_counter() - start
+            for (_, truth), codes in zip(rendered, results, strict=True):
+                ids = {t[0] for t in truth}
+                found = []
+                for code in codes:
+                    try:
+                        landmark_id = parse_payload(code.payload).landmark_id
+                    except Exception:  # noqa: BLE001
+                        landmark_id = None
+                    wrong += landmark_id not in ids
+                    found.append((landmark_id, code.polygon_px))
+                hits += sum(m is not None for m in _match(truth, found))
+            print(f"| {label} | {decoder} | {1000 * elapsed / len(images):.1f} | "
+                  f"{hits}/{total} ({100 * hits / total:.1f}%) | {wrong} |")
+
+
+def _bench_accuracy(frames: int) -> None:
+    import cv2  # noqa: PLC0415
+
+    from qrgraph.detect.detector import detect_frame  # noqa: PLC0415
+
+    rows = []
+    for size, hard, seed in (("640x480", False, 11), ("640x480", True, 12),
+                             ("1280x720", False, 13)):
+        cal, rendered = _render_frames(size, frames, seed=seed, hard=hard)
+        for jpeg, truth in rendered:
+            image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_GRAYSCALE)
+            result = detect_frame(image, stamp_ns=0, camera="c", calibration=cal)
+            found = {d.landmark_id: d for d in result.detections}
+            for landmark_id, view in truth:
+                det = found.get(landmark_id)
+                err = None if det is None else np.linalg.norm(det.corners_px - view.corners_px,
+                                                              axis=1)
+                rows.append((view.px_per_module, view.view_angle_deg, err,
+                             None if det is None else det.sigma_px))
+    print(f"accuracy: {len(rows)} rendered codes (detector 'auto', calibration given); "
+          "corner error = distance to the renderer's truth, all four corners")
+    print("| px/module | views | recall | median px | p95 px | max px | BR median"
+          " | median sigma_px |")
+    print("|---|---|---|---|---|---|---|---|")
+    bins = [(1.8, 2.5), (2.5, 3.0), (3.0, 4.0), (4.0, 6.0), (6.0, 9.0), (3.0, 9.0)]
+    for lo, hi in bins:
+        sel = [r for r in rows if lo <= r[0] < hi]
+        _print_bin(f"{lo:g}-{hi:g}", sel)
+    print("| angle (>= 3 px/module) | views | recall | median px | p95 px | max px | BR median"
+          " | median sigma_px |")
+    print("|---|---|---|---|---|---|---|---|")
+    for lo, hi in ((0, 20), (20, 40), (40, 50), (50, 60), (60, 70), (0, 60)):
+        sel = [r for r in rows if lo <= r[1] < hi and r[0] >= 3.0]
+        _print_bin(f"{lo}-{hi} deg", sel)
+
+
+def _print_bin(label: str, sel: list) -> None:
+    found = [r for r in sel if r[2] is not None]
+    if not found:
+        print(f"| {label} | {len(sel)} | 0 | - | - | - | - | - |")
+        return
+    errs = np.concatenate([r[2] for r in found])
+    br = np.array([r[2][2] for r in found])
+    print(f"| {label} | {len(sel)} | {100 * len(found) / len(sel):.1f}% | "
+          f"{np.median(errs):.3f} | {np.percentile(errs, 95):.3f} | {errs.max():.2f} | "
+          f"{np.median(br):.3f} | {np.median([r[3] for r in found]):.3f} |")
+
+
+def _bench_photos() -> None:
+    import cv2  # noqa: PLC0415
+
+    from qrgraph.detect.decoders import decode  # noqa: PLC0415
+    from qrgraph.detect.detector import detect_frame  # noqa: PLC0415
+
+    photos = Path(__file__).parents[1] / "tests" / "data" / "qr_photos"
+    print("photos: images whose expected payload was decoded exactly / images "
+          "(wrong payloads in brackets)")
+    print("| folder | images | zxing | zbar | opencv | auto | detector auto (detections) |")
+    print("|---|---|---|---|---|---|---|")
+    for folder in sorted(p for p in photos.iterdir() if p.is_dir()):
+        paths = sorted(folder.glob("*.png"))
+        cells = []
+        for decoder in ("zxing", "zbar", "opencv", "auto", "detector"):
+            hits = wrong = 0
+            for path in paths:
+                gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+                if decoder == "detector":
+                    payloads = [d.payload for d in
+                                detect_frame(gray, stamp_ns=0, camera="c").detections]
+                else:
+                    payloads = [c.payload for c in decode(gray, decoder)]  # type: ignore[arg-type]
+                expected = path.with_suffix(".txt")
+                if not expected.exists():  # several codes, no expected text: count codes
+                    hits += len(payloads)
+                    continue
+                want = expected.read_bytes()
+                hits += want in payloads
+                wrong += sum(p != want for p in payloads)
+            cells.append(f"{hits} ({wrong})")
+        print(f"| {folder.name} | {len(paths)} | " + " | ".join(cells) + " |")
+
+
+def _case_solve(frames: int, landmarks: int) -> dict[str, float]:
+    """Synthetic session (2-3 codes per frame, odometry): initialize, build, solve."""
+    from qrgraph.graph.build import build_graph  # noqa: PLC0415
+    from qrgraph.graph.init import initialize  # noqa: PLC0415
+    from qrgraph.graph.solve import SolveSettings, optimize  # noqa: PLC0415
+    from qrgraph.graph.synthetic import synthetic_session  # noqa: PLC0415
+
+    start = time.perf_counter()
+    known = tuple(range(0, landmarks, landmarks // 4))
+    problem, truth = synthetic_session(
+        frames, seed=0, n_landmarks=landmarks, known_pose_ids=known
+    )
+    made = time.perf_counter()
+    initial = initialize(problem)
+    initialized = time.perf_counter()
+    built = build_graph(problem, initial)
+    ready = time.perf_counter()
+    result, iterations, _, _ = optimize(problem, built, SolveSettings())
+    solved = time.perf_counter()
+    from qrgraph.graph.build import X  # noqa: PLC0415
+
+    positions = np.stack([result.atPose3(X(i)).translation() for i in range(problem.n_frames)])
+    ate = float(np.sqrt(np.mean(np.sum((positions - truth.T_map_base[:, :3, 3]) ** 2, axis=1))))
+    return {
+        "frames": frames,
+        "detections": len(problem.detections),
+        "factors": int(built.graph.size()),
+        "simulate_s": made - start,
+        "initialize_s": initialized - made,
+        "build_s": ready - initialized,
+        "solve_s": solved - ready,
+        "iterations": iterations,
+        "s_per_iteration": (solved - ready) / max(iterations, 1),
+        "ate_m": ate,
+        "peak_rss_mib": _peak_rss_mib(),
+    }
+
+
 def _run_case(args: list[str]) -> dict[str, float]:
     out = subprocess.run(  # noqa: S603 (runs this script itself)
         [sys.executable, __file__, "_case", *args], capture_output=True, text=True, check=True
@@ -94,6 +430,27 @@ def _run_case(args: list[str]) -> dict[str, float]:
 
 def _median_table(rows: list[dict[str, float]]) -> dict[str, float]:
     return {key: statistics.median(row[key] for row in rows) for key in rows[0]}
+
+
+def _bench_detect(args: argparse.Namespace) -> None:
+    if args.what == "decoders":
+        _bench_decoders(args.frames)
+        return
+    if args.what == "accuracy":
+        _bench_accuracy(args.frames)
+        return
+    if args.what == "photos":
+        _bench_photos()
+        return
+    with tempfile.TemporaryDirectory() as tmp:
+        for size in _SIZES:
+            path = Path(tmp) / f"{size}.mcap"
+            _write_detect_session(path, size, args.frames)
+            rows = [_run_case(["detect", str(path), args.decoder]) for _ in range(args.repeats)]
+            print(f"detect {size}: {args.frames} JPEG frames (20 distinct renders, 2-4 codes"
+                  f" each), decoder {args.decoder!r}, 1 process, median of {args.repeats}")
+            for key, value in _median_table(rows).items():
+                print(f"  {key:>26}: {value:.4g}")
 
 
 def main() -> None:
@@ -106,6 +463,15 @@ def main() -> None:
     sim = sub.add_parser("simulate", help="render the demo scenario")
     sim.add_argument("--frames", type=int, default=30)
     sim.add_argument("--repeats", type=int, default=3)
+    det = sub.add_parser("detect", help="detection speed per stage, decoders, accuracy, photos")
+    det.add_argument("--what", choices=["speed", "decoders", "accuracy", "photos"],
+                     default="speed")
+    det.add_argument("--frames", type=int, default=200)
+    det.add_argument("--repeats", type=int, default=3)
+    det.add_argument("--decoder", default="auto")
+    solve = sub.add_parser("solve", help="initialize, build and solve synthetic sessions")
+    solve.add_argument("--frames", type=int, nargs="+", default=[1000, 10000, 50000])
+    solve.add_argument("--landmarks", type=int, default=20)
     case = sub.add_parser("_case")
     case.add_argument("kind")
     case.add_argument("arg")
@@ -115,9 +481,24 @@ def main() -> None:
     if args.bench == "_case":
         if args.kind == "read":
             result = _case_read(Path(args.arg))
+        elif args.kind == "detect":
+            result = _case_detect(Path(args.arg), args.out)
+        elif args.kind == "solve":
+            result = _case_solve(int(args.arg), int(args.out))
         else:
             result = _case_simulate(int(args.arg), Path(args.out))
         print(json.dumps(result))
+        return
+
+    if args.bench == "detect":
+        _bench_detect(args)
+        return
+    if args.bench == "solve":
+        print(f"solve: synthetic ring of {args.landmarks} codes, 2-3 per frame, odometry;"
+              " one run per size")
+        for frames in args.frames:
+            row = _run_case(["solve", str(frames), str(args.landmarks)])
+            print("  " + "  ".join(f"{key} {value:.4g}" for key, value in row.items()))
         return
 
     with tempfile.TemporaryDirectory() as tmp:

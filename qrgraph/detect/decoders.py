@@ -1,10 +1,12 @@
 """QR decoders behind one interface: zxing-cpp, ZBar (pyzbar) and OpenCV.
 
-zxing-cpp is the fastest and finds the most codes (see ``docs/accuracy.md``); ``auto`` runs
-it, then ZBar, and keeps every code either found (a code both found is kept once, as
-zxing-cpp's). ZBar needs the system library libzbar0. Where it is missing,
-:func:`zbar_problem` says how to install it, and ``auto`` runs zxing-cpp alone, with a
-warning.
+zxing-cpp is the fastest and finds the most codes (see ``docs/accuracy.md``), so it is the
+default: ``auto`` runs it twice, with its local-average binarizer and with a fixed threshold
+(about 2 ms for a 1280x720 frame together), and keeps every code either pass found. ``all``
+adds a ZBar pass (the founding paper's decoder, about 30 ms per frame) for the last few
+percent of small or oblique codes. ZBar needs the system library libzbar0; where it is
+missing, :func:`zbar_problem` says how to install it, ``zbar`` raises and ``all`` runs
+without it, with a warning.
 
 Polygons are returned as the library gives them; putting corners into the TL, TR, BR, BL
 order of ``docs/conventions.md`` is the detector's job, not this module's.
@@ -26,8 +28,8 @@ if TYPE_CHECKING:
 
     import numpy.typing as npt
 
-DecoderName = Literal["auto", "zxing", "zbar", "opencv"]
-DECODERS: Final = ("auto", "zxing", "zbar", "opencv")
+DecoderName = Literal["auto", "all", "zxing", "zbar", "opencv"]
+DECODERS: Final = ("auto", "all", "zxing", "zbar", "opencv")
 
 ZBAR_INSTALL_HINT = (
     "install the ZBar library: 'sudo apt-get install libzbar0' (Debian/Ubuntu), "
@@ -102,21 +104,26 @@ def decode_opencv(gray: npt.NDArray[np.uint8]) -> list[RawCode]:
     ]
 
 
-def decode_zxing(gray: npt.NDArray[np.uint8]) -> list[RawCode]:
+def decode_zxing(gray: npt.NDArray[np.uint8], *, fixed_threshold: bool = False) -> list[RawCode]:
     """Decode every QR code in a grey image with zxing-cpp.
 
     Inverted (light on dark) and downscaled searches are off: printed labels are dark on
-    light, and the full-resolution pass reads smaller modules. The outline is zxing-cpp's
-    TL, TR, BR, BL, and ``modules`` comes from the decoded version.
+    light, and the full-resolution pass reads smaller modules. ``fixed_threshold`` swaps the
+    local-average binarizer for a fixed threshold. The outline is zxing-cpp's TL, TR, BR,
+    BL, and ``modules`` comes from the decoded version.
     """
     import zxingcpp  # noqa: PLC0415 (heavy import, only where zxing-cpp is used)
 
+    binarizer = (
+        zxingcpp.Binarizer.FixedThreshold if fixed_threshold else zxingcpp.Binarizer.LocalAverage
+    )
     found = zxingcpp.read_barcodes(
         np.ascontiguousarray(gray),
         formats=zxingcpp.BarcodeFormats(zxingcpp.BarcodeFormat.QRCode),
         try_rotate=True,
         try_downscale=False,
         try_invert=False,
+        binarizer=binarizer,
     )
     out = []
     for code in found:
@@ -156,24 +163,36 @@ def disagreements(first: list[RawCode], second: list[RawCode]) -> list[tuple[Raw
     return [(a, b) for a in first for b in second if _same_code(a, b) and a.payload != b.payload]
 
 
-def decode(gray: npt.NDArray[np.uint8], decoder: DecoderName = "auto") -> list[RawCode]:
-    """Decode QR codes with the chosen decoder (see the module docstring for ``auto``)."""
+def decode_passes(
+    gray: npt.NDArray[np.uint8], decoder: DecoderName = "auto"
+) -> list[list[RawCode]]:
+    """The codes of each decoder pass that ``decoder`` runs, in order (see the docstring)."""
     if decoder == "opencv":
-        return decode_opencv(gray)
+        return [decode_opencv(gray)]
     if decoder == "zbar":
-        return decode_zbar(gray)
+        return [decode_zbar(gray)]
     if decoder == "zxing":
-        return decode_zxing(gray)
-    if decoder != "auto":
+        return [decode_zxing(gray)]
+    if decoder not in DECODERS:
         msg = f"unknown decoder {decoder!r}; expected one of {list(DECODERS)}"
         raise QrgraphError(msg)
-    found = decode_zxing(gray)
-    if zbar_problem() is not None:
-        _warn_fallback()
-        return found
-    return merge_codes(found, decode_zbar(gray))
+    passes = [decode_zxing(gray), decode_zxing(gray, fixed_threshold=True)]
+    if decoder == "all":
+        if zbar_problem() is None:
+            passes.append(decode_zbar(gray))
+        else:
+            _warn_fallback()
+    return passes
+
+
+def decode(gray: npt.NDArray[np.uint8], decoder: DecoderName = "auto") -> list[RawCode]:
+    """Decode QR codes with the chosen decoder; a symbol found by several passes appears once."""
+    merged: list[RawCode] = []
+    for found in decode_passes(gray, decoder):
+        merged = merge_codes(merged, found)
+    return merged
 
 
 @functools.cache
 def _warn_fallback() -> None:
-    warnings.warn(f"{zbar_problem()}; decoder 'auto' runs zxing-cpp alone", stacklevel=3)
+    warnings.warn(f"{zbar_problem()}; decoder 'all' runs without ZBar", stacklevel=3)

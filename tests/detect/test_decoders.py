@@ -1,4 +1,4 @@
-"""ZBar and OpenCV decoders on zxing's real QR photographs."""
+"""zxing-cpp, ZBar and OpenCV decoders on zxing's real QR photographs."""
 
 from __future__ import annotations
 
@@ -7,7 +7,14 @@ from pathlib import Path
 import cv2
 import pytest
 
-from qrgraph.detect.decoders import decode, decode_opencv, decode_zbar, zbar_problem
+from qrgraph.detect.decoders import (
+    decode,
+    decode_opencv,
+    decode_passes,
+    decode_zbar,
+    decode_zxing,
+    zbar_problem,
+)
 
 PHOTOS = Path(__file__).parents[1] / "data" / "qr_photos"
 
@@ -46,3 +53,27 @@ def test_zbar_finds_several_codes_in_one_photo() -> None:
     codes = decode(gray, "zbar")
     assert len(codes) >= 2
     assert all(code.polygon_px.shape[1] == 2 for code in codes)
+
+
+@pytest.mark.parametrize(("folder", "at_least"), [("qrcode-1", 20), ("qrcode-5", 19)])
+def test_zxing_decodes_real_photos(folder: str, at_least: int) -> None:
+    # docs/accuracy.md: zxing-cpp 3.1 decodes 20/20 of qrcode-1 and 19/19 of qrcode-5.
+    images = sorted((PHOTOS / folder).glob("*.png"))
+    hits = 0
+    for image_path in images:
+        gray = cv2.imread(str(image_path), cv2.IMREAD_GRAYSCALE)
+        expected = image_path.with_suffix(".txt").read_bytes()
+        codes = decode_zxing(gray)
+        assert all(code.payload == expected for code in codes)
+        assert all(code.modules is not None and (code.modules - 17) % 4 == 0 for code in codes)
+        hits += any(code.payload == expected for code in codes)
+    assert hits >= at_least, f"zxing-cpp decoded {hits}/{len(images)} of {folder}"
+
+
+def test_merged_passes_keep_each_symbol_once() -> None:
+    gray = cv2.imread(str(PHOTOS / "multi-qrcode-1" / "1.png"), cv2.IMREAD_GRAYSCALE)
+    passes = decode_passes(gray, "all")
+    assert len(passes) == 3  # zxing-cpp twice (two binarizers), then ZBar
+    merged = decode(gray, "all")
+    assert len(merged) == max(len(found) for found in passes) == 4
+    assert len({code.payload for code in merged}) == 4

@@ -1,0 +1,232 @@
+"""The detection front end: frames, rejections with reasons, recordings and outputs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from qrgraph.detect.detector import (
+    CSV_COLUMNS,
+    CUT_BY_BORDER,
+    DETECTIONS_CSV,
+    SUMMARY_JSON,
+    detect_frame,
+    detect_recording,
+    read_detections_csv,
+    run_detect,
+)
+from qrgraph.errors import OutputError, QrgraphError
+from qrgraph.io.recording import open_recording
+from qrgraph.io.ros import detections_from_apriltag
+from qrgraph.io.session import discover
+from qrgraph.io.writer import RecordingWriter
+from qrgraph.types import Detection
+
+from .conftest import Code, code_pose, render_frame
+
+DATA = Path(__file__).parents[1] / "data"
+T0 = 1_700_000_000_000_000_000
+GOOD_A = '{"id": 7, "x": 4.0, "y": 2.0, "z": 0.8, "yaw": 90, "size": 0.1}'
+GOOD_B = "{id: 8; position x: 40; position y: 20; part: 1; size: 10 cm}"
+CONFLICT_A = '{"id": 7, "x": 5.0, "size": 0.1}'  # id 7 again, another position
+ABSURD = '{"id": 9, "size": 50}'
+
+
+def _two_codes(a: str, b: str, seed: int):
+    return render_frame(
+        [
+            Code(a, 0.1, code_pose(roll_deg=20, yaw_deg=20, t=(-0.065, 0.0, 0.27))),
+            Code(b, 0.1, code_pose(roll_deg=-160, pitch_deg=25, t=(0.07, 0.005, 0.27))),
+        ],
+        seed=seed,
+        width=480,
+        height=320,
+    )
+
+
+def test_frame_gives_both_codes_with_ids_and_sigmas():
+    frame = _two_codes(GOOD_A, GOOD_B, seed=1)
+    result = detect_frame(frame.image, stamp_ns=5, camera="cam", calibration=frame.calibration)
+    assert result.codes_found == 2
+    assert result.rejections == ()
+    by_id = {d.landmark_id: d for d in result.detections}
+    assert sorted(by_id) == ["7", "8"]
+    for det, view in ((by_id["7"], frame.views[0]), (by_id["8"], frame.views[1])):
+        assert det.family == "qr"
+        assert det.stamp_ns == 5
+        assert det.camera == "cam"
+        assert det.source == "zxing"
+        assert 0.0 < det.sigma_px < 0.5
+        assert np.linalg.norm(det.corners_px - view.corners_px, axis=1).max() < 0.25
+    assert by_id["7"].payload == GOOD_A.encode()
+
+
+def test_bad_payload_is_counted_never_raised():
+    frame = _two_codes(GOOD_A, ABSURD, seed=2)
+    result = detect_frame(frame.image, stamp_ns=0, camera="cam")
+    assert [d.landmark_id for d in result.detections] == ["7"]
+    (rejection,) = result.rejections
+    assert (rejection.kind, rejection.reason) == ("payload", "size out of range")
+    assert rejection.payload == ABSURD.encode()
+    assert "50" in rejection.detail
+
+
+def test_code_cut_by_the_image_border_is_rejected():
+    frame = render_frame([Code("LM-3", 0.1, code_pose(roll_deg=5, t=(0.0, 0.0, 0.3)))], seed=3)
+    truth = frame.views[0].corners_px
+    # crop so that the image ends just inside the code's right edge
+    right = int(truth[:, 0].max()) - 1
+    cropped = np.ascontiguousarray(frame.image[:, : right + 1])
+    whole = detect_frame(frame.image, stamp_ns=0, camera="c")
+    assert len(whole.detections) == 1
+    cut = detect_frame(cropped, stamp_ns=0, camera="c", decoder="zbar")
+    assert cut.detections == ()
+    assert [r.reason for r in cut.rejections] in ([CUT_BY_BORDER], [])
+
+
+def test_unknown_decoder_is_an_error():
+    image = np.zeros((10, 10), dtype=np.uint8)
+    with pytest.raises(QrgraphError, match=r"unknown decoder 'fast'; expected one of \['auto'"):
+        detect_frame(image, stamp_ns=0, camera="c", decoder="fast")  # type: ignore[arg-type]
+
+
+def _write_session(path: Path) -> dict[int, list[str]]:
+    """Two image frames, a corrupt one, and a camera with only recorded detections."""
+    frames = [_two_codes(GOOD_A, GOOD_B, seed=11), _two_codes(CONFLICT_A, ABSURD, seed=12)]
+    tag = Detection(
+        stamp_ns=T0 + 5,
+        camera="cam1",
+        family="36h11",
+        landmark_id="42",
+        corners_px=np.array([[10.0, 10.0], [30.0, 10.0], [30.0, 30.0], [10.0, 30.0]]),
+    )
+    with RecordingWriter(path) as writer:
+        writer.write_camera_info("/cam0/camera_info", T0, frames[0].calibration)
+        for i, frame in enumerate(frames):
+            writer.write_compressed_image(
+                "/cam0/image_raw/compressed", T0 + i * 100, "cam", frame.image
+            )
+        writer.write(
+            "/cam0/image_raw/compressed",
+            "sensor_msgs/msg/CompressedImage",
+            {
+                "header": {"stamp": {"sec": T0 // 10**9, "nanosec": 300}, "frame_id": "cam"},
+                "format": "jpeg",
+                "data": b"\xff\xd8 not a jpeg",
+            },
+            T0 + 300,
+        )
+        writer.write_apriltag_detections("/cam1/tags", T0 + 5, "cam1", [tag])
+    return {0: ["7", "8"], 1: ["7"]}
+
+
+def test_recording_streams_detections_and_counts_everything(tmp_path):
+    path = tmp_path / "session.mcap"
+    _write_session(path)
+    report = run_detect(path, tmp_path / "out", progress=False)
+    assert report.frames == 3  # two images and one detection message
+    assert report.frames_skipped == {
+        "cannot decode the 'jpeg' compressed image (N bytes); expected JPEG or PNG data": 1
+    }
+    assert report.codes_found == 4
+    assert report.detections == 4  # 7 and 8, then 7 again; and tag 42
+    assert report.recorded_detections == 1
+    assert report.payload_rejections == {"size out of range": 1}
+    assert report.quad_rejections == {}
+    (conflict,) = report.conflicts
+    assert conflict.landmark_id == "7"
+    assert {conflict.first_payload, conflict.second_payload} == {
+        GOOD_A.encode(),
+        CONFLICT_A.encode(),
+    }
+    assert report.landmark_ids == ("42", "7", "8")
+
+    rows = (tmp_path / "out" / DETECTIONS_CSV).read_text().splitlines()
+    assert rows[0] == ",".join(CSV_COLUMNS)
+    assert len(rows) == 1 + 4 * 4
+    back = read_detections_csv(tmp_path / "out" / DETECTIONS_CSV)
+    tags = [d for d in back if d.family == "apriltag"]
+    assert [(d.camera, d.landmark_id) for d in tags] == [("cam1", "42")]
+    assert tags[0].corners_px.tolist() == [[10, 10], [30, 10], [30, 30], [10, 30]]
+    summary = json.loads((tmp_path / "out" / SUMMARY_JSON).read_text())
+    assert summary["payload_rejections"] == {"size out of range": 1}
+    assert summary["conflicts"][0]["landmark_id"] == "7"
+    assert summary["decoder"] == "auto"
+
+    with pytest.raises(OutputError, match=r"already holds \['detections.csv', 'detect_summary"):
+        run_detect(path, tmp_path / "out", progress=False)
+    again = run_detect(path, tmp_path / "out", force=True, decoder="zbar", progress=False)
+    assert again.detections == 4
+    assert {d.source for d in read_detections_csv(tmp_path / "out" / DETECTIONS_CSV)} == {
+        "zbar",
+        "apriltag_msgs:36h11",
+    }
+
+
+def test_two_workers_give_the_same_output(tmp_path):
+    path = tmp_path / "session.mcap"
+    _write_session(path)
+    one = run_detect(path, tmp_path / "one", progress=False)
+    two = run_detect(path, tmp_path / "two", progress=False, workers=2)
+    assert (tmp_path / "one" / DETECTIONS_CSV).read_bytes() == (
+        tmp_path / "two" / DETECTIONS_CSV
+    ).read_bytes()
+    assert one.frames_skipped == two.frames_skipped
+    assert one.payload_rejections == two.payload_rejections
+
+
+def test_session_without_images_yields_the_recorded_detections():
+    path = DATA / "tagslam" / "test_1" / "session.mcap"
+    recording = open_recording(path)
+    layout = discover(recording)
+    found = list(detect_recording(recording, layout))
+    expected = [
+        det
+        for camera in layout.cameras
+        for m in recording.messages([camera.detection_topic])
+        for det in detections_from_apriltag(m.message, m.topic, camera.name)
+    ]
+    assert len(found) == len(expected) > 100
+    assert {d.family for d in found} == {"apriltag"}
+    key = {(d.stamp_ns, d.camera, d.landmark_id): d.corners_px for d in expected}
+    for det in found:
+        assert np.array_equal(det.corners_px, key[(det.stamp_ns, det.camera, det.landmark_id)])
+
+
+def test_real_photos_auto_beats_each_single_decoder_and_is_never_wrong():
+    photos = sorted((DATA / "qr_photos").glob("qrcode-*/*.png"))
+    hits = {"auto": 0, "zbar": 0, "opencv": 0}
+    for path in photos:
+        gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        want = path.with_suffix(".txt").read_bytes()
+        from qrgraph.detect.decoders import decode  # noqa: PLC0415
+
+        for decoder in hits:
+            payloads = [c.payload for c in decode(gray, decoder)]  # type: ignore[arg-type]
+            assert all(p == want for p in payloads), (path, decoder, payloads)
+            hits[decoder] += want in payloads
+    assert hits["auto"] > hits["zbar"]
+    assert hits["auto"] > hits["opencv"]
+    assert hits["auto"] >= 95, hits
+
+
+def test_detector_on_real_photos_never_raises_nor_misreads():
+    """The whole front end on every real photo (large codes filling the frame included):
+    detections carry the expected payload, and the rest are rejections with reasons."""
+    reasons: dict[str, int] = {}
+    detected = 0
+    for path in sorted((DATA / "qr_photos").glob("*/*.png")):
+        gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        result = detect_frame(gray, stamp_ns=0, camera="c")
+        expected = path.with_suffix(".txt")
+        if expected.exists():
+            assert all(d.payload == expected.read_bytes() for d in result.detections), path
+        detected += len(result.detections)
+        for rejection in result.rejections:
+            reasons[rejection.reason] = reasons.get(rejection.reason, 0) + 1
+    assert detected >= 80
+    assert reasons.get("control character in id", 0) == 13  # multi-line vCard payloads

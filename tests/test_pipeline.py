@@ -1,0 +1,56 @@
+"""Command chains end to end on the bundled demo recording and on bad inputs."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from qrgraph.audit.evaluate import evaluate_trajectories
+from qrgraph.cli import main
+from qrgraph.errors import OutputError, RecordingError
+from qrgraph.io.tum import read_tum
+from qrgraph.pipeline import SessionInputs, run_baseline_recording
+
+ROOT = Path(__file__).parents[1]
+DEMO = ROOT / "recordings" / "demo"
+TALKER = ROOT / "tests" / "data" / "rosbag2" / "rosbag2_py" / "test" / "resources" / "mcap"
+TALKER = TALKER / "talker"
+
+
+def test_baseline_on_the_demo_recording(tmp_path: Path) -> None:
+    before = hashlib.sha256((DEMO / "session.mcap").read_bytes()).hexdigest()
+    report = run_baseline_recording(SessionInputs(recording_path=DEMO / "session.mcap"), tmp_path)
+    assert hashlib.sha256((DEMO / "session.mcap").read_bytes()).hexdigest() == before
+    estimate = read_tum(tmp_path / "trajectory.tum")
+    truth = read_tum(DEMO / "truth" / "trajectory.tum")
+    evaluation = evaluate_trajectories(estimate, truth)
+    # Real detections of rendered frames; the paper reports 2-4 cm per frame.
+    assert evaluation.ate_m.median < 0.05
+    assert len(estimate) == report.poses > 40
+    summary = json.loads((tmp_path / "baseline_summary.json").read_text())
+    assert summary["codes_skipped"]["position unknown"] > 0  # id-only codes cannot be used
+    assert np.isfinite(summary["ms_per_frame"])
+    with pytest.raises(OutputError, match=r"already holds \['trajectory.tum'"):
+        run_baseline_recording(SessionInputs(recording_path=DEMO / "session.mcap"), tmp_path)
+
+
+def test_a_recording_without_cameras_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(RecordingError, match=r"no camera images or recorded detections; topics"
+                                             r" present: \['/parameter_events"):
+        run_baseline_recording(SessionInputs(recording_path=TALKER), tmp_path)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_baseline_command_prints_its_outputs(tmp_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "bl"
+    assert main(["baseline", str(DEMO / "session.mcap"), "--out", str(out), "--pnp", "ippe"]) == 0
+    printed = capsys.readouterr().out
+    assert f"wrote {out / 'trajectory.tum'}" in printed
+    assert main(["baseline", str(DEMO / "session.mcap"), "--out", str(tmp_path / "other"),
+                 "--image-topic", "/nope"]) == 1
+    assert "'/nope'" in capsys.readouterr().err
