@@ -189,6 +189,30 @@ def _session_inputs(args: argparse.Namespace) -> SessionInputs:
     )
 
 
+def _cmd_refine(args: argparse.Namespace) -> int:
+    from qrgraph.refine import RefineOptions, refine  # noqa: PLC0415
+
+    options = RefineOptions(
+        map_path=args.map,
+        planar=args.planar,
+        loss=args.loss,
+        sigma_px=args.sigma_px,
+        force=args.force,
+        write_mcap=not args.no_mcap,
+    )
+    result = refine(_session_inputs(args), args.out, options)
+    summary = result.summary
+    print(
+        f"refined {summary['counts']['frames']} frames and {summary['counts']['landmarks']}"
+        f" landmarks in {summary['frame']}: {summary['solver']['iterations']} iterations"
+    )
+    for warning in summary["warnings"]:
+        print(f"warning: {warning}")
+    for path in result.written:
+        print(f"wrote {path}")
+    return 0
+
+
 def _cmd_baseline(args: argparse.Namespace) -> int:
     from qrgraph.pipeline import run_baseline_recording  # noqa: PLC0415
 
@@ -337,6 +361,30 @@ def _add_evaluate(sub: Subparsers) -> None:
     evaluate.set_defaults(handler=_cmd_evaluate)
 
 
+def _add_refine(sub: Subparsers) -> None:
+    refine = sub.add_parser(
+        "refine",
+        help="batch-estimate the trajectory, the landmark map and unknown sizes",
+        description="Build one factor graph over the whole session (QR-corner reprojection, "
+        "odometry, payload and map priors), optimize it, and write DIR/trajectory.tum, "
+        "DIR/landmarks.json, DIR/summary.json and DIR/refined.mcap.",
+    )
+    refine.add_argument("recording", type=Path, help="an .mcap file or a rosbag2 folder")
+    refine.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    refine.add_argument("--map", type=Path, help="landmark map (JSON or YAML)")
+    refine.add_argument(
+        "--planar", action="store_true", help="hold z, roll and pitch near constant"
+    )
+    refine.add_argument(
+        "--loss", choices=("huber", "cauchy", "none"), default="huber", help="robust loss"
+    )
+    refine.add_argument("--sigma-px", type=float, help="override every corner's sigma (px)")
+    refine.add_argument("--no-mcap", action="store_true", help="do not write refined.mcap")
+    refine.add_argument("--force", action="store_true", help="overwrite existing outputs")
+    _add_topic_overrides(refine)
+    refine.set_defaults(handler=_cmd_refine)
+
+
 def _add_baseline(sub: Subparsers) -> None:
     baseline = sub.add_parser(
         "baseline",
@@ -380,6 +428,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_detect(sub)
     _add_calibrate(sub)
     _add_evaluate(sub)
+    _add_refine(sub)
     _add_baseline(sub)
     return parser
 

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 from qrgraph.errors import OutputError, PayloadError, RecordingError
 
 if TYPE_CHECKING:
-    from collections.abc import Mapping, Sequence
+    from collections.abc import Iterable, Mapping, Sequence
     from pathlib import Path
 
     from qrgraph.baseline.paper import BaselineStats, PnpMethod
@@ -23,7 +23,7 @@ if TYPE_CHECKING:
     from qrgraph.io.recording import Recording
     from qrgraph.io.session import SessionLayout
     from qrgraph.io.tf import TfTree
-    from qrgraph.types import CameraCalibration, PayloadFacts
+    from qrgraph.types import CameraCalibration, Detection, PayloadFacts
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -77,17 +77,23 @@ def check_outputs(out_dir: Path, names: Sequence[str], *, force: bool) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
 
 
-def payload_facts(payloads: Mapping[str, bytes]) -> tuple[dict[str, PayloadFacts], list[str]]:
-    """Facts per landmark id from one payload each, and the reasons payloads were refused."""
+def payload_facts(detections: Iterable[Detection]) -> tuple[dict[str, PayloadFacts], list[str]]:
+    """Facts of each landmark's first parsable payload, and the refused payloads with reasons."""
     from qrgraph.detect.payload import parse_payload  # noqa: PLC0415
 
     facts: dict[str, PayloadFacts] = {}
     refused: list[str] = []
-    for landmark_id, payload in payloads.items():
+    tried: set[bytes] = set()
+    for det in detections:
+        if det.payload is None or det.payload in tried:
+            continue
+        tried.add(det.payload)
         try:
-            facts[landmark_id] = parse_payload(payload)
+            parsed = parse_payload(det.payload)
         except PayloadError as err:
-            refused.append(f"landmark {landmark_id!r}: {err}")
+            refused.append(f"payload of {det.landmark_id!r}: {err}")
+            continue
+        facts.setdefault(det.landmark_id, parsed)
     return facts, refused
 
 
@@ -155,8 +161,7 @@ def run_baseline_recording(
         )
     tally = DetectTally(warnings=[*recording.warnings, *layout.warnings])
     detections = list(detect_recording(recording, layout, decoder=decoder, tally=tally))
-    payloads = {d.landmark_id: d.payload for d in detections if d.payload is not None}
-    facts, refused = payload_facts(payloads)
+    facts, refused = payload_facts(detections)
     result = run_baseline(detections, cameras, facts, landmark_map=landmark_map, pnp=pnp)
     if len(result.trajectory) == 0:
         msg = (

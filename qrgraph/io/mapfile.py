@@ -48,6 +48,16 @@ LANDMARK_KEYS: Final = (
 )
 """Keys allowed in each entry of ``landmarks``."""
 
+OUTPUT_KEYS: Final = (
+    "size_estimated",
+    "size_sigma_m",
+    "observations",
+    "reprojection_rms_px",
+    "flags",
+)
+"""Keys ``qrgraph refine`` writes beside the schema; accepted and ignored on input, so that
+its ``landmarks.json`` is valid ``--map`` input for the next run."""
+
 SIZE_RANGE_M: Final = (0.01, 5.0)
 """Accepted symbol sizes (m), inclusive."""
 
@@ -198,7 +208,7 @@ def _parse_landmark(raw: object, index: int, where: str) -> MapLandmark:
         raise MapError(msg)
     landmark_id = _parse_id(raw["id"], f"{entry}: id")
     entry = f"{entry} (id {landmark_id!r})"
-    _check_keys(raw, LANDMARK_KEYS, entry)
+    _check_keys(raw, LANDMARK_KEYS + OUTPUT_KEYS, entry)
     family = raw.get("family")
     if family is None:
         family = "qr"

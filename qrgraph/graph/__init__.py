@@ -1,0 +1,1 @@
+"""The batch estimator: observations -> factor graph -> Solution (the only gtsam user)."""

@@ -1,0 +1,286 @@
+"""The factor graph and its initial Values (all factors are GTSAM's own C++ factors).
+
+Variables (``gtsam.symbol``):
+
+- ``X(i)``: ``T_map_base`` at frame ``i`` (Pose3);
+- ``L(j)``: ``T_map_landmark`` of landmark ``j`` (Pose3);
+- ``P(4j+k)``: corner ``k`` of landmark ``j`` in map (Point3);
+- ``Q(4j+k)``: the same corner in the landmark frame (Point3);
+- ``S(j)``: the size of landmark ``j`` (double), only when it is unknown.
+
+Factors, measured to be the fastest all-C++ form (see ``docs/performance.md``):
+
+- per detection corner, ``GenericProjectionFactor{Cal3DS2,Cal3Fisheye,Cal3_S2}`` from ``X(i)``
+  with ``body_P_sensor = T_base_cam`` onto ``P(4j+k)``, robust, sigma ``Detection.sigma_px``;
+  cameras whose model GTSAM lacks (plumb_bob with k3, rational_polynomial) use
+  ideal-pinhole corners (see :mod:`qrgraph.graph.camera`);
+- per corner, ``ReferenceFrameFactorPoint3Pose3(Q, L, P)``: ``P = L.transformFrom(Q)``;
+- known size: a tight prior fixes ``Q`` on the square's corner; unknown size: a linear factor
+  ``Q_k - S * c_k = 0`` with ``c_k`` the corners of the unit square;
+- ``BetweenFactorPose3`` odometry, landmark priors (full, translation or rotation), the anchor.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Final, Literal
+
+import gtsam
+import numpy as np
+import numpy.typing as npt
+
+from qrgraph.geometry import landmark_corners
+from qrgraph.graph.camera import calibration_kind, ideal_pixels
+
+if TYPE_CHECKING:
+    from qrgraph.graph.init import Initial
+    from qrgraph.graph.observations import Problem
+    from qrgraph.types import CameraCalibration
+
+F64 = npt.NDArray[np.float64]
+
+Loss = Literal["huber", "cauchy", "none"]
+_TIGHT: Final = 1e-4
+"""Sigma (m) of the corner-geometry constraints: stiff, yet not so stiff that LM stalls."""
+UNIT_CORNERS: Final = landmark_corners(1.0)
+
+
+def X(i: int) -> int:
+    """Key of the base pose of frame ``i``."""
+    return int(gtsam.symbol("x", i))
+
+
+def L(j: int) -> int:
+    """Key of the pose of landmark ``j``."""
+    return int(gtsam.symbol("l", j))
+
+
+def P(j: int, k: int) -> int:
+    """Key of corner ``k`` of landmark ``j`` in map."""
+    return int(gtsam.symbol("p", 4 * j + k))
+
+
+def Q(j: int, k: int) -> int:
+    """Key of corner ``k`` of landmark ``j`` in the landmark frame."""
+    return int(gtsam.symbol("q", 4 * j + k))
+
+
+def S(j: int) -> int:
+    """Key of the size of landmark ``j``."""
+    return int(gtsam.symbol("s", j))
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class GraphSettings:
+    """Loss and noise choices of the graph.
+
+    ``loss`` applies to corner factors with threshold ``loss_k`` (whitened units); payload
+    priors always use a Cauchy loss so that one wrong payload cannot drag the solution.
+    ``planar`` holds z, roll and pitch of every base pose near their common value with
+    ``planar_sigmas`` (z m, roll/pitch rad).
+    """
+
+    loss: Loss = "huber"
+    loss_k: float = 1.345
+    prior_loss_k: float = 2.0
+    corner_sigma_m: float = _TIGHT
+    planar_z_sigma_m: float = 0.01
+    planar_tilt_sigma_rad: float = 0.01
+
+
+@dataclass(frozen=True, slots=True)
+class Built:
+    """A graph, its initial values and bookkeeping.
+
+    ``corner_factors`` (D,) is the index in ``graph`` of each detection's first corner factor
+    (-1 for rejected detections); ``active`` (D,) marks the detections in the graph.
+    """
+
+    graph: Any
+    values: Any
+    corner_factors: npt.NDArray[np.int64]
+    active: npt.NDArray[np.bool_]
+
+
+def _point3(p: npt.ArrayLike) -> F64:
+    """A Point3 for gtsam (which takes numpy arrays of 3 floats)."""
+    return np.asarray(p, dtype=np.float64).reshape(3)
+
+
+def pose3(T: F64) -> Any:  # noqa: ANN401 - gtsam has no stubs
+    """``gtsam.Pose3`` of a 4x4 matrix."""
+    return gtsam.Pose3(np.asarray(T, dtype=np.float64))
+
+
+def gtsam_calibration(calibration: CameraCalibration) -> Any:  # noqa: ANN401
+    """The GTSAM calibration object of a camera (see :func:`calibration_kind`)."""
+    K = calibration.K
+    d = np.zeros(8)
+    d[: min(8, calibration.D.size)] = calibration.D[:8]
+    kind = calibration_kind(calibration)
+    if kind == "fisheye":
+        return gtsam.Cal3Fisheye(K[0, 0], K[1, 1], K[0, 1], K[0, 2], K[1, 2], *d[:4])
+    if kind == "ds2":
+        return gtsam.Cal3DS2(K[0, 0], K[1, 1], K[0, 1], K[0, 2], K[1, 2], d[0], d[1], d[2], d[3])
+    return gtsam.Cal3_S2(K[0, 0], K[1, 1], K[0, 1], K[0, 2], K[1, 2])
+
+
+_FACTORS: Final = {
+    "fisheye": gtsam.GenericProjectionFactorCal3Fisheye,
+    "ds2": gtsam.GenericProjectionFactorCal3DS2,
+    "ideal": gtsam.GenericProjectionFactorCal3_S2,
+}
+
+
+def _robust(base: Any, loss: Loss, k: float) -> Any:  # noqa: ANN401
+    if loss == "huber":
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(k), base)
+    if loss == "cauchy":
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(k), base)
+    return base
+
+
+def build_graph(
+    problem: Problem,
+    initial: Initial,
+    settings: GraphSettings | None = None,
+) -> Built:
+    """The factor graph and initial Values of ``problem`` started at ``initial``."""
+    settings = settings or GraphSettings()
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    n_det = len(problem.detections)
+    active = np.ones(n_det, dtype=bool)
+    active[list(initial.rejected)] = False
+    corner_factors = np.full(n_det, -1, dtype=np.int64)
+
+    for i in range(problem.n_frames):
+        values.insert(X(i), pose3(initial.T_map_base[i]))
+    tight3 = gtsam.noiseModel.Isotropic.Sigma(3, settings.corner_sigma_m)
+    for j in range(problem.n_landmarks):
+        values.insert(L(j), pose3(initial.T_map_landmark[j]))
+        size = float(initial.size_m[j])
+        known = problem.size_known(j) is not None
+        if not known:
+            values.insert(S(j), size)
+        for k in range(4):
+            q = UNIT_CORNERS[k] * size
+            values.insert(Q(j, k), _point3(q))
+            p_map = initial.T_map_landmark[j][:3, :3] @ q + initial.T_map_landmark[j][:3, 3]
+            values.insert(P(j, k), _point3(p_map))
+            graph.add(gtsam.ReferenceFrameFactorPoint3Pose3(Q(j, k), L(j), P(j, k), tight3))
+            if known:
+                graph.add(gtsam.PriorFactorPoint3(Q(j, k), _point3(q), tight3))
+            else:
+                lin = gtsam.Values()
+                lin.insert(Q(j, k), _point3(q))
+                lin.insert(S(j), size)
+                jac = gtsam.JacobianFactor(
+                    Q(j, k),
+                    np.eye(3),
+                    S(j),
+                    -UNIT_CORNERS[k].reshape(3, 1),
+                    np.zeros(3),
+                    gtsam.noiseModel.Diagonal.Sigmas(np.full(3, settings.corner_sigma_m)),
+                )
+                graph.add(gtsam.LinearContainerFactor(jac, lin))
+
+    _add_corner_factors(problem, graph, active, corner_factors, settings)
+    _add_priors(problem, initial, graph, settings)
+    for edge in problem.odometry:
+        graph.add(
+            gtsam.BetweenFactorPose3(
+                X(edge.i),
+                X(edge.j),
+                pose3(edge.T_bi_bj),
+                gtsam.noiseModel.Diagonal.Sigmas(edge.sigmas),
+            )
+        )
+    if problem.planar:
+        _add_planar(problem, initial, graph, settings)
+    return Built(graph=graph, values=values, corner_factors=corner_factors, active=active)
+
+
+def _add_corner_factors(
+    problem: Problem,
+    graph: Any,  # noqa: ANN401
+    active: npt.NDArray[np.bool_],
+    corner_factors: npt.NDArray[np.int64],
+    settings: GraphSettings,
+) -> None:
+    cams = {}
+    for name, cam in problem.cameras.items():
+        kind = calibration_kind(cam.calibration)
+        cams[name] = (
+            kind,
+            gtsam_calibration(cam.calibration),
+            pose3(cam.T_base_cam),
+            _FACTORS[kind],
+        )
+    noise_cache: dict[float, Any] = {}
+    for d, det in enumerate(problem.detections):
+        if not active[d]:
+            continue
+        kind, cal, body_P_sensor, factor = cams[det.camera]
+        i, j = int(problem.det_frame[d]), int(problem.det_landmark[d])
+        corner_factors[d] = graph.size()
+        if kind == "ideal":
+            ideal, R = ideal_pixels(problem.cameras[det.camera].calibration, det.corners_px)
+            for k in range(4):
+                base = gtsam.noiseModel.Gaussian.SqrtInformation(R[k] / det.sigma_px)
+                noise = _robust(base, settings.loss, settings.loss_k)
+                graph.add(factor(ideal[k], noise, X(i), P(j, k), cal, body_P_sensor))
+            continue
+        noise = noise_cache.get(det.sigma_px)
+        if noise is None:
+            base = gtsam.noiseModel.Isotropic.Sigma(2, det.sigma_px)
+            noise = _robust(base, settings.loss, settings.loss_k)
+            noise_cache[det.sigma_px] = noise
+        for k in range(4):
+            graph.add(factor(det.corners_px[k], noise, X(i), P(j, k), cal, body_P_sensor))
+
+
+def _add_priors(
+    problem: Problem,
+    initial: Initial,
+    graph: Any,  # noqa: ANN401
+    settings: GraphSettings,
+) -> None:
+    big = 1e4
+    for j, landmark_id in enumerate(problem.landmark_ids):
+        prior = problem.priors.get(landmark_id)
+        if prior is None:
+            continue
+        loss: Loss = "cauchy" if prior.robust else "none"
+        if prior.T_map_landmark is not None and prior.pose_sigmas is not None:
+            noise = _robust(
+                gtsam.noiseModel.Diagonal.Sigmas(prior.pose_sigmas), loss, settings.prior_loss_k
+            )
+            graph.add(gtsam.PriorFactorPose3(L(j), pose3(prior.T_map_landmark), noise))
+            continue
+        if prior.position_m is not None and prior.position_sigmas_m is not None:
+            sig = np.where(np.isfinite(prior.position_sigmas_m), prior.position_sigmas_m, big)
+            noise = _robust(gtsam.noiseModel.Diagonal.Sigmas(sig), loss, settings.prior_loss_k)
+            graph.add(gtsam.PoseTranslationPrior3D(L(j), _point3(prior.position_m), noise))
+        if prior.R_map_landmark is not None and prior.rotation_sigma_rad is not None:
+            base = gtsam.noiseModel.Isotropic.Sigma(3, prior.rotation_sigma_rad)
+            noise = _robust(base, loss, settings.prior_loss_k)
+            graph.add(gtsam.PoseRotationPrior3D(L(j), gtsam.Rot3(prior.R_map_landmark), noise))
+    if initial.anchor is not None:
+        j = problem.landmark_ids.index(initial.anchor)
+        noise = gtsam.noiseModel.Isotropic.Sigma(6, _TIGHT)
+        graph.add(gtsam.PriorFactorPose3(L(j), pose3(initial.T_map_landmark[j]), noise))
+
+
+def _add_planar(problem: Problem, initial: Initial, graph: Any, settings: GraphSettings) -> None:  # noqa: ANN401
+    """Hold z, roll and pitch of each base pose near the common height, level."""
+    z0 = float(np.median(initial.T_map_base[:, 2, 3]))
+    tilt, free = settings.planar_tilt_sigma_rad, 1e4
+    noise = gtsam.noiseModel.Diagonal.Sigmas(
+        np.array([tilt, tilt, free, free, free, settings.planar_z_sigma_m])
+    )
+    for i in range(problem.n_frames):
+        T = initial.T_map_base[i]
+        yaw = float(np.arctan2(T[1, 0], T[0, 0]))
+        level = gtsam.Pose3(gtsam.Rot3.Yaw(yaw), _point3([T[0, 3], T[1, 3], z0]))
+        graph.add(gtsam.PriorFactorPose3(X(i), level, noise))

@@ -1,0 +1,675 @@
+"""Initial values: IPPE_SQUARE hypotheses, ambiguity resolution, growth over co-visibility.
+
+Each detection gives two pose hypotheses of the landmark in the camera
+(``cv2.solvePnPGeneric`` with ``SOLVEPNP_IPPE_SQUARE``); both are kept. Frames and landmarks
+are then initialized alternately, best-constrained first, starting from the landmarks whose
+pose is known (or one anchor landmark): a frame takes the candidate pose that best explains
+all its detections of initialized landmarks plus the odometry to initialized neighbours, and
+a landmark the candidate that best explains all its views from initialized frames. The
+planar flip of a single view is thereby decided by the other views, never by chance.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from qrgraph.errors import GraphError
+from qrgraph.geometry import invert_T, landmark_corners, make_T
+from qrgraph.graph.camera import normalized_points
+
+if TYPE_CHECKING:
+    from qrgraph.graph.observations import Problem
+
+F64 = npt.NDArray[np.float64]
+I64 = npt.NDArray[np.int64]
+
+FALLBACK_SIZE_M = 0.2
+_CHI2_CAP = 100.0  # a corner's squared whitened error is capped here when scoring candidates
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Initial:
+    """Initial values and what initialization decided.
+
+    ``T_map_base`` (F, 4, 4) and ``T_map_landmark`` (M, 4, 4) are NaN where not initialized;
+    ``size_m`` (M,) holds known sizes and initial guesses of unknown ones. ``rejected`` lists
+    detection indices dropped as gross outliers, with ``reasons``. ``anchor`` names the
+    landmark that fixes the frame when no landmark pose was known.
+    """
+
+    T_map_base: F64
+    T_map_landmark: F64
+    size_m: F64
+    rejected: tuple[int, ...] = ()
+    reasons: tuple[str, ...] = ()
+    anchor: str | None = None
+    ambiguous: int = 0
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+
+def ippe_hypotheses(xy: F64, size_m: float) -> tuple[F64, F64]:
+    """Both IPPE_SQUARE poses ``T_cam_landmark`` (2, 4, 4) and their RMS errors (2,).
+
+    ``xy`` (4, 2) are undistorted normalized corners TL, TR, BR, BL; errors are normalized
+    (multiply by the focal length for pixels). The better hypothesis comes first.
+    """
+    obj = landmark_corners(size_m)
+    ok, rvecs, tvecs, errors = cv2.solvePnPGeneric(
+        obj, xy.reshape(4, 1, 2), np.eye(3), None, flags=cv2.SOLVEPNP_IPPE_SQUARE
+    )
+    if not ok or len(rvecs) == 0:
+        nan = np.full((2, 4, 4), np.nan)
+        return nan, np.full(2, np.inf)
+    Ts = []
+    for rvec, tvec in zip(rvecs, tvecs, strict=True):
+        R, _ = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64))
+        Ts.append(make_T(R, np.asarray(tvec, dtype=np.float64).ravel()))
+    errs = [float(e) for e in np.asarray(errors).ravel()]
+    while len(Ts) < 2:
+        Ts.append(Ts[0])
+        errs.append(errs[0])
+    order = np.argsort(errs[:2])
+    return np.stack([Ts[k] for k in order]), np.array([errs[k] for k in order])
+
+
+class _State:
+    def __init__(self, problem: Problem, sizes: F64) -> None:
+        self.p = problem
+        self.sizes = sizes
+        d = len(problem.detections)
+        self.xy = np.empty((d, 4, 2))
+        self.hyp = np.empty((d, 2, 4, 4))
+        self.hyp_err_px = np.empty((d, 2))
+        self.f_px = np.empty(d)
+        self.sigma = np.array([det.sigma_px for det in problem.detections])
+        self.T_base_cam = {n: c.T_base_cam for n, c in problem.cameras.items()}
+        self.T_cam_base = {n: invert_T(c.T_base_cam) for n, c in problem.cameras.items()}
+        by_camera: dict[str, list[int]] = {}
+        for k, det in enumerate(problem.detections):
+            by_camera.setdefault(det.camera, []).append(k)
+        for name, ks in by_camera.items():
+            cal = problem.cameras[name].calibration
+            uv = np.concatenate([problem.detections[k].corners_px for k in ks])
+            self.xy[ks] = normalized_points(cal, uv).reshape(-1, 4, 2)
+            self.f_px[ks] = 0.5 * (cal.fx + cal.fy)
+        for k in range(d):
+            T, err = ippe_hypotheses(self.xy[k], float(sizes[problem.det_landmark[k]]))
+            self.hyp[k] = T
+            self.hyp_err_px[k] = err * self.f_px[k]
+        self.frame_dets: list[list[int]] = [[] for _ in range(problem.n_frames)]
+        self.lm_dets: list[list[int]] = [[] for _ in range(problem.n_landmarks)]
+        self.active = np.ones(d, dtype=bool)
+        for k in range(d):
+            self.frame_dets[int(problem.det_frame[k])].append(k)
+            self.lm_dets[int(problem.det_landmark[k])].append(k)
+        self.T_map_base = np.full((problem.n_frames, 4, 4), np.nan)
+        self.T_map_landmark = np.full((problem.n_landmarks, 4, 4), np.nan)
+        self.odom_next: dict[int, tuple[int, F64, F64]] = {}
+        self.odom_prev: dict[int, tuple[int, F64, F64]] = {}
+        for edge in problem.odometry:
+            self.odom_next[edge.i] = (edge.j, edge.T_bi_bj, edge.sigmas)
+            self.odom_prev[edge.j] = (edge.i, invert_T(edge.T_bi_bj), edge.sigmas)
+
+    def frame_ok(self, i: int) -> bool:
+        return bool(np.isfinite(self.T_map_base[i, 0, 0]))
+
+    def lm_ok(self, j: int) -> bool:
+        return bool(np.isfinite(self.T_map_landmark[j, 0, 0]))
+
+    def chi2(self, k: int, T_map_cam: F64, T_map_L: F64) -> float:
+        """Capped squared whitened reprojection error of detection k."""
+        T_cam_L = invert_T(T_map_cam) @ T_map_L
+        c = landmark_corners(float(self.sizes[self.p.det_landmark[k]]))
+        p_cam = c @ T_cam_L[:3, :3].T + T_cam_L[:3, 3]
+        if np.any(p_cam[:, 2] <= 1e-6):
+            return 4 * _CHI2_CAP
+        e = (p_cam[:, :2] / p_cam[:, 2:3] - self.xy[k]) * self.f_px[k] / self.sigma[k]
+        return float(np.sum(np.minimum(np.sum(e * e, axis=1), _CHI2_CAP)))
+
+    def frame_score(self, i: int, T_map_base: F64) -> float:
+        score = 0.0
+        for k in self.frame_dets[i]:
+            j = int(self.p.det_landmark[k])
+            if self.active[k] and self.lm_ok(j):
+                cam = self.p.detections[k].camera
+                score += self.chi2(k, T_map_base @ self.T_base_cam[cam], self.T_map_landmark[j])
+        for link in (self.odom_next.get(i), self.odom_prev.get(i)):
+            if link is None or not self.frame_ok(link[0]):
+                continue
+            n, T_bi_bn, sig = link
+            T_pred_n = T_map_base @ T_bi_bn
+            T_err = invert_T(T_pred_n) @ self.T_map_base[n]
+            angle = math.acos(min(1.0, max(-1.0, (np.trace(T_err[:3, :3]) - 1) / 2)))
+            dist = float(np.linalg.norm(T_err[:3, 3]))
+            score += min((angle / sig[0]) ** 2 + (dist / sig[3]) ** 2, 4 * _CHI2_CAP)
+        return score
+
+    def init_frame(self, i: int) -> bool:
+        candidates: list[F64] = []
+        for k in self.frame_dets[i]:
+            j = int(self.p.det_landmark[k])
+            if not (self.active[k] and self.lm_ok(j)):
+                continue
+            cam = self.p.detections[k].camera
+            for h in range(2):
+                T_map_cam = self.T_map_landmark[j] @ invert_T(self.hyp[k, h])
+                candidates.append(T_map_cam @ self.T_cam_base[cam])
+        for link in (self.odom_next.get(i), self.odom_prev.get(i)):
+            if link is not None and self.frame_ok(link[0]):
+                n, T_bi_bn, _ = link
+                predicted = self.T_map_base[n] @ invert_T(T_bi_bn)
+                candidates.append(predicted)
+                candidates.extend(self._hybrid(i, predicted))
+        candidates = [c for c in candidates if np.all(np.isfinite(c))]
+        if not candidates:
+            return False
+        scores = [self.frame_score(i, c) for c in candidates]
+        best = candidates[int(np.argmin(scores))]
+        self.T_map_base[i] = self.refine_frame(i, best)
+        return True
+
+    def _hybrid(self, i: int, predicted: F64) -> list[F64]:
+        """Odometry's rotation with the translation that puts each seen landmark in place.
+
+        A single code's IPPE rotation is weak in frontal views while its translation is
+        good; odometry's rotation over one step is good.
+        """
+        out: list[F64] = []
+        for k in self.frame_dets[i]:
+            j = int(self.p.det_landmark[k])
+            if not (self.active[k] and self.lm_ok(j)):
+                continue
+            cam = self.p.detections[k].camera
+            R_map_cam = predicted[:3, :3] @ self.T_base_cam[cam][:3, :3]
+            t_cam_L = self.hyp[k, 0, :3, 3]
+            t_map_cam = self.T_map_landmark[j][:3, 3] - R_map_cam @ t_cam_L
+            out.append(make_T(R_map_cam, t_map_cam) @ self.T_cam_base[cam])
+        return out
+
+    def refine_frame(self, i: int, T_map_base: F64, min_dets: int = 2) -> F64:
+        """Pose of frame i from all corners of initialized landmarks seen by one camera."""
+        by_camera: dict[str, list[int]] = {}
+        for k in self.frame_dets[i]:
+            if self.active[k] and self.lm_ok(int(self.p.det_landmark[k])):
+                by_camera.setdefault(self.p.detections[k].camera, []).append(k)
+        if not by_camera:
+            return T_map_base
+        cam, dets = max(by_camera.items(), key=lambda item: len(item[1]))
+        if len(dets) < min_dets:
+            return T_map_base
+        obj = []
+        for k in dets:
+            j = int(self.p.det_landmark[k])
+            c = landmark_corners(float(self.sizes[j]))
+            obj.append(c @ self.T_map_landmark[j][:3, :3].T + self.T_map_landmark[j][:3, 3])
+        p_map = np.concatenate(obj)
+        xy = np.concatenate([self.xy[k] for k in dets])
+        T_cam_map = invert_T(T_map_base @ self.T_base_cam[cam])
+        rvec, _ = cv2.Rodrigues(T_cam_map[:3, :3])
+        ok, rvec, tvec = cv2.solvePnP(
+            p_map,
+            xy.reshape(-1, 1, 2),
+            np.eye(3),
+            None,
+            rvec,
+            T_cam_map[:3, 3].copy(),
+            useExtrinsicGuess=True,
+            flags=cv2.SOLVEPNP_ITERATIVE,
+        )
+        if not ok:
+            return T_map_base
+        R, _ = cv2.Rodrigues(rvec)
+        refined = invert_T(make_T(R, np.asarray(tvec).ravel())) @ self.T_cam_base[cam]
+        if self.frame_score(i, refined) <= self.frame_score(i, T_map_base):
+            return refined
+        return T_map_base
+
+    def init_landmark(self, j: int, max_views: int = 40, max_sources: int = 8) -> bool:
+        """Landmark j from the candidate (2 per view) that best explains its views.
+
+        Candidates come from the ``max_sources`` views least ambiguous between the two IPPE
+        hypotheses; all candidates are scored at once on up to ``max_views`` views.
+        """
+        views = [
+            k for k in self.lm_dets[j] if self.active[k] and self.frame_ok(int(self.p.det_frame[k]))
+        ]
+        if not views:
+            return False
+        if len(views) > max_views:
+            views = [views[n] for n in np.linspace(0, len(views) - 1, max_views).astype(int)]
+        T_map_cam = np.stack(
+            [
+                self.T_map_base[int(self.p.det_frame[k])]
+                @ self.T_base_cam[self.p.detections[k].camera]
+                for k in views
+            ]
+        )
+        ratio = np.array([self.hyp_err_px[k, 1] / max(self.hyp_err_px[k, 0], 1e-9) for k in views])
+        sources = np.argsort(-ratio)[:max_sources]
+        candidates = np.concatenate(
+            [T_map_cam[n] @ self.hyp[views[n]] for n in sources]
+        )  # (C, 4, 4)
+        candidates = candidates[np.all(np.isfinite(candidates), axis=(1, 2))]
+        if candidates.shape[0] == 0:
+            return False
+        T_cam_map = np.stack([invert_T(T) for T in T_map_cam])  # (V, 4, 4)
+        corners = landmark_corners(float(self.sizes[j]))
+        p_map = (
+            np.einsum("cab,kb->cka", candidates[:, :3, :3], corners) + candidates[:, None, :3, 3]
+        )
+        p_cam = (
+            np.einsum("vab,ckb->cvka", T_cam_map[:, :3, :3], p_map)
+            + T_cam_map[None, :, None, :3, 3]
+        )
+        z = p_cam[..., 2]
+        xy_pred = p_cam[..., :2] / np.where(z > 1e-6, z, 1e-6)[..., None]
+        scale = (self.f_px[views] / self.sigma[views])[None, :, None]
+        e2 = np.sum((xy_pred - self.xy[views][None]) ** 2, axis=-1) * scale**2
+        e2 = np.where(z > 1e-6, np.minimum(e2, _CHI2_CAP), 4 * _CHI2_CAP)
+        score = e2.sum(axis=(1, 2))
+        self.T_map_landmark[j] = candidates[int(np.argmin(score))]
+        return True
+
+
+def initial_sizes(problem: Problem) -> tuple[F64, list[str]]:
+    """Known sizes, and guesses for unknown ones (map default, else median known, else 0.2 m)."""
+    notes: list[str] = []
+    known = [problem.size_known(j) for j in range(problem.n_landmarks)]
+    known_values = [s for s in known if s is not None]
+    if problem.default_size_m is not None:
+        guess = problem.default_size_m
+    elif known_values:
+        guess = float(np.median(known_values))
+    else:
+        guess = FALLBACK_SIZE_M
+        notes.append(f"no landmark size is known; unknown sizes start from {guess} m")
+    return np.array([guess if s is None else s for s in known], dtype=np.float64), notes
+
+
+def _known_pose(problem: Problem, j: int) -> F64 | None:
+    prior = problem.priors.get(problem.landmark_ids[j])
+    if prior is None:
+        return None
+    if prior.T_map_landmark is not None:
+        return prior.T_map_landmark
+    sig = prior.position_sigmas_m
+    if (
+        prior.position_m is not None
+        and sig is not None
+        and bool(np.all(np.isfinite(sig)))
+        and prior.R_map_landmark is not None
+    ):
+        return make_T(prior.R_map_landmark, prior.position_m)
+    return None
+
+
+def _reject_non_squares(st: _State, ippe_outlier_px: float) -> tuple[list[int], list[str]]:
+    """Deactivate detections whose corners are not the image of a square."""
+    rejected: list[int] = []
+    reasons: list[str] = []
+    for k, det in enumerate(st.p.detections):
+        allowance = ippe_outlier_px + 3.0 * det.sigma_px
+        if not np.isfinite(st.hyp_err_px[k, 0]) or st.hyp_err_px[k, 0] > allowance:
+            st.active[k] = False
+            rejected.append(k)
+            reasons.append(
+                f"detection of {det.landmark_id!r} by {det.camera!r} at {det.stamp_ns}: corners"
+                f" are not the image of a square (IPPE RMS {st.hyp_err_px[k, 0]:.1f} px >"
+                f" {allowance:.1f} px)"
+            )
+    return rejected, reasons
+
+
+def _seed_landmarks(st: _State) -> tuple[set[int], str | None]:
+    """Set the landmarks whose pose is known (or one anchor); return them and the anchor.
+
+    Map-fixed landmarks seed the growth; else the most seen landmark with a full payload
+    pose; else the most seen landmark becomes the anchor of a local frame (identity pose).
+    """
+    problem = st.p
+    fixed = [j for j in range(problem.n_landmarks) if _known_pose(problem, j) is not None]
+    counts = [sum(st.active[k] for k in st.lm_dets[j]) for j in range(problem.n_landmarks)]
+    map_fixed = [
+        j for j in fixed if problem.priors[problem.landmark_ids[j]].T_map_landmark is not None
+    ]
+    anchor: str | None = None
+    if map_fixed:
+        seeds = map_fixed
+    elif fixed:
+        seeds = [max(fixed, key=lambda j: counts[j])]
+    else:
+        seeds = [int(np.argmax(counts))]
+        anchor = problem.landmark_ids[seeds[0]]
+    for j in seeds:
+        pose = _known_pose(problem, j)
+        st.T_map_landmark[j] = np.eye(4) if pose is None else pose
+    return set(seeds), anchor
+
+
+def initialize(
+    problem: Problem,
+    *,
+    ippe_outlier_px: float = 8.0,
+    sweeps: int = 0,
+    chunk_frames: int = 100,
+) -> Initial:
+    """Initial values for every frame and landmark reachable from a known or anchor landmark.
+
+    A detection whose best IPPE hypothesis leaves more than ``ippe_outlier_px`` RMS (beyond
+    its ``sigma_px``-scaled allowance), i.e. whose corners are not the image of a square, is
+    rejected. With odometry, frames are aligned chunk by chunk (:func:`_init_chunks`); the
+    rest grows over the co-visibility graph (:func:`_grow`). ``sweeps`` optional
+    resection-intersection passes refine the result.
+    """
+    sizes, notes = initial_sizes(problem)
+    st = _State(problem, sizes)
+    rejected, reasons = _reject_non_squares(st, ippe_outlier_px)
+    seeds, anchor = _seed_landmarks(st)
+    if problem.T_odom_base is not None:
+        _init_chunks(st, chunk_frames)
+    _grow(st)
+    for _ in range(sweeps):
+        _sweep(st, seeds)
+    ambiguous = int(
+        np.count_nonzero(st.active & (st.hyp_err_px[:, 1] < 2.0 * st.hyp_err_px[:, 0] + 0.5))
+    )
+    return Initial(
+        T_map_base=st.T_map_base,
+        T_map_landmark=st.T_map_landmark,
+        size_m=st.sizes,
+        rejected=tuple(rejected),
+        reasons=tuple(reasons),
+        anchor=anchor,
+        ambiguous=ambiguous,
+        notes=tuple(notes),
+    )
+
+
+def _known_views(st: _State, i: int) -> int:
+    """Active detections in frame i of initialized landmarks."""
+    return sum(1 for k in st.frame_dets[i] if st.active[k] and st.lm_ok(int(st.p.det_landmark[k])))
+
+
+def _best_ratio(st: _State, i: int) -> float:
+    """How unambiguous frame i's best view of an initialized landmark is (IPPE error ratio)."""
+    r = [
+        st.hyp_err_px[k, 1] / max(st.hyp_err_px[k, 0], 1e-9)
+        for k in st.frame_dets[i]
+        if st.active[k] and st.lm_ok(int(st.p.det_landmark[k]))
+    ]
+    return max(r, default=0.0)
+
+
+def _grow_pass(st: _State) -> bool:
+    """Landmarks seen from initialized frames, then frames forwards and backwards in time."""
+    p = st.p
+    progress = False
+    lm_todo = [
+        (sum(1 for k in st.lm_dets[j] if st.active[k] and st.frame_ok(int(p.det_frame[k]))), j)
+        for j in range(p.n_landmarks)
+        if not st.lm_ok(j)
+    ]
+    for count, j in sorted(lm_todo, reverse=True):
+        if count > 0:
+            progress |= st.init_landmark(j)
+    for order in (range(p.n_frames), range(p.n_frames - 1, -1, -1)):
+        for i in order:
+            if st.frame_ok(i):
+                continue
+            linked = any(
+                link is not None and st.frame_ok(link[0])
+                for link in (st.odom_next.get(i), st.odom_prev.get(i))
+            )
+            if linked or _known_views(st, i) > 0:
+                progress |= st.init_frame(i)
+    return progress
+
+
+def _grow(st: _State) -> None:
+    """Initialize from the best-constrained frame outwards, then alternate until stuck.
+
+    The seed frame sees the most initialized landmarks (ties: the least ambiguous view);
+    :func:`_grow_pass` then repeats until nothing more can be initialized.
+    """
+    while True:
+        todo = [i for i in range(st.p.n_frames) if not st.frame_ok(i) and _known_views(st, i) > 0]
+        if not todo:
+            return
+        st.init_frame(max(todo, key=lambda i: (_known_views(st, i), _best_ratio(st, i))))
+        while _grow_pass(st):
+            pass
+
+
+def _chunk_candidates(
+    st: _State, dets: list[int], T_odom_cam: F64, max_sources: int = 12
+) -> list[F64]:
+    """Candidate ``T_map_odom`` for one chunk.
+
+    One per hypothesis of the least ambiguous views, and a rigid fit of the seen landmarks'
+    positions (IPPE's translations are good even where its rotation is not).
+    """
+    p = st.p
+    ratio = np.array([st.hyp_err_px[k, 1] / max(st.hyp_err_px[k, 0], 1e-9) for k in dets])
+    out: list[F64] = []
+    for n in np.argsort(-ratio)[:max_sources]:
+        k = dets[n]
+        j = int(p.det_landmark[k])
+        out.extend(
+            st.T_map_landmark[j] @ invert_T(st.hyp[k, h]) @ invert_T(T_odom_cam[n])
+            for h in range(2)
+        )
+    lms = {int(p.det_landmark[k]) for k in dets}
+    if len(lms) >= 3:
+        p_odom = np.stack(
+            [
+                T_odom_cam[n][:3, :3] @ st.hyp[k, 0, :3, 3] + T_odom_cam[n][:3, 3]
+                for n, k in enumerate(dets)
+            ]
+        )
+        p_map = np.stack([st.T_map_landmark[int(p.det_landmark[k])][:3, 3] for k in dets])
+        mu_o, mu_m = p_odom.mean(axis=0), p_map.mean(axis=0)
+        H = (p_odom - mu_o).T @ (p_map - mu_m)
+        U, _, Vt = np.linalg.svd(H)
+        D = np.diag([1.0, 1.0, float(np.sign(np.linalg.det(Vt.T @ U.T)))])
+        R = Vt.T @ D @ U.T
+        out.append(make_T(R, mu_m - R @ mu_o))
+    return [c for c in out if np.all(np.isfinite(c))]
+
+
+def _score_chunk(st: _State, dets: list[int], T_odom_cam: F64, candidates: list[F64]) -> F64:
+    """Capped chi2 (C,) of each candidate ``T_map_odom`` over the views ``dets``."""
+    p = st.p
+    A = np.stack(candidates)  # (C, 4, 4)
+    T_map_cam = np.einsum("cab,vbd->cvad", A, T_odom_cam)  # (C, V, 4, 4)
+    R, t = T_map_cam[..., :3, :3], T_map_cam[..., :3, 3]
+    lms = [int(p.det_landmark[k]) for k in dets]
+    p_map = np.stack(
+        [
+            landmark_corners(float(st.sizes[j])) @ st.T_map_landmark[j][:3, :3].T
+            + st.T_map_landmark[j][:3, 3]
+            for j in lms
+        ]
+    )  # (V, 4, 3)
+    # p_cam = R^T (p_map - t) for every candidate c and view v
+    p_cam = np.einsum("cvba,vkb->cvka", R, p_map) - np.einsum("cvba,cvb->cva", R, t)[:, :, None, :]
+    z = p_cam[..., 2]
+    xy = p_cam[..., :2] / np.where(z > 1e-6, z, 1e-6)[..., None]
+    scale = (st.f_px[dets] / st.sigma[dets])[None, :, None]
+    e2 = np.sum((xy - st.xy[dets][None]) ** 2, axis=-1) * scale**2
+    e2 = np.where(z > 1e-6, np.minimum(e2, _CHI2_CAP), 4 * _CHI2_CAP)
+    return np.asarray(e2.sum(axis=(1, 2)), dtype=np.float64)
+
+
+def _odometry_chunks(covered: npt.NDArray[np.bool_], chunk_frames: int) -> list[list[int]]:
+    """Runs of at most ``chunk_frames`` consecutive frames covered by odometry."""
+    chunks: list[list[int]] = []
+    current: list[int] = []
+    for i, ok in enumerate(covered.tolist()):
+        if ok and len(current) < chunk_frames:
+            current.append(i)
+            continue
+        if current:
+            chunks.append(current)
+        current = [i] if ok else []
+    if current:
+        chunks.append(current)
+    return chunks
+
+
+def _align_chunk(st: _State, dets: list[int], T_odom: F64, max_score_dets: int) -> F64 | None:
+    """The candidate ``T_map_odom`` that best explains a chunk's views ``dets``."""
+    p = st.p
+    T_odom_cam = np.stack(
+        [T_odom[int(p.det_frame[k])] @ st.T_base_cam[p.detections[k].camera] for k in dets]
+    )
+    candidates = _chunk_candidates(st, dets, T_odom_cam)
+    if not candidates:
+        return None
+    n = min(len(dets), max_score_dets)
+    pick = np.linspace(0, len(dets) - 1, n).astype(int)
+    scores = _score_chunk(st, [dets[m] for m in pick], T_odom_cam[pick], candidates)
+    return candidates[int(np.argmin(scores))]
+
+
+def _count_ready(
+    st: _State,
+    chunk_of: npt.NDArray[np.int64],
+    counted: npt.NDArray[np.bool_],
+    ready: npt.NDArray[np.int64],
+) -> None:
+    """Add the views of newly initialized landmarks to each chunk's ``ready`` count."""
+    for j in range(st.p.n_landmarks):
+        if counted[j] or not st.lm_ok(j):
+            continue
+        counted[j] = True
+        for k in st.lm_dets[j]:
+            c = int(chunk_of[int(st.p.det_frame[k])])
+            if c >= 0 and st.active[k]:
+                ready[c] += 1
+
+
+def _init_chunks(st: _State, chunk_frames: int, max_score_dets: int = 60) -> None:
+    """Frames from odometry, aligned to the map chunk by chunk, best-constrained chunk first.
+
+    Each chunk of ``chunk_frames`` consecutive frames covered by odometry takes the
+    ``T_map_odom`` that best explains its views of initialized landmarks; the landmarks it
+    sees are then initialized from its frames, and the next chunk is the one with the most
+    views of initialized landmarks: a spanning tree over chunks linked by shared landmarks.
+    """
+    p = st.p
+    T_odom = p.T_odom_base
+    assert T_odom is not None
+    chunks = _odometry_chunks(np.isfinite(T_odom[:, 0, 0]), chunk_frames)
+    chunk_of = np.full(p.n_frames, -1, dtype=np.int64)
+    for c, frames in enumerate(chunks):
+        chunk_of[frames] = c
+    ready = np.zeros(len(chunks), dtype=np.int64)  # views of initialized landmarks per chunk
+    counted = np.zeros(p.n_landmarks, dtype=bool)
+    _count_ready(st, chunk_of, counted, ready)
+    pending = np.ones(len(chunks), dtype=bool)
+    while pending.any():
+        score = np.where(pending, ready, -1)
+        best = int(np.argmax(score))
+        if score[best] <= 0:
+            return
+        pending[best] = False
+        best_dets = [
+            k
+            for i in chunks[best]
+            for k in st.frame_dets[i]
+            if st.active[k] and st.lm_ok(int(p.det_landmark[k]))
+        ]
+        T_map_odom = _align_chunk(st, best_dets, T_odom, max_score_dets)
+        if T_map_odom is None:
+            continue
+        for i in chunks[best]:
+            st.T_map_base[i] = T_map_odom @ T_odom[i]
+        for j in sorted({int(p.det_landmark[k]) for i in chunks[best] for k in st.frame_dets[i]}):
+            if not st.lm_ok(j):
+                st.init_landmark(j)
+        _count_ready(st, chunk_of, counted, ready)
+
+
+def triangulate(T_map_cam: F64, xy: F64) -> tuple[F64, float]:
+    """Least-squares point (3,) in map from rays of V views, and the smallest eigenvalue.
+
+    ``T_map_cam`` (V, 4, 4); ``xy`` (V, 2) normalized coordinates. The eigenvalue of the
+    normal matrix (dimensionless, V at most) measures how well the rays intersect.
+    """
+    d = np.einsum("vab,vb->va", T_map_cam[:, :3, :3], np.column_stack([xy, np.ones(len(xy))]))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    proj = np.eye(3)[None] - d[:, :, None] * d[:, None, :]  # (V, 3, 3)
+    A = proj.sum(axis=0)
+    b = np.einsum("vab,vb->a", proj, T_map_cam[:, :3, 3])
+    w = np.linalg.eigvalsh(A)
+    return np.linalg.solve(A, b) if w[0] > 1e-9 else np.full(3, np.nan), float(w[0])
+
+
+def fit_square(p_map: F64, size_m: float | None) -> tuple[F64, float]:
+    """``T_map_landmark`` and size of the square best fitting 4 corners (4, 3) in map.
+
+    With ``size_m`` None the size is fitted too (Umeyama with scale).
+    """
+    unit = landmark_corners(1.0)
+    mu_p, mu_u = p_map.mean(axis=0), unit.mean(axis=0)
+    P, U = p_map - mu_p, unit - mu_u
+    H = U.T @ P
+    Uh, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, float(np.sign(np.linalg.det(Vt.T @ Uh.T)))])
+    R = Vt.T @ D @ Uh.T
+    size = float(np.sum(P * (U @ R.T)) / np.sum(U * U)) if size_m is None else size_m
+    return make_T(R, mu_p - size * (R @ mu_u)), size
+
+
+def _intersect_landmark(st: _State, j: int, min_eig: float) -> None:
+    """Landmark j from its corners triangulated over all its views, when they intersect well."""
+    p = st.p
+    views = [k for k in st.lm_dets[j] if st.active[k] and st.frame_ok(int(p.det_frame[k]))]
+    if len(views) < 2:
+        return
+    T_map_cam = np.stack(
+        [st.T_map_base[int(p.det_frame[k])] @ st.T_base_cam[p.detections[k].camera] for k in views]
+    )
+    corners = [triangulate(T_map_cam, st.xy[views, c]) for c in range(4)]
+    if min(eig for _, eig in corners) < min_eig:
+        return
+    known = p.size_known(j)
+    T, size = fit_square(np.stack([point for point, _ in corners]), known)
+    # The square must be finite, of positive size, and face the cameras that saw it.
+    facing = float(np.mean((T_map_cam[:, :3, 3] - T[:3, 3]) @ T[:3, 2])) > 0
+    if np.all(np.isfinite(T)) and size > 0 and facing:
+        st.T_map_landmark[j] = T
+        if known is None:
+            st.sizes[j] = size
+
+
+def _sweep(st: _State, fixed: set[int], min_eig: float = 0.02) -> None:
+    """One resection-intersection pass: landmarks from all their views, then frames."""
+    for j in range(st.p.n_landmarks):
+        if j not in fixed and st.lm_ok(j):
+            _intersect_landmark(st, j, min_eig)
+    for i in range(st.p.n_frames):
+        if st.frame_ok(i):
+            st.T_map_base[i] = st.refine_frame(i, st.T_map_base[i])
+
+
+def require_initialized(problem: Problem, initial: Initial) -> None:
+    """Raise GraphError naming frames and landmarks that initialization could not reach."""
+    frames = np.flatnonzero(~np.isfinite(initial.T_map_base[:, 0, 0]))
+    lms = [
+        problem.landmark_ids[j]
+        for j in np.flatnonzero(~np.isfinite(initial.T_map_landmark[:, 0, 0]))
+    ]
+    if frames.size or lms:
+        msg = (
+            f"{frames.size} frames (first at stamp"
+            f" {int(problem.frame_stamps_ns[frames[0]]) if frames.size else '-'}) and landmarks"
+            f" {lms} are not connected to the known landmarks by detections or odometry"
+        )
+        raise GraphError(msg)

@@ -1,0 +1,108 @@
+"""Diagnosis before solving: connectivity, scale and gauge (numpy only).
+
+Raises :class:`~qrgraph.errors.GraphError` saying exactly what to add when the problem
+cannot be solved, and returns findings (warnings) for weak but solvable parts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from qrgraph.errors import GraphError
+
+if TYPE_CHECKING:
+    from qrgraph.graph.observations import Problem
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Diagnosis:
+    """Findings of :func:`diagnose`.
+
+    ``seen_once`` lists landmarks seen from one frame only; ``anchor_needed`` is True when
+    no landmark pose or position is known, so the solution is in a local frame.
+    """
+
+    components: int
+    seen_once: tuple[str, ...]
+    anchor_needed: bool
+    warnings: tuple[str, ...]
+
+
+class _UnionFind:
+    def __init__(self, n: int) -> None:
+        self.parent = list(range(n))
+
+    def find(self, a: int) -> int:
+        while self.parent[a] != a:
+            self.parent[a] = self.parent[self.parent[a]]
+            a = self.parent[a]
+        return a
+
+    def union(self, a: int, b: int) -> None:
+        ra, rb = self.find(a), self.find(b)
+        if ra != rb:
+            self.parent[rb] = ra
+
+
+def diagnose(problem: Problem, rejected: tuple[int, ...] = ()) -> Diagnosis:
+    """Check that ``problem`` (minus ``rejected`` detections) can be solved, before solving."""
+    n_f, n_l = problem.n_frames, problem.n_landmarks
+    uf = _UnionFind(n_f + n_l)
+    active = np.ones(len(problem.detections), dtype=bool)
+    active[list(rejected)] = False
+    for d in np.flatnonzero(active):
+        uf.union(int(problem.det_frame[d]), n_f + int(problem.det_landmark[d]))
+    for edge in problem.odometry:
+        uf.union(edge.i, edge.j)
+    warnings: list[str] = []
+    roots: dict[int, list[int]] = {}
+    for node in range(n_f + n_l):
+        roots.setdefault(uf.find(node), []).append(node)
+    positioned = {
+        j
+        for j, lid in enumerate(problem.landmark_ids)
+        if (prior := problem.priors.get(lid)) is not None and prior.has_position
+    }
+    comps = sorted(roots.values(), key=len, reverse=True)
+    absolute = [c for c in comps if any(n - n_f in positioned for n in c if n >= n_f)]
+    anchor_needed = not absolute
+    floating = [c for c in comps if c not in absolute] if absolute else comps[1:]
+    if floating:
+        c = floating[0]
+        frames = [n for n in c if n < n_f]
+        lms = [problem.landmark_ids[n - n_f] for n in c if n >= n_f]
+        first = int(problem.frame_stamps_ns[frames[0]]) if frames else None
+        msg = (
+            f"the session is disconnected: {len(comps)} groups of frames and landmarks share no"
+            f" detection or odometry; a group of {len(frames)} frames (first stamp {first}) and"
+            f" landmarks {lms} has no known landmark position. Add odometry across the gap, a"
+            f" detection linking it to the rest, or a map entry with the position of one of"
+            f" {lms}"
+        )
+        raise GraphError(msg)
+    frames_of: list[set[int]] = [set() for _ in range(n_l)]
+    for d in np.flatnonzero(active):
+        frames_of[int(problem.det_landmark[d])].add(int(problem.det_frame[d]))
+    seen_once = tuple(lid for j, lid in enumerate(problem.landmark_ids) if len(frames_of[j]) == 1)
+    warnings.extend(
+        f"landmark {lid!r} is seen from one frame only; its pose rests on that single view"
+        for lid in seen_once
+    )
+    known_size = [j for j in range(n_l) if problem.size_known(j) is not None]
+    if not known_size and not problem.odometry and len(positioned) < 2:
+        msg = (
+            f"scale cannot be observed: the sizes of all {n_l} landmarks are unknown, there is"
+            f" no odometry and {len(positioned)} landmark positions are known; add the size of"
+            f" one landmark (payload 'size' or map 'size_m'), odometry, or the positions of two"
+            " landmarks in the map file"
+        )
+        raise GraphError(msg)
+    return Diagnosis(
+        components=len(comps),
+        seen_once=seen_once,
+        anchor_needed=anchor_needed,
+        warnings=tuple(warnings),
+    )

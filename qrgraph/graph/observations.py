@@ -1,0 +1,429 @@
+"""Observations gathered into one frozen :class:`Problem` (numpy only, no gtsam).
+
+A :class:`Problem` holds everything the factor graph needs: the frame times that get a base
+pose ``X(i)``, the landmarks ``L(j)``, every detection with the frame and landmark it belongs
+to, the cameras (calibration and ``T_base_cam``), odometry between consecutive frames and
+the landmark priors from payloads and the map file.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING, NamedTuple
+
+import numpy as np
+import numpy.typing as npt
+
+from qrgraph.errors import GraphError
+from qrgraph.geometry import (
+    interpolate_T,
+    invert_T,
+    make_T,
+    matrix_to_quat_xyzw,
+    quat_xyzw_to_matrix,
+)
+
+if TYPE_CHECKING:
+    from collections.abc import Iterable, Mapping
+
+    from qrgraph.types import (
+        CameraCalibration,
+        Detection,
+        LandmarkMap,
+        MapLandmark,
+        Mount,
+        PayloadFacts,
+        Trajectory,
+    )
+
+F64 = npt.NDArray[np.float64]
+I64 = npt.NDArray[np.int64]
+
+EXACT_SIGMA_M = 1e-6
+"""Standard deviation (m) used for values taken as exact (fixed landmarks, known sizes)."""
+EXACT_SIGMA_RAD = 1e-6
+"""Standard deviation (rad) used for orientations taken as exact."""
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class CameraModel:
+    """One camera: its calibration and ``T_base_cam`` (4, 4), the optical frame in base_link."""
+
+    name: str
+    calibration: CameraCalibration
+    T_base_cam: F64
+
+    def __post_init__(self) -> None:
+        if self.T_base_cam.shape != (4, 4):
+            msg = (
+                f"T_base_cam of camera {self.name!r} must be (4, 4), found {self.T_base_cam.shape}"
+            )
+            raise ValueError(msg)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class LandmarkPrior:
+    """What is known about one landmark before solving.
+
+    ``T_map_landmark`` (4, 4) is a full pose prior with ``pose_sigmas`` (6,) in GTSAM's tangent
+    order: rotation (rad) then translation (m), in the landmark frame. ``position_m`` (3,) is a
+    position prior in map with per-axis ``position_sigmas_m`` (3,) (``inf`` for an unknown
+    axis); ``R_map_landmark`` (3, 3) is an orientation prior with ``rotation_sigma_rad``.
+    ``size_m`` is a known size (exact); None means the size is estimated. ``robust`` priors
+    (from payloads) use a robust loss so that a wrong payload cannot drag the solution.
+    """
+
+    landmark_id: str
+    source: str
+    size_m: float | None = None
+    T_map_landmark: F64 | None = None
+    pose_sigmas: F64 | None = None
+    position_m: F64 | None = None
+    position_sigmas_m: F64 | None = None
+    R_map_landmark: F64 | None = None
+    rotation_sigma_rad: float | None = None
+    robust: bool = False
+
+    @property
+    def fixes_pose(self) -> bool:
+        """Whether the prior fixes the full pose (position and orientation)."""
+        return self.T_map_landmark is not None
+
+    @property
+    def has_position(self) -> bool:
+        """Whether any position component is known."""
+        return self.T_map_landmark is not None or (
+            self.position_sigmas_m is not None and bool(np.any(np.isfinite(self.position_sigmas_m)))
+        )
+
+
+class OdometryEdge(NamedTuple):
+    """Relative motion ``T_bi_bj`` (4, 4) from frame ``i`` to frame ``j``.
+
+    ``sigmas`` (6,) are in GTSAM's Pose3 tangent order: rotation (rad) then translation (m).
+    """
+
+    i: int
+    j: int
+    T_bi_bj: F64
+    sigmas: F64
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class OdometryNoise:
+    """Noise of odometry between frames when the messages give no usable covariance.
+
+    Sigmas grow with the distance and the angle travelled: ``sigma = floor + fraction * |d|``.
+    """
+
+    translation_floor_m: float = 0.002
+    translation_fraction: float = 0.02
+    rotation_floor_rad: float = 0.002
+    rotation_fraction: float = 0.02
+    rotation_per_m_rad: float = 0.005
+
+    def sigmas(self, T_bi_bj: F64) -> F64:
+        """Pose3 sigmas (6,), rotation then translation, for one relative motion."""
+        distance = float(np.linalg.norm(T_bi_bj[:3, 3]))
+        angle = _rotation_angle(T_bi_bj[:3, :3])
+        rot = self.rotation_floor_rad + self.rotation_fraction * angle
+        rot += self.rotation_per_m_rad * distance
+        trans = self.translation_floor_m + self.translation_fraction * distance
+        return np.array([rot, rot, rot, trans, trans, trans])
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Problem:
+    """Everything the estimator needs, checked where it is made.
+
+    - ``frame_stamps_ns`` (F,) int64 increasing: one base pose ``X(i)`` per entry.
+    - ``landmark_ids`` (M,): landmark ``L(j)`` has id ``landmark_ids[j]``.
+    - ``detections`` (D,), with ``det_frame`` (D,) and ``det_landmark`` (D,) int64 indices.
+    - ``cameras``: by camera name, as in ``Detection.camera``.
+    - ``odometry``: relative motions between consecutive frames.
+    - ``T_odom_base`` (F, 4, 4) or None: odometry poses interpolated at the frame stamps
+      (NaN where the odometry does not cover a frame), used for initialization.
+    - ``priors``: by landmark id; ``default_size_m`` initializes unknown sizes.
+    """
+
+    frame_stamps_ns: I64
+    landmark_ids: tuple[str, ...]
+    detections: tuple[Detection, ...]
+    det_frame: I64
+    det_landmark: I64
+    cameras: Mapping[str, CameraModel]
+    odometry: tuple[OdometryEdge, ...] = ()
+    T_odom_base: F64 | None = None
+    priors: Mapping[str, LandmarkPrior] = field(default_factory=dict)
+    default_size_m: float | None = None
+    planar: bool = False
+    warnings: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        d = len(self.detections)
+        if self.det_frame.shape != (d,) or self.det_landmark.shape != (d,):
+            msg = (
+                f"det_frame and det_landmark must have shape ({d},), found"
+                f" {self.det_frame.shape} and {self.det_landmark.shape}"
+            )
+            raise ValueError(msg)
+        if np.any(np.diff(self.frame_stamps_ns) <= 0):
+            msg = "frame_stamps_ns must increase strictly"
+            raise ValueError(msg)
+        if self.T_odom_base is not None and self.T_odom_base.shape != (self.n_frames, 4, 4):
+            msg = f"T_odom_base must be ({self.n_frames}, 4, 4), found {self.T_odom_base.shape}"
+            raise ValueError(msg)
+        missing = sorted({det.camera for det in self.detections} - set(self.cameras))
+        if missing:
+            msg = (
+                f"detections name cameras {missing} that have no calibration; known:"
+                f" {sorted(self.cameras)}"
+            )
+            raise GraphError(msg)
+
+    @property
+    def n_frames(self) -> int:
+        """Number of base poses."""
+        return int(self.frame_stamps_ns.shape[0])
+
+    @property
+    def n_landmarks(self) -> int:
+        """Number of landmarks."""
+        return len(self.landmark_ids)
+
+    def size_known(self, j: int) -> float | None:
+        """The known size (m) of landmark ``j``, or None if it is estimated."""
+        prior = self.priors.get(self.landmark_ids[j])
+        return None if prior is None else prior.size_m
+
+
+def _rotation_angle(R: F64) -> float:
+    c = (float(np.trace(R)) - 1.0) / 2.0
+    return math.acos(min(1.0, max(-1.0, c)))
+
+
+def mount_rotation(mount: Mount, yaw_rad: float) -> F64:
+    """Rotation ``R_map_landmark`` (3, 3) for a mount and yaw (see ``docs/conventions.md``)."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    if mount == "wall":
+        z_axis, y_axis = np.array([c, s, 0.0]), np.array([0.0, 0.0, 1.0])
+    elif mount == "floor":
+        z_axis, y_axis = np.array([0.0, 0.0, 1.0]), np.array([c, s, 0.0])
+    else:
+        z_axis, y_axis = np.array([0.0, 0.0, -1.0]), np.array([c, s, 0.0])
+    return np.stack([np.cross(y_axis, z_axis), y_axis, z_axis], axis=1)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class PriorSettings:
+    """Sigmas of payload facts (printed positions are approximate)."""
+
+    payload_position_sigma_m: float = 0.02
+    payload_rotation_sigma_rad: float = math.radians(2.0)
+
+
+def _payload_prior(landmark_id: str, facts: PayloadFacts, settings: PriorSettings) -> LandmarkPrior:
+    """A robust prior on the axes and the orientation a payload states."""
+    position = [facts.x_m, facts.y_m, facts.z_m]
+    known = np.array([v is not None for v in position])
+    position_m = np.array([0.0 if v is None else float(v) for v in position])
+    sigmas = np.where(known, settings.payload_position_sigma_m, np.inf)
+    rotation = None
+    if facts.yaw_rad is not None:
+        rotation = mount_rotation(facts.mount or "wall", facts.yaw_rad)
+    return LandmarkPrior(
+        landmark_id=landmark_id,
+        source="payload",
+        size_m=facts.size_m,
+        position_m=position_m if known.any() else None,
+        position_sigmas_m=sigmas if known.any() else None,
+        R_map_landmark=rotation,
+        rotation_sigma_rad=None if rotation is None else settings.payload_rotation_sigma_rad,
+        robust=True,
+    )
+
+
+def _map_prior(lm: MapLandmark, old: LandmarkPrior | None, warnings: list[str]) -> LandmarkPrior:
+    """The prior of a map entry; it overrides the payload's (``old``) where it says more."""
+    size = lm.size_m
+    if (
+        old is not None
+        and old.size_m is not None
+        and size is not None
+        and abs(old.size_m - size) > 1e-3
+    ):
+        warnings.append(
+            f"landmark {lm.landmark_id!r}: map size {size} m overrides payload size {old.size_m} m"
+        )
+    if size is None and old is not None:
+        size = old.size_m
+    pos = lm.position_sigma_m or EXACT_SIGMA_M
+    if lm.position_m is not None and lm.orientation_xyzw is not None:
+        rot = lm.orientation_sigma_rad or EXACT_SIGMA_RAD
+        return LandmarkPrior(
+            landmark_id=lm.landmark_id,
+            source="map",
+            size_m=size,
+            T_map_landmark=make_T(quat_xyzw_to_matrix(lm.orientation_xyzw), lm.position_m),
+            pose_sigmas=np.array([rot, rot, rot, pos, pos, pos]),
+        )
+    if lm.position_m is not None:
+        return LandmarkPrior(
+            landmark_id=lm.landmark_id,
+            source="map",
+            size_m=size,
+            position_m=np.asarray(lm.position_m, dtype=np.float64),
+            position_sigmas_m=np.full(3, pos),
+        )
+    base = old or LandmarkPrior(landmark_id=lm.landmark_id, source="map")
+    return replace(base, size_m=size)
+
+
+def landmark_priors(
+    landmark_map: LandmarkMap | None,
+    payload_facts: Mapping[str, PayloadFacts],
+    settings: PriorSettings | None = None,
+) -> tuple[dict[str, LandmarkPrior], list[str]]:
+    """Priors by landmark id from the map (which wins) and payload facts, and warnings.
+
+    A map entry with a pose and no sigma is fixed (exact); with sigmas it is a prior. A payload
+    gives a position prior on the axes it states and an orientation prior when it states a
+    yaw (with its mount, ``wall`` when none is given).
+    """
+    settings = settings or PriorSettings()
+    warnings: list[str] = []
+    priors = {lid: _payload_prior(lid, facts, settings) for lid, facts in payload_facts.items()}
+    if landmark_map is not None:
+        for lm in landmark_map.landmarks:
+            priors[lm.landmark_id] = _map_prior(lm, priors.get(lm.landmark_id), warnings)
+        if landmark_map.default_size_m is not None:
+            warnings.append(
+                f"unlisted landmarks take the map's default size {landmark_map.default_size_m} m"
+            )
+    return priors, warnings
+
+
+def group_frames(stamps_ns: Iterable[int], tolerance_ns: int) -> tuple[I64, dict[int, int]]:
+    """Frame stamps (F,) and a map from each input stamp to its frame index.
+
+    Stamps within ``tolerance_ns`` of the first stamp of a group share one frame (a rig's
+    cameras triggered together); the frame takes the group's first stamp.
+    """
+    unique = sorted(set(stamps_ns))
+    frames: list[int] = []
+    index: dict[int, int] = {}
+    for stamp in unique:
+        if not frames or stamp - frames[-1] > tolerance_ns:
+            frames.append(stamp)
+        index[stamp] = len(frames) - 1
+    return np.array(frames, dtype=np.int64), index
+
+
+def interpolate_trajectory(trajectory: Trajectory, stamps_ns: I64) -> F64:
+    """Poses (N, 4, 4) of a trajectory at ``stamps_ns``; NaN outside its time span."""
+    out = np.full((stamps_ns.shape[0], 4, 4), np.nan)
+    t = trajectory.stamps_ns
+    if len(trajectory) == 0:
+        return out
+    poses = [
+        make_T(quat_xyzw_to_matrix(q), p)
+        for q, p in zip(trajectory.orientations_quat_xyzw, trajectory.positions_xyz, strict=True)
+    ]
+    upper = np.searchsorted(t, stamps_ns, side="left")  # first sample at or after the stamp
+    for n, (stamp, b) in enumerate(zip(stamps_ns.tolist(), upper.tolist(), strict=True)):
+        if b == len(t):
+            continue
+        if int(t[b]) == stamp:
+            out[n] = poses[b]
+        elif b > 0:
+            a = b - 1
+            alpha = (stamp - int(t[a])) / int(t[b] - t[a])
+            out[n] = interpolate_T(poses[a], poses[b], alpha)
+    return out
+
+
+def odometry_edges(T_odom_base: F64, noise: OdometryNoise) -> tuple[OdometryEdge, ...]:
+    """Edges between consecutive frames that both have an odometry pose."""
+    edges: list[OdometryEdge] = []
+    for i in range(T_odom_base.shape[0] - 1):
+        if not (np.all(np.isfinite(T_odom_base[i])) and np.all(np.isfinite(T_odom_base[i + 1]))):
+            continue
+        T_bi_bj = invert_T(T_odom_base[i]) @ T_odom_base[i + 1]
+        edges.append(OdometryEdge(i, i + 1, T_bi_bj, noise.sigmas(T_bi_bj)))
+    return tuple(edges)
+
+
+def make_problem(
+    detections: Iterable[Detection],
+    cameras: Mapping[str, CameraModel],
+    *,
+    odometry: Trajectory | None = None,
+    odometry_noise: OdometryNoise | None = None,
+    priors: Mapping[str, LandmarkPrior] | None = None,
+    default_size_m: float | None = None,
+    ignore_ids: Iterable[str] = (),
+    frame_tolerance_ns: int = 1_000_000,
+    planar: bool = False,
+    warnings: Iterable[str] = (),
+) -> Problem:
+    """Collect detections, cameras, odometry (``T_odom_base``) and priors into a Problem.
+
+    Detections of ignored ids are dropped; a landmark seen in one detection only is kept and
+    reported (it constrains nothing but itself).
+    """
+    ignored = frozenset(ignore_ids)
+    dets = tuple(d for d in detections if d.landmark_id not in ignored)
+    if not dets:
+        msg = "no detections to solve from (after dropping ignored ids)"
+        raise GraphError(msg)
+    notes = list(warnings)
+    frame_stamps, frame_of = group_frames((d.stamp_ns for d in dets), frame_tolerance_ns)
+    # One detection per (frame, camera, landmark): repeated detections keep the first.
+    seen: set[tuple[int, str, str]] = set()
+    kept: list[Detection] = []
+    for det in dets:
+        key = (frame_of[det.stamp_ns], det.camera, det.landmark_id)
+        if key in seen:
+            notes.append(
+                f"landmark {det.landmark_id!r} detected twice by {det.camera!r} at stamp"
+                f" {det.stamp_ns}; the repeat was dropped"
+            )
+            continue
+        seen.add(key)
+        kept.append(det)
+    landmark_ids = tuple(sorted({d.landmark_id for d in kept}, key=_id_key))
+    lm_index = {lid: j for j, lid in enumerate(landmark_ids)}
+    T_odom_base = None
+    edges: tuple[OdometryEdge, ...] = ()
+    if odometry is not None:
+        T_odom_base = interpolate_trajectory(odometry, frame_stamps)
+        edges = odometry_edges(T_odom_base, odometry_noise or OdometryNoise())
+        uncovered = int(np.count_nonzero(~np.isfinite(T_odom_base[:, 0, 0])))
+        if uncovered:
+            notes.append(
+                f"{uncovered} of {len(frame_stamps)} frames lie outside the odometry's time span"
+            )
+    return Problem(
+        frame_stamps_ns=frame_stamps,
+        landmark_ids=landmark_ids,
+        detections=tuple(kept),
+        det_frame=np.array([frame_of[d.stamp_ns] for d in kept], dtype=np.int64),
+        det_landmark=np.array([lm_index[d.landmark_id] for d in kept], dtype=np.int64),
+        cameras=dict(cameras),
+        odometry=edges,
+        T_odom_base=T_odom_base,
+        priors=dict(priors or {}),
+        default_size_m=default_size_m,
+        planar=planar,
+        warnings=tuple(notes),
+    )
+
+
+def _id_key(landmark_id: str) -> tuple[int, int, str]:
+    return (0, int(landmark_id), "") if landmark_id.isdigit() else (1, 0, landmark_id)
+
+
+def quat_of(T: F64) -> F64:
+    """Quaternion xyzw (4,) of a pose's rotation."""
+    return matrix_to_quat_xyzw(T[:3, :3])

@@ -1,0 +1,354 @@
+"""Levenberg-Marquardt over the whole session, marginals, and the :class:`Solution` record."""
+
+from __future__ import annotations
+
+import math
+import re
+import time
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING, Any, Literal
+
+import gtsam
+import numpy as np
+import numpy.typing as npt
+
+from qrgraph.errors import GraphError
+from qrgraph.geometry import landmark_corners, project_points
+from qrgraph.graph.build import Built, GraphSettings, L, S, X, build_graph
+from qrgraph.graph.init import Initial, initialize, require_initialized
+from qrgraph.graph.observability import diagnose
+
+if TYPE_CHECKING:
+    from qrgraph.graph.observations import Problem
+
+F64 = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SolveSettings:
+    """Solver options; ``ordering`` METIS was measured faster than COLAMD."""
+
+    graph: GraphSettings = field(default_factory=GraphSettings)
+    ordering: Literal["METIS", "COLAMD"] = "METIS"
+    max_iterations: int = 100
+    relative_error_tol: float = 1e-5
+    marginals: bool = True
+    reject_px: float = 5.0
+    loose_corner_sigma_m: float | None = None
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Solution:
+    """The refined session.
+
+    - ``frame_stamps_ns`` (F,) and ``T_map_base`` (F, 4, 4);
+    - per landmark (M,): ``landmark_ids``, ``T_map_landmark`` (M, 4, 4), ``size_m``,
+      ``size_estimated``, 1-sigma ``position_sigma_m`` (largest axis, map frame),
+      ``orientation_sigma_rad`` (largest axis) and ``size_sigma_m`` (NaN when not computed or
+      known), ``observations`` (detections used), ``reprojection_rms_px`` and ``flags``;
+    - ``anchor``: the landmark fixing a local frame, when no landmark pose was known.
+    """
+
+    frame_stamps_ns: npt.NDArray[np.int64]
+    T_map_base: F64
+    landmark_ids: tuple[str, ...]
+    T_map_landmark: F64
+    size_m: F64
+    size_estimated: npt.NDArray[np.bool_]
+    position_sigma_m: F64
+    orientation_sigma_rad: F64
+    size_sigma_m: F64
+    observations: npt.NDArray[np.int64]
+    reprojection_rms_px: F64
+    flags: tuple[tuple[str, ...], ...]
+    anchor: str | None
+    iterations: int
+    initial_error: float
+    final_error: float
+    rejected: tuple[str, ...]
+    warnings: tuple[str, ...]
+    timings_s: dict[str, float]
+
+
+_KEY_RE = re.compile(r"variable\s+(\d+)")
+
+
+def _describe_key(problem: Problem, key: int) -> str:
+    sym = gtsam.Symbol(key)
+    ch, index = chr(sym.chr()), int(sym.index())
+    if ch == "x" and index < problem.n_frames:
+        return f"the base pose of frame {index} (stamp {int(problem.frame_stamps_ns[index])})"
+    if ch in "lps" and ch != "p":
+        return f"landmark {problem.landmark_ids[index]!r}"
+    if ch in "pq":
+        return f"corner {index % 4} of landmark {problem.landmark_ids[index // 4]!r}"
+    return f"variable {ch}{index}"
+
+
+def is_singular(err: Exception) -> bool:
+    """Whether ``err`` is GTSAM's IndeterminantLinearSystem (spelled Indeterminate in 4.3)."""
+    return "ndetermina" in str(err)
+
+
+def singular_variable(problem: Problem, err: Exception) -> str:
+    """The variable a GTSAM indeterminant-system error names, in the problem's terms."""
+    match = _KEY_RE.search(str(err))
+    return _describe_key(problem, int(match.group(1))) if match else "an unknown variable"
+
+
+def optimize(
+    problem: Problem, built: Built, settings: SolveSettings
+) -> tuple[Any, int, float, float]:
+    """Run LM; translate an indeterminant system into a GraphError naming the variable."""
+    params = gtsam.LevenbergMarquardtParams()
+    params.setOrderingType(settings.ordering)
+    params.setMaxIterations(settings.max_iterations)
+    params.setRelativeErrorTol(settings.relative_error_tol)
+    params.setAbsoluteErrorTol(1e-9)
+    initial_error = float(built.graph.error(built.values))
+    optimizer = gtsam.LevenbergMarquardtOptimizer(built.graph, built.values, params)
+    try:
+        result = optimizer.optimize()
+    except RuntimeError as err:
+        if not is_singular(err):
+            raise
+        msg = (
+            f"the factor graph is singular near {singular_variable(problem, err)}: nothing"
+            " constrains it enough (seen from too few views, or no odometry or prior ties it);"
+            " add views, odometry or a prior"
+        )
+        raise GraphError(msg) from err
+    return result, int(optimizer.iterations()), initial_error, float(built.graph.error(result))
+
+
+def reprojection_rms(
+    problem: Problem,
+    T_map_base: F64,
+    T_map_landmark: F64,
+    size_m: F64,
+    active: npt.NDArray[np.bool_],
+) -> F64:
+    """RMS reprojection error (D,) in pixels of each detection (NaN where inactive)."""
+    out = np.full(len(problem.detections), np.nan)
+    by_camera: dict[str, list[int]] = {}
+    for d in np.flatnonzero(active):
+        by_camera.setdefault(problem.detections[int(d)].camera, []).append(int(d))
+    unit = landmark_corners(1.0)
+    for name, ds in by_camera.items():
+        cam = problem.cameras[name]
+        frames, lms = problem.det_frame[ds], problem.det_landmark[ds]
+        T_map_cam = T_map_base[frames] @ cam.T_base_cam
+        R_cam_map = np.transpose(T_map_cam[:, :3, :3], (0, 2, 1))
+        p_map = (
+            np.einsum("dab,kb->dka", T_map_landmark[lms, :3, :3], unit) * size_m[lms, None, None]
+            + T_map_landmark[lms, None, :3, 3]
+        )
+        p_cam = np.einsum("dab,dkb->dka", R_cam_map, p_map - T_map_cam[:, None, :3, 3])
+        behind = np.any(p_cam[..., 2] <= 0, axis=1)
+        p_cam[..., 2] = np.where(p_cam[..., 2] <= 0, 1.0, p_cam[..., 2])
+        cal = cam.calibration
+        uv = project_points(p_cam.reshape(-1, 3), cal.K, cal.distortion_model, cal.D).reshape(
+            -1, 4, 2
+        )
+        measured = np.stack([problem.detections[d].corners_px for d in ds])
+        rms = np.sqrt(np.mean(np.sum((uv - measured) ** 2, axis=2), axis=1))
+        out[ds] = np.where(behind, np.inf, rms)
+    return out
+
+
+def _values_of(problem: Problem, result: Any, initial: Initial) -> tuple[F64, F64, F64]:  # noqa: ANN401
+    """``T_map_base`` (F, 4, 4), ``T_map_landmark`` (M, 4, 4) and sizes (M,) of a result."""
+    T_map_base = np.stack([result.atPose3(X(i)).matrix() for i in range(problem.n_frames)])
+    T_map_landmark = np.stack([result.atPose3(L(j)).matrix() for j in range(problem.n_landmarks)])
+    size = np.array(
+        [
+            float(initial.size_m[j]) if problem.size_known(j) is not None else result.atDouble(S(j))
+            for j in range(problem.n_landmarks)
+        ]
+    )
+    return T_map_base, T_map_landmark, size
+
+
+def _outliers(
+    problem: Problem, built: Built, rms: F64, settings: SolveSettings
+) -> npt.NDArray[np.int64]:
+    """Detections the robust solution cannot explain, never every view of a landmark."""
+    sigma = np.array([det.sigma_px for det in problem.detections])
+    bad = built.active & (rms > settings.reject_px + 10.0 * sigma)
+    kept = set(problem.det_landmark[built.active & ~bad].tolist())
+    return np.array(
+        [d for d in np.flatnonzero(bad) if int(problem.det_landmark[d]) in kept], dtype=np.int64
+    )
+
+
+def _solve_robustly(
+    problem: Problem, initial: Initial, built: Built, settings: SolveSettings
+) -> tuple[Any, Built, Initial, list[str], tuple[int, float, float]]:
+    """Optimize, drop gross outliers and re-optimize; (result, built, initial, reasons, stats)."""
+    iterations = 0
+    e0 = math.nan
+    if settings.loose_corner_sigma_m is not None:
+        # Continuation: converge with soft corner geometry first, where LM can take long
+        # steps, then tighten it (a stiff ReferenceFrameFactor makes LM crawl from far away).
+        loose = replace(settings.graph, corner_sigma_m=settings.loose_corner_sigma_m)
+        result, iterations, e0, _ = optimize(
+            problem, build_graph(problem, initial, loose), settings
+        )
+        built.values.update(result)
+    result, more, e_first, e1 = optimize(problem, built, settings)
+    e0 = e_first if math.isnan(e0) else e0
+    iterations += more
+    reasons = list(initial.reasons)
+    T_b, T_l, sz = _values_of(problem, result, initial)
+    rms = reprojection_rms(problem, T_b, T_l, sz, built.active)
+    bad = _outliers(problem, built, rms, settings)
+    if bad.size:
+        reasons.extend(
+            f"detection of {problem.detections[d].landmark_id!r} by"
+            f" {problem.detections[d].camera!r} at {problem.detections[d].stamp_ns}: reprojection"
+            f" {rms[d]:.1f} px after the robust solve (outlier, dropped)"
+            for d in bad
+        )
+        initial = replace(
+            initial,
+            T_map_base=T_b,
+            T_map_landmark=T_l,
+            size_m=sz,
+            rejected=(*initial.rejected, *(int(d) for d in bad)),
+        )
+        diagnose(problem, initial.rejected)
+        built = build_graph(problem, initial, settings.graph)
+        result, more, _, e1 = optimize(problem, built, settings)
+        iterations += more
+    return result, built, initial, reasons, (iterations, e0, e1)
+
+
+def _marginal_sigmas(
+    problem: Problem,
+    built: Built,
+    result: Any,  # noqa: ANN401 - gtsam has no stubs
+    T_map_landmark: F64,
+    warnings: list[str],
+) -> tuple[F64, F64, F64]:
+    """1-sigma position (m, largest axis in map), orientation (rad) and size (m) per landmark."""
+    M = problem.n_landmarks
+    pos_sig, rot_sig, size_sig = np.full(M, np.nan), np.full(M, np.nan), np.full(M, np.nan)
+    try:
+        marginals = gtsam.Marginals(built.graph, result)
+        for j in range(M):
+            cov = marginals.marginalCovariance(L(j))  # tangent order: rotation, translation
+            R = T_map_landmark[j][:3, :3]
+            cov_t = R @ cov[3:, 3:] @ R.T  # body-frame translation -> map
+            pos_sig[j] = math.sqrt(max(0.0, float(np.max(np.linalg.eigvalsh(cov_t)))))
+            rot_sig[j] = math.sqrt(max(0.0, float(np.max(np.linalg.eigvalsh(cov[:3, :3])))))
+            if problem.size_known(j) is None:
+                size_sig[j] = math.sqrt(max(0.0, float(marginals.marginalCovariance(S(j))[0, 0])))
+    except RuntimeError as err:
+        if not is_singular(err):
+            raise
+        warnings.append(
+            f"marginals (sigmas) could not be computed: the system is singular near"
+            f" {singular_variable(problem, err)}; add views, odometry or a prior for it"
+        )
+    return pos_sig, rot_sig, size_sig
+
+
+def solve(
+    problem: Problem, settings: SolveSettings | None = None, initial: Initial | None = None
+) -> Solution:
+    """Diagnose, initialize, build, optimize and summarize ``problem``."""
+    settings = settings or SolveSettings()
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    diagnosis = diagnose(problem)
+    if initial is None:
+        initial = initialize(problem)
+    require_initialized(problem, initial)
+    diagnose(problem, initial.rejected)
+    t1 = time.perf_counter()
+    timings["initialize_s"] = t1 - t0
+    built = build_graph(problem, initial, settings.graph)
+    t2 = time.perf_counter()
+    timings["build_s"] = t2 - t1
+    result, built, initial, rejected, (iterations, e0, e1) = _solve_robustly(
+        problem, initial, built, settings
+    )
+    t3 = time.perf_counter()
+    timings["solve_s"] = t3 - t2
+
+    M = problem.n_landmarks
+    T_map_base, T_map_landmark, size = _values_of(problem, result, initial)
+    warnings = [*problem.warnings, *initial.notes, *diagnosis.warnings]
+    sigmas = (np.full(M, np.nan),) * 3
+    if settings.marginals:
+        sigmas = _marginal_sigmas(problem, built, result, T_map_landmark, warnings)
+    timings["marginals_s"] = time.perf_counter() - t3
+
+    rms = reprojection_rms(problem, T_map_base, T_map_landmark, size, built.active)
+    observations = np.bincount(problem.det_landmark[built.active], minlength=M).astype(np.int64)
+    sq = np.bincount(
+        problem.det_landmark[built.active], weights=rms[built.active] ** 2, minlength=M
+    )
+    lm_rms = np.where(observations > 0, np.sqrt(sq / np.maximum(observations, 1)), np.nan)
+    flags = _flags(problem, T_map_landmark, lm_rms, diagnosis.seen_once, initial.anchor)
+    if initial.anchor is not None:
+        warnings.append(
+            f"no landmark position is known: the solution is in a local frame anchored on"
+            f" landmark {initial.anchor!r} (its pose is the identity)"
+        )
+    if iterations >= settings.max_iterations:
+        warnings.append(f"the solver stopped at its iteration limit ({iterations})")
+    warnings.extend(
+        f"landmark {lid!r}: its payload position disagrees with its views"
+        for j, lid in enumerate(problem.landmark_ids)
+        if "payload_conflict" in flags[j]
+    )
+    return Solution(
+        frame_stamps_ns=problem.frame_stamps_ns,
+        T_map_base=T_map_base,
+        landmark_ids=problem.landmark_ids,
+        T_map_landmark=T_map_landmark,
+        size_m=size,
+        size_estimated=np.array([problem.size_known(j) is None for j in range(M)]),
+        position_sigma_m=sigmas[0],
+        orientation_sigma_rad=sigmas[1],
+        size_sigma_m=sigmas[2],
+        observations=observations,
+        reprojection_rms_px=lm_rms,
+        flags=flags,
+        anchor=initial.anchor,
+        iterations=iterations,
+        initial_error=e0,
+        final_error=e1,
+        rejected=tuple(rejected),
+        warnings=tuple(warnings),
+        timings_s=timings,
+    )
+
+
+def _flags(
+    problem: Problem,
+    T_map_landmark: F64,
+    rms_px: F64,
+    seen_once: tuple[str, ...],
+    anchor: str | None,
+) -> tuple[tuple[str, ...], ...]:
+    out: list[tuple[str, ...]] = []
+    for j, lid in enumerate(problem.landmark_ids):
+        flags: list[str] = []
+        if lid in seen_once:
+            flags.append("seen_once")
+        if lid == anchor:
+            flags.append("anchor")
+        prior = problem.priors.get(lid)
+        if prior is not None and prior.robust and prior.position_m is not None:
+            sig = prior.position_sigmas_m
+            assert sig is not None
+            axes = np.isfinite(sig)
+            off = np.abs(T_map_landmark[j][:3, 3] - prior.position_m)[axes]
+            if off.size and float(np.max(off)) > max(0.05, 5 * float(np.max(sig[axes]))):
+                flags.append("payload_conflict")
+        if np.isfinite(rms_px[j]) and rms_px[j] > 3.0:
+            flags.append("high_reprojection")
+        out.append(tuple(flags))
+    return tuple(out)

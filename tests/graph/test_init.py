@@ -1,0 +1,52 @@
+"""IPPE_SQUARE hypotheses and the initialization that resolves their ambiguity."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from qrgraph.geometry import invert_T, landmark_corners, make_T, rot_x, rot_y
+from qrgraph.graph.init import fit_square, initialize, ippe_hypotheses, triangulate
+from qrgraph.graph.synthetic import synthetic_session
+
+
+def _angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    c = (np.trace(Ra.T @ Rb) - 1) / 2
+    return float(np.degrees(np.arccos(np.clip(c, -1, 1))))
+
+
+def test_both_ippe_hypotheses_are_kept_and_one_is_the_truth() -> None:
+    T_cam_landmark = make_T(rot_y(np.radians(40)) @ rot_x(np.radians(170)), [0.1, -0.05, 1.5])
+    p_cam = landmark_corners(0.2) @ T_cam_landmark[:3, :3].T + T_cam_landmark[:3, 3]
+    xy = p_cam[:, :2] / p_cam[:, 2:3]
+    hyps, errs = ippe_hypotheses(xy, 0.2)
+    assert hyps.shape == (2, 4, 4)
+    assert errs[0] < 1e-9
+    assert _angle_deg(hyps[0][:3, :3], T_cam_landmark[:3, :3]) < 1e-4
+    assert _angle_deg(hyps[1][:3, :3], T_cam_landmark[:3, :3]) > 5.0  # the mirrored pose
+
+
+def test_initialization_resolves_flips_by_multi_view_consistency() -> None:
+    problem, truth = synthetic_session(300, seed=21, sigma_px=1.0)
+    initial = initialize(problem)
+    assert initial.ambiguous > 0  # some single views are ambiguous at 1 px
+    for j, lid in enumerate(problem.landmark_ids):
+        R = initial.T_map_landmark[j][:3, :3]
+        assert _angle_deg(R, truth.T_map_landmark[int(lid)][:3, :3]) < 20.0, lid
+    err = np.linalg.norm(initial.T_map_base[:, :3, 3] - truth.T_map_base[:, :3, 3], axis=1)
+    assert np.median(err) < 0.05
+
+
+def test_triangulate_and_fit_square_recover_a_landmark_and_its_size() -> None:
+    T_map_landmark = make_T(rot_x(0.3), [1.0, 2.0, 0.5])
+    corners = landmark_corners(0.23) @ T_map_landmark[:3, :3].T + T_map_landmark[:3, 3]
+    cams = [make_T(np.eye(3), [1.0 + dx, 2.0, -2.0]) for dx in (-0.5, 0.0, 0.6)]
+    T_map_cam = np.stack(cams)
+    fitted = []
+    for c in corners:
+        xy = np.stack([(invert_T(T) @ np.append(c, 1))[:3] for T in cams])
+        point, eig = triangulate(T_map_cam, xy[:, :2] / xy[:, 2:3])
+        assert eig > 0.01
+        fitted.append(point)
+    T, size = fit_square(np.stack(fitted), None)
+    np.testing.assert_allclose(T, T_map_landmark, atol=1e-9)
+    assert abs(size - 0.23) < 1e-9

@@ -1,0 +1,136 @@
+"""Failure cases: each gives a clear GraphError or a reported warning."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import gtsam
+import numpy as np
+import pytest
+
+from qrgraph.errors import GraphError
+from qrgraph.graph.observability import diagnose
+from qrgraph.graph.observations import LandmarkPrior, make_problem
+from qrgraph.graph.solve import SolveSettings, is_singular, singular_variable, solve
+from qrgraph.graph.synthetic import synthetic_session
+
+
+def test_disconnected_session_names_the_floating_group() -> None:
+    problem, _ = synthetic_session(40, seed=1, odometry=False)
+    far = [
+        replace(d, stamp_ns=d.stamp_ns + 10**12, landmark_id=f"far-{d.landmark_id}")
+        for d in problem.detections[:12]
+    ]
+    broken = make_problem(
+        [*problem.detections, *far], problem.cameras, priors=problem.priors, default_size_m=0.18
+    )
+    with pytest.raises(GraphError, match=r"disconnected: 2 groups .* landmarks \['far-"):
+        solve(broken)
+
+
+def test_unobservable_scale_says_what_to_add() -> None:
+    problem, _ = synthetic_session(40, seed=2, odometry=False, known_pose_ids=())
+    no_sizes = replace(problem, priors={})
+    with pytest.raises(
+        GraphError,
+        match=r"scale cannot be observed: the sizes of all \d+ landmarks"
+        r" are unknown, there is no odometry .* add the size of one landmark",
+    ):
+        diagnose(no_sizes)
+
+
+def test_no_known_position_anchors_on_a_named_landmark() -> None:
+    problem, truth = synthetic_session(120, seed=3, known_pose_ids=())
+    solution = solve(problem, SolveSettings(marginals=False))
+    assert solution.anchor is not None
+    j = solution.landmark_ids.index(solution.anchor)
+    np.testing.assert_allclose(solution.T_map_landmark[j], np.eye(4), atol=1e-3)
+    assert "anchor" in solution.flags[j]
+    assert any(f"anchored on landmark {solution.anchor!r}" in w for w in solution.warnings)
+    # Relative geometry is still right: distances between landmarks match the truth.
+    ids = [int(lid) for lid in solution.landmark_ids]
+    d_est = np.linalg.norm(
+        solution.T_map_landmark[:, None, :3, 3] - solution.T_map_landmark[None, :, :3, 3], axis=2
+    )
+    d_true = np.linalg.norm(
+        truth.T_map_landmark[ids][:, None, :3, 3] - truth.T_map_landmark[ids][None, :, :3, 3],
+        axis=2,
+    )
+    assert np.max(np.abs(d_est - d_true)) < 0.02
+
+
+def test_landmark_seen_once_is_reported_and_flagged() -> None:
+    problem, _ = synthetic_session(60, seed=4)
+    once = replace(
+        problem.detections[5], landmark_id="lonely", stamp_ns=problem.detections[5].stamp_ns
+    )
+    dets = [*problem.detections[:5], once, *problem.detections[6:]]
+    others = [
+        d
+        for d in problem.detections
+        if d.stamp_ns == once.stamp_ns and d.landmark_id != problem.detections[5].landmark_id
+    ]
+    assert others, "the lonely code must share its frame with other codes"
+    p2 = make_problem(
+        dets, problem.cameras, priors=problem.priors, default_size_m=0.18, odometry=None
+    )
+    solution = solve(p2, SolveSettings(marginals=False))
+    j = solution.landmark_ids.index("lonely")
+    assert "seen_once" in solution.flags[j]
+    assert any("'lonely' is seen from one frame only" in w for w in solution.warnings)
+
+
+def test_payload_position_25_cm_off_is_flagged_and_does_not_drag() -> None:
+    problem, truth = synthetic_session(300, seed=5)
+    lid = "4"  # an unknown-pose landmark
+    T = truth.T_map_landmark[4]
+    wrong = T[:3, 3] + np.array([0.25, 0.0, 0.0])
+    priors = dict(problem.priors)
+    priors[lid] = LandmarkPrior(
+        landmark_id=lid,
+        source="payload",
+        size_m=float(truth.size_m[4]),
+        position_m=wrong,
+        position_sigmas_m=np.full(3, 0.02),
+        robust=True,
+    )
+    solution = solve(replace(problem, priors=priors), SolveSettings(marginals=False))
+    j = solution.landmark_ids.index(lid)
+    assert "payload_conflict" in solution.flags[j]
+    assert np.linalg.norm(solution.T_map_landmark[j][:3, 3] - T[:3, 3]) < 0.01
+    assert any(f"landmark {lid!r}: its payload position disagrees" in w for w in solution.warnings)
+
+
+def test_detections_of_unknown_cameras_are_rejected() -> None:
+    problem, _ = synthetic_session(10, seed=6)
+    with pytest.raises(GraphError, match=r"cameras \['camera'\] that have no calibration"):
+        make_problem(problem.detections, {})
+
+
+def test_singular_system_is_translated_into_the_landmark() -> None:
+    """An unknown-size code seen from one frame has no depth: its marginals are singular."""
+    problem, _ = synthetic_session(60, seed=4, odometry=False)
+    once = replace(problem.detections[5], landmark_id="lonely")
+    dets = [*problem.detections[:5], once, *problem.detections[6:]]
+    p2 = make_problem(dets, problem.cameras, priors=problem.priors)
+    solution = solve(p2)
+    assert any(
+        "marginals (sigmas) could not be computed: the system is singular near landmark"
+        " 'lonely'" in w
+        for w in solution.warnings
+    )
+    j = solution.landmark_ids.index("lonely")
+    assert "seen_once" in solution.flags[j]
+
+
+def test_gtsam_error_text_names_the_variable() -> None:
+    problem, _ = synthetic_session(20, seed=1)
+    err = RuntimeError(
+        "\nIndeterminate linear system detected while working near variable\n"
+        f"{gtsam.symbol('x', 3)} (Symbol: x3).\n"
+    )
+    assert is_singular(err)
+    assert singular_variable(problem, err) == (
+        f"the base pose of frame 3 (stamp {int(problem.frame_stamps_ns[3])})"
+    )
+    assert not is_singular(RuntimeError("something else"))

@@ -1,0 +1,64 @@
+"""Truth recovery on a rendered simulator session, with the truth corners as detections.
+
+The detections are ``truth/corners.csv`` plus 0.5 px noise, so this test is independent of
+the detection front end; odometry, tf, calibration and payloads come from the recording.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from qrgraph.io.tum import read_tum
+from qrgraph.refine import RefineOptions, refine
+from qrgraph.sim.scenarios import get_scenario
+from qrgraph.sim.session import simulate
+from qrgraph.sim.truth import load_truth
+
+
+@pytest.fixture(scope="module")
+def demo_session(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("demo")
+    simulate(get_scenario("demo", duration_s=20.0), out, seed=1, force=True)
+    return out
+
+
+def test_demo_session_recovers_truth_without_alignment(demo_session: Path, tmp_path: Path) -> None:
+    dets = load_truth(demo_session).detections(sigma_px=0.5, seed=0)
+    result = refine(
+        demo_session / "session.mcap",
+        tmp_path,
+        RefineOptions(),
+        detection_source=lambda _rec, _layout: dets,
+    )
+    truth = read_tum(demo_session / "truth" / "trajectory.tum")
+    est = read_tum(tmp_path / "trajectory.tum")
+    index = {int(s): n for n, s in enumerate(truth.stamps_ns)}
+    rows = [index[int(s)] for s in est.stamps_ns]
+    ate = float(
+        np.sqrt(np.mean(np.sum((truth.positions_xyz[rows] - est.positions_xyz) ** 2, axis=1)))
+    )
+    assert ate <= 0.01  # no alignment: the map frame is fixed by the payloads' positions
+    truth_lm = {
+        lm["id"]: lm
+        for lm in json.loads((demo_session / "truth" / "landmarks.json").read_text())["landmarks"]
+    }
+    est_lm = json.loads((tmp_path / "landmarks.json").read_text())["landmarks"]
+    assert {lm["id"] for lm in est_lm} == set(truth_lm)
+    pos_err = [
+        np.linalg.norm(np.subtract(lm["position_m"], truth_lm[lm["id"]]["position_m"]))
+        for lm in est_lm
+    ]
+    assert np.median(pos_err) <= 0.01
+    assert max(pos_err) <= 0.015  # LM-6 (text payload, 0.22 m, seen obliquely) is at ~1.2 cm
+    for lm in est_lm:
+        if lm["size_estimated"]:
+            assert (
+                abs(lm["size_m"] - truth_lm[lm["id"]]["size_m"])
+                <= 0.01 * truth_lm[lm["id"]]["size_m"]
+            )
+    assert result.summary["counts"]["odometry_edges"] > 0
+    assert result.summary["anchor_landmark"] is None

@@ -1,0 +1,146 @@
+"""Truth recovery: simulate, measure, perturb the initial values, optimize, compare."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from qrgraph.geometry import invert_T, make_T, rot_x, rot_z
+from qrgraph.graph.init import Initial
+from qrgraph.graph.solve import SolveSettings, solve
+from qrgraph.graph.synthetic import synthetic_calibration, synthetic_session
+
+
+def _errors(problem, truth, solution):  # type: ignore[no-untyped-def]
+    ate = np.sqrt(
+        np.mean(np.sum((solution.T_map_base[:, :3, 3] - truth.T_map_base[:, :3, 3]) ** 2, axis=1))
+    )
+    idx = [int(lid) for lid in problem.landmark_ids]
+    lm = np.linalg.norm(
+        solution.T_map_landmark[:, :3, 3] - truth.T_map_landmark[idx, :3, 3], axis=1
+    )
+    size = np.abs(solution.size_m - truth.size_m[idx]) / truth.size_m[idx]
+    return ate, lm, size
+
+
+def _perturbed(problem, truth, seed: int) -> Initial:  # type: ignore[no-untyped-def]
+    """Truth perturbed by 10 cm and 3 degrees per pose, and 20% off on unknown sizes."""
+    rng = np.random.default_rng(seed)
+
+    def kick(T: np.ndarray) -> np.ndarray:
+        d = make_T(rot_z(rng.normal(0, 0.05)) @ rot_x(rng.normal(0, 0.05)), rng.normal(0, 0.06, 3))
+        return T @ d
+
+    idx = [int(lid) for lid in problem.landmark_ids]
+    sizes = truth.size_m[idx].copy()
+    for j in range(problem.n_landmarks):
+        if problem.size_known(j) is None:
+            sizes[j] *= 1.2
+    return Initial(
+        T_map_base=np.stack([kick(T) for T in truth.T_map_base]),
+        T_map_landmark=np.stack(
+            [
+                truth.T_map_landmark[i]
+                if problem.priors.get(str(i)) and problem.priors[str(i)].fixes_pose
+                else kick(truth.T_map_landmark[i])
+                for i in idx
+            ]
+        ),
+        size_m=sizes,
+    )
+
+
+def test_truth_is_recovered_from_perturbed_initial_values() -> None:
+    problem, truth = synthetic_session(400, seed=11, sigma_px=0.5)
+    solution = solve(problem, SolveSettings(), initial=_perturbed(problem, truth, seed=12))
+    ate, lm, size = _errors(problem, truth, solution)
+    assert ate < 0.01
+    assert np.max(lm) < 0.01
+    estimated = solution.size_estimated
+    assert estimated.sum() >= 5
+    assert np.max(size[estimated]) < 0.01
+    assert np.all(size[~estimated] == 0)
+    # Marginals: 1-sigma position of an unknown landmark is mm-level and not zero.
+    assert np.all(
+        (solution.position_sigma_m[estimated] > 1e-4)
+        & (solution.position_sigma_m[estimated] < 0.01)
+    )
+    assert np.all(solution.size_sigma_m[estimated] > 0)
+
+
+def test_truth_is_recovered_from_initialize() -> None:
+    problem, truth = synthetic_session(300, seed=5, sigma_px=0.5)
+    solution = solve(problem)
+    ate, lm, size = _errors(problem, truth, solution)
+    assert ate < 0.01
+    assert np.max(lm) < 0.01
+    assert np.max(size[solution.size_estimated]) < 0.01
+    assert solution.rejected == ()
+
+
+@pytest.mark.parametrize(
+    ("model", "D"),
+    [
+        ("rational_polynomial", (0.52, -0.03, 0.0004, -0.0006, 0.001, 0.72, 0.015, 0.002)),
+        ("plumb_bob", (-0.25, 0.08, 0.0006, -0.0004, -0.02)),
+        ("equidistant", (0.025, -0.008, 0.0015, -0.0004)),
+    ],
+)
+def test_every_distortion_model_recovers_truth(model: str, D: tuple[float, ...]) -> None:
+    cal = synthetic_calibration(model, D)
+    problem, truth = synthetic_session(200, seed=6, calibration=cal)
+    solution = solve(problem, SolveSettings(marginals=False))
+    ate, lm, _ = _errors(problem, truth, solution)
+    assert ate < 0.01
+    assert np.max(lm) < 0.01
+
+
+def test_without_odometry_known_sizes_carry_the_scale() -> None:
+    """Without odometry each frame rests on its own 3-4 codes at 2 m: ~2 cm per frame.
+
+    The solution's error is below the error at the truth, so the spread is physics, not the
+    solver; the landmarks, seen from many frames, still come out at the mm level.
+    """
+    problem, truth = synthetic_session(200, seed=7, odometry=False)
+    solution = solve(problem, SolveSettings(marginals=False))
+    ate, lm, size = _errors(problem, truth, solution)
+    assert ate < 0.03
+    assert np.median(lm) < 0.01
+    assert np.max(size[solution.size_estimated]) < 0.01
+
+
+def test_gross_outliers_are_dropped_and_reported() -> None:
+    problem, truth = synthetic_session(200, seed=8)
+    dets = list(problem.detections)
+    rng = np.random.default_rng(9)
+    bad = rng.choice(len(dets), 5, replace=False)
+    for d in bad:  # shift a whole quad by 40 px: still a square, but wrong
+        dets[d] = replace(dets[d], corners_px=dets[d].corners_px + np.array([40.0, -25.0]))
+    problem = replace(problem, detections=tuple(dets))
+    solution = solve(problem, SolveSettings(marginals=False))
+    ate, _lm, _ = _errors(problem, truth, solution)
+    assert ate < 0.01
+    assert len(solution.rejected) == 5
+    assert all("outlier" in r for r in solution.rejected)
+
+
+def test_T_base_cam_is_applied_once() -> None:
+    """Frame poses are base poses: the camera pose is T_map_base @ T_base_cam."""
+    problem, truth = synthetic_session(80, seed=10)
+    solution = solve(problem, SolveSettings(marginals=False))
+    T_base_cam = problem.cameras["camera"].T_base_cam
+    T_map_cam = solution.T_map_base @ T_base_cam
+    expected = truth.T_map_base @ T_base_cam
+    assert np.max(np.linalg.norm(T_map_cam[:, :3, 3] - expected[:, :3, 3], axis=1)) < 0.02
+    assert np.max(np.abs((invert_T(solution.T_map_base[0]) @ truth.T_map_base[0])[:3, 3])) < 0.01
+
+
+def test_planar_holds_height_roll_and_pitch() -> None:
+    problem, truth = synthetic_session(150, seed=13)
+    solution = solve(replace(problem, planar=True), SolveSettings(marginals=False))
+    ate, _, _ = _errors(problem, truth, solution)
+    assert ate < 0.01
+    assert np.max(np.abs(solution.T_map_base[:, 2, 3])) < 0.005  # truth: z = 0
+    assert np.max(np.abs(solution.T_map_base[:, 2, :2])) < 0.01  # level: no roll or pitch

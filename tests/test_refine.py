@@ -1,0 +1,108 @@
+"""``refine`` on real TagSLAM sessions (recorded detections) and its outputs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from qrgraph.errors import OutputError
+from qrgraph.geometry import quat_xyzw_to_matrix
+from qrgraph.io.recording import open_recording
+from qrgraph.io.tum import read_tum
+from qrgraph.refine import RefineOptions, refine
+
+DATA = Path(__file__).parent / "data" / "tagslam"
+
+
+def _compare(test: str, out: Path) -> tuple[float, float, float, int]:
+    """Median position (m) and angle (deg) differences to TagSLAM, median landmark difference."""
+    ref = read_tum(DATA / test / "reference" / "tagslam_trajectory.tum")
+    est = read_tum(out / "trajectory.tum")
+    # The reference's stamps went through float seconds: match within 1 ms.
+    k = np.clip(np.searchsorted(est.stamps_ns, ref.stamps_ns), 1, len(est) - 1)
+    k = np.where(
+        np.abs(est.stamps_ns[k - 1] - ref.stamps_ns) < np.abs(est.stamps_ns[k] - ref.stamps_ns),
+        k - 1,
+        k,
+    )
+    ok = np.abs(est.stamps_ns[k] - ref.stamps_ns) < 1_000_000
+    dp = np.linalg.norm(ref.positions_xyz[ok] - est.positions_xyz[k[ok]], axis=1)
+    angles = []
+    for a, b in zip(np.flatnonzero(ok), k[ok], strict=True):
+        R = quat_xyzw_to_matrix(ref.orientations_quat_xyzw[a]).T @ quat_xyzw_to_matrix(
+            est.orientations_quat_xyzw[b]
+        )
+        angles.append(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+    ref_lm = {
+        lm["id"]: lm
+        for lm in json.loads((DATA / test / "reference" / "tagslam_landmarks.json").read_text())[
+            "landmarks"
+        ]
+    }
+    est_lm = json.loads((out / "landmarks.json").read_text())["landmarks"]
+    lm_err = [
+        np.linalg.norm(np.subtract(lm["position_m"], ref_lm[lm["id"]]["position_m"]))
+        for lm in est_lm
+    ]
+    return float(np.median(dp)), float(np.median(angles)), float(np.median(lm_err)), int(ok.sum())
+
+
+@pytest.mark.parametrize("test", ["test_1", "test_16", "test_17"])
+def test_tagslam_sessions_match_the_reference(test: str, tmp_path: Path) -> None:
+    refine(DATA / test / "session.mcap", tmp_path, RefineOptions(map_path=DATA / test / "map.json"))
+    pos_m, angle_deg, lm_m, matched = _compare(test, tmp_path)
+    assert matched == len(read_tum(DATA / test / "reference" / "tagslam_trajectory.tum"))
+    assert pos_m <= 0.01
+    assert angle_deg <= 0.5
+    assert lm_m <= 0.01
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "test_22: 1.9-2.8 cm median against TagSLAM; the odometry noise model and frames"
+        " without detections are open"
+    ),
+)
+def test_tagslam_22_with_odometry_matches_the_reference(tmp_path: Path) -> None:
+    test = "test_22"
+    refine(DATA / test / "session.mcap", tmp_path, RefineOptions(map_path=DATA / test / "map.json"))
+    pos_m, angle_deg, lm_m, _ = _compare(test, tmp_path)
+    assert pos_m <= 0.01
+    assert angle_deg <= 0.5
+    assert lm_m <= 0.01
+
+
+def test_outputs_are_complete_and_not_overwritten_without_force(tmp_path: Path) -> None:
+    test = "test_16"
+    result = refine(
+        DATA / test / "session.mcap", tmp_path, RefineOptions(map_path=DATA / test / "map.json")
+    )
+    assert {p.name for p in result.written} == {
+        "trajectory.tum",
+        "landmarks.json",
+        "summary.json",
+        "refined.mcap",
+    }
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["counts"]["frames"] == 297
+    assert summary["counts"]["landmarks"] == 5
+    assert summary["solver"]["final_error"] < summary["solver"]["initial_error"]
+    assert {"initialize_s", "build_s", "solve_s", "read_s"} <= set(summary["timings_s"])
+    landmarks = json.loads((tmp_path / "landmarks.json").read_text())["landmarks"]
+    fixed = next(lm for lm in landmarks if lm["id"] == "2")
+    assert fixed["size_estimated"] is False
+    assert fixed["position_sigma_m"] < 1e-3
+    assert all(lm["observations"] > 0 and lm["reprojection_rms_px"] < 2.0 for lm in landmarks)
+    recording = open_recording(tmp_path / "refined.mcap")
+    assert recording.topics["/qrgraph/pose"].msg_type == "geometry_msgs/msg/PoseStamped"
+    assert recording.topics["/tf"].msg_type == "tf2_msgs/msg/TFMessage"
+    assert recording.topics["/qrgraph/landmarks"].msg_type == "visualization_msgs/msg/MarkerArray"
+    assert sum(1 for _ in recording.messages(["/qrgraph/pose"])) == 297
+    with pytest.raises(OutputError, match=r"already holds \['trajectory.tum'"):
+        refine(
+            DATA / test / "session.mcap", tmp_path, RefineOptions(map_path=DATA / test / "map.json")
+        )
