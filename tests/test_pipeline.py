@@ -54,3 +54,20 @@ def test_baseline_command_prints_its_outputs(tmp_path: Path,
     assert main(["baseline", str(DEMO / "session.mcap"), "--out", str(tmp_path / "other"),
                  "--image-topic", "/nope"]) == 1
     assert "'/nope'" in capsys.readouterr().err
+
+
+def test_refine_beats_the_baseline_on_the_demo(tmp_path: Path) -> None:
+    from qrgraph.io.mapfile import load_map  # noqa: PLC0415
+    from qrgraph.refine import refine  # noqa: PLC0415
+
+    inputs = SessionInputs(recording_path=DEMO / "session.mcap")
+    refine(inputs, tmp_path / "refine")
+    run_baseline_recording(inputs, tmp_path / "baseline")
+    truth = read_tum(DEMO / "truth" / "trajectory.tum")
+    ours = evaluate_trajectories(read_tum(tmp_path / "refine" / "trajectory.tum"), truth)
+    paper = evaluate_trajectories(read_tum(tmp_path / "baseline" / "trajectory.tum"), truth)
+    assert ours.ate_m.rmse < 0.025  # no alignment: the map frame comes from the payloads
+    assert paper.ate_m.rmse > 3 * ours.ate_m.rmse
+    # The refined map is valid --map input for the next run.
+    refined_map = load_map(tmp_path / "refine" / "landmarks.json")
+    assert len(refined_map.landmarks) == 8
