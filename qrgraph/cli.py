@@ -106,20 +106,25 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _cmd_detect(args: argparse.Namespace) -> int:
-    from qrgraph.detect.detector import run_detect  # noqa: PLC0415
+    from qrgraph.detect.detector import detect_outputs, run_detect  # noqa: PLC0415
+    from qrgraph.detect.tags import parse_tags  # noqa: PLC0415
 
     report = run_detect(
-        args.recording,
+        args.inputs,
         args.out,
         decoder=args.decoder,
+        tags=parse_tags(args.tags),
         image_topics=args.image_topic,
         info_topics=args.camera_info_topic,
         detection_topics=args.detection_topic,
+        calibrations=_calibrations(args),
         force=args.force,
         workers=args.workers,
+        cache=not args.no_cache,
     )
     print(report.summary())
-    print(f"wrote {args.out / 'detections.csv'} and {args.out / 'detect_summary.json'}")
+    jsonl, summary = detect_outputs(args.out)
+    print(f"wrote {jsonl} and {summary}")
     return 0
 
 
@@ -213,6 +218,44 @@ def _cmd_refine(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_audit(args: argparse.Namespace) -> int:
+    from qrgraph.audit.health import AuditSettings  # noqa: PLC0415
+    from qrgraph.audit.run import AuditOptions, audit  # noqa: PLC0415
+    from qrgraph.refine import RefineOptions  # noqa: PLC0415
+
+    options = AuditOptions(
+        refine=RefineOptions(
+            map_path=args.map,
+            planar=args.planar,
+            loss=args.loss,
+            force=args.force,
+            write_mcap=not args.no_mcap,
+        ),
+        settings=AuditSettings(
+            moved_min_m=args.moved_min_m, high_residual_px=args.high_residual_px
+        ),
+    )
+    result = audit(_session_inputs(args), args.out, options)
+    document = result.document
+    verdict = document["verdict"]
+    findings = len(verdict["reasons"])
+    print("healthy" if verdict["healthy"] else f"needs attention: {findings} findings")
+    for reason in verdict["reasons"]:
+        print(f"  {reason}")
+    for entry in document["online"]:
+        rmse, top, heading = (
+            "n/a" if entry[k] is None else f"{entry[k]:.3f}"
+            for k in ("position_rmse_m", "position_max_m", "heading_rmse_deg")
+        )
+        print(
+            f"online {entry['topic']}: position RMSE {rmse} m, max {top} m,"
+            f" heading RMSE {heading} deg"
+        )
+    for path in result.written:
+        print(f"wrote {path}")
+    return 0
+
+
 def _cmd_baseline(args: argparse.Namespace) -> int:
     from qrgraph.pipeline import run_baseline_recording  # noqa: PLC0415
 
@@ -269,20 +312,49 @@ def _add_simulate(sub: Subparsers) -> None:
 def _add_detect(sub: Subparsers) -> None:
     detect = sub.add_parser(
         "detect",
-        help="detect QR codes in a recording's images (and read recorded AprilTag detections)",
-        description="Decode every QR code in every camera image, order its corners TL, TR, BR, "
-        "BL and refine them, and write DIR/detections.csv and DIR/detect_summary.json.",
+        help="detect QR codes (and AprilTag/ArUco markers) in a recording or in image files",
+        description="Decode every QR code in every camera image of a recording (or in image "
+        "files), order its corners TL, TR, BR, BL and refine them, and write one JSON object "
+        "per detection to a .jsonl file, with a summary beside it (docs/formats.md). Recorded "
+        "AprilTag detections are read as they are. Results are cached in .qrgraph-cache/ "
+        "beside the output, so a re-run with the same inputs and settings skips detection.",
     )
-    detect.add_argument("recording", type=Path, help="an .mcap file or a rosbag2 folder")
-    detect.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    detect.add_argument(
+        "inputs",
+        type=Path,
+        nargs="+",
+        metavar="INPUT",
+        help="one recording (.mcap file or rosbag2 folder), or PNG/JPEG files and folders "
+        "(searched recursively; stamp_ns is then the image's index)",
+    )
+    detect.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        metavar="FILE.jsonl|DIR",
+        help="detections file (its summary goes beside it as FILE.summary.json), or a folder "
+        "for DIR/detections.jsonl and DIR/detections.summary.json",
+    )
     detect.add_argument(
         "--decoder",
         choices=["auto", "all", "zxing", "zbar", "opencv"],
         default="auto",
         help="auto: zxing-cpp, two binarizers (default); all: also ZBar (slower, more recall)",
     )
+    detect.add_argument(
+        "--tags",
+        default="none",
+        metavar="DICT[,DICT...]",
+        help="AprilTag/ArUco dictionaries to detect too, e.g. tag36h11,aruco_4x4_50 "
+        "(default none; all of them together cost a few ms per frame)",
+    )
     detect.add_argument("--workers", type=int, default=1, help="detection processes (default 1)")
     detect.add_argument("--force", action="store_true", help="overwrite existing outputs")
+    detect.add_argument(
+        "--no-cache",
+        action="store_true",
+        help="detect again, neither reading nor writing the cache",
+    )
     _add_topic_overrides(detect)
     detect.set_defaults(handler=_cmd_detect)
 
@@ -385,6 +457,43 @@ def _add_refine(sub: Subparsers) -> None:
     refine.set_defaults(handler=_cmd_refine)
 
 
+def _add_audit(sub: Subparsers) -> None:
+    audit = sub.add_parser(
+        "audit",
+        help="refine, then audit the deployment: online localization, labels, coverage, data",
+        description="Run refine, then compare the robot's online pose streams with the refined "
+        "trajectory, check every label against what the images alone say of it (moved or "
+        "misprinted labels, size mismatches, codes never seen or seen from one side, high "
+        "residuals), find where no code was in view and what data is damaged. Writes refine's "
+        "outputs plus DIR/audit.json and a self-contained DIR/report.html.",
+    )
+    audit.add_argument("recording", type=Path, help="an .mcap file or a rosbag2 folder")
+    audit.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    audit.add_argument("--map", type=Path, help="landmark map (JSON or YAML)")
+    audit.add_argument("--planar", action="store_true", help="hold z, roll and pitch near constant")
+    audit.add_argument(
+        "--loss", choices=("huber", "cauchy", "none"), default="huber", help="robust loss"
+    )
+    audit.add_argument(
+        "--moved-min-m",
+        type=float,
+        default=0.10,
+        metavar="M",
+        help="flag a label as moved beyond 3 sigma and this distance (default 0.10 m)",
+    )
+    audit.add_argument(
+        "--high-residual-px",
+        type=float,
+        default=2.0,
+        metavar="PX",
+        help="flag a landmark whose RMS reprojection error exceeds this (default 2 px)",
+    )
+    audit.add_argument("--no-mcap", action="store_true", help="do not write refined.mcap")
+    audit.add_argument("--force", action="store_true", help="overwrite existing outputs")
+    _add_topic_overrides(audit)
+    audit.set_defaults(handler=_cmd_audit)
+
+
 def _add_baseline(sub: Subparsers) -> None:
     baseline = sub.add_parser(
         "baseline",
@@ -430,6 +539,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_evaluate(sub)
     _add_refine(sub)
     _add_baseline(sub)
+    _add_audit(sub)
     return parser
 
 

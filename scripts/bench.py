@@ -224,12 +224,14 @@ def _case_detect(path: Path, decoder: str) -> dict[str, float]:
     detections = sum(len(detect_frame(image, stamp_ns=0, camera="c", decoder=decoder,  # type: ignore[arg-type]
                                       calibration=cal).detections) for image in images)
     full = time.perf_counter()
+    # a fresh output folder for each run, so that no run reads another's cached detections
     with tempfile.TemporaryDirectory() as tmp:
         run_detect(path, Path(tmp), decoder=decoder, progress=False)  # type: ignore[arg-type]
-        end = time.perf_counter()
-        run_detect(path, Path(tmp), decoder=decoder, progress=False, force=True,  # type: ignore[arg-type]
+    end = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        run_detect(path, Path(tmp), decoder=decoder, progress=False,  # type: ignore[arg-type]
                    workers=2)
-        end2 = time.perf_counter()
+    end2 = time.perf_counter()
     n = len(images)
     del cv2
     return {
@@ -239,6 +241,8 @@ def _case_detect(path: Path, decoder: str) -> dict[str, float]:
         "decode_fps": n / (detected - decoded),
         "order_refine_ms_per_frame": 1000 * ((full - detected) - (detected - decoded)) / n,
         "detect_frame_fps": n / (full - detected),
+        # what one process could reach if ordering and refinement cost nothing
+        "jpeg_decode_plus_decode_fps": n / ((decoded - read) + (detected - decoded)),
         "end_to_end_fps": n / (end - full),
         "end_to_end_2_workers_fps": n / (end2 - end),
         "codes_per_frame": codes / n,

@@ -17,6 +17,18 @@ if ! { ldconfig -p 2>/dev/null | grep -q 'libzbar\.so\.0'; }; then
     fi
 fi
 
+# Chromium renders the audit report in its test; without it that test is skipped.
+if ! command -v chromium >/dev/null; then
+    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+        echo "setup: installing chromium with apt-get (for the report rendering test)"
+        apt-get update -qq >/dev/null
+        DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null
+    else
+        echo "setup: warning: chromium is missing; the report rendering test will be skipped." >&2
+        echo "setup: install it with 'sudo apt-get install chromium' (Debian/Ubuntu)." >&2
+    fi
+fi
+
 PYTHON="${PYTHON:-python3}"
 if [ ! -x .venv/bin/python ]; then
     "$PYTHON" -m venv .venv

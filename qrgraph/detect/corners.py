@@ -88,22 +88,26 @@ class RefinedCorners(NamedTuple):
 def signed_area2(quad_px: F64) -> float:
     """Twice the signed area of a polygon (N, 2); positive when clockwise on the screen."""
     u, v = quad_px[:, 0], quad_px[:, 1]
-    return float(np.sum(u * np.roll(v, -1) - np.roll(u, -1) * v))
+    u_next, v_next = np.concatenate([u[1:], u[:1]]), np.concatenate([v[1:], v[:1]])
+    return float(np.dot(u, v_next) - np.dot(u_next, v))
 
 
 def is_convex(quad_px: F64) -> bool:
     """Whether a quadrilateral (4, 2) is strictly convex (in either direction)."""
-    d = np.roll(quad_px, -1, axis=0) - quad_px
-    cross = d[:, 0] * np.roll(d[:, 1], -1) - d[:, 1] * np.roll(d[:, 0], -1)
-    return bool(np.all(cross > 0) or np.all(cross < 0))
+    q = np.asarray(quad_px, dtype=np.float64)
+    d = q[[1, 2, 3, 0]] - q
+    e = d[[1, 2, 3, 0]]
+    cross = d[:, 0] * e[:, 1] - d[:, 1] * e[:, 0]
+    return bool((cross > 0).all() or (cross < 0).all())
 
 
 def interior_angles_deg(quad_px: F64) -> F64:
     """Interior angles (4,) in degrees of a convex quadrilateral (4, 2)."""
-    prev = np.roll(quad_px, 1, axis=0) - quad_px
-    nxt = np.roll(quad_px, -1, axis=0) - quad_px
-    cos = np.sum(prev * nxt, axis=1) / (
-        np.linalg.norm(prev, axis=1) * np.linalg.norm(nxt, axis=1) + 1e-12
+    q = np.asarray(quad_px, dtype=np.float64)
+    prev = q[[3, 0, 1, 2]] - q
+    nxt = q[[1, 2, 3, 0]] - q
+    cos = (prev * nxt).sum(axis=1) / (
+        np.sqrt((prev * prev).sum(axis=1) * (nxt * nxt).sum(axis=1)) + 1e-12
     )
     return np.asarray(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))), dtype=np.float64)
 
@@ -119,36 +123,55 @@ def _homography(corners_px: F64, modules: int) -> F64:
 
 
 def _apply_h(H: F64, xy: F64) -> F64:
-    p = np.column_stack([xy, np.ones(len(xy))]) @ H.T
-    return np.asarray(p[:, :2] / p[:, 2:3], dtype=np.float64)
+    """Points (..., 2) mapped through the homography H (one OpenCV call)."""
+    shape = xy.shape
+    out = cv2.perspectiveTransform(np.ascontiguousarray(xy, np.float64).reshape(-1, 1, 2), H)
+    return np.asarray(out, dtype=np.float64).reshape(shape)
 
 
 _REMAP_COLUMNS: Final = 1024
 """Points per row handed to ``cv2.remap``, whose maps must stay under 32767 rows."""
 
 
+def _remap(gray: U8 | npt.NDArray[np.float32], uv_px: npt.NDArray[np.float32]) -> F64:
+    """Bilinear grey values at a (rows, cols, 2) float32 map (each side under 32767)."""
+    out = cv2.remap(gray, uv_px, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return np.asarray(out, dtype=np.float64)
+
+
 def sample_px(gray: U8 | npt.NDArray[np.float32], uv_px: F64) -> F64:
     """Bilinear grey values at pixel points (N, 2); outside the image reads as the edge."""
-    n = len(uv_px)
+    flat = np.asarray(uv_px, dtype=np.float32).reshape(-1, 2)
+    n = len(flat)
+    if 0 < n < _REMAP_COLUMNS:
+        return _remap(gray, flat.reshape(1, n, 2)).reshape(-1)
     rows = max(1, -(-n // _REMAP_COLUMNS))
-    flat = np.zeros((rows * _REMAP_COLUMNS, 2), dtype=np.float32)
-    flat[:n] = uv_px.reshape(-1, 2)
-    grid = flat.reshape(rows, _REMAP_COLUMNS, 2)
-    out = cv2.remap(
-        gray, grid[:, :, 0], grid[:, :, 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
-    )
-    return np.asarray(out, dtype=np.float64).reshape(-1)[:n]
+    padded = np.zeros((rows * _REMAP_COLUMNS, 2), dtype=np.float32)
+    padded[:n] = flat
+    return _remap(gray, padded.reshape(rows, _REMAP_COLUMNS, 2)).reshape(-1)[:n]
+
+
+_CENTRES: dict[int, F64] = {}
+
+
+def _module_centres(modules: int) -> F64:
+    """Grid coordinates (n, n, 2) of the module centres, row by row."""
+    if modules not in _CENTRES:
+        c = np.arange(modules) + 0.5
+        xx, yy = np.meshgrid(c, c)
+        _CENTRES[modules] = np.stack([xx, yy], axis=-1)
+    return _CENTRES[modules]
 
 
 def _sample_grid(gray: U8, corners_px: F64, modules: int) -> tuple[BoolGrid, float]:
     """Dark modules (n, n) sampled at module centres, and the contrast of the samples."""
     n = modules
-    centres = (np.arange(n) + 0.5).astype(np.float64)
-    xx, yy = np.meshgrid(centres, centres)
-    uv = _apply_h(_homography(corners_px, n), np.column_stack([xx.ravel(), yy.ravel()]))
-    values = sample_px(gray, uv).reshape(n, n)
-    ranked = np.sort(values, axis=None)
-    low, high = float(ranked[ranked.size // 10]), float(ranked[(9 * ranked.size) // 10])
+    uv = _apply_h(_homography(corners_px, n), _module_centres(n)).astype(np.float32)
+    values = _remap(gray, uv)
+    flat = values.reshape(-1)
+    k_low, k_high = flat.size // 10, (9 * flat.size) // 10
+    ranked = np.partition(flat, (k_low, k_high))
+    low, high = float(ranked[k_low]), float(ranked[k_high])
     return values < 0.5 * (low + high), high - low
 
 
@@ -182,6 +205,24 @@ def _pattern(modules: int) -> tuple[BoolGrid, BoolGrid]:
     return _PATTERNS[modules]
 
 
+_ROTATED: dict[int, tuple[npt.NDArray[np.intp], BoolGrid]] = {}
+
+
+def _rotated_pattern(modules: int) -> tuple[npt.NDArray[np.intp], BoolGrid]:
+    """Where the fixed patterns lie in a grid turned by k quarter turns, k = 0..3.
+
+    Flat indices (4, K) into the unturned grid of the known cells of ``np.rot90(grid, k)``,
+    and their expected darkness (4, K).
+    """
+    if modules not in _ROTATED:
+        dark, known = _pattern(modules)
+        index = np.arange(modules * modules).reshape(modules, modules)
+        cells = np.stack([np.rot90(index, k)[known] for k in range(4)])
+        expected = np.stack([dark[known]] * 4)
+        _ROTATED[modules] = (cells, expected)
+    return _ROTATED[modules]
+
+
 def grid_score(gray: U8, corners_px: F64, quad: OrderedQuad) -> float:
     """Fraction of ``quad``'s fixed patterns matched when sampled through ``corners_px``."""
     return resampled(gray, quad, corners_px).grid_score
@@ -194,8 +235,9 @@ def resampled(gray: U8, quad: OrderedQuad, corners_px: F64) -> OrderedQuad:
     if quad.mirrored:
         grid = grid.T.copy()
     score = float(np.mean(grid[known] == dark[known]))
-    return quad._replace(corners_px=np.asarray(corners_px, dtype=np.float64), grid=grid,
-                         grid_score=score)
+    return quad._replace(
+        corners_px=np.asarray(corners_px, dtype=np.float64), grid=grid, grid_score=score
+    )
 
 
 def finder_only(quad: OrderedQuad) -> OrderedQuad:
@@ -208,6 +250,21 @@ def finder_only(quad: OrderedQuad) -> OrderedQuad:
     return quad._replace(grid=dark.copy())
 
 
+_FORMAT_CELLS: dict[int, tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]] = {}
+_FORMAT_BITS: Final = (1 << np.arange(14, -1, -1)).astype(np.int64)
+
+
+def _format_cells(n: int) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
+    """Rows and columns (2, 15) of both format-information copies, most significant first."""
+    if n not in _FORMAT_CELLS:
+        first = [(8, c) for c in range(6)] + [(8, 7), (8, 8), (7, 8)]
+        first += [(r, 8) for r in range(5, -1, -1)]
+        second = [(n - 1 - i, 8) for i in range(7)] + [(8, n - 8 + i) for i in range(8)]
+        cells = np.array([first, second], dtype=np.intp)
+        _FORMAT_CELLS[n] = (cells[:, :, 0], cells[:, :, 1])
+    return _FORMAT_CELLS[n]
+
+
 def _format_distance(grid: BoolGrid) -> int:
     """Hamming distance of both format-information copies together to one codeword.
 
@@ -215,18 +272,12 @@ def _format_distance(grid: BoolGrid) -> int:
     agree; reading a mirrored symbol untransposed reverses the first copy, which can come
     close to another codeword, but not both copies to the same one.
     """
-    n = grid.shape[0]
-    first = [(8, c) for c in range(6)] + [(8, 7), (8, 8), (7, 8)]
-    first += [(r, 8) for r in range(5, -1, -1)]
-    second = [(n - 1 - i, 8) for i in range(7)] + [(8, n - 8 + i) for i in range(8)]
-    words = []
-    for cells in (first, second):
-        word = 0
-        for r, c in cells:
-            word = (word << 1) | int(grid[r, c])
-        words.append(word)
-    return min((int(w) ^ words[0]).bit_count() + (int(w) ^ words[1]).bit_count()
-               for w in _FORMAT_WORDS)
+    rows, cols = _format_cells(grid.shape[0])
+    words = grid[rows, cols].astype(np.int64) @ _FORMAT_BITS
+    distance = np.bitwise_count(_FORMAT_WORDS ^ words[0]) + np.bitwise_count(
+        _FORMAT_WORDS ^ words[1]
+    )
+    return int(distance.min())
 
 
 def order_corners(
@@ -246,27 +297,29 @@ def order_corners(
         return None
     if signed_area2(quad) < 0:
         quad = quad[::-1].copy()
-    shortest = float(np.min(np.linalg.norm(quad - np.roll(quad, -1, axis=0), axis=1)))
+    sides = quad[[1, 2, 3, 0]] - quad
+    shortest = float(np.sqrt((sides * sides).sum(axis=1).min()))
     if modules_hint is not None:
         counts = [modules_hint]
     else:
         top = min(MAX_VERSION, int((shortest / MIN_PX_PER_MODULE - 17) // 4))
         counts = [17 + 4 * v for v in range(1, top + 1)]
-    scored: list[tuple[float, int, int, BoolGrid]] = []
+    scored: list[tuple[float, int, int]] = []
+    bases: dict[int, BoolGrid] = {}
     for n in counts:
-        dark, known = _pattern(n)
+        cells, expected = _rotated_pattern(n)
         base, _ = _sample_grid(gray, quad, n)
-        for k in range(4):
-            # starting the outline k corners later turns the sampled grid by k quarter turns
-            grid = np.rot90(base, k)
-            scored.append((float(np.mean(grid[known] == dark[known])), n, k, grid))
+        bases[n] = base
+        # starting the outline k corners later turns the sampled grid by k quarter turns
+        scores = (base.reshape(-1)[cells] == expected).mean(axis=1)
+        scored.extend((float(scores[k]), n, k) for k in range(4))
     if not scored:
         return None
     scored.sort(key=lambda item: -item[0])
-    score, n, k, grid = scored[0]
-    grid = np.ascontiguousarray(grid)
+    score, n, k = scored[0]
+    grid = np.ascontiguousarray(np.rot90(bases[n], k))
     runner_up = scored[1][0] if len(scored) > 1 else 0.0
-    corners = np.roll(quad, -k, axis=0)
+    corners = quad[(np.arange(4) + k) % 4]
     straight = _format_distance(grid)
     transposed = _format_distance(grid.T)
     distance = min(straight, transposed)
@@ -302,6 +355,34 @@ _NORMALS: Final = np.array([[0.0, 1.0], [-1.0, 0.0], [0.0, -1.0], [1.0, 0.0]])
 """Inward normal (grid x, y) of edges TL-TR, TR-BR, BR-BL, BL-TL."""
 
 
+_BORDER: dict[int, tuple[F64, F64, npt.NDArray[np.intp], npt.NDArray[np.intp]]] = {}
+_BORDER_OFFSETS: Final = np.array([0.25, 0.5, 0.75])
+
+
+def _border_candidates(n: int) -> tuple[F64, F64, npt.NDArray[np.intp], npt.NDArray[np.intp]]:
+    """Every candidate edge point of an n-module border, with normals, edges and modules.
+
+    Points (4 n 3, 2) in grid coordinates, edge by edge (TL-TR, TR-BR, BR-BL, BL-TL), module
+    by module along each edge in the order of ``_border_cells``; ``module`` (4 n 3,) is the
+    index of the point's module in the concatenated border cells.
+    """
+    if n not in _BORDER:
+        along = (np.arange(n)[:, None] + _BORDER_OFFSETS[None, :]).ravel()
+        zero, full = np.zeros_like(along), np.full_like(along, float(n))
+        pts = np.concatenate(
+            [
+                np.column_stack([along, zero]),
+                np.column_stack([full, along]),
+                np.column_stack([along, full]),
+                np.column_stack([zero, along]),
+            ]
+        )
+        edge = np.repeat(np.arange(4, dtype=np.intp), along.size)
+        module = np.repeat(np.arange(4 * n, dtype=np.intp), _BORDER_OFFSETS.size)
+        _BORDER[n] = (pts, _NORMALS[edge], edge, module)
+    return _BORDER[n]
+
+
 def _border_samples(grid: BoolGrid) -> tuple[F64, F64, npt.NDArray[np.intp]]:
     """Points on the outer edge of every dark border module (M, 2), grid coordinates.
 
@@ -309,16 +390,10 @@ def _border_samples(grid: BoolGrid) -> tuple[F64, F64, npt.NDArray[np.intp]]:
     inward normals (M, 2) and edge index (M,) 0..3 for TL-TR, TR-BR, BR-BL, BL-TL.
     """
     n = grid.shape[0]
-    offsets = np.array([0.25, 0.5, 0.75])
-    borders = (grid[0, :], grid[:, n - 1], grid[n - 1, :], grid[:, 0])
-    pts, edges = [], []
-    for k, border in enumerate(borders):
-        along = (np.flatnonzero(border)[:, None] + offsets[None, :]).ravel()
-        fixed = np.full_like(along, 0.0 if k in {0, 3} else float(n))
-        pts.append(np.column_stack([along, fixed] if k in {0, 2} else [fixed, along]))
-        edges.append(np.full(along.size, k, dtype=np.intp))
-    edge = np.concatenate(edges)
-    return np.concatenate(pts).astype(np.float64), _NORMALS[edge], edge
+    pts, normals, edge, module = _border_candidates(n)
+    dark = np.concatenate([grid[0, :], grid[:, n - 1], grid[n - 1, :], grid[:, 0]])
+    use = dark[module]
+    return pts[use], normals[use], edge[use]
 
 
 def _edge_points(
@@ -329,35 +404,38 @@ def _edge_points(
     Only transitions within ``search`` modules of the outline count; the profile reaches a
     further 0.6 module outwards (quiet zone) and 0.1 module inwards.
     """
+    m = len(pts)
     profile_from, profile_to = -search - 0.6, search + 0.1
-    a = _apply_h(H, pts + profile_from * normal)
-    b = _apply_h(H, pts + profile_to * normal)
-    length = float(np.mean(np.linalg.norm(b - a, axis=1)))
+    ends = _apply_h(H, np.concatenate([pts + profile_from * normal, pts + profile_to * normal]))
+    a, ab = ends[:m], ends[m:] - ends[:m]
+    length = float(np.sqrt(np.einsum("ij,ij->i", ab, ab)).mean())
+    span = profile_to - profile_from
     steps = max(8, math.ceil(length / _PROFILE_STEP_PX))
     t = np.linspace(0.0, 1.0, steps + 1)
-    uv = a[:, None, :] + t[None, :, None] * (b - a)[:, None, :]
-    values = sample_px(gray_f, uv.reshape(-1, 2)).reshape(len(pts), steps + 1)
+    t32 = t.astype(np.float32)
+    a32, ab32 = a.astype(np.float32), ab.astype(np.float32)
+    map_u = a32[:, :1] + ab32[:, :1] * t32
+    map_v = a32[:, 1:] + ab32[:, 1:] * t32
+    # (M, steps + 1) grey values along each profile, float32 like the image
+    values = cv2.remap(gray_f, map_u, map_v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     grad = values[:, :-2] - values[:, 2:]  # light outside, dark inside: positive at the edge
     tc = t[1:-1]
-    span = profile_to - profile_from
     inside = np.flatnonzero(np.abs(profile_from + tc * span) <= search)
     j0, j1 = int(inside[0]), int(inside[-1]) + 1
-    rows = np.arange(len(pts))
     i = j0 + np.argmax(grad[:, j0:j1], axis=1)
-    peak = grad[rows, i]
-    contrast = values.max(axis=1) - values.min(axis=1)
+    peak = np.take_along_axis(grad, i[:, None], axis=1)
     step_px = 2.0 * length / steps
-    ok = peak > _MIN_SLOPE * step_px * contrast
+    ok = peak[:, 0] > _MIN_SLOPE * step_px * np.ptp(values, axis=1)
     # The centroid of the gradient lobe, not its argmax: a motion-blurred edge has a flat
     # gradient plateau whose argmax wanders, while its centroid stays on the edge.
     half = max(2, round(0.5 * steps / span))
     idx = np.clip(i[:, None] + np.arange(-half, half + 1)[None, :], 0, grad.shape[1] - 1)
-    weight = np.maximum(grad[rows[:, None], idx] - 0.2 * peak[:, None], 0.0)
+    weight = np.maximum(np.take_along_axis(grad, idx, axis=1) - 0.2 * peak, 0.0)
+    weight = weight.astype(np.float64)
     total = weight.sum(axis=1)
     ok &= total > 0
     centre = (weight * tc[idx]).sum(axis=1) / np.where(ok, total, 1.0)
-    found = a + centre[:, None] * (b - a)
-    return np.asarray(found, dtype=np.float64), ok
+    return a + centre[:, None] * ab, ok
 
 
 def _to_normalized(cal: CameraCalibration | None, uv_px: F64) -> F64:
@@ -389,8 +467,8 @@ def _fit_lines(points: F64, edge: npt.NDArray[np.intp]) -> tuple[F64, F64, F64, 
 
     Returns centres (4, 2), unit directions (4, 2), each point's signed distance to its
     edge's line (M,) and which points were kept (M,); None if an edge keeps fewer than four.
-    Two rounds drop points further than three robust standard deviations (at least
-    0.15 px) from their line.
+    Up to two rounds drop points further than three robust standard deviations (at least
+    0.15 px) from their line; the rounds stop early once the kept points stop changing.
     """
     x, y = points[:, 0], points[:, 1]
     keep = np.ones(len(points), dtype=bool)
@@ -410,8 +488,11 @@ def _fit_lines(points: F64, edge: npt.NDArray[np.intp]) -> tuple[F64, F64, F64, 
         cos, sin = np.cos(angle), np.sin(angle)
         residual = dy * cos[edge] - dx * sin[edge]
         spread = 1.4826 * 1.25 * np.bincount(edge, w * np.abs(residual), 4) / count + 1e-3
+        kept = keep
         keep = np.abs(residual) < np.maximum(3.0 * spread, 0.15)[edge]
         centres, directions = np.column_stack([mx, my]), np.column_stack([cos, sin])
+        if np.array_equal(keep, kept):
+            break  # the same points again: another round would fit the same lines
     if np.bincount(edge, keep.astype(np.float64), 4).min() < 4:
         return None
     return centres, directions, residual, keep
@@ -419,10 +500,10 @@ def _fit_lines(points: F64, edge: npt.NDArray[np.intp]) -> tuple[F64, F64, F64, 
 
 def _intersections(centres: F64, directions: F64) -> F64 | None:
     """Corner k (4, 2) where edge k - 1 meets edge k; None if two adjacent edges are parallel."""
-    p, d = np.roll(centres, 1, axis=0), np.roll(directions, 1, axis=0)
+    p, d = centres[[3, 0, 1, 2]], directions[[3, 0, 1, 2]]
     q, e = centres, directions
     det = d[:, 1] * e[:, 0] - d[:, 0] * e[:, 1]
-    if np.abs(det).min() < 1e-6:
+    if float(np.abs(det).min()) < 1e-6:
         return None
     r = q - p
     s = (r[:, 1] * e[:, 0] - r[:, 0] * e[:, 1]) / det

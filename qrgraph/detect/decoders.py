@@ -1,12 +1,16 @@
 """QR decoders behind one interface: zxing-cpp, ZBar (pyzbar) and OpenCV.
 
 zxing-cpp is the fastest and finds the most codes (see ``docs/accuracy.md``), so it is the
-default: ``auto`` runs it twice, with its local-average binarizer and with a fixed threshold
-(about 2 ms for a 1280x720 frame together), and keeps every code either pass found. ``all``
-adds a ZBar pass (the founding paper's decoder, about 30 ms per frame) for the last few
-percent of small or oblique codes. ZBar needs the system library libzbar0; where it is
-missing, :func:`zbar_problem` says how to install it, ``zbar`` raises and ``all`` runs
-without it, with a warning.
+default: ``auto`` runs it with its local-average binarizer (about 1.2 ms for a 1280x720
+frame) and, only when that pass located a symbol it could not read, again with a fixed
+threshold (about 0.7 ms), keeping every code either pass found. On rendered frames 7 of
+the 8 codes that only the second pass reads were in a frame where the first had such an
+unread symbol, and 13-37% of frames needed the second pass. The two passes also
+cross-check each other (the detector rejects a symbol they read differently), now only in
+those frames. ``all`` always runs both zxing-cpp passes and adds a ZBar pass (the founding
+paper's decoder, about 30 ms per frame) for the last few percent of small or oblique
+codes. ZBar needs the system library libzbar0; where it is missing, :func:`zbar_problem`
+says how to install it, ``zbar`` raises and ``all`` runs without it, with a warning.
 
 Polygons are returned as the library gives them; putting corners into the TL, TR, BR, BL
 order of ``docs/conventions.md`` is the detector's job, not this module's.
@@ -112,6 +116,17 @@ def decode_zxing(gray: npt.NDArray[np.uint8], *, fixed_threshold: bool = False) 
     local-average binarizer for a fixed threshold. The outline is zxing-cpp's TL, TR, BR,
     BL, and ``modules`` comes from the decoded version.
     """
+    return _read_zxing(gray, fixed_threshold=fixed_threshold)[0]
+
+
+def _read_zxing(
+    gray: npt.NDArray[np.uint8], *, fixed_threshold: bool = False
+) -> tuple[list[RawCode], int]:
+    """:func:`decode_zxing`'s codes, and how many symbols zxing-cpp located but could not read.
+
+    The count comes from the same pass (``return_errors``, at no extra cost): a symbol whose
+    finder patterns were found but whose data failed its checks.
+    """
     import zxingcpp  # noqa: PLC0415 (heavy import, only where zxing-cpp is used)
 
     binarizer = (
@@ -124,9 +139,14 @@ def decode_zxing(gray: npt.NDArray[np.uint8], *, fixed_threshold: bool = False) 
         try_downscale=False,
         try_invert=False,
         binarizer=binarizer,
+        return_errors=True,
     )
     out = []
+    unread = 0
     for code in found:
+        if not code.valid:
+            unread += 1
+            continue
         p = code.position
         corners = (p.top_left, p.top_right, p.bottom_right, p.bottom_left)
         version = str(code.extra.get("Version", "")) if isinstance(code.extra, dict) else ""
@@ -138,7 +158,7 @@ def decode_zxing(gray: npt.NDArray[np.uint8], *, fixed_threshold: bool = False) 
                 modules=17 + 4 * int(version) if version.isdigit() else None,
             )
         )
-    return out
+    return out, unread
 
 
 def _same_code(a: RawCode, b: RawCode) -> bool:
@@ -176,7 +196,12 @@ def decode_passes(
     if decoder not in DECODERS:
         msg = f"unknown decoder {decoder!r}; expected one of {list(DECODERS)}"
         raise QrgraphError(msg)
-    passes = [decode_zxing(gray), decode_zxing(gray, fixed_threshold=True)]
+    first, unread = _read_zxing(gray)
+    if decoder == "auto" and unread == 0:
+        # every symbol the first pass located was read; the second binarizer then rarely
+        # adds a code (docs/accuracy.md, "Decoders on rendered frames")
+        return [first]
+    passes = [first, decode_zxing(gray, fixed_threshold=True)]
     if decoder == "all":
         if zbar_problem() is None:
             passes.append(decode_zbar(gray))

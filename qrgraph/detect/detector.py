@@ -10,8 +10,15 @@ payload rejection reason.
 :func:`detect_recording` streams a whole recording: image topics are decoded and detected,
 recorded AprilTag detection topics are converted as they are, and a :class:`DetectTally`
 counts frames, skipped frames with their reasons, codes, rejections and payload conflicts
-(one id carried by different payloads). :func:`run_detect` writes ``detections.csv`` and
-``detect_summary.json`` for ``qrgraph detect``.
+(one id carried by different payloads). :func:`detect_images` does the same for image files
+(``stamp_ns`` is the image's index, ``source`` its path). AprilTag and ArUco markers are
+detected too when ``tags`` names their dictionaries (:mod:`qrgraph.detect.tags`).
+
+:func:`run_detect` (``qrgraph detect``) writes ``detections.jsonl``
+(:mod:`qrgraph.detect.records`, one JSON object per detection) and its summary beside it.
+:func:`detect_cached` and :func:`cached_detections` keep each run in a cache
+(:mod:`qrgraph.detect.cache`), so that a re-run with the same inputs and settings reads it
+instead of detecting again.
 
 Quality: ``sigma_px`` is the standard deviation of each corner coordinate. For refined
 corners it comes from the scatter of the edge points about their fitted lines; a code whose
@@ -21,22 +28,29 @@ edges could not be fitted keeps the decoder's corners with a sigma of 0.75 modul
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import math
 import re
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import SimpleNamespace
-from typing import TYPE_CHECKING, Any, Final, NamedTuple
+from typing import TYPE_CHECKING, Any, Final, NamedTuple, TypeVar
 
 import numpy as np
 import numpy.typing as npt
 
 from qrgraph import __version__
+from qrgraph.detect.cache import (
+    CACHE_DIR_NAME,
+    cache_key,
+    calibration_json,
+    cameras_json,
+    files_fingerprint,
+    load_entry,
+    store_entry,
+)
 from qrgraph.detect.corners import (
     MIN_GRID_SCORE,
     MIN_PX_PER_MODULE,
@@ -57,12 +71,21 @@ from qrgraph.detect.decoders import (
     disagreements,
     merge_codes,
 )
+from qrgraph.detect.images import find_images, is_recording, read_gray
 from qrgraph.detect.payload import parse_payload
+from qrgraph.detect.records import (
+    DetectionRow,
+    Quality,
+    detections_jsonl,
+    payload_bytes,
+    payload_text,
+)
+from qrgraph.detect.tags import TAG_DICTIONARIES, detect_tags, tag_warnings
 from qrgraph.errors import OutputError, PayloadError, QrgraphError, RecordingError
 from qrgraph.types import Detection
 
 if TYPE_CHECKING:
-    from collections.abc import Callable, Iterator, Mapping, Sequence
+    from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
     from multiprocessing.pool import Pool
 
     from qrgraph.io.recording import RawMessage, Recording
@@ -73,20 +96,6 @@ F64 = npt.NDArray[np.float64]
 U8 = npt.NDArray[np.uint8]
 
 QR_FAMILY: Final = "qr"
-DETECTIONS_CSV: Final = "detections.csv"
-SUMMARY_JSON: Final = "detect_summary.json"
-CSV_COLUMNS: Final = (
-    "stamp_ns",
-    "camera",
-    "family",
-    "landmark_id",
-    "corner",
-    "u_px",
-    "v_px",
-    "sigma_px",
-    "decoder",
-)
-
 BORDER_MARGIN_PX: Final = 1.0
 """A corner closer than this to the image edge means the symbol may be cut off."""
 DECODER_OUTLINE_SLACK_PX: Final = 3.0
@@ -142,12 +151,22 @@ class Rejection(NamedTuple):
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class FrameResult:
-    """What one frame gave: detections, rejected codes and the number of codes decoded."""
+    """What one frame gave: detections, rejected codes and the number of codes decoded.
+
+    ``qualities`` holds, in the order of ``detections``, how each was measured (empty when
+    the caller made the result without them).
+    """
 
     detections: tuple[Detection, ...]
     rejections: tuple[Rejection, ...]
     codes_found: int
     unrefined: int = 0
+    qualities: tuple[Quality, ...] = ()
+
+    def rows(self) -> list[DetectionRow]:
+        """Each detection with its quality (``Quality(decoder=source)`` where unknown)."""
+        qualities = self.qualities or tuple(Quality(d.source) for d in self.detections)
+        return [DetectionRow(d, q) for d, q in zip(self.detections, qualities, strict=True)]
 
 
 def _decoded(gray: U8, decoder: DecoderName) -> tuple[list[RawCode], list[Rejection]]:
@@ -271,10 +290,18 @@ def _module_px(quad: OrderedQuad) -> float:
     return float(edges.min() / quad.modules)
 
 
+class _Measured(NamedTuple):
+    corners_px: F64
+    sigma_px: float
+    refined: bool
+    edge_rms_px: float | None
+    module_px: float
+
+
 def _measure(
     gray: U8, code: RawCode, calibration: CameraCalibration | None
-) -> tuple[F64, float, bool] | tuple[str, str]:
-    """``(corners_px, sigma_px, refined)`` of one decoded code, or ``(reason, detail)``."""
+) -> _Measured | tuple[str, str]:
+    """The corners of one decoded code and how well they are known, or ``(reason, detail)``."""
     quad = _ordered(gray, code)
     if not isinstance(quad, OrderedQuad):
         return quad
@@ -307,8 +334,17 @@ def _measure(
     if border is not None:
         return border
     if refined is None or not usable:
-        return quad.corners_px, fallback_sigma, False
-    return refined.corners_px, _sigma_px(refined.edge_rms_px, refined.edge_points), True
+        return _Measured(
+            quad.corners_px, fallback_sigma, refined=False, edge_rms_px=None, module_px=module_px
+        )
+    sigma_px = _sigma_px(refined.edge_rms_px, refined.edge_points)
+    return _Measured(
+        refined.corners_px,
+        sigma_px,
+        refined=True,
+        edge_rms_px=refined.edge_rms_px,
+        module_px=module_px,
+    )
 
 
 def detect_frame(
@@ -318,10 +354,13 @@ def detect_frame(
     camera: str,
     decoder: DecoderName = "auto",
     calibration: CameraCalibration | None = None,
+    tags: Sequence[str] = (),
 ) -> FrameResult:
-    """Detections and rejections of the QR codes in one grey image (H, W) uint8.
+    """Detections and rejections of the QR codes (and ``tags`` markers) in one grey image.
 
-    ``calibration``, when it matches the image size, lets the edge fits undistort. Never
+    ``gray`` is (H, W) uint8. ``calibration``, when it matches the image size, lets the edge
+    fits undistort. ``tags`` names AprilTag / ArUco dictionaries of
+    :data:`qrgraph.detect.tags.TAG_DICTIONARIES` to search as well (none by default). Never
     raises for bad data: every code that is not a detection is a :class:`Rejection`.
     """
     gray = np.ascontiguousarray(gray, dtype=np.uint8)
@@ -329,40 +368,58 @@ def detect_frame(
         calibration = None
     codes, rejections = _decoded(gray, decoder)
     detections: list[Detection] = []
+    qualities: list[Quality] = []
     unrefined = 0
     for code in codes:
         measured = _measure(gray, code, calibration)
-        if isinstance(measured[0], str):
+        if not isinstance(measured, _Measured):
             reason, detail = measured
-            rejections.append(
-                Rejection("quad", str(reason), str(detail), code.decoder, code.payload)
-            )
+            rejections.append(Rejection("quad", reason, detail, code.decoder, code.payload))
             continue
-        corners_px, sigma_px, refined = measured
         try:
             facts = parse_payload(code.payload)
         except PayloadError as err:
             reason = str(err).partition(": ")[0]
             rejections.append(Rejection("payload", reason, str(err), code.decoder, code.payload))
             continue
-        unrefined += not refined
+        unrefined += not measured.refined
         detections.append(
             Detection(
                 stamp_ns=stamp_ns,
                 camera=camera,
                 family=QR_FAMILY,
                 landmark_id=facts.landmark_id,
-                corners_px=np.asarray(corners_px, dtype=np.float64),
+                corners_px=np.asarray(measured.corners_px, dtype=np.float64),
                 payload=code.payload,
-                sigma_px=float(sigma_px),
+                sigma_px=float(measured.sigma_px),
                 source=code.decoder,
             )
+        )
+        qualities.append(
+            Quality(
+                decoder=code.decoder,
+                refined=measured.refined,
+                px_per_module=measured.module_px,
+                edge_rms_px=measured.edge_rms_px,
+            )
+        )
+    markers = detect_tags(gray, tags, stamp_ns=stamp_ns, camera=camera) if tags else []
+    for found in markers:
+        det = found.detection
+        border = _check_border(det.corners_px, (gray.shape[0], gray.shape[1]))
+        if border is not None:
+            rejections.append(Rejection("quad", *border, det.source, b""))
+            continue
+        detections.append(det)
+        qualities.append(
+            Quality(decoder=det.source, refined=True, px_per_module=found.px_per_module)
         )
     return FrameResult(
         detections=tuple(detections),
         rejections=tuple(rejections),
-        codes_found=len(codes),
+        codes_found=len(codes) + len(markers),
         unrefined=unrefined,
+        qualities=tuple(qualities),
     )
 
 
@@ -383,11 +440,13 @@ class PayloadConflict(NamedTuple):
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class DetectReport:
-    """Counts of a detection run over a recording.
+    """Counts of a detection run over a recording or a set of images.
 
     ``frames_skipped`` maps a reason (the error with its numbers replaced by ``N``) to a
     count, ``skipped_examples`` keeps the first few full messages. ``recorded_detections``
-    counts detections taken from recorded AprilTag topics.
+    counts detections taken from recorded AprilTag topics. ``cached`` says the detections
+    were read from the cache (:func:`detect_cached`); the counts are then those of the run
+    that filled it, and ``elapsed_s`` is this run's.
     """
 
     recording: str
@@ -406,13 +465,17 @@ class DetectReport:
     landmark_ids: tuple[str, ...]
     elapsed_s: float
     warnings: tuple[str, ...] = ()
+    tags: tuple[str, ...] = ()
+    cached: bool = False
 
     def to_json(self) -> dict[str, Any]:
-        """The report as JSON-ready data; payloads as text (undecodable bytes escaped)."""
+        """The report as JSON-ready data; payloads as text in a named encoding."""
         return {
             "recording": self.recording,
             "decoder": self.decoder,
+            "tags": list(self.tags),
             "qrgraph_version": __version__,
+            "cached": self.cached,
             "frames": self.frames,
             "frames_skipped": dict(self.frames_skipped),
             "skipped_examples": list(self.skipped_examples),
@@ -425,16 +488,8 @@ class DetectReport:
             "conflicts": [
                 {
                     "landmark_id": c.landmark_id,
-                    "first": {
-                        "payload": _text(c.first_payload),
-                        "stamp_ns": c.first_stamp_ns,
-                        "camera": c.first_camera,
-                    },
-                    "second": {
-                        "payload": _text(c.second_payload),
-                        "stamp_ns": c.second_stamp_ns,
-                        "camera": c.second_camera,
-                    },
+                    "first": _seen(c.first_payload, c.first_stamp_ns, c.first_camera),
+                    "second": _seen(c.second_payload, c.second_stamp_ns, c.second_camera),
                 }
                 for c in self.conflicts
             ],
@@ -444,6 +499,45 @@ class DetectReport:
             "warnings": list(self.warnings),
         }
 
+    @classmethod
+    def from_json(cls, obj: Mapping[str, Any]) -> DetectReport:
+        """The report back from :meth:`to_json` (raises KeyError / TypeError if malformed)."""
+
+        def payload(seen: Mapping[str, Any]) -> bytes:
+            return payload_bytes(seen["payload"], seen["payload_encoding"], "report")
+
+        return cls(
+            recording=str(obj["recording"]),
+            decoder=str(obj["decoder"]),
+            tags=tuple(obj["tags"]),
+            cached=bool(obj["cached"]),
+            frames=int(obj["frames"]),
+            frames_skipped=dict(obj["frames_skipped"]),
+            skipped_examples=tuple(obj["skipped_examples"]),
+            codes_found=int(obj["codes_found"]),
+            detections=int(obj["detections"]),
+            recorded_detections=int(obj["recorded_detections"]),
+            unrefined=int(obj["unrefined"]),
+            payload_rejections=dict(obj["payload_rejections"]),
+            quad_rejections=dict(obj["quad_rejections"]),
+            conflicts=tuple(
+                PayloadConflict(
+                    landmark_id=c["landmark_id"],
+                    first_payload=payload(c["first"]),
+                    first_stamp_ns=int(c["first"]["stamp_ns"]),
+                    first_camera=c["first"]["camera"],
+                    second_payload=payload(c["second"]),
+                    second_stamp_ns=int(c["second"]["stamp_ns"]),
+                    second_camera=c["second"]["camera"],
+                )
+                for c in obj["conflicts"]
+            ),
+            detections_by_camera=dict(obj["detections_by_camera"]),
+            landmark_ids=tuple(obj["landmark_ids"]),
+            elapsed_s=float(obj["elapsed_s"]),
+            warnings=tuple(obj["warnings"]),
+        )
+
     def summary(self) -> str:
         """A few lines for the terminal."""
         skipped = sum(self.frames_skipped.values())
@@ -452,6 +546,7 @@ class DetectReport:
                 f"frames: {self.frames} ({skipped} skipped), codes decoded: {self.codes_found},"
                 f" detections: {self.detections} ({self.recorded_detections} recorded,"
                 f" {self.unrefined} unrefined), landmarks: {len(self.landmark_ids)}"
+                + (" (from the cache)" if self.cached else "")
             ),
         ]
         for title, counts in (
@@ -469,6 +564,11 @@ class DetectReport:
         )
         lines.extend(f"warning: {w}" for w in self.warnings)
         return "\n".join(lines)
+
+
+def _seen(payload: bytes, stamp_ns: int, camera: str) -> dict[str, Any]:
+    text, encoding = payload_text(payload)
+    return {"payload": text, "payload_encoding": encoding, "stamp_ns": stamp_ns, "camera": camera}
 
 
 def _text(payload: bytes) -> str:
@@ -535,12 +635,15 @@ class DetectTally:
                 second_camera=det.camera,
             )
 
-    def report(self, recording: str, decoder: str, elapsed_s: float) -> DetectReport:
+    def report(
+        self, recording: str, decoder: str, elapsed_s: float, *, tags: Sequence[str] = ()
+    ) -> DetectReport:
         """The frozen counts."""
         ids = sorted({key.partition(":")[2] for key in self.payloads})
         return DetectReport(
             recording=recording,
             decoder=decoder,
+            tags=tuple(tags),
             frames=self.frames,
             frames_skipped=dict(self.frames_skipped),
             skipped_examples=tuple(self.skipped_examples),
@@ -558,6 +661,27 @@ class DetectTally:
         )
 
 
+@dataclass(frozen=True, slots=True, kw_only=True)
+class DetectSettings:
+    """What decides the detections besides the inputs: the QR decoder and tag dictionaries."""
+
+    decoder: DecoderName = "auto"
+    tags: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.decoder not in DECODERS:
+            msg = f"unknown decoder {self.decoder!r}; expected one of {list(DECODERS)}"
+            raise QrgraphError(msg)
+        unknown = [t for t in self.tags if t not in TAG_DICTIONARIES]
+        if unknown:
+            msg = f"unknown tag dictionaries {unknown}; expected some of {list(TAG_DICTIONARIES)}"
+            raise QrgraphError(msg)
+
+    def to_json(self) -> dict[str, Any]:
+        """The settings as plain data (for the cache key)."""
+        return {"decoder": self.decoder, "tags": list(self.tags)}
+
+
 def detect_recording(
     recording: Recording,
     layout: SessionLayout,
@@ -566,12 +690,14 @@ def detect_recording(
     tally: DetectTally | None = None,
     on_frame: Callable[[], None] | None = None,
     workers: int = 1,
+    tags: Sequence[str] = (),
 ) -> Iterator[Detection]:
     """Stream the detections of every camera of ``layout``, in log-time order.
 
-    A camera with an image topic has its images decoded and detected; a camera with only a
-    recorded detection topic (``apriltag_msgs/AprilTagDetectionArray``) has those converted
-    by :func:`qrgraph.io.ros.detections_from_apriltag`. Frames that cannot be used (corrupt
+    A camera with an image topic has its images decoded and detected (QR codes, and the
+    markers of the ``tags`` dictionaries); a camera with only a recorded detection topic
+    (``apriltag_msgs/AprilTagDetectionArray``) has those converted by
+    :func:`qrgraph.io.ros.detections_from_apriltag`. Frames that cannot be used (corrupt
     image, bad header) are counted in ``tally`` with their reason and skipped. ``on_frame``
     is called once per message read (for a progress bar). With ``workers`` > 1, images are
     decoded and detected by that many processes, :data:`BATCH_PER_WORKER` frames each at a
@@ -579,33 +705,72 @@ def detect_recording(
     spawned, so a script that asks for them must guard its entry point with
     ``if __name__ == "__main__":`` (the ``qrgraph`` console script does).
     """
+    for row in detect_recording_rows(
+        recording,
+        layout,
+        decoder=decoder,
+        tally=tally,
+        on_frame=on_frame,
+        workers=workers,
+        tags=tags,
+    ):
+        yield row.detection
+
+
+def detect_recording_rows(
+    recording: Recording,
+    layout: SessionLayout,
+    *,
+    decoder: DecoderName = "auto",
+    tally: DetectTally | None = None,
+    on_frame: Callable[[], None] | None = None,
+    workers: int = 1,
+    tags: Sequence[str] = (),
+) -> Iterator[DetectionRow]:
+    """:func:`detect_recording`, with how each detection was measured."""
     tally = DetectTally() if tally is None else tally
     images, recorded = _topics(layout)
     if not images and not recorded:
         tally.warnings.append(f"{recording.path} has no image or detection topic to read")
         return
-    messages = recording.messages([*images, *recorded])
+    settings = DetectSettings(decoder=decoder, tags=tuple(tags))
+
+    def run(pool: Pool | None, batch: list[RawMessage]) -> Iterator[DetectionRow]:
+        return _run_batch(pool, batch, images, recorded, settings, tally)
+
+    yield from _batched(recording.messages([*images, *recorded]), run, workers, on_frame)
+
+
+BATCH_PER_WORKER: Final = 16
+_T = TypeVar("_T")
+_R = TypeVar("_R")
+
+
+def _batched(
+    items: Iterable[_T],
+    run: Callable[[Pool | None, list[_T]], Iterator[_R]],
+    workers: int,
+    on_frame: Callable[[], None] | None,
+) -> Iterator[_R]:
+    """``run`` over ``items`` one at a time, or in batches over a pool of ``workers``."""
     if workers <= 1:
-        for message in messages:
+        for item in items:
             if on_frame is not None:
                 on_frame()
-            yield from _run_batch(None, [message], images, recorded, decoder, tally)
+            yield from run(None, [item])
         return
     import multiprocessing  # noqa: PLC0415
 
     with multiprocessing.get_context("spawn").Pool(workers) as pool:
-        batch: list[RawMessage] = []
-        for message in messages:
+        batch: list[_T] = []
+        for item in items:
             if on_frame is not None:
                 on_frame()
-            batch.append(message)
+            batch.append(item)
             if len(batch) >= BATCH_PER_WORKER * workers:
-                yield from _run_batch(pool, batch, images, recorded, decoder, tally)
+                yield from run(pool, batch)
                 batch = []
-        yield from _run_batch(pool, batch, images, recorded, decoder, tally)
-
-
-BATCH_PER_WORKER: Final = 16
+        yield from run(pool, batch)
 
 
 def _topics(layout: SessionLayout) -> tuple[dict[str, Camera], dict[str, Camera]]:
@@ -628,7 +793,7 @@ class _Job(NamedTuple):
     fields: dict[str, Any]
     camera: str
     calibration: CameraCalibration | None
-    decoder: DecoderName
+    settings: DetectSettings
 
 
 _IMAGE_FIELDS: Final = (
@@ -655,7 +820,7 @@ def _plain(value: object) -> object:
     return SimpleNamespace(**{name: _plain(getattr(value, name)) for name in slots})
 
 
-def _job(message: RawMessage, camera: Camera, decoder: DecoderName) -> _Job:
+def _job(message: RawMessage, camera: Camera, settings: DetectSettings) -> _Job:
     fields = {
         name: _plain(getattr(message.message, name))
         for name in _IMAGE_FIELDS
@@ -670,7 +835,7 @@ def _job(message: RawMessage, camera: Camera, decoder: DecoderName) -> _Job:
         fields=fields,
         camera=camera.name,
         calibration=camera.calibration,
-        decoder=decoder,
+        settings=settings,
     )
 
 
@@ -688,17 +853,18 @@ def _run_job(job: _Job) -> FrameResult | str:
         gray,
         stamp_ns=stamp_ns,
         camera=job.camera,
-        decoder=job.decoder,
+        decoder=job.settings.decoder,
         calibration=job.calibration,
+        tags=job.settings.tags,
     )
 
 
-def _tallied(result: FrameResult | str, tally: DetectTally) -> tuple[Detection, ...]:
+def _tallied(result: FrameResult | str, tally: DetectTally) -> list[DetectionRow]:
     if isinstance(result, str):
         tally.skip(RecordingError(result))
-        return ()
+        return []
     tally.add_frame(result)
-    return result.detections
+    return result.rows()
 
 
 def _run_batch(  # noqa: PLR0917 - internal helper of detect_recording
@@ -706,10 +872,10 @@ def _run_batch(  # noqa: PLR0917 - internal helper of detect_recording
     batch: list[RawMessage],
     images: Mapping[str, Camera],
     recorded: Mapping[str, Camera],
-    decoder: DecoderName,
+    settings: DetectSettings,
     tally: DetectTally,
-) -> Iterator[Detection]:
-    jobs = [_job(m, images[m.topic], decoder) for m in batch if m.topic not in recorded]
+) -> Iterator[DetectionRow]:
+    jobs = [_job(m, images[m.topic], settings) for m in batch if m.topic not in recorded]
     if pool is None:
         results = iter([_run_job(job) for job in jobs])
     else:
@@ -721,7 +887,7 @@ def _run_batch(  # noqa: PLR0917 - internal helper of detect_recording
             yield from _tallied(next(results), tally)
 
 
-def _recorded(message: RawMessage, camera: Camera, tally: DetectTally) -> list[Detection]:
+def _recorded(message: RawMessage, camera: Camera, tally: DetectTally) -> list[DetectionRow]:
     from qrgraph.io.ros import detections_from_apriltag  # noqa: PLC0415
 
     try:
@@ -732,87 +898,275 @@ def _recorded(message: RawMessage, camera: Camera, tally: DetectTally) -> list[D
     tally.frames += 1
     for det in found:
         tally.add_detection(det, recorded=True)
-    return found
+    return [DetectionRow(det, Quality(decoder=det.source)) for det in found]
 
 
-def detections_csv(detections: Sequence[Detection]) -> str:
-    """CSV text of detections: one row per corner, columns :data:`CSV_COLUMNS`."""
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(CSV_COLUMNS)
-    for det in detections:
-        for corner, (u, v) in enumerate(det.corners_px):
-            writer.writerow(
-                [
-                    det.stamp_ns,
-                    det.camera,
-                    det.family,
-                    det.landmark_id,
-                    corner,
-                    f"{u:.4f}",
-                    f"{v:.4f}",
-                    f"{det.sigma_px:.4f}",
-                    det.source,
-                ]
-            )
-    return buffer.getvalue()
+# --------------------------------------------------------------------------- image files
 
 
-def read_detections_csv(path: Path) -> list[Detection]:
-    """Detections back from a ``detections.csv`` written by :func:`run_detect`.
+IMAGE_CAMERA: Final = "image"
+"""Camera name of detections made on image files."""
 
-    Payloads are not stored in the CSV, so ``payload`` is None.
+
+class _ImageJob(NamedTuple):
+    stamp_ns: int
+    path: str
+    calibration: CameraCalibration | None
+    settings: DetectSettings
+
+
+def _run_image_job(job: _ImageJob) -> tuple[FrameResult | str, tuple[int, int] | None]:
+    """Detections of one image file (and its size), or the reason it cannot be used."""
+    try:
+        gray = read_gray(Path(job.path))
+    except QrgraphError as err:
+        return str(err), None
+    result = detect_frame(
+        gray,
+        stamp_ns=job.stamp_ns,
+        camera=IMAGE_CAMERA,
+        decoder=job.settings.decoder,
+        calibration=job.calibration,
+        tags=job.settings.tags,
+    )
+    rows = result.rows()
+    return FrameResult(
+        detections=tuple(replace(r.detection, source=job.path) for r in rows),
+        rejections=result.rejections,
+        codes_found=result.codes_found,
+        unrefined=result.unrefined,
+        qualities=tuple(r.quality for r in rows),
+    ), (gray.shape[0], gray.shape[1])
+
+
+def detect_images(
+    paths: Sequence[Path],
+    *,
+    settings: DetectSettings | None = None,
+    calibration: CameraCalibration | None = None,
+    tally: DetectTally | None = None,
+    on_frame: Callable[[], None] | None = None,
+    workers: int = 1,
+) -> Iterator[DetectionRow]:
+    """Detections of image files, in order.
+
+    ``stamp_ns`` is the image's index in ``paths``, ``camera`` is :data:`IMAGE_CAMERA` and
+    ``source`` the image's path (the decoder is in the row's quality).
+
+    Without ``calibration`` (or for an image of another size) the corners are measured in
+    the distorted image: the edge fits assume straight edges, and ``tally`` says so in a
+    warning. An image that cannot be read is a skipped frame.
     """
-    path = Path(path)
-    with path.open(newline="", encoding="utf-8") as stream:
-        rows = list(csv.reader(stream))
-    if not rows or tuple(rows[0]) != CSV_COLUMNS:
-        msg = f"{path}: header is {rows[0] if rows else []}, expected {list(CSV_COLUMNS)}"
-        raise OutputError(msg)
-    out: list[Detection] = []
-    body = rows[1:]
-    if len(body) % 4:
-        msg = f"{path}: {len(body)} corner rows, expected a multiple of 4"
-        raise OutputError(msg)
-    for i in range(0, len(body), 4):
-        group = body[i : i + 4]
-        first = group[0]
-        if [int(r[4]) for r in group] != [0, 1, 2, 3] or any(r[:4] != first[:4] for r in group):
-            msg = f"{path}: rows {i + 2} to {i + 5} are not corners 0..3 of one detection"
-            raise OutputError(msg)
-        out.append(
-            Detection(
-                stamp_ns=int(first[0]),
-                camera=first[1],
-                family=first[2],
-                landmark_id=first[3],
-                corners_px=np.array([[float(r[5]), float(r[6])] for r in group]),
-                sigma_px=float(first[7]),
-                source=first[8],
+    settings = DetectSettings() if settings is None else settings
+    tally = DetectTally() if tally is None else tally
+    mismatched: list[str] = []
+
+    def run(pool: Pool | None, batch: list[_ImageJob]) -> Iterator[DetectionRow]:
+        if pool is None:
+            results = [_run_image_job(job) for job in batch]
+        else:
+            results = pool.map(_run_image_job, batch, chunksize=max(1, len(batch) // 8))
+        for job, (result, shape) in zip(batch, results, strict=True):
+            size = None if calibration is None else (calibration.height_px, calibration.width_px)
+            if shape is not None and size is not None and shape != size:
+                mismatched.append(f"{job.path} ({shape[1]}x{shape[0]})")
+            yield from _tallied(result, tally)
+
+    jobs = (_ImageJob(i, str(p), calibration, settings) for i, p in enumerate(paths))
+    yield from _batched(jobs, run, workers, on_frame)
+    if calibration is None:
+        tally.warnings.append(
+            "no calibration given: corners are measured in the distorted images (not"
+            " undistorted); give one with --camera-info FILE"
+        )
+    elif mismatched:
+        tally.warnings.append(
+            f"the calibration is {calibration.width_px}x{calibration.height_px} but"
+            f" {len(mismatched)} images are not, and their corners were not undistorted;"
+            f" first: {mismatched[0]}"
+        )
+
+
+# --------------------------------------------------------------------------- runs and cache
+
+
+DETECTIONS_JSONL: Final = "detections.jsonl"
+SUMMARY_SUFFIX: Final = ".summary.json"
+
+
+def detect_outputs(out: Path) -> tuple[Path, Path]:
+    """The detections file and its summary for ``--out``.
+
+    A path ending in ``.jsonl`` is the detections file, and its summary is beside it
+    (``detections.jsonl`` -> ``detections.summary.json``). A folder, or a path without a
+    suffix, holds ``detections.jsonl`` and ``detections.summary.json``.
+    """
+    out = Path(out)
+    if out.suffix == ".jsonl":
+        return out, out.with_name(out.stem + SUMMARY_SUFFIX)
+    if out.is_dir() or not out.suffix:
+        jsonl = out / DETECTIONS_JSONL
+        return jsonl, jsonl.with_name(jsonl.stem + SUMMARY_SUFFIX)
+    msg = f"--out {out} must be a .jsonl file or a folder, found suffix {out.suffix!r}"
+    raise OutputError(msg)
+
+
+class DetectRun(NamedTuple):
+    """The rows of a detection run and its report."""
+
+    rows: list[DetectionRow]
+    report: DetectReport
+
+
+def _through_cache(
+    material: Mapping[str, Any],
+    cache_dir: Path | None,
+    detect: Callable[[], DetectRun],
+) -> DetectRun:
+    started = time.perf_counter()
+    key = cache_key(material) if cache_dir is not None else ""
+    if cache_dir is not None:
+        entry = load_entry(cache_dir, key)
+        if entry is not None:
+            rows, data = entry
+            try:
+                report = DetectReport.from_json(data)
+            except (KeyError, TypeError, ValueError, QrgraphError):
+                pass
+            else:
+                elapsed = time.perf_counter() - started
+                return DetectRun(rows, replace(report, cached=True, elapsed_s=elapsed))
+    run = detect()
+    if cache_dir is not None:
+        store_entry(cache_dir, key, run.rows, run.report.to_json())
+    return run
+
+
+def detect_cached(
+    recording: Recording,
+    layout: SessionLayout,
+    settings: DetectSettings,
+    cache_dir: Path | None,
+    *,
+    workers: int = 1,
+    on_frame: Callable[[], None] | None = None,
+) -> DetectRun:
+    """:func:`detect_recording_rows` over a whole recording, through the cache in ``cache_dir``.
+
+    The cache key (:mod:`qrgraph.detect.cache`) covers the recording's files (path, size,
+    modification time), the cameras of ``layout`` (topics, calibrations), ``settings`` and
+    the detection code; a hit returns the stored rows and report (``report.cached``).
+    ``cache_dir`` None detects without the cache.
+    """
+    material = {
+        "inputs": files_fingerprint(recording.files),
+        "cameras": cameras_json(layout.cameras),
+        "settings": settings.to_json(),
+    }
+
+    def detect() -> DetectRun:
+        started = time.perf_counter()
+        tally = DetectTally(
+            warnings=[*recording.warnings, *layout.warnings, *tag_warnings(settings.tags)]
+        )
+        rows = list(
+            detect_recording_rows(
+                recording,
+                layout,
+                decoder=settings.decoder,
+                tally=tally,
+                on_frame=on_frame,
+                workers=workers,
+                tags=settings.tags,
             )
         )
-    return out
+        elapsed = time.perf_counter() - started
+        return DetectRun(
+            rows, tally.report(str(recording.path), settings.decoder, elapsed, tags=settings.tags)
+        )
+
+    return _through_cache(material, cache_dir, detect)
+
+
+def cached_detections(
+    recording: Recording,
+    layout: SessionLayout,
+    settings: DetectSettings | None = None,
+    cache_dir: Path | None = None,
+    *,
+    workers: int = 1,
+) -> list[Detection]:
+    """The detections of a recording, from the cache in ``cache_dir`` when it has them.
+
+    The solver's entry point: the same detections as :func:`detect_recording`, detected once
+    per recording, cameras and settings (see :func:`detect_cached`).
+    """
+    settings = DetectSettings() if settings is None else settings
+    run = detect_cached(recording, layout, settings, cache_dir, workers=workers)
+    return [row.detection for row in run.rows]
+
+
+def _images_cached(
+    label: str,
+    paths: Sequence[Path],
+    calibration: CameraCalibration | None,
+    settings: DetectSettings,
+    cache_dir: Path | None,
+    *,
+    workers: int,
+    on_frame: Callable[[], None] | None,
+) -> DetectRun:
+    material = {
+        "inputs": files_fingerprint(paths),
+        "cameras": [{"name": IMAGE_CAMERA, "calibration": calibration_json(calibration)}],
+        "settings": settings.to_json(),
+    }
+
+    def detect() -> DetectRun:
+        started = time.perf_counter()
+        tally = DetectTally(warnings=tag_warnings(settings.tags))
+        rows = list(
+            detect_images(
+                paths,
+                settings=settings,
+                calibration=calibration,
+                tally=tally,
+                on_frame=on_frame,
+                workers=workers,
+            )
+        )
+        elapsed = time.perf_counter() - started
+        return DetectRun(rows, tally.report(label, settings.decoder, elapsed, tags=settings.tags))
+
+    return _through_cache(material, cache_dir, detect)
 
 
 def run_detect(
-    recording_path: Path,
-    out_dir: Path,
+    inputs: Path | Sequence[Path],
+    out: Path,
     *,
     decoder: DecoderName = "auto",
+    tags: Sequence[str] = (),
     image_topics: Sequence[str] | None = None,
     info_topics: Sequence[str] | Mapping[str, str] | None = None,
     detection_topics: Sequence[str] | None = None,
+    calibrations: Mapping[str, CameraCalibration] | None = None,
     force: bool = False,
     progress: bool | None = None,
     workers: int = 1,
+    cache: bool = True,
 ) -> DetectReport:
-    """Detect every code of a recording into ``out_dir``; the library side of ``qrgraph detect``.
+    """Detect every code of a recording, or of image files, into ``out``; ``qrgraph detect``.
 
-    Writes ``out_dir/detections.csv`` (:func:`detections_csv`) and
-    ``out_dir/detect_summary.json`` (:meth:`DetectReport.to_json`) atomically. Raises
-    :class:`~qrgraph.errors.OutputError` if they exist and ``force`` is False. ``progress``
-    is tqdm's ``disable`` inverted: None shows a bar only on a terminal. ``workers``
-    processes detect in parallel (see :func:`detect_recording`).
+    ``inputs`` is one recording (an ``.mcap`` file or a rosbag2 folder) or image files and
+    folders (:func:`qrgraph.detect.images.find_images`). ``out`` is a ``.jsonl`` path or a
+    folder (:func:`detect_outputs`); the detections file and its summary
+    (:meth:`DetectReport.to_json`) are written atomically. Raises
+    :class:`~qrgraph.errors.OutputError` if they exist and ``force`` is False.
+    ``calibrations`` replaces cameras' calibrations (for images, the one given is used).
+    With ``cache``, runs are cached in ``.qrgraph-cache/`` beside the outputs (see
+    :func:`detect_cached`). ``progress`` is tqdm's ``disable`` inverted: None shows a bar
+    only on a terminal. ``workers`` processes detect in parallel.
     """
     from tqdm import tqdm  # noqa: PLC0415
 
@@ -820,41 +1174,69 @@ def run_detect(
     from qrgraph.io.recording import open_recording  # noqa: PLC0415
     from qrgraph.io.session import discover  # noqa: PLC0415
 
-    if decoder not in DECODERS:
-        msg = f"unknown decoder {decoder!r}; expected one of {list(DECODERS)}"
-        raise QrgraphError(msg)
-    out_dir = Path(out_dir)
-    outputs = [out_dir / DETECTIONS_CSV, out_dir / SUMMARY_JSON]
-    existing = [p.name for p in outputs if p.exists()]
+    settings = DetectSettings(decoder=decoder, tags=tuple(tags))
+    jsonl_path, summary_path = detect_outputs(out)
+    existing = [p.name for p in (jsonl_path, summary_path) if p.exists()]
     if existing and not force:
-        msg = f"{out_dir} already holds {existing}; pass force=True (--force) to overwrite them"
+        msg = (
+            f"{jsonl_path.parent} already holds {existing}; pass force=True (--force) to"
+            " overwrite them"
+        )
         raise OutputError(msg)
-    started = time.perf_counter()
-    recording = open_recording(Path(recording_path))
-    layout = discover(
-        recording,
-        image_topics=image_topics,
-        info_topics=info_topics,
-        detection_topics=detection_topics,
-    )
-    topics = [c.image_topic or c.detection_topic for c in layout.cameras]
-    total = sum(recording.topics[t].message_count for t in topics if t is not None)
-    tally = DetectTally(warnings=[*recording.warnings, *layout.warnings])
-    with tqdm(
-        total=total, unit="frame", desc="detect", disable=None if progress is None else not progress
-    ) as bar:
-        detections = list(
-            detect_recording(
+    paths = [Path(inputs)] if isinstance(inputs, str | Path) else [Path(p) for p in inputs]
+    if not paths:
+        msg = "nothing to detect in: give one recording, or image files and folders"
+        raise QrgraphError(msg)
+    cache_dir = jsonl_path.parent / CACHE_DIR_NAME if cache else None
+    disable = None if progress is None else not progress
+    if len(paths) == 1 and is_recording(paths[0]):
+        recording = open_recording(paths[0])
+        layout = discover(
+            recording,
+            image_topics=image_topics,
+            info_topics=info_topics,
+            detection_topics=detection_topics,
+            calibrations=calibrations,
+        )
+        topics = [c.image_topic or c.detection_topic for c in layout.cameras]
+        total = sum(recording.topics[t].message_count for t in topics if t is not None)
+        with tqdm(total=total, unit="frame", desc="detect", disable=disable) as bar:
+            run = detect_cached(
                 recording,
                 layout,
-                decoder=decoder,
-                tally=tally,
-                on_frame=lambda: bar.update(1),
+                settings,
+                cache_dir,
                 workers=workers,
+                on_frame=lambda: bar.update(1),
             )
-        )
-    report = tally.report(str(recording.path), decoder, time.perf_counter() - started)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out_dir / DETECTIONS_CSV, detections_csv(detections))
-    atomic_write_text(out_dir / SUMMARY_JSON, json.dumps(report.to_json(), indent=2) + "\n")
-    return report
+    else:
+        if any(is_recording(p) for p in paths):
+            msg = f"give one recording or only images, not both: {[str(p) for p in paths]}"
+            raise QrgraphError(msg)
+        images = find_images(paths)
+        calibration = _one_calibration(calibrations)
+        with tqdm(total=len(images), unit="image", desc="detect", disable=disable) as bar:
+            run = _images_cached(
+                ", ".join(str(p) for p in paths),
+                images,
+                calibration,
+                settings,
+                cache_dir,
+                workers=workers,
+                on_frame=lambda: bar.update(1),
+            )
+    jsonl_path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(jsonl_path, detections_jsonl(run.rows))
+    atomic_write_text(summary_path, json.dumps(run.report.to_json(), indent=2) + "\n")
+    return run.report
+
+
+def _one_calibration(
+    calibrations: Mapping[str, CameraCalibration] | None,
+) -> CameraCalibration | None:
+    if not calibrations:
+        return None
+    if len(calibrations) > 1:
+        msg = f"images take one calibration (--camera-info FILE), found {sorted(calibrations)}"
+        raise QrgraphError(msg)
+    return next(iter(calibrations.values()))

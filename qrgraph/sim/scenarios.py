@@ -26,10 +26,11 @@ from qrgraph.sim.scene import (
     camera_mount,
     make_calibration,
     make_landmark,
+    shift_payload,
 )
 
 if TYPE_CHECKING:
-    from collections.abc import Callable
+    from collections.abc import Callable, Mapping, Sequence
 
 
 DEFAULT_START_STAMP_NS: Final = 1_700_000_000_000_000_000
@@ -90,6 +91,25 @@ def _require_unique(scenario: str, what: str, values: list[str]) -> None:
             msg = f"scenario {scenario!r}: {what} {value!r} appears more than once"
             raise SimulationError(msg)
         seen.add(value)
+
+
+def _moved(
+    scenario: str,
+    landmarks: Sequence[LandmarkSpec],
+    moved_labels: Mapping[str, Sequence[float]] | None,
+) -> tuple[LandmarkSpec, ...]:
+    """``landmarks`` with the payloads of ``moved_labels`` (id -> offset (3,) m) shifted."""
+    if not moved_labels:
+        return tuple(landmarks)
+    ids = [lm.landmark_id for lm in landmarks]
+    unknown = sorted(set(moved_labels) - set(ids))
+    if unknown:
+        msg = f"scenario {scenario!r} has no landmark(s) {unknown} to move; it has {ids}"
+        raise SimulationError(msg)
+    return tuple(
+        shift_payload(lm, moved_labels[lm.landmark_id]) if lm.landmark_id in moved_labels else lm
+        for lm in landmarks
+    )
 
 
 def _render(jpeg_quality: int, supersampling: int) -> RenderSettings:
@@ -168,11 +188,13 @@ def demo_scenario(
     supersampling: int = 3,
     speed_m_s: float = 0.45,
     localization: bool = True,
+    moved_labels: Mapping[str, Sequence[float]] | None = None,
 ) -> Scenario:
     """A 4.5 m x 3.6 m room, one loop, one forward camera, eight wall codes.
 
     Every payload format appears twice; codes, lens and path are sized so that most frames
-    hold a code at >= 3 px per module.
+    hold a code at >= 3 px per module. ``moved_labels`` (id -> offset (3,) m) prints those
+    labels' positions off by the offset (see :func:`qrgraph.sim.scene.shift_payload`).
     """
     room = _demo_room()
     camera = CameraSpec(
@@ -194,7 +216,7 @@ def demo_scenario(
         name="demo",
         description="room loop, forward camera, eight wall codes of every payload format",
         room=room,
-        landmarks=_demo_landmarks(room),
+        landmarks=_moved("demo", _demo_landmarks(room), moved_labels),
         rig=(camera,),
         path=_demo_path(speed_m_s),
         duration_s=duration_s,
@@ -213,11 +235,13 @@ def corridor_scenario(
     supersampling: int = 3,
     speed_m_s: float = 0.8,
     localization: bool = True,
+    moved_labels: Mapping[str, Sequence[float]] | None = None,
 ) -> Scenario:
     """A 16 m x 2 m corridor driven out and back.
 
     The camera looks left (65 degrees off the heading), so it sees one wall going out and
-    the other coming back. Rational-polynomial lens.
+    the other coming back. Rational-polynomial lens. ``moved_labels`` as in
+    :func:`demo_scenario`.
     """
     room = Room(x_min_m=0.0, x_max_m=16.0, y_min_m=0.0, y_max_m=2.0, height_m=2.5)
     formats: tuple[PayloadFormat, ...] = ("json", "paper", "text", "json_nosize")
@@ -269,7 +293,7 @@ def corridor_scenario(
         name="corridor",
         description="corridor out and back, left-looking camera, codes on both walls",
         room=room,
-        landmarks=tuple(landmarks),
+        landmarks=_moved("corridor", landmarks, moved_labels),
         rig=(camera,),
         path=PathSpec(waypoints_xy=waypoints, speed_m_s=speed_m_s, lookahead_m=0.5),
         duration_s=duration_s,

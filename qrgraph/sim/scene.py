@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Final, Literal
 
 import numpy as np
@@ -90,7 +90,9 @@ class LandmarkSpec:
     ``T_map_landmark`` (4, 4) is the landmark frame (origin at the symbol centre, z out of the
     face) in map; ``size_m`` the symbol edge without quiet zone; ``payload`` the encoded text,
     which the reader turns into ``landmark_id``. ``quiet_zone_modules`` of white surround the
-    symbol, and the label paper extends ``margin_modules`` beyond that.
+    symbol, and the label paper extends ``margin_modules`` beyond that. ``payload_offset_m``
+    (3,) is how far the printed position is off the true one (a moved or misprinted label,
+    see :func:`shift_payload`); zero for a correct label.
     """
 
     landmark_id: str
@@ -102,6 +104,7 @@ class LandmarkSpec:
     payload_format: PayloadFormat
     quiet_zone_modules: int = 4
     margin_modules: float = 1.0
+    payload_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
         if self.T_map_landmark.shape != (4, 4):
@@ -218,6 +221,33 @@ def make_landmark(
         yaw_rad=yaw_rad,
         payload=payload,
         payload_format=payload_format,
+    )
+
+
+def shift_payload(spec: LandmarkSpec, offset_m: npt.ArrayLike) -> LandmarkSpec:
+    """``spec`` with its printed position off by ``offset_m`` (3,) in map: a moved label.
+
+    The label stays where it is (its truth and its image do not change); only the payload
+    text says it is at ``position_m + offset_m``. Text payloads carry no position and are
+    refused.
+    """
+    offset = np.asarray(offset_m, dtype=np.float64).reshape(3)
+    if spec.payload_format == "text":
+        msg = f"landmark {spec.landmark_id!r} has a text payload, which holds no position to shift"
+        raise SimulationError(msg)
+    landmark_id, payload = format_payload(
+        int(spec.landmark_id),
+        spec.payload_format,
+        mount=spec.mount,
+        position_m=spec.position_m + offset,
+        yaw_rad=spec.yaw_rad,
+        size_m=spec.size_m,
+    )
+    return replace(
+        spec,
+        landmark_id=landmark_id,
+        payload=payload,
+        payload_offset_m=(float(offset[0]), float(offset[1]), float(offset[2])),
     )
 
 

@@ -172,3 +172,31 @@ def test_order_corners_never_fails_on_noise(quad, seed):
     if result is not None:
         assert result.corners_px.shape == (4, 2)
         assert signed_area2(result.corners_px) > 0
+
+
+def _format_distance_by_loops(grid: np.ndarray) -> int:
+    """ISO/IEC 18004 format-information cells read one by one (the reference)."""
+    n = grid.shape[0]
+    first = [(8, c) for c in range(6)] + [(8, 7), (8, 8), (7, 8)]
+    first += [(r, 8) for r in range(5, -1, -1)]
+    second = [(n - 1 - i, 8) for i in range(7)] + [(8, n - 8 + i) for i in range(8)]
+    words = [int("".join(str(int(grid[r, c])) for r, c in cells), 2) for cells in (first, second)]
+    return min(
+        (w ^ words[0]).bit_count() + (w ^ words[1]).bit_count()
+        for w in corners._FORMAT_WORDS.tolist()
+    )
+
+
+@settings(max_examples=40, deadline=None)
+@given(version=st.integers(1, 10), seed=st.integers(0, 2**16), k=st.integers(0, 3))
+def test_vectorised_grid_reads_match_cell_by_cell_reads(version, seed, k):
+    """The precomputed index tables read the same format information and fixed-pattern
+    score as indexing the rotated grid directly."""
+    n = 17 + 4 * version
+    grid = np.random.default_rng(seed).random((n, n)) < 0.5
+    assert corners._format_distance(grid) == _format_distance_by_loops(grid)
+    dark, known = corners._pattern(n)
+    cells, expected = corners._rotated_pattern(n)
+    turned = np.rot90(grid, k)
+    direct = np.mean(turned[known] == dark[known])
+    assert np.mean(grid.reshape(-1)[cells[k]] == expected[k]) == pytest.approx(direct)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import cv2
+import numpy as np
 import pytest
 
 from qrgraph.detect.decoders import (
@@ -15,6 +16,8 @@ from qrgraph.detect.decoders import (
     decode_zxing,
     zbar_problem,
 )
+
+from .conftest import Code, code_pose, render_frame
 
 PHOTOS = Path(__file__).parents[1] / "data" / "qr_photos"
 
@@ -77,3 +80,33 @@ def test_merged_passes_keep_each_symbol_once() -> None:
     merged = decode(gray, "all")
     assert len(merged) == max(len(found) for found in passes) == 4
     assert len({code.payload for code in merged}) == 4
+
+
+def _damaged(image: np.ndarray, outline: np.ndarray, fraction: float) -> np.ndarray:
+    """``image`` with a square of random 4 px blocks over the middle ``fraction`` of a code."""
+    rng = np.random.default_rng(0)
+    centre = outline.mean(axis=0)
+    half = 0.5 * fraction * float(np.ptp(outline, axis=0).max())
+    (u0, v0), (u1, v1) = (centre - half).astype(int), (centre + half).astype(int)
+    blocks = rng.integers(0, 2, ((v1 - v0) // 4 + 1, (u1 - u0) // 4 + 1)) * 200 + 20
+    out = image.copy()
+    out[v0:v1, u0:u1] = np.kron(blocks, np.ones((4, 4)))[: v1 - v0, : u1 - u0]
+    return out
+
+
+def test_auto_runs_the_second_binarizer_only_for_an_unread_symbol() -> None:
+    """The fixed-threshold pass runs when the first pass located a symbol it could not
+    read, and not when it read every symbol it located."""
+    frame = render_frame(
+        [Code("LM-12", 0.1, code_pose(roll_deg=20, yaw_deg=10, t=(0.0, 0.0, 0.3)))], seed=1
+    )
+    passes = decode_passes(frame.image, "auto")
+    assert [len(found) for found in passes] == [1]
+    assert decode(frame.image, "auto")[0].payload == b"LM-12"
+    assert len(decode_passes(frame.image, "all")) == 3  # 'all' always runs every pass
+    outline = frame.views[0].corners_px
+    damaged = [_damaged(frame.image, outline, f) for f in (0.3, 0.35, 0.4, 0.45)]
+    unread = [d for d in damaged if not decode_zxing(d)]
+    assert unread, "no damage made the code unreadable"
+    # the data is destroyed, the finder patterns are not: zxing-cpp locates the symbol
+    assert any(len(decode_passes(d, "auto")) == 2 for d in unread)

@@ -10,15 +10,12 @@ import numpy as np
 import pytest
 
 from qrgraph.detect.detector import (
-    CSV_COLUMNS,
     CUT_BY_BORDER,
-    DETECTIONS_CSV,
-    SUMMARY_JSON,
     detect_frame,
     detect_recording,
-    read_detections_csv,
     run_detect,
 )
+from qrgraph.detect.records import read_detections_jsonl
 from qrgraph.errors import OutputError, QrgraphError
 from qrgraph.io.recording import open_recording
 from qrgraph.io.ros import detections_from_apriltag
@@ -145,23 +142,25 @@ def test_recording_streams_detections_and_counts_everything(tmp_path):
     }
     assert report.landmark_ids == ("42", "7", "8")
 
-    rows = (tmp_path / "out" / DETECTIONS_CSV).read_text().splitlines()
-    assert rows[0] == ",".join(CSV_COLUMNS)
-    assert len(rows) == 1 + 4 * 4
-    back = read_detections_csv(tmp_path / "out" / DETECTIONS_CSV)
+    jsonl = tmp_path / "out" / "detections.jsonl"
+    lines = [json.loads(line) for line in jsonl.read_text().splitlines()]
+    assert len(lines) == 4
+    assert sorted(line["stamp_ns"] for line in lines) == [T0, T0, T0 + 5, T0 + 100]
+    assert {line["family"] for line in lines} == {"qr", "apriltag"}
+    back = read_detections_jsonl(jsonl)
     tags = [d for d in back if d.family == "apriltag"]
     assert [(d.camera, d.landmark_id) for d in tags] == [("cam1", "42")]
     assert tags[0].corners_px.tolist() == [[10, 10], [30, 10], [30, 30], [10, 30]]
-    summary = json.loads((tmp_path / "out" / SUMMARY_JSON).read_text())
+    summary = json.loads((tmp_path / "out" / "detections.summary.json").read_text())
     assert summary["payload_rejections"] == {"size out of range": 1}
     assert summary["conflicts"][0]["landmark_id"] == "7"
     assert summary["decoder"] == "auto"
 
-    with pytest.raises(OutputError, match=r"already holds \['detections.csv', 'detect_summary"):
+    with pytest.raises(OutputError, match=r"already holds \['detections.jsonl', 'detections.summ"):
         run_detect(path, tmp_path / "out", progress=False)
     again = run_detect(path, tmp_path / "out", force=True, decoder="zbar", progress=False)
     assert again.detections == 4
-    assert {d.source for d in read_detections_csv(tmp_path / "out" / DETECTIONS_CSV)} == {
+    assert {d.source for d in read_detections_jsonl(jsonl)} == {
         "zbar",
         "apriltag_msgs:36h11",
     }
@@ -172,8 +171,8 @@ def test_two_workers_give_the_same_output(tmp_path):
     _write_session(path)
     one = run_detect(path, tmp_path / "one", progress=False)
     two = run_detect(path, tmp_path / "two", progress=False, workers=2)
-    assert (tmp_path / "one" / DETECTIONS_CSV).read_bytes() == (
-        tmp_path / "two" / DETECTIONS_CSV
+    assert (tmp_path / "one" / "detections.jsonl").read_bytes() == (
+        tmp_path / "two" / "detections.jsonl"
     ).read_bytes()
     assert one.frames_skipped == two.frames_skipped
     assert one.payload_rejections == two.payload_rejections

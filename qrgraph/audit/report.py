@@ -1,0 +1,311 @@
+"""The audit's self-contained ``report.html``: verdict, tables and matplotlib plots.
+
+The plots are PNGs embedded as base64 ``data:`` URIs, so the file opens offline with no
+other files and no scripts.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import math
+from typing import TYPE_CHECKING, Any, Final
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+
+    from qrgraph.audit.health import CornerResiduals, OnlineComparison
+    from qrgraph.types import Trajectory
+
+NS_PER_S: Final = 1_000_000_000
+BAD_FLAGS: Final = ("moved", "size_mismatch", "high_residual")
+
+_CSS: Final = """
+body{font-family:system-ui,sans-serif;margin:2em;max-width:1200px;color:#222}
+h1{margin-bottom:0.2em} .ok{background:#dff3df;border-left:6px solid #2a8a2a}
+.bad{background:#fbe3e3;border-left:6px solid #c22}
+.verdict{padding:0.8em 1.2em;margin:1em 0;font-size:1.1em}
+table{border-collapse:collapse;margin:0.5em 0 1.5em} td,th{border:1px solid #ccc;padding:3px 8px}
+th{background:#f3f3f3} tr.flagged{background:#fff0f0} .flag{display:inline-block;
+padding:0 6px;margin:1px;border-radius:4px;background:#eee;font-size:0.9em}
+.flag-moved,.flag-size_mismatch,.flag-high_residual{background:#c22;color:#fff}
+.plots{display:flex;flex-wrap:wrap;gap:1em} figure{margin:0} img{max-width:580px;
+border:1px solid #ddd} figcaption{font-size:0.9em;color:#555}
+"""
+
+
+def _png(fig: Figure) -> str:
+    """The figure as a base64 PNG data URI (the figure is closed)."""
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=90, bbox_inches="tight")
+    plt.close(fig)
+    return "data:image/png;base64," + base64.b64encode(buffer.getvalue()).decode("ascii")
+
+
+def _figure() -> tuple[Figure, Axes]:
+    import matplotlib as mpl  # noqa: PLC0415
+
+    mpl.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    return fig, ax
+
+
+def plot_map(
+    landmarks: Sequence[dict[str, Any]],
+    refined: Trajectory,
+    online: Sequence[OnlineComparison],
+    coverage: dict[str, Any],
+) -> str:
+    """Top view: landmarks (flagged ones red, with their stated position), trajectories."""
+    fig, ax = _figure()
+    p = refined.positions_xyz
+    ax.plot(p[:, 0], p[:, 1], "-", color="#1f5fbf", lw=1.6, label="refined (qrgraph)")
+    for o in online:
+        ax.plot(
+            o.positions_xyz[:, 0],
+            o.positions_xyz[:, 1],
+            "-",
+            lw=0.9,
+            alpha=0.8,
+            color="#e08a00",
+            label=f"online {o.topic}",
+        )
+    for gap in coverage.get("gaps", []):
+        a, b = gap.get("from_position_m"), gap.get("to_position_m")
+        if a is not None and b is not None:
+            ax.plot([a[0], b[0]], [a[1], b[1]], ":", color="#c22", lw=2.5)
+    for lm in landmarks:
+        moved = "moved" in lm["flags"] and lm.get("images_position_m")
+        pos = (
+            lm.get("images_position_m")
+            if moved
+            else lm.get("refined_position_m") or lm.get("stated_position_m")
+        )
+        if pos is None or pos[0] is None or pos[1] is None:
+            continue
+        bad = any(f in BAD_FLAGS for f in lm["flags"])
+        color = "#c22" if bad else ("#999" if lm["flags"] else "#2a8a2a")
+        ax.plot(pos[0], pos[1], "s", color=color, ms=7)
+        ax.annotate(str(lm["id"]), (pos[0], pos[1]), textcoords="offset points", xytext=(4, 4))
+        stated = lm.get("stated_position_m")
+        if moved and stated and stated[0] is not None and stated[1] is not None:
+            ax.annotate(
+                "",
+                xy=(stated[0], stated[1]),
+                xytext=(pos[0], pos[1]),
+                arrowprops={"arrowstyle": "->", "color": "#c22"},
+            )
+            ax.plot(stated[0], stated[1], "x", color="#c22", ms=8, label=f"label {lm['id']} says")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("map x (m)")
+    ax.set_ylabel("map y (m)")
+    ax.set_title("Map: landmarks (red = flagged) and trajectories; dotted = no code in view")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="best")
+    return _png(fig)
+
+
+def plot_online_error(online: Sequence[OnlineComparison]) -> str:
+    """Online position error over time (and heading error on a second axis)."""
+    fig, ax = _figure()
+    t0 = min((int(o.stamps_ns[0]) for o in online if o.stamps_ns.size), default=0)
+    for o in online:
+        t = (o.stamps_ns - t0) / NS_PER_S
+        ax.plot(t, o.errors_m, "-", lw=1.2, label=f"{o.topic} position")
+        for s in o.worst_segments:
+            ax.axvspan(
+                (s.start_ns - t0) / NS_PER_S, (s.end_ns - t0) / NS_PER_S, color="#c22", alpha=0.1
+            )
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("position error (m)")
+    ax.grid(alpha=0.3)
+    if online:
+        twin = ax.twinx()
+        for o in online:
+            twin.plot(
+                (o.stamps_ns - t0) / NS_PER_S,
+                np.abs(o.heading_errors_deg),
+                ":",
+                lw=0.8,
+                color="#777",
+            )
+        twin.set_ylabel("|heading error| (deg, dotted)")
+        ax.legend(fontsize=8, loc="upper left")
+    else:
+        ax.text(0.5, 0.5, "no online pose stream", ha="center", transform=ax.transAxes)
+    ax.set_title("Online localization error against the refined trajectory")
+    return _png(fig)
+
+
+def plot_landmark_residuals(landmarks: Sequence[dict[str, Any]], threshold_px: float) -> str:
+    """RMS reprojection error per landmark, flagged ones red."""
+    fig, ax = _figure()
+    seen = [lm for lm in landmarks if lm.get("reprojection_rms_px") is not None]
+    names = [str(lm["id"]) for lm in seen]
+    values = [float(lm["reprojection_rms_px"]) for lm in seen]
+    colors = ["#c22" if any(f in BAD_FLAGS for f in lm["flags"]) else "#1f5fbf" for lm in seen]
+    ax.bar(range(len(values)), values, color=colors)
+    ax.set_xticks(range(len(values)), names, rotation=45 if len(names) > 10 else 0)
+    ax.axhline(threshold_px, color="#c22", ls="--", lw=1, label=f"high_residual {threshold_px} px")
+    ax.set_ylabel("RMS reprojection error (px)")
+    ax.set_xlabel("landmark")
+    ax.set_title("Residuals per landmark (red = flagged)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3, axis="y")
+    return _png(fig)
+
+
+def plot_corner_histogram(residuals: CornerResiduals) -> str:
+    """Histogram of corner residual lengths."""
+    fig, ax = _figure()
+    mag = residuals.magnitude_px.reshape(-1)
+    if mag.size:
+        top = max(float(np.percentile(mag, 99.5)), 0.5)
+        ax.hist(np.clip(mag, 0, top), bins=40, color="#1f5fbf")
+        ax.axvline(float(np.median(mag)), color="k", ls="--", lw=1, label="median")
+        ax.legend(fontsize=8)
+    ax.set_xlabel("corner residual (px)")
+    ax.set_ylabel("corners")
+    ax.set_title(f"Corner residuals ({mag.size} corners)")
+    ax.grid(alpha=0.3)
+    return _png(fig)
+
+
+def _fmt(value: Any, digits: int = 3) -> str:  # noqa: ANN401
+    if value is None:
+        return "-"
+    if isinstance(value, list):
+        return "(" + ", ".join(_fmt(v, digits) for v in value) + ")"
+    if isinstance(value, float):
+        return "-" if not math.isfinite(value) else f"{value:.{digits}f}"
+    return html.escape(str(value))
+
+
+def _landmark_rows(landmarks: Sequence[dict[str, Any]]) -> str:
+    rows = []
+    for lm in landmarks:
+        flags = "".join(
+            f'<span class="flag flag-{html.escape(f)}">{html.escape(f)}</span>' for f in lm["flags"]
+        )
+        cls = ' class="flagged"' if any(f in BAD_FLAGS for f in lm["flags"]) else ""
+        rows.append(
+            f'<tr{cls} data-landmark="{html.escape(str(lm["id"]))}"><td>{_fmt(lm["id"])}</td>'
+            f"<td>{flags or 'ok'}</td><td>{_fmt(lm.get('source'))}</td>"
+            f"<td>{_fmt(lm.get('observations'))}</td>"
+            f"<td>{_fmt(lm.get('reprojection_rms_px'), 2)}</td>"
+            f"<td>{_fmt(lm.get('moved_distance_m'))}</td><td>{_fmt(lm.get('moved_nsigma'), 1)}</td>"
+            f"<td>{_fmt(lm.get('stated_size_m'))}</td><td>{_fmt(lm.get('images_size_m'))}</td>"
+            f"<td>{_fmt(lm.get('view_spread_deg'), 0)}</td>"
+            f"<td>{html.escape('; '.join(lm.get('notes', [])))}</td></tr>"
+        )
+    return "".join(rows)
+
+
+def _online_rows(online: Sequence[dict[str, Any]]) -> str:
+    rows = []
+    for o in online:
+        worst = "; ".join(
+            f"{s['duration_s']:.1f} s, RMS {s['rms_m']:.3f} m, max {s['max_m']:.3f} m"
+            for s in o["worst_segments"]
+        )
+        rows.append(
+            f"<tr><td>{_fmt(o['topic'])}</td><td>{_fmt(o['compared_count'])}</td>"
+            f"<td>{_fmt(o['position_rmse_m'])}</td><td>{_fmt(o['position_max_m'])}</td>"
+            f"<td>{_fmt(o['heading_rmse_deg'], 2)}</td><td>{html.escape(worst)}</td></tr>"
+        )
+    return "".join(rows)
+
+
+def _data_items(document: dict[str, Any]) -> str:
+    data = document["data_problems"]
+    items = [f"Recording damage: {html.escape(data['damage_summary'])}"]
+    items.extend(html.escape(f) for f in data["timing"]["findings"])
+    skipped = data.get("detection", {}).get("frames_skipped") or {}
+    items.append(f"Frames skipped by the detector: {html.escape(str(skipped or 'none'))}")
+    items.append(
+        f"Rejected payloads: {len(data['rejected_payloads'])}; rejected detections:"
+        f" {len(data['rejected_detections'])}; odometry jumps: {len(data['odometry_jumps'])}"
+    )
+    for cam, calib in data["calibration"].items():
+        items.append(
+            f"Camera {html.escape(cam)}: corner residual median centre"
+            f" {_fmt(calib.get('inner_median_px'), 2)} px, border"
+            f" {_fmt(calib.get('outer_median_px'), 2)} px"
+            + (" — <b>calibration suspect</b>" if calib["suspect"] else "")
+        )
+    items.extend(html.escape(f"warning: {w}") for w in data["warnings"])
+    return "".join(f"<li>{i}</li>" for i in items)
+
+
+def write_report(
+    document: dict[str, Any],
+    refined: Trajectory,
+    online: Sequence[OnlineComparison],
+    residuals: CornerResiduals,
+    solution: Any,  # noqa: ANN401, ARG001 - kept for future plots of the solution
+) -> str:
+    """The text of ``report.html`` for an audit ``document``."""
+    landmarks = document["landmarks"]
+    verdict = document["verdict"]
+    threshold = float(document["settings"]["high_residual_px"])
+    plots = [
+        ("map", plot_map(landmarks, refined, online, document["coverage"]), "Map"),
+        ("online-error", plot_online_error(online), "Online error over time"),
+        ("landmark-residuals", plot_landmark_residuals(landmarks, threshold), "Residuals"),
+        ("corner-histogram", plot_corner_histogram(residuals), "Corner residuals"),
+    ]
+    figures = "".join(
+        f'<figure><img id="plot-{name}" alt="{html.escape(caption)}" src="{uri}">'
+        f"<figcaption>{html.escape(caption)}</figcaption></figure>"
+        for name, uri, caption in plots
+    )
+    cls = "ok" if verdict["healthy"] else "bad"
+    headline = (
+        "Healthy: nothing needs attention"
+        if verdict["healthy"]
+        else f"Needs attention: {len(verdict['reasons'])} finding(s)"
+    )
+    reasons = "".join(f"<li>{html.escape(r)}</li>" for r in verdict["reasons"])
+    cov = document["coverage"]
+    gaps = "".join(
+        f"<tr><td>{(g['start_ns'] - cov_start) / NS_PER_S:.1f}</td><td>{g['duration_s']:.1f}</td>"
+        f"<td>{g['frames_without_code']}</td><td>{_fmt(g.get('from_position_m'))}</td>"
+        f"<td>{_fmt(g.get('to_position_m'))}</td></tr>"
+        for cov_start in [cov.get("first_frame_ns", 0)]
+        for g in cov.get("gaps", [])
+    )
+    return f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>qrgraph audit</title>
+<style>{_CSS}</style></head><body>
+<h1>qrgraph deployment audit</h1>
+<p>{html.escape(document["recording"])} — frame {html.escape(str(document["frame"]))}</p>
+<div id="verdict" class="verdict {cls}"><b>{html.escape(headline)}</b><ul>{reasons}</ul></div>
+<div class="plots">{figures}</div>
+<h2>Online localization</h2>
+<table id="online"><tr><th>topic</th><th>poses compared</th><th>RMSE (m)</th><th>max (m)</th>
+<th>heading RMSE (deg)</th><th>worst segments</th></tr>{_online_rows(document["online"])}</table>
+<h2>Landmarks</h2>
+<table id="landmarks"><tr><th>id</th><th>flags</th><th>source</th><th>views</th>
+<th>RMS (px)</th><th>label vs images (m)</th><th>sigmas</th><th>printed size (m)</th>
+<th>images' size (m)</th><th>view spread (deg)</th><th>notes</th></tr>
+{_landmark_rows(landmarks)}</table>
+<h2>Coverage</h2>
+<p>{cov.get("frames_with_code", 0)} of {cov.get("frames", 0)} frames had a code in view;
+{_fmt(cov.get("time_without_code_s"), 1)} s without a code
+(gaps over {_fmt(cov.get("min_gap_s"), 1)} s),
+longest {_fmt(cov.get("longest_gap_s"), 1)} s.</p>
+<table id="coverage"><tr><th>start (s from first frame)</th><th>duration (s)</th><th>frames</th>
+<th>from (m)</th><th>to (m)</th></tr>{gaps}</table>
+<h2>Data problems</h2><ul id="data-problems">{_data_items(document)}</ul>
+</body></html>
+"""

@@ -1,0 +1,537 @@
+"""``qrgraph audit``: refine a recording, then audit the deployment it shows.
+
+The chain: open the recording and detect once; :func:`qrgraph.refine.refine` on those
+detections (writing its usual outputs); rebuild the same graph problem and re-solve it
+without each landmark's payload/map prior (leave-one-out), so that the images' own view of
+the landmark can be compared with what its label says; compare the online pose streams; and
+write ``audit.json`` and ``report.html`` atomically.
+
+Why leave-one-out: refine's priors pull every landmark toward its printed position (with a
+robust loss), so the refined landmark of a moved label sits between the two; the
+leave-one-out estimate is placed by the other landmarks and odometry alone.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING, Any, Final, NamedTuple
+
+import numpy as np
+
+from qrgraph.audit.health import (
+    AuditSettings,
+    LandmarkEvidence,
+    LandmarkHealth,
+    calibration_suspicion,
+    compare_online,
+    corner_residuals,
+    coverage_gaps,
+    landmark_health,
+    moved_test,
+    odometry_jumps,
+)
+from qrgraph.errors import GraphError, OutputError, QrgraphError
+from qrgraph.geometry import BASE_FRAME, MAP_FRAME, matrix_to_quat_xyzw
+from qrgraph.pipeline import SessionInputs, check_outputs, open_session
+from qrgraph.types import Trajectory
+
+if TYPE_CHECKING:
+    from collections.abc import Iterable
+    from pathlib import Path
+
+    from qrgraph.audit.health import CornerResiduals, OnlineComparison
+    from qrgraph.refine import DetectionSource, RefineOptions, RefineResult
+    from qrgraph.types import Detection, LandmarkMap
+
+AUDIT_OUTPUTS: Final = ("audit.json", "report.html")
+HEALTHY_ONLINE_RMSE_M: Final = 0.10
+"""Online RMSE above which the verdict asks for attention."""
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class AuditOptions:
+    """Options of :func:`audit`: refine's, the thresholds, and the leave-one-out budget.
+
+    Landmarks are re-solved without their prior when there are at most ``leave_one_out_max``
+    of them; beyond that only those whose refined position is off their prior by more than
+    half of ``settings.moved_min_m`` (or flagged by the solver) are.
+    """
+
+    refine: RefineOptions | None = None
+    settings: AuditSettings = field(default_factory=AuditSettings)
+    leave_one_out_max: int = 60
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class AuditResult:
+    """The refine result, the audit document and every file written."""
+
+    refine: RefineResult
+    document: dict[str, Any]
+    written: tuple[Path, ...]
+    residuals: CornerResiduals
+    online: tuple[OnlineComparison, ...]
+
+
+def _detect(recording: Any, layout: Any) -> tuple[list[Detection], dict[str, Any]]:  # noqa: ANN401
+    """Detections of the front end and its tally (skipped frames, rejected payloads)."""
+    try:
+        from qrgraph.detect.detector import DetectTally, detect_recording  # noqa: PLC0415
+    except ImportError:
+        from qrgraph.refine import recorded_detections  # noqa: PLC0415
+
+        return recorded_detections(recording, layout), {"note": "detection front end missing"}
+    tally = DetectTally()
+    dets = list(detect_recording(recording, layout, tally=tally))
+    return dets, {
+        "frames": tally.frames,
+        "frames_skipped": dict(tally.frames_skipped),
+        "skipped_examples": list(tally.skipped_examples),
+        "payload_rejections": dict(tally.payload_rejections),
+        "quad_rejections": dict(tally.quad_rejections),
+        "warnings": list(tally.warnings),
+    }
+
+
+def _stated(prior: Any) -> tuple[Any, Any]:  # noqa: ANN401
+    """Stated position (3,) and 1-sigma (3,) of a prior, or (None, None)."""
+    if prior is None:
+        return None, None
+    if prior.T_map_landmark is not None:
+        sig = prior.pose_sigmas
+        s = np.full(3, 0.0 if sig is None else float(np.max(sig[3:])))
+        return np.asarray(prior.T_map_landmark[:3, 3], dtype=np.float64), s
+    if prior.position_sigmas_m is not None and np.any(np.isfinite(prior.position_sigmas_m)):
+        axes = np.isfinite(prior.position_sigmas_m)
+        p = np.where(axes, prior.position_m, np.nan)
+        return p, np.asarray(prior.position_sigmas_m, dtype=np.float64)
+    return None, None
+
+
+def _without(problem: Any, ids: Iterable[str], *, drop: str) -> Any:  # noqa: ANN401
+    """``problem`` without the position priors (or the sizes) of landmarks ``ids``."""
+    from qrgraph.graph.observations import LandmarkPrior  # noqa: PLC0415
+
+    priors = dict(problem.priors)
+    for lid in ids:
+        prior = priors[lid]
+        if drop == "position":
+            # Keep the stated orientation: a moved label is usually still upright and facing
+            # the same way, and the orientation prior decouples the position from the yaw.
+            R, sigma = prior.R_map_landmark, prior.rotation_sigma_rad
+            if prior.T_map_landmark is not None:
+                R = prior.T_map_landmark[:3, :3]
+                sigma = None if prior.pose_sigmas is None else float(np.max(prior.pose_sigmas[:3]))
+            priors[lid] = LandmarkPrior(
+                landmark_id=lid,
+                source=prior.source,
+                size_m=prior.size_m,
+                R_map_landmark=R,
+                rotation_sigma_rad=sigma if R is not None else None,
+                robust=prior.robust,
+            )
+        else:
+            priors[lid] = replace(prior, size_m=None)
+    return replace(problem, priors=priors)
+
+
+def _leave_one_out(
+    problem: Any,  # noqa: ANN401
+    j: int,
+    settings: Any,  # noqa: ANN401
+    *,
+    drop: str,
+    moved: Iterable[str] = (),
+) -> tuple[Any, str | None]:
+    """Re-solve without landmark ``j``'s position prior (``drop='position'``) or size.
+
+    The position priors of the labels already found ``moved`` are left out too.
+    """
+    from qrgraph.graph.solve import solve  # noqa: PLC0415
+
+    lid = problem.landmark_ids[j]
+    reduced = _without(problem, [m for m in moved if m != lid], drop="position")
+    try:
+        solution = solve(_without(reduced, [lid], drop=drop), settings)
+    except GraphError as err:
+        return None, f"without its {drop} prior the images cannot place it: {err}"
+    if solution.anchor is not None:
+        return None, f"without its {drop} prior no landmark fixes the map frame"
+    return solution, None
+
+
+class _Free(NamedTuple):
+    position_m: Any
+    sigma_m: float | None
+
+
+def _free_positions(
+    problem: Any,  # noqa: ANN401
+    candidates: list[int],
+    solve_settings: Any,  # noqa: ANN401
+    settings: AuditSettings,
+    notes: dict[str, list[str]],
+) -> tuple[dict[str, _Free], list[str]]:
+    """Leave-one-out positions of ``candidates``, finding moved labels one at a time.
+
+    A moved label's prior also biases the others' leave-one-out estimates, so the most
+    significant offender is set aside (its prior dropped) and the rest re-solved, until none
+    exceeds the thresholds (at most a third of the candidates).
+    """
+    moved: list[str] = []
+    found: dict[str, _Free] = {}
+    for _ in range(max(1, len(candidates) // 3 + 1)):
+        results: dict[str, _Free] = {}
+        worst: tuple[float, str] | None = None
+        for j in candidates:
+            lid = problem.landmark_ids[j]
+            if lid in moved:
+                continue
+            loo, why = _leave_one_out(problem, j, solve_settings, drop="position", moved=moved)
+            if loo is None:
+                notes.setdefault(lid, []).append(str(why))
+                continue
+            sig = float(loo.position_sigma_m[j])
+            free = _Free(loo.T_map_landmark[j][:3, 3].copy(), sig if math.isfinite(sig) else None)
+            results[lid] = free
+            stated, stated_sig = _stated(problem.priors[lid])
+            test = moved_test(stated, stated_sig, free.position_m, free.sigma_m)
+            if test.exceeds(settings) and (worst is None or test.nsigma > worst[0]):
+                worst = (test.nsigma, lid)
+        found.update(results)
+        if worst is None or len(moved) >= len(candidates) // 3:
+            break
+        moved.append(worst[1])
+    for lid, text in list(notes.items()):
+        notes[lid] = list(dict.fromkeys(text))
+    return found, moved
+
+
+def _view_dirs(problem: Any, solution: Any, j: int) -> Any:  # noqa: ANN401
+    """Unit vectors (V, 3), landmark frame, from landmark ``j`` to each camera that saw it."""
+    T_l = solution.T_map_landmark[j]
+    out = []
+    for d in np.flatnonzero(problem.det_landmark == j):
+        det = problem.detections[int(d)]
+        T_map_cam = (
+            solution.T_map_base[problem.det_frame[d]] @ problem.cameras[det.camera].T_base_cam
+        )
+        v = T_l[:3, :3].T @ (T_map_cam[:3, 3] - T_l[:3, 3])
+        out.append(v / max(float(np.linalg.norm(v)), 1e-12))
+    return np.array(out).reshape(-1, 3)
+
+
+def _suspicious(problem: Any, solution: Any, j: int, settings: AuditSettings) -> bool:  # noqa: ANN401
+    stated, _ = _stated(problem.priors.get(problem.landmark_ids[j]))
+    if stated is None:
+        return False
+    axes = np.isfinite(stated)
+    off = float(np.linalg.norm((solution.T_map_landmark[j][:3, 3] - np.nan_to_num(stated))[axes]))
+    return off > settings.moved_min_m / 2 or "payload_conflict" in solution.flags[j]
+
+
+def landmark_evidence(
+    problem: Any,  # noqa: ANN401
+    solution: Any,  # noqa: ANN401
+    solve_settings: Any,  # noqa: ANN401
+    options: AuditOptions,
+    landmark_map: LandmarkMap | None,
+) -> tuple[list[LandmarkEvidence], list[str]]:
+    """:class:`LandmarkEvidence` of every landmark (leave-one-out re-solves), moved labels."""
+    out: list[LandmarkEvidence] = []
+    every = problem.n_landmarks <= options.leave_one_out_max
+    candidates = [
+        j
+        for j, lid in enumerate(problem.landmark_ids)
+        if _stated(problem.priors.get(lid))[0] is not None
+        and (every or _suspicious(problem, solution, j, options.settings))
+    ]
+    all_notes: dict[str, list[str]] = {}
+    free, moved = _free_positions(problem, candidates, solve_settings, options.settings, all_notes)
+    for j, lid in enumerate(problem.landmark_ids):
+        prior = problem.priors.get(lid)
+        stated, stated_sig = _stated(prior)
+        notes = all_notes.get(lid, [])
+        free_size = free_size_sig = None
+        if prior is not None and prior.size_m is not None and (every or lid in free):
+            loo, why = _leave_one_out(problem, j, solve_settings, drop="size", moved=moved)
+            if loo is None:
+                notes.append(str(why))
+            else:
+                free_size = float(loo.size_m[j])
+                s = float(loo.size_sigma_m[j])
+                free_size_sig = s if math.isfinite(s) else None
+        free_p = free[lid].position_m if lid in free else None
+        free_sig = free[lid].sigma_m if lid in free else None
+        out.append(
+            LandmarkEvidence(
+                landmark_id=lid,
+                source=None if prior is None else prior.source,
+                stated_position_m=stated,
+                stated_sigma_m=stated_sig,
+                stated_size_m=None if prior is None else prior.size_m,
+                refined_position_m=solution.T_map_landmark[j][:3, 3].copy(),
+                refined_sigma_m=float(solution.position_sigma_m[j]),
+                refined_size_m=float(solution.size_m[j]),
+                observations=int(solution.observations[j]),
+                reprojection_rms_px=float(solution.reprojection_rms_px[j]),
+                free_position_m=free_p,
+                free_sigma_m=free_sig,
+                free_size_m=free_size,
+                free_size_sigma_m=free_size_sig,
+                view_dirs_landmark=_view_dirs(problem, solution, j),
+                solver_flags=tuple(solution.flags[j]),
+                notes=tuple(notes),
+            )
+        )
+    if landmark_map is not None:
+        seen = set(problem.landmark_ids)
+        for lm in landmark_map.landmarks:
+            if lm.landmark_id in seen or lm.landmark_id in landmark_map.ignore_ids:
+                continue
+            out.append(
+                LandmarkEvidence(
+                    landmark_id=lm.landmark_id,
+                    source="map",
+                    stated_position_m=lm.position_m,
+                    stated_sigma_m=None,
+                    stated_size_m=lm.size_m,
+                    refined_position_m=None,
+                    refined_sigma_m=None,
+                    refined_size_m=None,
+                    observations=0,
+                    reprojection_rms_px=None,
+                )
+            )
+    return out, moved
+
+
+def _residuals(problem: Any, solution: Any) -> CornerResiduals:  # noqa: ANN401
+    index = {lid: j for j, lid in enumerate(solution.landmark_ids)}
+    dets = [(d.landmark_id, d.camera, d.corners_px) for d in problem.detections]
+    T_map_cam = np.stack(
+        [
+            solution.T_map_base[problem.det_frame[d]]
+            @ problem.cameras[problem.detections[d].camera].T_base_cam
+            for d in range(len(problem.detections))
+        ]
+    ).reshape(-1, 4, 4)
+    return corner_residuals(
+        dets,
+        T_map_cam,
+        {lid: solution.T_map_landmark[j] for lid, j in index.items()},
+        {lid: float(solution.size_m[j]) for lid, j in index.items()},
+        {name: cam.calibration for name, cam in problem.cameras.items()},
+    )
+
+
+def _image_stamps(recording: Any, layout: Any) -> Any:  # noqa: ANN401
+    """Header stamps (N,) of every camera frame (images, or recorded detections)."""
+    from qrgraph.io.timing import header_stamp_ns  # noqa: PLC0415
+
+    topics = [c.image_topic or c.detection_topic for c in layout.cameras]
+    topics = [t for t in topics if t]
+    stamps = [header_stamp_ns(m.data) for m in recording.raw_messages(topics)] if topics else []
+    return np.array(sorted(s for s in stamps if s is not None), dtype=np.int64)
+
+
+def _trajectory(solution: Any) -> Trajectory:  # noqa: ANN401
+    """The refined ``T_map_base`` as a :class:`Trajectory`."""
+    return Trajectory(
+        frame_id=MAP_FRAME,
+        child_frame_id=BASE_FRAME,
+        stamps_ns=solution.frame_stamps_ns,
+        positions_xyz=solution.T_map_base[:, :3, 3].copy(),
+        orientations_quat_xyzw=np.stack(
+            [matrix_to_quat_xyzw(T[:3, :3]) for T in solution.T_map_base]
+        ),
+    )
+
+
+def _online(
+    recording: Any,  # noqa: ANN401
+    layout: Any,  # noqa: ANN401
+    refined: Trajectory,
+    odometry: Trajectory | None,
+    settings: AuditSettings,
+) -> tuple[list[OnlineComparison], list[str]]:
+    """Every online pose topic of ``layout`` against the refined trajectory."""
+    from qrgraph.io.ros import read_pose_stream  # noqa: PLC0415
+
+    online, notes = [], []
+    for topic in layout.online_topics:
+        try:
+            stream = read_pose_stream(recording, topic, child_frame_id=layout.base_frame)
+        except QrgraphError as err:
+            notes.append(f"{topic}: {err}")
+            continue
+        if stream.frame_id != MAP_FRAME:
+            notes.append(
+                f"{topic} is in frame {stream.frame_id!r}, not {MAP_FRAME!r}; compared as if"
+                " it were"
+            )
+        online.append(compare_online(topic, stream, refined, odometry=odometry, settings=settings))
+    return online, notes
+
+
+def _calibration(residuals: CornerResiduals, cameras: list[str]) -> dict[str, Any]:
+    """:func:`calibration_suspicion` of each camera's corner residuals."""
+    out = {}
+    names = np.array(residuals.cameras)
+    for cam in cameras:
+        mask = names == cam
+        sub = replace(
+            residuals,
+            landmark_ids=tuple(np.array(residuals.landmark_ids)[mask].tolist()),
+            cameras=tuple(names[mask].tolist()),
+            measured_px=residuals.measured_px[mask],
+            residual_px=residuals.residual_px[mask],
+            radius_norm=residuals.radius_norm[mask],
+        )
+        out[cam] = calibration_suspicion(sub)
+    return out
+
+
+def _residual_stats(residuals: CornerResiduals) -> dict[str, float | None]:
+    mag = residuals.magnitude_px
+    if not mag.size:
+        return {"corner_rms_px": None, "corner_median_px": None}
+    return {
+        "corner_rms_px": float(np.sqrt(np.mean(mag**2))),
+        "corner_median_px": float(np.median(mag)),
+    }
+
+
+def _verdict(document: dict[str, Any]) -> dict[str, Any]:
+    reasons: list[str] = []
+    for lm in document["landmarks"]:
+        bad = [f for f in lm["flags"] if f in ("moved", "size_mismatch", "high_residual")]
+        if bad:
+            reasons.append(f"landmark {lm['id']}: {', '.join(bad)}")
+    for entry in document["online"]:
+        rmse = entry["position_rmse_m"]
+        if rmse is not None and rmse > HEALTHY_ONLINE_RMSE_M:
+            reasons.append(
+                f"online localization {entry['topic']}: position RMSE {rmse:.3f} m over"
+                f" {HEALTHY_ONLINE_RMSE_M} m"
+            )
+    data = document["data_problems"]
+    if data["damage"]["items"]:
+        reasons.append(f"recording damaged: {data['damage_summary']}")
+    for cam, calib in data["calibration"].items():
+        if calib["suspect"]:
+            reasons.append(f"camera {cam}: residuals grow toward the image border (calibration?)")
+    reasons.extend(data["timing"]["findings"])
+    reasons.extend(f"odometry jump at {j['stamp_ns']}" for j in data["odometry_jumps"])
+    return {"healthy": not reasons, "reasons": reasons}
+
+
+def audit(
+    inputs: SessionInputs | Path,
+    out_dir: Path,
+    options: AuditOptions | None = None,
+    *,
+    detection_source: DetectionSource | None = None,
+) -> AuditResult:
+    """Refine ``inputs`` into ``out_dir`` and write ``audit.json`` and ``report.html`` there."""
+    from qrgraph.audit.report import write_report  # noqa: PLC0415
+    from qrgraph.graph.build import GraphSettings  # noqa: PLC0415
+    from qrgraph.graph.solve import SolveSettings  # noqa: PLC0415
+    from qrgraph.io.atomic import atomic_write_text  # noqa: PLC0415
+    from qrgraph.io.mapfile import load_map  # noqa: PLC0415
+    from qrgraph.io.timing import check_timing  # noqa: PLC0415
+    from qrgraph.refine import (  # noqa: PLC0415
+        OUTPUTS,
+        RefineOptions,
+        make_session_problem,
+        read_session,
+        refine,
+    )
+
+    options = options or AuditOptions()
+    refine_options = options.refine or RefineOptions()
+    settings = options.settings
+    if not isinstance(inputs, SessionInputs):
+        inputs = SessionInputs(recording_path=inputs)
+    check_outputs(out_dir, (*AUDIT_OUTPUTS, *OUTPUTS), force=refine_options.force)
+    recording, layout, tf = open_session(inputs)
+    if detection_source is None:
+        detections, tally = _detect(recording, layout)
+    else:
+        detections, tally = list(detection_source(recording, layout)), {}
+    result = refine(
+        inputs,
+        out_dir,
+        replace(refine_options, force=True),
+        detection_source=lambda _r, _l: detections,
+    )
+    landmark_map = load_map(refine_options.map_path) if refine_options.map_path else None
+    session = read_session(recording, layout, tf, detections, base_frame=layout.base_frame)
+    problem, _ = make_session_problem(
+        session, landmark_map, planar=refine_options.planar, sigma_px=refine_options.sigma_px
+    )
+    solution = result.solution
+    if problem.landmark_ids != solution.landmark_ids:
+        msg = "the audit's graph problem differs from refine's; cannot audit"
+        raise QrgraphError(msg)
+    solve_settings = SolveSettings(
+        graph=GraphSettings(loss=refine_options.loss)  # type: ignore[arg-type]
+    )
+    evidence, moved = landmark_evidence(problem, solution, solve_settings, options, landmark_map)
+    health: list[LandmarkHealth] = [landmark_health(e, settings) for e in evidence]
+    refined = _trajectory(solution)
+    online, online_notes = _online(recording, layout, refined, session.odometry, settings)
+    residuals = _residuals(problem, solution)
+    calibration = _calibration(residuals, sorted(problem.cameras))
+    positions_at = {
+        int(t): solution.T_map_base[i][:3, 3] for i, t in enumerate(solution.frame_stamps_ns)
+    }
+    coverage = coverage_gaps(
+        _image_stamps(recording, layout),
+        solution.frame_stamps_ns,
+        min_gap_s=settings.coverage_gap_s,
+        positions_at=positions_at,
+    )
+    timing = check_timing(recording, layout)
+    damage = recording.damage
+    summary = result.summary
+    document: dict[str, Any] = {
+        "recording": str(inputs.recording_path),
+        "frame": summary["frame"],
+        "settings": {k: getattr(settings, k) for k in settings.__dataclass_fields__},
+        "moved_labels": moved,
+        "online": [o.to_json() for o in online],
+        "online_notes": online_notes,
+        "landmarks": [h.to_json() for h in health],
+        "coverage": coverage,
+        "data_problems": {
+            "damage": damage.to_json(),
+            "damage_summary": damage.summary(),
+            "timing": timing.to_json(),
+            "detection": tally,
+            "rejected_payloads": summary["rejected_payloads"],
+            "rejected_detections": summary["rejected_detections"],
+            "odometry_jumps": []
+            if session.odometry is None
+            else odometry_jumps(session.odometry, max_speed_m_s=settings.odometry_jump_m_s),
+            "calibration": calibration,
+            "warnings": summary["warnings"],
+        },
+        "residuals": _residual_stats(residuals),
+        "refine": {"counts": summary["counts"], "solver": summary["solver"]},
+    }
+    document["verdict"] = _verdict(document)
+    try:
+        text = json.dumps(document, indent=1, allow_nan=False)
+    except ValueError as err:
+        msg = f"cannot write the audit to {out_dir}: {err}"
+        raise OutputError(msg) from err
+    html = write_report(document, refined, online, residuals, solution)
+    atomic_write_text(out_dir / "audit.json", text + "\n")
+    atomic_write_text(out_dir / "report.html", html)
+    written = (*result.written, out_dir / "audit.json", out_dir / "report.html")
+    return AuditResult(
+        refine=result, document=document, written=written, residuals=residuals, online=tuple(online)
+    )

@@ -1,0 +1,179 @@
+"""report.html: self-contained, its plots decode, and headless Chromium renders it cleanly."""
+
+from __future__ import annotations
+
+import base64
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from qrgraph.audit.health import (
+    AuditSettings,
+    CornerResiduals,
+    LandmarkEvidence,
+    compare_online,
+    landmark_health,
+)
+from qrgraph.audit.report import write_report
+from qrgraph.types import Trajectory
+
+S = 1_000_000_000
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+
+
+def _trajectory(stamps_ns: np.ndarray, positions_xyz: np.ndarray) -> Trajectory:
+    quats = np.tile([0.0, 0.0, 0.0, 1.0], (len(stamps_ns), 1))
+    return Trajectory(
+        frame_id="map",
+        child_frame_id="base_link",
+        stamps_ns=stamps_ns.astype(np.int64),
+        positions_xyz=positions_xyz,
+        orientations_quat_xyzw=quats,
+    )
+
+
+def make_report() -> str:
+    """A report of a small synthetic session with landmark '7' moved by 20 cm."""
+    rng = np.random.default_rng(3)
+    t = np.arange(50) * S // 5
+    p = np.stack([np.linspace(0, 3, 50), np.sin(np.linspace(0, 3, 50)), np.zeros(50)], axis=1)
+    refined = _trajectory(t, p)
+    online = _trajectory(t + S // 50, p + rng.normal(0, 0.03, p.shape) * [1, 1, 0])
+    comparison = compare_online("/amcl_pose", online, refined)
+    settings = AuditSettings()
+    views = np.array([[0.0, 0.3, 1.0], [0.4, 0.0, 1.0]])
+    evidence = [
+        LandmarkEvidence(
+            landmark_id=lid,
+            source="payload",
+            stated_position_m=np.array([x, 1.5, 0.6]),
+            stated_sigma_m=np.full(3, 0.005),
+            stated_size_m=0.2,
+            refined_position_m=np.array([x, 1.5, 0.6]),
+            refined_sigma_m=0.01,
+            refined_size_m=0.2,
+            observations=12,
+            reprojection_rms_px=0.4,
+            free_position_m=np.array([x + shift, 1.5, 0.6]),
+            free_sigma_m=0.02,
+            view_dirs_landmark=views,
+        )
+        for lid, x, shift in (("5", 0.5, 0.01), ("7", 2.0, 0.2))
+    ]
+    landmarks = [landmark_health(e, settings).to_json() for e in evidence]
+    document = {
+        "recording": "synthetic.mcap",
+        "frame": "map",
+        "settings": {"high_residual_px": settings.high_residual_px},
+        "online": [comparison.to_json()],
+        "landmarks": landmarks,
+        "coverage": {"frames": 50, "frames_with_code": 50, "gaps": []},
+        "data_problems": {
+            "damage_summary": "no damage",
+            "timing": {"findings": []},
+            "detection": {"frames_skipped": {}},
+            "rejected_payloads": [],
+            "rejected_detections": [],
+            "odometry_jumps": [],
+            "calibration": {"camera": {"suspect": False}},
+            "warnings": [],
+        },
+        "verdict": {"healthy": False, "reasons": ["landmark 7: moved"]},
+    }
+    residuals = CornerResiduals(
+        landmark_ids=("5", "7"),
+        cameras=("camera", "camera"),
+        measured_px=np.zeros((2, 4, 2)),
+        residual_px=rng.normal(0, 0.3, (2, 4, 2)),
+        radius_norm=np.full((2, 4), 0.5),
+    )
+    return write_report(document, refined, [comparison], residuals, None)
+
+
+def test_report_is_self_contained_and_its_plots_decode() -> None:
+    text = make_report()
+    assert "<script" not in text
+    assert not re.search(r'(?:src|href)="(?!data:)', text)  # nothing to fetch
+    images = re.findall(r'<img id="plot-([a-z-]+)"[^>]*src="data:image/png;base64,([^"]+)"', text)
+    assert [name for name, _ in images] == [
+        "map",
+        "online-error",
+        "landmark-residuals",
+        "corner-histogram",
+    ]
+    for _, data in images:
+        assert base64.b64decode(data).startswith(b"\x89PNG\r\n\x1a\n")
+    assert 'data-landmark="7"' in text
+    assert '<span class="flag flag-moved">moved</span>' in text
+    assert "Needs attention" in text
+
+
+def _chromium(args: list[str], profile: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [
+            CHROMIUM,
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            "--no-first-run",
+            "--enable-logging=stderr",
+            "--v=0",
+            f"--user-data-dir={profile}",
+            *args,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+
+
+@pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="chromium is not installed")
+def test_report_renders_in_headless_chromium(tmp_path: Path) -> None:
+    page = tmp_path / "report.html"
+    page.write_text(make_report(), encoding="utf-8")
+    # An inline check that every image decoded: its naturalWidth is set only after decoding.
+    probe = tmp_path / "probe.html"
+    probe.write_text(
+        page.read_text(encoding="utf-8").replace(
+            "</body>",
+            "<script>window.onload=()=>{const i=[...document.images];document.body.dataset"
+            ".decoded=i.filter(x=>x.complete&&x.naturalWidth>100).length+'/'+i.length;};"
+            "</script></body>",
+        ),
+        encoding="utf-8",
+    )
+    dom = _chromium(["--virtual-time-budget=5000", "--dump-dom", probe.as_uri()], tmp_path / "p1")
+    assert dom.returncode == 0, dom.stderr[-2000:]
+    assert 'data-decoded="4/4"' in dom.stdout
+    assert 'data-landmark="7"' in dom.stdout
+    assert "moved" in dom.stdout
+    shot = tmp_path / "shot.png"
+    run = _chromium(
+        ["--window-size=1280,2400", f"--screenshot={shot}", page.as_uri()], tmp_path / "p2"
+    )
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert shot.stat().st_size > 20_000
+    console = [
+        line
+        for line in (dom.stderr + run.stderr).splitlines()
+        if "CONSOLE" in line or "Uncaught" in line
+    ]
+    assert not console, console
+
+
+@pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="chromium is not installed")
+def test_the_console_check_sees_script_errors(tmp_path: Path) -> None:
+    page = tmp_path / "broken.html"
+    page.write_text('<html><body><script>throw new Error("boom")</script></body></html>')
+    run = _chromium(["--dump-dom", page.as_uri()], tmp_path / "p")
+    assert any(
+        "CONSOLE" in line and "Uncaught Error: boom" in line for line in run.stderr.splitlines()
+    )
