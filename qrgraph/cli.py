@@ -433,6 +433,25 @@ def _add_evaluate(sub: Subparsers) -> None:
     evaluate.set_defaults(handler=_cmd_evaluate)
 
 
+def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """The recording in, the output folder, and --force: common to the run commands."""
+    parser.add_argument("recording", type=Path, help="an .mcap file or a rosbag2 folder")
+    parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    parser.add_argument("--force", action="store_true", help="overwrite existing outputs")
+
+
+def _add_solve_arguments(parser: argparse.ArgumentParser) -> None:
+    """The estimator's options: common to refine and audit."""
+    parser.add_argument("--map", type=Path, help="landmark map (JSON or YAML)")
+    parser.add_argument(
+        "--planar", action="store_true", help="hold z, roll and pitch near constant"
+    )
+    parser.add_argument(
+        "--loss", choices=("huber", "cauchy", "none"), default="huber", help="robust loss"
+    )
+    parser.add_argument("--no-mcap", action="store_true", help="do not write refined.mcap")
+
+
 def _add_refine(sub: Subparsers) -> None:
     refine = sub.add_parser(
         "refine",
@@ -441,18 +460,9 @@ def _add_refine(sub: Subparsers) -> None:
         "odometry, payload and map priors), optimize it, and write DIR/trajectory.tum, "
         "DIR/landmarks.json, DIR/summary.json and DIR/refined.mcap.",
     )
-    refine.add_argument("recording", type=Path, help="an .mcap file or a rosbag2 folder")
-    refine.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
-    refine.add_argument("--map", type=Path, help="landmark map (JSON or YAML)")
-    refine.add_argument(
-        "--planar", action="store_true", help="hold z, roll and pitch near constant"
-    )
-    refine.add_argument(
-        "--loss", choices=("huber", "cauchy", "none"), default="huber", help="robust loss"
-    )
+    _add_run_arguments(refine)
+    _add_solve_arguments(refine)
     refine.add_argument("--sigma-px", type=float, help="override every corner's sigma (px)")
-    refine.add_argument("--no-mcap", action="store_true", help="do not write refined.mcap")
-    refine.add_argument("--force", action="store_true", help="overwrite existing outputs")
     _add_topic_overrides(refine)
     refine.set_defaults(handler=_cmd_refine)
 
@@ -467,13 +477,8 @@ def _add_audit(sub: Subparsers) -> None:
         "residuals), find where no code was in view and what data is damaged. Writes refine's "
         "outputs plus DIR/audit.json and a self-contained DIR/report.html.",
     )
-    audit.add_argument("recording", type=Path, help="an .mcap file or a rosbag2 folder")
-    audit.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
-    audit.add_argument("--map", type=Path, help="landmark map (JSON or YAML)")
-    audit.add_argument("--planar", action="store_true", help="hold z, roll and pitch near constant")
-    audit.add_argument(
-        "--loss", choices=("huber", "cauchy", "none"), default="huber", help="robust loss"
-    )
+    _add_run_arguments(audit)
+    _add_solve_arguments(audit)
     audit.add_argument(
         "--moved-min-m",
         type=float,
@@ -488,8 +493,6 @@ def _add_audit(sub: Subparsers) -> None:
         metavar="PX",
         help="flag a landmark whose RMS reprojection error exceeds this (default 2 px)",
     )
-    audit.add_argument("--no-mcap", action="store_true", help="do not write refined.mcap")
-    audit.add_argument("--force", action="store_true", help="overwrite existing outputs")
     _add_topic_overrides(audit)
     audit.set_defaults(handler=_cmd_audit)
 
@@ -502,8 +505,7 @@ def _add_baseline(sub: Subparsers) -> None:
         "code, the payload's partition, depth-weighted fusion, heading from travel. Writes "
         "DIR/trajectory.tum like refine, so the two compare with the same tools.",
     )
-    baseline.add_argument("recording", type=Path, help="an .mcap file or a rosbag2 folder")
-    baseline.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    _add_run_arguments(baseline)
     baseline.add_argument("--map", type=Path, help="landmark map overriding the payloads")
     baseline.add_argument(
         "--pnp",
@@ -518,7 +520,6 @@ def _add_baseline(sub: Subparsers) -> None:
         default="auto",
         help="QR decoder; auto is refine's, so that the two differ only in estimation",
     )
-    baseline.add_argument("--force", action="store_true", help="overwrite existing outputs")
     _add_topic_overrides(baseline)
     baseline.set_defaults(handler=_cmd_baseline)
 
