@@ -219,8 +219,8 @@ def mount_rotation(mount: Mount, yaw_rad: float) -> F64:
 class PriorSettings:
     """Sigmas of payload facts (printed positions are approximate)."""
 
-    payload_position_sigma_m: float = 0.02
-    payload_rotation_sigma_rad: float = math.radians(2.0)
+    payload_position_sigma_m: float = 0.01
+    payload_rotation_sigma_rad: float = math.radians(1.0)
 
 
 def _payload_prior(landmark_id: str, facts: PayloadFacts, settings: PriorSettings) -> LandmarkPrior:
