@@ -19,6 +19,7 @@ from qrgraph.errors import GraphError
 from qrgraph.geometry import (
     interpolate_T,
     invert_T,
+    landmark_rotation,
     make_T,
     matrix_to_quat_xyzw,
     quat_xyzw_to_matrix,
@@ -32,7 +33,6 @@ if TYPE_CHECKING:
         Detection,
         LandmarkMap,
         MapLandmark,
-        Mount,
         PayloadFacts,
         Trajectory,
     )
@@ -203,18 +203,6 @@ def _rotation_angle(R: F64) -> float:
     return math.acos(min(1.0, max(-1.0, c)))
 
 
-def mount_rotation(mount: Mount, yaw_rad: float) -> F64:
-    """Rotation ``R_map_landmark`` (3, 3) for a mount and yaw (see ``docs/conventions.md``)."""
-    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    if mount == "wall":
-        z_axis, y_axis = np.array([c, s, 0.0]), np.array([0.0, 0.0, 1.0])
-    elif mount == "floor":
-        z_axis, y_axis = np.array([0.0, 0.0, 1.0]), np.array([c, s, 0.0])
-    else:
-        z_axis, y_axis = np.array([0.0, 0.0, -1.0]), np.array([c, s, 0.0])
-    return np.stack([np.cross(y_axis, z_axis), y_axis, z_axis], axis=1)
-
-
 @dataclass(frozen=True, slots=True, kw_only=True)
 class PriorSettings:
     """Sigmas of payload facts (printed positions are approximate)."""
@@ -231,7 +219,7 @@ def _payload_prior(landmark_id: str, facts: PayloadFacts, settings: PriorSetting
     sigmas = np.where(known, settings.payload_position_sigma_m, np.inf)
     rotation = None
     if facts.yaw_rad is not None:
-        rotation = mount_rotation(facts.mount or "wall", facts.yaw_rad)
+        rotation = landmark_rotation(facts.mount or "wall", facts.yaw_rad)
     return LandmarkPrior(
         landmark_id=landmark_id,
         source="payload",

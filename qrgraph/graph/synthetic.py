@@ -16,6 +16,7 @@ import numpy.typing as npt
 from qrgraph.geometry import (
     invert_T,
     landmark_corners,
+    landmark_rotation,
     make_T,
     matrix_to_quat_xyzw,
     project_points,
@@ -27,7 +28,6 @@ from qrgraph.graph.observations import (
     OdometryNoise,
     Problem,
     make_problem,
-    mount_rotation,
 )
 from qrgraph.types import CameraCalibration, Detection, Trajectory
 
@@ -156,7 +156,7 @@ def synthetic_session(
         a = 2 * math.pi * j / n_landmarks
         yaw_face = a + math.pi  # faces the centre
         T_map_landmark[j] = make_T(
-            mount_rotation("wall", yaw_face),
+            landmark_rotation("wall", yaw_face),
             [ring_m * math.cos(a), ring_m * math.sin(a), 0.5 + 0.1 * math.sin(3 * a)],
         )
     # Counter-clockwise circle: heading = a + pi/2, right side (base -y) points outward.
