@@ -59,36 +59,20 @@ class SessionData:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class RefineResult:
-    """The solution, the files written and the summary written to ``summary.json``."""
+    """The solution, the graph problem and session it solved, the files and the summary."""
 
     solution: Any
+    problem: Any
+    session: SessionData
     written: tuple[Path, ...]
     summary: dict[str, Any] = field(default_factory=dict)
 
 
 def default_detections(recording: Any, layout: Any) -> list[Detection]:  # noqa: ANN401
-    """The detection front end's detections (images and recorded detections) of all cameras.
+    """The detection front end's detections (images and recorded detections) of all cameras."""
+    from qrgraph.detect.detector import detect_recording  # noqa: PLC0415
 
-    Falls back to :func:`recorded_detections` when the front end is not installed.
-    """
-    try:
-        from qrgraph.detect.detector import detect_recording  # noqa: PLC0415
-    except ImportError:
-        return recorded_detections(recording, layout)
     return list(detect_recording(recording, layout))
-
-
-def recorded_detections(recording: Any, layout: Any) -> list[Detection]:  # noqa: ANN401
-    """Recorded AprilTag detections of every camera with a detection topic."""
-    from qrgraph.io.ros import detections_from_apriltag  # noqa: PLC0415
-
-    out: list[Detection] = []
-    for camera in layout.cameras:
-        if camera.detection_topic is None:
-            continue
-        for message in recording.messages([camera.detection_topic]):
-            out.extend(detections_from_apriltag(message.message, message.topic, camera.name))
-    return out
 
 
 def read_session(
@@ -228,22 +212,47 @@ def refine(
     ``inputs`` is the recording with the CLI's topic and calibration overrides, or just its
     path. ``detection_source`` replaces the detection front end (tests feed truth corners).
     """
-    from qrgraph.graph.build import GraphSettings  # noqa: PLC0415
-    from qrgraph.graph.solve import SolveSettings, solve  # noqa: PLC0415
     from qrgraph.io.mapfile import load_map  # noqa: PLC0415
 
     options = options or RefineOptions()
     if not isinstance(inputs, SessionInputs):
         inputs = SessionInputs(recording_path=inputs)
-    recording_path = inputs.recording_path
-    timings: dict[str, float] = {}
     t = time.perf_counter()
     check_outputs(out_dir, OUTPUTS, force=options.force)
     landmark_map = load_map(options.map_path) if options.map_path is not None else None
     recording, layout, tf = open_session(inputs)
-    timings["open_s"] = time.perf_counter() - t
-    t = time.perf_counter()
+    opened_s = time.perf_counter() - t
     detections = None if detection_source is None else list(detection_source(recording, layout))
+    return refine_opened(
+        recording,
+        layout,
+        tf,
+        out_dir,
+        options,
+        landmark_map=landmark_map,
+        detections=detections,
+        timings={"open_s": opened_s},
+    )
+
+
+def refine_opened(
+    recording: Any,  # noqa: ANN401
+    layout: Any,  # noqa: ANN401
+    tf: Any,  # noqa: ANN401
+    out_dir: Path,
+    options: RefineOptions,
+    *,
+    landmark_map: LandmarkMap | None,
+    detections: Iterable[Detection] | None = None,
+    timings: dict[str, float] | None = None,
+) -> RefineResult:
+    """:func:`refine` on a recording already opened (the outputs are checked by the caller)."""
+    from qrgraph.graph.build import GraphSettings  # noqa: PLC0415
+    from qrgraph.graph.solve import SolveSettings, solve  # noqa: PLC0415
+
+    recording_path = recording.path
+    timings = dict(timings or {})
+    t = time.perf_counter()
     session = read_session(recording, layout, tf, detections, base_frame=layout.base_frame)
     timings["read_s"] = time.perf_counter() - t
     if not session.detections:
@@ -268,7 +277,9 @@ def refine(
     summary = make_summary(problem, solution, rejected_payloads, timings, recording_path)
     written = write_outputs(out_dir, problem, solution, summary, write_mcap=options.write_mcap)
     summary["timings_s"]["write_s"] = time.perf_counter() - t
-    return RefineResult(solution=solution, written=written, summary=summary)
+    return RefineResult(
+        solution=solution, problem=problem, session=session, written=written, summary=summary
+    )
 
 
 OUTPUTS = ("trajectory.tum", "landmarks.json", "summary.json", "refined.mcap")

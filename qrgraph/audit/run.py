@@ -77,12 +77,8 @@ class AuditResult:
 
 def _detect(recording: Any, layout: Any) -> tuple[list[Detection], dict[str, Any]]:  # noqa: ANN401
     """Detections of the front end and its tally (skipped frames, rejected payloads)."""
-    try:
-        from qrgraph.detect.detector import DetectTally, detect_recording  # noqa: PLC0415
-    except ImportError:
-        from qrgraph.refine import recorded_detections  # noqa: PLC0415
+    from qrgraph.detect.detector import DetectTally, detect_recording  # noqa: PLC0415
 
-        return recorded_detections(recording, layout), {"note": "detection front end missing"}
     tally = DetectTally()
     dets = list(detect_recording(recording, layout, tally=tally))
     return dets, {
@@ -442,13 +438,7 @@ def audit(
     from qrgraph.io.atomic import atomic_write_text  # noqa: PLC0415
     from qrgraph.io.mapfile import load_map  # noqa: PLC0415
     from qrgraph.io.timing import check_timing  # noqa: PLC0415
-    from qrgraph.refine import (  # noqa: PLC0415
-        OUTPUTS,
-        RefineOptions,
-        make_session_problem,
-        read_session,
-        refine,
-    )
+    from qrgraph.refine import OUTPUTS, RefineOptions, refine_opened  # noqa: PLC0415
 
     options = options or AuditOptions()
     refine_options = options.refine or RefineOptions()
@@ -461,21 +451,17 @@ def audit(
         detections, tally = _detect(recording, layout)
     else:
         detections, tally = list(detection_source(recording, layout)), {}
-    result = refine(
-        inputs,
-        out_dir,
-        replace(refine_options, force=True),
-        detection_source=lambda _r, _l: detections,
-    )
     landmark_map = load_map(refine_options.map_path) if refine_options.map_path else None
-    session = read_session(recording, layout, tf, detections, base_frame=layout.base_frame)
-    problem, _ = make_session_problem(
-        session, landmark_map, planar=refine_options.planar, sigma_px=refine_options.sigma_px
+    result = refine_opened(
+        recording,
+        layout,
+        tf,
+        out_dir,
+        refine_options,
+        landmark_map=landmark_map,
+        detections=detections,
     )
-    solution = result.solution
-    if problem.landmark_ids != solution.landmark_ids:
-        msg = "the audit's graph problem differs from refine's; cannot audit"
-        raise QrgraphError(msg)
+    problem, session, solution = result.problem, result.session, result.solution
     solve_settings = SolveSettings(
         graph=GraphSettings(loss=refine_options.loss)  # type: ignore[arg-type]
     )
