@@ -43,7 +43,7 @@ class SessionInputs:
 def open_session(inputs: SessionInputs) -> tuple[Recording, SessionLayout, TfTree]:
     """Open a recording, read its tf, and find what qrgraph will use in it."""
     from qrgraph.io.recording import open_recording  # noqa: PLC0415
-    from qrgraph.io.session import discover  # noqa: PLC0415
+    from qrgraph.io.session import discover, require_observations  # noqa: PLC0415
     from qrgraph.io.tf import TfTree  # noqa: PLC0415
 
     recording = open_recording(inputs.recording_path)
@@ -59,12 +59,7 @@ def open_session(inputs: SessionInputs) -> tuple[Recording, SessionLayout, TfTre
         tf=tf,
         calibrations=inputs.calibrations,
     )
-    if not layout.cameras:
-        msg = (
-            f"{recording.path} has no camera images or recorded detections; topics present:"
-            f" {sorted(f'{t.name} ({t.msg_type})' for t in recording.topics.values())}"
-        )
-        raise RecordingError(msg)
+    require_observations(layout, recording)
     return recording, layout, tf
 
 
@@ -144,21 +139,22 @@ def run_baseline_recording(
     from qrgraph.detect.detector import DetectTally, detect_recording  # noqa: PLC0415
     from qrgraph.io.atomic import atomic_write_text  # noqa: PLC0415
     from qrgraph.io.mapfile import load_map  # noqa: PLC0415
+    from qrgraph.io.session import require_calibrations  # noqa: PLC0415
     from qrgraph.io.tum import write_tum  # noqa: PLC0415
 
     check_outputs(out_dir, BASELINE_OUTPUTS, force=force)
     started = time.perf_counter()
     landmark_map = load_map(map_path) if map_path is not None else None
     recording, layout, tf = open_session(inputs)
-    cameras = {}
-    for camera in layout.cameras:
-        if camera.calibration is None:
-            msg = f"camera {camera.name!r} has no calibration; give it with --camera-info FILE"
-            raise RecordingError(msg)
-        cameras[camera.name] = BaselineCamera(
+    require_calibrations(layout)
+    cameras = {
+        camera.name: BaselineCamera(
             calibration=camera.calibration,
             T_base_cam=tf.lookup(layout.base_frame, camera.frame_id),
         )
+        for camera in layout.cameras
+        if camera.calibration is not None
+    }
     tally = DetectTally(warnings=[*recording.warnings, *layout.warnings])
     detections = list(detect_recording(recording, layout, decoder=decoder, tally=tally))
     facts, refused = payload_facts(detections)

@@ -39,8 +39,8 @@ def test_baseline_on_the_demo_recording(tmp_path: Path) -> None:
 
 
 def test_a_recording_without_cameras_is_refused(tmp_path: Path) -> None:
-    with pytest.raises(RecordingError, match=r"no camera images or recorded detections; topics"
-                                             r" present: \['/parameter_events"):
+    with pytest.raises(RecordingError, match=r"has no topic of images \(.*\) or detections"
+                                             r" \(.*\); topics present: \['/parameter_events"):
         run_baseline_recording(SessionInputs(recording_path=TALKER), tmp_path)
     assert list(tmp_path.iterdir()) == []
 
