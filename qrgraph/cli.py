@@ -195,17 +195,9 @@ def _session_inputs(args: argparse.Namespace) -> SessionInputs:
 
 
 def _cmd_refine(args: argparse.Namespace) -> int:
-    from qrgraph.refine import RefineOptions, refine  # noqa: PLC0415
+    from qrgraph.refine import refine  # noqa: PLC0415
 
-    options = RefineOptions(
-        map_path=args.map,
-        planar=args.planar,
-        loss=args.loss,
-        sigma_px=args.sigma_px,
-        force=args.force,
-        write_mcap=not args.no_mcap,
-    )
-    result = refine(_session_inputs(args), args.out, options)
+    result = refine(_session_inputs(args), args.out, _refine_options(args))
     summary = result.summary
     print(
         f"refined {summary['counts']['frames']} frames and {summary['counts']['landmarks']}"
@@ -221,16 +213,9 @@ def _cmd_refine(args: argparse.Namespace) -> int:
 def _cmd_audit(args: argparse.Namespace) -> int:
     from qrgraph.audit.health import AuditSettings  # noqa: PLC0415
     from qrgraph.audit.run import AuditOptions, audit  # noqa: PLC0415
-    from qrgraph.refine import RefineOptions  # noqa: PLC0415
 
     options = AuditOptions(
-        refine=RefineOptions(
-            map_path=args.map,
-            planar=args.planar,
-            loss=args.loss,
-            force=args.force,
-            write_mcap=not args.no_mcap,
-        ),
+        refine=_refine_options(args),
         settings=AuditSettings(
             moved_min_m=args.moved_min_m, high_residual_px=args.high_residual_px
         ),
@@ -450,6 +435,43 @@ def _add_solve_arguments(parser: argparse.ArgumentParser) -> None:
         "--loss", choices=("huber", "cauchy", "none"), default="huber", help="robust loss"
     )
     parser.add_argument("--no-mcap", action="store_true", help="do not write refined.mcap")
+    parser.add_argument("--sigma-px", type=float, help="override every corner's sigma (px)")
+    parser.add_argument(
+        "--odom-sigma-m",
+        type=float,
+        metavar="M",
+        help="odometry noise per frame step, translation (default 0.002 m + 2%% of the step)",
+    )
+    parser.add_argument(
+        "--odom-sigma-rad",
+        type=float,
+        metavar="RAD",
+        help="odometry noise per frame step, rotation (default 0.002 rad + 2%% of the turn)",
+    )
+    parser.add_argument(
+        "--odom-association",
+        choices=("interpolate", "paired"),
+        default="interpolate",
+        help="odometry at each frame's stamp (interpolate, the default), or message k for "
+        "camera frame k (paired: odometry synced upstream whose own stamps are wrong)",
+    )
+
+
+def _refine_options(args: argparse.Namespace) -> Any:  # noqa: ANN401
+    """The RefineOptions of the shared run and solve arguments."""
+    from qrgraph.refine import RefineOptions  # noqa: PLC0415
+
+    return RefineOptions(
+        map_path=args.map,
+        planar=args.planar,
+        loss=args.loss,
+        sigma_px=args.sigma_px,
+        odom_sigma_m=args.odom_sigma_m,
+        odom_sigma_rad=args.odom_sigma_rad,
+        odom_association=args.odom_association,
+        force=args.force,
+        write_mcap=not args.no_mcap,
+    )
 
 
 def _add_refine(sub: Subparsers) -> None:
@@ -462,7 +484,6 @@ def _add_refine(sub: Subparsers) -> None:
     )
     _add_run_arguments(refine)
     _add_solve_arguments(refine)
-    refine.add_argument("--sigma-px", type=float, help="override every corner's sigma (px)")
     _add_topic_overrides(refine)
     refine.set_defaults(handler=_cmd_refine)
 

@@ -37,12 +37,21 @@ DetectionSource = Callable[[Any, Any], Iterable[Detection]]
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class RefineOptions:
-    """Options of :func:`refine` (the CLI flags of ``qrgraph refine``)."""
+    """Options of :func:`refine` (the CLI flags of ``qrgraph refine``).
+
+    ``odom_sigma_m`` and ``odom_sigma_rad`` replace the floors of the odometry noise per
+    frame step (:class:`~qrgraph.graph.observations.OdometryNoise`); the parts that grow
+    with distance and angle stay. ``odom_association`` is ``interpolate`` (odometry at each
+    frame's stamp) or ``paired`` (:func:`paired_odometry`).
+    """
 
     map_path: Path | None = None
     planar: bool = False
     loss: str = "huber"
     sigma_px: float | None = None
+    odom_sigma_m: float | None = None
+    odom_sigma_rad: float | None = None
+    odom_association: str = "interpolate"
     force: bool = False
     write_mcap: bool = True
 
@@ -54,6 +63,8 @@ class SessionData:
     detections: tuple[Detection, ...]
     cameras: dict[str, Any]
     odometry: Trajectory | None
+    camera_stamps_ns: tuple[int, ...] = ()
+    detection: dict[str, Any] | None = None
     warnings: tuple[str, ...] = ()
 
 
@@ -68,11 +79,15 @@ class RefineResult:
     summary: dict[str, Any] = field(default_factory=dict)
 
 
-def default_detections(recording: Any, layout: Any) -> list[Detection]:  # noqa: ANN401
-    """The detection front end's detections (images and recorded detections) of all cameras."""
-    from qrgraph.detect.detector import detect_recording  # noqa: PLC0415
+def default_detections(recording: Any, layout: Any) -> tuple[list[Detection], Any]:  # noqa: ANN401
+    """The detection front end's detections (images and recorded detections) and its tally.
 
-    return list(detect_recording(recording, layout))
+    The tally holds the frames read with their stamps, skipped frames and rejected codes.
+    """
+    from qrgraph.detect.detector import DetectTally, detect_recording  # noqa: PLC0415
+
+    tally = DetectTally()
+    return list(detect_recording(recording, layout, tally=tally)), tally
 
 
 def read_session(
@@ -83,12 +98,24 @@ def read_session(
     *,
     base_frame: str = BASE_FRAME,
 ) -> SessionData:
-    """Detections, cameras (calibration and ``T_base_cam`` from tf) and ``T_odom_base``."""
+    """Detections, cameras (calibration and ``T_base_cam`` from tf) and ``T_odom_base``.
+
+    Without ``detections``, the detection front end reads every camera frame; its stamps
+    (``camera_stamps_ns``) and counts (``detection``) are kept.
+    """
     from qrgraph.graph.observations import CameraModel  # noqa: PLC0415
     from qrgraph.io.ros import read_pose_stream  # noqa: PLC0415
 
     warnings: list[str] = []
-    dets = tuple(default_detections(recording, layout) if detections is None else detections)
+    stamps: tuple[int, ...] = ()
+    counts = None
+    if detections is None:
+        found, tally = default_detections(recording, layout)
+        dets = tuple(found)
+        stamps = tuple(tally.frame_stamps_ns)
+        counts = tally.report(str(recording.path), "auto", 0.0).to_json()
+    else:
+        dets = tuple(detections)
     cameras: dict[str, CameraModel] = {}
     for camera in layout.cameras:
         if camera.calibration is None:
@@ -115,8 +142,37 @@ def read_session(
         stream = read_pose_stream(recording, layout.odom_topic)
         odometry = odometry_of_base(stream, tf, base_frame)
     return SessionData(
-        detections=usable, cameras=cameras, odometry=odometry, warnings=tuple(warnings)
+        detections=usable,
+        cameras=cameras,
+        odometry=odometry,
+        camera_stamps_ns=stamps,
+        detection=counts,
+        warnings=tuple(warnings),
     )
+
+
+def paired_odometry(session: SessionData, topic: str | None) -> SessionData:
+    """The session with odometry message k re-stamped to camera frame k.
+
+    For odometry synchronized with the camera upstream (one message per frame, as an
+    approximate-time synchronizer pairs them) whose own stamps are wrong: TagSLAM's
+    ``use_approximate_sync`` pairs them this way.
+    """
+    from dataclasses import replace  # noqa: PLC0415
+
+    if session.odometry is None:
+        msg = "paired odometry needs an odometry topic; the session has none"
+        raise RecordingError(msg)
+    frames = sorted(set(session.camera_stamps_ns))
+    n = len(session.odometry)
+    if len(frames) != n:
+        msg = (
+            f"paired odometry needs one odometry message per camera frame: {topic} has {n}"
+            f" messages, the cameras {len(frames)} frames"
+        )
+        raise RecordingError(msg)
+    odometry = replace(session.odometry, stamps_ns=np.array(frames, dtype=np.int64))
+    return replace(session, odometry=odometry)
 
 
 def _first_stamp(dets: Iterable[Detection], camera: str) -> int | None:
@@ -157,6 +213,7 @@ def make_session_problem(
     *,
     planar: bool = False,
     sigma_px: float | None = None,
+    odometry_noise: Any = None,  # noqa: ANN401
     warnings: Iterable[str] = (),
 ) -> tuple[Any, list[str]]:
     """The graph :class:`~qrgraph.graph.observations.Problem` and the rejected payloads."""
@@ -173,9 +230,11 @@ def make_session_problem(
         dets,
         session.cameras,
         odometry=session.odometry,
+        odometry_noise=odometry_noise,
         priors=priors,
         default_size_m=None if landmark_map is None else landmark_map.default_size_m,
         ignore_ids=() if landmark_map is None else landmark_map.ignore_ids,
+        camera_stamps_ns=session.camera_stamps_ns,
         planar=planar,
         warnings=[*warnings, *session.warnings, *notes],
     )
@@ -255,6 +314,14 @@ def refine_opened(
     t = time.perf_counter()
     session = read_session(recording, layout, tf, detections, base_frame=layout.base_frame)
     timings["read_s"] = time.perf_counter() - t
+    if options.odom_association == "paired":
+        session = paired_odometry(session, layout.odom_topic)
+    elif options.odom_association != "interpolate":
+        msg = (
+            f"unknown odometry association {options.odom_association!r}; expected"
+            " 'interpolate' or 'paired'"
+        )
+        raise GraphError(msg)
     if not session.detections:
         names = [c.name for c in layout.cameras]
         msg = f"{recording_path} has no usable detections (cameras: {names})"
@@ -264,6 +331,7 @@ def refine_opened(
         landmark_map,
         planar=options.planar,
         sigma_px=options.sigma_px,
+        odometry_noise=_odometry_noise(options),
         warnings=[*layout.warnings, *recording.warnings],
     )
     if options.loss not in ("huber", "cauchy", "none"):
@@ -275,11 +343,32 @@ def refine_opened(
     timings["graph_s"] = time.perf_counter() - t
     t = time.perf_counter()
     summary = make_summary(problem, solution, rejected_payloads, timings, recording_path)
+    if session.detection is not None:
+        summary["detection"] = session.detection
     written = write_outputs(out_dir, problem, solution, summary, write_mcap=options.write_mcap)
     summary["timings_s"]["write_s"] = time.perf_counter() - t
     return RefineResult(
         solution=solution, problem=problem, session=session, written=written, summary=summary
     )
+
+
+def _odometry_noise(options: RefineOptions) -> Any:  # noqa: ANN401
+    """The odometry noise model of the options (the default where they say nothing)."""
+    from dataclasses import replace  # noqa: PLC0415
+
+    from qrgraph.graph.observations import OdometryNoise  # noqa: PLC0415
+
+    noise = OdometryNoise()
+    for name, value in (
+        ("translation_floor_m", options.odom_sigma_m),
+        ("rotation_floor_rad", options.odom_sigma_rad),
+    ):
+        if value is not None:
+            if not (math.isfinite(value) and value > 0):
+                msg = f"odometry sigma {name} must be a positive number, found {value}"
+                raise GraphError(msg)
+            noise = replace(noise, **{name: value})
+    return noise
 
 
 OUTPUTS = ("trajectory.tum", "landmarks.json", "summary.json", "refined.mcap")

@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from qrgraph.errors import OutputError
+from qrgraph.errors import OutputError, RecordingError
 from qrgraph.geometry import quat_xyzw_to_matrix
+from qrgraph.graph.observations import interpolate_trajectory
 from qrgraph.io.recording import open_recording
 from qrgraph.io.tum import read_tum
 from qrgraph.refine import RefineOptions, refine
@@ -60,20 +61,50 @@ def test_tagslam_sessions_match_the_reference(test: str, tmp_path: Path) -> None
     assert lm_m <= 0.01
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "test_22: 1.9-2.8 cm median against TagSLAM; the odometry noise model and frames"
-        " without detections are open"
-    ),
-)
 def test_tagslam_22_with_odometry_matches_the_reference(tmp_path: Path) -> None:
+    """test_22's odometry (T265) is synced one message per frame, with stamps that do not
+    match the detections'. With the test's own TagSLAM configuration (approximate sync, so
+    message k pairs with frame k; ``odom_translation_noise`` 0.02 m and
+    ``odom_rotation_noise`` 0.02 rad per frame), every frame, detections or not, matches."""
     test = "test_22"
-    refine(DATA / test / "session.mcap", tmp_path, RefineOptions(map_path=DATA / test / "map.json"))
-    pos_m, angle_deg, lm_m, _ = _compare(test, tmp_path)
+    options = RefineOptions(
+        map_path=DATA / test / "map.json",
+        odom_sigma_m=0.02,
+        odom_sigma_rad=0.02,
+        odom_association="paired",
+    )
+    result = refine(DATA / test / "session.mcap", tmp_path, options)
+    pos_m, angle_deg, lm_m, matched = _compare(test, tmp_path)
+    assert matched == len(read_tum(DATA / test / "reference" / "tagslam_trajectory.tum"))
+    assert result.problem.n_frames > len(set(result.problem.det_frame.tolist()))
     assert pos_m <= 0.01
     assert angle_deg <= 0.5
     assert lm_m <= 0.01
+
+
+def test_tagslam_22_interpolated_odometry_matches_where_tags_are_seen(tmp_path: Path) -> None:
+    """Interpolated by its own stamps instead, the odometry still gives every frame a pose,
+    and the frames that see tags match TagSLAM within 1 cm."""
+    test = "test_22"
+    options = RefineOptions(
+        map_path=DATA / test / "map.json", odom_sigma_m=0.02, odom_sigma_rad=0.02
+    )
+    result = refine(DATA / test / "session.mcap", tmp_path, options)
+    problem = result.problem
+    seen = np.unique(problem.det_frame)
+    assert problem.n_frames >= 110
+    ref = read_tum(DATA / test / "reference" / "tagslam_trajectory.tum")
+    T_ref = interpolate_trajectory(ref, problem.frame_stamps_ns[seen])
+    ok = np.isfinite(T_ref[:, 0, 0])
+    error_m = np.linalg.norm(T_ref[ok, :3, 3] - result.solution.T_map_base[seen][ok, :3, 3], axis=1)
+    assert np.median(error_m) <= 0.01
+
+
+def test_paired_odometry_needs_one_message_per_frame(tmp_path: Path) -> None:
+    test = "test_16"
+    options = RefineOptions(map_path=DATA / test / "map.json", odom_association="paired")
+    with pytest.raises(RecordingError, match="paired odometry needs an odometry topic"):
+        refine(DATA / test / "session.mcap", tmp_path, options)
 
 
 def test_outputs_are_complete_and_not_overwritten_without_force(tmp_path: Path) -> None:

@@ -595,6 +595,8 @@ class DetectTally:
     payloads: dict[str, tuple[bytes, int, str]] = field(default_factory=dict)
     conflicts: dict[tuple[str, bytes], PayloadConflict] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    frame_stamps_ns: list[int] = field(default_factory=list)
+    """Stamps of the frames read, with or without detections (each frame gets a pose)."""
 
     def skip(self, err: Exception) -> None:
         """Count a frame that could not be used."""
@@ -875,6 +877,8 @@ def _run_batch(  # noqa: PLR0917 - internal helper of detect_recording
     settings: DetectSettings,
     tally: DetectTally,
 ) -> Iterator[DetectionRow]:
+    from qrgraph.io.ros import header_of  # noqa: PLC0415
+
     jobs = [_job(m, images[m.topic], settings) for m in batch if m.topic not in recorded]
     if pool is None:
         results = iter([_run_job(job) for job in jobs])
@@ -884,11 +888,14 @@ def _run_batch(  # noqa: PLR0917 - internal helper of detect_recording
         if message.topic in recorded:
             yield from _recorded(message, recorded[message.topic], tally)
         else:
-            yield from _tallied(next(results), tally)
+            result = next(results)
+            if not isinstance(result, str):
+                tally.frame_stamps_ns.append(header_of(message.message, message.topic)[0])
+            yield from _tallied(result, tally)
 
 
 def _recorded(message: RawMessage, camera: Camera, tally: DetectTally) -> list[DetectionRow]:
-    from qrgraph.io.ros import detections_from_apriltag  # noqa: PLC0415
+    from qrgraph.io.ros import detections_from_apriltag, header_of  # noqa: PLC0415
 
     try:
         found = detections_from_apriltag(message.message, message.topic, camera.name)
@@ -896,6 +903,7 @@ def _recorded(message: RawMessage, camera: Camera, tally: DetectTally) -> list[D
         tally.skip(err)
         return []
     tally.frames += 1
+    tally.frame_stamps_ns.append(header_of(message.message, message.topic)[0])
     for det in found:
         tally.add_detection(det, recorded=True)
     return [DetectionRow(det, Quality(decoder=det.source)) for det in found]

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Final
 
 import cv2
 import numpy as np
@@ -437,6 +437,8 @@ def _grow(st: _State) -> None:
     The seed frame sees the most initialized landmarks (ties: the least ambiguous view);
     :func:`_grow_pass` then repeats until nothing more can be initialized.
     """
+    while _grow_pass(st):
+        pass
     while True:
         todo = [i for i in range(st.p.n_frames) if not st.frame_ok(i) and _known_views(st, i) > 0]
         if not todo:
@@ -522,8 +524,15 @@ def _odometry_chunks(covered: npt.NDArray[np.bool_], chunk_frames: int) -> list[
     return chunks
 
 
-def _align_chunk(st: _State, dets: list[int], T_odom: F64, max_score_dets: int) -> F64 | None:
-    """The candidate ``T_map_odom`` that best explains a chunk's views ``dets``."""
+def _align_chunk(
+    st: _State, dets: list[int], T_odom: F64, max_score_dets: int
+) -> tuple[F64, float] | None:
+    """The candidate ``T_map_odom`` that best explains a chunk's views ``dets``, and its offset.
+
+    The offset is how far the alignment puts the seen landmarks from where they are (80th
+    percentile over the views, relative to the viewing distance): how well odometry and
+    views agree over the whole chunk.
+    """
     p = st.p
     T_odom_cam = np.stack(
         [T_odom[int(p.det_frame[k])] @ st.T_base_cam[p.detections[k].camera] for k in dets]
@@ -534,7 +543,15 @@ def _align_chunk(st: _State, dets: list[int], T_odom: F64, max_score_dets: int) 
     n = min(len(dets), max_score_dets)
     pick = np.linspace(0, len(dets) - 1, n).astype(int)
     scores = _score_chunk(st, [dets[m] for m in pick], T_odom_cam[pick], candidates)
-    return candidates[int(np.argmin(scores))]
+    T_map_odom = candidates[int(np.argmin(scores))]
+    t_cam_L = st.hyp[dets, 0, :3, 3]  # (V, 3): IPPE's translations are good
+    T_map_cam = np.einsum("ab,vbc->vac", T_map_odom, T_odom_cam)
+    t_map_L = np.einsum("vab,vb->va", T_map_cam[:, :3, :3], t_cam_L) + T_map_cam[:, :3, 3]
+    known = np.stack([st.T_map_landmark[int(p.det_landmark[k])][:3, 3] for k in dets])
+    off = np.linalg.norm(t_map_L - known, axis=1) / np.maximum(
+        np.linalg.norm(t_cam_L, axis=1), 1e-6
+    )
+    return T_map_odom, float(np.percentile(off, 80))
 
 
 def _count_ready(
@@ -554,6 +571,12 @@ def _count_ready(
                 ready[c] += 1
 
 
+CHUNK_MAX_OFFSET: Final = 0.25
+"""A chunk whose aligned odometry puts the landmarks it sees farther than this from where
+they are (80th percentile, as a fraction of the viewing distance) is split in two: odometry
+that slips, jumps or has bad stamps within the chunk."""
+
+
 def _init_chunks(st: _State, chunk_frames: int, max_score_dets: int = 60) -> None:
     """Frames from odometry, aligned to the map chunk by chunk, best-constrained chunk first.
 
@@ -561,6 +584,8 @@ def _init_chunks(st: _State, chunk_frames: int, max_score_dets: int = 60) -> Non
     ``T_map_odom`` that best explains its views of initialized landmarks; the landmarks it
     sees are then initialized from its frames, and the next chunk is the one with the most
     views of initialized landmarks: a spanning tree over chunks linked by shared landmarks.
+    A chunk whose odometry cannot explain its views with one ``T_map_odom`` is halved until
+    it can (or is one frame, left to :func:`_grow`).
     """
     p = st.p
     T_odom = p.T_odom_base
@@ -579,14 +604,21 @@ def _init_chunks(st: _State, chunk_frames: int, max_score_dets: int = 60) -> Non
         if score[best] <= 0:
             return
         pending[best] = False
-        best_dets = [
-            k
-            for i in chunks[best]
-            for k in st.frame_dets[i]
-            if st.active[k] and st.lm_ok(int(p.det_landmark[k]))
-        ]
-        T_map_odom = _align_chunk(st, best_dets, T_odom, max_score_dets)
-        if T_map_odom is None:
+        best_dets = _ready_views(st, chunks[best])
+        aligned = _align_chunk(st, best_dets, T_odom, max_score_dets)
+        if aligned is None:
+            continue
+        T_map_odom, offset = aligned
+        if offset > CHUNK_MAX_OFFSET:
+            if len(chunks[best]) > 1:
+                half = len(chunks[best]) // 2
+                chunks.append(chunks[best][half:])
+                chunks[best] = chunks[best][:half]
+                chunk_of[chunks[-1]] = len(chunks) - 1
+                ready = np.append(ready, len(_ready_views(st, chunks[-1])))
+                ready[best] = len(_ready_views(st, chunks[best]))
+                pending = np.append(pending, values=True)
+                pending[best] = True
             continue
         for i in chunks[best]:
             st.T_map_base[i] = T_map_odom @ T_odom[i]
@@ -594,6 +626,16 @@ def _init_chunks(st: _State, chunk_frames: int, max_score_dets: int = 60) -> Non
             if not st.lm_ok(j):
                 st.init_landmark(j)
         _count_ready(st, chunk_of, counted, ready)
+
+
+def _ready_views(st: _State, frames: list[int]) -> list[int]:
+    """Active detections in ``frames`` of initialized landmarks."""
+    return [
+        k
+        for i in frames
+        for k in st.frame_dets[i]
+        if st.active[k] and st.lm_ok(int(st.p.det_landmark[k]))
+    ]
 
 
 def triangulate(T_map_cam: F64, xy: F64) -> tuple[F64, float]:

@@ -352,13 +352,17 @@ def make_problem(
     default_size_m: float | None = None,
     ignore_ids: Iterable[str] = (),
     frame_tolerance_ns: int = 1_000_000,
+    camera_stamps_ns: Iterable[int] = (),
     planar: bool = False,
     warnings: Iterable[str] = (),
 ) -> Problem:
     """Collect detections, cameras, odometry (``T_odom_base``) and priors into a Problem.
 
-    Detections of ignored ids are dropped; a landmark seen in one detection only is kept and
-    reported (it constrains nothing but itself).
+    Every detection stamp gets a frame. ``camera_stamps_ns`` are the stamps of all camera
+    frames read, detections or not: those without detections get a frame too when the
+    odometry covers them (nothing else would constrain them; the others are counted in the
+    warnings). Detections of ignored ids are dropped; a landmark seen in one detection only
+    is kept and reported (it constrains nothing but itself).
     """
     ignored = frozenset(ignore_ids)
     dets = tuple(d for d in detections if d.landmark_id not in ignored)
@@ -366,7 +370,9 @@ def make_problem(
         msg = "no detections to solve from (after dropping ignored ids)"
         raise GraphError(msg)
     notes = list(warnings)
-    frame_stamps, frame_of = group_frames((d.stamp_ns for d in dets), frame_tolerance_ns)
+    extra = _odometry_covered(set(camera_stamps_ns) - {d.stamp_ns for d in dets}, odometry, notes)
+    stamps = [*(d.stamp_ns for d in dets), *extra]
+    frame_stamps, frame_of = group_frames(stamps, frame_tolerance_ns)
     # One detection per (frame, camera, landmark): repeated detections keep the first.
     seen: set[tuple[int, str, str]] = set()
     kept: list[Detection] = []
@@ -406,6 +412,24 @@ def make_problem(
         planar=planar,
         warnings=tuple(notes),
     )
+
+
+def _odometry_covered(
+    stamps_ns: set[int], odometry: Trajectory | None, notes: list[str]
+) -> list[int]:
+    """The camera stamps without detections that odometry covers; the rest are counted."""
+    if not stamps_ns:
+        return []
+    covered: list[int] = []
+    if odometry is not None and len(odometry):
+        first, last = int(odometry.stamps_ns[0]), int(odometry.stamps_ns[-1])
+        covered = sorted(t for t in stamps_ns if first <= t <= last)
+    if len(covered) < len(stamps_ns):
+        notes.append(
+            f"{len(stamps_ns) - len(covered)} camera frames have no detection and no odometry"
+            " around them: nothing constrains them, so they get no pose"
+        )
+    return covered
 
 
 def _id_key(landmark_id: str) -> tuple[int, int, str]:

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
-from qrgraph.geometry import invert_T, landmark_corners, make_T, rot_x, rot_y
+from qrgraph.geometry import invert_T, landmark_corners, make_T, rot_x, rot_y, rot_z
 from qrgraph.graph.init import fit_square, initialize, ippe_hypotheses, triangulate
+from qrgraph.graph.observations import OdometryNoise, odometry_edges
 from qrgraph.graph.synthetic import synthetic_session
 
 
@@ -34,6 +37,24 @@ def test_initialization_resolves_flips_by_multi_view_consistency() -> None:
         assert _angle_deg(R, truth.T_map_landmark[int(lid)][:3, :3]) < 20.0, lid
     err = np.linalg.norm(initial.T_map_base[:, :3, 3] - truth.T_map_base[:, :3, 3], axis=1)
     assert np.median(err) < 0.05
+
+
+def test_odometry_that_slips_mid_chunk_does_not_misplace_the_frames_after_it() -> None:
+    """A 25 deg, 36 cm jump in the odometry at frame 150 (a wheel slip): the chunk holding it
+    cannot be aligned as one piece, so it is split, and both halves land in place."""
+    problem, truth = synthetic_session(300, seed=21, sigma_px=0.5)
+    assert problem.T_odom_base is not None
+    T_odom_base = problem.T_odom_base.copy()
+    slip = make_T(rot_z(np.radians(25.0)), [0.3, -0.2, 0.0])
+    T_odom_base[150:] = T_odom_base[149] @ slip @ invert_T(T_odom_base[149]) @ T_odom_base[150:]
+    slipped = replace(
+        problem,
+        T_odom_base=T_odom_base,
+        odometry=odometry_edges(T_odom_base, OdometryNoise()),
+    )
+    initial = initialize(slipped)
+    err = np.linalg.norm(initial.T_map_base[:, :3, 3] - truth.T_map_base[:, :3, 3], axis=1)
+    assert np.percentile(err, 90) < 0.1
 
 
 def test_triangulate_and_fit_square_recover_a_landmark_and_its_size() -> None:
