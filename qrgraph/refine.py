@@ -13,7 +13,7 @@ import math
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
 
@@ -25,6 +25,7 @@ from qrgraph.geometry import (
     matrix_to_quat_xyzw,
     quat_xyzw_to_matrix,
 )
+from qrgraph.graph.observations import PriorSettings
 from qrgraph.pipeline import SessionInputs, check_outputs, open_session, payload_facts
 from qrgraph.types import Detection, LandmarkMap, Trajectory
 
@@ -77,6 +78,9 @@ class RefineResult:
     session: SessionData
     written: tuple[Path, ...]
     summary: dict[str, Any] = field(default_factory=dict)
+    stated_problem: Any = None
+    """The first pass's problem, whose priors hold every payload as stated (loosely); None
+    when there was no second pass (see :func:`_solve_trusting_payloads`)."""
 
 
 def default_detections(recording: Any, layout: Any) -> tuple[list[Detection], Any]:  # noqa: ANN401
@@ -214,6 +218,7 @@ def make_session_problem(
     planar: bool = False,
     sigma_px: float | None = None,
     odometry_noise: Any = None,  # noqa: ANN401
+    prior_settings: Any = None,  # noqa: ANN401
     warnings: Iterable[str] = (),
 ) -> tuple[Any, list[str]]:
     """The graph :class:`~qrgraph.graph.observations.Problem` and the rejected payloads."""
@@ -225,7 +230,7 @@ def make_session_problem(
     if sigma_px is not None:
         dets = [replace(d, sigma_px=sigma_px) for d in session.detections]
     facts, rejected = payload_facts(session.detections)  # first parsable payload per id
-    priors, notes = landmark_priors(landmark_map, facts)
+    priors, notes = landmark_priors(landmark_map, facts, prior_settings)
     problem = make_problem(
         dets,
         session.cameras,
@@ -332,6 +337,7 @@ def refine_opened(
         planar=options.planar,
         sigma_px=options.sigma_px,
         odometry_noise=_odometry_noise(options),
+        prior_settings=PAYLOAD_CHECK_PRIORS,
         warnings=[*layout.warnings, *recording.warnings],
     )
     if options.loss not in ("huber", "cauchy", "none"):
@@ -341,6 +347,12 @@ def refine_opened(
     t = time.perf_counter()
     solution = solve(problem, settings)
     timings["graph_s"] = time.perf_counter() - t
+    stated_problem = None
+    if any(prior.robust for prior in problem.priors.values()):
+        t = time.perf_counter()
+        stated_problem = problem
+        problem, solution = _solve_trusting_payloads(problem, solution, settings)
+        timings["payload_pass_s"] = time.perf_counter() - t
     t = time.perf_counter()
     summary = make_summary(problem, solution, rejected_payloads, timings, recording_path)
     if session.detection is not None:
@@ -348,7 +360,93 @@ def refine_opened(
     written = write_outputs(out_dir, problem, solution, summary, write_mcap=options.write_mcap)
     summary["timings_s"]["write_s"] = time.perf_counter() - t
     return RefineResult(
-        solution=solution, problem=problem, session=session, written=written, summary=summary
+        solution=solution,
+        problem=problem,
+        session=session,
+        written=written,
+        summary=summary,
+        stated_problem=stated_problem,
+    )
+
+
+PAYLOAD_CHECK_PRIORS: Final = PriorSettings(
+    payload_position_sigma_m=0.01, payload_rotation_sigma_rad=math.radians(1.0)
+)
+"""Loose payload priors of the first pass, which finds the labels whose payload pose the
+images contradict (the ``payload_conflict`` flag); the second pass holds the others to
+:class:`~qrgraph.graph.observations.PriorSettings`' printing precision."""
+
+
+def _solve_trusting_payloads(
+    problem: Any,  # noqa: ANN401
+    first: Any,  # noqa: ANN401
+    settings: Any,  # noqa: ANN401
+) -> tuple[Any, Any]:
+    """Solve again from ``first``, holding payloads to their printing precision.
+
+    Labels the first pass found contradicted by their views have their payload pose set
+    aside (their size is kept), so that a moved label cannot drag the solution.
+    """
+    from dataclasses import replace  # noqa: PLC0415
+
+    from qrgraph.graph.init import Initial  # noqa: PLC0415
+    from qrgraph.graph.solve import solve  # noqa: PLC0415
+
+    conflicts = {
+        lid
+        for lid, flags in zip(first.landmark_ids, first.flags, strict=True)
+        if "payload_conflict" in flags
+    }
+    facts = {lid: pr for lid, pr in problem.priors.items() if pr.source == "payload"}
+    priors = dict(problem.priors)
+    for lid, prior in facts.items():
+        if lid in conflicts:
+            priors[lid] = replace(
+                prior,
+                position_m=None,
+                position_sigmas_m=None,
+                R_map_landmark=None,
+                rotation_sigma_rad=None,
+            )
+        else:
+            priors[lid] = _tightened(prior)
+    second = replace(problem, priors=priors)
+    initial = Initial(
+        T_map_base=first.T_map_base,
+        T_map_landmark=first.T_map_landmark,
+        size_m=first.size_m,
+        anchor=first.anchor,
+    )
+    solution = solve(second, settings, initial)
+    flags = tuple(
+        (*f, "payload_conflict") if lid in conflicts else f
+        for lid, f in zip(solution.landmark_ids, solution.flags, strict=True)
+    )
+    warnings = (
+        *solution.warnings,
+        *(
+            f"landmark {lid!r}: its payload position disagrees with its views; the payload"
+            " pose was set aside and the landmark is placed by its views alone"
+            for lid in sorted(conflicts)
+        ),
+    )
+    return second, replace(solution, flags=flags, warnings=warnings)
+
+
+def _tightened(prior: Any) -> Any:  # noqa: ANN401
+    """A payload prior with :class:`PriorSettings`' sigmas instead of the first pass's."""
+    from dataclasses import replace  # noqa: PLC0415
+
+    settings = PriorSettings()
+    sigmas = prior.position_sigmas_m
+    return replace(
+        prior,
+        position_sigmas_m=None
+        if sigmas is None
+        else np.where(np.isfinite(sigmas), settings.payload_position_sigma_m, np.inf),
+        rotation_sigma_rad=None
+        if prior.rotation_sigma_rad is None
+        else settings.payload_rotation_sigma_rad,
     )
 
 

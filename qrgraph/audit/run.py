@@ -461,7 +461,10 @@ def audit(
         landmark_map=landmark_map,
         detections=detections,
     )
-    problem, session, solution = result.problem, result.session, result.solution
+    # Labels are checked against the payloads as stated, which refine's second pass may have
+    # set aside (a moved label's).
+    problem = result.stated_problem or result.problem
+    session, solution = result.session, result.solution
     solve_settings = SolveSettings(
         graph=GraphSettings(loss=refine_options.loss)  # type: ignore[arg-type]
     )

@@ -205,10 +205,14 @@ def _rotation_angle(R: F64) -> float:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class PriorSettings:
-    """Sigmas of payload facts (printed positions are approximate)."""
+    """Sigmas of payload facts: the rounding of what is printed.
 
-    payload_position_sigma_m: float = 0.01
-    payload_rotation_sigma_rad: float = math.radians(1.0)
+    A position printed to the centimetre is off by up to 5 mm, uniformly: sigma 1 cm / sqrt(12)
+    = 2.9 mm; a yaw printed to the degree, 1 deg / sqrt(12) = 0.29 deg.
+    """
+
+    payload_position_sigma_m: float = 0.003
+    payload_rotation_sigma_rad: float = math.radians(0.3)
 
 
 def _payload_prior(landmark_id: str, facts: PayloadFacts, settings: PriorSettings) -> LandmarkPrior:
