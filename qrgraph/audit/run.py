@@ -43,7 +43,7 @@ if TYPE_CHECKING:
 
     from qrgraph.audit.health import CornerResiduals, OnlineComparison
     from qrgraph.refine import DetectionSource, RefineOptions, RefineResult
-    from qrgraph.types import Detection, LandmarkMap
+    from qrgraph.types import LandmarkMap
 
 AUDIT_OUTPUTS: Final = ("audit.json", "report.html")
 HEALTHY_ONLINE_RMSE_M: Final = 0.10
@@ -73,22 +73,6 @@ class AuditResult:
     written: tuple[Path, ...]
     residuals: CornerResiduals
     online: tuple[OnlineComparison, ...]
-
-
-def _detect(recording: Any, layout: Any) -> tuple[list[Detection], dict[str, Any]]:  # noqa: ANN401
-    """Detections of the front end and its tally (skipped frames, rejected payloads)."""
-    from qrgraph.detect.detector import DetectTally, detect_recording  # noqa: PLC0415
-
-    tally = DetectTally()
-    dets = list(detect_recording(recording, layout, tally=tally))
-    return dets, {
-        "frames": tally.frames,
-        "frames_skipped": dict(tally.frames_skipped),
-        "skipped_examples": list(tally.skipped_examples),
-        "payload_rejections": dict(tally.payload_rejections),
-        "quad_rejections": dict(tally.quad_rejections),
-        "warnings": list(tally.warnings),
-    }
 
 
 def _stated(prior: Any) -> tuple[Any, Any]:  # noqa: ANN401
@@ -169,12 +153,15 @@ def _free_positions(
     solve_settings: Any,  # noqa: ANN401
     settings: AuditSettings,
     notes: dict[str, list[str]],
+    *,
+    suspects: Iterable[str] = (),
 ) -> tuple[dict[str, _Free], list[str]]:
     """Leave-one-out positions of ``candidates``, finding moved labels one at a time.
 
     A moved label's prior also biases the others' leave-one-out estimates, so the most
     significant offender is set aside (its prior dropped) and the rest re-solved, until none
-    exceeds the thresholds (at most a third of the candidates).
+    exceeds the thresholds (at most a third of the candidates). ``suspects`` (the labels
+    refine found contradicted) are set aside from the start.
     """
     moved: list[str] = []
     found: dict[str, _Free] = {}
@@ -185,7 +172,8 @@ def _free_positions(
             lid = problem.landmark_ids[j]
             if lid in moved:
                 continue
-            loo, why = _leave_one_out(problem, j, solve_settings, drop="position", moved=moved)
+            aside = [*moved, *suspects]
+            loo, why = _leave_one_out(problem, j, solve_settings, drop="position", moved=aside)
             if loo is None:
                 notes.setdefault(lid, []).append(str(why))
                 continue
@@ -245,7 +233,14 @@ def landmark_evidence(
         and (every or _suspicious(problem, solution, j, options.settings))
     ]
     all_notes: dict[str, list[str]] = {}
-    free, moved = _free_positions(problem, candidates, solve_settings, options.settings, all_notes)
+    suspects = [
+        lid
+        for lid, flags in zip(solution.landmark_ids, solution.flags, strict=True)
+        if "payload_conflict" in flags
+    ]
+    free, moved = _free_positions(
+        problem, candidates, solve_settings, options.settings, all_notes, suspects=suspects
+    )
     for j, lid in enumerate(problem.landmark_ids):
         prior = problem.priors.get(lid)
         stated, stated_sig = _stated(prior)
@@ -321,16 +316,6 @@ def _residuals(problem: Any, solution: Any) -> CornerResiduals:  # noqa: ANN401
         {lid: float(solution.size_m[j]) for lid, j in index.items()},
         {name: cam.calibration for name, cam in problem.cameras.items()},
     )
-
-
-def _image_stamps(recording: Any, layout: Any) -> Any:  # noqa: ANN401
-    """Header stamps (N,) of every camera frame (images, or recorded detections)."""
-    from qrgraph.io.timing import header_stamp_ns  # noqa: PLC0415
-
-    topics = [c.image_topic or c.detection_topic for c in layout.cameras]
-    topics = [t for t in topics if t]
-    stamps = [header_stamp_ns(m.data) for m in recording.raw_messages(topics)] if topics else []
-    return np.array(sorted(s for s in stamps if s is not None), dtype=np.int64)
 
 
 def _trajectory(solution: Any) -> Trajectory:  # noqa: ANN401
@@ -447,10 +432,7 @@ def audit(
         inputs = SessionInputs(recording_path=inputs)
     check_outputs(out_dir, (*AUDIT_OUTPUTS, *OUTPUTS), force=refine_options.force)
     recording, layout, tf = open_session(inputs)
-    if detection_source is None:
-        detections, tally = _detect(recording, layout)
-    else:
-        detections, tally = list(detection_source(recording, layout)), {}
+    detections = None if detection_source is None else list(detection_source(recording, layout))
     landmark_map = load_map(refine_options.map_path) if refine_options.map_path else None
     result = refine_opened(
         recording,
@@ -477,9 +459,10 @@ def audit(
     positions_at = {
         int(t): solution.T_map_base[i][:3, 3] for i, t in enumerate(solution.frame_stamps_ns)
     }
+    seen = solution.frame_stamps_ns[np.unique(problem.det_frame)]  # frames with a code
     coverage = coverage_gaps(
-        _image_stamps(recording, layout),
-        solution.frame_stamps_ns,
+        session.camera_stamps_ns or solution.frame_stamps_ns,
+        seen,
         min_gap_s=settings.coverage_gap_s,
         positions_at=positions_at,
     )
@@ -499,7 +482,7 @@ def audit(
             "damage": damage.to_json(),
             "damage_summary": damage.summary(),
             "timing": timing.to_json(),
-            "detection": tally,
+            "detection": session.detection or {},
             "rejected_payloads": summary["rejected_payloads"],
             "rejected_detections": summary["rejected_detections"],
             "odometry_jumps": []

@@ -1,0 +1,132 @@
+"""Accuracy of ``qrgraph refine`` and of the founding paper's baseline on rendered sessions.
+
+    .venv/bin/python scripts/accuracy.py [--scenarios demo corridor ...] [--seeds 1 2 3]
+                                         [--work DIR]
+
+Each scenario and seed is rendered once into ``DIR/SCENARIO-SEED`` (kept, so a second run
+only re-solves), then both methods run on it with their own detections from the images,
+and both trajectories are scored against the simulator's ``truth/trajectory.tum`` with no
+alignment (stamps within 10 ms):
+
+- ``refine all``: every frame refine placed (it places every camera frame the odometry
+  covers, also where no code is in view);
+- ``refine seen``: refine's frames that see a code;
+- ``common``: the frames both methods placed, scored for each (the fair comparison: the
+  baseline only places frames that see a code whose payload gives position and heading).
+
+Landmarks: the largest position error of the landmarks whose payload gives no position,
+and the largest relative error of the sizes estimated (payloads without a size).
+Prints a Markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+def _rmse(errors: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(errors**2))) if errors.size else math.nan
+
+
+def _errors(estimate: object, truth: object) -> tuple[np.ndarray, np.ndarray]:
+    """Stamps and position errors (m) of the estimate's poses associated with the truth."""
+    from qrgraph.audit.evaluate import evaluate_trajectories  # noqa: PLC0415
+
+    result = evaluate_trajectories(estimate, truth)  # type: ignore[arg-type]
+    return np.asarray(result.association.stamps_ns), np.asarray(result.ate_errors_m)
+
+
+def _case(session: Path, work: Path) -> dict[str, object]:
+    from qrgraph.io.tum import read_tum  # noqa: PLC0415
+    from qrgraph.pipeline import SessionInputs, run_baseline_recording  # noqa: PLC0415
+    from qrgraph.refine import RefineOptions, refine  # noqa: PLC0415
+
+    inputs = SessionInputs(recording_path=session / "session.mcap")
+    result = refine(inputs, work / "refine", RefineOptions(force=True, write_mcap=False))
+    run_baseline_recording(inputs, work / "baseline", force=True)
+    truth = read_tum(session / "truth" / "trajectory.tum")
+    r_t, r_e = _errors(read_tum(work / "refine" / "trajectory.tum"), truth)
+    b_t, b_e = _errors(read_tum(work / "baseline" / "trajectory.tum"), truth)
+    problem = result.problem
+    seen_t = problem.frame_stamps_ns[np.unique(problem.det_frame)]
+    common = np.intersect1d(r_t, b_t)
+    refine_common = _rmse(r_e[np.isin(r_t, common)])
+    baseline_common = _rmse(b_e[np.isin(b_t, common)])
+    true_lms = {
+        lm["id"]: lm
+        for lm in json.loads((session / "truth" / "landmarks.json").read_text())["landmarks"]
+    }
+    stated = result.stated_problem or problem
+    position_err, size_err = [], []
+    for j, lid in enumerate(result.solution.landmark_ids):
+        prior = stated.priors.get(lid)
+        truth_lm = true_lms[lid]
+        if prior is None or not prior.has_position:
+            off = result.solution.T_map_landmark[j][:3, 3] - np.array(truth_lm["position_m"])
+            position_err.append(float(np.linalg.norm(off)))
+        if result.solution.size_estimated[j]:
+            size_err.append(abs(result.solution.size_m[j] / truth_lm["size_m"] - 1.0))
+    return {
+        "frames": len(truth),
+        "refine_poses": len(r_t),
+        "baseline_poses": len(b_t),
+        "common": len(common),
+        "refine_all_mm": 1e3 * _rmse(r_e),
+        "refine_seen_mm": 1e3 * _rmse(r_e[np.isin(r_t, seen_t)]),
+        "refine_common_mm": 1e3 * refine_common,
+        "baseline_common_mm": 1e3 * baseline_common,
+        "ratio": baseline_common / refine_common,
+        "free_landmarks": len(position_err),
+        "landmark_max_mm": 1e3 * max(position_err, default=math.nan),
+        "sizes": len(size_err),
+        "size_max_pct": 100 * max(size_err, default=math.nan),
+    }
+
+
+def main() -> None:
+    """Render, solve and score each scenario and seed; print the table."""
+    from qrgraph.sim.scenarios import get_scenario  # noqa: PLC0415
+    from qrgraph.sim.session import simulate  # noqa: PLC0415
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--scenarios", nargs="+", default=["demo", "corridor", "lawnmower"])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "qrgraph-acc")
+    args = parser.parse_args()
+    columns = [
+        "frames",
+        "refine_poses",
+        "baseline_poses",
+        "common",
+        "refine_all_mm",
+        "refine_seen_mm",
+        "refine_common_mm",
+        "baseline_common_mm",
+        "ratio",
+        "free_landmarks",
+        "landmark_max_mm",
+        "sizes",
+        "size_max_pct",
+    ]
+    print("| session | " + " | ".join(columns) + " |")
+    print("|---" * (len(columns) + 1) + "|")
+    for name in args.scenarios:
+        for seed in args.seeds:
+            session = args.work / f"{name}-{seed}"
+            if not (session / "truth" / "trajectory.tum").is_file():
+                simulate(get_scenario(name), session, seed=seed, force=True)
+            row = _case(session, args.work / f"{name}-{seed}-out")
+            cells = [f"{row[c]:.1f}" if isinstance(row[c], float) else str(row[c]) for c in columns]
+            print(f"| {name} seed {seed} | " + " | ".join(cells) + " |", flush=True)
+    sys.stdout.flush()
+
+
+if __name__ == "__main__":
+    main()
