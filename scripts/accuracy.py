@@ -2,6 +2,8 @@
 
     .venv/bin/python scripts/accuracy.py [--scenarios demo corridor ...] [--seeds 1 2 3]
                                          [--work DIR]
+    .venv/bin/python scripts/accuracy.py --audit [--seeds 1 2 3 4 5]
+    .venv/bin/python scripts/accuracy.py --tagslam
 
 Each scenario and seed is rendered once into ``DIR/SCENARIO-SEED`` (kept, so a second run
 only re-solves), then both methods run on it with their own detections from the images,
@@ -17,6 +19,14 @@ alignment (stamps within 10 ms):
 Landmarks: the largest position error of the landmarks whose payload gives no position,
 and the largest relative error of the sizes estimated (payloads without a size).
 Prints a Markdown table.
+
+``--audit`` instead renders the demo scenario with label ``1`` printed 20 cm off along its
+wall, runs ``qrgraph audit`` on it, and compares what it reports with the truth: the labels
+flagged ``moved``, and the online (``/amcl_pose``) position RMSE against the true one.
+
+``--tagslam`` refines the real TagSLAM sessions in tests/data/tagslam with their map and
+compares with TagSLAM's own solution (medians, stamps within 1 ms), as tests/test_refine.py
+asserts.
 """
 
 from __future__ import annotations
@@ -90,6 +100,99 @@ def _case(session: Path, work: Path) -> dict[str, object]:
     }
 
 
+def _audit_case(session: Path, out: Path) -> dict[str, object]:
+    from qrgraph.audit.run import AuditOptions, audit  # noqa: PLC0415
+    from qrgraph.io.recording import open_recording  # noqa: PLC0415
+    from qrgraph.io.ros import read_pose_stream  # noqa: PLC0415
+    from qrgraph.io.tum import read_tum  # noqa: PLC0415
+    from qrgraph.refine import RefineOptions  # noqa: PLC0415
+
+    options = AuditOptions(refine=RefineOptions(force=True, write_mcap=False))
+    document = audit(session / "session.mcap", out, options).document
+    (online,) = document["online"]
+    amcl = read_pose_stream(open_recording(session / "session.mcap"), online["topic"])
+    _, true_errors = _errors(amcl, read_tum(session / "truth" / "trajectory.tum"))
+    true_rmse = _rmse(true_errors)
+    moved = sorted(lm["id"] for lm in document["landmarks"] if "moved" in lm["flags"])
+    return {
+        "moved_flagged": " ".join(moved) or "-",
+        "online_true_mm": 1e3 * true_rmse,
+        "online_reported_mm": 1e3 * online["position_rmse_m"],
+        "online_error_pct": 100 * abs(online["position_rmse_m"] / true_rmse - 1),
+    }
+
+
+def _audit_table(seeds: list[int], work: Path) -> None:
+    from qrgraph.sim.scenarios import get_scenario  # noqa: PLC0415
+    from qrgraph.sim.session import simulate  # noqa: PLC0415
+
+    columns = ["moved_flagged", "online_true_mm", "online_reported_mm", "online_error_pct"]
+    print("| session (label 1 moved 0.2 m) | " + " | ".join(columns) + " |")
+    print("|---" * (len(columns) + 1) + "|")
+    for seed in seeds:
+        session = work / f"demo-moved-{seed}"
+        if not (session / "truth" / "trajectory.tum").is_file():
+            scenario = get_scenario("demo", moved_labels={"1": (0.0, 0.2, 0.0)})
+            simulate(scenario, session, seed=seed, force=True)
+        row = _audit_case(session, work / f"demo-moved-{seed}-out")
+        cells = [f"{row[c]:.1f}" if isinstance(row[c], float) else str(row[c]) for c in columns]
+        print(f"| demo seed {seed} | " + " | ".join(cells) + " |", flush=True)
+
+
+TAGSLAM = Path(__file__).parents[1] / "tests" / "data" / "tagslam"
+_TAGSLAM_RUNS: tuple[tuple[str, str, dict[str, object]], ...] = (
+    ("test_1", "", {}),
+    ("test_16", "", {}),
+    ("test_17", "", {}),
+    (
+        "test_22",
+        "paired, 0.02 m / 0.02 rad",
+        {"odom_sigma_m": 0.02, "odom_sigma_rad": 0.02, "odom_association": "paired"},
+    ),
+    ("test_22", "interpolated, 0.02 m / 0.02 rad", {"odom_sigma_m": 0.02, "odom_sigma_rad": 0.02}),
+    ("test_22", "default odometry noise", {}),
+)
+
+
+def _tagslam_table(work: Path) -> None:
+    from qrgraph.geometry import quat_xyzw_to_matrix  # noqa: PLC0415
+    from qrgraph.io.tum import read_tum  # noqa: PLC0415
+    from qrgraph.refine import RefineOptions, refine  # noqa: PLC0415
+
+    print("| test | odometry | frames | matched | trajectory | rotation | landmarks |")
+    print("|---|---|---|---|---|---|---|")
+    for test, label, extra in _TAGSLAM_RUNS:
+        out = work / test
+        options = RefineOptions(map_path=TAGSLAM / test / "map.json", force=True, **extra)  # type: ignore[arg-type]
+        result = refine(TAGSLAM / test / "session.mcap", out, options)
+        ref = read_tum(TAGSLAM / test / "reference" / "tagslam_trajectory.tum")
+        est = read_tum(out / "trajectory.tum")
+        k = np.clip(np.searchsorted(est.stamps_ns, ref.stamps_ns), 0, len(est) - 1)
+        k_prev = np.maximum(k - 1, 0)
+        closer = np.abs(est.stamps_ns[k_prev] - ref.stamps_ns) < np.abs(
+            est.stamps_ns[k] - ref.stamps_ns
+        )
+        k = np.where(closer, k_prev, k)
+        ok = np.abs(est.stamps_ns[k] - ref.stamps_ns) < 1_000_000
+        dp = np.linalg.norm(ref.positions_xyz[ok] - est.positions_xyz[k[ok]], axis=1)
+        angles = []
+        for a, b in zip(np.flatnonzero(ok), k[ok], strict=True):
+            R = quat_xyzw_to_matrix(ref.orientations_quat_xyzw[a]).T @ quat_xyzw_to_matrix(
+                est.orientations_quat_xyzw[b]
+            )
+            angles.append(math.degrees(math.acos(min(1.0, max(-1.0, (np.trace(R) - 1) / 2)))))
+        ref_lms = json.loads((TAGSLAM / test / "reference" / "tagslam_landmarks.json").read_text())
+        by_id = {lm["id"]: lm["position_m"] for lm in ref_lms["landmarks"]}
+        est_lms = json.loads((out / "landmarks.json").read_text())["landmarks"]
+        lm_err = [np.linalg.norm(np.subtract(lm["position_m"], by_id[lm["id"]])) for lm in est_lms]
+        print(
+            f"| {test} | {label or '-'} | {result.problem.n_frames} | {int(ok.sum())} |"
+            f" {1e3 * np.median(dp):.1f} mm | {np.median(angles):.2f}° |"
+            f" {1e3 * np.median(lm_err):.1f} mm |",
+            flush=True,
+        )
+
+
 def main() -> None:
     """Render, solve and score each scenario and seed; print the table."""
     from qrgraph.sim.scenarios import get_scenario  # noqa: PLC0415
@@ -99,7 +202,15 @@ def main() -> None:
     parser.add_argument("--scenarios", nargs="+", default=["demo", "corridor", "lawnmower"])
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "qrgraph-acc")
+    parser.add_argument("--audit", action="store_true", help="the audit's checks instead")
+    parser.add_argument("--tagslam", action="store_true", help="the TagSLAM sessions instead")
     args = parser.parse_args()
+    if args.tagslam:
+        _tagslam_table(args.work / "tagslam")
+        return
+    if args.audit:
+        _audit_table(args.seeds, args.work)
+        return
     columns = [
         "frames",
         "refine_poses",

@@ -62,3 +62,48 @@ def test_demo_session_recovers_truth_without_alignment(demo_session: Path, tmp_p
             )
     assert result.summary["counts"]["odometry_edges"] > 0
     assert result.summary["anchor_landmark"] is None
+
+
+@pytest.fixture(scope="module", params=["stereo", "lawnmower"])
+def rig_session(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A stereo rig (forward pinhole + right-looking fisheye) and floor codes, 15 s each."""
+    out = tmp_path_factory.mktemp(request.param)
+    scenario = get_scenario(
+        request.param, duration_s=15.0, width_px=640, height_px=400, supersampling=1
+    )
+    simulate(scenario, out, seed=1, force=True)
+    return out
+
+
+def test_rig_and_floor_sessions_recover_truth(rig_session: Path, tmp_path: Path) -> None:
+    """ATE within 1 cm; each landmark and unknown size within 1 cm / 1 %, or within three of
+    its own sigmas where its views cannot do better (an unknown-size code seen from one side)."""
+    dets = load_truth(rig_session).detections(sigma_px=0.5, seed=0)
+    result = refine(
+        rig_session / "session.mcap",
+        tmp_path,
+        RefineOptions(write_mcap=False),
+        detection_source=lambda _rec, _layout: dets,
+    )
+    truth = read_tum(rig_session / "truth" / "trajectory.tum")
+    est = read_tum(tmp_path / "trajectory.tum")
+    index = {int(s): n for n, s in enumerate(truth.stamps_ns)}
+    rows = [index[int(s)] for s in est.stamps_ns]
+    errors = np.linalg.norm(truth.positions_xyz[rows] - est.positions_xyz, axis=1)
+    assert float(np.sqrt(np.mean(errors**2))) <= 0.01
+    truth_lm = {
+        lm["id"]: lm
+        for lm in json.loads((rig_session / "truth" / "landmarks.json").read_text())["landmarks"]
+    }
+    for lm in json.loads((tmp_path / "landmarks.json").read_text())["landmarks"]:
+        true = truth_lm[lm["id"]]
+        err_m = float(np.linalg.norm(np.subtract(lm["position_m"], true["position_m"])))
+        assert err_m <= max(0.01, 3 * lm["position_sigma_m"]), lm["id"]
+        if lm["size_estimated"]:
+            size_err = abs(lm["size_m"] - true["size_m"])
+            assert size_err <= max(0.01 * true["size_m"], 3 * lm["size_sigma_m"]), lm["id"]
+    # The stereo rig's cameras are not triggered together: each frame gets its own pose,
+    # and both cameras' views are used.
+    problem = result.problem
+    assert {d.camera for d in problem.detections} == set(problem.cameras)
+    assert int(np.sum(result.solution.observations)) == len(problem.detections)
