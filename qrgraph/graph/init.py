@@ -329,21 +329,16 @@ def _reject_non_squares(st: _State, ippe_outlier_px: float) -> tuple[list[int], 
 def _seed_landmarks(st: _State) -> tuple[set[int], str | None]:
     """Set the landmarks whose pose is known (or one anchor); return them and the anchor.
 
-    Map-fixed landmarks seed the growth; else the most seen landmark with a full payload
-    pose; else the most seen landmark becomes the anchor of a local frame (identity pose).
+    Every landmark with a known pose (map, or payload position and yaw) seeds the growth
+    together, so that each frame takes the pose most of its views agree on: one moved label
+    is outvoted instead of placing everything from its wrong pose. With none, the most seen
+    landmark becomes the anchor of a local frame (identity pose).
     """
     problem = st.p
-    fixed = [j for j in range(problem.n_landmarks) if _known_pose(problem, j) is not None]
-    counts = [sum(st.active[k] for k in st.lm_dets[j]) for j in range(problem.n_landmarks)]
-    map_fixed = [
-        j for j in fixed if problem.priors[problem.landmark_ids[j]].T_map_landmark is not None
-    ]
+    seeds = [j for j in range(problem.n_landmarks) if _known_pose(problem, j) is not None]
     anchor: str | None = None
-    if map_fixed:
-        seeds = map_fixed
-    elif fixed:
-        seeds = [max(fixed, key=lambda j: counts[j])]
-    else:
+    if not seeds:
+        counts = [sum(st.active[k] for k in st.lm_dets[j]) for j in range(problem.n_landmarks)]
         seeds = [int(np.argmax(counts))]
         anchor = problem.landmark_ids[seeds[0]]
     for j in seeds:

@@ -107,3 +107,47 @@ def test_rig_and_floor_sessions_recover_truth(rig_session: Path, tmp_path: Path)
     problem = result.problem
     assert {d.camera for d in problem.detections} == set(problem.cameras)
     assert int(np.sum(result.solution.observations)) == len(problem.detections)
+
+
+def test_a_label_printed_25_cm_off_is_flagged_and_does_not_drag(tmp_path: Path) -> None:
+    session = tmp_path / "sim"
+    scenario = get_scenario(
+        "demo",
+        duration_s=12.0,
+        width_px=640,
+        height_px=360,
+        supersampling=1,
+        moved_labels={"1": (0.25, 0.0, 0.0)},
+    )
+    simulate(scenario, session, seed=1, force=True)
+    dets = load_truth(session).detections(sigma_px=0.5, seed=0)
+    result = refine(
+        session / "session.mcap",
+        tmp_path / "out",
+        RefineOptions(write_mcap=False),
+        detection_source=lambda _rec, _layout: dets,
+    )
+    flagged = {
+        lid
+        for lid, flags in zip(result.solution.landmark_ids, result.solution.flags, strict=True)
+        if "payload_conflict" in flags
+    }
+    assert flagged == {"1"}
+    assert any(
+        "landmark '1': its payload position disagrees" in w for w in result.solution.warnings
+    )
+    truth = read_tum(session / "truth" / "trajectory.tum")
+    est = read_tum(tmp_path / "out" / "trajectory.tum")
+    index = {int(s): n for n, s in enumerate(truth.stamps_ns)}
+    rows = [index[int(s)] for s in est.stamps_ns]
+    errors = np.linalg.norm(truth.positions_xyz[rows] - est.positions_xyz, axis=1)
+    # 13.6 mm, the same as when label 1 states no position at all (7.9 mm when it is right):
+    # the wrong payload costs its information, and drags nothing.
+    assert float(np.sqrt(np.mean(errors**2))) <= 0.015
+    truth_lm = {
+        lm["id"]: lm
+        for lm in json.loads((session / "truth" / "landmarks.json").read_text())["landmarks"]
+    }
+    j = result.solution.landmark_ids.index("1")
+    placed = result.solution.T_map_landmark[j][:3, 3]
+    assert np.linalg.norm(placed - truth_lm["1"]["position_m"]) <= 0.01  # where it really is
