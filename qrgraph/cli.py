@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -99,10 +101,28 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         for key, value in (("duration_s", args.duration_s), ("camera_rate_hz", args.rate_hz))
         if value is not None
     }
-    scenario = get_scenario(args.scenario, **overrides)
+    scenario = replace(
+        get_scenario(args.scenario, **overrides),
+        calibration_error=_calibration_error(args),
+        image_delay_ns=round(args.image_delay_ms * 1e6),
+    )
     result = simulate(scenario, args.out, seed=args.seed, force=args.force)
     print(result.summary())
     return 0
+
+
+def _calibration_error(args: argparse.Namespace) -> Any:  # noqa: ANN401
+    """The simulator's CameraInfo error of ``simulate``'s flags, or None when it has none."""
+    from qrgraph.sim.scenarios import CalibrationError  # noqa: PLC0415
+
+    error = CalibrationError(
+        fx_scale=1.0 + args.info_fx_error_pct / 100,
+        fy_scale=1.0 + args.info_fy_error_pct / 100,
+        cx_px=args.info_cx_error_px,
+        cy_px=args.info_cy_error_px,
+        k1=args.info_k1_error,
+    )
+    return None if error == CalibrationError() else error
 
 
 def _cmd_detect(args: argparse.Namespace) -> int:
@@ -204,6 +224,7 @@ def _cmd_refine(args: argparse.Namespace) -> int:
         sigma_px=args.sigma_px,
         force=args.force,
         write_mcap=not args.no_mcap,
+        **_self_calibration(args),
     )
     result = refine(_session_inputs(args), args.out, options)
     summary = result.summary
@@ -218,6 +239,33 @@ def _cmd_refine(args: argparse.Namespace) -> int:
     return 0
 
 
+def _self_calibration(args: argparse.Namespace) -> dict[str, Any]:
+    """``RefineOptions`` fields of the self-calibration flags.
+
+    ``--refine-intrinsics``, ``--refine-extrinsics`` and ``--estimate-time-offset``, with
+    their prior sigmas and search range.
+    """
+    from qrgraph.graph.selfcal import SelfCalSettings  # noqa: PLC0415
+    from qrgraph.graph.timeoffset import TimeOffsetSettings  # noqa: PLC0415
+
+    selfcal = None
+    if args.refine_intrinsics or args.refine_extrinsics:
+        rot_deg, trans_m = args.extrinsic_sigmas
+        selfcal = SelfCalSettings(
+            intrinsics=args.refine_intrinsics,
+            extrinsics=args.refine_extrinsics,
+            focal_sigma_rel=args.focal_sigma_pct / 100,
+            principal_sigma_px=args.principal_sigma_px,
+            distortion_sigma=args.distortion_sigma,
+            extrinsic_rotation_sigma_rad=math.radians(rot_deg),
+            extrinsic_translation_sigma_m=trans_m,
+        )
+    offset = None
+    if args.estimate_time_offset:
+        offset = TimeOffsetSettings(range_ms=args.time_offset_range_ms)
+    return {"selfcal": selfcal, "time_offset": offset}
+
+
 def _cmd_audit(args: argparse.Namespace) -> int:
     from qrgraph.audit.health import AuditSettings  # noqa: PLC0415
     from qrgraph.audit.run import AuditOptions, audit  # noqa: PLC0415
@@ -230,6 +278,7 @@ def _cmd_audit(args: argparse.Namespace) -> int:
             loss=args.loss,
             force=args.force,
             write_mcap=not args.no_mcap,
+            **_self_calibration(args),
         ),
         settings=AuditSettings(
             moved_min_m=args.moved_min_m, high_residual_px=args.high_residual_px
@@ -306,6 +355,18 @@ def _add_simulate(sub: Subparsers) -> None:
     simulate.add_argument("--rate-hz", type=float, help="override the camera frame rate")
     simulate.add_argument("--force", action="store_true", help="overwrite existing outputs")
     simulate.add_argument("--list", action="store_true", help="list the scenarios and exit")
+    errors = simulate.add_argument_group(
+        "sensor errors", "what the recording gets wrong (the truth is in DIR/truth/rig.json)"
+    )
+    for flag, unit, what in (
+        ("--info-fx-error-pct", "%", "published fx too large by this much"),
+        ("--info-fy-error-pct", "%", "published fy too large by this much"),
+        ("--info-cx-error-px", "px", "published cx shifted by this much"),
+        ("--info-cy-error-px", "px", "published cy shifted by this much"),
+        ("--info-k1-error", "", "added to the published k1"),
+        ("--image-delay-ms", "ms", "image stamps this much after the true capture time"),
+    ):
+        errors.add_argument(flag, type=float, default=0.0, help=f"{what} ({unit or 'unitless'})")
     simulate.set_defaults(handler=_cmd_simulate)
 
 
@@ -450,6 +511,47 @@ def _add_solve_arguments(parser: argparse.ArgumentParser) -> None:
         "--loss", choices=("huber", "cauchy", "none"), default="huber", help="robust loss"
     )
     parser.add_argument("--no-mcap", action="store_true", help="do not write refined.mcap")
+    calib = parser.add_argument_group(
+        "self-calibration", "estimate what the recording's CameraInfo, tf or stamps get wrong"
+    )
+    calib.add_argument(
+        "--refine-intrinsics",
+        action="store_true",
+        help="estimate fx, fy, cx, cy and distortion per camera (prior: CameraInfo)",
+    )
+    calib.add_argument(
+        "--refine-extrinsics",
+        action="store_true",
+        help="estimate T_base_cam per camera (prior: tf)",
+    )
+    calib.add_argument(
+        "--estimate-time-offset",
+        action="store_true",
+        help="estimate each camera's image-stamp delay against odometry",
+    )
+    calib.add_argument(
+        "--focal-sigma-pct", type=float, default=5.0, help="fx, fy prior sigma (%%, default 5)"
+    )
+    calib.add_argument(
+        "--principal-sigma-px", type=float, default=20.0, help="cx, cy prior sigma (default 20)"
+    )
+    calib.add_argument(
+        "--distortion-sigma", type=float, default=0.1, help="distortion prior sigma (default 0.1)"
+    )
+    calib.add_argument(
+        "--extrinsic-sigmas",
+        type=float,
+        nargs=2,
+        default=(2.0, 0.02),
+        metavar=("DEG", "M"),
+        help="T_base_cam prior sigmas: rotation deg, translation m (default 2 0.02)",
+    )
+    calib.add_argument(
+        "--time-offset-range-ms",
+        type=float,
+        default=100.0,
+        help="search the offset within +-this (ms, default 100)",
+    )
 
 
 def _add_refine(sub: Subparsers) -> None:

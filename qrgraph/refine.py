@@ -45,6 +45,10 @@ class RefineOptions:
     sigma_px: float | None = None
     force: bool = False
     write_mcap: bool = True
+    selfcal: Any = None
+    """``SelfCalSettings`` (``--refine-intrinsics``/``--refine-extrinsics``) or None."""
+    time_offset: Any = None
+    """``TimeOffsetSettings`` (``--estimate-time-offset``) or None."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -269,12 +273,40 @@ def refine_opened(
     if options.loss not in ("huber", "cauchy", "none"):
         msg = f"unknown loss {options.loss!r}; expected 'huber', 'cauchy' or 'none'"
         raise GraphError(msg)
-    settings = SolveSettings(graph=GraphSettings(loss=options.loss))  # type: ignore[arg-type]
+    settings = SolveSettings(
+        graph=GraphSettings(loss=options.loss, selfcal=options.selfcal)  # type: ignore[arg-type]
+    )
+    offsets: tuple[Any, ...] = ()
+    if options.time_offset is not None:
+        t = time.perf_counter()
+        offsets = estimate_time_offsets(
+            session,
+            lambda s: make_session_problem(
+                s, landmark_map, planar=options.planar, sigma_px=options.sigma_px
+            )[0],
+            settings,
+            options.time_offset,
+        )
+        timings["time_offset_s"] = time.perf_counter() - t
+        session = shifted_session(session, {o.camera: o.offset_ns for o in offsets})
+        problem, rejected_payloads = make_session_problem(
+            session,
+            landmark_map,
+            planar=options.planar,
+            sigma_px=options.sigma_px,
+            warnings=[*layout.warnings, *recording.warnings],
+        )
     t = time.perf_counter()
     solution = solve(problem, settings)
     timings["graph_s"] = time.perf_counter() - t
     t = time.perf_counter()
     summary = make_summary(problem, solution, rejected_payloads, timings, recording_path)
+    if solution.cameras:
+        from qrgraph.graph.selfcal import calibration_document  # noqa: PLC0415
+
+        summary["calibration"] = [calibration_document(e) for e in solution.cameras]
+    if offsets:
+        summary["time_offset"] = [o.to_json() for o in offsets]
     written = write_outputs(out_dir, problem, solution, summary, write_mcap=options.write_mcap)
     summary["timings_s"]["write_s"] = time.perf_counter() - t
     return RefineResult(
@@ -283,6 +315,84 @@ def refine_opened(
 
 
 OUTPUTS = ("trajectory.tum", "landmarks.json", "summary.json", "refined.mcap")
+
+
+def shifted_session(session: SessionData, offsets_ns: dict[str, int]) -> SessionData:
+    """``session`` with each camera's detections re-stamped to ``stamp - offset``.
+
+    The stamps are then capture times in the odometry's clock, so the graph interpolates
+    odometry there and the trajectory is written at those times.
+    """
+    from dataclasses import replace  # noqa: PLC0415
+
+    dets = tuple(
+        replace(d, stamp_ns=d.stamp_ns - offsets_ns.get(d.camera, 0)) for d in session.detections
+    )
+    return replace(session, detections=dets)
+
+
+def estimate_time_offsets(
+    session: SessionData,
+    make_problem: Callable[[SessionData], Any],
+    settings: Any,  # noqa: ANN401
+    search: Any,  # noqa: ANN401
+) -> tuple[Any, ...]:
+    """One image-minus-odometry time offset per camera, by a search over the graph's error.
+
+    Each trial re-stamps the camera's detections, re-interpolates odometry and solves from the
+    solution at zero offset, with the same detections (no outlier rejection). Detections
+    within the search range of the odometry's ends are left out of the search, so that every
+    trial has the same odometry edges. Cameras are searched one after the other.
+    """
+    from dataclasses import replace  # noqa: PLC0415
+
+    from qrgraph.graph.init import initialize  # noqa: PLC0415
+    from qrgraph.graph.solve import solve  # noqa: PLC0415
+    from qrgraph.graph.timeoffset import NS_PER_MS, search_offset  # noqa: PLC0415
+
+    if session.odometry is None or len(session.odometry) < 2:
+        msg = (
+            "--estimate-time-offset needs odometry to compare image stamps against; the"
+            " recording has no odometry topic (pass --odom-topic)"
+        )
+        raise GraphError(msg)
+    margin = round(search.range_ms * NS_PER_MS)
+    first, last = int(session.odometry.stamps_ns[0]), int(session.odometry.stamps_ns[-1])
+    inner = replace(
+        session,
+        detections=tuple(
+            d for d in session.detections if first + margin <= d.stamp_ns <= last - margin
+        ),
+    )
+    if not inner.detections:
+        msg = (
+            f"--estimate-time-offset: no detection lies {search.range_ms} ms inside the"
+            " odometry's time span; shorten the search range"
+        )
+        raise GraphError(msg)
+    cheap = replace(settings, marginals=False, reject_px=math.inf)
+    base_problem = make_problem(inner)
+    initial = initialize(base_problem)
+    start = solve(base_problem, cheap, initial)
+    warm = replace(
+        initial,
+        T_map_base=start.T_map_base,
+        T_map_landmark=start.T_map_landmark,
+        size_m=start.size_m,
+    )
+    offsets: dict[str, int] = {}
+    found = []
+    for camera in sorted(base_problem.cameras):
+
+        def cost(offset_ns: int, camera: str = camera) -> float:
+            trial = make_problem(shifted_session(inner, {**offsets, camera: offset_ns}))
+            same = trial.n_frames == base_problem.n_frames
+            return float(solve(trial, cheap, warm if same else None).final_error)
+
+        result = search_offset(camera, cost, search)
+        offsets[camera] = result.offset_ns
+        found.append(result)
+    return tuple(found)
 
 
 def _finite(value: float) -> float | None:

@@ -247,6 +247,29 @@ def _data_items(document: dict[str, Any]) -> str:
     return "".join(f"<li>{i}</li>" for i in items)
 
 
+def _calibration_section(document: dict[str, Any]) -> str:
+    """Published against estimated calibration and time offsets, when refine estimated them."""
+    rows = "".join(
+        f"<tr><td>{html.escape(entry['camera'])}</td><td>{name}</td>"
+        f"<td>{_fmt(row['published'], 4)}</td><td>{_fmt(row['estimated'], 4)}</td>"
+        f"<td>{_fmt(row['sigma'], 4)}</td><td>{_fmt(row['off_sigmas'], 1)}</td></tr>"
+        for entry in document.get("calibration", [])
+        for name, row in entry["intrinsics"].items()
+    )
+    offsets = "".join(
+        f"<li>camera {html.escape(o['camera'])}: image stamps {_fmt(o['offset_ms'], 2)} ms"
+        f" after capture (sigma {_fmt(o['sigma_ms'], 2)} ms)</li>"
+        for o in document.get("time_offset", [])
+    )
+    if not rows and not offsets:
+        return ""
+    table = (
+        '<table id="calibration"><tr><th>camera</th><th>parameter</th><th>published</th>'
+        f"<th>estimated</th><th>sigma</th><th>off (sigma)</th></tr>{rows}</table>"
+    )
+    return f'<h2>Calibration</h2>{table if rows else ""}<ul id="time-offset">{offsets}</ul>'
+
+
 def write_report(
     document: dict[str, Any],
     refined: Trajectory,
@@ -307,5 +330,6 @@ longest {_fmt(cov.get("longest_gap_s"), 1)} s.</p>
 <table id="coverage"><tr><th>start (s from first frame)</th><th>duration (s)</th><th>frames</th>
 <th>from (m)</th><th>to (m)</th></tr>{gaps}</table>
 <h2>Data problems</h2><ul id="data-problems">{_data_items(document)}</ul>
+{_calibration_section(document)}
 </body></html>
 """

@@ -419,6 +419,11 @@ def _verdict(document: dict[str, Any]) -> dict[str, Any]:
     for cam, calib in data["calibration"].items():
         if calib["suspect"]:
             reasons.append(f"camera {cam}: residuals grow toward the image border (calibration?)")
+    reasons.extend(
+        f"camera {entry['camera']}: {flag}"
+        for entry in document["calibration"]
+        for flag in entry["flags"]
+    )
     reasons.extend(data["timing"]["findings"])
     reasons.extend(f"odometry jump at {j['stamp_ns']}" for j in data["odometry_jumps"])
     return {"healthy": not reasons, "reasons": reasons}
@@ -507,6 +512,8 @@ def audit(
         },
         "residuals": _residual_stats(residuals),
         "refine": {"counts": summary["counts"], "solver": summary["solver"]},
+        "calibration": summary.get("calibration", []),
+        "time_offset": summary.get("time_offset", []),
     }
     document["verdict"] = _verdict(document)
     try:

@@ -35,6 +35,7 @@ from qrgraph.graph.camera import calibration_kind, ideal_pixels
 if TYPE_CHECKING:
     from qrgraph.graph.init import Initial
     from qrgraph.graph.observations import Problem
+    from qrgraph.graph.selfcal import SelfCalSettings
     from qrgraph.types import CameraCalibration
 
 F64 = npt.NDArray[np.float64]
@@ -77,7 +78,8 @@ class GraphSettings:
     ``loss`` applies to corner factors with threshold ``loss_k`` (whitened units); payload
     priors always use a Cauchy loss so that one wrong payload cannot drag the solution.
     ``planar`` holds z, roll and pitch of every base pose near their common value with
-    ``planar_sigmas`` (z m, roll/pitch rad).
+    ``planar_sigmas`` (z m, roll/pitch rad). ``selfcal`` estimates intrinsics and/or
+    ``T_base_cam`` (see :mod:`qrgraph.graph.selfcal`); None keeps them fixed.
     """
 
     loss: Loss = "huber"
@@ -86,6 +88,7 @@ class GraphSettings:
     corner_sigma_m: float = _TIGHT
     planar_z_sigma_m: float = 0.01
     planar_tilt_sigma_rad: float = 0.01
+    selfcal: SelfCalSettings | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -185,7 +188,12 @@ def build_graph(
                 )
                 graph.add(gtsam.LinearContainerFactor(jac, lin))
 
-    _add_corner_factors(problem, graph, active, corner_factors, settings)
+    if settings.selfcal is None:
+        _add_corner_factors(problem, graph, active, corner_factors, settings)
+    else:
+        from qrgraph.graph.selfcal import add_selfcal_factors  # noqa: PLC0415 - imports build
+
+        add_selfcal_factors(problem, graph, values, active, corner_factors, settings=settings)
     _add_priors(problem, initial, graph, settings)
     for edge in problem.odometry:
         graph.add(

@@ -20,6 +20,7 @@ from qrgraph.graph.observability import diagnose
 
 if TYPE_CHECKING:
     from qrgraph.graph.observations import Problem
+    from qrgraph.graph.selfcal import CameraEstimate
 
 F64 = npt.NDArray[np.float64]
 
@@ -46,7 +47,9 @@ class Solution:
       ``size_estimated``, 1-sigma ``position_sigma_m`` (largest axis, map frame),
       ``orientation_sigma_rad`` (largest axis) and ``size_sigma_m`` (NaN when not computed or
       known), ``observations`` (detections used), ``reprojection_rms_px`` and ``flags``;
-    - ``anchor``: the landmark fixing a local frame, when no landmark pose was known.
+    - ``anchor``: the landmark fixing a local frame, when no landmark pose was known;
+    - ``cameras``: published against estimated calibrations when the graph estimated them
+      (``GraphSettings.selfcal``), else empty.
     """
 
     frame_stamps_ns: npt.NDArray[np.int64]
@@ -68,6 +71,7 @@ class Solution:
     rejected: tuple[str, ...]
     warnings: tuple[str, ...]
     timings_s: dict[str, float]
+    cameras: tuple[CameraEstimate, ...] = ()
 
 
 _KEY_RE = re.compile(r"variable\s+(\d+)")
@@ -82,6 +86,9 @@ def _describe_key(problem: Problem, key: int) -> str:
         return f"landmark {problem.landmark_ids[index]!r}"
     if ch in "pq":
         return f"corner {index % 4} of landmark {problem.landmark_ids[index // 4]!r}"
+    if ch in "ce" and index < len(problem.cameras):
+        what = "calibration" if ch == "c" else "T_base_cam"
+        return f"the {what} of camera {sorted(problem.cameras)[index]!r}"
     return f"variable {ch}{index}"
 
 
@@ -156,6 +163,16 @@ def reprojection_rms(
     return out
 
 
+def _calibrated(problem: Problem, result: Any, settings: SolveSettings) -> Problem:  # noqa: ANN401
+    """``problem`` with the cameras of ``result`` when the graph estimated them."""
+    selfcal = settings.graph.selfcal
+    if selfcal is None:
+        return problem
+    from qrgraph.graph.selfcal import estimated_cameras  # noqa: PLC0415 - imports solve
+
+    return replace(problem, cameras=estimated_cameras(problem, result, selfcal))
+
+
 def _values_of(problem: Problem, result: Any, initial: Initial) -> tuple[F64, F64, F64]:  # noqa: ANN401
     """``T_map_base`` (F, 4, 4), ``T_map_landmark`` (M, 4, 4) and sizes (M,) of a result."""
     T_map_base = np.stack([result.atPose3(X(i)).matrix() for i in range(problem.n_frames)])
@@ -200,7 +217,7 @@ def _solve_robustly(
     iterations += more
     reasons = list(initial.reasons)
     T_b, T_l, sz = _values_of(problem, result, initial)
-    rms = reprojection_rms(problem, T_b, T_l, sz, built.active)
+    rms = reprojection_rms(_calibrated(problem, result, settings), T_b, T_l, sz, built.active)
     bad = _outliers(problem, built, rms, settings)
     if bad.size:
         reasons.extend(
@@ -282,9 +299,23 @@ def solve(
     sigmas = (np.full(M, np.nan),) * 3
     if settings.marginals:
         sigmas = _marginal_sigmas(problem, built, result, T_map_landmark, warnings)
+    cameras: tuple[CameraEstimate, ...] = ()
+    if settings.graph.selfcal is not None:
+        from qrgraph.graph.selfcal import solved_cameras  # noqa: PLC0415 - imports solve
+
+        cameras = solved_cameras(
+            problem,
+            built,
+            result,
+            settings.graph.selfcal,
+            with_sigmas=settings.marginals,
+            warnings=warnings,
+        )
     timings["marginals_s"] = time.perf_counter() - t3
 
-    rms = reprojection_rms(problem, T_map_base, T_map_landmark, size, built.active)
+    rms = reprojection_rms(
+        _calibrated(problem, result, settings), T_map_base, T_map_landmark, size, built.active
+    )
     observations = np.bincount(problem.det_landmark[built.active], minlength=M).astype(np.int64)
     sq = np.bincount(
         problem.det_landmark[built.active], weights=rms[built.active] ** 2, minlength=M
@@ -323,6 +354,7 @@ def solve(
         rejected=tuple(rejected),
         warnings=tuple(warnings),
         timings_s=timings,
+        cameras=cameras,
     )
 
 

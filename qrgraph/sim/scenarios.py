@@ -10,7 +10,7 @@ random (sensor noise, stamp jitter, lighting, textures) from its ``seed``. Each 
 from __future__ import annotations
 
 import inspect
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Final
 
 import numpy as np
@@ -32,6 +32,8 @@ from qrgraph.sim.scene import (
 if TYPE_CHECKING:
     from collections.abc import Callable, Mapping, Sequence
 
+    from qrgraph.types import CameraCalibration
+
 
 DEFAULT_START_STAMP_NS: Final = 1_700_000_000_000_000_000
 """Session start (2023-11-14T22:13:20Z), so stamps look like a real robot's clock."""
@@ -39,7 +41,12 @@ DEFAULT_START_STAMP_NS: Final = 1_700_000_000_000_000_000
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Scenario:
-    """Everything that defines a simulated session except the random seed."""
+    """Everything that defines a simulated session except the random seed.
+
+    ``calibration_error`` makes every camera publish a wrong CameraInfo (the images follow
+    the true calibration); ``image_delay_ns`` stamps every image (and its CameraInfo) that
+    much after its true capture time, which is the odometry's clock.
+    """
 
     name: str
     description: str
@@ -52,6 +59,8 @@ class Scenario:
     localization: LocalizationModel | None = field(default_factory=LocalizationModel)
     render: RenderSettings = field(default_factory=RenderSettings)
     start_stamp_ns: int = DEFAULT_START_STAMP_NS
+    calibration_error: CalibrationError | None = None
+    image_delay_ns: int = 0
 
     def __post_init__(self) -> None:
         if not self.duration_s > 0:
@@ -82,6 +91,33 @@ class Scenario:
                     " inside the room"
                 )
                 raise SimulationError(msg)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class CalibrationError:
+    """How a published CameraInfo differs from the true calibration.
+
+    ``fx_scale``/``fy_scale`` multiply the focal lengths, ``cx_px``/``cy_px`` shift the
+    principal point and ``k1`` is added to the first distortion coefficient.
+    """
+
+    fx_scale: float = 1.0
+    fy_scale: float = 1.0
+    cx_px: float = 0.0
+    cy_px: float = 0.0
+    k1: float = 0.0
+
+    def published(self, calibration: CameraCalibration) -> CameraCalibration:
+        """The calibration a camera with this error publishes instead of ``calibration``."""
+        K = calibration.K.copy()
+        K[0, 0] *= self.fx_scale
+        K[1, 1] *= self.fy_scale
+        K[0, 2] += self.cx_px
+        K[1, 2] += self.cy_px
+        D = calibration.D.copy()
+        if D.size:
+            D[0] += self.k1
+        return replace(calibration, K=K, D=D)
 
 
 def _require_unique(scenario: str, what: str, values: list[str]) -> None:
@@ -189,12 +225,15 @@ def demo_scenario(
     speed_m_s: float = 0.45,
     localization: bool = True,
     moved_labels: Mapping[str, Sequence[float]] | None = None,
+    distortion_D: Sequence[float] = _PLUMB_BOB_D,
 ) -> Scenario:
     """A 4.5 m x 3.6 m room, one loop, one forward camera, eight wall codes.
 
     Every payload format appears twice; codes, lens and path are sized so that most frames
-    hold a code at >= 3 px per module. ``moved_labels`` (id -> offset (3,) m) prints those
-    labels' positions off by the offset (see :func:`qrgraph.sim.scene.shift_payload`).
+    hold a code at >= 3 px per module. ``distortion_D`` are the lens's plumb_bob
+    coefficients (k3 = 0 gives a lens GTSAM's Cal3DS2 models natively). ``moved_labels``
+    (id -> offset (3,) m) prints those labels' positions off by the offset (see
+    :func:`qrgraph.sim.scene.shift_payload`).
     """
     room = _demo_room()
     camera = CameraSpec(
@@ -205,7 +244,7 @@ def demo_scenario(
             height_px=height_px,
             hfov_deg=56.0,
             distortion_model="plumb_bob",
-            D=_PLUMB_BOB_D,
+            D=distortion_D,
             principal_offset_px=(4.3 * width_px / 960, -2.9 * height_px / 540),
         ),
         T_base_cam=camera_mount((0.18, 0.0, 0.42), pitch_deg=8.0),

@@ -4,10 +4,11 @@
 
     out_dir/session.mcap          /tf_static, /tf, /odom, /amcl_pose,
                                   /<cam>/image_raw/compressed, /<cam>/camera_info
-    out_dir/truth/trajectory.tum  base_link in map at every camera frame stamp
+    out_dir/truth/trajectory.tum  base_link in map at every camera frame's capture time
     out_dir/truth/landmarks.json  true landmark poses and sizes (map schema)
-    out_dir/truth/corners.csv     per frame and visible code: the 4 corners' pixels
-    out_dir/truth/rig.json        cameras: topics, size, K, distortion, T_base_cam
+    out_dir/truth/corners.csv     per frame (image stamp) and visible code: the 4 corners' pixels
+    out_dir/truth/rig.json        cameras: topics, size, true K and distortion, T_base_cam,
+                                  the published (CameraInfo) K and D, image_delay_ns
     out_dir/truth/payloads.json   landmark id -> printed payload text and its format
 
 Every random draw comes from ``numpy.random.SeedSequence(seed)``, one child stream per
@@ -74,6 +75,7 @@ if TYPE_CHECKING:
 
     from qrgraph.sim.scenarios import Scenario
     from qrgraph.sim.scene import CameraSpec, LandmarkSpec
+    from qrgraph.types import CameraCalibration
 
 RECORDING_NAME: Final = "session.mcap"
 TRUTH_DIR: Final = "truth"
@@ -291,13 +293,15 @@ def _build_world(scenario: Scenario, streams: list[np.random.Generator]) -> _Wor
 def _events(world: _World) -> list[tuple[int, int, int]]:
     """``(stamp_ns, source, index)`` of every message, in stamp order.
 
-    Source 0 is odometry, 1 localization, 2 + c camera c.
+    Source 0 is odometry, 1 localization, 2 + c camera c; a camera's stamp is its image
+    stamp, the capture time plus the scenario's ``image_delay_ns``.
     """
     events = [(int(s), 0, k) for k, s in enumerate(world.odometry.trajectory.stamps_ns)]
     if world.localization is not None:
         events.extend((int(s), 1, k) for k, s in enumerate(world.localization.trajectory.stamps_ns))
+    delay_ns = world.scenario.image_delay_ns
     for c, cam in enumerate(world.cameras):
-        events.extend((int(s), 2 + c, k) for k, s in enumerate(cam.stamps_ns))
+        events.extend((int(s) + delay_ns, 2 + c, k) for k, s in enumerate(cam.stamps_ns))
     events.sort()
     return events
 
@@ -345,7 +349,7 @@ def _write_recording(
             else:
                 cam = world.cameras[source - 2]
                 tic = time.perf_counter()
-                image, views = _render_frame(world, cam, stamp, rng_noise)
+                image, views = _render_frame(world, cam, int(cam.stamps_ns[index]), rng_noise)
                 tally.render_s += time.perf_counter() - tic
                 spec = cam.spec
                 writer.write_compressed_image(
@@ -355,11 +359,17 @@ def _write_recording(
                     image,
                     jpeg_quality=scenario.render.jpeg_quality,
                 )
-                writer.write_camera_info(spec.info_topic, stamp, spec.calibration)
+                writer.write_camera_info(spec.info_topic, stamp, _published(scenario, spec))
                 tally.rows.extend((stamp, spec.name, lid, view) for lid, view in views)
                 tally.frame_count += 1
                 tally.decodable_frames += any(_decodable(view) for _, view in views)
                 bar.update(1)
+
+
+def _published(scenario: Scenario, spec: CameraSpec) -> CameraCalibration:
+    """The CameraInfo a camera publishes: its calibration, with the scenario's error if any."""
+    error = scenario.calibration_error
+    return spec.calibration if error is None else error.published(spec.calibration)
 
 
 def _decodable(view: LabelView) -> bool:
@@ -513,6 +523,7 @@ def _rig_document(scenario: Scenario) -> dict[str, object]:
     cameras = []
     for cam in scenario.rig:
         cal = cam.calibration
+        published = _published(scenario, cam)
         cameras.append(
             {
                 "name": cam.name,
@@ -531,6 +542,9 @@ def _rig_document(scenario: Scenario) -> dict[str, object]:
                         float(v) for v in matrix_to_quat_xyzw(cam.T_base_cam[:3, :3])
                     ],
                 },
+                "published_K": [[float(v) for v in row] for row in published.K],
+                "published_D": [float(v) for v in published.D],
+                "image_delay_ns": scenario.image_delay_ns,
             }
         )
     document: dict[str, object] = {

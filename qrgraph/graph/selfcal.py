@@ -1,0 +1,352 @@
+"""Self-calibration in the graph: camera intrinsics and ``T_base_cam`` as variables.
+
+With :class:`SelfCalSettings` in :class:`~qrgraph.graph.build.GraphSettings` the corner
+factors become gtsam_unstable's ``ProjectionFactorPPPC{Cal3DS2,Cal3Fisheye}`` (base pose
+``X(i)``, extrinsics ``E(c)``, corner ``P(4j+k)``, calibration ``C(c)``) or, with the
+intrinsics held, ``ProjectionFactorPPP{Cal3DS2,Cal3Fisheye,Cal3_S2}`` (no calibration key).
+All are C++ factors; one ``C(c)`` and one ``E(c)`` is shared by every frame of camera ``c``
+(cameras in sorted name order). Priors:
+
+- ``C(c)``: the published CameraInfo, sigmas ``focal_sigma_rel * f`` (fx, fy),
+  ``principal_sigma_px`` (cx, cy) and ``distortion_sigma`` (each coefficient); the skew
+  is held at its published value;
+- ``E(c)``: ``T_base_cam`` from tf, sigmas ``extrinsic_rotation_sigma_rad`` and
+  ``extrinsic_translation_sigma_m``; held (sigma 1e-6) when only intrinsics are refined.
+
+Cameras modelled as ideal pinholes (plumb_bob with k3, rational_polynomial; see
+:mod:`qrgraph.graph.camera`) cannot have their intrinsics refined; their extrinsics can.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Any, Final
+
+import gtsam
+import gtsam_unstable
+import numpy as np
+import numpy.typing as npt
+
+from qrgraph.errors import GraphError
+from qrgraph.graph.build import P, X, _robust, gtsam_calibration, pose3
+from qrgraph.graph.camera import calibration_kind, ideal_pixels
+from qrgraph.graph.solve import is_singular, singular_variable
+
+if TYPE_CHECKING:
+    from qrgraph.graph.build import Built, GraphSettings
+    from qrgraph.graph.observations import Problem
+    from qrgraph.types import CameraCalibration, Detection
+
+F64 = npt.NDArray[np.float64]
+
+_HELD: Final = 1e-6
+"""Sigma of values held fixed (skew in px, extrinsics in rad and m)."""
+FLAG_SIGMAS: Final = 3.0
+"""A published value further than this many sigmas from the estimate is flagged."""
+PARAMETERS: Final = ("fx", "fy", "skew", "cx", "cy")
+"""Names of the first five entries of a GTSAM calibration vector; distortion follows."""
+
+
+def C(c: int) -> int:
+    """Key of the calibration of camera ``c`` (sorted camera names)."""
+    return int(gtsam.symbol("c", c))
+
+
+def E(c: int) -> int:
+    """Key of ``T_base_cam`` of camera ``c`` (sorted camera names)."""
+    return int(gtsam.symbol("e", c))
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SelfCalSettings:
+    """What to estimate, and the prior sigmas on the published values."""
+
+    intrinsics: bool = True
+    extrinsics: bool = False
+    focal_sigma_rel: float = 0.05
+    principal_sigma_px: float = 20.0
+    distortion_sigma: float = 0.1
+    extrinsic_rotation_sigma_rad: float = math.radians(2.0)
+    extrinsic_translation_sigma_m: float = 0.02
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class CameraEstimate:
+    """Published and estimated calibration and ``T_base_cam`` of one camera.
+
+    ``intrinsic_sigmas`` (9,) or None are 1-sigma marginals in GTSAM's calibration order:
+    fx, fy, skew, cx, cy, then the distortion coefficients (k1 k2 p1 p2 for Cal3DS2, k1..k4
+    for Cal3Fisheye). ``extrinsic_sigmas`` (6,) or None are in Pose3 tangent order
+    (rotation rad, translation m, in the camera frame).
+    """
+
+    camera: str
+    published: CameraCalibration
+    estimated: CameraCalibration
+    intrinsic_sigmas: F64 | None
+    T_base_cam_published: F64
+    T_base_cam_estimated: F64
+    extrinsic_sigmas: F64 | None
+
+
+def camera_names(problem: Problem) -> list[str]:
+    """Camera names in key order: camera ``c`` is ``camera_names(problem)[c]``."""
+    return sorted(problem.cameras)
+
+
+def require_supported(problem: Problem, settings: SelfCalSettings) -> None:
+    """Raise a GraphError when a camera's model cannot have its intrinsics refined."""
+    if not settings.intrinsics:
+        return
+    for name in camera_names(problem):
+        cal = problem.cameras[name].calibration
+        if calibration_kind(cal) == "ideal":
+            msg = (
+                f"--refine-intrinsics: camera {name!r} has distortion model"
+                f" {cal.distortion_model!r} with D={np.round(cal.D, 6).tolist()}, which GTSAM"
+                " has no calibration for (supported: plumb_bob with k3 = 0, equidistant);"
+                " refine without --refine-intrinsics, or calibrate it with qrgraph calibrate"
+            )
+            raise GraphError(msg)
+
+
+_WITH_CAL: Final = {
+    "ds2": gtsam_unstable.ProjectionFactorPPPCCal3DS2,
+    "fisheye": gtsam_unstable.ProjectionFactorPPPCCal3Fisheye,
+}
+_FIXED_CAL: Final = {
+    "ds2": gtsam_unstable.ProjectionFactorPPPCal3DS2,
+    "fisheye": gtsam_unstable.ProjectionFactorPPPCal3Fisheye,
+    "ideal": gtsam_unstable.ProjectionFactorPPPCal3_S2,
+}
+_PRIORS: Final = {"ds2": gtsam.PriorFactorCal3DS2, "fisheye": gtsam.PriorFactorCal3Fisheye}
+
+
+def _calibration_sigmas(calibration: CameraCalibration, settings: SelfCalSettings) -> F64:
+    rel = settings.focal_sigma_rel
+    pp = settings.principal_sigma_px
+    head = [rel * calibration.fx, rel * calibration.fy, _HELD, pp, pp]
+    return np.array([*head, *([settings.distortion_sigma] * 4)])
+
+
+def _add_camera_variables(
+    problem: Problem,
+    graph: Any,  # noqa: ANN401 - gtsam has no stubs
+    values: Any,  # noqa: ANN401
+    selfcal: SelfCalSettings,
+) -> None:
+    """``E(c)`` and, when refined, ``C(c)`` of every camera, with their priors."""
+    ext_sigmas = np.full(6, _HELD)
+    if selfcal.extrinsics:
+        rot, trans = selfcal.extrinsic_rotation_sigma_rad, selfcal.extrinsic_translation_sigma_m
+        ext_sigmas = np.array([rot, rot, rot, trans, trans, trans])
+    for c, name in enumerate(camera_names(problem)):
+        cam = problem.cameras[name]
+        values.insert(E(c), pose3(cam.T_base_cam))
+        noise = gtsam.noiseModel.Diagonal.Sigmas(ext_sigmas)
+        graph.add(gtsam.PriorFactorPose3(E(c), pose3(cam.T_base_cam), noise))
+        if selfcal.intrinsics:
+            kind = calibration_kind(cam.calibration)
+            cal = gtsam_calibration(cam.calibration)
+            values.insert(C(c), cal)
+            sigmas = _calibration_sigmas(cam.calibration, selfcal)
+            graph.add(_PRIORS[kind](C(c), cal, gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
+
+
+def _corner_measurements(
+    calibration: CameraCalibration, det: Detection, settings: GraphSettings
+) -> tuple[F64, list[Any]]:
+    """The 4 corner measurements (4, 2) px and their robust noise models.
+
+    Ideal-pinhole cameras measure undistorted pixels, weighted as in
+    :func:`qrgraph.graph.camera.ideal_pixels`.
+    """
+    if calibration_kind(calibration) == "ideal":
+        ideal, R = ideal_pixels(calibration, det.corners_px)
+        bases = [gtsam.noiseModel.Gaussian.SqrtInformation(R[k] / det.sigma_px) for k in range(4)]
+        return ideal, [_robust(b, settings.loss, settings.loss_k) for b in bases]
+    noise = _robust(
+        gtsam.noiseModel.Isotropic.Sigma(2, det.sigma_px), settings.loss, settings.loss_k
+    )
+    return det.corners_px, [noise] * 4
+
+
+def add_selfcal_factors(
+    problem: Problem,
+    graph: Any,  # noqa: ANN401 - gtsam has no stubs
+    values: Any,  # noqa: ANN401
+    active: npt.NDArray[np.bool_],
+    corner_factors: npt.NDArray[np.int64],
+    *,
+    settings: GraphSettings,
+) -> None:
+    """Corner factors through ``E(c)`` and ``C(c)``, with their variables and priors."""
+    selfcal = settings.selfcal
+    if selfcal is None:
+        msg = "add_selfcal_factors needs GraphSettings.selfcal"
+        raise ValueError(msg)
+    require_supported(problem, selfcal)
+    _add_camera_variables(problem, graph, values, selfcal)
+    index = {name: c for c, name in enumerate(camera_names(problem))}
+    fixed = {name: gtsam_calibration(cam.calibration) for name, cam in problem.cameras.items()}
+    for d, det in enumerate(problem.detections):
+        if not active[d]:
+            continue
+        cal = problem.cameras[det.camera].calibration
+        kind = calibration_kind(cal)
+        c, i, j = index[det.camera], int(problem.det_frame[d]), int(problem.det_landmark[d])
+        corner_factors[d] = graph.size()
+        uv, noises = _corner_measurements(cal, det, settings)
+        for k in range(4):
+            if selfcal.intrinsics:
+                graph.add(_WITH_CAL[kind](uv[k], noises[k], X(i), E(c), P(j, k), C(c)))
+            else:
+                graph.add(
+                    _FIXED_CAL[kind](uv[k], noises[k], X(i), E(c), P(j, k), fixed[det.camera])
+                )
+
+
+def _calibration_of(published: CameraCalibration, vector: F64) -> CameraCalibration:
+    """``published`` with K and D from a GTSAM calibration vector (see CameraEstimate)."""
+    fx, fy, skew, cx, cy = (float(v) for v in vector[:5])
+    K = np.array([[fx, skew, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    D = published.D.copy()
+    n = min(4, D.size)
+    D[:n] = vector[5 : 5 + n]
+    return replace(published, K=K, D=D)
+
+
+def estimated_cameras(
+    problem: Problem,
+    result: Any,  # noqa: ANN401 - gtsam has no stubs
+    settings: SelfCalSettings,
+) -> dict[str, Any]:
+    """``problem.cameras`` with the calibration and ``T_base_cam`` of ``result``."""
+    out = dict(problem.cameras)
+    for c, name in enumerate(camera_names(problem)):
+        cam = problem.cameras[name]
+        calibration = cam.calibration
+        if settings.intrinsics:
+            at = (
+                result.atCal3DS2 if calibration_kind(calibration) == "ds2" else result.atCal3Fisheye
+            )
+            calibration = _calibration_of(calibration, np.asarray(at(C(c)).vector()))
+        out[name] = replace(
+            cam, calibration=calibration, T_base_cam=np.asarray(result.atPose3(E(c)).matrix())
+        )
+    return out
+
+
+def solved_cameras(
+    problem: Problem,
+    built: Built,
+    result: Any,  # noqa: ANN401
+    settings: SelfCalSettings,
+    *,
+    with_sigmas: bool,
+    warnings: list[str],
+) -> tuple[CameraEstimate, ...]:
+    """Published against estimated calibration of every camera, with marginal sigmas."""
+    cameras = estimated_cameras(problem, result, settings)
+    marginals = None
+    if with_sigmas:
+        try:
+            marginals = gtsam.Marginals(built.graph, result)
+        except RuntimeError as err:
+            if not is_singular(err):
+                raise
+            warnings.append(
+                "calibration sigmas could not be computed: the system is singular near"
+                f" {singular_variable(problem, err)}"
+            )
+    out = []
+    for c, name in enumerate(camera_names(problem)):
+        intrinsic = extrinsic = None
+        if marginals is not None:
+            if settings.intrinsics:
+                intrinsic = np.sqrt(np.clip(np.diag(marginals.marginalCovariance(C(c))), 0, None))
+            if settings.extrinsics:
+                extrinsic = np.sqrt(np.clip(np.diag(marginals.marginalCovariance(E(c))), 0, None))
+        out.append(
+            CameraEstimate(
+                camera=name,
+                published=problem.cameras[name].calibration,
+                estimated=cameras[name].calibration,
+                intrinsic_sigmas=intrinsic,
+                T_base_cam_published=problem.cameras[name].T_base_cam,
+                T_base_cam_estimated=cameras[name].T_base_cam,
+                extrinsic_sigmas=extrinsic,
+            )
+        )
+    return tuple(out)
+
+
+def _vector(calibration: CameraCalibration) -> F64:
+    K = calibration.K
+    D = np.zeros(4)
+    D[: min(4, calibration.D.size)] = calibration.D[:4]
+    return np.array([K[0, 0], K[1, 1], K[0, 1], K[0, 2], K[1, 2], *D])
+
+
+def _distortion_names(calibration: CameraCalibration) -> tuple[str, ...]:
+    if calibration.distortion_model == "equidistant":
+        return ("k1", "k2", "k3", "k4")
+    return ("k1", "k2", "p1", "p2")
+
+
+def calibration_document(estimate: CameraEstimate) -> dict[str, Any]:
+    """The ``calibration`` entry of summary.json and audit.json for one camera.
+
+    ``intrinsics`` lists, per parameter, the published and estimated values, the 1-sigma
+    marginal and ``off_sigmas`` = |published - estimated| / sigma; ``flags`` names the
+    parameters whose published value is off by more than :data:`FLAG_SIGMAS` sigmas.
+    """
+    names = (*PARAMETERS, *_distortion_names(estimate.published))
+    published, estimated = _vector(estimate.published), _vector(estimate.estimated)
+    sigmas = estimate.intrinsic_sigmas
+    rows: dict[str, dict[str, float | None]] = {}
+    flags: list[str] = []
+    for n, name in enumerate(names):
+        if name == "skew":
+            continue
+        sigma = None if sigmas is None else float(sigmas[n])
+        off = None
+        if sigma is not None and sigma > 0:
+            off = abs(float(published[n] - estimated[n])) / sigma
+            if off > FLAG_SIGMAS:
+                flags.append(f"published {name} off by {off:.1f} sigma")
+        rows[name] = {
+            "published": float(published[n]),
+            "estimated": float(estimated[n]),
+            "sigma": sigma,
+            "off_sigmas": off,
+        }
+    entry: dict[str, Any] = {
+        "camera": estimate.camera,
+        "distortion_model": estimate.published.distortion_model,
+        "intrinsics_estimated": sigmas is not None or not np.allclose(published, estimated),
+        "intrinsics": rows,
+    }
+    delta = np.linalg.inv(estimate.T_base_cam_published) @ estimate.T_base_cam_estimated
+    ext_sigmas = estimate.extrinsic_sigmas
+    entry["extrinsics"] = {
+        "published_position_m": [float(v) for v in estimate.T_base_cam_published[:3, 3]],
+        "estimated_position_m": [float(v) for v in estimate.T_base_cam_estimated[:3, 3]],
+        "change_m": float(np.linalg.norm(delta[:3, 3])),
+        "change_deg": math.degrees(_angle(delta[:3, :3])),
+        "sigmas_rad_m": None if ext_sigmas is None else [float(v) for v in ext_sigmas],
+    }
+    if ext_sigmas is not None:
+        rot = _angle(delta[:3, :3]) / max(float(np.max(ext_sigmas[:3])), 1e-12)
+        trans = float(np.linalg.norm(delta[:3, 3])) / max(float(np.max(ext_sigmas[3:])), 1e-12)
+        if rot > FLAG_SIGMAS:
+            flags.append(f"published T_base_cam rotation off by {rot:.1f} sigma")
+        if trans > FLAG_SIGMAS:
+            flags.append(f"published T_base_cam translation off by {trans:.1f} sigma")
+    entry["flags"] = flags
+    return entry
+
+
+def _angle(R: F64) -> float:
+    return float(np.linalg.norm(gtsam.Rot3.Logmap(gtsam.Rot3(R))))
