@@ -276,6 +276,10 @@ def refine_opened(
     settings = SolveSettings(
         graph=GraphSettings(loss=options.loss, selfcal=options.selfcal)  # type: ignore[arg-type]
     )
+    if options.selfcal is not None:
+        from qrgraph.graph.selfcal import require_supported  # noqa: PLC0415
+
+        require_supported(problem, options.selfcal)
     offsets: tuple[Any, ...] = ()
     if options.time_offset is not None:
         t = time.perf_counter()

@@ -1,0 +1,171 @@
+"""Self-calibration on a rendered session whose CameraInfo publishes fx and fy 2% too large.
+
+Detections are the truth corners plus 0.5 px noise (as in ``test_simulated.py``); the map is
+the surveyed truth map, the usual setting for calibrating against fixed codes. The lens is
+plumb_bob with k3 = 0, which GTSAM's Cal3DS2 models.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pytest
+
+from qrgraph.errors import GraphError
+from qrgraph.geometry import invert_T, rot_z
+from qrgraph.graph.build import GraphSettings
+from qrgraph.graph.observations import interpolate_trajectory
+from qrgraph.graph.selfcal import SelfCalSettings, calibration_document
+from qrgraph.graph.solve import SolveSettings, solve
+from qrgraph.graph.timeoffset import TimeOffsetSettings
+from qrgraph.io.mapfile import load_map
+from qrgraph.io.tum import read_tum
+from qrgraph.pipeline import SessionInputs
+from qrgraph.refine import RefineOptions, estimate_time_offsets, make_session_problem, refine
+from qrgraph.sim.scenarios import CalibrationError, get_scenario
+from qrgraph.sim.session import simulate
+from qrgraph.sim.truth import load_truth
+
+if TYPE_CHECKING:
+    from pathlib import Path
+
+    from qrgraph.refine import RefineResult
+
+K3_FREE_D = (-0.11, 0.045, 0.0006, -0.0004, 0.0)
+
+
+@pytest.fixture(scope="module")
+def fx_session(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("fx2")
+    scenario = get_scenario("demo", duration_s=15.0, distortion_D=K3_FREE_D)
+    error = CalibrationError(fx_scale=1.02, fy_scale=1.02)
+    simulate(replace(scenario, calibration_error=error), out, seed=3, force=True)
+    return out
+
+
+def run(
+    session: Path, out: Path, options: RefineOptions, *, true_calibration: bool = False
+) -> RefineResult:
+    truth = load_truth(session)
+    dets = truth.detections(sigma_px=0.5, seed=0)
+    calibrations = {"": truth.cameras[0].calibration} if true_calibration else None
+    return refine(
+        SessionInputs(recording_path=session / "session.mcap", calibrations=calibrations),
+        out,
+        replace(options, map_path=session / "truth" / "landmarks.json", write_mcap=False),
+        detection_source=lambda _rec, _layout: dets,
+    )
+
+
+def ate_m(session: Path, out: Path) -> float:
+    """RMS position error against the truth interpolated at the estimate's stamps."""
+    est = read_tum(out / "trajectory.tum")
+    T = interpolate_trajectory(read_tum(session / "truth" / "trajectory.tum"), est.stamps_ns)
+    ok = np.isfinite(T[:, 0, 0])
+    return float(np.sqrt(np.mean(np.sum((T[ok, :3, 3] - est.positions_xyz[ok]) ** 2, axis=1))))
+
+
+def test_published_calibration_is_what_the_simulator_says(fx_session: Path, tmp_path: Path) -> None:
+    truth = load_truth(fx_session).cameras[0].calibration
+    result = run(fx_session, tmp_path, RefineOptions())
+    published = result.problem.cameras["camera"].calibration
+    assert published.fx == pytest.approx(1.02 * truth.fx)
+    assert published.fy == pytest.approx(1.02 * truth.fy)
+    assert published.cx == pytest.approx(truth.cx)
+    assert "calibration" not in result.summary
+    assert result.solution.cameras == ()
+
+
+def test_refine_intrinsics_recovers_fx_and_the_ate(fx_session: Path, tmp_path: Path) -> None:
+    truth = load_truth(fx_session).cameras[0].calibration
+    reference = run(fx_session, tmp_path / "true", RefineOptions(), true_calibration=True)
+    run(fx_session, tmp_path / "wrong", RefineOptions())
+    fixed = run(fx_session, tmp_path / "self", RefineOptions(selfcal=SelfCalSettings()))
+    (entry,) = fixed.summary["calibration"]
+    fx, fy = entry["intrinsics"]["fx"], entry["intrinsics"]["fy"]
+    assert abs(fx["estimated"] - truth.fx) <= 0.003 * truth.fx
+    assert abs(fy["estimated"] - truth.fy) <= 0.003 * truth.fy
+    assert fx["published"] == pytest.approx(1.02 * truth.fx)
+    assert fx["sigma"] > 0
+    assert any(flag.startswith("published fx off by") for flag in entry["flags"])
+    ate_true = ate_m(fx_session, tmp_path / "true")
+    assert ate_m(fx_session, tmp_path / "self") <= 1.2 * ate_true
+    assert ate_m(fx_session, tmp_path / "wrong") > 1.2 * ate_true  # the error mattered
+    assert reference.solution.cameras == ()
+
+
+def test_held_selfcal_path_equals_the_default_graph(fx_session: Path, tmp_path: Path) -> None:
+    held = SelfCalSettings(intrinsics=False, extrinsics=False)
+    default = run(fx_session, tmp_path / "default", RefineOptions())
+    same = run(fx_session, tmp_path / "held", RefineOptions(selfcal=held))
+    np.testing.assert_allclose(
+        same.solution.T_map_base[:, :3, 3], default.solution.T_map_base[:, :3, 3], atol=1e-5
+    )
+    (entry,) = same.summary["calibration"]
+    assert entry["intrinsics_estimated"] is False
+    assert entry["flags"] == []
+
+
+def test_refine_extrinsics_moves_a_wrong_mount_back(fx_session: Path, tmp_path: Path) -> None:
+    truth = load_truth(fx_session).cameras[0]
+    session = run(fx_session, tmp_path, RefineOptions(), true_calibration=True).session
+    T_wrong = truth.T_base_cam.copy()
+    T_wrong[:3, :3] = rot_z(math.radians(2.0)) @ T_wrong[:3, :3]
+    T_wrong[1, 3] += 0.03
+    cameras = {"camera": replace(session.cameras["camera"], T_base_cam=T_wrong)}
+    landmark_map = load_map(fx_session / "truth" / "landmarks.json")
+    problem, _ = make_session_problem(replace(session, cameras=cameras), landmark_map)
+    selfcal = SelfCalSettings(intrinsics=False, extrinsics=True)
+    solution = solve(problem, SolveSettings(graph=GraphSettings(selfcal=selfcal)))
+    (estimate,) = solution.cameras
+    assert estimate.extrinsic_sigmas is not None
+    T_err = invert_T(truth.T_base_cam) @ estimate.T_base_cam_estimated
+    # Planar motion observes the mount's rotation well and its translation weakly (hand-eye
+    # calibration needs rotation about several axes): the rotation comes back from 2 deg,
+    # the translation from 3 cm lies within 3 of its sigmas.
+    assert rotation_deg(T_err[:3, :3]) <= 0.75
+    assert np.all(np.abs(T_err[:3, 3]) <= 3 * estimate.extrinsic_sigmas[3:])
+    assert float(np.max(estimate.extrinsic_sigmas[3:])) < 0.03
+    flags = calibration_document(estimate)["flags"]
+    assert any("T_base_cam" in flag for flag in flags)
+
+
+def rotation_deg(R: np.ndarray) -> float:
+    return math.degrees(math.acos(min(1.0, (float(np.trace(R)) - 1.0) / 2.0)))
+
+
+def test_intrinsics_of_a_model_gtsam_lacks_are_refused(fx_session: Path, tmp_path: Path) -> None:
+    truth = load_truth(fx_session)
+    with_k3 = replace(truth.cameras[0].calibration, D=np.array([-0.11, 0.045, 0.0, 0.0, -0.008]))
+    dets = truth.detections(sigma_px=0.5)
+    with pytest.raises(
+        GraphError, match=r"camera 'camera' has distortion model 'plumb_bob'.*k3 = 0"
+    ):
+        refine(
+            SessionInputs(recording_path=fx_session / "session.mcap", calibrations={"": with_k3}),
+            tmp_path,
+            RefineOptions(selfcal=SelfCalSettings(), write_mcap=False),
+            detection_source=lambda _rec, _layout: dets,
+        )
+    held = SelfCalSettings(intrinsics=False, extrinsics=True)  # extrinsics work with any model
+    result = refine(
+        SessionInputs(recording_path=fx_session / "session.mcap", calibrations={"": with_k3}),
+        tmp_path,
+        RefineOptions(selfcal=held, write_mcap=False, force=True),
+        detection_source=lambda _rec, _layout: dets,
+    )
+    assert result.summary["calibration"][0]["extrinsics"]["sigmas_rad_m"] is not None
+
+
+def test_time_offset_needs_odometry(fx_session: Path, tmp_path: Path) -> None:
+    session = run(fx_session, tmp_path, RefineOptions()).session
+    with pytest.raises(GraphError, match="--estimate-time-offset needs odometry"):
+        estimate_time_offsets(
+            replace(session, odometry=None),
+            lambda _s: None,
+            SolveSettings(graph=GraphSettings()),
+            TimeOffsetSettings(),
+        )
