@@ -1,0 +1,132 @@
+"""True against estimated calibration and time offset on rendered sessions (docs/accuracy.md).
+
+    PYTHONPATH=$PWD .venv/bin/python scripts/calib_accuracy.py [--seed 1] [--truth-corners]
+
+Each case renders the demo scenario (k3-free plumb_bob lens, low-noise odometry; see
+``calibration_scenario``) with one published-CameraInfo error or image delay, then runs
+``qrgraph refine --refine-intrinsics --estimate-time-offset --map truth/landmarks.json``
+(the real detector, unless ``--truth-corners`` feeds the truth corners plus 0.5 px noise)
+and prints a markdown table of true and estimated fx, cx, cy, k1 and offset with 1-sigma,
+the ATE with and without the estimation, and the seconds taken.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from qrgraph.graph.observations import interpolate_trajectory
+from qrgraph.graph.selfcal import SelfCalSettings
+from qrgraph.graph.timeoffset import TimeOffsetSettings
+from qrgraph.io.tum import read_tum
+from qrgraph.refine import RefineOptions, refine
+from qrgraph.sim.scenarios import CalibrationError, Scenario, get_scenario
+from qrgraph.sim.session import simulate
+from qrgraph.sim.truth import load_truth
+
+CASES = (
+    ("fx, fy +2 %", CalibrationError(fx_scale=1.02, fy_scale=1.02), 0),
+    ("cx +8 px, cy -6 px, k1 +0.03", CalibrationError(cx_px=8.0, cy_px=-6.0, k1=0.03), 0),
+    ("images 30 ms late", None, 30_000_000),
+    ("fx +1 %, images 50 ms late", CalibrationError(fx_scale=1.01, fy_scale=1.01), 50_000_000),
+)
+
+
+def calibration_scenario() -> Scenario:
+    """The demo loop, 18 s at 5 Hz, a k3-free lens, odometry with 10x lower noise variance.
+
+    The same session as ``tests/graph/test_time_offset.py``; the default odometry noise
+    limits the time offset to about +-12 ms (docs/accuracy.md).
+    """
+    scenario = get_scenario(
+        "demo", duration_s=18.0, distortion_D=(-0.11, 0.045, 0.0006, -0.0004, 0.0)
+    )
+    odo = scenario.odometry
+    better = replace(
+        odo,
+        distance_noise_m2_per_m=odo.distance_noise_m2_per_m / 10,
+        yaw_noise_rad2_per_rad=odo.yaw_noise_rad2_per_rad / 10,
+        yaw_noise_rad2_per_m=odo.yaw_noise_rad2_per_m / 10,
+        lateral_noise_m2_per_m=odo.lateral_noise_m2_per_m / 10,
+    )
+    return replace(scenario, odometry=better)
+
+
+def _ate_m(session: Path, out: Path) -> float:
+    est = read_tum(out / "trajectory.tum")
+    T = interpolate_trajectory(read_tum(session / "truth" / "trajectory.tum"), est.stamps_ns)
+    ok = np.isfinite(T[:, 0, 0])
+    return float(np.sqrt(np.mean(np.sum((T[ok, :3, 3] - est.positions_xyz[ok]) ** 2, axis=1))))
+
+
+def _run(session: Path, out: Path, options: RefineOptions, truth_corners: bool) -> dict:
+    source = None
+    if truth_corners:
+        dets = load_truth(session).detections(sigma_px=0.5, seed=0)
+
+        def source(_rec, _layout):  # noqa: ANN001, ANN202
+            return dets
+
+    started = time.perf_counter()
+    result = refine(
+        session / "session.mcap",
+        out,
+        replace(options, map_path=session / "truth" / "landmarks.json", write_mcap=False),
+        detection_source=source,
+    )
+    return {
+        "summary": result.summary,
+        "ate_mm": 1000 * _ate_m(session, out),
+        "seconds": time.perf_counter() - started,
+    }
+
+
+def _cell(true: float, row: dict, digits: int) -> str:
+    sigma = row["sigma"]
+    pm = "" if sigma is None else f" ± {sigma:.{digits}f}"
+    return f"{true:.{digits}f} / {row['estimated']:.{digits}f}{pm}"
+
+
+def main() -> None:
+    """Render each case, refine it with and without the estimation, print the table."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--truth-corners", action="store_true")
+    args = parser.parse_args()
+    estimate = RefineOptions(selfcal=SelfCalSettings(), time_offset=TimeOffsetSettings())
+    print(
+        "| session | fx true / est (px) | cx | cy | k1 | offset true / est (ms) |"
+        " ATE plain / estimated (mm) | refine s plain / estimated |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    with tempfile.TemporaryDirectory() as tmp:
+        for n, (name, error, delay_ns) in enumerate(CASES):
+            session = Path(tmp) / f"s{n}"
+            scenario = replace(
+                calibration_scenario(), calibration_error=error, image_delay_ns=delay_ns
+            )
+            simulate(scenario, session, seed=args.seed)
+            truth = load_truth(session).cameras[0].calibration
+            plain = _run(session, session / "plain", RefineOptions(), args.truth_corners)
+            est = _run(session, session / "est", estimate, args.truth_corners)
+            (cal,) = est["summary"]["calibration"]
+            (offset,) = est["summary"]["time_offset"]
+            p = cal["intrinsics"]
+            print(
+                f"| {name} | {_cell(truth.fx, p['fx'], 1)} | {_cell(truth.cx, p['cx'], 1)} |"
+                f" {_cell(truth.cy, p['cy'], 1)} | {_cell(float(truth.D[0]), p['k1'], 3)} |"
+                f" {delay_ns / 1e6:.1f} / {offset['offset_ms']:.1f} ± {offset['sigma_ms']:.1f} |"
+                f" {plain['ate_mm']:.1f} / {est['ate_mm']:.1f} |"
+                f" {plain['seconds']:.1f} / {est['seconds']:.1f} |"
+            )
+            sys.stdout.flush()
+
+
+if __name__ == "__main__":
+    main()

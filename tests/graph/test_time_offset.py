@@ -1,0 +1,91 @@
+"""--estimate-time-offset on a rendered session whose image stamps are 30 ms late.
+
+Detections are the truth corners plus 0.5 px noise; the map is the surveyed truth map. The
+offset is observed only where the motion changes (turns), against odometry, so the
+odometry's noise sets the accuracy: with the demo's default wheel odometry the estimate
+scatters by about +-12 ms over seeds (docs/accuracy.md); this session's odometry has 10x
+lower noise variance (same systematic scale and yaw errors), which gives about +-3 ms.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pytest
+
+from qrgraph.graph.observations import interpolate_trajectory
+from qrgraph.graph.timeoffset import TimeOffsetSettings
+from qrgraph.io.tum import read_tum
+from qrgraph.refine import RefineOptions, refine
+from qrgraph.sim.scenarios import get_scenario
+from qrgraph.sim.session import simulate
+from qrgraph.sim.truth import load_truth
+
+if TYPE_CHECKING:
+    from pathlib import Path
+
+    from qrgraph.refine import RefineResult
+
+DELAY_NS = 30_000_000
+
+
+@pytest.fixture(scope="module")
+def late_session(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("late")
+    scenario = get_scenario(
+        "demo", duration_s=18.0, distortion_D=(-0.11, 0.045, 0.0006, -0.0004, 0.0)
+    )
+    odo = scenario.odometry
+    better = replace(
+        odo,
+        distance_noise_m2_per_m=odo.distance_noise_m2_per_m / 10,
+        yaw_noise_rad2_per_rad=odo.yaw_noise_rad2_per_rad / 10,
+        yaw_noise_rad2_per_m=odo.yaw_noise_rad2_per_m / 10,
+        lateral_noise_m2_per_m=odo.lateral_noise_m2_per_m / 10,
+    )
+    scenario = replace(scenario, odometry=better, image_delay_ns=DELAY_NS)
+    simulate(scenario, out, seed=3, force=True)
+    return out
+
+
+def run(session: Path, out: Path, options: RefineOptions, *, shift_ns: int = 0) -> RefineResult:
+    dets = [
+        replace(d, stamp_ns=d.stamp_ns - shift_ns)
+        for d in load_truth(session).detections(sigma_px=0.5, seed=0)
+    ]
+    return refine(
+        session / "session.mcap",
+        out,
+        replace(options, map_path=session / "truth" / "landmarks.json", write_mcap=False),
+        detection_source=lambda _rec, _layout: dets,
+    )
+
+
+def ate_m(session: Path, out: Path) -> float:
+    """RMS position error against the truth interpolated at the estimate's stamps."""
+    est = read_tum(out / "trajectory.tum")
+    T = interpolate_trajectory(read_tum(session / "truth" / "trajectory.tum"), est.stamps_ns)
+    ok = np.isfinite(T[:, 0, 0])
+    return float(np.sqrt(np.mean(np.sum((T[ok, :3, 3] - est.positions_xyz[ok]) ** 2, axis=1))))
+
+
+def test_offset_of_late_images_is_recovered(late_session: Path, tmp_path: Path) -> None:
+    on_time = run(late_session, tmp_path / "on_time", RefineOptions(), shift_ns=DELAY_NS)
+    late = run(late_session, tmp_path / "late", RefineOptions())
+    options = RefineOptions(time_offset=TimeOffsetSettings())
+    fixed = run(late_session, tmp_path / "fixed", options)
+    (entry,) = fixed.summary["time_offset"]
+    assert entry["camera"] == "camera"
+    assert abs(entry["offset_ms"] - DELAY_NS / 1e6) <= 3.0
+    assert 0 < entry["sigma_ms"] < 10
+    assert not entry["at_range_limit"]
+    # the trajectory is written at capture times: image stamps minus the offset
+    stamps = {int(t) for t in late.solution.frame_stamps_ns}
+    offset_ns = round(entry["offset_ms"] * 1e6)
+    assert {int(t) + offset_ns for t in fixed.solution.frame_stamps_ns} <= stamps
+    reference = ate_m(late_session, tmp_path / "on_time")
+    assert ate_m(late_session, tmp_path / "fixed") <= 1.2 * reference
+    assert ate_m(late_session, tmp_path / "late") > 1.2 * reference  # the delay mattered
+    assert "time_offset" not in on_time.summary
