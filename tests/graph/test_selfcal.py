@@ -7,6 +7,7 @@ plumb_bob with k3 = 0, which GTSAM's Cal3DS2 models.
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import replace
 from typing import TYPE_CHECKING
@@ -14,6 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pytest
 
+from qrgraph.audit.run import AuditOptions, audit
 from qrgraph.errors import GraphError
 from qrgraph.geometry import invert_T, rot_z
 from qrgraph.graph.build import GraphSettings
@@ -169,3 +171,26 @@ def test_time_offset_needs_odometry(fx_session: Path, tmp_path: Path) -> None:
             SolveSettings(graph=GraphSettings()),
             TimeOffsetSettings(),
         )
+
+
+def test_audit_reports_the_calibration_change(fx_session: Path, tmp_path: Path) -> None:
+    dets = load_truth(fx_session).detections(sigma_px=0.5, seed=0)
+    options = RefineOptions(
+        map_path=fx_session / "truth" / "landmarks.json",
+        selfcal=SelfCalSettings(),
+        write_mcap=False,
+    )
+    result = audit(
+        fx_session / "session.mcap",
+        tmp_path,
+        AuditOptions(refine=options),
+        detection_source=lambda _rec, _layout: dets,
+    )
+    document = json.loads((tmp_path / "audit.json").read_text())
+    (entry,) = document["calibration"]
+    assert entry["intrinsics"]["fx"]["off_sigmas"] > 3
+    assert any("published fx off by" in reason for reason in document["verdict"]["reasons"])
+    html = (tmp_path / "report.html").read_text()
+    assert 'id="calibration"' in html
+    assert f"{entry['intrinsics']['fx']['estimated']:.4f}" in html
+    assert result.document["time_offset"] == []
