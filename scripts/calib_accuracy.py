@@ -1,6 +1,7 @@
 """True against estimated calibration and time offset on rendered sessions (docs/accuracy.md).
 
     PYTHONPATH=$PWD .venv/bin/python scripts/calib_accuracy.py [--seed 1] [--truth-corners]
+    PYTHONPATH=$PWD .venv/bin/python scripts/calib_accuracy.py --speed [--frames 1000 10000]
 
 Each case renders the demo scenario (k3-free plumb_bob lens, low-noise odometry; see
 ``calibration_scenario``) with one published-CameraInfo error or image delay, then runs
@@ -8,6 +9,10 @@ Each case renders the demo scenario (k3-free plumb_bob lens, low-noise odometry;
 (the real detector, unless ``--truth-corners`` feeds the truth corners plus 0.5 px noise)
 and prints a markdown table of true and estimated fx, cx, cy, k1 and offset with 1-sigma,
 the ATE with and without the estimation, and the seconds taken.
+
+``--speed`` times build and LM on the synthetic sessions of ``bench.py solve`` (2-3 codes
+per frame, odometry) with the default corner factors, with the self-calibration factors
+holding everything (``ProjectionFactorPPP``), refining intrinsics (``PPPC``) and both.
 """
 
 from __future__ import annotations
@@ -93,12 +98,46 @@ def _cell(true: float, row: dict, digits: int) -> str:
     return f"{true:.{digits}f} / {row['estimated']:.{digits}f}{pm}"
 
 
+def _speed(frames: int) -> None:
+    from qrgraph.graph.build import GraphSettings, build_graph  # noqa: PLC0415
+    from qrgraph.graph.init import initialize  # noqa: PLC0415
+    from qrgraph.graph.solve import SolveSettings, optimize  # noqa: PLC0415
+    from qrgraph.graph.synthetic import synthetic_session  # noqa: PLC0415
+
+    problem, _ = synthetic_session(frames, seed=0, n_landmarks=20, known_pose_ids=(0, 5, 10, 15))
+    initial = initialize(problem)
+    for name, selfcal in (
+        ("default corner factors", None),
+        ("selfcal, all held (PPP)", SelfCalSettings(intrinsics=False)),
+        ("--refine-intrinsics (PPPC)", SelfCalSettings()),
+        ("--refine-intrinsics --refine-extrinsics", SelfCalSettings(extrinsics=True)),
+    ):
+        settings = SolveSettings(graph=GraphSettings(selfcal=selfcal))
+        start = time.perf_counter()
+        built = build_graph(problem, initial, settings.graph)
+        ready = time.perf_counter()
+        _, iterations, _, error = optimize(problem, built, settings)
+        solved = time.perf_counter()
+        print(
+            f"| {frames} | {name} | {ready - start:.2f} | {solved - ready:.2f} | {iterations} |"
+            f" {(solved - ready) / max(iterations, 1):.3f} | {error:.1f} |"
+        )
+
+
 def main() -> None:
     """Render each case, refine it with and without the estimation, print the table."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--truth-corners", action="store_true")
+    parser.add_argument("--speed", action="store_true")
+    parser.add_argument("--frames", type=int, nargs="+", default=[1000, 10000])
     args = parser.parse_args()
+    if args.speed:
+        print("| frames | corner factors | build s | LM s | iterations | s/iteration | error |")
+        print("|---|---|---|---|---|---|---|")
+        for frames in args.frames:
+            _speed(frames)
+        return
     estimate = RefineOptions(selfcal=SelfCalSettings(), time_offset=TimeOffsetSettings())
     print(
         "| session | fx true / est (px) | cx | cy | k1 | offset true / est (ms) |"

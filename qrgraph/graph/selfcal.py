@@ -155,20 +155,25 @@ def _add_camera_variables(
 
 
 def _corner_measurements(
-    calibration: CameraCalibration, det: Detection, settings: GraphSettings
+    calibration: CameraCalibration,
+    det: Detection,
+    settings: GraphSettings,
+    cache: dict[float, Any],
 ) -> tuple[F64, list[Any]]:
     """The 4 corner measurements (4, 2) px and their robust noise models.
 
     Ideal-pinhole cameras measure undistorted pixels, weighted as in
-    :func:`qrgraph.graph.camera.ideal_pixels`.
+    :func:`qrgraph.graph.camera.ideal_pixels`; others share one noise model per sigma
+    (``cache``).
     """
     if calibration_kind(calibration) == "ideal":
         ideal, R = ideal_pixels(calibration, det.corners_px)
         bases = [gtsam.noiseModel.Gaussian.SqrtInformation(R[k] / det.sigma_px) for k in range(4)]
         return ideal, [_robust(b, settings.loss, settings.loss_k) for b in bases]
-    noise = _robust(
-        gtsam.noiseModel.Isotropic.Sigma(2, det.sigma_px), settings.loss, settings.loss_k
-    )
+    noise = cache.get(det.sigma_px)
+    if noise is None:
+        base = gtsam.noiseModel.Isotropic.Sigma(2, det.sigma_px)
+        noise = cache[det.sigma_px] = _robust(base, settings.loss, settings.loss_k)
     return det.corners_px, [noise] * 4
 
 
@@ -190,6 +195,7 @@ def add_selfcal_factors(
     _add_camera_variables(problem, graph, values, selfcal)
     index = {name: c for c, name in enumerate(camera_names(problem))}
     fixed = {name: gtsam_calibration(cam.calibration) for name, cam in problem.cameras.items()}
+    cache: dict[float, Any] = {}
     for d, det in enumerate(problem.detections):
         if not active[d]:
             continue
@@ -197,7 +203,7 @@ def add_selfcal_factors(
         kind = calibration_kind(cal)
         c, i, j = index[det.camera], int(problem.det_frame[d]), int(problem.det_landmark[d])
         corner_factors[d] = graph.size()
-        uv, noises = _corner_measurements(cal, det, settings)
+        uv, noises = _corner_measurements(cal, det, settings, cache)
         for k in range(4):
             if selfcal.intrinsics:
                 graph.add(_WITH_CAL[kind](uv[k], noises[k], X(i), E(c), P(j, k), C(c)))
