@@ -31,6 +31,11 @@ from qrgraph.types import Detection, LandmarkMap, Trajectory
 if TYPE_CHECKING:
     from pathlib import Path
 
+    from qrgraph.graph.observations import Problem
+    from qrgraph.graph.selfcal import SelfCalSettings
+    from qrgraph.graph.solve import SolveSettings
+    from qrgraph.graph.timeoffset import TimeOffset, TimeOffsetSettings
+
 DetectionSource = Callable[[Any, Any], Iterable[Detection]]
 """A detection front end: ``(recording, layout) -> detections``."""
 
@@ -45,10 +50,10 @@ class RefineOptions:
     sigma_px: float | None = None
     force: bool = False
     write_mcap: bool = True
-    selfcal: Any = None
-    """``SelfCalSettings`` (``--refine-intrinsics``/``--refine-extrinsics``) or None."""
-    time_offset: Any = None
-    """``TimeOffsetSettings`` (``--estimate-time-offset``) or None."""
+    selfcal: SelfCalSettings | None = None
+    """``--refine-intrinsics``/``--refine-extrinsics`` and their priors; None: held."""
+    time_offset: TimeOffsetSettings | None = None
+    """``--estimate-time-offset`` and its search; None: image stamps taken as they are."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -280,7 +285,7 @@ def refine_opened(
         from qrgraph.graph.selfcal import require_supported  # noqa: PLC0415
 
         require_supported(problem, options.selfcal)
-    offsets: tuple[Any, ...] = ()
+    offsets: tuple[TimeOffset, ...] = ()
     if options.time_offset is not None:
         t = time.perf_counter()
         offsets = estimate_time_offsets(
@@ -337,10 +342,10 @@ def shifted_session(session: SessionData, offsets_ns: dict[str, int]) -> Session
 
 def estimate_time_offsets(
     session: SessionData,
-    make_problem: Callable[[SessionData], Any],
-    settings: Any,  # noqa: ANN401
-    search: Any,  # noqa: ANN401
-) -> tuple[Any, ...]:
+    make_problem: Callable[[SessionData], Problem],
+    settings: SolveSettings,
+    search: TimeOffsetSettings,
+) -> tuple[TimeOffset, ...]:
     """One image-minus-odometry time offset per camera, by a search over the graph's error.
 
     Each trial re-stamps the camera's detections, re-interpolates odometry and solves from the

@@ -82,6 +82,8 @@ class CameraEstimate:
     """
 
     camera: str
+    intrinsics_refined: bool
+    extrinsics_refined: bool
     published: CameraCalibration
     estimated: CameraCalibration
     intrinsic_sigmas: F64 | None
@@ -277,6 +279,8 @@ def solved_cameras(
         out.append(
             CameraEstimate(
                 camera=name,
+                intrinsics_refined=settings.intrinsics,
+                extrinsics_refined=settings.extrinsics,
                 published=problem.cameras[name].calibration,
                 estimated=cameras[name].calibration,
                 intrinsic_sigmas=intrinsic,
@@ -331,7 +335,8 @@ def calibration_document(estimate: CameraEstimate) -> dict[str, Any]:
     entry: dict[str, Any] = {
         "camera": estimate.camera,
         "distortion_model": estimate.published.distortion_model,
-        "intrinsics_estimated": sigmas is not None or not np.allclose(published, estimated),
+        "intrinsics_estimated": estimate.intrinsics_refined,
+        "extrinsics_estimated": estimate.extrinsics_refined,
         "intrinsics": rows,
     }
     delta = np.linalg.inv(estimate.T_base_cam_published) @ estimate.T_base_cam_estimated
