@@ -106,8 +106,8 @@ def require_supported(problem: Problem, settings: SelfCalSettings) -> None:
         if calibration_kind(cal) == "ideal":
             msg = (
                 f"--refine-intrinsics: camera {name!r} has distortion model"
-                f" {cal.distortion_model!r} with D={np.round(cal.D, 6).tolist()}, which GTSAM"
-                " has no calibration for (supported: plumb_bob with k3 = 0, equidistant);"
+                f" {cal.distortion_model!r} with D={np.round(cal.D, 6).tolist()}, which GTSAM's"
+                " calibrations cannot represent (supported: plumb_bob with k3 = 0, equidistant);"
                 " refine without --refine-intrinsics, or calibrate it with qrgraph calibrate"
             )
             raise GraphError(msg)
