@@ -165,7 +165,9 @@ def interpolate_T(T_a_b0: npt.ArrayLike, T_a_b1: npt.ArrayLike, alpha: float) ->
     return T_from_xyz_quat_xyzw((1 - alpha) * T0[:3, 3] + alpha * T1[:3, 3], q)
 
 
-def distort_normalized(xy: npt.ArrayLike, distortion_model: str, D: npt.ArrayLike) -> F64:
+def distort_normalized(
+    xy: npt.ArrayLike, distortion_model: str, D: npt.ArrayLike
+) -> F64:
     """Apply lens distortion to normalised image coordinates (N, 2) ``x/z, y/z``.
 
     ``D`` follows ``sensor_msgs/CameraInfo``: plumb_bob ``k1 k2 p1 p2 k3``; rational_polynomial

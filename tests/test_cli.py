@@ -15,23 +15,17 @@ from qrgraph.cli import main
 def test_help_lists_the_commands() -> None:
     out = subprocess.run(
         [sys.executable, "-m", "qrgraph.cli", "--help"],
-        capture_output=True,
-        text=True,
-        check=True,
-        timeout=60,
+        capture_output=True, text=True, check=True, timeout=60,
     ).stdout
     for command in ("inspect", "simulate"):
         assert command in out
 
 
 def test_help_does_not_import_heavy_modules() -> None:
-    code = (
-        "import sys; from qrgraph.cli import build_parser; build_parser(); "
-        "print(sorted(m for m in ('cv2', 'gtsam', 'mcap', 'pyzbar') if m in sys.modules))"
-    )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60
-    ).stdout
+    code = ("import sys; from qrgraph.cli import build_parser; build_parser(); "
+            "print(sorted(m for m in ('cv2', 'gtsam', 'mcap', 'pyzbar') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, timeout=60).stdout
     assert out.strip() == "[]"
 
 

@@ -48,9 +48,8 @@ def test_zero_quaternion_is_rejected() -> None:
 
 @settings(derandomize=True, max_examples=100)
 @given(quats, xyz, quats, xyz)
-def test_composition_and_inverse(
-    q1: tuple[float, ...], t1: tuple[float, ...], q2: tuple[float, ...], t2: tuple[float, ...]
-) -> None:
+def test_composition_and_inverse(q1: tuple[float, ...], t1: tuple[float, ...],
+                                 q2: tuple[float, ...], t2: tuple[float, ...]) -> None:
     T_a_b = T_from_xyz_quat_xyzw(t1, q1)
     T_b_c = T_from_xyz_quat_xyzw(t2, q2)
     T_a_c = T_a_b @ T_b_c
@@ -85,9 +84,8 @@ def test_projection_matches_opencv(model: str) -> None:
     rng = np.random.default_rng(3)
     K = np.array([[610.0, 0.0, 642.5], [0.0, 605.0, 361.2], [0.0, 0.0, 1.0]])
     D = np.asarray(MODELS[model])
-    p_cam = np.column_stack(
-        [rng.uniform(-1.2, 1.2, 200), rng.uniform(-0.8, 0.8, 200), rng.uniform(1.0, 4.0, 200)]
-    )
+    p_cam = np.column_stack([rng.uniform(-1.2, 1.2, 200), rng.uniform(-0.8, 0.8, 200),
+                             rng.uniform(1.0, 4.0, 200)])
     ours = project_points(p_cam, K, model, D)
     if model == "equidistant":
         ref = cv2.fisheye.projectPoints(p_cam.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, D)[0]

@@ -39,35 +39,20 @@ def test_baseline_on_the_demo_recording(tmp_path: Path) -> None:
 
 
 def test_a_recording_without_cameras_is_refused(tmp_path: Path) -> None:
-    with pytest.raises(
-        RecordingError,
-        match=r"has no topic of images \(.*\) or detections"
-        r" \(.*\); topics present: \['/parameter_events",
-    ):
+    with pytest.raises(RecordingError, match=r"has no topic of images \(.*\) or detections"
+                                             r" \(.*\); topics present: \['/parameter_events"):
         run_baseline_recording(SessionInputs(recording_path=TALKER), tmp_path)
     assert list(tmp_path.iterdir()) == []
 
 
-def test_baseline_command_prints_its_outputs(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
+def test_baseline_command_prints_its_outputs(tmp_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "bl"
     assert main(["baseline", str(DEMO / "session.mcap"), "--out", str(out), "--pnp", "ippe"]) == 0
     printed = capsys.readouterr().out
     assert f"wrote {out / 'trajectory.tum'}" in printed
-    assert (
-        main(
-            [
-                "baseline",
-                str(DEMO / "session.mcap"),
-                "--out",
-                str(tmp_path / "other"),
-                "--image-topic",
-                "/nope",
-            ]
-        )
-        == 1
-    )
+    assert main(["baseline", str(DEMO / "session.mcap"), "--out", str(tmp_path / "other"),
+                 "--image-topic", "/nope"]) == 1
     assert "'/nope'" in capsys.readouterr().err
 
 

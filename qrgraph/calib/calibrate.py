@@ -114,7 +114,9 @@ def _fit(
     return np.asarray(K, np.float64), np.asarray(D, np.float64).ravel()[:count], rvecs_f, tvecs_f
 
 
-def _reprojection_sq(view: BoardView, K: F64, D: F64, model: str, *, rvec: F64, tvec: F64) -> F64:
+def _reprojection_sq(
+    view: BoardView, K: F64, D: F64, model: str, *, rvec: F64, tvec: F64
+) -> F64:
     if model == "equidistant":
         projected, _ = cv2.fisheye.projectPoints(
             view.points_board.reshape(-1, 1, 3), rvec, tvec, K, D
@@ -217,9 +219,8 @@ def images_in_recording(
     step = max(1, info.message_count // max_frames)
     for index, message in enumerate(recording.messages([topics[0]])):
         if index % step == 0:
-            yield (
-                str(message.log_time_ns),
-                decode_image(message.message, message.msg_type, message.topic),
+            yield str(message.log_time_ns), decode_image(
+                message.message, message.msg_type, message.topic
             )
 
 
@@ -276,20 +277,14 @@ def run_calibrate(
         raise OutputError(msg)
     if not source.exists():
         raise FileNotFoundError(source)
-    if (
-        source.is_dir()
-        and not (source / "metadata.yaml").exists()
-        and not any(source.glob("*.mcap"))
+    if source.is_dir() and not (source / "metadata.yaml").exists() and not any(
+        source.glob("*.mcap")
     ):
         images = images_in_folder(source)
     else:
         images = images_in_recording(source, image_topic)
     result = calibrate_views(
-        images,
-        board,
-        model=model,
-        fix_aspect_ratio=fix_aspect_ratio,
-        method=method,
+        images, board, model=model, fix_aspect_ratio=fix_aspect_ratio, method=method,
         frame_id=out.stem,
     )
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -22,14 +22,9 @@ from qrgraph.sim.truth import load_truth
 from qrgraph.types import CameraCalibration, Detection
 
 DEMO = Path(__file__).parents[2] / "recordings" / "demo"
-CAL = CameraCalibration(
-    frame_id="cam",
-    width_px=960,
-    height_px=540,
-    K=np.array([[900.0, 0, 480], [0, 900.0, 270], [0, 0, 1]]),
-    distortion_model="plumb_bob",
-    D=np.array([-0.1, 0.04, 0, 0, 0]),
-)
+CAL = CameraCalibration(frame_id="cam", width_px=960, height_px=540,
+                        K=np.array([[900.0, 0, 480], [0, 900.0, 270], [0, 0, 1]]),
+                        distortion_model="plumb_bob", D=np.array([-0.1, 0.04, 0, 0, 0]))
 # Camera optical frame on the robot: looking along base x, 0.4 m up.
 R_BASE_CAM = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 T_BASE_CAM = make_T(R_BASE_CAM, [0.0, 0.0, 0.4])
@@ -46,14 +41,8 @@ def _view(payload: str, T_map_base: np.ndarray, stamp_ns: int = 0) -> Detection:
     T_cam_lm = invert_T(T_map_base @ T_BASE_CAM) @ T_map_lm
     p_cam = transform_points(T_cam_lm, landmark_corners(facts.size_m or 0.2))
     corners = project_points(p_cam, CAL.K, CAL.distortion_model, CAL.D)
-    return Detection(
-        stamp_ns=stamp_ns,
-        camera="cam",
-        family="qr",
-        landmark_id=facts.landmark_id,
-        corners_px=corners,
-        payload=payload.encode(),
-    )
+    return Detection(stamp_ns=stamp_ns, camera="cam", family="qr",
+                     landmark_id=facts.landmark_id, corners_px=corners, payload=payload.encode())
 
 
 @pytest.mark.parametrize("part", [1, 2, 3, 4])
@@ -63,12 +52,8 @@ def test_each_partition_puts_the_robot_in_front_of_the_code(part: int) -> None:
     face = (part - 1) * math.pi / 2
     xy = np.array([2.0, 3.0]) + 1.2 * np.array([math.cos(face), math.sin(face)])
     yaw = face + math.pi
-    T_map_base = make_T(
-        np.array(
-            [[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1]]
-        ),
-        [*xy, 0.0],
-    )
+    T_map_base = make_T(np.array([[math.cos(yaw), -math.sin(yaw), 0],
+                                  [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1]]), [*xy, 0.0])
     facts = {"9": parse_payload(payload.encode())}
     # Two frames, the second 5 cm further back, so the heading comes from travel.
     back = T_map_base @ make_T(np.eye(3), [-0.05, 0.0, 0.0])
@@ -112,16 +97,15 @@ def test_epnp_is_degenerate_on_one_code_and_ippe_is_exact() -> None:
 
 def test_demo_truth_corners_give_centimetre_positions() -> None:
     truth = load_truth(DEMO)
-    cameras = {
-        c.name: BaselineCamera(calibration=c.calibration, T_base_cam=c.T_base_cam)
-        for c in truth.cameras
-    }
+    cameras = {c.name: BaselineCamera(calibration=c.calibration, T_base_cam=c.T_base_cam)
+               for c in truth.cameras}
     facts = {k: parse_payload(v.encode()) for k, v in truth.payloads.items()}
     result = run_baseline(truth.detections(min_px_per_module=2.0), cameras, facts)
     estimate, reference = result.trajectory, truth.trajectory
     idx = np.searchsorted(reference.stamps_ns, estimate.stamps_ns)
     assert (reference.stamps_ns[idx] == estimate.stamps_ns).all()
-    error = np.linalg.norm(estimate.positions_xyz[:, :2] - reference.positions_xyz[idx, :2], axis=1)
+    error = np.linalg.norm(estimate.positions_xyz[:, :2] - reference.positions_xyz[idx, :2],
+                           axis=1)
     assert len(estimate) > 40
     assert float(np.median(error)) < 0.01  # exact corners: only heading lag remains
     assert result.stats.skipped["position unknown"] > 0  # id-only and no-position payloads

@@ -160,7 +160,9 @@ def test_quad_helpers():
 
 @settings(max_examples=60, deadline=None)
 @given(
-    quad=st.lists(st.tuples(st.floats(-50, 150), st.floats(-50, 150)), min_size=4, max_size=4),
+    quad=st.lists(
+        st.tuples(st.floats(-50, 150), st.floats(-50, 150)), min_size=4, max_size=4
+    ),
     seed=st.integers(0, 2**16),
 )
 def test_order_corners_never_fails_on_noise(quad, seed):

@@ -49,21 +49,14 @@ def test_reads_the_ros_format(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(
     ("model", "D"),
-    [
-        ("plumb_bob", [0.1, -0.2, 0.001, 0.002, 0.03]),
-        ("rational_polynomial", [0.1, -0.2, 0.001, 0.002, 0.03, 0.4, 0.05, 0.006]),
-        ("equidistant", [0.01, -0.02, 0.003, -0.0004]),
-    ],
+    [("plumb_bob", [0.1, -0.2, 0.001, 0.002, 0.03]),
+     ("rational_polynomial", [0.1, -0.2, 0.001, 0.002, 0.03, 0.4, 0.05, 0.006]),
+     ("equidistant", [0.01, -0.02, 0.003, -0.0004])],
 )
 def test_round_trip(tmp_path: Path, model: str, D: list[float]) -> None:
-    cal = CameraCalibration(
-        frame_id="cam",
-        width_px=848,
-        height_px=800,
-        K=np.array([[284.0, 0, 421.1], [0, 285.0, 400.5], [0, 0, 1]]),
-        distortion_model=model,
-        D=np.array(D),
-    )
+    cal = CameraCalibration(frame_id="cam", width_px=848, height_px=800,
+                            K=np.array([[284.0, 0, 421.1], [0, 285.0, 400.5], [0, 0, 1]]),
+                            distortion_model=model, D=np.array(D))
     path = tmp_path / "cam.yaml"
     write_camera_info_yaml(path, cal, "cam")
     back = load_camera_info_yaml(path)
@@ -82,10 +75,8 @@ def test_round_trip(tmp_path: Path, model: str, D: list[float]) -> None:
         (lambda d: d["camera_matrix"].update(data=[1, 2]), "camera_matrix must hold 3x3"),
         (lambda d: d["camera_matrix"].update(data=["a"] * 9), "camera_matrix.data must be"),
         (lambda d: d.update(image_width=0), "image size 0x480"),
-        (
-            lambda d: d["distortion_coefficients"].update(data=[0.1] * 8),
-            "plumb_bob takes 5 coefficients, found 8",
-        ),
+        (lambda d: d["distortion_coefficients"].update(data=[0.1] * 8),
+         "plumb_bob takes 5 coefficients, found 8"),
     ],
 )
 def test_bad_files_are_named(tmp_path: Path, edit, match: str) -> None:

@@ -490,12 +490,8 @@ def test_given_calibration_replaces_the_recorded_one() -> None:
     recorded = discover(recording).cameras[0].calibration
     assert recorded is not None
     given = CameraCalibration(
-        frame_id="from_file",
-        width_px=1280,
-        height_px=1024,
-        K=recorded.K * [[1.02], [1.02], [1]],
-        distortion_model="plumb_bob",
-        D=np.zeros(5),
+        frame_id="from_file", width_px=1280, height_px=1024, K=recorded.K * [[1.02], [1.02], [1]],
+        distortion_model="plumb_bob", D=np.zeros(5),
     )
     layout = discover(recording, calibrations={"": given})
     camera = layout.cameras[0]
