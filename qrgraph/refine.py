@@ -32,6 +32,11 @@ from qrgraph.types import Detection, LandmarkMap, Trajectory
 if TYPE_CHECKING:
     from pathlib import Path
 
+    from qrgraph.graph.observations import Problem
+    from qrgraph.graph.selfcal import SelfCalSettings
+    from qrgraph.graph.solve import SolveSettings
+    from qrgraph.graph.timeoffset import TimeOffset, TimeOffsetSettings
+
 DetectionSource = Callable[[Any, Any], Iterable[Detection]]
 """A detection front end: ``(recording, layout) -> detections``."""
 
@@ -55,6 +60,10 @@ class RefineOptions:
     odom_association: str = "interpolate"
     force: bool = False
     write_mcap: bool = True
+    selfcal: SelfCalSettings | None = None
+    """``--refine-intrinsics``/``--refine-extrinsics`` and their priors; None: held."""
+    time_offset: TimeOffsetSettings | None = None
+    """``--estimate-time-offset`` and its search; None: image stamps taken as they are."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -64,7 +73,7 @@ class SessionData:
     detections: tuple[Detection, ...]
     cameras: dict[str, Any]
     odometry: Trajectory | None
-    camera_stamps_ns: tuple[int, ...] = ()
+    camera_stamps_ns: dict[str, tuple[int, ...]] = field(default_factory=dict)
     detection: dict[str, Any] | None = None
     warnings: tuple[str, ...] = ()
 
@@ -111,12 +120,12 @@ def read_session(
     from qrgraph.io.ros import read_pose_stream  # noqa: PLC0415
 
     warnings: list[str] = []
-    stamps: tuple[int, ...] = ()
+    stamps: dict[str, tuple[int, ...]] = {}
     counts = None
     if detections is None:
         found, tally = default_detections(recording, layout)
         dets = tuple(found)
-        stamps = tuple(tally.frame_stamps_ns)
+        stamps = {name: tuple(seen) for name, seen in tally.frame_stamps_ns.items()}
         counts = tally.report(str(recording.path), "auto", 0.0).to_json()
     else:
         dets = tuple(detections)
@@ -167,7 +176,7 @@ def paired_odometry(session: SessionData, topic: str | None) -> SessionData:
     if session.odometry is None:
         msg = "paired odometry needs an odometry topic; the session has none"
         raise RecordingError(msg)
-    frames = sorted(set(session.camera_stamps_ns))
+    frames = sorted(set(all_camera_stamps(session)))
     n = len(session.odometry)
     if len(frames) != n:
         msg = (
@@ -177,6 +186,11 @@ def paired_odometry(session: SessionData, topic: str | None) -> SessionData:
         raise RecordingError(msg)
     odometry = replace(session.odometry, stamps_ns=np.array(frames, dtype=np.int64))
     return replace(session, odometry=odometry)
+
+
+def all_camera_stamps(session: SessionData) -> list[int]:
+    """The stamps of every camera frame read, of the cameras with a calibration."""
+    return [t for name in session.cameras for t in session.camera_stamps_ns.get(name, ())]
 
 
 def _first_stamp(dets: Iterable[Detection], camera: str) -> int | None:
@@ -239,7 +253,7 @@ def make_session_problem(
         priors=priors,
         default_size_m=None if landmark_map is None else landmark_map.default_size_m,
         ignore_ids=() if landmark_map is None else landmark_map.ignore_ids,
-        camera_stamps_ns=session.camera_stamps_ns,
+        camera_stamps_ns=all_camera_stamps(session),
         planar=planar,
         warnings=[*warnings, *session.warnings, *notes],
     )
@@ -314,6 +328,7 @@ def refine_opened(
     from qrgraph.graph.build import GraphSettings  # noqa: PLC0415
     from qrgraph.graph.solve import SolveSettings, solve  # noqa: PLC0415
 
+    _check_options(options)
     recording_path = recording.path
     timings = dict(timings or {})
     t = time.perf_counter()
@@ -321,29 +336,39 @@ def refine_opened(
     timings["read_s"] = time.perf_counter() - t
     if options.odom_association == "paired":
         session = paired_odometry(session, layout.odom_topic)
-    elif options.odom_association != "interpolate":
-        msg = (
-            f"unknown odometry association {options.odom_association!r}; expected"
-            " 'interpolate' or 'paired'"
-        )
-        raise GraphError(msg)
     if not session.detections:
         names = [c.name for c in layout.cameras]
         msg = f"{recording_path} has no usable detections (cameras: {names})"
         raise GraphError(msg)
-    problem, rejected_payloads = make_session_problem(
-        session,
-        landmark_map,
-        planar=options.planar,
-        sigma_px=options.sigma_px,
-        odometry_noise=_odometry_noise(options),
-        prior_settings=PAYLOAD_CHECK_PRIORS,
-        warnings=[*layout.warnings, *recording.warnings],
+
+    def problem_of(s: SessionData) -> tuple[Any, list[str]]:
+        return make_session_problem(
+            s,
+            landmark_map,
+            planar=options.planar,
+            sigma_px=options.sigma_px,
+            odometry_noise=_odometry_noise(options),
+            prior_settings=PAYLOAD_CHECK_PRIORS,
+            warnings=[*layout.warnings, *recording.warnings],
+        )
+
+    problem, rejected_payloads = problem_of(session)
+    settings = SolveSettings(
+        graph=GraphSettings(loss=options.loss, selfcal=options.selfcal)  # type: ignore[arg-type]
     )
-    if options.loss not in ("huber", "cauchy", "none"):
-        msg = f"unknown loss {options.loss!r}; expected 'huber', 'cauchy' or 'none'"
-        raise GraphError(msg)
-    settings = SolveSettings(graph=GraphSettings(loss=options.loss))  # type: ignore[arg-type]
+    if options.selfcal is not None:
+        from qrgraph.graph.selfcal import require_supported  # noqa: PLC0415
+
+        require_supported(problem, options.selfcal)
+    offsets: tuple[TimeOffset, ...] = ()
+    if options.time_offset is not None:
+        t = time.perf_counter()
+        offsets = estimate_time_offsets(
+            session, lambda s: problem_of(s)[0], settings, options.time_offset
+        )
+        timings["time_offset_s"] = time.perf_counter() - t
+        session = shifted_session(session, {o.camera: o.offset_ns for o in offsets})
+        problem, rejected_payloads = problem_of(session)
     t = time.perf_counter()
     solution = solve(problem, settings)
     timings["graph_s"] = time.perf_counter() - t
@@ -355,8 +380,7 @@ def refine_opened(
         timings["payload_pass_s"] = time.perf_counter() - t
     t = time.perf_counter()
     summary = make_summary(problem, solution, rejected_payloads, timings, recording_path)
-    if session.detection is not None:
-        summary["detection"] = session.detection
+    summary.update(_estimated_sensors(session, solution, offsets))
     written = write_outputs(out_dir, problem, solution, summary, write_mcap=options.write_mcap)
     summary["timings_s"]["write_s"] = time.perf_counter() - t
     return RefineResult(
@@ -367,6 +391,37 @@ def refine_opened(
         summary=summary,
         stated_problem=stated_problem,
     )
+
+
+def _check_options(options: RefineOptions) -> None:
+    """Refuse option values the CLI's choices would have refused."""
+    if options.loss not in ("huber", "cauchy", "none"):
+        msg = f"unknown loss {options.loss!r}; expected 'huber', 'cauchy' or 'none'"
+        raise GraphError(msg)
+    if options.odom_association not in ("interpolate", "paired"):
+        msg = (
+            f"unknown odometry association {options.odom_association!r}; expected"
+            " 'interpolate' or 'paired'"
+        )
+        raise GraphError(msg)
+
+
+def _estimated_sensors(
+    session: SessionData,
+    solution: Any,  # noqa: ANN401
+    offsets: tuple[TimeOffset, ...],
+) -> dict[str, Any]:
+    """The summary's ``detection``, ``calibration`` and ``time_offset`` entries, where any."""
+    out: dict[str, Any] = {}
+    if session.detection is not None:
+        out["detection"] = session.detection
+    if solution.cameras:
+        from qrgraph.graph.selfcal import calibration_document  # noqa: PLC0415
+
+        out["calibration"] = [calibration_document(e) for e in solution.cameras]
+    if offsets:
+        out["time_offset"] = [o.to_json() for o in offsets]
+    return out
 
 
 PAYLOAD_CHECK_PRIORS: Final = PriorSettings(
@@ -470,6 +525,89 @@ def _odometry_noise(options: RefineOptions) -> Any:  # noqa: ANN401
 
 
 OUTPUTS = ("trajectory.tum", "landmarks.json", "summary.json", "refined.mcap")
+
+
+def shifted_session(session: SessionData, offsets_ns: dict[str, int]) -> SessionData:
+    """``session`` with each camera's detections re-stamped to ``stamp - offset``.
+
+    The stamps are then capture times in the odometry's clock, so the graph interpolates
+    odometry there and the trajectory is written at those times.
+    """
+    from dataclasses import replace  # noqa: PLC0415
+
+    dets = tuple(
+        replace(d, stamp_ns=d.stamp_ns - offsets_ns.get(d.camera, 0)) for d in session.detections
+    )
+    stamps = {
+        name: tuple(t - offsets_ns.get(name, 0) for t in seen)
+        for name, seen in session.camera_stamps_ns.items()
+    }
+    return replace(session, detections=dets, camera_stamps_ns=stamps)
+
+
+def estimate_time_offsets(
+    session: SessionData,
+    make_problem: Callable[[SessionData], Problem],
+    settings: SolveSettings,
+    search: TimeOffsetSettings,
+) -> tuple[TimeOffset, ...]:
+    """One image-minus-odometry time offset per camera, by a search over the graph's error.
+
+    Each trial re-stamps the camera's detections, re-interpolates odometry and solves from the
+    solution at zero offset, with the same detections (no outlier rejection). Detections
+    within the search range of the odometry's ends are left out of the search, so that every
+    trial has the same odometry edges. Cameras are searched one after the other.
+    """
+    from dataclasses import replace  # noqa: PLC0415
+
+    from qrgraph.graph.init import initialize  # noqa: PLC0415
+    from qrgraph.graph.solve import solve  # noqa: PLC0415
+    from qrgraph.graph.timeoffset import NS_PER_MS, search_offset  # noqa: PLC0415
+
+    if session.odometry is None or len(session.odometry) < 2:
+        msg = (
+            "--estimate-time-offset needs odometry to compare image stamps against; the"
+            " recording has no odometry topic (pass --odom-topic)"
+        )
+        raise GraphError(msg)
+    margin = round(search.range_ms * NS_PER_MS)
+    first, last = int(session.odometry.stamps_ns[0]), int(session.odometry.stamps_ns[-1])
+    inner = replace(
+        session,
+        detections=tuple(
+            d for d in session.detections if first + margin <= d.stamp_ns <= last - margin
+        ),
+        camera_stamps_ns={},  # the frames with detections, the same in every trial
+    )
+    if not inner.detections:
+        msg = (
+            f"--estimate-time-offset: no detection lies {search.range_ms} ms inside the"
+            " odometry's time span; shorten the search range"
+        )
+        raise GraphError(msg)
+    cheap = replace(settings, marginals=False, reject_px=math.inf)
+    base_problem = make_problem(inner)
+    initial = initialize(base_problem)
+    start = solve(base_problem, cheap, initial)
+    warm = replace(
+        initial,
+        T_map_base=start.T_map_base,
+        T_map_landmark=start.T_map_landmark,
+        size_m=start.size_m,
+    )
+    offsets: dict[str, int] = {}
+    found = []
+    for camera in sorted(base_problem.cameras):
+
+        def cost(offset_ns: int, camera: str = camera) -> float:
+            trial = make_problem(shifted_session(inner, {**offsets, camera: offset_ns}))
+            same = trial.n_frames == base_problem.n_frames
+            return float(solve(trial, cheap, warm if same else None).final_error)
+
+        result = search_offset(camera, cost, search)
+        offsets[camera] = result.offset_ns
+        found.append(result)
+    return tuple(found)
 
 
 def _finite(value: float) -> float | None:

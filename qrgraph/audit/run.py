@@ -404,6 +404,11 @@ def _verdict(document: dict[str, Any]) -> dict[str, Any]:
     for cam, calib in data["calibration"].items():
         if calib["suspect"]:
             reasons.append(f"camera {cam}: residuals grow toward the image border (calibration?)")
+    reasons.extend(
+        f"camera {entry['camera']}: {flag}"
+        for entry in document["calibration"]
+        for flag in entry["flags"]
+    )
     reasons.extend(data["timing"]["findings"])
     reasons.extend(f"odometry jump at {j['stamp_ns']}" for j in data["odometry_jumps"])
     return {"healthy": not reasons, "reasons": reasons}
@@ -423,7 +428,7 @@ def audit(
     from qrgraph.io.atomic import atomic_write_text  # noqa: PLC0415
     from qrgraph.io.mapfile import load_map  # noqa: PLC0415
     from qrgraph.io.timing import check_timing  # noqa: PLC0415
-    from qrgraph.refine import OUTPUTS, RefineOptions, refine_opened  # noqa: PLC0415
+    from qrgraph.refine import OUTPUTS, RefineOptions, all_camera_stamps, refine_opened  # noqa: PLC0415
 
     options = options or AuditOptions()
     refine_options = options.refine or RefineOptions()
@@ -461,7 +466,7 @@ def audit(
     }
     seen = solution.frame_stamps_ns[np.unique(problem.det_frame)]  # frames with a code
     coverage = coverage_gaps(
-        session.camera_stamps_ns or solution.frame_stamps_ns,
+        all_camera_stamps(session) or solution.frame_stamps_ns,
         seen,
         min_gap_s=settings.coverage_gap_s,
         positions_at=positions_at,
@@ -493,6 +498,8 @@ def audit(
         },
         "residuals": _residual_stats(residuals),
         "refine": {"counts": summary["counts"], "solver": summary["solver"]},
+        "calibration": summary.get("calibration", []),
+        "time_offset": summary.get("time_offset", []),
     }
     document["verdict"] = _verdict(document)
     try:

@@ -595,8 +595,8 @@ class DetectTally:
     payloads: dict[str, tuple[bytes, int, str]] = field(default_factory=dict)
     conflicts: dict[tuple[str, bytes], PayloadConflict] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
-    frame_stamps_ns: list[int] = field(default_factory=list)
-    """Stamps of the frames read, with or without detections (each frame gets a pose)."""
+    frame_stamps_ns: dict[str, list[int]] = field(default_factory=dict)
+    """Stamps of the frames read by camera, with or without detections (each gets a pose)."""
 
     def skip(self, err: Exception) -> None:
         """Count a frame that could not be used."""
@@ -890,7 +890,8 @@ def _run_batch(  # noqa: PLR0917 - internal helper of detect_recording
         else:
             result = next(results)
             if not isinstance(result, str):
-                tally.frame_stamps_ns.append(header_of(message.message, message.topic)[0])
+                stamp_ns = header_of(message.message, message.topic)[0]
+                tally.frame_stamps_ns.setdefault(images[message.topic].name, []).append(stamp_ns)
             yield from _tallied(result, tally)
 
 
@@ -903,7 +904,8 @@ def _recorded(message: RawMessage, camera: Camera, tally: DetectTally) -> list[D
         tally.skip(err)
         return []
     tally.frames += 1
-    tally.frame_stamps_ns.append(header_of(message.message, message.topic)[0])
+    stamp_ns = header_of(message.message, message.topic)[0]
+    tally.frame_stamps_ns.setdefault(camera.name, []).append(stamp_ns)
     for det in found:
         tally.add_detection(det, recorded=True)
     return [DetectionRow(det, Quality(decoder=det.source)) for det in found]
