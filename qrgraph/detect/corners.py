@@ -15,13 +15,16 @@ first, so the lines are straight; the corners are distorted back to pixels.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Final, NamedTuple
+from typing import TYPE_CHECKING, Final, NamedTuple, TypeVar, cast
 
 import cv2
+import numba
 import numpy as np
 import numpy.typing as npt
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     from qrgraph.types import CameraCalibration
 
 F64 = npt.NDArray[np.float64]
@@ -87,29 +90,43 @@ class RefinedCorners(NamedTuple):
 
 def signed_area2(quad_px: F64) -> float:
     """Twice the signed area of a polygon (N, 2); positive when clockwise on the screen."""
-    u, v = quad_px[:, 0], quad_px[:, 1]
-    u_next, v_next = np.concatenate([u[1:], u[:1]]), np.concatenate([v[1:], v[:1]])
-    return float(np.dot(u, v_next) - np.dot(u_next, v))
+    pts = np.asarray(quad_px, dtype=np.float64).tolist()
+    return float(sum(u * v_next - u_next * v for (u, v), (u_next, v_next) in _sides(pts)))
+
+
+def _sides(pts: list[list[float]]) -> list[tuple[list[float], list[float]]]:
+    """Each vertex of a polygon with the next one, the last with the first."""
+    return list(zip(pts, pts[1:] + pts[:1], strict=True))
+
+
+# The tests on 4-point quads below run in plain Python: on arrays this small, numpy's
+# per-call overhead costs more than the arithmetic.
 
 
 def is_convex(quad_px: F64) -> bool:
     """Whether a quadrilateral (4, 2) is strictly convex (in either direction)."""
-    q = np.asarray(quad_px, dtype=np.float64)
-    d = q[[1, 2, 3, 0]] - q
-    e = d[[1, 2, 3, 0]]
-    cross = d[:, 0] * e[:, 1] - d[:, 1] * e[:, 0]
-    return bool((cross > 0).all() or (cross < 0).all())
+    pts = np.asarray(quad_px, dtype=np.float64).tolist()
+    d = [(q[0] - p[0], q[1] - p[1]) for p, q in _sides(pts)]
+    cross = [a[0] * b[1] - a[1] * b[0] for a, b in zip(d, d[1:] + d[:1], strict=True)]
+    return all(c > 0 for c in cross) or all(c < 0 for c in cross)
 
 
 def interior_angles_deg(quad_px: F64) -> F64:
     """Interior angles (4,) in degrees of a convex quadrilateral (4, 2)."""
-    q = np.asarray(quad_px, dtype=np.float64)
-    prev = q[[3, 0, 1, 2]] - q
-    nxt = q[[1, 2, 3, 0]] - q
-    cos = (prev * nxt).sum(axis=1) / (
-        np.sqrt((prev * prev).sum(axis=1) * (nxt * nxt).sum(axis=1)) + 1e-12
-    )
-    return np.asarray(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))), dtype=np.float64)
+    pts = np.asarray(quad_px, dtype=np.float64).tolist()
+    angles = []
+    for k, (u, v) in enumerate(pts):
+        (pu, pv), (nu, nv) = pts[k - 1], pts[(k + 1) % len(pts)]
+        a_u, a_v, b_u, b_v = pu - u, pv - v, nu - u, nv - v
+        cos = (a_u * b_u + a_v * b_v) / (math.hypot(a_u, a_v) * math.hypot(b_u, b_v) + 1e-12)
+        angles.append(math.degrees(math.acos(min(max(cos, -1.0), 1.0))))
+    return np.array(angles)
+
+
+def side_lengths_px(quad_px: F64) -> list[float]:
+    """Length (px) of each side of a polygon (N, 2), from vertex k to vertex k + 1."""
+    pts = np.asarray(quad_px, dtype=np.float64).tolist()
+    return [math.hypot(q[0] - p[0], q[1] - p[1]) for p, q in _sides(pts)]
 
 
 def _homography(corners_px: F64, modules: int) -> F64:
@@ -122,52 +139,57 @@ def _homography(corners_px: F64, modules: int) -> F64:
     return H
 
 
-def _apply_h(H: F64, xy: F64) -> F64:
-    """Points (..., 2) mapped through the homography H (one OpenCV call)."""
-    shape = xy.shape
-    out = cv2.perspectiveTransform(np.ascontiguousarray(xy, np.float64).reshape(-1, 1, 2), H)
-    return np.asarray(out, dtype=np.float64).reshape(shape)
+_F = TypeVar("_F", bound="Callable[..., object]")
 
 
-_REMAP_COLUMNS: Final = 1024
-"""Points per row handed to ``cv2.remap``, whose maps must stay under 32767 rows."""
+def _compiled(function: _F) -> _F:
+    """``function`` compiled by numba (nopython), cached on disk beside this module.
+
+    The kernels below are plain loops over samples: compiled, one pass does what a chain of
+    small array operations did, without numpy's per-call overhead.
+    """
+    return cast("_F", numba.njit(cache=True, nogil=True, error_model="numpy")(function))
 
 
-def _remap(gray: U8 | npt.NDArray[np.float32], uv_px: npt.NDArray[np.float32]) -> F64:
-    """Bilinear grey values at a (rows, cols, 2) float32 map (each side under 32767)."""
-    out = cv2.remap(gray, uv_px, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return np.asarray(out, dtype=np.float64)
+@_compiled
+def _bilinear(gray: U8, u: float, v: float) -> float:
+    """Grey value at pixel (u, v), bilinear; outside the image reads as the nearest edge."""
+    height, width = gray.shape
+    u = min(max(u, 0.0), width - 1.0)
+    v = min(max(v, 0.0), height - 1.0)
+    return _bilinear_inside(gray, u, v, min(int(u), width - 2), min(int(v), height - 2))
 
 
-def sample_px(gray: U8 | npt.NDArray[np.float32], uv_px: F64) -> F64:
-    """Bilinear grey values at pixel points (N, 2); outside the image reads as the edge."""
-    flat = np.asarray(uv_px, dtype=np.float32).reshape(-1, 2)
-    n = len(flat)
-    if 0 < n < _REMAP_COLUMNS:
-        return _remap(gray, flat.reshape(1, n, 2)).reshape(-1)
-    rows = max(1, -(-n // _REMAP_COLUMNS))
-    padded = np.zeros((rows * _REMAP_COLUMNS, 2), dtype=np.float32)
-    padded[:n] = flat
-    return _remap(gray, padded.reshape(rows, _REMAP_COLUMNS, 2)).reshape(-1)[:n]
+@_compiled
+def _bilinear_inside(gray: U8, u: float, v: float, u0: int, v0: int) -> float:
+    """Grey value at pixel (u, v), bilinear from pixels u0, u0 + 1 and v0, v0 + 1."""
+    fu, fv = u - u0, v - v0
+    top = (1.0 - fu) * gray[v0, u0] + fu * gray[v0, u0 + 1]
+    bottom = (1.0 - fu) * gray[v0 + 1, u0] + fu * gray[v0 + 1, u0 + 1]
+    return float((1.0 - fv) * top + fv * bottom)
 
 
-_CENTRES: dict[int, F64] = {}
+@_compiled
+def _map_h(H: F64, x: float, y: float) -> tuple[float, float]:
+    """The point (x, y) mapped through the homography H."""
+    w = H[2, 0] * x + H[2, 1] * y + H[2, 2]
+    return (H[0, 0] * x + H[0, 1] * y + H[0, 2]) / w, (H[1, 0] * x + H[1, 1] * y + H[1, 2]) / w
 
 
-def _module_centres(modules: int) -> F64:
-    """Grid coordinates (n, n, 2) of the module centres, row by row."""
-    if modules not in _CENTRES:
-        c = np.arange(modules) + 0.5
-        xx, yy = np.meshgrid(c, c)
-        _CENTRES[modules] = np.stack([xx, yy], axis=-1)
-    return _CENTRES[modules]
+@_compiled
+def _grid_values(gray: U8, H: F64, modules: int) -> F64:
+    """Grey values (n, n) at the module centres, row by row, through H (grid to pixels)."""
+    values = np.empty((modules, modules))
+    for row in range(modules):
+        for col in range(modules):
+            u, v = _map_h(H, col + 0.5, row + 0.5)
+            values[row, col] = _bilinear(gray, u, v)
+    return values
 
 
 def _sample_grid(gray: U8, corners_px: F64, modules: int) -> tuple[BoolGrid, float]:
     """Dark modules (n, n) sampled at module centres, and the contrast of the samples."""
-    n = modules
-    uv = _apply_h(_homography(corners_px, n), _module_centres(n)).astype(np.float32)
-    values = _remap(gray, uv)
+    values = _grid_values(gray, _homography(corners_px, modules), modules)
     flat = values.reshape(-1)
     k_low, k_high = flat.size // 10, (9 * flat.size) // 10
     ranked = np.partition(flat, (k_low, k_high))
@@ -297,8 +319,7 @@ def order_corners(
         return None
     if signed_area2(quad) < 0:
         quad = quad[::-1].copy()
-    sides = quad[[1, 2, 3, 0]] - quad
-    shortest = float(np.sqrt((sides * sides).sum(axis=1).min()))
+    shortest = min(side_lengths_px(quad))
     if modules_hint is not None:
         counts = [modules_hint]
     else:
@@ -396,46 +417,96 @@ def _border_samples(grid: BoolGrid) -> tuple[F64, F64, npt.NDArray[np.intp]]:
     return pts[use], normals[use], edge[use]
 
 
+@_compiled
+def _sample_profile(gray: U8, start: F64, step: F64, values: F64) -> float:
+    """Grey values along ``start + t step``, t = 0..1 in ``len(values)`` samples; their range."""
+    height, width = gray.shape
+    steps = len(values) - 1
+    u_end, v_end = start[0] + step[0], start[1] + step[1]
+    # a profile inside the image (most are) needs no clamping, since it is a segment
+    inside = (
+        min(start[0], u_end) >= 0.0
+        and max(start[0], u_end) < width - 1.0
+        and min(start[1], v_end) >= 0.0
+        and max(start[1], v_end) < height - 1.0
+    )
+    lo, hi = np.inf, -np.inf
+    for j in range(steps + 1):
+        t = j / steps
+        u, v = start[0] + step[0] * t, start[1] + step[1] * t
+        value = _bilinear_inside(gray, u, v, int(u), int(v)) if inside else _bilinear(gray, u, v)
+        values[j] = value
+        lo, hi = min(lo, value), max(hi, value)
+    return hi - lo
+
+
+@_compiled
+def _lobe(grad: F64, first: int, last: int, half: int) -> tuple[float, float]:
+    """The gradient peak between samples ``first`` and ``last`` (exclusive), and its centroid.
+
+    The centroid (in samples) is that of the gradient above a fifth of the peak within
+    ``half`` samples of it; NaN if there is none.
+    """
+    i = first
+    for g in range(first + 1, last):
+        if grad[g] > grad[i]:
+            i = g
+    peak = grad[i]
+    total = weighted = 0.0
+    for g in range(i - half, i + half + 1):
+        gc = min(max(g, 0), len(grad) - 1)
+        w = max(grad[gc] - 0.2 * peak, 0.0)
+        total += w
+        weighted += w * gc
+    return peak, weighted / total if total > 0.0 else np.nan
+
+
+@_compiled
 def _edge_points(
-    gray_f: npt.NDArray[np.float32], H: F64, pts: F64, normal: F64, search: float
-) -> tuple[F64, npt.NDArray[np.bool_]]:
+    gray: U8, H: F64, pts: F64, normal: F64, search: float
+) -> tuple[F64, BoolMask]:
     """Sub-pixel light-to-dark edge points (M, 2) along the normals, and which were found.
 
-    Only transitions within ``search`` modules of the outline count; the profile reaches a
-    further 0.6 module outwards (quiet zone) and 0.1 module inwards.
+    ``pts`` (M, 2) and their inward ``normal`` (M, 2) are in grid coordinates, mapped to
+    pixels by H. Each profile runs from 0.6 module outside (the quiet zone) to 0.1 module
+    inside the search range and is sampled every 0.2 px (bilinear); the light-to-dark
+    gradient is its central difference. Only a gradient peak within ``search`` modules of
+    the outline counts, and only one steeper than :data:`_MIN_SLOPE` per px of the
+    profile's grey range. The edge is the centroid of the gradient lobe, not its argmax: a
+    motion-blurred edge has a flat gradient plateau whose argmax wanders, while its
+    centroid stays on the edge.
     """
-    m = len(pts)
+    m = pts.shape[0]
     profile_from, profile_to = -search - 0.6, search + 0.1
-    ends = _apply_h(H, np.concatenate([pts + profile_from * normal, pts + profile_to * normal]))
-    a, ab = ends[:m], ends[m:] - ends[:m]
-    length = float(np.sqrt(np.einsum("ij,ij->i", ab, ab)).mean())
     span = profile_to - profile_from
+    a, ab = np.empty((m, 2)), np.empty((m, 2))
+    length = 0.0
+    for k in range(m):
+        x, y, nx, ny = pts[k, 0], pts[k, 1], normal[k, 0], normal[k, 1]
+        a[k] = _map_h(H, x + profile_from * nx, y + profile_from * ny)
+        ab[k] = _map_h(H, x + profile_to * nx, y + profile_to * ny)
+        ab[k] -= a[k]
+        length += math.sqrt(ab[k, 0] ** 2 + ab[k, 1] ** 2) / m
     steps = max(8, math.ceil(length / _PROFILE_STEP_PX))
-    t = np.linspace(0.0, 1.0, steps + 1)
-    t32 = t.astype(np.float32)
-    a32, ab32 = a.astype(np.float32), ab.astype(np.float32)
-    map_u = a32[:, :1] + ab32[:, :1] * t32
-    map_v = a32[:, 1:] + ab32[:, 1:] * t32
-    # (M, steps + 1) grey values along each profile, float32 like the image
-    values = cv2.remap(gray_f, map_u, map_v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    grad = values[:, :-2] - values[:, 2:]  # light outside, dark inside: positive at the edge
-    tc = t[1:-1]
-    inside = np.flatnonzero(np.abs(profile_from + tc * span) <= search)
-    j0, j1 = int(inside[0]), int(inside[-1]) + 1
-    i = j0 + np.argmax(grad[:, j0:j1], axis=1)
-    peak = np.take_along_axis(grad, i[:, None], axis=1)
-    step_px = 2.0 * length / steps
-    ok = peak[:, 0] > _MIN_SLOPE * step_px * np.ptp(values, axis=1)
-    # The centroid of the gradient lobe, not its argmax: a motion-blurred edge has a flat
-    # gradient plateau whose argmax wanders, while its centroid stays on the edge.
-    half = max(2, round(0.5 * steps / span))
-    idx = np.clip(i[:, None] + np.arange(-half, half + 1)[None, :], 0, grad.shape[1] - 1)
-    weight = np.maximum(np.take_along_axis(grad, idx, axis=1) - 0.2 * peak, 0.0)
-    weight = weight.astype(np.float64)
-    total = weight.sum(axis=1)
-    ok &= total > 0
-    centre = (weight * tc[idx]).sum(axis=1) / np.where(ok, total, 1.0)
-    return a + centre[:, None] * ab, ok
+    # gradient sample g lies at t = (g + 1) / steps along the profile
+    first, last = -1, 0
+    for g in range(steps - 1):
+        if abs(profile_from + (g + 1) / steps * span) <= search:
+            first = g if first < 0 else first
+            last = g + 1
+    half = max(2, math.floor(0.5 * steps / span + 0.5))
+    min_peak_per_range = _MIN_SLOPE * 2.0 * length / steps
+    found = np.zeros((m, 2))
+    ok = np.zeros(m, dtype=np.bool_)
+    values = np.empty(steps + 1)
+    for k in range(m):
+        grey_range = _sample_profile(gray, a[k], ab[k], values)
+        grad = values[:-2] - values[2:]  # light outside, dark inside: positive at the edge
+        peak, centre = _lobe(grad, first, last, half)
+        if peak > min_peak_per_range * grey_range and not np.isnan(centre):
+            ok[k] = True
+            found[k] = a[k] + (centre + 1) / steps * ab[k]
+    return found, ok
 
 
 def _to_normalized(cal: CameraCalibration | None, uv_px: F64) -> F64:
@@ -462,52 +533,79 @@ def _to_pixels(cal: CameraCalibration | None, xy: F64) -> F64:
     return np.asarray(uv, dtype=np.float64).reshape(-1, 2)
 
 
-def _fit_lines(points: F64, edge: npt.NDArray[np.intp]) -> tuple[F64, F64, F64, BoolMask] | None:
-    """Total-least-squares lines through the points (M, 2) of each edge 0..3 at once.
+@_compiled
+def _fit_round(points: F64, edge: npt.NDArray[np.intp], keep: BoolMask, line: F64) -> F64:
+    """Fit each edge's line (centre x, y, direction x, y in ``line`` (4, 4)) to its kept points.
 
-    Returns centres (4, 2), unit directions (4, 2), each point's signed distance to its
-    edge's line (M,) and which points were kept (M,); None if an edge keeps fewer than four.
-    Up to two rounds drop points further than three robust standard deviations (at least
-    0.15 px) from their line; the rounds stop early once the kept points stop changing.
+    Returns each point's signed distance to its edge's line (M,).
     """
-    x, y = points[:, 0], points[:, 1]
-    keep = np.ones(len(points), dtype=bool)
-    centres = directions = np.zeros((4, 2))
-    residual = np.zeros(len(points))
+    m = points.shape[0]
+    count, sx, sy = np.zeros(4), np.zeros(4), np.zeros(4)
+    for p in range(m):
+        if keep[p]:
+            count[edge[p]] += 1.0
+            sx[edge[p]] += points[p, 0]
+            sy[edge[p]] += points[p, 1]
+    mx, my = sx / count, sy / count
+    sxx, syy, sxy = np.zeros(4), np.zeros(4), np.zeros(4)
+    dx, dy = points[:, 0] - mx[edge], points[:, 1] - my[edge]
+    for p in range(m):
+        if keep[p]:
+            sxx[edge[p]] += dx[p] * dx[p]
+            syy[edge[p]] += dy[p] * dy[p]
+            sxy[edge[p]] += dx[p] * dy[p]
+    angle = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
+    line[:, 0], line[:, 1], line[:, 2], line[:, 3] = mx, my, np.cos(angle), np.sin(angle)
+    residual: F64 = dy * line[edge, 2] - dx * line[edge, 3]
+    return residual
+
+
+@_compiled
+def _kept_per_edge(edge: npt.NDArray[np.intp], keep: BoolMask) -> F64:
+    count = np.zeros(4)
+    for p in range(len(edge)):
+        count[edge[p]] += keep[p]
+    return count
+
+
+@_compiled
+def _fit_quad(points: F64, edge: npt.NDArray[np.intp]) -> tuple[F64, F64, BoolMask, bool]:
+    """Total-least-squares lines through the points (M, 2) of edges 0..3, and their corners.
+
+    Returns the corners (4, 2), corner k where edge k - 1 meets edge k; each point's signed
+    distance to its edge's line (M,); which points were kept (M,); and whether the fit
+    holds: every edge keeps four points and no two adjacent edges are parallel. Up to two
+    rounds drop points further than three robust standard deviations (at least 0.15 px)
+    from their line; the rounds stop early once the kept points stop changing. Compiled
+    with numba, like :func:`_edge_points`.
+    """
+    keep = np.ones(points.shape[0], dtype=np.bool_)
+    residual = np.zeros(points.shape[0])
+    corners = np.zeros((4, 2))
+    line = np.zeros((4, 4))  # centre x, centre y, direction x, direction y
     for _ in range(3):
-        w = keep.astype(np.float64)
-        count = np.bincount(edge, w, minlength=4)
+        count = _kept_per_edge(edge, keep)
         if count.min() < 4:
-            return None
-        mx, my = np.bincount(edge, w * x, 4) / count, np.bincount(edge, w * y, 4) / count
-        dx, dy = x - mx[edge], y - my[edge]
-        sxx = np.bincount(edge, w * dx * dx, 4)
-        syy = np.bincount(edge, w * dy * dy, 4)
-        sxy = np.bincount(edge, w * dx * dy, 4)
-        angle = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
-        cos, sin = np.cos(angle), np.sin(angle)
-        residual = dy * cos[edge] - dx * sin[edge]
-        spread = 1.4826 * 1.25 * np.bincount(edge, w * np.abs(residual), 4) / count + 1e-3
-        kept = keep
-        keep = np.abs(residual) < np.maximum(3.0 * spread, 0.15)[edge]
-        centres, directions = np.column_stack([mx, my]), np.column_stack([cos, sin])
-        if np.array_equal(keep, kept):
+            return corners, residual, keep, False
+        residual = _fit_round(points, edge, keep, line)
+        spread = np.zeros(4)
+        for p in range(len(edge)):
+            spread[edge[p]] += abs(residual[p]) if keep[p] else 0.0
+        limit = np.maximum(3.0 * (1.4826 * 1.25 * spread / count + 1e-3), 0.15)
+        kept = np.abs(residual) < limit[edge]
+        if np.array_equal(kept, keep):
             break  # the same points again: another round would fit the same lines
-    if np.bincount(edge, keep.astype(np.float64), 4).min() < 4:
-        return None
-    return centres, directions, residual, keep
-
-
-def _intersections(centres: F64, directions: F64) -> F64 | None:
-    """Corner k (4, 2) where edge k - 1 meets edge k; None if two adjacent edges are parallel."""
-    p, d = centres[[3, 0, 1, 2]], directions[[3, 0, 1, 2]]
-    q, e = centres, directions
-    det = d[:, 1] * e[:, 0] - d[:, 0] * e[:, 1]
-    if float(np.abs(det).min()) < 1e-6:
-        return None
-    r = q - p
-    s = (r[:, 1] * e[:, 0] - r[:, 0] * e[:, 1]) / det
-    return np.asarray(p + s[:, None] * d, dtype=np.float64)
+        keep = kept
+    if _kept_per_edge(edge, keep).min() < 4:
+        return corners, residual, keep, False
+    for k in range(4):
+        a, d = line[(k + 3) % 4, :2], line[(k + 3) % 4, 2:]
+        b, e = line[k, :2], line[k, 2:]
+        det = d[1] * e[0] - d[0] * e[1]
+        if abs(det) < 1e-6:
+            return corners, residual, keep, False
+        corners[k] = a + ((b[1] - a[1]) * e[0] - (b[0] - a[0]) * e[1]) / det * d
+    return corners, residual, keep, True
 
 
 def refine_corners(
@@ -527,24 +625,10 @@ def refine_corners(
     """
     H = _homography(quad.corners_px, quad.modules)
     pts, normals, edge = _border_samples(quad.grid)
-    # work on a float copy of the symbol's neighbourhood only
-    edge_px = float(np.max(np.linalg.norm(np.diff(quad.corners_px, axis=0), axis=1)))
-    pad = (search_modules + 1.0) * edge_px / quad.modules + 3.0
-    lo = np.maximum(np.floor(quad.corners_px.min(axis=0) - pad), 0).astype(int)
-    hi = np.minimum(np.ceil(quad.corners_px.max(axis=0) + pad), gray.shape[::-1]).astype(int)
-    roi = gray[lo[1] : hi[1], lo[0] : hi[0]].astype(np.float32)
-    shift = np.eye(3)
-    shift[:2, 2] = -lo
-    found, ok = _edge_points(roi, shift @ H, pts, normals, search_modules)
-    found = found + lo
-    found_xy = _to_normalized(calibration, found[ok])
+    found, ok = _edge_points(gray, H, pts, normals, search_modules)
     edge = edge[ok]
-    fit = _fit_lines(found_xy, edge)
-    if fit is None:
-        return None
-    centres, directions, residual, keep = fit
-    corners = _intersections(centres, directions)
-    if corners is None:
+    corners, residual, keep, fitted = _fit_quad(_to_normalized(calibration, found[ok]), edge)
+    if not fitted:
         return None
     corners_px = _to_pixels(calibration, corners)
     squares = np.bincount(edge[keep], residual[keep] ** 2, 4)

@@ -62,6 +62,7 @@ from qrgraph.detect.corners import (
     order_corners,
     refine_corners,
     resampled,
+    side_lengths_px,
 )
 from qrgraph.detect.decoders import (
     DECODERS,
@@ -112,6 +113,8 @@ FALLBACK_SIGMA_MODULES: Final = 0.75
 """Sigma (in modules, at least 1 px) of the decoder's corners when refinement fails."""
 MAX_REFINE_SHIFT_MODULES: Final = 1.5
 """Largest accepted move of a corner by refinement, in modules (plus 2 px)."""
+RESAMPLE_MOVE_MODULES: Final = 0.2
+"""Corners that moved less than this (modules) keep the grid score sampled before the move."""
 MAX_DECODER_DISAGREEMENT_MODULES: Final = 2.0
 """Two decoders placing one symbol's corners further apart than this (modules) disagree."""
 MIN_SIGMA_PX: Final = 0.05
@@ -235,7 +238,7 @@ def _check_outline(polygon_px: F64, shape: tuple[int, int]) -> tuple[str, str] |
     quad = polygon_px
     if quad.shape != (4, 2) or not is_convex(quad):
         return NOT_CONVEX, f"outline {np.round(quad, 1).tolist()}"
-    shortest = float(np.min(np.linalg.norm(quad - np.roll(quad, -1, axis=0), axis=1)))
+    shortest = min(side_lengths_px(quad))
     if shortest < MIN_EDGE_PX:
         return TOO_SMALL, f"shortest edge {shortest:.1f} px < {MIN_EDGE_PX} px"
     angles = interior_angles_deg(quad)
@@ -250,11 +253,10 @@ def _check_border(
     quad: F64, shape: tuple[int, int], margin_px: float = BORDER_MARGIN_PX
 ) -> tuple[str, str] | None:
     height, width = shape
-    u, v = quad[:, 0], quad[:, 1]
     m = margin_px - 0.5
-    inside = (u >= m) & (u <= width - 1 - m) & (v >= m) & (v <= height - 1 - m)
-    if not inside.all():
-        return CUT_BY_BORDER, f"corner {np.round(quad[~inside][0], 1).tolist()} at the edge"
+    for u, v in np.asarray(quad, dtype=np.float64).tolist():
+        if not (m <= u <= width - 1 - m and m <= v <= height - 1 - m):
+            return CUT_BY_BORDER, f"corner {[round(u, 1), round(v, 1)]} at the edge"
     return None
 
 
@@ -280,14 +282,14 @@ def _ordered(gray: U8, code: RawCode) -> OrderedQuad | tuple[str, str]:
         return NO_FINDERS, f"no rotation of the outline shows the finder patterns{counted}"
     if quad.mirrored:
         return MIRRORED, "the symbol reads only transposed: a mirror image of a code"
-    if _module_px(quad) < MIN_PX_PER_MODULE:
-        return TOO_SMALL, f"{_module_px(quad):.2f} px per module < {MIN_PX_PER_MODULE}"
+    module_px = _module_px(quad)
+    if module_px < MIN_PX_PER_MODULE:
+        return TOO_SMALL, f"{module_px:.2f} px per module < {MIN_PX_PER_MODULE}"
     return quad
 
 
 def _module_px(quad: OrderedQuad) -> float:
-    edges = np.linalg.norm(quad.corners_px - np.roll(quad.corners_px, -1, axis=0), axis=1)
-    return float(edges.min() / quad.modules)
+    return min(side_lengths_px(quad.corners_px)) / quad.modules
 
 
 class _Measured(NamedTuple):
@@ -313,21 +315,18 @@ def _measure(
     refined = refine_corners(
         gray, finder_only(quad), calibration, search_modules=FIRST_SEARCH_MODULES
     )
+    sampled = None
     if refined is not None:
-        again = refine_corners(
-            gray,
-            resampled(gray, quad, refined.corners_px),
-            calibration,
-            search_modules=SECOND_SEARCH_MODULES,
-        )
+        sampled = resampled(gray, quad, refined.corners_px)
+        again = refine_corners(gray, sampled, calibration, search_modules=SECOND_SEARCH_MODULES)
         refined = again if again is not None else refined
     usable = refined is not None and refined.edge_rms_px <= MAX_EDGE_RMS_PX
-    if refined is not None and usable:
-        shift = float(np.linalg.norm(refined.corners_px - quad.corners_px, axis=1).max())
+    if refined is not None and sampled is not None and usable:
         usable = (
-            shift <= MAX_REFINE_SHIFT_MODULES * module_px + 2.0
+            _largest_move_px(refined.corners_px, quad.corners_px)
+            <= MAX_REFINE_SHIFT_MODULES * module_px + 2.0
             and is_convex(refined.corners_px)
-            and grid_score(gray, refined.corners_px, quad) >= MIN_GRID_SCORE
+            and _score_at(gray, quad, sampled, refined.corners_px) >= MIN_GRID_SCORE
         )
     corners_px = refined.corners_px if refined is not None and usable else quad.corners_px
     border = _check_border(corners_px, (gray.shape[0], gray.shape[1]))
@@ -345,6 +344,26 @@ def _measure(
         edge_rms_px=refined.edge_rms_px,
         module_px=module_px,
     )
+
+
+def _largest_move_px(a_px: F64, b_px: F64) -> float:
+    """Largest distance (px) between corresponding corners of two quads (4, 2)."""
+    a, b = np.asarray(a_px, dtype=np.float64).tolist(), np.asarray(b_px, dtype=np.float64).tolist()
+    return max(math.hypot(p[0] - q[0], p[1] - q[1]) for p, q in zip(a, b, strict=True))
+
+
+def _score_at(gray: U8, quad: OrderedQuad, sampled: OrderedQuad, corners_px: F64) -> float:
+    """The fixed-pattern score of ``quad``'s grid sampled through ``corners_px``.
+
+    ``sampled`` is the grid already sampled through nearby corners: when no corner moved
+    more than :data:`RESAMPLE_MOVE_MODULES` from them, every module centre stays inside its
+    module and ``sampled``'s score stands; otherwise the grid is sampled again.
+    """
+    if _largest_move_px(corners_px, sampled.corners_px) <= RESAMPLE_MOVE_MODULES * _module_px(
+        quad
+    ):
+        return sampled.grid_score
+    return grid_score(gray, corners_px, quad)
 
 
 def detect_frame(

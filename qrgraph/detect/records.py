@@ -10,6 +10,7 @@ byte for byte.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from pathlib import Path
@@ -81,6 +82,20 @@ def _round(value: float | None, digits: int = 4) -> float | None:
     return None if value is None else round(float(value), digits)
 
 
+@functools.lru_cache(maxsize=4096)
+def _payload_facts(payload: bytes) -> tuple[tuple[tuple[str, Any], ...], str | None]:
+    """The parsed fields of a payload as (key, value) pairs, or nulls and why it failed.
+
+    Remembered per payload: a session's detections carry the same few payloads again and
+    again, and parsing each anew cost more than writing its line.
+    """
+    try:
+        parsed = parse_payload(payload)
+    except PayloadError as err:
+        return tuple(dict.fromkeys(FACT_KEYS).items()), str(err)
+    return tuple((key, getattr(parsed, key)) for key in FACT_KEYS), None
+
+
 def detection_json(det: Detection, quality: Quality | None = None) -> dict[str, Any]:
     """The JSON object of one detection (one line of ``detections.jsonl``).
 
@@ -97,16 +112,11 @@ def detection_json(det: Detection, quality: Quality | None = None) -> dict[str, 
         "payload": None,
         "payload_encoding": None,
     }
-    facts: dict[str, Any] = dict.fromkeys(FACT_KEYS)
+    facts: tuple[tuple[str, Any], ...] = tuple(dict.fromkeys(FACT_KEYS).items())
     error = None
     if det.payload is not None:
         row["payload"], row["payload_encoding"] = payload_text(det.payload)
-        try:
-            parsed = parse_payload(det.payload)
-        except PayloadError as err:
-            error = str(err)
-        else:
-            facts = {key: getattr(parsed, key) for key in FACT_KEYS}
+        facts, error = _payload_facts(det.payload)
     row.update(facts)
     row["payload_error"] = error
     row["quality"] = {
