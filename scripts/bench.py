@@ -3,11 +3,13 @@
     .venv/bin/python scripts/bench.py read [--frames 3000] [--repeats 3]
     .venv/bin/python scripts/bench.py simulate [--frames 30] [--repeats 3]
     .venv/bin/python scripts/bench.py solve [--frames 1000 10000 50000] [--landmarks 20]
-    .venv/bin/python scripts/bench.py detect [--frames 200] [--repeats 3]
+    .venv/bin/python scripts/bench.py detect [--frames 200] [--long-frames 1000] [--repeats 3]
     .venv/bin/python scripts/bench.py detect --what decoders|accuracy|photos [--frames N]
 
 ``detect`` measures frames/s per stage (read, JPEG decode, decode, order and refine, end to
-end) on rendered 640x480 and 1280x720 JPEG sessions with 2-4 codes per frame. ``--what
+end) on rendered 640x480 and 1280x720 JPEG sessions with 2-4 codes per frame, and end to end
+with 1 and 2 worker processes on a longer session, with the CPU time of the main process
+and of the workers per frame. ``--what
 decoders`` compares the decoders' speed and recall on rendered frames, ``--what accuracy``
 measures corner error against the renderer's truth per px-per-module and viewing-angle bin,
 and ``--what photos`` counts exact decodes on the real photos in tests/data/qr_photos.
@@ -185,35 +187,62 @@ def _render_frames(size: str, frames: int, seed: int, hard: bool = False):  # no
     return cal, out
 
 
-def _write_detect_session(path: Path, size: str, frames: int, distinct: int = 20) -> None:
-    """A session of ``frames`` rendered JPEG frames (``distinct`` renders, cycled) at 10 Hz."""
+def _write_detect_sessions(size: str, frames: dict[Path, int], distinct: int = 20) -> None:
+    """Sessions of ``frames[path]`` rendered JPEG frames at 10 Hz, ``distinct`` renders cycled.
+
+    Every session cycles the same renders.
+    """
     from qrgraph.io.writer import RecordingWriter  # noqa: PLC0415
 
-    cal, rendered = _render_frames(size, min(frames, distinct), seed=1)
+    cal, rendered = _render_frames(size, min(max(frames.values()), distinct), seed=1)
     t0 = 1_700_000_000_000_000_000
-    with RecordingWriter(path, force=True) as writer:
-        writer.write_camera_info("/camera/camera_info", t0, cal)
-        for i in range(frames):
-            jpeg = rendered[i % len(rendered)][0]
-            stamp = t0 + i * 100_000_000
-            writer.write("/camera/image_raw/compressed", "sensor_msgs/msg/CompressedImage",
-                         {"header": {"stamp": {"sec": stamp // 10**9,
-                                               "nanosec": stamp % 10**9},
-                                     "frame_id": "camera_optical_frame"},
-                          "format": "jpeg", "data": jpeg}, stamp)
+    for path, count in frames.items():
+        with RecordingWriter(path, force=True) as writer:
+            writer.write_camera_info("/camera/camera_info", t0, cal)
+            for i in range(count):
+                jpeg = rendered[i % len(rendered)][0]
+                stamp = t0 + i * 100_000_000
+                writer.write("/camera/image_raw/compressed", "sensor_msgs/msg/CompressedImage",
+                             {"header": {"stamp": {"sec": stamp // 10**9,
+                                                   "nanosec": stamp % 10**9},
+                                         "frame_id": "camera_optical_frame"},
+                              "format": "jpeg", "data": jpeg}, stamp)
 
 
-def _case_detect(path: Path, decoder: str) -> dict[str, float]:
-    import cv2  # noqa: PLC0415
+def _run_detect_timed(path: Path, decoder: str, workers: int) -> tuple[float, float, float]:
+    """Wall time (s) of ``run_detect`` into a fresh folder, and CPU time (s) meanwhile.
 
+    The CPU times are those of this process and of its worker processes.
+    """
+    from qrgraph.detect.detector import run_detect  # noqa: PLC0415
+
+    def cpu(who: int) -> float:
+        usage = resource.getrusage(who)
+        return usage.ru_utime + usage.ru_stime
+
+    # a fresh output folder for each run, so that no run reads another's cached detections
+    with tempfile.TemporaryDirectory() as tmp:
+        start, own, children = time.perf_counter(), cpu(resource.RUSAGE_SELF), cpu(
+            resource.RUSAGE_CHILDREN)
+        run_detect(path, Path(tmp), decoder=decoder, progress=False,  # type: ignore[arg-type]
+                   workers=workers)
+        return (time.perf_counter() - start, cpu(resource.RUSAGE_SELF) - own,
+                cpu(resource.RUSAGE_CHILDREN) - children)
+
+
+def _case_detect(path: Path, decoder: str, long_path: Path) -> dict[str, float]:
     from qrgraph.detect.decoders import decode  # noqa: PLC0415
-    from qrgraph.detect.detector import detect_frame, run_detect  # noqa: PLC0415
+    from qrgraph.detect.detector import detect_frame  # noqa: PLC0415
     from qrgraph.io.recording import open_recording  # noqa: PLC0415
     from qrgraph.io.ros import decode_image  # noqa: PLC0415
     from qrgraph.io.session import discover  # noqa: PLC0415
 
     recording = open_recording(path)
     cal = discover(recording).cameras[0].calibration
+    # load the compiled kernels (numba's cache on disk) and zxing-cpp before timing
+    first = next(iter(recording.messages(["/camera/image_raw/compressed"])))
+    detect_frame(decode_image(first.message, first.msg_type, first.topic), stamp_ns=0,
+                 camera="c", decoder=decoder, calibration=cal)  # type: ignore[arg-type]
     start = time.perf_counter()
     messages = list(recording.messages(["/camera/image_raw/compressed"]))
     read = time.perf_counter()
@@ -224,16 +253,13 @@ def _case_detect(path: Path, decoder: str) -> dict[str, float]:
     detections = sum(len(detect_frame(image, stamp_ns=0, camera="c", decoder=decoder,  # type: ignore[arg-type]
                                       calibration=cal).detections) for image in images)
     full = time.perf_counter()
-    # a fresh output folder for each run, so that no run reads another's cached detections
-    with tempfile.TemporaryDirectory() as tmp:
-        run_detect(path, Path(tmp), decoder=decoder, progress=False)  # type: ignore[arg-type]
-    end = time.perf_counter()
-    with tempfile.TemporaryDirectory() as tmp:
-        run_detect(path, Path(tmp), decoder=decoder, progress=False,  # type: ignore[arg-type]
-                   workers=2)
-    end2 = time.perf_counter()
+    one, _, _ = _run_detect_timed(path, decoder, workers=1)
+    two, _, _ = _run_detect_timed(path, decoder, workers=2)
+    # the long session amortizes the start of the two spawned workers (about 2 s)
+    n_long = open_recording(long_path).topics["/camera/image_raw/compressed"].message_count
+    long_one, _, _ = _run_detect_timed(long_path, decoder, workers=1)
+    long_two, main_cpu, workers_cpu = _run_detect_timed(long_path, decoder, workers=2)
     n = len(images)
-    del cv2
     return {
         "frames": n,
         "read_fps": n / (read - start),
@@ -243,8 +269,15 @@ def _case_detect(path: Path, decoder: str) -> dict[str, float]:
         "detect_frame_fps": n / (full - detected),
         # what one process could reach if ordering and refinement cost nothing
         "jpeg_decode_plus_decode_fps": n / ((decoded - read) + (detected - decoded)),
-        "end_to_end_fps": n / (end - full),
-        "end_to_end_2_workers_fps": n / (end2 - end),
+        "end_to_end_fps": n / one,
+        "end_to_end_2_workers_fps": n / two,
+        "long_session_frames": n_long,
+        "long_end_to_end_fps": n_long / long_one,
+        "long_end_to_end_2_workers_fps": n_long / long_two,
+        # CPU per frame of the 2-worker run: the main process (read, hand out, write) and
+        # the workers (JPEG decode and detect_frame, worker start included)
+        "long_2_workers_main_cpu_ms_per_frame": 1000 * main_cpu / n_long,
+        "long_2_workers_workers_cpu_ms_per_frame": 1000 * workers_cpu / n_long,
         "codes_per_frame": codes / n,
         "detections_per_frame": detections / n,
         "peak_rss_mib": _peak_rss_mib(),
@@ -448,13 +481,26 @@ def _bench_detect(args: argparse.Namespace) -> None:
         return
     with tempfile.TemporaryDirectory() as tmp:
         for size in _SIZES:
-            path = Path(tmp) / f"{size}.mcap"
-            _write_detect_session(path, size, args.frames)
-            rows = [_run_case(["detect", str(path), args.decoder]) for _ in range(args.repeats)]
+            path, long_path = Path(tmp) / f"{size}.mcap", Path(tmp) / f"{size}-long.mcap"
+            _write_detect_sessions(size, {path: args.frames, long_path: args.long_frames})
+            rows = [_run_case(["detect", str(path), args.decoder, str(long_path)])
+                    for _ in range(args.repeats)]
             print(f"detect {size}: {args.frames} JPEG frames (20 distinct renders, 2-4 codes"
-                  f" each), decoder {args.decoder!r}, 1 process, median of {args.repeats}")
+                  f" each), decoder {args.decoder!r}, 1 process unless named; long_*: a"
+                  f" session of {args.long_frames} such frames; median of {args.repeats}")
             for key, value in _median_table(rows).items():
                 print(f"  {key:>26}: {value:.4g}")
+
+
+def _add_detect_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    det = sub.add_parser("detect", help="detection speed per stage, decoders, accuracy, photos")
+    det.add_argument("--what", choices=["speed", "decoders", "accuracy", "photos"],
+                     default="speed")
+    det.add_argument("--frames", type=int, default=200)
+    det.add_argument("--repeats", type=int, default=3)
+    det.add_argument("--decoder", default="auto")
+    det.add_argument("--long-frames", type=int, default=1000,
+                     help="frames of the long session for the end-to-end runs")
 
 
 def main() -> None:
@@ -467,12 +513,7 @@ def main() -> None:
     sim = sub.add_parser("simulate", help="render the demo scenario")
     sim.add_argument("--frames", type=int, default=30)
     sim.add_argument("--repeats", type=int, default=3)
-    det = sub.add_parser("detect", help="detection speed per stage, decoders, accuracy, photos")
-    det.add_argument("--what", choices=["speed", "decoders", "accuracy", "photos"],
-                     default="speed")
-    det.add_argument("--frames", type=int, default=200)
-    det.add_argument("--repeats", type=int, default=3)
-    det.add_argument("--decoder", default="auto")
+    _add_detect_parser(sub)
     solve = sub.add_parser("solve", help="initialize, build and solve synthetic sessions")
     solve.add_argument("--frames", type=int, nargs="+", default=[1000, 10000, 50000])
     solve.add_argument("--landmarks", type=int, default=20)
@@ -480,13 +521,14 @@ def main() -> None:
     case.add_argument("kind")
     case.add_argument("arg")
     case.add_argument("out", nargs="?")
+    case.add_argument("extra", nargs="?")
     args = parser.parse_args()
 
     if args.bench == "_case":
         if args.kind == "read":
             result = _case_read(Path(args.arg))
         elif args.kind == "detect":
-            result = _case_detect(Path(args.arg), args.out)
+            result = _case_detect(Path(args.arg), args.out, Path(args.extra))
         elif args.kind == "solve":
             result = _case_solve(int(args.arg), int(args.out))
         else:
