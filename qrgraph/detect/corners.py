@@ -10,6 +10,10 @@ information, which tells a mirrored symbol (its grid is transposed) from a true 
 finder patterns and of the dark modules along the border) and intersects them, so that all
 four corners, BR included, are sub-pixel. With a calibration the edge points are undistorted
 first, so the lines are straight; the corners are distorted back to pixels.
+
+The loops over samples (grid and edge profiles, bilinear, and the robust line fits) are
+compiled by numba and cached on disk beside this module (``__pycache__``): on the few
+hundred points of one symbol, numpy's per-call overhead cost more than the arithmetic.
 """
 
 from __future__ import annotations
@@ -143,11 +147,7 @@ _F = TypeVar("_F", bound="Callable[..., object]")
 
 
 def _compiled(function: _F) -> _F:
-    """``function`` compiled by numba (nopython), cached on disk beside this module.
-
-    The kernels below are plain loops over samples: compiled, one pass does what a chain of
-    small array operations did, without numpy's per-call overhead.
-    """
+    """``function`` compiled by numba (nopython), cached on disk beside this module."""
     return cast("_F", numba.njit(cache=True, nogil=True, error_model="numpy")(function))
 
 

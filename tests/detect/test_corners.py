@@ -200,3 +200,38 @@ def test_vectorised_grid_reads_match_cell_by_cell_reads(version, seed, k):
     turned = np.rot90(grid, k)
     direct = np.mean(turned[known] == dark[known])
     assert np.mean(grid.reshape(-1)[cells[k]] == expected[k]) == pytest.approx(direct)
+
+
+def test_compiled_sampling_is_exact_bilinear_with_replicated_edges():
+    """Bilinear interpolation of a linear ramp is exact; outside the image reads the edge."""
+    v, u = np.mgrid[0:40, 0:60]
+    image = (u + 2 * v).astype(np.uint8)  # at most 59 + 78
+    rng = np.random.default_rng(3)
+    H = np.eye(3)
+    H[:2, 2] = rng.uniform(-10.0, 10.0, 2)  # grid (x, y) -> pixels (x + du, y + dv)
+    values = corners._grid_values(image, H, 50)
+    centres = np.arange(50) + 0.5
+    u_px = np.clip(centres[None, :] + H[0, 2], 0, 59)
+    v_px = np.clip(centres[:, None] + H[1, 2], 0, 39)
+    assert np.abs(values - (u_px + 2 * v_px)).max() < 1e-9
+
+
+def test_line_fit_drops_outliers_and_intersects_at_the_corners():
+    truth = np.array([[10.0, 12.0], [90.0, 8.0], [95.0, 85.0], [6.0, 92.0]])
+    rng = np.random.default_rng(8)
+    points, edges = [], []
+    for k in range(4):
+        a, b = truth[k], truth[(k + 1) % 4]
+        t = rng.uniform(0.1, 0.9, 30)
+        normal = np.array([a[1] - b[1], b[0] - a[0]]) / np.linalg.norm(b - a)
+        offsets = rng.normal(0.0, 0.02, 30)
+        offsets[0] = 3.0  # one gross outlier per edge
+        points.append(a + t[:, None] * (b - a) + offsets[:, None] * normal)
+        edges.append(np.full(30, k))  # edge k runs from corner k to corner k + 1
+    edge = np.concatenate(edges).astype(np.intp)
+    found, residual, keep, fitted = corners._fit_quad(np.concatenate(points), edge)
+    assert fitted
+    assert not keep[::30].any()  # every outlier dropped
+    assert keep.sum() >= 4 * 27
+    assert np.abs(residual[::30]).min() > 2.5
+    assert np.linalg.norm(found - truth, axis=1).max() < 0.03
