@@ -771,7 +771,11 @@ def _batched(
     workers: int,
     on_frame: Callable[[], None] | None,
 ) -> Iterator[_R]:
-    """``run`` over ``items`` one at a time, or in batches over a pool of ``workers``."""
+    """``run`` over ``items`` one at a time, or in batches over a pool of ``workers``.
+
+    ``run(pool, batch)`` starts the batch on the pool when called and returns its results
+    lazily, so that the next batch is read while this one is detected (two at most at once).
+    """
     if workers <= 1:
         for item in items:
             if on_frame is not None:
@@ -781,15 +785,21 @@ def _batched(
     import multiprocessing  # noqa: PLC0415
 
     with multiprocessing.get_context("spawn").Pool(workers) as pool:
+        # one batch runs on the workers while the next is read and the last one's results
+        # are handed on, so the workers do not wait for this process
         batch: list[_T] = []
+        in_flight: Iterator[_R] = iter(())
         for item in items:
             if on_frame is not None:
                 on_frame()
             batch.append(item)
             if len(batch) >= BATCH_PER_WORKER * workers:
-                yield from run(pool, batch)
-                batch = []
-        yield from run(pool, batch)
+                started = run(pool, batch)
+                yield from in_flight
+                in_flight, batch = started, []
+        started = run(pool, batch)
+        yield from in_flight
+        yield from started
 
 
 def _topics(layout: SessionLayout) -> tuple[dict[str, Camera], dict[str, Camera]]:
@@ -895,15 +905,33 @@ def _run_batch(  # noqa: PLR0917 - internal helper of detect_recording
     tally: DetectTally,
 ) -> Iterator[DetectionRow]:
     jobs = [_job(m, images[m.topic], settings) for m in batch if m.topic not in recorded]
-    if pool is None:
-        results = iter([_run_job(job) for job in jobs])
-    else:
-        results = iter(pool.map(_run_job, jobs, chunksize=max(1, len(jobs) // 8)))
+    return _batch_rows(batch, _started(pool, _run_job, jobs), recorded, tally)
+
+
+def _batch_rows(
+    batch: list[RawMessage],
+    results: Callable[[], list[FrameResult | str]],
+    recorded: Mapping[str, Camera],
+    tally: DetectTally,
+) -> Iterator[DetectionRow]:
+    detected = iter(results())
     for message in batch:
         if message.topic in recorded:
             yield from _recorded(message, recorded[message.topic], tally)
         else:
-            yield from _tallied(next(results), tally)
+            yield from _tallied(next(detected), tally)
+
+
+def _started(
+    pool: Pool | None, function: Callable[[_T], _R], jobs: list[_T]
+) -> Callable[[], list[_R]]:
+    """Start ``function`` over ``jobs`` on ``pool`` now; call the result to wait for them.
+
+    Without a pool, the jobs run in this process when the result is called.
+    """
+    if pool is None:
+        return lambda: [function(job) for job in jobs]
+    return pool.map_async(function, jobs, chunksize=max(1, len(jobs) // 8)).get
 
 
 def _recorded(message: RawMessage, camera: Camera, tally: DetectTally) -> list[DetectionRow]:
@@ -981,11 +1009,13 @@ def detect_images(
     mismatched: list[str] = []
 
     def run(pool: Pool | None, batch: list[_ImageJob]) -> Iterator[DetectionRow]:
-        if pool is None:
-            results = [_run_image_job(job) for job in batch]
-        else:
-            results = pool.map(_run_image_job, batch, chunksize=max(1, len(batch) // 8))
-        for job, (result, shape) in zip(batch, results, strict=True):
+        return rows(batch, _started(pool, _run_image_job, batch))
+
+    def rows(
+        batch: list[_ImageJob],
+        results: Callable[[], list[tuple[FrameResult | str, tuple[int, int] | None]]],
+    ) -> Iterator[DetectionRow]:
+        for job, (result, shape) in zip(batch, results(), strict=True):
             size = None if calibration is None else (calibration.height_px, calibration.width_px)
             if shape is not None and size is not None and shape != size:
                 mismatched.append(f"{job.path} ({shape[1]}x{shape[0]})")
