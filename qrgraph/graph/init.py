@@ -59,23 +59,107 @@ def ippe_hypotheses(xy: F64, size_m: float) -> tuple[F64, F64]:
     ``xy`` (4, 2) are undistorted normalized corners TL, TR, BR, BL; errors are normalized
     (multiply by the focal length for pixels). The better hypothesis comes first.
     """
-    obj = landmark_corners(size_m)
-    ok, rvecs, tvecs, errors = cv2.solvePnPGeneric(
-        obj, xy.reshape(4, 1, 2), np.eye(3), None, flags=cv2.SOLVEPNP_IPPE_SQUARE
-    )
-    if not ok or len(rvecs) == 0:
-        nan = np.full((2, 4, 4), np.nan)
-        return nan, np.full(2, np.inf)
-    Ts = []
-    for rvec, tvec in zip(rvecs, tvecs, strict=True):
-        R, _ = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64))
-        Ts.append(make_T(R, np.asarray(tvec, dtype=np.float64).ravel()))
-    errs = [float(e) for e in np.asarray(errors).ravel()]
-    while len(Ts) < 2:
-        Ts.append(Ts[0])
-        errs.append(errs[0])
-    order = np.argsort(errs[:2])
-    return np.stack([Ts[k] for k in order]), np.array([errs[k] for k in order])
+    T, err = ippe_square(xy.reshape(1, 4, 2), np.array([size_m]))
+    return T[0], err[0]
+
+
+def _rotation_z_to(a: F64) -> F64:
+    """Rotations (N, 3, 3) taking the z axis to the unit vectors ``a`` (N, 3), with ``a_z > 0``."""
+    d = 1.0 / (1.0 + a[:, 2])
+    ax, ay = a[:, 0], a[:, 1]
+    R = np.empty((a.shape[0], 3, 3))
+    R[:, 0, 0] = 1.0 - ax * ax * d
+    R[:, 1, 0] = -ax * ay * d
+    R[:, 2, 0] = -ax
+    R[:, 0, 1] = -ax * ay * d
+    R[:, 1, 1] = 1.0 - ay * ay * d
+    R[:, 2, 1] = -ay
+    R[:, :, 2] = a
+    return R
+
+
+def _square_homography(xy: F64, obj: F64) -> tuple[F64, npt.NDArray[np.bool_]]:
+    """Homographies (N, 3, 3), ``H[2, 2] = 1``, from 4 plane points (N, 4, 2) to ``xy``."""
+    n = xy.shape[0]
+    X, Y = obj[..., 0], obj[..., 1]
+    u, v = xy[..., 0], xy[..., 1]
+    zero, one = np.zeros_like(X), np.ones_like(X)
+    A = np.concatenate(
+        [
+            np.stack([X, Y, one, zero, zero, zero, -u * X, -u * Y], axis=-1),
+            np.stack([zero, zero, zero, X, Y, one, -v * X, -v * Y], axis=-1),
+        ],
+        axis=1,
+    )  # (N, 8, 8)
+    b = np.concatenate([u, v], axis=1)
+    with np.errstate(all="ignore"):
+        det = np.linalg.det(A)
+    ok = np.isfinite(det) & (np.abs(det) > 1e-300)
+    A[~ok] = np.eye(8)
+    b[~ok] = 0.0
+    h = np.linalg.solve(A, b[..., None])[..., 0]
+    return np.concatenate([h, np.ones((n, 1))], axis=1).reshape(n, 3, 3), ok
+
+
+def ippe_square(xy: F64, size_m: F64) -> tuple[F64, F64]:
+    """IPPE_SQUARE for N detections at once: poses (N, 2, 4, 4) and RMS errors (N, 2).
+
+    The closed form of Collins and Bartoli (2014) as in OpenCV's ``SOLVEPNP_IPPE_SQUARE``
+    (``xy`` (N, 4, 2) undistorted normalized corners, ``size_m`` (N,)): the homography of the
+    square, the two rotations from its Jacobian at the centre, each with its least-squares
+    translation. Errors are ``cv2.solvePnPGeneric``'s RMS (normalized units); the better
+    hypothesis comes first. Degenerate corners give NaN poses and infinite errors.
+    """
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 4, 2)
+    n = xy.shape[0]
+    obj = landmark_corners(1.0)[None, :, :2] * np.asarray(size_m, dtype=np.float64)[:, None, None]
+    H, ok = _square_homography(xy, obj)
+    J = H[:, :2, :2] - H[:, :2, 2:3] * H[:, 2:3, :2]  # Jacobian of H at the centre
+    p = H[:, :2, 2]  # the image of the centre
+    ray = np.concatenate([p, np.ones((n, 1))], axis=1)
+    Rv = _rotation_z_to(ray / np.linalg.norm(ray, axis=1, keepdims=True))
+    B = Rv[:, :2, :2] - p[:, :, None] * Rv[:, 2:3, :2]
+    with np.errstate(all="ignore"):
+        ok &= np.abs(np.linalg.det(B)) > 1e-12
+    B[~ok] = np.eye(2)
+    with np.errstate(all="ignore"):
+        A = np.linalg.solve(B, J)
+        Rt = A / np.linalg.svd(A, compute_uv=False)[:, :1, None]
+    b0 = np.sqrt(np.maximum(0.0, 1.0 - Rt[:, 0, 0] ** 2 - Rt[:, 1, 0] ** 2))
+    b1 = np.sqrt(np.maximum(0.0, 1.0 - Rt[:, 0, 1] ** 2 - Rt[:, 1, 1] ** 2))
+    b1 = np.where(Rt[:, 0, 0] * Rt[:, 0, 1] + Rt[:, 1, 0] * Rt[:, 1, 1] > 0, -b1, b1)
+    # Translation: least squares of (R q + t)_xy - xy (R q + t)_z = 0 over the 4 corners.
+    M4 = np.zeros((n, 4, 2, 3))
+    M4[:, :, 0, 0] = M4[:, :, 1, 1] = 1.0
+    M4[:, :, :, 2] = -xy
+    M = M4.reshape(n, 8, 3)
+    Mt = np.swapaxes(M, 1, 2)
+    MtM = Mt @ M
+    with np.errstate(all="ignore"):
+        ok &= np.abs(np.linalg.det(MtM)) > 1e-12  # False also for NaN corners
+    MtM[~ok] = np.eye(3)
+    T = np.zeros((n, 2, 4, 4))
+    T[:, :, 3, 3] = 1.0
+    for m, sign in enumerate((1.0, -1.0)):
+        c0 = np.stack([Rt[:, 0, 0], Rt[:, 1, 0], sign * b0], axis=1)
+        c1 = np.stack([Rt[:, 0, 1], Rt[:, 1, 1], sign * b1], axis=1)
+        R = Rv @ np.stack([c0, c1, np.cross(c0, c1)], axis=2)
+        rq = obj @ np.swapaxes(R[:, :, :2], 1, 2)  # (N, 4, 3)
+        r = (xy * rq[..., 2:3] - rq[..., :2]).reshape(n, 8)
+        T[:, m, :3, :3] = R
+        T[:, m, :3, 3] = np.linalg.solve(MtM, Mt @ r[..., None])[..., 0]
+    obj3 = np.concatenate([obj, np.zeros((n, 4, 1))], axis=2)
+    p_cam = obj3[:, None] @ np.swapaxes(T[:, :, :3, :3], 2, 3) + T[:, :, None, :3, 3]
+    with np.errstate(all="ignore"):
+        e = p_cam[..., :2] / p_cam[..., 2:3] - xy[:, None]
+    err = np.sqrt(np.sum(e * e, axis=(2, 3)) / 8)
+    bad = ~ok | ~np.all(np.isfinite(err), axis=1)
+    T[bad] = np.nan
+    err[bad] = np.inf
+    swap = err[:, 1] < err[:, 0]
+    T[swap] = T[swap][:, ::-1]
+    err[swap] = err[swap][:, ::-1]
+    return T, err
 
 
 class _State:
@@ -84,8 +168,6 @@ class _State:
         self.sizes = sizes
         d = len(problem.detections)
         self.xy = np.empty((d, 4, 2))
-        self.hyp = np.empty((d, 2, 4, 4))
-        self.hyp_err_px = np.empty((d, 2))
         self.f_px = np.empty(d)
         self.sigma = np.array([det.sigma_px for det in problem.detections])
         self.T_base_cam = {n: c.T_base_cam for n, c in problem.cameras.items()}
@@ -98,10 +180,13 @@ class _State:
             uv = np.concatenate([problem.detections[k].corners_px for k in ks])
             self.xy[ks] = normalized_points(cal, uv).reshape(-1, 4, 2)
             self.f_px[ks] = 0.5 * (cal.fx + cal.fy)
-        for k in range(d):
-            T, err = ippe_hypotheses(self.xy[k], float(sizes[problem.det_landmark[k]]))
-            self.hyp[k] = T
-            self.hyp_err_px[k] = err * self.f_px[k]
+        self.hyp, err = ippe_square(self.xy, sizes[problem.det_landmark])
+        self.hyp_err_px = err * self.f_px[:, None]
+        # How unambiguous each view is: the worse IPPE hypothesis' error over the better one's.
+        self.ratio = self.hyp_err_px[:, 1] / np.maximum(self.hyp_err_px[:, 0], 1e-9)
+        self.T_base_cam_det = np.array(
+            [self.T_base_cam[det.camera] for det in problem.detections], dtype=np.float64
+        ).reshape(d, 4, 4)
         self.frame_dets: list[list[int]] = [[] for _ in range(problem.n_frames)]
         self.lm_dets: list[list[int]] = [[] for _ in range(problem.n_landmarks)]
         self.active = np.ones(d, dtype=bool)
@@ -112,9 +197,14 @@ class _State:
         self.T_map_landmark = np.full((problem.n_landmarks, 4, 4), np.nan)
         self.odom_next: dict[int, tuple[int, F64, F64]] = {}
         self.odom_prev: dict[int, tuple[int, F64, F64]] = {}
-        for edge in problem.odometry:
+        T_back_all = (
+            _invert_many(np.stack([edge.T_bi_bj for edge in problem.odometry]))
+            if problem.odometry
+            else np.empty((0, 4, 4))
+        )
+        for edge, T_back in zip(problem.odometry, T_back_all, strict=True):
             self.odom_next[edge.i] = (edge.j, edge.T_bi_bj, edge.sigmas)
-            self.odom_prev[edge.j] = (edge.i, invert_T(edge.T_bi_bj), edge.sigmas)
+            self.odom_prev[edge.j] = (edge.i, T_back, edge.sigmas)
 
     def frame_ok(self, i: int) -> bool:
         return bool(np.isfinite(self.T_map_base[i, 0, 0]))
@@ -250,8 +340,7 @@ class _State:
                 for k in views
             ]
         )
-        ratio = np.array([self.hyp_err_px[k, 1] / max(self.hyp_err_px[k, 0], 1e-9) for k in views])
-        sources = np.argsort(-ratio)[:max_sources]
+        sources = np.argsort(-self.ratio[views])[:max_sources]
         candidates = np.concatenate(
             [T_map_cam[n] @ self.hyp[views[n]] for n in sources]
         )  # (C, 4, 4)
@@ -443,58 +532,51 @@ def _grow(st: _State) -> None:
             pass
 
 
+def _invert_many(T_a_b: F64) -> F64:
+    """Inverses (..., 4, 4) of rigid transforms (..., 4, 4)."""
+    out = np.zeros_like(T_a_b)
+    R_b_a = np.swapaxes(T_a_b[..., :3, :3], -1, -2)
+    out[..., :3, :3] = R_b_a
+    out[..., :3, 3] = -(R_b_a @ T_a_b[..., :3, 3:4])[..., 0]
+    out[..., 3, 3] = 1.0
+    return out
+
+
 def _chunk_candidates(
-    st: _State, dets: list[int], T_odom_cam: F64, max_sources: int = 12
-) -> list[F64]:
-    """Candidate ``T_map_odom`` for one chunk.
+    st: _State, dets: I64, T_odom_cam: F64, max_sources: int = 12
+) -> F64:
+    """Candidate ``T_map_odom`` (C, 4, 4) for one chunk.
 
     One per hypothesis of the least ambiguous views, and a rigid fit of the seen landmarks'
     positions (IPPE's translations are good even where its rotation is not).
     """
-    p = st.p
-    ratio = np.array([st.hyp_err_px[k, 1] / max(st.hyp_err_px[k, 0], 1e-9) for k in dets])
-    out: list[F64] = []
-    for n in np.argsort(-ratio)[:max_sources]:
-        k = dets[n]
-        j = int(p.det_landmark[k])
-        out.extend(
-            st.T_map_landmark[j] @ invert_T(st.hyp[k, h]) @ invert_T(T_odom_cam[n])
-            for h in range(2)
-        )
-    lms = {int(p.det_landmark[k]) for k in dets}
-    if len(lms) >= 3:
-        p_odom = np.stack(
-            [
-                T_odom_cam[n][:3, :3] @ st.hyp[k, 0, :3, 3] + T_odom_cam[n][:3, 3]
-                for n, k in enumerate(dets)
-            ]
-        )
-        p_map = np.stack([st.T_map_landmark[int(p.det_landmark[k])][:3, 3] for k in dets])
+    lms = st.p.det_landmark[dets]
+    src = np.argsort(-st.ratio[dets], kind="stable")[:max_sources]
+    T_map_cam = st.T_map_landmark[lms[src], None] @ _invert_many(st.hyp[dets[src]])  # (S, 2)
+    out = [(T_map_cam @ _invert_many(T_odom_cam[src])[:, None]).reshape(-1, 4, 4)]
+    if len(set(lms.tolist())) >= 3:
+        p_odom = (T_odom_cam[:, :3, :3] @ st.hyp[dets, 0, :3, 3:4])[..., 0] + T_odom_cam[:, :3, 3]
+        p_map = st.T_map_landmark[lms, :3, 3]
         mu_o, mu_m = p_odom.mean(axis=0), p_map.mean(axis=0)
         H = (p_odom - mu_o).T @ (p_map - mu_m)
         U, _, Vt = np.linalg.svd(H)
         D = np.diag([1.0, 1.0, float(np.sign(np.linalg.det(Vt.T @ U.T)))])
         R = Vt.T @ D @ U.T
-        out.append(make_T(R, mu_m - R @ mu_o))
-    return [c for c in out if np.all(np.isfinite(c))]
+        out.append(make_T(R, mu_m - R @ mu_o)[None])
+    candidates = np.concatenate(out)
+    return candidates[np.all(np.isfinite(candidates), axis=(1, 2))]
 
 
-def _score_chunk(st: _State, dets: list[int], T_odom_cam: F64, candidates: list[F64]) -> F64:
-    """Capped chi2 (C,) of each candidate ``T_map_odom`` over the views ``dets``."""
-    p = st.p
-    A = np.stack(candidates)  # (C, 4, 4)
-    T_map_cam = np.einsum("cab,vbd->cvad", A, T_odom_cam)  # (C, V, 4, 4)
+def _score_chunk(st: _State, dets: I64, T_odom_cam: F64, candidates: F64) -> F64:
+    """Capped chi2 (C,) of each candidate ``T_map_odom`` (C, 4, 4) over the views ``dets``."""
+    T_map_cam = candidates[:, None] @ T_odom_cam[None]  # (C, V, 4, 4)
     R, t = T_map_cam[..., :3, :3], T_map_cam[..., :3, 3]
-    lms = [int(p.det_landmark[k]) for k in dets]
-    p_map = np.stack(
-        [
-            landmark_corners(float(st.sizes[j])) @ st.T_map_landmark[j][:3, :3].T
-            + st.T_map_landmark[j][:3, 3]
-            for j in lms
-        ]
-    )  # (V, 4, 3)
-    # p_cam = R^T (p_map - t) for every candidate c and view v
-    p_cam = np.einsum("cvba,vkb->cvka", R, p_map) - np.einsum("cvba,cvb->cva", R, t)[:, :, None, :]
+    lms = st.p.det_landmark[dets]
+    corners = landmark_corners(1.0)[None] * st.sizes[lms, None, None]  # (V, 4, 3)
+    T_map_L = st.T_map_landmark[lms]
+    p_map = corners @ np.swapaxes(T_map_L[:, :3, :3], 1, 2) + T_map_L[:, None, :3, 3]
+    # p_cam = R^T (p_map - t) for every candidate c and view v, as rows: (p_map - t) @ R
+    p_cam = (p_map[None] - t[:, :, None, :]) @ R  # (C, V, 4, 3)
     z = p_cam[..., 2]
     xy = p_cam[..., :2] / np.where(z > 1e-6, z, 1e-6)[..., None]
     scale = (st.f_px[dets] / st.sigma[dets])[None, :, None]
@@ -520,7 +602,7 @@ def _odometry_chunks(covered: npt.NDArray[np.bool_], chunk_frames: int) -> list[
 
 
 def _align_chunk(
-    st: _State, dets: list[int], T_odom: F64, max_score_dets: int
+    st: _State, dets: I64, T_odom: F64, max_score_dets: int
 ) -> tuple[F64, float] | None:
     """The candidate ``T_map_odom`` that best explains a chunk's views ``dets``, and its offset.
 
@@ -528,21 +610,18 @@ def _align_chunk(
     percentile over the views, relative to the viewing distance): how well odometry and
     views agree over the whole chunk.
     """
-    p = st.p
-    T_odom_cam = np.stack(
-        [T_odom[int(p.det_frame[k])] @ st.T_base_cam[p.detections[k].camera] for k in dets]
-    )
+    T_odom_cam = T_odom[st.p.det_frame[dets]] @ st.T_base_cam_det[dets]
     candidates = _chunk_candidates(st, dets, T_odom_cam)
-    if not candidates:
+    if candidates.shape[0] == 0:
         return None
     n = min(len(dets), max_score_dets)
     pick = np.linspace(0, len(dets) - 1, n).astype(int)
-    scores = _score_chunk(st, [dets[m] for m in pick], T_odom_cam[pick], candidates)
-    T_map_odom = candidates[int(np.argmin(scores))]
+    scores = _score_chunk(st, dets[pick], T_odom_cam[pick], candidates)
+    T_map_odom = np.asarray(candidates[int(np.argmin(scores))], dtype=np.float64)
     t_cam_L = st.hyp[dets, 0, :3, 3]  # (V, 3): IPPE's translations are good
-    T_map_cam = np.einsum("ab,vbc->vac", T_map_odom, T_odom_cam)
-    t_map_L = np.einsum("vab,vb->va", T_map_cam[:, :3, :3], t_cam_L) + T_map_cam[:, :3, 3]
-    known = np.stack([st.T_map_landmark[int(p.det_landmark[k])][:3, 3] for k in dets])
+    T_map_cam = T_map_odom @ T_odom_cam
+    t_map_L = (T_map_cam[:, :3, :3] @ t_cam_L[:, :, None])[..., 0] + T_map_cam[:, :3, 3]
+    known = st.T_map_landmark[st.p.det_landmark[dets], :3, 3]
     off = np.linalg.norm(t_map_L - known, axis=1) / np.maximum(
         np.linalg.norm(t_cam_L, axis=1), 1e-6
     )
@@ -623,14 +702,11 @@ def _init_chunks(st: _State, chunk_frames: int, max_score_dets: int = 60) -> Non
         _count_ready(st, chunk_of, counted, ready)
 
 
-def _ready_views(st: _State, frames: list[int]) -> list[int]:
+def _ready_views(st: _State, frames: list[int]) -> I64:
     """Active detections in ``frames`` of initialized landmarks."""
-    return [
-        k
-        for i in frames
-        for k in st.frame_dets[i]
-        if st.active[k] and st.lm_ok(int(st.p.det_landmark[k]))
-    ]
+    dets = np.array([k for i in frames for k in st.frame_dets[i]], dtype=np.int64)
+    ready = st.active[dets] & np.isfinite(st.T_map_landmark[st.p.det_landmark[dets], 0, 0])
+    return np.asarray(dets[ready], dtype=np.int64)
 
 
 def triangulate(T_map_cam: F64, xy: F64) -> tuple[F64, float]:

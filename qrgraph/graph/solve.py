@@ -103,12 +103,33 @@ def singular_variable(problem: Problem, err: Exception) -> str:
     return _describe_key(problem, int(match.group(1))) if match else "an unknown variable"
 
 
+def elimination_ordering(problem: Problem, built: Built, settings: SolveSettings) -> Any:  # noqa: ANN401
+    """``settings.ordering`` (METIS or COLAMD) of ``built``, landmark poses and sizes last.
+
+    Computed once and reused by every LM iteration, the outlier re-solve and the marginals:
+    with the landmarks in the root clique their marginals cost no extra elimination.
+    """
+    graph = built.graph
+    base = (
+        gtsam.Ordering.MetisNonlinearFactorGraph(graph)
+        if settings.ordering == "METIS"
+        else gtsam.Ordering.ColamdNonlinearFactorGraph(graph)
+    )
+    last = [L(j) for j in range(problem.n_landmarks)]
+    last += [S(j) for j in range(problem.n_landmarks) if problem.size_known(j) is None]
+    moved = set(last)
+    keys = [key for key in (base.at(n) for n in range(base.size())) if key not in moved]
+    return gtsam.Ordering([*keys, *(key for key in last if built.values.exists(key))])
+
+
 def optimize(
-    problem: Problem, built: Built, settings: SolveSettings
+    problem: Problem, built: Built, settings: SolveSettings, ordering: Any = None  # noqa: ANN401
 ) -> tuple[Any, int, float, float]:
     """Run LM; translate an indeterminant system into a GraphError naming the variable."""
     params = gtsam.LevenbergMarquardtParams()
-    params.setOrderingType(settings.ordering)
+    params.setOrdering(
+        ordering if ordering is not None else elimination_ordering(problem, built, settings)
+    )
     params.setMaxIterations(settings.max_iterations)
     params.setRelativeErrorTol(settings.relative_error_tol)
     params.setAbsoluteErrorTol(1e-9)
@@ -198,21 +219,37 @@ def _outliers(
     )
 
 
+def _drop_detections(built: Built, bad: npt.NDArray[np.int64], values: Any) -> Built:  # noqa: ANN401
+    """``built`` without the corner factors of detections ``bad``, started at ``values``."""
+    for d in bad:
+        for k in range(4):
+            built.graph.remove(int(built.corner_factors[d]) + k)
+    active = built.active.copy()
+    active[bad] = False
+    corner_factors = built.corner_factors.copy()
+    corner_factors[bad] = -1
+    return Built(graph=built.graph, values=values, corner_factors=corner_factors, active=active)
+
+
 def _solve_robustly(
     problem: Problem, initial: Initial, built: Built, settings: SolveSettings
-) -> tuple[Any, Built, Initial, list[str], tuple[int, float, float]]:
-    """Optimize, drop gross outliers and re-optimize; (result, built, initial, reasons, stats)."""
+) -> tuple[Any, Built, Initial, list[str], tuple[int, float, float], Any]:
+    """Optimize, drop gross outliers and re-optimize.
+
+    Returns (result, built, initial, reasons, (iterations, e0, e1), ordering).
+    """
     iterations = 0
     e0 = math.nan
+    ordering = elimination_ordering(problem, built, settings)
     if settings.loose_corner_sigma_m is not None:
         # Continuation: converge with soft corner geometry first, where LM can take long
         # steps, then tighten it (a stiff ReferenceFrameFactor makes LM crawl from far away).
         loose = replace(settings.graph, corner_sigma_m=settings.loose_corner_sigma_m)
         result, iterations, e0, _ = optimize(
-            problem, build_graph(problem, initial, loose), settings
+            problem, build_graph(problem, initial, loose), settings, ordering
         )
         built.values.update(result)
-    result, more, e_first, e1 = optimize(problem, built, settings)
+    result, more, e_first, e1 = optimize(problem, built, settings, ordering)
     e0 = e_first if math.isnan(e0) else e0
     iterations += more
     reasons = list(initial.reasons)
@@ -226,32 +263,38 @@ def _solve_robustly(
             f" {rms[d]:.1f} px after the robust solve (outlier, dropped)"
             for d in bad
         )
-        initial = replace(
-            initial,
-            T_map_base=T_b,
-            T_map_landmark=T_l,
-            size_m=sz,
-            rejected=(*initial.rejected, *(int(d) for d in bad)),
-        )
+        initial = replace(initial, rejected=(*initial.rejected, *(int(d) for d in bad)))
         diagnose(problem, initial.rejected)
-        built = build_graph(problem, initial, settings.graph)
-        result, more, _, e1 = optimize(problem, built, settings)
+        built = _drop_detections(built, bad, result)
+        result, more, _, e1 = optimize(problem, built, settings, ordering)
         iterations += more
-    return result, built, initial, reasons, (iterations, e0, e1)
+    return result, built, initial, reasons, (iterations, e0, e1), ordering
 
 
-def _marginal_sigmas(
+def _marginal_sigmas(  # noqa: PLR0917 - a private step of solve
     problem: Problem,
     built: Built,
     result: Any,  # noqa: ANN401 - gtsam has no stubs
+    ordering: Any,  # noqa: ANN401
     T_map_landmark: F64,
     warnings: list[str],
 ) -> tuple[F64, F64, F64]:
-    """1-sigma position (m, largest axis in map), orientation (rad) and size (m) per landmark."""
+    """1-sigma position (m, largest axis in map), orientation (rad) and size (m) per landmark.
+
+    One elimination at the solution with ``ordering``, whose root clique holds the landmarks;
+    a singular system is eliminated again by ``gtsam.Marginals`` to name the weak variable.
+    """
     M = problem.n_landmarks
     pos_sig, rot_sig, size_sig = np.full(M, np.nan), np.full(M, np.nan), np.full(M, np.nan)
     try:
-        marginals = gtsam.Marginals(built.graph, result)
+        marginals = built.graph.linearize(result).eliminateMultifrontal(ordering)
+    except RuntimeError as err:
+        if not is_singular(err):
+            raise
+        marginals = None
+    try:
+        if marginals is None:  # singular: GTSAM's own ordering names the weak variable best
+            marginals = gtsam.Marginals(built.graph, result)
         for j in range(M):
             cov = marginals.marginalCovariance(L(j))  # tangent order: rotation, translation
             R = T_map_landmark[j][:3, :3]
@@ -287,7 +330,7 @@ def solve(
     built = build_graph(problem, initial, settings.graph)
     t2 = time.perf_counter()
     timings["build_s"] = t2 - t1
-    result, built, initial, rejected, (iterations, e0, e1) = _solve_robustly(
+    result, built, initial, rejected, (iterations, e0, e1), ordering = _solve_robustly(
         problem, initial, built, settings
     )
     t3 = time.perf_counter()
@@ -298,7 +341,7 @@ def solve(
     warnings = [*problem.warnings, *initial.notes, *diagnosis.warnings]
     sigmas = (np.full(M, np.nan),) * 3
     if settings.marginals:
-        sigmas = _marginal_sigmas(problem, built, result, T_map_landmark, warnings)
+        sigmas = _marginal_sigmas(problem, built, result, ordering, T_map_landmark, warnings)
     cameras: tuple[CameraEstimate, ...] = ()
     if settings.graph.selfcal is not None:
         from qrgraph.graph.selfcal import solved_cameras  # noqa: PLC0415 - imports solve

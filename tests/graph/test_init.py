@@ -71,3 +71,33 @@ def test_triangulate_and_fit_square_recover_a_landmark_and_its_size() -> None:
     T, size = fit_square(np.stack(fitted), None)
     np.testing.assert_allclose(T, T_map_landmark, atol=1e-9)
     assert abs(size - 0.23) < 1e-9
+
+
+def test_vectorized_ippe_square_matches_opencv() -> None:
+    """``ippe_square`` gives OpenCV's two IPPE_SQUARE poses and errors for many views at once."""
+    import cv2  # noqa: PLC0415
+
+    from qrgraph.graph.camera import normalized_points  # noqa: PLC0415
+    from qrgraph.graph.init import ippe_square  # noqa: PLC0415
+
+    problem, _ = synthetic_session(150, seed=3, sigma_px=1.0)
+    cal = problem.cameras["camera"].calibration
+    xy = normalized_points(cal, np.concatenate([d.corners_px for d in problem.detections]))
+    xy = xy.reshape(-1, 4, 2)
+    sizes = np.linspace(0.1, 0.3, len(xy))
+    T, err = ippe_square(xy, sizes)
+    for n in range(len(xy)):
+        _, rvecs, tvecs, errors = cv2.solvePnPGeneric(
+            landmark_corners(float(sizes[n])),
+            xy[n].reshape(4, 1, 2),
+            np.eye(3),
+            None,
+            flags=cv2.SOLVEPNP_IPPE_SQUARE,
+        )
+        for h in range(2):
+            R, _ = cv2.Rodrigues(rvecs[h])
+            np.testing.assert_allclose(T[n, h], make_T(R, tvecs[h].ravel()), atol=1e-6)
+        np.testing.assert_allclose(err[n], np.ravel(errors), rtol=1e-6, atol=1e-12)
+    degenerate, bad_err = ippe_square(np.zeros((1, 4, 2)), np.array([0.2]))
+    assert np.all(np.isnan(degenerate))
+    assert np.all(np.isinf(bad_err))
