@@ -421,10 +421,15 @@ def _bench_photos() -> None:
 
 
 def _case_solve(frames: int, landmarks: int) -> dict[str, float]:
-    """Synthetic session (2-3 codes per frame, odometry): initialize, build, solve."""
+    """Synthetic session (2-3 codes per frame, odometry): the whole ``solve()`` call.
+
+    ``solve()`` initializes, builds, runs LM (with its outlier check and re-solve) and computes
+    the landmark marginals; its own per-stage timings are reported. Peak RSS is taken before
+    the graph is built once more, only to count its factors.
+    """
     from qrgraph.graph.build import build_graph  # noqa: PLC0415
-    from qrgraph.graph.init import initialize  # noqa: PLC0415
-    from qrgraph.graph.solve import SolveSettings, optimize  # noqa: PLC0415
+    from qrgraph.graph.init import Initial  # noqa: PLC0415
+    from qrgraph.graph.solve import solve  # noqa: PLC0415
     from qrgraph.graph.synthetic import synthetic_session  # noqa: PLC0415
 
     start = time.perf_counter()
@@ -433,28 +438,30 @@ def _case_solve(frames: int, landmarks: int) -> dict[str, float]:
         frames, seed=0, n_landmarks=landmarks, known_pose_ids=known
     )
     made = time.perf_counter()
-    initial = initialize(problem)
-    initialized = time.perf_counter()
-    built = build_graph(problem, initial)
-    ready = time.perf_counter()
-    result, iterations, _, _ = optimize(problem, built, SolveSettings())
+    solution = solve(problem)
     solved = time.perf_counter()
-    from qrgraph.graph.build import X  # noqa: PLC0415
-
-    positions = np.stack([result.atPose3(X(i)).translation() for i in range(problem.n_frames)])
-    ate = float(np.sqrt(np.mean(np.sum((positions - truth.T_map_base[:, :3, 3]) ** 2, axis=1))))
+    peak = _peak_rss_mib()
+    t = solution.timings_s
+    errors = solution.T_map_base[:, :3, 3] - truth.T_map_base[:, :3, 3]
+    at_solution = Initial(
+        T_map_base=solution.T_map_base,
+        T_map_landmark=solution.T_map_landmark,
+        size_m=solution.size_m,
+    )
     return {
         "frames": frames,
         "detections": len(problem.detections),
-        "factors": int(built.graph.size()),
+        "factors": int(build_graph(problem, at_solution).graph.size()),
         "simulate_s": made - start,
-        "initialize_s": initialized - made,
-        "build_s": ready - initialized,
-        "solve_s": solved - ready,
-        "iterations": iterations,
-        "s_per_iteration": (solved - ready) / max(iterations, 1),
-        "ate_m": ate,
-        "peak_rss_mib": _peak_rss_mib(),
+        "solve_total_s": solved - made,
+        "initialize_s": t["initialize_s"],
+        "build_s": t["build_s"],
+        "lm_s": t["solve_s"],
+        "iterations": solution.iterations,
+        "s_per_iteration": t["solve_s"] / max(solution.iterations, 1),
+        "marginals_s": t["marginals_s"],
+        "ate_m": float(np.sqrt(np.mean(np.sum(errors**2, axis=1)))),
+        "peak_rss_mib": peak,
     }
 
 
@@ -514,7 +521,7 @@ def main() -> None:
     sim.add_argument("--frames", type=int, default=30)
     sim.add_argument("--repeats", type=int, default=3)
     _add_detect_parser(sub)
-    solve = sub.add_parser("solve", help="initialize, build and solve synthetic sessions")
+    solve = sub.add_parser("solve", help="solve() synthetic sessions, per-stage timings")
     solve.add_argument("--frames", type=int, nargs="+", default=[1000, 10000, 50000])
     solve.add_argument("--landmarks", type=int, default=20)
     case = sub.add_parser("_case")

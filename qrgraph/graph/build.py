@@ -226,26 +226,32 @@ def _add_corner_factors(
             _FACTORS[kind],
         )
     noise_cache: dict[float, Any] = {}
+    # Keys by arithmetic (gtsam.symbol(c, n) is ord(c) << 56 | n), as Python ints, once.
+    x_keys = ((ord("x") << 56) | problem.det_frame.astype(np.int64)).tolist()
+    p_keys = ((ord("p") << 56) | (4 * problem.det_landmark.astype(np.int64))).tolist()
     for d, det in enumerate(problem.detections):
         if not active[d]:
             continue
         kind, cal, body_P_sensor, factor = cams[det.camera]
-        i, j = int(problem.det_frame[d]), int(problem.det_landmark[d])
+        x_key, p_key = x_keys[d], p_keys[d]
         corner_factors[d] = graph.size()
         if kind == "ideal":
             ideal, R = ideal_pixels(problem.cameras[det.camera].calibration, det.corners_px)
             for k in range(4):
                 base = gtsam.noiseModel.Gaussian.SqrtInformation(R[k] / det.sigma_px)
                 noise = _robust(base, settings.loss, settings.loss_k)
-                graph.add(factor(ideal[k], noise, X(i), P(j, k), cal, body_P_sensor))
+                graph.add(factor(ideal[k], noise, x_key, p_key + k, cal, body_P_sensor))
             continue
         noise = noise_cache.get(det.sigma_px)
         if noise is None:
             base = gtsam.noiseModel.Isotropic.Sigma(2, det.sigma_px)
             noise = _robust(base, settings.loss, settings.loss_k)
             noise_cache[det.sigma_px] = noise
-        for k in range(4):
-            graph.add(factor(det.corners_px[k], noise, X(i), P(j, k), cal, body_P_sensor))
+        uv = det.corners_px
+        graph.add(factor(uv[0], noise, x_key, p_key, cal, body_P_sensor))
+        graph.add(factor(uv[1], noise, x_key, p_key + 1, cal, body_P_sensor))
+        graph.add(factor(uv[2], noise, x_key, p_key + 2, cal, body_P_sensor))
+        graph.add(factor(uv[3], noise, x_key, p_key + 3, cal, body_P_sensor))
 
 
 def _add_priors(

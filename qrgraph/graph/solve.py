@@ -27,12 +27,20 @@ F64 = npt.NDArray[np.float64]
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class SolveSettings:
-    """Solver options; ``ordering`` METIS was measured faster than COLAMD."""
+    """Solver options; ``ordering`` METIS was measured faster than COLAMD.
+
+    LM stops once an iteration lowers the error by less than ``relative_error_tol`` of it, or
+    once the error still to gain, extrapolated from the last two decreases as a geometric
+    series, is below ``remaining_error_tol`` of it: converging LM (the robust loss's
+    reweighting makes its last steps shrink by a constant factor) stops there, while a
+    crawling LM, whose decreases do not shrink, goes on (see :func:`converged`).
+    """
 
     graph: GraphSettings = field(default_factory=GraphSettings)
     ordering: Literal["METIS", "COLAMD"] = "METIS"
     max_iterations: int = 100
     relative_error_tol: float = 1e-5
+    remaining_error_tol: float = 1e-4
     marginals: bool = True
     reject_px: float = 5.0
     loose_corner_sigma_m: float | None = None
@@ -122,6 +130,24 @@ def elimination_ordering(problem: Problem, built: Built, settings: SolveSettings
     return gtsam.Ordering([*keys, *(key for key in last if built.values.exists(key))])
 
 
+def converged(errors: list[float], settings: SolveSettings) -> bool:
+    """Whether LM has converged after the errors ``errors`` (initial first, then per iteration).
+
+    GTSAM's own test (a decrease below ``relative_error_tol`` of the error, or below 1e-9, or
+    an increase), or: the last two decreases shrink (ratio ``r`` < 1) and the error still to
+    gain, ``decrease * r / (1 - r)``, is below ``remaining_error_tol`` of the error.
+    """
+    if len(errors) < 2 or not math.isfinite(errors[-1]):
+        return len(errors) >= 2
+    decrease = errors[-2] - errors[-1]
+    if decrease <= max(1e-9, settings.relative_error_tol * errors[-2]):
+        return True
+    if len(errors) < 3 or errors[-3] - errors[-2] <= 0:
+        return False
+    ratio = decrease / (errors[-3] - errors[-2])
+    return ratio < 1 and decrease * ratio / (1 - ratio) < settings.remaining_error_tol * errors[-1]
+
+
 def optimize(
     problem: Problem, built: Built, settings: SolveSettings, ordering: Any = None  # noqa: ANN401
 ) -> tuple[Any, int, float, float]:
@@ -130,13 +156,18 @@ def optimize(
     params.setOrdering(
         ordering if ordering is not None else elimination_ordering(problem, built, settings)
     )
-    params.setMaxIterations(settings.max_iterations)
-    params.setRelativeErrorTol(settings.relative_error_tol)
-    params.setAbsoluteErrorTol(1e-9)
     initial_error = float(built.graph.error(built.values))
     optimizer = gtsam.LevenbergMarquardtOptimizer(built.graph, built.values, params)
+    errors = [initial_error]
     try:
-        result = optimizer.optimize()
+        while optimizer.iterations() < settings.max_iterations:
+            optimizer.iterate()
+            errors.append(float(optimizer.error()))
+            if optimizer.lambda_() >= params.getlambdaUpperBound() or converged(
+                errors, settings
+            ):
+                break
+        result = optimizer.values()
     except RuntimeError as err:
         if not is_singular(err):
             raise
@@ -146,7 +177,7 @@ def optimize(
             " add views, odometry or a prior"
         )
         raise GraphError(msg) from err
-    return result, int(optimizer.iterations()), initial_error, float(built.graph.error(result))
+    return result, int(optimizer.iterations()), initial_error, errors[-1]
 
 
 def reprojection_rms(
