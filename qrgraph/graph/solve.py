@@ -225,10 +225,22 @@ def _calibrated(problem: Problem, result: Any, settings: SolveSettings) -> Probl
     return replace(problem, cameras=estimated_cameras(problem, result, selfcal))
 
 
+def _pose_matrices(result: Any, keys: list[int]) -> F64:  # noqa: ANN401
+    """4x4 matrices (N, 4, 4) of the Pose3 values of ``result`` at ``keys``, read at once."""
+    poses = gtsam.utilities.allPose3s(result)
+    rows = gtsam.utilities.extractPose3(poses)  # (n, 12): R row-major, t; in key order
+    index = np.searchsorted(np.asarray(poses.keys(), dtype=np.uint64), np.asarray(keys, np.uint64))
+    T = np.zeros((len(keys), 4, 4))
+    T[:, :3, :3] = rows[index, :9].reshape(-1, 3, 3)
+    T[:, :3, 3] = rows[index, 9:]
+    T[:, 3, 3] = 1.0
+    return T
+
+
 def _values_of(problem: Problem, result: Any, initial: Initial) -> tuple[F64, F64, F64]:  # noqa: ANN401
     """``T_map_base`` (F, 4, 4), ``T_map_landmark`` (M, 4, 4) and sizes (M,) of a result."""
-    T_map_base = np.stack([result.atPose3(X(i)).matrix() for i in range(problem.n_frames)])
-    T_map_landmark = np.stack([result.atPose3(L(j)).matrix() for j in range(problem.n_landmarks)])
+    T_map_base = _pose_matrices(result, [X(i) for i in range(problem.n_frames)])
+    T_map_landmark = _pose_matrices(result, [L(j) for j in range(problem.n_landmarks)])
     size = np.array(
         [
             float(initial.size_m[j]) if problem.size_known(j) is not None else result.atDouble(S(j))

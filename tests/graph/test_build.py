@@ -85,3 +85,18 @@ def test_graph_at_truth_has_only_pixel_noise_error() -> None:
     assert 0.5 * n_corner < built.graph.error(built.values) < 1.5 * n_corner
     assert built.values.atPose3(X(0)).equals(gtsam.Pose3(truth.T_map_base[0]), 1e-12)
     np.testing.assert_allclose(landmark_corners(1.0), UNIT_CORNERS)
+
+
+def test_corner_factors_connect_the_frame_pose_and_the_corner_points() -> None:
+    problem, truth = synthetic_session(30, seed=5)
+    initial = Initial(
+        T_map_base=truth.T_map_base,
+        T_map_landmark=np.stack([truth.T_map_landmark[int(lid)] for lid in problem.landmark_ids]),
+        size_m=np.array([truth.size_m[int(lid)] for lid in problem.landmark_ids]),
+    )
+    built = build_graph(problem, initial)
+    for d in range(len(problem.detections)):
+        i, j = int(problem.det_frame[d]), int(problem.det_landmark[d])
+        for k in range(4):
+            factor = built.graph.at(int(built.corner_factors[d]) + k)
+            assert list(factor.keys()) == [X(i), P(j, k)]

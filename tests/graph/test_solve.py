@@ -9,7 +9,7 @@ import pytest
 
 from qrgraph.geometry import invert_T, make_T, rot_x, rot_z
 from qrgraph.graph.init import Initial
-from qrgraph.graph.solve import SolveSettings, solve
+from qrgraph.graph.solve import SolveSettings, converged, solve
 from qrgraph.graph.synthetic import synthetic_calibration, synthetic_session
 
 
@@ -144,3 +144,14 @@ def test_planar_holds_height_roll_and_pitch() -> None:
     assert ate < 0.01
     assert np.max(np.abs(solution.T_map_base[:, 2, 3])) < 0.005  # truth: z = 0
     assert np.max(np.abs(solution.T_map_base[:, 2, :2])) < 0.01  # level: no roll or pitch
+
+
+def test_convergence_test_stops_shrinking_decreases_and_lets_a_crawl_go_on() -> None:
+    settings = SolveSettings()
+    # Decreases shrinking by 10x: the extrapolated remaining gain (0.1) is below 1e-4 of 5000.
+    assert converged([8000.0, 5100.0, 5010.0, 5001.0, 5000.1], settings)
+    assert not converged([8000.0, 5100.0, 5010.0, 5001.0], settings)  # remaining 1: not yet
+    # A crawl: the same decrease every iteration is no sign of convergence.
+    assert not converged([5300.0, 5200.0, 5100.0, 5000.0], settings)
+    assert converged([5000.0, 5000.0 - 1e-3], settings)  # GTSAM's relative test (1e-5)
+    assert converged([5000.0, 5001.0], settings)  # the error rose: stop
