@@ -8,7 +8,11 @@ Variables (``gtsam.symbol``):
 - ``Q(4j+k)``: the same corner in the landmark frame (Point3);
 - ``S(j)``: the size of landmark ``j`` (double), only when it is unknown.
 
-Factors, measured to be the fastest all-C++ form (see ``docs/performance.md``):
+Factors, measured to be the fastest all-C++ form (see ``docs/performance.md``, "Batch solve";
+the corner points ``P`` and ``Q`` stay: no GTSAM C++ factor projects a landmark-frame corner
+through two Pose3 variables and a constant ``T_base_cam``, and private per-detection corner
+points, which would take ``P`` out of the frames' separators, made each LM step twice as
+slow):
 
 - per detection corner, ``GenericProjectionFactor{Cal3DS2,Cal3Fisheye,Cal3_S2}`` from ``X(i)``
   with ``body_P_sensor = T_base_cam`` onto ``P(4j+k)``, robust, sigma ``Detection.sigma_px``;

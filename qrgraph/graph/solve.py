@@ -6,7 +6,7 @@ import math
 import re
 import time
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, Final, Literal
 
 import gtsam
 import numpy as np
@@ -29,18 +29,19 @@ F64 = npt.NDArray[np.float64]
 class SolveSettings:
     """Solver options; ``ordering`` METIS was measured faster than COLAMD.
 
-    LM stops once an iteration lowers the error by less than ``relative_error_tol`` of it, or
-    once the error still to gain, extrapolated from the last two decreases as a geometric
-    series, is below ``remaining_error_tol`` of it: converging LM (the robust loss's
-    reweighting makes its last steps shrink by a constant factor) stops there, while a
-    crawling LM, whose decreases do not shrink, goes on (see :func:`converged`).
+    LM stops once an iteration lowers the error by less than ``relative_error_tol`` of it.
+    ``remaining_error_tol`` > 0 also stops it once the error still to gain, extrapolated from
+    the last decreases as a geometric series, is below that fraction of the error
+    (:func:`converged`): 4 instead of 7 iterations on the synthetic benchmark at the same
+    accuracy, but it is off by default because it stopped the audit's leave-one-out solves
+    early (their free landmarks ended 20 cm off; ``docs/performance.md``).
     """
 
     graph: GraphSettings = field(default_factory=GraphSettings)
     ordering: Literal["METIS", "COLAMD"] = "METIS"
     max_iterations: int = 100
     relative_error_tol: float = 1e-5
-    remaining_error_tol: float = 1e-4
+    remaining_error_tol: float = 0.0
     marginals: bool = True
     reject_px: float = 5.0
     loose_corner_sigma_m: float | None = None
@@ -114,8 +115,8 @@ def singular_variable(problem: Problem, err: Exception) -> str:
 def elimination_ordering(problem: Problem, built: Built, settings: SolveSettings) -> Any:  # noqa: ANN401
     """``settings.ordering`` (METIS or COLAMD) of ``built``, landmark poses and sizes last.
 
-    Computed once and reused by every LM iteration, the outlier re-solve and the marginals:
-    with the landmarks in the root clique their marginals cost no extra elimination.
+    Computed once and reused by every LM iteration, the outlier re-solve and the marginals,
+    whose landmark covariances then come straight from the root clique.
     """
     graph = built.graph
     base = (
@@ -130,22 +131,32 @@ def elimination_ordering(problem: Problem, built: Built, settings: SolveSettings
     return gtsam.Ordering([*keys, *(key for key in last if built.values.exists(key))])
 
 
+SHRINKING: Final = 0.5
+"""Largest ratio of consecutive LM decreases taken as fast, geometric convergence."""
+
+
 def converged(errors: list[float], settings: SolveSettings) -> bool:
     """Whether LM has converged after the errors ``errors`` (initial first, then per iteration).
 
     GTSAM's own test (a decrease below ``relative_error_tol`` of the error, or below 1e-9, or
-    an increase), or: the last two decreases shrink (ratio ``r`` < 1) and the error still to
-    gain, ``decrease * r / (1 - r)``, is below ``remaining_error_tol`` of the error.
+    an increase), or: each of the last three decreases is less than :data:`SHRINKING` of the
+    one before (largest ratio ``r``), and the error still to gain, ``decrease * r / (1 - r)``,
+    is below ``remaining_error_tol`` of the error. Solves that converge slowly or unevenly
+    (leave-one-out solves of the audit, crawling anchored sessions) fail the ratio test and
+    run to GTSAM's test.
     """
     if len(errors) < 2 or not math.isfinite(errors[-1]):
         return len(errors) >= 2
     decrease = errors[-2] - errors[-1]
     if decrease <= max(1e-9, settings.relative_error_tol * errors[-2]):
         return True
-    if len(errors) < 3 or errors[-3] - errors[-2] <= 0:
+    decreases = -np.diff(errors[-4:])
+    if settings.remaining_error_tol <= 0 or decreases.size < 3 or np.any(decreases <= 0):
         return False
-    ratio = decrease / (errors[-3] - errors[-2])
-    return ratio < 1 and decrease * ratio / (1 - ratio) < settings.remaining_error_tol * errors[-1]
+    ratio = float(np.max(decreases[1:] / decreases[:-1]))
+    if ratio >= SHRINKING:
+        return False
+    return decrease * ratio / (1 - ratio) < settings.remaining_error_tol * errors[-1]
 
 
 def optimize(
@@ -263,7 +274,10 @@ def _outliers(
 
 
 def _drop_detections(built: Built, bad: npt.NDArray[np.int64], values: Any) -> Built:  # noqa: ANN401
-    """``built`` without the corner factors of detections ``bad``, started at ``values``."""
+    """``built`` without the corner factors of detections ``bad``, started at ``values``.
+
+    The factors are removed from ``built.graph`` in place: no rebuild.
+    """
     for d in bad:
         for k in range(4):
             built.graph.remove(int(built.corner_factors[d]) + k)

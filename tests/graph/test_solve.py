@@ -147,9 +147,10 @@ def test_planar_holds_height_roll_and_pitch() -> None:
 
 
 def test_convergence_test_stops_shrinking_decreases_and_lets_a_crawl_go_on() -> None:
-    settings = SolveSettings()
+    settings = SolveSettings(remaining_error_tol=1e-4)
     # Decreases shrinking by 10x: the extrapolated remaining gain (0.1) is below 1e-4 of 5000.
     assert converged([8000.0, 5100.0, 5010.0, 5001.0, 5000.1], settings)
+    assert not converged([8000.0, 5100.0, 5010.0, 5001.0, 5000.1], SolveSettings())  # off
     assert not converged([8000.0, 5100.0, 5010.0, 5001.0], settings)  # remaining 1: not yet
     # A crawl: the same decrease every iteration is no sign of convergence.
     assert not converged([5300.0, 5200.0, 5100.0, 5000.0], settings)
