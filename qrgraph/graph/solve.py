@@ -6,7 +6,7 @@ import math
 import re
 import time
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, Final, Literal
 
 import gtsam
 import numpy as np
@@ -27,12 +27,21 @@ F64 = npt.NDArray[np.float64]
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class SolveSettings:
-    """Solver options; ``ordering`` METIS was measured faster than COLAMD."""
+    """Solver options; ``ordering`` METIS was measured faster than COLAMD.
+
+    LM stops once an iteration lowers the error by less than ``relative_error_tol`` of it.
+    ``remaining_error_tol`` > 0 also stops it once the error still to gain, extrapolated from
+    the last decreases as a geometric series, is below that fraction of the error
+    (:func:`converged`): 4 instead of 7 iterations on the synthetic benchmark at the same
+    accuracy, but it is off by default because it stopped the audit's leave-one-out solves
+    early (their free landmarks ended 20 cm off; ``docs/performance.md``).
+    """
 
     graph: GraphSettings = field(default_factory=GraphSettings)
     ordering: Literal["METIS", "COLAMD"] = "METIS"
     max_iterations: int = 100
     relative_error_tol: float = 1e-5
+    remaining_error_tol: float = 0.0
     marginals: bool = True
     reject_px: float = 5.0
     loose_corner_sigma_m: float | None = None
@@ -103,19 +112,73 @@ def singular_variable(problem: Problem, err: Exception) -> str:
     return _describe_key(problem, int(match.group(1))) if match else "an unknown variable"
 
 
+def elimination_ordering(problem: Problem, built: Built, settings: SolveSettings) -> Any:  # noqa: ANN401
+    """``settings.ordering`` (METIS or COLAMD) of ``built``, landmark poses and sizes last.
+
+    Computed once and reused by every LM iteration, the outlier re-solve and the marginals,
+    whose landmark covariances then come straight from the root clique.
+    """
+    graph = built.graph
+    base = (
+        gtsam.Ordering.MetisNonlinearFactorGraph(graph)
+        if settings.ordering == "METIS"
+        else gtsam.Ordering.ColamdNonlinearFactorGraph(graph)
+    )
+    last = [L(j) for j in range(problem.n_landmarks)]
+    last += [S(j) for j in range(problem.n_landmarks) if problem.size_known(j) is None]
+    moved = set(last)
+    keys = [key for key in (base.at(n) for n in range(base.size())) if key not in moved]
+    return gtsam.Ordering([*keys, *(key for key in last if built.values.exists(key))])
+
+
+SHRINKING: Final = 0.5
+"""Largest ratio of consecutive LM decreases taken as fast, geometric convergence."""
+
+
+def converged(errors: list[float], settings: SolveSettings) -> bool:
+    """Whether LM has converged after the errors ``errors`` (initial first, then per iteration).
+
+    GTSAM's own test (a decrease below ``relative_error_tol`` of the error, or below 1e-9, or
+    an increase), or: each of the last three decreases is less than :data:`SHRINKING` of the
+    one before (largest ratio ``r``), and the error still to gain, ``decrease * r / (1 - r)``,
+    is below ``remaining_error_tol`` of the error. Solves that converge slowly or unevenly
+    (leave-one-out solves of the audit, crawling anchored sessions) fail the ratio test and
+    run to GTSAM's test.
+    """
+    if len(errors) < 2 or not math.isfinite(errors[-1]):
+        return len(errors) >= 2
+    decrease = errors[-2] - errors[-1]
+    if decrease <= max(1e-9, settings.relative_error_tol * errors[-2]):
+        return True
+    decreases = -np.diff(errors[-4:])
+    if settings.remaining_error_tol <= 0 or decreases.size < 3 or np.any(decreases <= 0):
+        return False
+    ratio = float(np.max(decreases[1:] / decreases[:-1]))
+    if ratio >= SHRINKING:
+        return False
+    return decrease * ratio / (1 - ratio) < settings.remaining_error_tol * errors[-1]
+
+
 def optimize(
-    problem: Problem, built: Built, settings: SolveSettings
+    problem: Problem, built: Built, settings: SolveSettings, ordering: Any = None  # noqa: ANN401
 ) -> tuple[Any, int, float, float]:
     """Run LM; translate an indeterminant system into a GraphError naming the variable."""
     params = gtsam.LevenbergMarquardtParams()
-    params.setOrderingType(settings.ordering)
-    params.setMaxIterations(settings.max_iterations)
-    params.setRelativeErrorTol(settings.relative_error_tol)
-    params.setAbsoluteErrorTol(1e-9)
+    params.setOrdering(
+        ordering if ordering is not None else elimination_ordering(problem, built, settings)
+    )
     initial_error = float(built.graph.error(built.values))
     optimizer = gtsam.LevenbergMarquardtOptimizer(built.graph, built.values, params)
+    errors = [initial_error]
     try:
-        result = optimizer.optimize()
+        while optimizer.iterations() < settings.max_iterations:
+            optimizer.iterate()
+            errors.append(float(optimizer.error()))
+            if optimizer.lambda_() >= params.getlambdaUpperBound() or converged(
+                errors, settings
+            ):
+                break
+        result = optimizer.values()
     except RuntimeError as err:
         if not is_singular(err):
             raise
@@ -125,7 +188,7 @@ def optimize(
             " add views, odometry or a prior"
         )
         raise GraphError(msg) from err
-    return result, int(optimizer.iterations()), initial_error, float(built.graph.error(result))
+    return result, int(optimizer.iterations()), initial_error, errors[-1]
 
 
 def reprojection_rms(
@@ -173,10 +236,22 @@ def _calibrated(problem: Problem, result: Any, settings: SolveSettings) -> Probl
     return replace(problem, cameras=estimated_cameras(problem, result, selfcal))
 
 
+def _pose_matrices(result: Any, keys: list[int]) -> F64:  # noqa: ANN401
+    """4x4 matrices (N, 4, 4) of the Pose3 values of ``result`` at ``keys``, read at once."""
+    poses = gtsam.utilities.allPose3s(result)
+    rows = gtsam.utilities.extractPose3(poses)  # (n, 12): R row-major, t; in key order
+    index = np.searchsorted(np.asarray(poses.keys(), dtype=np.uint64), np.asarray(keys, np.uint64))
+    T = np.zeros((len(keys), 4, 4))
+    T[:, :3, :3] = rows[index, :9].reshape(-1, 3, 3)
+    T[:, :3, 3] = rows[index, 9:]
+    T[:, 3, 3] = 1.0
+    return T
+
+
 def _values_of(problem: Problem, result: Any, initial: Initial) -> tuple[F64, F64, F64]:  # noqa: ANN401
     """``T_map_base`` (F, 4, 4), ``T_map_landmark`` (M, 4, 4) and sizes (M,) of a result."""
-    T_map_base = np.stack([result.atPose3(X(i)).matrix() for i in range(problem.n_frames)])
-    T_map_landmark = np.stack([result.atPose3(L(j)).matrix() for j in range(problem.n_landmarks)])
+    T_map_base = _pose_matrices(result, [X(i) for i in range(problem.n_frames)])
+    T_map_landmark = _pose_matrices(result, [L(j) for j in range(problem.n_landmarks)])
     size = np.array(
         [
             float(initial.size_m[j]) if problem.size_known(j) is not None else result.atDouble(S(j))
@@ -198,21 +273,40 @@ def _outliers(
     )
 
 
+def _drop_detections(built: Built, bad: npt.NDArray[np.int64], values: Any) -> Built:  # noqa: ANN401
+    """``built`` without the corner factors of detections ``bad``, started at ``values``.
+
+    The factors are removed from ``built.graph`` in place: no rebuild.
+    """
+    for d in bad:
+        for k in range(4):
+            built.graph.remove(int(built.corner_factors[d]) + k)
+    active = built.active.copy()
+    active[bad] = False
+    corner_factors = built.corner_factors.copy()
+    corner_factors[bad] = -1
+    return Built(graph=built.graph, values=values, corner_factors=corner_factors, active=active)
+
+
 def _solve_robustly(
     problem: Problem, initial: Initial, built: Built, settings: SolveSettings
-) -> tuple[Any, Built, Initial, list[str], tuple[int, float, float]]:
-    """Optimize, drop gross outliers and re-optimize; (result, built, initial, reasons, stats)."""
+) -> tuple[Any, Built, Initial, list[str], tuple[int, float, float], Any]:
+    """Optimize, drop gross outliers and re-optimize.
+
+    Returns (result, built, initial, reasons, (iterations, e0, e1), ordering).
+    """
     iterations = 0
     e0 = math.nan
+    ordering = elimination_ordering(problem, built, settings)
     if settings.loose_corner_sigma_m is not None:
         # Continuation: converge with soft corner geometry first, where LM can take long
         # steps, then tighten it (a stiff ReferenceFrameFactor makes LM crawl from far away).
         loose = replace(settings.graph, corner_sigma_m=settings.loose_corner_sigma_m)
         result, iterations, e0, _ = optimize(
-            problem, build_graph(problem, initial, loose), settings
+            problem, build_graph(problem, initial, loose), settings, ordering
         )
         built.values.update(result)
-    result, more, e_first, e1 = optimize(problem, built, settings)
+    result, more, e_first, e1 = optimize(problem, built, settings, ordering)
     e0 = e_first if math.isnan(e0) else e0
     iterations += more
     reasons = list(initial.reasons)
@@ -226,32 +320,38 @@ def _solve_robustly(
             f" {rms[d]:.1f} px after the robust solve (outlier, dropped)"
             for d in bad
         )
-        initial = replace(
-            initial,
-            T_map_base=T_b,
-            T_map_landmark=T_l,
-            size_m=sz,
-            rejected=(*initial.rejected, *(int(d) for d in bad)),
-        )
+        initial = replace(initial, rejected=(*initial.rejected, *(int(d) for d in bad)))
         diagnose(problem, initial.rejected)
-        built = build_graph(problem, initial, settings.graph)
-        result, more, _, e1 = optimize(problem, built, settings)
+        built = _drop_detections(built, bad, result)
+        result, more, _, e1 = optimize(problem, built, settings, ordering)
         iterations += more
-    return result, built, initial, reasons, (iterations, e0, e1)
+    return result, built, initial, reasons, (iterations, e0, e1), ordering
 
 
-def _marginal_sigmas(
+def _marginal_sigmas(  # noqa: PLR0917 - a private step of solve
     problem: Problem,
     built: Built,
     result: Any,  # noqa: ANN401 - gtsam has no stubs
+    ordering: Any,  # noqa: ANN401
     T_map_landmark: F64,
     warnings: list[str],
 ) -> tuple[F64, F64, F64]:
-    """1-sigma position (m, largest axis in map), orientation (rad) and size (m) per landmark."""
+    """1-sigma position (m, largest axis in map), orientation (rad) and size (m) per landmark.
+
+    One elimination at the solution with ``ordering``, whose root clique holds the landmarks;
+    a singular system is eliminated again by ``gtsam.Marginals`` to name the weak variable.
+    """
     M = problem.n_landmarks
     pos_sig, rot_sig, size_sig = np.full(M, np.nan), np.full(M, np.nan), np.full(M, np.nan)
     try:
-        marginals = gtsam.Marginals(built.graph, result)
+        marginals = built.graph.linearize(result).eliminateMultifrontal(ordering)
+    except RuntimeError as err:
+        if not is_singular(err):
+            raise
+        marginals = None
+    try:
+        if marginals is None:  # singular: GTSAM's own ordering names the weak variable best
+            marginals = gtsam.Marginals(built.graph, result)
         for j in range(M):
             cov = marginals.marginalCovariance(L(j))  # tangent order: rotation, translation
             R = T_map_landmark[j][:3, :3]
@@ -287,7 +387,7 @@ def solve(
     built = build_graph(problem, initial, settings.graph)
     t2 = time.perf_counter()
     timings["build_s"] = t2 - t1
-    result, built, initial, rejected, (iterations, e0, e1) = _solve_robustly(
+    result, built, initial, rejected, (iterations, e0, e1), ordering = _solve_robustly(
         problem, initial, built, settings
     )
     t3 = time.perf_counter()
@@ -298,7 +398,7 @@ def solve(
     warnings = [*problem.warnings, *initial.notes, *diagnosis.warnings]
     sigmas = (np.full(M, np.nan),) * 3
     if settings.marginals:
-        sigmas = _marginal_sigmas(problem, built, result, T_map_landmark, warnings)
+        sigmas = _marginal_sigmas(problem, built, result, ordering, T_map_landmark, warnings)
     cameras: tuple[CameraEstimate, ...] = ()
     if settings.graph.selfcal is not None:
         from qrgraph.graph.selfcal import solved_cameras  # noqa: PLC0415 - imports solve
