@@ -499,13 +499,13 @@ def _add_solve_arguments(parser: argparse.ArgumentParser) -> None:
         "--odom-sigma-m",
         type=float,
         metavar="M",
-        help="odometry noise per frame step, translation (default 0.005 m + 2%% of the step)",
+        help="odometry noise per frame step, translation (default 0.002 m + 2%% of the step)",
     )
     parser.add_argument(
         "--odom-sigma-rad",
         type=float,
         metavar="RAD",
-        help="odometry noise per frame step, rotation (default 0.005 rad + 2%% of the turn)",
+        help="odometry noise per frame step, rotation (default 0.002 rad + 2%% of the turn)",
     )
     parser.add_argument(
         "--odom-association",

@@ -115,15 +115,13 @@ class OdometryNoise:
     """Noise of odometry between frames when the messages give no usable covariance.
 
     Sigmas grow with the distance and the angle travelled: ``sigma = floor + fraction * |d|``.
-    The floors are per frame step, and wider than wheel odometry's random noise alone, so
-    that they absorb its unmodelled systematic errors (scale, yaw-rate bias) too: on the
-    rendered scenarios 5 mm / 5 mrad beat 2 mm / 2 mrad on the corridor, lawnmower and
-    ceiling (see ``docs/accuracy.md``).
+    The floors are per frame step (``--odom-sigma-m``, ``--odom-sigma-rad``); see
+    ``docs/accuracy.md`` for what wider floors do on the rendered scenarios.
     """
 
-    translation_floor_m: float = 0.005
+    translation_floor_m: float = 0.002
     translation_fraction: float = 0.02
-    rotation_floor_rad: float = 0.005
+    rotation_floor_rad: float = 0.002
     rotation_fraction: float = 0.02
     rotation_per_m_rad: float = 0.005
 
