@@ -2,7 +2,9 @@
 
 Heavy imports live inside the handlers so that ``qrgraph --help`` is instant. Known errors
 (:class:`qrgraph.errors.QrgraphError`, a missing input file) become one line on stderr and
-exit code 1; anything else keeps its traceback.
+exit code 1; anything else keeps its traceback. An interrupt (Ctrl-C, SIGINT) is one line and
+exit code 130: outputs are renamed onto their final names only once complete, so an
+interrupted command leaves none half-written.
 """
 
 from __future__ import annotations
@@ -14,7 +16,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from qrgraph import __version__
-from qrgraph.errors import QrgraphError
+from qrgraph.errors import OutputError, QrgraphError
+
+EXIT_INTERRUPTED = 130
+"""Exit code of an interrupted command (128 + SIGINT, as shells report it)."""
 
 if TYPE_CHECKING:
     from qrgraph.pipeline import SessionInputs
@@ -77,6 +82,9 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
     )
     print(format_inspect(report))
     if args.json is not None:
+        if args.json.exists() and not args.force:
+            msg = f"{args.json} exists; pass --force to overwrite it"
+            raise OutputError(msg)
         args.json.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_text(args.json, json.dumps(report.to_json(), indent=2) + "\n")
         print(f"wrote {args.json}")
@@ -288,6 +296,7 @@ def _add_inspect(sub: Subparsers) -> None:
     )
     inspect.add_argument("recording", type=Path, help="an .mcap file or a rosbag2 folder")
     inspect.add_argument("--json", type=Path, metavar="FILE", help="also write the report here")
+    inspect.add_argument("--force", action="store_true", help="overwrite an existing --json FILE")
     _add_topic_overrides(inspect)
     inspect.set_defaults(handler=_cmd_inspect)
 
@@ -552,6 +561,12 @@ def main(argv: list[str] | None = None) -> int:
     except (QrgraphError, FileNotFoundError) as err:
         print(f"qrgraph {args.command}: error: {err}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print(
+            f"qrgraph {args.command}: interrupted; outputs not yet complete were not written",
+            file=sys.stderr,
+        )
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

@@ -49,12 +49,18 @@ class RefineOptions:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class SessionData:
-    """What :func:`read_session` gathered from a recording."""
+    """What :func:`read_session` gathered from a recording.
+
+    ``rejected_views`` counts the detections refused as degenerate views, by reason
+    (:func:`screen_views`), with the first few in ``rejected_view_examples``.
+    """
 
     detections: tuple[Detection, ...]
     cameras: dict[str, Any]
     odometry: Trajectory | None
     warnings: tuple[str, ...] = ()
+    rejected_views: dict[str, int] = field(default_factory=dict)
+    rejected_view_examples: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -73,6 +79,28 @@ def default_detections(recording: Any, layout: Any) -> list[Detection]:  # noqa:
     from qrgraph.detect.detector import detect_recording  # noqa: PLC0415
 
     return list(detect_recording(recording, layout))
+
+
+def detect_session(
+    recording: Any,  # noqa: ANN401
+    layout: Any,  # noqa: ANN401
+    out_dir: Path,
+) -> tuple[list[Detection], dict[str, Any]]:
+    """The detections of all cameras, and the detection run's counts for ``summary.json``.
+
+    Images go through the detection cache in ``out_dir`` (:func:`detect_cached`), so that an
+    interrupted run resumes where it stopped; recorded detections are only converted.
+    """
+    from qrgraph.detect.cache import CACHE_DIR_NAME  # noqa: PLC0415
+    from qrgraph.detect.detector import DetectSettings, detect_cached  # noqa: PLC0415
+
+    images = any(camera.image_topic is not None for camera in layout.cameras)
+    cache_dir = out_dir / CACHE_DIR_NAME if images else None
+    run = detect_cached(recording, layout, DetectSettings(), cache_dir)
+    report = run.report.to_json()
+    keys = ("frames", "frames_skipped", "codes_found", "detections", "cached")
+    counts = {key: report[key] for key in (*keys, "quad_rejections", "payload_rejections")}
+    return [row.detection for row in run.rows], counts
 
 
 def read_session(
@@ -109,14 +137,50 @@ def read_session(
             calibration=camera.calibration,
             T_base_cam=tf.lookup(base_frame, camera.frame_id, stamp),
         )
-    usable = tuple(d for d in dets if d.camera in cameras)
+    usable, rejected, examples = screen_views([d for d in dets if d.camera in cameras], cameras)
     odometry = None
     if layout.odom_topic:
         stream = read_pose_stream(recording, layout.odom_topic)
         odometry = odometry_of_base(stream, tf, base_frame)
     return SessionData(
-        detections=usable, cameras=cameras, odometry=odometry, warnings=tuple(warnings)
+        detections=usable,
+        cameras=cameras,
+        odometry=odometry,
+        warnings=tuple(warnings),
+        rejected_views=rejected,
+        rejected_view_examples=examples,
     )
+
+
+_MAX_EXAMPLES = 20
+
+
+def screen_views(
+    detections: Iterable[Detection], cameras: dict[str, Any]
+) -> tuple[tuple[Detection, ...], dict[str, int], tuple[str, ...]]:
+    """Detections whose view is usable; counts of the others by reason, and examples.
+
+    Every detection passes :func:`qrgraph.detect.detector.check_view` in its camera's image
+    before it reaches the graph, whatever its source (recorded, a file, the detector).
+    """
+    from qrgraph.detect.detector import check_view  # noqa: PLC0415
+
+    kept: list[Detection] = []
+    counts: dict[str, int] = {}
+    examples: list[str] = []
+    for det in detections:
+        cal = cameras[det.camera].calibration
+        found = check_view(det.corners_px, (cal.height_px, cal.width_px))
+        if found is None:
+            kept.append(det)
+            continue
+        counts[found[0]] = counts.get(found[0], 0) + 1
+        if len(examples) < _MAX_EXAMPLES:
+            examples.append(
+                f"{det.family} {det.landmark_id!r} by {det.camera!r} at {det.stamp_ns}:"
+                f" {found[0]} ({found[1]})"
+            )
+    return tuple(kept), counts, tuple(examples)
 
 
 def _first_stamp(dets: Iterable[Detection], camera: str) -> int | None:
@@ -253,6 +317,9 @@ def refine_opened(
     recording_path = recording.path
     timings = dict(timings or {})
     t = time.perf_counter()
+    detection_counts = None
+    if detections is None:
+        detections, detection_counts = detect_session(recording, layout, out_dir)
     session = read_session(recording, layout, tf, detections, base_frame=layout.base_frame)
     timings["read_s"] = time.perf_counter() - t
     if not session.detections:
@@ -275,6 +342,12 @@ def refine_opened(
     timings["graph_s"] = time.perf_counter() - t
     t = time.perf_counter()
     summary = make_summary(problem, solution, rejected_payloads, timings, recording_path)
+    summary["rejected_views"] = {
+        "counts": session.rejected_views,
+        "examples": list(session.rejected_view_examples),
+    }
+    if detection_counts is not None:
+        summary["detection"] = detection_counts
     written = write_outputs(out_dir, problem, solution, summary, write_mcap=options.write_mcap)
     summary["timings_s"]["write_s"] = time.perf_counter() - t
     return RefineResult(

@@ -5,12 +5,17 @@
     .venv/bin/python scripts/bench.py solve [--frames 1000 10000 50000] [--landmarks 20]
     .venv/bin/python scripts/bench.py detect [--frames 200] [--repeats 3]
     .venv/bin/python scripts/bench.py detect --what decoders|accuracy|photos [--frames N]
+    .venv/bin/python scripts/bench.py scale [--frames 27000 216000] [--rate-hz 30]
 
 ``detect`` measures frames/s per stage (read, JPEG decode, decode, order and refine, end to
 end) on rendered 640x480 and 1280x720 JPEG sessions with 2-4 codes per frame. ``--what
 decoders`` compares the decoders' speed and recall on rendered frames, ``--what accuracy``
 measures corner error against the renderer's truth per px-per-module and viewing-angle bin,
 and ``--what photos`` counts exact decodes on the real photos in tests/data/qr_photos.
+
+``scale`` writes a long synthetic session (the ``solve`` ring, recorded as AprilTag detections
+at ``--rate-hz`` with odometry, so no image is rendered) and runs ``qrgraph refine`` on it in a
+subprocess: wall time, the stage timings of its summary, and its peak RSS.
 
 Each case runs in a fresh subprocess so that its peak RSS is its own. Times are medians over
 the repeats; quote them together with ratios from the same run, since the machine is shared.
@@ -457,6 +462,111 @@ def _bench_detect(args: argparse.Namespace) -> None:
                 print(f"  {key:>26}: {value:.4g}")
 
 
+def _write_long_session(out: Path, frames: int, rate_hz: float) -> tuple[Path, Path, int]:
+    """The ``solve`` ring as a recording of AprilTag detections and odometry, and its map.
+
+    Returns the recording, the map (4 fixed landmark poses, every size) and the detections.
+    """
+    from qrgraph.geometry import matrix_to_quat_xyzw  # noqa: PLC0415
+    from qrgraph.graph.synthetic import synthetic_session  # noqa: PLC0415
+    from qrgraph.io.mapfile import write_map  # noqa: PLC0415
+    from qrgraph.io.writer import RecordingWriter  # noqa: PLC0415
+    from qrgraph.types import LandmarkMap, MapLandmark  # noqa: PLC0415
+
+    landmarks = 20
+    known = tuple(range(0, landmarks, landmarks // 4))
+    problem, truth = synthetic_session(
+        frames, seed=0, n_landmarks=landmarks, known_pose_ids=known, unknown_size_every=0
+    )
+    camera = problem.cameras["camera"]
+    period_ns = round(1e9 / rate_hz)
+    t0 = int(problem.frame_stamps_ns[0])
+    stamp = {int(s): t0 + i * period_ns for i, s in enumerate(problem.frame_stamps_ns.tolist())}
+    by_frame: list[list] = [[] for _ in range(problem.n_frames)]
+    for det, i in zip(problem.detections, problem.det_frame.tolist(), strict=True):
+        by_frame[i].append(det)
+    path = out / "long.mcap"
+    frame_id = camera.calibration.frame_id
+    assert problem.T_odom_base is not None
+    with RecordingWriter(path, force=True) as writer:
+        writer.write_tf(t0, [("base_link", frame_id, camera.T_base_cam)], static=True)
+        for i in range(problem.n_frames):
+            s = stamp[int(problem.frame_stamps_ns[i])]
+            if i % round(rate_hz) == 0:
+                writer.write_camera_info("/cam0/camera_info", s, camera.calibration)
+            writer.write_odometry("/odom", s, "odom", "base_link", problem.T_odom_base[i])
+            writer.write_apriltag_detections("/cam0/tags", s, frame_id, by_frame[i])
+    entries = [
+        MapLandmark(
+            landmark_id=lid,
+            family="apriltag",
+            size_m=float(truth.size_m[j]),
+            position_m=truth.T_map_landmark[j][:3, 3].copy() if j in known else None,
+            orientation_xyzw=matrix_to_quat_xyzw(truth.T_map_landmark[j][:3, :3])
+            if j in known
+            else None,
+        )
+        for j, lid in enumerate(truth.landmark_ids)
+    ]
+    map_path = out / "map.json"
+    write_map(map_path, LandmarkMap(landmarks=tuple(entries)))
+    return path, map_path, len(problem.detections)
+
+
+_CLI = "import sys; from qrgraph.cli import main; sys.exit(main())"
+
+
+def _bench_scale(args: argparse.Namespace) -> None:
+    """``qrgraph refine`` on long sessions, each in its own subprocess: time and peak RSS."""
+    print(f"scale: {args.rate_hz:g} Hz AprilTag detections of a ring of 20 codes (2-3 per"
+          " frame) + odometry, qrgraph refine --map in a subprocess, one run per size")
+    for frames in args.frames:
+        with tempfile.TemporaryDirectory(dir=args.tmp) as tmp:
+            started = time.perf_counter()
+            path, map_path, detections = _write_long_session(Path(tmp), frames, args.rate_hz)
+            written_s = time.perf_counter() - started
+            cmd = [sys.executable, "-c", _CLI, "refine", str(path), "--out", str(Path(tmp) / "out"),
+                   "--map", str(map_path)]
+            started = time.perf_counter()
+            proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,  # noqa: S603
+                                    text=True)
+            _, _, code, usage = _wait4(proc)
+            wall_s = time.perf_counter() - started
+            stderr = proc.stderr.read() if proc.stderr else ""
+            row: dict[str, object] = {
+                "frames": frames, "hours": round(frames / args.rate_hz / 3600, 3),
+                "detections": detections, "file_mib": round(path.stat().st_size / 2**20, 1),
+                "write_session_s": round(written_s, 1), "exit": code,
+                "refine_wall_s": round(wall_s, 1),
+                "peak_rss_mib": round(usage.ru_maxrss / 1024.0),
+            }
+            if code == 0:
+                summary = json.loads((Path(tmp) / "out" / "summary.json").read_text())
+                row |= {k: round(v, 1) for k, v in summary["timings_s"].items()}
+                row["iterations"] = summary["solver"]["iterations"]
+            else:
+                row["stderr"] = stderr.strip().splitlines()[-3:]
+            print("  " + json.dumps(row), flush=True)
+
+
+def _wait4(proc: subprocess.Popen[str]) -> tuple[int, int, int, resource.struct_rusage]:
+    """Wait for ``proc`` and return ``os.wait4``'s pid, status, exit code and its own usage."""
+    import os  # noqa: PLC0415
+
+    assert proc.stdout is not None
+    proc.stdout.read()  # drain, so that a chatty child never blocks on a full pipe
+    pid, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    return pid, status, proc.returncode, usage
+
+
+def _add_scale(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    scale = sub.add_parser("scale", help="qrgraph refine on long sessions: time, peak RSS")
+    scale.add_argument("--frames", type=int, nargs="+", default=[27000, 216000])
+    scale.add_argument("--rate-hz", type=float, default=30.0)
+    scale.add_argument("--tmp", type=Path, help="folder for the sessions (default: system)")
+
+
 def main() -> None:
     """Parse arguments and run one benchmark."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -476,6 +586,7 @@ def main() -> None:
     solve = sub.add_parser("solve", help="initialize, build and solve synthetic sessions")
     solve.add_argument("--frames", type=int, nargs="+", default=[1000, 10000, 50000])
     solve.add_argument("--landmarks", type=int, default=20)
+    _add_scale(sub)
     case = sub.add_parser("_case")
     case.add_argument("kind")
     case.add_argument("arg")
@@ -494,8 +605,8 @@ def main() -> None:
         print(json.dumps(result))
         return
 
-    if args.bench == "detect":
-        _bench_detect(args)
+    if args.bench in ("detect", "scale"):
+        (_bench_detect if args.bench == "detect" else _bench_scale)(args)
         return
     if args.bench == "solve":
         print(f"solve: synthetic ring of {args.landmarks} codes, 2-3 per frame, odometry;"

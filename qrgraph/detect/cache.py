@@ -12,27 +12,46 @@ An entry is two files in the cache folder: ``<key>.jsonl`` (a detections file) a
 ``<key>.report.json`` (the run's report), written in that order, each atomically; the report
 is what marks the entry complete. Deleting the folder is always safe. An entry that cannot be
 read is treated as missing and rewritten.
+
+While a run is going, its progress is appended to ``<key>.journal.jsonl`` (:class:`Journal`):
+a header line naming the key, then chunks of detection lines, each closed by a checkpoint line
+holding the number of input messages (or images) done, the number of rows so far and the run's
+counts. Chunks are flushed and fsynced as frames complete (at most every
+:data:`CHECKPOINT_INTERVAL_S`), so a
+run that is interrupted or killed resumes after its last checkpoint instead of detecting those
+frames again. On reading, every line is validated; whatever follows the last valid checkpoint
+(rows without a checkpoint, a line cut off by the interruption) is dropped and counted in
+bytes. The journal is deleted once the complete entry is stored.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
+import time
 from importlib import metadata
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Final
+from typing import IO, TYPE_CHECKING, Any, Final, NamedTuple
 
 from qrgraph import __version__
 from qrgraph.detect.errors import DetectionsFileError
-from qrgraph.detect.records import DetectionRow, detections_jsonl, read_detection_rows
+from qrgraph.detect.records import (
+    DetectionRow,
+    detection_row,
+    detections_jsonl,
+    read_detection_rows,
+)
 
 if TYPE_CHECKING:
-    from collections.abc import Iterable, Mapping, Sequence
+    from collections.abc import Callable, Iterable, Mapping, Sequence
 
     from qrgraph.types import Camera, CameraCalibration
 
 CACHE_DIR_NAME: Final = ".qrgraph-cache"
 CACHE_FORMAT: Final = 1
+CHECKPOINT_INTERVAL_S: Final = 0.5
+"""Least time between two checkpoints of a run's journal."""
 _PACKAGES: Final = ("opencv-python-headless", "opencv-python", "zxing-cpp", "pyzbar", "numpy")
 
 
@@ -131,3 +150,127 @@ def store_entry(
     atomic_write_text(rows_path, detections_jsonl(rows))
     body = {**report, "cache_key": key}
     atomic_write_text(report_path, json.dumps(body, indent=2) + "\n")
+
+
+def journal_path(cache_dir: Path, key: str) -> Path:
+    """The progress journal of one entry's run."""
+    return Path(cache_dir) / f"{key}.journal.jsonl"
+
+
+class Resumed(NamedTuple):
+    """What a journal held: rows and counts of the first ``done`` inputs, and the dropped tail."""
+
+    rows: list[DetectionRow]
+    done: int
+    state: dict[str, Any]
+    dropped_bytes: int
+
+
+def _checkpoint(obj: object, rows: int) -> tuple[int, dict[str, Any]] | None:
+    """``(done, state)`` of a checkpoint line that closes ``rows`` rows, else None."""
+    if not isinstance(obj, dict) or set(obj) != {"checkpoint"}:
+        return None
+    mark = obj["checkpoint"]
+    ok = (
+        isinstance(mark, dict)
+        and isinstance(mark.get("done"), int)
+        and mark.get("rows") == rows
+        and isinstance(mark.get("state"), dict)
+    )
+    return (mark["done"], mark["state"]) if ok else None
+
+
+class Journal:
+    """The append-only progress of one run of a cache entry (see the module docstring)."""
+
+    def __init__(
+        self, cache_dir: Path, key: str, *, interval_s: float = CHECKPOINT_INTERVAL_S
+    ) -> None:
+        self.path = journal_path(cache_dir, key)
+        self.key = key
+        self.interval_s = interval_s
+        self._stream: IO[str] | None = None
+        self._written = 0
+        self._last = time.monotonic()
+
+    def resume(self) -> Resumed | None:
+        """The progress of an interrupted run; opens the journal for appending after it.
+
+        A journal that is missing, for another key, or without a valid checkpoint is started
+        afresh (None). The file is cut back to its last valid checkpoint.
+        """
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        resumed = self._read()
+        if resumed is None:
+            self._stream = self.path.open("w", encoding="utf-8")
+            self._write_line({"journal": self.key, "format": CACHE_FORMAT})
+            return None
+        with self.path.open("r+b") as stream:
+            stream.truncate(self.path.stat().st_size - resumed.dropped_bytes)
+        self._stream = self.path.open("a", encoding="utf-8")
+        self._written = len(resumed.rows)
+        return resumed
+
+    def _read(self) -> Resumed | None:
+        try:
+            data = self.path.read_bytes()
+        except OSError:
+            return None
+        lines = data.split(b"\n")
+        try:
+            header = json.loads(lines[0])
+        except ValueError:
+            return None
+        if header != {"journal": self.key, "format": CACHE_FORMAT}:
+            return None
+        rows: list[DetectionRow] = []
+        best: tuple[int, int, dict[str, Any], int] | None = None  # rows, done, state, end
+        offset = len(lines[0]) + 1
+        for number, line in enumerate(lines[1:-1], start=2):  # the last piece has no newline
+            try:
+                obj = json.loads(line)
+                mark = _checkpoint(obj, len(rows))
+                if mark is None:
+                    rows.append(detection_row(obj, f"{self.path}:{number}"))
+            except (ValueError, DetectionsFileError):
+                break
+            offset += len(line) + 1
+            if mark is not None:
+                best = (len(rows), mark[0], mark[1], offset)
+        if best is None:
+            return None
+        n, done, state, end = best
+        return Resumed(rows[:n], done, state, len(data) - end)
+
+    def checkpoint(
+        self, done: int, rows: Sequence[DetectionRow], state: Callable[[], dict[str, Any]]
+    ) -> bool:
+        """Append ``rows`` beyond those written, and a checkpoint after ``done`` inputs.
+
+        Writes at most every ``interval_s`` (``interval_s`` 0 writes every time); returns
+        whether it wrote.
+        """
+        now = time.monotonic()
+        if self._stream is None or now - self._last < self.interval_s:
+            return False
+        self._last = now
+        new = rows[self._written :]
+        if new:
+            self._stream.write(detections_jsonl(new))
+        self._written = len(rows)
+        self._write_line({"checkpoint": {"done": done, "rows": len(rows), "state": state()}})
+        return True
+
+    def _write_line(self, obj: Mapping[str, Any]) -> None:
+        assert self._stream is not None
+        self._stream.write(json.dumps(obj, separators=(",", ":")) + "\n")
+        self._stream.flush()
+        os.fsync(self._stream.fileno())
+
+    def close(self, *, remove: bool) -> None:
+        """Close the journal; ``remove`` deletes it (its entry is complete)."""
+        if self._stream is not None:
+            self._stream.close()
+            self._stream = None
+        if remove:
+            self.path.unlink(missing_ok=True)

@@ -28,6 +28,7 @@ edges could not be fitted keeps the decoder's corners with a sigma of 0.75 modul
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import re
@@ -44,6 +45,7 @@ import numpy.typing as npt
 from qrgraph import __version__
 from qrgraph.detect.cache import (
     CACHE_DIR_NAME,
+    Journal,
     cache_key,
     calibration_json,
     cameras_json,
@@ -91,6 +93,11 @@ if TYPE_CHECKING:
     from qrgraph.io.recording import RawMessage, Recording
     from qrgraph.io.session import SessionLayout
     from qrgraph.types import Camera, CameraCalibration
+
+    RowSource = Callable[
+        ["DetectTally", int, Callable[[int], None] | None], Iterable[DetectionRow]
+    ]
+    """``(tally, start, checkpoint) -> rows``: a detection run from its ``start``-th input on."""
 
 F64 = npt.NDArray[np.float64]
 U8 = npt.NDArray[np.uint8]
@@ -231,7 +238,9 @@ def _corner_spread_px(a: F64, b: F64) -> float:
     return float(d.min(axis=1).max())
 
 
-def _check_outline(polygon_px: F64, shape: tuple[int, int]) -> tuple[str, str] | None:
+def _check_outline(
+    polygon_px: F64, shape: tuple[int, int], margin_px: float = -DECODER_OUTLINE_SLACK_PX
+) -> tuple[str, str] | None:
     quad = polygon_px
     if quad.shape != (4, 2) or not is_convex(quad):
         return NOT_CONVEX, f"outline {np.round(quad, 1).tolist()}"
@@ -243,7 +252,32 @@ def _check_outline(polygon_px: F64, shape: tuple[int, int]) -> tuple[str, str] |
         return TOO_OBLIQUE, f"interior angle {angles.min():.0f} deg < {MIN_ANGLE_DEG:.0f} deg"
     # decoders' outlines can be a few pixels off: only a clearly cut symbol is rejected here,
     # the refined corners are checked again with the full margin
-    return _check_border(quad, shape, margin_px=-DECODER_OUTLINE_SLACK_PX)
+    return _check_border(quad, shape, margin_px=margin_px)
+
+
+MIN_EDGE_RATIO: Final = 0.25
+"""Shortest over longest edge of an accepted view: below it a code is seen nearly edge-on
+(more than about 75 degrees off its axis), where its pose is ill-conditioned."""
+
+
+def check_view(corners_px: F64, shape: tuple[int, int]) -> tuple[str, str] | None:
+    """Why the view of a code is degenerate, as ``(reason, detail)``, or None if it is usable.
+
+    ``corners_px`` (4, 2) are its corners TL, TR, BR, BL in an image of ``shape`` (H, W). The
+    reasons are the detector's (:data:`QUAD_REASONS`): not convex, too small (an edge under
+    :data:`MIN_EDGE_PX`), too oblique (an interior angle under :data:`MIN_ANGLE_DEG`, or edge-on:
+    an edge ratio under :data:`MIN_EDGE_RATIO`) and cut by the image border. This is the gate
+    between any source of detections (recorded, files, the detector) and the graph.
+    """
+    quad = np.asarray(corners_px, dtype=np.float64)
+    found = _check_outline(quad, shape, margin_px=BORDER_MARGIN_PX)
+    if found is not None:
+        return found
+    edges = np.linalg.norm(quad - np.roll(quad, -1, axis=0), axis=1)
+    ratio = float(edges.min() / edges.max())
+    if ratio < MIN_EDGE_RATIO:
+        return TOO_OBLIQUE, f"edge ratio {ratio:.2f} < {MIN_EDGE_RATIO} (seen edge-on)"
+    return None
 
 
 def _check_border(
@@ -635,6 +669,44 @@ class DetectTally:
                 second_camera=det.camera,
             )
 
+    def state(self) -> dict[str, Any]:
+        """The counts as JSON data, for a checkpoint (:meth:`from_state` restores them)."""
+        state = self.report("", "", 0.0).to_json()
+        state["first_payloads"] = {k: _seen(*first) for k, first in self.payloads.items()}
+        state["conflict_keys"] = [k for k, _ in self.conflicts]
+        return state
+
+    @classmethod
+    def from_state(cls, state: Mapping[str, Any]) -> DetectTally:
+        """The counts of :meth:`state` (raises KeyError / TypeError / ValueError if malformed)."""
+        report = DetectReport.from_json(state)
+        firsts = {
+            key: (
+                payload_bytes(seen["payload"], seen["payload_encoding"], "checkpoint"),
+                int(seen["stamp_ns"]),
+                str(seen["camera"]),
+            )
+            for key, seen in state["first_payloads"].items()
+        }
+        keys = [str(k) for k in state["conflict_keys"]]
+        return cls(
+            frames=report.frames,
+            frames_skipped=Counter(report.frames_skipped),
+            skipped_examples=list(report.skipped_examples),
+            codes_found=report.codes_found,
+            detections=report.detections,
+            recorded_detections=report.recorded_detections,
+            unrefined=report.unrefined,
+            payload_rejections=Counter(report.payload_rejections),
+            quad_rejections=Counter(report.quad_rejections),
+            by_camera=Counter(report.detections_by_camera),
+            payloads=firsts,
+            conflicts={
+                (k, c.second_payload): c for k, c in zip(keys, report.conflicts, strict=True)
+            },
+            warnings=list(report.warnings),
+        )
+
     def report(
         self, recording: str, decoder: str, elapsed_s: float, *, tags: Sequence[str] = ()
     ) -> DetectReport:
@@ -726,8 +798,15 @@ def detect_recording_rows(
     on_frame: Callable[[], None] | None = None,
     workers: int = 1,
     tags: Sequence[str] = (),
+    start: int = 0,
+    checkpoint: Callable[[int], None] | None = None,
 ) -> Iterator[DetectionRow]:
-    """:func:`detect_recording`, with how each detection was measured."""
+    """:func:`detect_recording`, with how each detection was measured.
+
+    ``start`` messages (of the image and detection topics, in log-time order) are skipped;
+    ``checkpoint(n)`` is called whenever the rows of the first ``n`` messages after them have
+    all been yielded.
+    """
     tally = DetectTally() if tally is None else tally
     images, recorded = _topics(layout)
     if not images and not recorded:
@@ -738,7 +817,8 @@ def detect_recording_rows(
     def run(pool: Pool | None, batch: list[RawMessage]) -> Iterator[DetectionRow]:
         return _run_batch(pool, batch, images, recorded, settings, tally)
 
-    yield from _batched(recording.messages([*images, *recorded]), run, workers, on_frame)
+    messages = itertools.islice(recording.messages([*images, *recorded]), start, None)
+    yield from _batched(messages, run, workers, on_frame, checkpoint)
 
 
 BATCH_PER_WORKER: Final = 16
@@ -751,25 +831,35 @@ def _batched(
     run: Callable[[Pool | None, list[_T]], Iterator[_R]],
     workers: int,
     on_frame: Callable[[], None] | None,
+    checkpoint: Callable[[int], None] | None = None,
 ) -> Iterator[_R]:
-    """``run`` over ``items`` one at a time, or in batches over a pool of ``workers``."""
+    """``run`` over ``items`` one at a time, or in batches over a pool of ``workers``.
+
+    ``checkpoint(n)`` follows the results of each batch, ``n`` being the items done so far.
+    """
     if workers <= 1:
-        for item in items:
+        for done, item in enumerate(items, start=1):
             if on_frame is not None:
                 on_frame()
             yield from run(None, [item])
+            if checkpoint is not None:
+                checkpoint(done)
         return
     import multiprocessing  # noqa: PLC0415
 
     with multiprocessing.get_context("spawn").Pool(workers) as pool:
         batch: list[_T] = []
+        done = 0
         for item in items:
             if on_frame is not None:
                 on_frame()
             batch.append(item)
             if len(batch) >= BATCH_PER_WORKER * workers:
                 yield from run(pool, batch)
+                done += len(batch)
                 batch = []
+                if checkpoint is not None:
+                    checkpoint(done)
         yield from run(pool, batch)
 
 
@@ -947,8 +1037,10 @@ def detect_images(
     tally: DetectTally | None = None,
     on_frame: Callable[[], None] | None = None,
     workers: int = 1,
+    start: int = 0,
+    checkpoint: Callable[[int], None] | None = None,
 ) -> Iterator[DetectionRow]:
-    """Detections of image files, in order.
+    """Detections of image files, in order (``start`` and ``checkpoint`` as for recordings).
 
     ``stamp_ns`` is the image's index in ``paths``, ``camera`` is :data:`IMAGE_CAMERA` and
     ``source`` the image's path (the decoder is in the row's quality).
@@ -973,7 +1065,7 @@ def detect_images(
             yield from _tallied(result, tally)
 
     jobs = (_ImageJob(i, str(p), calibration, settings) for i, p in enumerate(paths))
-    yield from _batched(jobs, run, workers, on_frame)
+    yield from _batched(itertools.islice(jobs, start, None), run, workers, on_frame, checkpoint)
     if calibration is None:
         tally.warnings.append(
             "no calibration given: corners are measured in the distorted images (not"
@@ -1018,10 +1110,48 @@ class DetectRun(NamedTuple):
     report: DetectReport
 
 
+def _resumable(
+    journal: Journal | None, tally: DetectTally, rows_of: RowSource
+) -> tuple[list[DetectionRow], DetectTally]:
+    """The rows and counts of a run, resumed from ``journal`` and checkpointed into it."""
+    resumed = None if journal is None else journal.resume()
+    rows: list[DetectionRow] = []
+    start = 0
+    if resumed is not None:
+        try:
+            tally = DetectTally.from_state(resumed.state)
+        except (KeyError, TypeError, ValueError, QrgraphError):
+            resumed = None
+            assert journal is not None
+            journal.close(remove=True)
+            journal.resume()
+    if resumed is not None:
+        rows, start = resumed.rows, resumed.done
+        note = (
+            f"resumed an interrupted run after {start} frames ({len(rows)} detections) from"
+            f" the cache's journal"
+        )
+        if resumed.dropped_bytes:
+            note += f"; dropped {resumed.dropped_bytes} bytes written after its last checkpoint"
+        tally.warnings.append(note)
+
+    def checkpoint(done: int) -> None:
+        assert journal is not None
+        journal.checkpoint(start + done, rows, tally.state)
+
+    try:
+        for row in rows_of(tally, start, None if journal is None else checkpoint):
+            rows.append(row)
+    finally:
+        if journal is not None:
+            journal.close(remove=False)
+    return rows, tally
+
+
 def _through_cache(
     material: Mapping[str, Any],
     cache_dir: Path | None,
-    detect: Callable[[], DetectRun],
+    detect: Callable[[Journal | None], DetectRun],
 ) -> DetectRun:
     started = time.perf_counter()
     key = cache_key(material) if cache_dir is not None else ""
@@ -1036,9 +1166,11 @@ def _through_cache(
             else:
                 elapsed = time.perf_counter() - started
                 return DetectRun(rows, replace(report, cached=True, elapsed_s=elapsed))
-    run = detect()
-    if cache_dir is not None:
+    journal = None if cache_dir is None else Journal(cache_dir, key)
+    run = detect(journal)
+    if cache_dir is not None and journal is not None:
         store_entry(cache_dir, key, run.rows, run.report.to_json())
+        journal.close(remove=True)
     return run
 
 
@@ -1064,22 +1196,27 @@ def detect_cached(
         "settings": settings.to_json(),
     }
 
-    def detect() -> DetectRun:
+    def rows_of(
+        tally: DetectTally, start: int, checkpoint: Callable[[int], None] | None
+    ) -> Iterator[DetectionRow]:
+        return detect_recording_rows(
+            recording,
+            layout,
+            decoder=settings.decoder,
+            tally=tally,
+            on_frame=on_frame,
+            workers=workers,
+            tags=settings.tags,
+            start=start,
+            checkpoint=checkpoint,
+        )
+
+    def detect(journal: Journal | None) -> DetectRun:
         started = time.perf_counter()
         tally = DetectTally(
             warnings=[*recording.warnings, *layout.warnings, *tag_warnings(settings.tags)]
         )
-        rows = list(
-            detect_recording_rows(
-                recording,
-                layout,
-                decoder=settings.decoder,
-                tally=tally,
-                on_frame=on_frame,
-                workers=workers,
-                tags=settings.tags,
-            )
-        )
+        rows, tally = _resumable(journal, tally, rows_of)
         elapsed = time.perf_counter() - started
         return DetectRun(
             rows, tally.report(str(recording.path), settings.decoder, elapsed, tags=settings.tags)
@@ -1122,19 +1259,24 @@ def _images_cached(
         "settings": settings.to_json(),
     }
 
-    def detect() -> DetectRun:
+    def rows_of(
+        tally: DetectTally, start: int, checkpoint: Callable[[int], None] | None
+    ) -> Iterator[DetectionRow]:
+        return detect_images(
+            paths,
+            settings=settings,
+            calibration=calibration,
+            tally=tally,
+            on_frame=on_frame,
+            workers=workers,
+            start=start,
+            checkpoint=checkpoint,
+        )
+
+    def detect(journal: Journal | None) -> DetectRun:
         started = time.perf_counter()
         tally = DetectTally(warnings=tag_warnings(settings.tags))
-        rows = list(
-            detect_images(
-                paths,
-                settings=settings,
-                calibration=calibration,
-                tally=tally,
-                on_frame=on_frame,
-                workers=workers,
-            )
-        )
+        rows, tally = _resumable(journal, tally, rows_of)
         elapsed = time.perf_counter() - started
         return DetectRun(rows, tally.report(label, settings.decoder, elapsed, tags=settings.tags))
 

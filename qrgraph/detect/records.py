@@ -178,7 +178,8 @@ def _corners(value: object, where: str) -> np.ndarray:
     return corners
 
 
-def _row(obj: object, where: str) -> DetectionRow:
+def detection_row(obj: object, where: str) -> DetectionRow:
+    """One parsed line of a detections file as a row; DetectionsFileError names ``where``."""
     if not isinstance(obj, dict):
         msg = f"{where}: expected a JSON object, found {type(obj).__name__}"
         raise DetectionsFileError(msg)
@@ -229,7 +230,7 @@ def read_detection_rows(path: Path) -> list[DetectionRow]:
             except json.JSONDecodeError as err:
                 msg = f"{where}: not valid JSON ({err.msg} at column {err.colno})"
                 raise DetectionsFileError(msg) from err
-            rows.append(_row(obj, where))
+            rows.append(detection_row(obj, where))
     return rows
 
 

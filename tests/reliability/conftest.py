@@ -1,4 +1,8 @@
-"""Every test of the reliability suite proves that its input files are never modified."""
+"""Every test of the reliability suite proves that its input files are never modified.
+
+The ``tag_session`` fixture writes synthetic sessions (:mod:`qrgraph.graph.synthetic`) as
+recordings of AprilTag detections with odometry, for the end-to-end tests.
+"""
 
 from __future__ import annotations
 
@@ -8,8 +12,17 @@ from typing import TYPE_CHECKING
 
 import pytest
 
+from qrgraph.geometry import matrix_to_quat_xyzw
+from qrgraph.io.mapfile import write_map
+from qrgraph.io.writer import RecordingWriter
+from qrgraph.types import LandmarkMap, MapLandmark
+
 if TYPE_CHECKING:
-    from collections.abc import Iterator
+    from collections.abc import Callable, Iterator, Sequence
+
+    from qrgraph.graph.observations import Problem
+    from qrgraph.graph.synthetic import SyntheticTruth
+    from qrgraph.types import Detection
 
 ROOT = Path(__file__).parents[2]
 INPUTS = sorted(
@@ -32,3 +45,54 @@ def _inputs_are_never_modified() -> Iterator[None]:
     assert len(before) > 20
     yield
     assert digest(INPUTS) == before
+
+
+def write_tag_session(
+    out: Path, problem: Problem, truth: SyntheticTruth, detections: Sequence[Detection]
+) -> tuple[Path, Path]:
+    """A recording of ``detections`` as AprilTag detections, with the odometry of ``problem``
+    if it has any.
+
+    Also writes a map with every landmark's size and the poses of those ``problem`` fixes.
+    Returns the recording and the map.
+    """
+    camera = problem.cameras["camera"]
+    frame_id = camera.calibration.frame_id
+    by_stamp: dict[int, list[Detection]] = {int(s): [] for s in problem.frame_stamps_ns}
+    for det in detections:
+        by_stamp.setdefault(det.stamp_ns, []).append(det)
+    odom = {}
+    if problem.T_odom_base is not None:
+        odom = dict(zip(problem.frame_stamps_ns.tolist(), problem.T_odom_base, strict=True))
+    path = out / "session.mcap"
+    t0 = int(problem.frame_stamps_ns[0])
+    with RecordingWriter(path) as writer:
+        writer.write_tf(t0, [("base_link", frame_id, camera.T_base_cam)], static=True)
+        writer.write_camera_info("/cam0/camera_info", t0, camera.calibration)
+        for stamp in sorted(by_stamp):
+            if stamp in odom:
+                writer.write_odometry("/odom", stamp, "odom", "base_link", odom[stamp])
+            writer.write_apriltag_detections("/cam0/tags", stamp, frame_id, by_stamp[stamp])
+    entries = []
+    for j, lid in enumerate(truth.landmark_ids):
+        prior = problem.priors.get(lid)
+        fixed = prior is not None and prior.T_map_landmark is not None
+        T = truth.T_map_landmark[j]
+        entries.append(
+            MapLandmark(
+                landmark_id=lid,
+                family="apriltag",
+                size_m=float(truth.size_m[j]),
+                position_m=T[:3, 3].copy() if fixed else None,
+                orientation_xyzw=matrix_to_quat_xyzw(T[:3, :3]) if fixed else None,
+            )
+        )
+    map_path = out / "map.json"
+    write_map(map_path, LandmarkMap(landmarks=tuple(entries)))
+    return path, map_path
+
+
+@pytest.fixture
+def tag_session() -> Callable[..., tuple[Path, Path]]:
+    """:func:`write_tag_session`."""
+    return write_tag_session

@@ -1,0 +1,232 @@
+"""Never lose data: interrupted runs leave no half-written file, and outputs need ``--force``.
+
+Interrupts are real signals sent to ``qrgraph`` subprocesses: SIGINT (Ctrl-C) must end the
+command with one line on stderr and exit code 130, SIGKILL (a crash) must leave every file
+under its final name either complete or as it was before the run.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import pytest
+
+from qrgraph.cli import EXIT_INTERRUPTED, main
+from qrgraph.detect.detector import detect_outputs
+from qrgraph.detect.records import read_detection_rows
+from qrgraph.graph.synthetic import synthetic_session
+from qrgraph.io.recording import open_recording
+from qrgraph.io.tum import read_tum
+from qrgraph.refine import OUTPUTS
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+ROOT = Path(__file__).parents[2]
+DEMO = ROOT / "recordings" / "demo" / "session.mcap"
+TAGSLAM = ROOT / "tests" / "data" / "tagslam" / "test_16"
+CHESSBOARD = ROOT / "tests" / "data" / "calibration" / "opencv_chessboard"
+CLI = "import sys; from qrgraph.cli import main; sys.exit(main())"
+
+
+def start(*args: str | Path) -> subprocess.Popen[str]:
+    """Start this checkout's ``qrgraph`` command line in a subprocess."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    return subprocess.Popen(
+        [sys.executable, "-c", CLI, *map(str, args)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+
+
+def finish(proc: subprocess.Popen[str]) -> tuple[int, str, str]:
+    """Exit code, stdout and stderr of a started command."""
+    out, err = proc.communicate(timeout=120)
+    return proc.returncode, out, err
+
+
+def assert_complete(out_dir: Path) -> list[str]:
+    """Every refine output under its final name reads back whole; the names found."""
+    found = [name for name in OUTPUTS if (out_dir / name).exists()]
+    if "trajectory.tum" in found:
+        assert len(read_tum(out_dir / "trajectory.tum")) > 0
+    for name in ("landmarks.json", "summary.json"):
+        if name in found:
+            json.loads((out_dir / name).read_text())
+    if "refined.mcap" in found:
+        recording = open_recording(out_dir / "refined.mcap", strict=True)
+        assert recording.topics["/qrgraph/pose"].message_count > 0
+    return found
+
+
+def _digests(out_dir: Path) -> dict[str, str]:
+    return {n: hashlib.sha256((out_dir / n).read_bytes()).hexdigest() for n in OUTPUTS}
+
+
+@pytest.fixture
+def long_session(tmp_path: Path, tag_session: Callable[..., tuple[Path, Path]]) -> list[str]:
+    """``refine`` arguments of a synthetic session that takes a few seconds to solve."""
+    problem, truth = synthetic_session(300, seed=4)
+    recording, map_path = tag_session(tmp_path, problem, truth, problem.detections)
+    return [str(recording), "--map", str(map_path)]
+
+
+def test_refine_interrupted_mid_solve_or_killed_leaves_no_half_written_file(
+    tmp_path: Path, long_session: list[str]
+) -> None:
+    first = tmp_path / "first"
+    started = time.perf_counter()
+    code, _, _ = finish(start("refine", *long_session, "--out", first))
+    wall_s = time.perf_counter() - started
+    assert code == 0
+    assert assert_complete(first) == list(OUTPUTS)
+    timings = json.loads((first / "summary.json").read_text())["timings_s"]
+    # the middle of the solve, counted back from the end of a whole run (writing is short)
+    mid_solve_s = wall_s - 0.6 * timings["graph_s"]
+    before = _digests(first)
+
+    # SIGINT (Ctrl-C) mid-solve: exit code 130, one line, no traceback, nothing written
+    fresh = tmp_path / "fresh"
+    proc = start("refine", *long_session, "--out", fresh)
+    time.sleep(mid_solve_s)
+    proc.send_signal(signal.SIGINT)
+    code, stdout, stderr = finish(proc)
+    assert code == EXIT_INTERRUPTED
+    assert stderr.strip().splitlines() == [
+        "qrgraph refine: interrupted; outputs not yet complete were not written"
+    ]
+    assert "Traceback" not in stderr
+    assert "wrote" not in stdout
+    assert assert_complete(fresh) == []
+    assert not [p.name for p in fresh.iterdir() if ".tmp" in p.name]
+
+    # a crash (SIGKILL) of a --force re-run mid-solve: the previous outputs are untouched
+    proc = start("refine", *long_session, "--out", first, "--force")
+    time.sleep(mid_solve_s)
+    proc.kill()
+    finish(proc)
+    assert _digests(first) == before
+
+    # a crash while refined.mcap is being written: whatever has its final name is whole
+    proc = start("refine", *long_session, "--out", first, "--force")
+    deadline = time.monotonic() + 60
+    while not any(p.name.startswith(".refined.") for p in first.iterdir()):
+        assert time.monotonic() < deadline
+        time.sleep(0.002)
+    proc.kill()
+    finish(proc)
+    assert assert_complete(first) == list(OUTPUTS)
+    assert _digests(first)["refined.mcap"] == before["refined.mcap"]
+
+
+def test_detect_interrupted_exits_130_and_the_rerun_resumes(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    jsonl, summary = detect_outputs(out)
+    proc = start("detect", DEMO, "--out", out)
+    deadline = time.monotonic() + 60
+    while True:  # interrupt once some frames are checkpointed
+        journals = list((out / ".qrgraph-cache").glob("*.journal.jsonl")) if out.exists() else []
+        if journals and "checkpoint" in journals[0].read_text():
+            break
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGINT)
+    code, _, stderr = finish(proc)
+    assert code == EXIT_INTERRUPTED
+    assert stderr.strip().splitlines()[-1] == (
+        "qrgraph detect: interrupted; outputs not yet complete were not written"
+    )
+    assert "Traceback" not in stderr
+    assert not jsonl.exists()
+    assert not summary.exists()
+
+    code, stdout, _ = finish(start("detect", DEMO, "--out", out))
+    assert code == 0
+    assert "resumed an interrupted run after" in stdout
+    reference = tmp_path / "reference"
+    assert finish(start("detect", DEMO, "--out", reference, "--no-cache"))[0] == 0
+    resumed_rows = read_detection_rows(jsonl)
+    reference_rows = read_detection_rows(detect_outputs(reference)[0])
+    assert [r.detection.stamp_ns for r in resumed_rows] == [
+        r.detection.stamp_ns for r in reference_rows
+    ]
+    resumed_report = json.loads(summary.read_text())
+    reference_report = json.loads(detect_outputs(reference)[1].read_text())
+    for key in ("frames", "detections", "codes_found", "quad_rejections", "landmark_ids"):
+        assert resumed_report[key] == reference_report[key]
+
+
+def _placeholders(paths: list[Path]) -> dict[Path, bytes]:
+    for path in paths:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(b"an earlier output\n")
+    return {path: path.read_bytes() for path in paths}
+
+
+def _commands(tmp_path: Path) -> dict[str, tuple[list[str], list[Path]]]:
+    """Each writing command, and the outputs it would write."""
+    out = tmp_path / "out"
+    run = ["--out", str(out)]
+    session = [str(TAGSLAM / "session.mcap"), *run, "--map", str(TAGSLAM / "map.json")]
+    yaml = tmp_path / "cam.yaml"
+    return {
+        "simulate": (["simulate", "--scenario", "demo", *run], [out / "session.mcap"]),
+        "detect": (["detect", str(DEMO), *run], list(detect_outputs(out))),
+        "calibrate": (
+            ["calibrate", str(CHESSBOARD), "--board", "chessboard:9x6:0.025", "--out", str(yaml)],
+            [yaml, yaml.with_suffix(".report.json"), yaml.with_suffix(".coverage.png")],
+        ),
+        "refine": (["refine", *session], [out / name for name in OUTPUTS]),
+        "audit": (["audit", *session], [out / "audit.json", out / "report.html"]),
+        "baseline": (["baseline", str(DEMO), *run], [out / "trajectory.tum"]),
+        "inspect": (
+            ["inspect", str(DEMO), "--json", str(out / "inspect.json")],
+            [out / "inspect.json"],
+        ),
+    }
+
+
+@pytest.mark.parametrize(
+    "command", ["simulate", "detect", "calibrate", "refine", "audit", "baseline", "inspect"]
+)
+def test_every_command_refuses_to_overwrite_without_force(
+    command: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv, outputs = _commands(tmp_path)[command]
+    for existing in outputs:  # any one existing output is enough to refuse
+        before = _placeholders([existing])
+        assert main(argv) == 1
+        err = capsys.readouterr().err.strip()
+        assert err.startswith(f"qrgraph {command}: error: ")
+        assert existing.name in err
+        assert "--force" in err
+        assert {p: p.read_bytes() for p in before} == before
+        assert sorted(p.name for p in existing.parent.iterdir()) == [existing.name]
+        existing.unlink()
+
+
+def test_force_overwrites_and_evaluate_writes_nothing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv, outputs = _commands(tmp_path)["baseline"]
+    _placeholders(outputs)
+    assert main([*argv, "--force"]) == 0
+    assert len(read_tum(outputs[0])) > 0
+    capsys.readouterr()
+    folder = tmp_path / "evaluate"
+    folder.mkdir()
+    reference = folder / "truth.tum"
+    reference.write_bytes((ROOT / "recordings" / "demo" / "truth" / "trajectory.tum").read_bytes())
+    assert main(["evaluate", str(outputs[0]), "--reference", str(reference), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)
+    assert sorted(p.name for p in folder.iterdir()) == ["truth.tum"]
