@@ -10,12 +10,13 @@ from __future__ import annotations
 import itertools
 import json
 import math
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
 
-from qrgraph.detect.detector import CUT_BY_BORDER, TOO_OBLIQUE, TOO_SMALL
+from qrgraph.detect.detector import CUT_BY_BORDER, QUAD_REASONS, TOO_OBLIQUE, TOO_SMALL
 from qrgraph.geometry import (
     invert_T,
     landmark_corners,
@@ -41,7 +42,6 @@ from qrgraph.types import Detection, Trajectory
 
 if TYPE_CHECKING:
     from collections.abc import Callable
-    from pathlib import Path
 
     import numpy.typing as npt
 
@@ -261,3 +261,22 @@ def test_planar_flips_of_a_far_head_on_code_do_not_reach_the_solution(
     assert float(np.max(position)) < flip_m / 2
     steps = np.abs(np.diff(angles))
     assert float(np.max(steps)) < 0.2
+
+
+def test_image_detection_counts_reach_summary_json_and_resume_from_the_cache(
+    tmp_path: Path,
+) -> None:
+    demo = Path(__file__).parents[2] / "recordings" / "demo" / "session.mcap"
+    refine(demo, tmp_path)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    detection = summary["detection"]
+    assert detection["frames"] == 90
+    assert detection["cached"] is False
+    assert detection["detections"] == summary["counts"]["detections"]
+    assert set(detection["quad_rejections"]) <= set(QUAD_REASONS)
+    assert summary["rejected_views"] == {"counts": {}, "examples": []}
+    assert len(list((tmp_path / ".qrgraph-cache").glob("*.report.json"))) == 1
+    refine(demo, tmp_path, RefineOptions(force=True))  # a second run reads the cache
+    again = json.loads((tmp_path / "summary.json").read_text())
+    assert again["detection"]["cached"] is True
+    assert again["counts"] == summary["counts"]
