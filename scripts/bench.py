@@ -538,6 +538,7 @@ def _bench_scale(args: argparse.Namespace) -> None:
                 "detections": detections, "file_mib": round(path.stat().st_size / 2**20, 1),
                 "write_session_s": round(written_s, 1), "exit": code,
                 "refine_wall_s": round(wall_s, 1),
+                "refine_cpu_s": round(usage.ru_utime + usage.ru_stime, 1),
                 "peak_rss_mib": round(usage.ru_maxrss / 1024.0),
             }
             if code == 0:

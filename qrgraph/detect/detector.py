@@ -846,8 +846,21 @@ def _batched(
                 checkpoint(done)
         return
     import multiprocessing  # noqa: PLC0415
+    import signal  # noqa: PLC0415
+    import threading  # noqa: PLC0415
 
-    with multiprocessing.get_context("spawn").Pool(workers) as pool:
+    # Ctrl-C reaches the whole process group. Workers start with SIGINT ignored (a spawned
+    # interpreter keeps it so), so that only this process handles it, ends the pool on the
+    # way out, and no worker prints a traceback of its own. (A Ctrl-C in the few
+    # milliseconds of starting them is ignored here too.)
+    in_main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if in_main else None
+    try:
+        pool = multiprocessing.get_context("spawn").Pool(workers)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+    with pool:
         batch: list[_T] = []
         done = 0
         for item in items:

@@ -230,3 +230,37 @@ def test_force_overwrites_and_evaluate_writes_nothing(
     assert main(["evaluate", str(outputs[0]), "--reference", str(reference), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)
     assert sorted(p.name for p in folder.iterdir()) == ["truth.tum"]
+
+
+@pytest.mark.parametrize("when", ["workers starting", "workers busy"])
+def test_ctrl_c_to_the_process_group_with_workers_is_one_line(when: str, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen(
+        [sys.executable, "-c", CLI, "detect", str(DEMO), "--out", str(out), "--workers", "2"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        start_new_session=True,  # its own process group, as a terminal's foreground job
+    )
+    children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
+    deadline = time.monotonic() + 60
+    while True:  # the workers exist (still importing), or have done a first batch
+        journals = list((out / ".qrgraph-cache").glob("*.journal.jsonl")) if out.exists() else []
+        # two workers and multiprocessing's resource tracker
+        started = len(children.read_text().split()) >= 3 if children.exists() else False
+        busy = bool(journals) and '"checkpoint"' in journals[0].read_text()
+        if busy or (started and when == "workers starting"):
+            break
+        assert time.monotonic() < deadline
+        time.sleep(0.005)
+    time.sleep(0.1)  # the pool is made
+    os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C does: the main process and its workers
+    code, _, stderr = finish(proc)
+    assert code == EXIT_INTERRUPTED
+    assert "Traceback" not in stderr
+    assert stderr.strip().splitlines()[-1] == (
+        "qrgraph detect: interrupted; outputs not yet complete were not written"
+    )
+    assert not detect_outputs(out)[0].exists()
