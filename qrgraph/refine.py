@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -156,31 +156,37 @@ _MAX_EXAMPLES = 20
 
 
 def screen_views(
-    detections: Iterable[Detection], cameras: dict[str, Any]
+    detections: Sequence[Detection], cameras: dict[str, Any]
 ) -> tuple[tuple[Detection, ...], dict[str, int], tuple[str, ...]]:
     """Detections whose view is usable; counts of the others by reason, and examples.
 
-    Every detection passes :func:`qrgraph.detect.detector.check_view` in its camera's image
+    Every detection passes :func:`qrgraph.detect.detector.check_views` in its camera's image
     before it reaches the graph, whatever its source (recorded, a file, the detector).
     """
-    from qrgraph.detect.detector import check_view  # noqa: PLC0415
+    from qrgraph.detect.detector import check_views  # noqa: PLC0415
 
-    kept: list[Detection] = []
+    found: list[tuple[str, str] | None] = [None] * len(detections)
+    by_camera: dict[str, list[int]] = {}
+    for k, det in enumerate(detections):
+        by_camera.setdefault(det.camera, []).append(k)
+    for name, ks in by_camera.items():
+        cal = cameras[name].calibration
+        corners = np.stack([detections[k].corners_px for k in ks])
+        for k, reason in zip(ks, check_views(corners, (cal.height_px, cal.width_px)), strict=True):
+            found[k] = reason
     counts: dict[str, int] = {}
     examples: list[str] = []
-    for det in detections:
-        cal = cameras[det.camera].calibration
-        found = check_view(det.corners_px, (cal.height_px, cal.width_px))
-        if found is None:
-            kept.append(det)
+    for det, reason in zip(detections, found, strict=True):
+        if reason is None:
             continue
-        counts[found[0]] = counts.get(found[0], 0) + 1
+        counts[reason[0]] = counts.get(reason[0], 0) + 1
         if len(examples) < _MAX_EXAMPLES:
             examples.append(
                 f"{det.family} {det.landmark_id!r} by {det.camera!r} at {det.stamp_ns}:"
-                f" {found[0]} ({found[1]})"
+                f" {reason[0]} ({reason[1]})"
             )
-    return tuple(kept), counts, tuple(examples)
+    kept = tuple(det for det, reason in zip(detections, found, strict=True) if reason is None)
+    return kept, counts, tuple(examples)
 
 
 def _first_stamp(dets: Iterable[Detection], camera: str) -> int | None:

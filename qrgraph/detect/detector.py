@@ -238,9 +238,7 @@ def _corner_spread_px(a: F64, b: F64) -> float:
     return float(d.min(axis=1).max())
 
 
-def _check_outline(
-    polygon_px: F64, shape: tuple[int, int], margin_px: float = -DECODER_OUTLINE_SLACK_PX
-) -> tuple[str, str] | None:
+def _check_outline(polygon_px: F64, shape: tuple[int, int]) -> tuple[str, str] | None:
     quad = polygon_px
     if quad.shape != (4, 2) or not is_convex(quad):
         return NOT_CONVEX, f"outline {np.round(quad, 1).tolist()}"
@@ -252,7 +250,7 @@ def _check_outline(
         return TOO_OBLIQUE, f"interior angle {angles.min():.0f} deg < {MIN_ANGLE_DEG:.0f} deg"
     # decoders' outlines can be a few pixels off: only a clearly cut symbol is rejected here,
     # the refined corners are checked again with the full margin
-    return _check_border(quad, shape, margin_px=margin_px)
+    return _check_border(quad, shape, margin_px=-DECODER_OUTLINE_SLACK_PX)
 
 
 MIN_EDGE_RATIO: Final = 0.25
@@ -260,24 +258,52 @@ MIN_EDGE_RATIO: Final = 0.25
 (more than about 75 degrees off its axis), where its pose is ill-conditioned."""
 
 
-def check_view(corners_px: F64, shape: tuple[int, int]) -> tuple[str, str] | None:
-    """Why the view of a code is degenerate, as ``(reason, detail)``, or None if it is usable.
+def check_views(corners_px: F64, shape: tuple[int, int]) -> list[tuple[str, str] | None]:
+    """Why each view of a code is degenerate, as ``(reason, detail)``, or None if usable.
 
-    ``corners_px`` (4, 2) are its corners TL, TR, BR, BL in an image of ``shape`` (H, W). The
-    reasons are the detector's (:data:`QUAD_REASONS`): not convex, too small (an edge under
-    :data:`MIN_EDGE_PX`), too oblique (an interior angle under :data:`MIN_ANGLE_DEG`, or edge-on:
-    an edge ratio under :data:`MIN_EDGE_RATIO`) and cut by the image border. This is the gate
-    between any source of detections (recorded, files, the detector) and the graph.
+    ``corners_px`` (N, 4, 2) are the corners TL, TR, BR, BL of N views in an image of
+    ``shape`` (H, W). The reasons are the detector's (:data:`QUAD_REASONS`), checked in its
+    order: not convex, too small (an edge under :data:`MIN_EDGE_PX`), too oblique (an interior
+    angle under :data:`MIN_ANGLE_DEG`), cut by the image border (a corner within
+    :data:`BORDER_MARGIN_PX` of it), and too oblique when seen edge-on (shortest over longest
+    edge under :data:`MIN_EDGE_RATIO`). This is the gate between any source of detections
+    (recorded, files, the detector) and the graph; it is vectorized over the views.
     """
-    quad = np.asarray(corners_px, dtype=np.float64)
-    found = _check_outline(quad, shape, margin_px=BORDER_MARGIN_PX)
-    if found is not None:
-        return found
-    edges = np.linalg.norm(quad - np.roll(quad, -1, axis=0), axis=1)
-    ratio = float(edges.min() / edges.max())
-    if ratio < MIN_EDGE_RATIO:
-        return TOO_OBLIQUE, f"edge ratio {ratio:.2f} < {MIN_EDGE_RATIO} (seen edge-on)"
-    return None
+    q = np.asarray(corners_px, dtype=np.float64).reshape(-1, 4, 2)
+    d = np.roll(q, -1, axis=1) - q  # edge k runs from corner k to corner k + 1
+    e = np.roll(d, -1, axis=1)
+    cross = d[..., 0] * e[..., 1] - d[..., 1] * e[..., 0]
+    convex = np.all(cross > 0, axis=1) | np.all(cross < 0, axis=1)
+    edges = np.linalg.norm(d, axis=2)
+    prev = -np.roll(d, 1, axis=1)
+    lengths = np.sqrt((prev * prev).sum(axis=2) * (d * d).sum(axis=2))
+    cos = (prev * d).sum(axis=2) / (lengths + 1e-12)
+    angles = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    height, width = shape
+    m = BORDER_MARGIN_PX - 0.5
+    u, v = q[..., 0], q[..., 1]
+    inside = (u >= m) & (u <= width - 1 - m) & (v >= m) & (v <= height - 1 - m)
+    shortest, ratio = edges.min(axis=1), edges.min(axis=1) / np.maximum(edges.max(axis=1), 1e-12)
+    oblique = angles.min(axis=1) < MIN_ANGLE_DEG
+    edge_on = ratio < MIN_EDGE_RATIO
+    bad = ~convex | (shortest < MIN_EDGE_PX) | oblique | ~inside.all(axis=1) | edge_on
+    out: list[tuple[str, str] | None] = [None] * len(q)
+    for n in np.flatnonzero(bad).tolist():
+        if not convex[n]:
+            out[n] = NOT_CONVEX, f"outline {np.round(q[n], 1).tolist()}"
+        elif shortest[n] < MIN_EDGE_PX:
+            out[n] = TOO_SMALL, f"shortest edge {shortest[n]:.1f} px < {MIN_EDGE_PX} px"
+        elif oblique[n]:
+            out[n] = (
+                TOO_OBLIQUE,
+                f"interior angle {angles[n].min():.0f} deg < {MIN_ANGLE_DEG:.0f} deg",
+            )
+        elif not inside[n].all():
+            corner = np.round(q[n][~inside[n]][0], 1).tolist()
+            out[n] = CUT_BY_BORDER, f"corner {corner} at the edge"
+        else:
+            out[n] = TOO_OBLIQUE, f"edge ratio {ratio[n]:.2f} < {MIN_EDGE_RATIO} (seen edge-on)"
+    return out
 
 
 def _check_border(

@@ -8,6 +8,7 @@ last checkpoint and end with the same detections and counts as a run never inter
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -46,6 +47,7 @@ def _interrupt(
     """Run detection into ``cache_dir`` and interrupt it after ``checkpoints`` checkpoints."""
 
     def stop() -> None:
+        time.sleep(0.02)  # a slower machine: at least 1.8 s for the 90 frames
         journals = list(cache_dir.glob("*.journal.jsonl"))
         if journals and journals[0].read_text().count('"checkpoint"') >= checkpoints:
             raise KeyboardInterrupt
