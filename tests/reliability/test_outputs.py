@@ -259,8 +259,8 @@ def test_ctrl_c_to_the_process_group_with_workers_is_one_line(when: str, tmp_pat
             break
         assert time.monotonic() < deadline
         time.sleep(0.005)
-    if not busy:
-        time.sleep(0.1)  # the pool is made
+    if not busy:  # past the few ms in which the pool is made (SIGINT ignored), workers import
+        time.sleep(0.3)
     os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C does: the main process and its workers
     code, _, stderr = finish(proc)
     assert code == EXIT_INTERRUPTED
