@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Final
 
@@ -68,7 +68,11 @@ class RefineOptions:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class SessionData:
-    """What :func:`read_session` gathered from a recording."""
+    """What :func:`read_session` gathered from a recording.
+
+    ``rejected_views`` counts the detections refused as degenerate views, by reason
+    (:func:`screen_views`), with the first few in ``rejected_view_examples``.
+    """
 
     detections: tuple[Detection, ...]
     cameras: dict[str, Any]
@@ -76,6 +80,8 @@ class SessionData:
     camera_stamps_ns: dict[str, tuple[int, ...]] = field(default_factory=dict)
     detection: dict[str, Any] | None = None
     warnings: tuple[str, ...] = ()
+    rejected_views: dict[str, int] = field(default_factory=dict)
+    rejected_view_examples: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -92,43 +98,63 @@ class RefineResult:
     when there was no second pass (see :func:`_solve_trusting_payloads`)."""
 
 
-def default_detections(recording: Any, layout: Any) -> tuple[list[Detection], Any]:  # noqa: ANN401
-    """The detection front end's detections (images and recorded detections) and its tally.
+def detect_session(
+    recording: Any,  # noqa: ANN401
+    layout: Any,  # noqa: ANN401
+    out_dir: Path,
+) -> tuple[list[Detection], dict[str, Any]]:
+    """The detections of all cameras, and the detection run's counts for ``summary.json``.
 
-    The tally holds the frames read with their stamps, skipped frames and rejected codes.
+    Images go through the detection cache in ``out_dir`` (:func:`detect_cached`), so that an
+    interrupted run resumes where it stopped; recorded detections are only converted.
     """
-    from qrgraph.detect.detector import DetectTally, detect_recording  # noqa: PLC0415
+    from qrgraph.detect.cache import CACHE_DIR_NAME  # noqa: PLC0415
+    from qrgraph.detect.detector import DetectSettings, detect_cached  # noqa: PLC0415
 
-    tally = DetectTally()
-    return list(detect_recording(recording, layout, tally=tally)), tally
+    images = any(camera.image_topic is not None for camera in layout.cameras)
+    cache_dir = out_dir / CACHE_DIR_NAME if images else None
+    run = detect_cached(recording, layout, DetectSettings(), cache_dir)
+    report = run.report.to_json()
+    keys = ("frames", "frames_skipped", "codes_found", "detections", "cached")
+    more = ("quad_rejections", "payload_rejections", "conflicts", "warnings")
+    counts = {key: report[key] for key in (*keys, *more)}
+    return [row.detection for row in run.rows], counts
+
+
+def camera_stamps(recording: Any, layout: Any) -> dict[str, tuple[int, ...]]:  # noqa: ANN401
+    """The header stamps of every frame of each camera (images or recorded detections)."""
+    from qrgraph.io.timing import header_stamp_ns  # noqa: PLC0415
+
+    topics = {c.image_topic or c.detection_topic: c.name for c in layout.cameras}
+    topics.pop(None, None)
+    out: dict[str, list[int]] = {name: [] for name in topics.values()}
+    for message in recording.raw_messages(list(topics)) if topics else ():
+        stamp = header_stamp_ns(message.data)
+        if stamp is not None:
+            out[topics[message.topic]].append(stamp)
+    return {name: tuple(sorted(stamps)) for name, stamps in out.items()}
 
 
 def read_session(
     recording: Any,  # noqa: ANN401
     layout: Any,  # noqa: ANN401
     tf: Any,  # noqa: ANN401
-    detections: Iterable[Detection] | None = None,
+    detections: Iterable[Detection],
     *,
     base_frame: str = BASE_FRAME,
+    camera_stamps_ns: dict[str, tuple[int, ...]] | None = None,
+    detection_counts: dict[str, Any] | None = None,
 ) -> SessionData:
     """Detections, cameras (calibration and ``T_base_cam`` from tf) and ``T_odom_base``.
 
-    Without ``detections``, the detection front end reads every camera frame; its stamps
-    (``camera_stamps_ns``) and counts (``detection``) are kept.
+    ``camera_stamps_ns`` are the stamps of every frame of each camera (:func:`camera_stamps`;
+    frames without detections get a pose too), ``detection_counts`` the front end's counts.
     """
     from qrgraph.graph.observations import CameraModel  # noqa: PLC0415
     from qrgraph.io.ros import read_pose_stream  # noqa: PLC0415
 
     warnings: list[str] = []
-    stamps: dict[str, tuple[int, ...]] = {}
-    counts = None
-    if detections is None:
-        found, tally = default_detections(recording, layout)
-        dets = tuple(found)
-        stamps = {name: tuple(seen) for name, seen in tally.frame_stamps_ns.items()}
-        counts = tally.report(str(recording.path), "auto", 0.0).to_json()
-    else:
-        dets = tuple(detections)
+    dets = tuple(detections)
     cameras: dict[str, CameraModel] = {}
     for camera in layout.cameras:
         if camera.calibration is None:
@@ -149,7 +175,7 @@ def read_session(
             calibration=camera.calibration,
             T_base_cam=tf.lookup(base_frame, camera.frame_id, stamp),
         )
-    usable = tuple(d for d in dets if d.camera in cameras)
+    usable, rejected, examples = screen_views([d for d in dets if d.camera in cameras], cameras)
     odometry = None
     if layout.odom_topic:
         stream = read_pose_stream(recording, layout.odom_topic)
@@ -158,9 +184,11 @@ def read_session(
         detections=usable,
         cameras=cameras,
         odometry=odometry,
-        camera_stamps_ns=stamps,
-        detection=counts,
+        camera_stamps_ns=camera_stamps_ns or {},
+        detection=detection_counts,
         warnings=tuple(warnings),
+        rejected_views=rejected,
+        rejected_view_examples=examples,
     )
 
 
@@ -191,6 +219,43 @@ def paired_odometry(session: SessionData, topic: str | None) -> SessionData:
 def all_camera_stamps(session: SessionData) -> list[int]:
     """The stamps of every camera frame read, of the cameras with a calibration."""
     return [t for name in session.cameras for t in session.camera_stamps_ns.get(name, ())]
+
+
+_MAX_EXAMPLES = 20
+
+
+def screen_views(
+    detections: Sequence[Detection], cameras: dict[str, Any]
+) -> tuple[tuple[Detection, ...], dict[str, int], tuple[str, ...]]:
+    """Detections whose view is usable; counts of the others by reason, and examples.
+
+    Every detection passes :func:`qrgraph.detect.detector.check_views` in its camera's image
+    before it reaches the graph, whatever its source (recorded, a file, the detector).
+    """
+    from qrgraph.detect.detector import check_views  # noqa: PLC0415
+
+    found: list[tuple[str, str] | None] = [None] * len(detections)
+    by_camera: dict[str, list[int]] = {}
+    for k, det in enumerate(detections):
+        by_camera.setdefault(det.camera, []).append(k)
+    for name, ks in by_camera.items():
+        cal = cameras[name].calibration
+        corners = np.stack([detections[k].corners_px for k in ks])
+        for k, reason in zip(ks, check_views(corners, (cal.height_px, cal.width_px)), strict=True):
+            found[k] = reason
+    counts: dict[str, int] = {}
+    examples: list[str] = []
+    for det, reason in zip(detections, found, strict=True):
+        if reason is None:
+            continue
+        counts[reason[0]] = counts.get(reason[0], 0) + 1
+        if len(examples) < _MAX_EXAMPLES:
+            examples.append(
+                f"{det.family} {det.landmark_id!r} by {det.camera!r} at {det.stamp_ns}:"
+                f" {reason[0]} ({reason[1]})"
+            )
+    kept = tuple(det for det, reason in zip(detections, found, strict=True) if reason is None)
+    return kept, counts, tuple(examples)
 
 
 def _first_stamp(dets: Iterable[Detection], camera: str) -> int | None:
@@ -332,7 +397,19 @@ def refine_opened(
     recording_path = recording.path
     timings = dict(timings or {})
     t = time.perf_counter()
-    session = read_session(recording, layout, tf, detections, base_frame=layout.base_frame)
+    detection_counts = stamps = None
+    if detections is None:  # the front end: every camera frame gets a pose
+        detections, detection_counts = detect_session(recording, layout, out_dir)
+        stamps = camera_stamps(recording, layout)
+    session = read_session(
+        recording,
+        layout,
+        tf,
+        detections,
+        base_frame=layout.base_frame,
+        camera_stamps_ns=stamps,
+        detection_counts=detection_counts,
+    )
     timings["read_s"] = time.perf_counter() - t
     if options.odom_association == "paired":
         session = paired_odometry(session, layout.odom_topic)
@@ -380,6 +457,10 @@ def refine_opened(
         timings["payload_pass_s"] = time.perf_counter() - t
     t = time.perf_counter()
     summary = make_summary(problem, solution, rejected_payloads, timings, recording_path)
+    summary["rejected_views"] = {
+        "counts": session.rejected_views,
+        "examples": list(session.rejected_view_examples),
+    }
     summary.update(_estimated_sensors(session, solution, offsets))
     written = write_outputs(out_dir, problem, solution, summary, write_mcap=options.write_mcap)
     summary["timings_s"]["write_s"] = time.perf_counter() - t

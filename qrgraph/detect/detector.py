@@ -28,6 +28,7 @@ edges could not be fitted keeps the decoder's corners with a sigma of 0.75 modul
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import re
@@ -44,6 +45,7 @@ import numpy.typing as npt
 from qrgraph import __version__
 from qrgraph.detect.cache import (
     CACHE_DIR_NAME,
+    Journal,
     cache_key,
     calibration_json,
     cameras_json,
@@ -92,6 +94,11 @@ if TYPE_CHECKING:
     from qrgraph.io.recording import RawMessage, Recording
     from qrgraph.io.session import SessionLayout
     from qrgraph.types import Camera, CameraCalibration
+
+    RowSource = Callable[
+        ["DetectTally", int, Callable[[int], None] | None], Iterable[DetectionRow]
+    ]
+    """``(tally, start, checkpoint) -> rows``: a detection run from its ``start``-th input on."""
 
 F64 = npt.NDArray[np.float64]
 U8 = npt.NDArray[np.uint8]
@@ -247,6 +254,59 @@ def _check_outline(polygon_px: F64, shape: tuple[int, int]) -> tuple[str, str] |
     # decoders' outlines can be a few pixels off: only a clearly cut symbol is rejected here,
     # the refined corners are checked again with the full margin
     return _check_border(quad, shape, margin_px=-DECODER_OUTLINE_SLACK_PX)
+
+
+MIN_EDGE_RATIO: Final = 0.25
+"""Shortest over longest edge of an accepted view: below it a code is seen nearly edge-on
+(more than about 75 degrees off its axis), where its pose is ill-conditioned."""
+
+
+def check_views(corners_px: F64, shape: tuple[int, int]) -> list[tuple[str, str] | None]:
+    """Why each view of a code is degenerate, as ``(reason, detail)``, or None if usable.
+
+    ``corners_px`` (N, 4, 2) are the corners TL, TR, BR, BL of N views in an image of
+    ``shape`` (H, W). The reasons are the detector's (:data:`QUAD_REASONS`), checked in its
+    order: not convex, too small (an edge under :data:`MIN_EDGE_PX`), too oblique (an interior
+    angle under :data:`MIN_ANGLE_DEG`), cut by the image border (a corner within
+    :data:`BORDER_MARGIN_PX` of it), and too oblique when seen edge-on (shortest over longest
+    edge under :data:`MIN_EDGE_RATIO`). This is the gate between any source of detections
+    (recorded, files, the detector) and the graph; it is vectorized over the views.
+    """
+    q = np.asarray(corners_px, dtype=np.float64).reshape(-1, 4, 2)
+    d = np.roll(q, -1, axis=1) - q  # edge k runs from corner k to corner k + 1
+    e = np.roll(d, -1, axis=1)
+    cross = d[..., 0] * e[..., 1] - d[..., 1] * e[..., 0]
+    convex = np.all(cross > 0, axis=1) | np.all(cross < 0, axis=1)
+    edges = np.linalg.norm(d, axis=2)
+    prev = -np.roll(d, 1, axis=1)
+    lengths = np.sqrt((prev * prev).sum(axis=2) * (d * d).sum(axis=2))
+    cos = (prev * d).sum(axis=2) / (lengths + 1e-12)
+    angles = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    height, width = shape
+    m = BORDER_MARGIN_PX - 0.5
+    u, v = q[..., 0], q[..., 1]
+    inside = (u >= m) & (u <= width - 1 - m) & (v >= m) & (v <= height - 1 - m)
+    shortest, ratio = edges.min(axis=1), edges.min(axis=1) / np.maximum(edges.max(axis=1), 1e-12)
+    oblique = angles.min(axis=1) < MIN_ANGLE_DEG
+    edge_on = ratio < MIN_EDGE_RATIO
+    bad = ~convex | (shortest < MIN_EDGE_PX) | oblique | ~inside.all(axis=1) | edge_on
+    out: list[tuple[str, str] | None] = [None] * len(q)
+    for n in np.flatnonzero(bad).tolist():
+        if not convex[n]:
+            out[n] = NOT_CONVEX, f"outline {np.round(q[n], 1).tolist()}"
+        elif shortest[n] < MIN_EDGE_PX:
+            out[n] = TOO_SMALL, f"shortest edge {shortest[n]:.1f} px < {MIN_EDGE_PX} px"
+        elif oblique[n]:
+            out[n] = (
+                TOO_OBLIQUE,
+                f"interior angle {angles[n].min():.0f} deg < {MIN_ANGLE_DEG:.0f} deg",
+            )
+        elif not inside[n].all():
+            corner = np.round(q[n][~inside[n]][0], 1).tolist()
+            out[n] = CUT_BY_BORDER, f"corner {corner} at the edge"
+        else:
+            out[n] = TOO_OBLIQUE, f"edge ratio {ratio[n]:.2f} < {MIN_EDGE_RATIO} (seen edge-on)"
+    return out
 
 
 def _check_border(
@@ -614,8 +674,6 @@ class DetectTally:
     payloads: dict[str, tuple[bytes, int, str]] = field(default_factory=dict)
     conflicts: dict[tuple[str, bytes], PayloadConflict] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
-    frame_stamps_ns: dict[str, list[int]] = field(default_factory=dict)
-    """Stamps of the frames read by camera, with or without detections (each gets a pose)."""
 
     def skip(self, err: Exception) -> None:
         """Count a frame that could not be used."""
@@ -655,6 +713,44 @@ class DetectTally:
                 second_stamp_ns=det.stamp_ns,
                 second_camera=det.camera,
             )
+
+    def state(self) -> dict[str, Any]:
+        """The counts as JSON data, for a checkpoint (:meth:`from_state` restores them)."""
+        state = self.report("", "", 0.0).to_json()
+        state["first_payloads"] = {k: _seen(*first) for k, first in self.payloads.items()}
+        state["conflict_keys"] = [k for k, _ in self.conflicts]
+        return state
+
+    @classmethod
+    def from_state(cls, state: Mapping[str, Any]) -> DetectTally:
+        """The counts of :meth:`state` (raises KeyError / TypeError / ValueError if malformed)."""
+        report = DetectReport.from_json(state)
+        firsts = {
+            key: (
+                payload_bytes(seen["payload"], seen["payload_encoding"], "checkpoint"),
+                int(seen["stamp_ns"]),
+                str(seen["camera"]),
+            )
+            for key, seen in state["first_payloads"].items()
+        }
+        keys = [str(k) for k in state["conflict_keys"]]
+        return cls(
+            frames=report.frames,
+            frames_skipped=Counter(report.frames_skipped),
+            skipped_examples=list(report.skipped_examples),
+            codes_found=report.codes_found,
+            detections=report.detections,
+            recorded_detections=report.recorded_detections,
+            unrefined=report.unrefined,
+            payload_rejections=Counter(report.payload_rejections),
+            quad_rejections=Counter(report.quad_rejections),
+            by_camera=Counter(report.detections_by_camera),
+            payloads=firsts,
+            conflicts={
+                (k, c.second_payload): c for k, c in zip(keys, report.conflicts, strict=True)
+            },
+            warnings=list(report.warnings),
+        )
 
     def report(
         self, recording: str, decoder: str, elapsed_s: float, *, tags: Sequence[str] = ()
@@ -747,8 +843,15 @@ def detect_recording_rows(
     on_frame: Callable[[], None] | None = None,
     workers: int = 1,
     tags: Sequence[str] = (),
+    start: int = 0,
+    checkpoint: Callable[[int], None] | None = None,
 ) -> Iterator[DetectionRow]:
-    """:func:`detect_recording`, with how each detection was measured."""
+    """:func:`detect_recording`, with how each detection was measured.
+
+    ``start`` messages (of the image and detection topics, in log-time order) are skipped;
+    ``checkpoint(n)`` is called whenever the rows of the first ``n`` messages after them have
+    all been yielded.
+    """
     tally = DetectTally() if tally is None else tally
     images, recorded = _topics(layout)
     if not images and not recorded:
@@ -759,7 +862,8 @@ def detect_recording_rows(
     def run(pool: Pool | None, batch: list[RawMessage]) -> Iterator[DetectionRow]:
         return _run_batch(pool, batch, images, recorded, settings, tally)
 
-    yield from _batched(recording.messages([*images, *recorded]), run, workers, on_frame)
+    messages = itertools.islice(recording.messages([*images, *recorded]), start, None)
+    yield from _batched(messages, run, workers, on_frame, checkpoint)
 
 
 BATCH_PER_WORKER: Final = 16
@@ -772,25 +876,43 @@ def _batched(
     run: Callable[[Pool | None, list[_T]], Iterator[_R]],
     workers: int,
     on_frame: Callable[[], None] | None,
+    checkpoint: Callable[[int], None] | None = None,
 ) -> Iterator[_R]:
     """``run`` over ``items`` one at a time, or in batches over a pool of ``workers``.
 
     ``run(pool, batch)`` starts the batch on the pool when called and returns its results
     lazily, so that the next batch is read while this one is detected (two at most at once).
+    ``checkpoint(n)`` follows the results of each batch, ``n`` being the items done so far.
     """
     if workers <= 1:
-        for item in items:
+        for done, item in enumerate(items, start=1):
             if on_frame is not None:
                 on_frame()
             yield from run(None, [item])
+            if checkpoint is not None:
+                checkpoint(done)
         return
     import multiprocessing  # noqa: PLC0415
+    import signal  # noqa: PLC0415
+    import threading  # noqa: PLC0415
 
-    with multiprocessing.get_context("spawn").Pool(workers) as pool:
+    # Ctrl-C reaches the whole process group. Workers start with SIGINT ignored (a spawned
+    # interpreter keeps it so), so that only this process handles it, ends the pool on the
+    # way out, and no worker prints a traceback of its own. (A Ctrl-C in the few
+    # milliseconds of starting them is ignored here too.)
+    in_main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if in_main else None
+    try:
+        pool = multiprocessing.get_context("spawn").Pool(workers)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+    with pool:
         # one batch runs on the workers while the next is read and the last one's results
         # are handed on, so the workers do not wait for this process
         batch: list[_T] = []
         in_flight: Iterator[_R] = iter(())
+        in_flight_size = done = 0
         for item in items:
             if on_frame is not None:
                 on_frame()
@@ -798,7 +920,10 @@ def _batched(
             if len(batch) >= BATCH_PER_WORKER * workers:
                 started = run(pool, batch)
                 yield from in_flight
-                in_flight, batch = started, []
+                done += in_flight_size
+                if checkpoint is not None and in_flight_size:
+                    checkpoint(done)
+                in_flight, in_flight_size, batch = started, len(batch), []
         started = run(pool, batch)
         yield from in_flight
         yield from started
@@ -907,28 +1032,21 @@ def _run_batch(  # noqa: PLR0917 - internal helper of detect_recording
     tally: DetectTally,
 ) -> Iterator[DetectionRow]:
     jobs = [_job(m, images[m.topic], settings) for m in batch if m.topic not in recorded]
-    return _batch_rows(batch, _started(pool, _run_job, jobs), images, recorded, tally)
+    return _batch_rows(batch, _started(pool, _run_job, jobs), recorded, tally)
 
 
 def _batch_rows(
     batch: list[RawMessage],
     results: Callable[[], list[FrameResult | str]],
-    images: Mapping[str, Camera],
     recorded: Mapping[str, Camera],
     tally: DetectTally,
 ) -> Iterator[DetectionRow]:
-    from qrgraph.io.ros import header_of  # noqa: PLC0415
-
     detected = iter(results())
     for message in batch:
         if message.topic in recorded:
             yield from _recorded(message, recorded[message.topic], tally)
         else:
-            result = next(detected)
-            if not isinstance(result, str):
-                stamp_ns = header_of(message.message, message.topic)[0]
-                tally.frame_stamps_ns.setdefault(images[message.topic].name, []).append(stamp_ns)
-            yield from _tallied(result, tally)
+            yield from _tallied(next(detected), tally)
 
 
 def _started(
@@ -944,7 +1062,7 @@ def _started(
 
 
 def _recorded(message: RawMessage, camera: Camera, tally: DetectTally) -> list[DetectionRow]:
-    from qrgraph.io.ros import detections_from_apriltag, header_of  # noqa: PLC0415
+    from qrgraph.io.ros import detections_from_apriltag  # noqa: PLC0415
 
     try:
         found = detections_from_apriltag(message.message, message.topic, camera.name)
@@ -952,8 +1070,6 @@ def _recorded(message: RawMessage, camera: Camera, tally: DetectTally) -> list[D
         tally.skip(err)
         return []
     tally.frames += 1
-    stamp_ns = header_of(message.message, message.topic)[0]
-    tally.frame_stamps_ns.setdefault(camera.name, []).append(stamp_ns)
     for det in found:
         tally.add_detection(det, recorded=True)
     return [DetectionRow(det, Quality(decoder=det.source)) for det in found]
@@ -1005,8 +1121,10 @@ def detect_images(
     tally: DetectTally | None = None,
     on_frame: Callable[[], None] | None = None,
     workers: int = 1,
+    start: int = 0,
+    checkpoint: Callable[[int], None] | None = None,
 ) -> Iterator[DetectionRow]:
-    """Detections of image files, in order.
+    """Detections of image files, in order (``start`` and ``checkpoint`` as for recordings).
 
     ``stamp_ns`` is the image's index in ``paths``, ``camera`` is :data:`IMAGE_CAMERA` and
     ``source`` the image's path (the decoder is in the row's quality).
@@ -1033,7 +1151,7 @@ def detect_images(
             yield from _tallied(result, tally)
 
     jobs = (_ImageJob(i, str(p), calibration, settings) for i, p in enumerate(paths))
-    yield from _batched(jobs, run, workers, on_frame)
+    yield from _batched(itertools.islice(jobs, start, None), run, workers, on_frame, checkpoint)
     if calibration is None:
         tally.warnings.append(
             "no calibration given: corners are measured in the distorted images (not"
@@ -1078,10 +1196,48 @@ class DetectRun(NamedTuple):
     report: DetectReport
 
 
+def _resumable(
+    journal: Journal | None, tally: DetectTally, rows_of: RowSource
+) -> tuple[list[DetectionRow], DetectTally]:
+    """The rows and counts of a run, resumed from ``journal`` and checkpointed into it."""
+    resumed = None if journal is None else journal.resume()
+    rows: list[DetectionRow] = []
+    start = 0
+    if resumed is not None:
+        try:
+            tally = DetectTally.from_state(resumed.state)
+        except (KeyError, TypeError, ValueError, QrgraphError):
+            resumed = None
+            assert journal is not None
+            journal.close(remove=True)
+            journal.resume()
+    if resumed is not None:
+        rows, start = resumed.rows, resumed.done
+        note = (
+            f"resumed an interrupted run after {start} frames ({len(rows)} detections) from"
+            f" the cache's journal"
+        )
+        if resumed.dropped_bytes:
+            note += f"; dropped {resumed.dropped_bytes} bytes written after its last checkpoint"
+        tally.warnings.append(note)
+
+    def checkpoint(done: int) -> None:
+        assert journal is not None
+        journal.checkpoint(start + done, rows, tally.state)
+
+    try:
+        for row in rows_of(tally, start, None if journal is None else checkpoint):
+            rows.append(row)
+    finally:
+        if journal is not None:
+            journal.close(remove=False)
+    return rows, tally
+
+
 def _through_cache(
     material: Mapping[str, Any],
     cache_dir: Path | None,
-    detect: Callable[[], DetectRun],
+    detect: Callable[[Journal | None], DetectRun],
 ) -> DetectRun:
     started = time.perf_counter()
     key = cache_key(material) if cache_dir is not None else ""
@@ -1096,9 +1252,11 @@ def _through_cache(
             else:
                 elapsed = time.perf_counter() - started
                 return DetectRun(rows, replace(report, cached=True, elapsed_s=elapsed))
-    run = detect()
-    if cache_dir is not None:
+    journal = None if cache_dir is None else Journal(cache_dir, key)
+    run = detect(journal)
+    if cache_dir is not None and journal is not None:
         store_entry(cache_dir, key, run.rows, run.report.to_json())
+        journal.close(remove=True)
     return run
 
 
@@ -1124,22 +1282,27 @@ def detect_cached(
         "settings": settings.to_json(),
     }
 
-    def detect() -> DetectRun:
+    def rows_of(
+        tally: DetectTally, start: int, checkpoint: Callable[[int], None] | None
+    ) -> Iterator[DetectionRow]:
+        return detect_recording_rows(
+            recording,
+            layout,
+            decoder=settings.decoder,
+            tally=tally,
+            on_frame=on_frame,
+            workers=workers,
+            tags=settings.tags,
+            start=start,
+            checkpoint=checkpoint,
+        )
+
+    def detect(journal: Journal | None) -> DetectRun:
         started = time.perf_counter()
         tally = DetectTally(
             warnings=[*recording.warnings, *layout.warnings, *tag_warnings(settings.tags)]
         )
-        rows = list(
-            detect_recording_rows(
-                recording,
-                layout,
-                decoder=settings.decoder,
-                tally=tally,
-                on_frame=on_frame,
-                workers=workers,
-                tags=settings.tags,
-            )
-        )
+        rows, tally = _resumable(journal, tally, rows_of)
         elapsed = time.perf_counter() - started
         return DetectRun(
             rows, tally.report(str(recording.path), settings.decoder, elapsed, tags=settings.tags)
@@ -1182,19 +1345,24 @@ def _images_cached(
         "settings": settings.to_json(),
     }
 
-    def detect() -> DetectRun:
+    def rows_of(
+        tally: DetectTally, start: int, checkpoint: Callable[[int], None] | None
+    ) -> Iterator[DetectionRow]:
+        return detect_images(
+            paths,
+            settings=settings,
+            calibration=calibration,
+            tally=tally,
+            on_frame=on_frame,
+            workers=workers,
+            start=start,
+            checkpoint=checkpoint,
+        )
+
+    def detect(journal: Journal | None) -> DetectRun:
         started = time.perf_counter()
         tally = DetectTally(warnings=tag_warnings(settings.tags))
-        rows = list(
-            detect_images(
-                paths,
-                settings=settings,
-                calibration=calibration,
-                tally=tally,
-                on_frame=on_frame,
-                workers=workers,
-            )
-        )
+        rows, tally = _resumable(journal, tally, rows_of)
         elapsed = time.perf_counter() - started
         return DetectRun(rows, tally.report(label, settings.decoder, elapsed, tags=settings.tags))
 
