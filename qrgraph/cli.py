@@ -22,6 +22,8 @@ from qrgraph.errors import OutputError, QrgraphError
 
 EXIT_INTERRUPTED = 130
 """Exit code of an interrupted command (128 + SIGINT, as shells report it)."""
+EXIT_BROKEN_PIPE = 141
+"""Exit code when the reader of the printout closed the pipe (128 + SIGPIPE)."""
 
 if TYPE_CHECKING:
     from qrgraph.pipeline import SessionInputs
@@ -690,6 +692,13 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        # Whoever read the printout went away (``| head``): stop quietly, and keep Python from
+        # complaining again when it flushes stdout at exit.
+        import os  # noqa: PLC0415
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -15,17 +16,23 @@ from qrgraph.cli import main
 def test_help_lists_the_commands() -> None:
     out = subprocess.run(
         [sys.executable, "-m", "qrgraph.cli", "--help"],
-        capture_output=True, text=True, check=True, timeout=60,
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=60,
     ).stdout
     for command in ("inspect", "simulate"):
         assert command in out
 
 
 def test_help_does_not_import_heavy_modules() -> None:
-    code = ("import sys; from qrgraph.cli import build_parser; build_parser(); "
-            "print(sorted(m for m in ('cv2', 'gtsam', 'mcap', 'pyzbar') if m in sys.modules))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True, timeout=60).stdout
+    code = (
+        "import sys; from qrgraph.cli import build_parser; build_parser(); "
+        "print(sorted(m for m in ('cv2', 'gtsam', 'mcap', 'pyzbar') if m in sys.modules))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=60
+    ).stdout
     assert out.strip() == "[]"
 
 
@@ -55,3 +62,23 @@ def test_unknown_scenario_is_one_line_and_exit_1(
     assert "no_such_scene" in err
     assert "demo" in err  # the known names are listed
     assert not (tmp_path / "o").exists()
+
+
+def test_a_closed_pipe_stops_the_printout_quietly() -> None:
+    """``qrgraph inspect REC | head -1`` once head has gone: exit 141, no traceback."""
+    read_end, write_end = os.pipe()
+    os.close(read_end)  # the reader is gone before the first line
+    demo = Path(__file__).parents[1] / "recordings" / "demo" / "session.mcap"
+    try:
+        proc = subprocess.run(
+            [sys.executable, "-m", "qrgraph.cli", "inspect", str(demo)],
+            stdout=write_end,
+            stderr=subprocess.PIPE,
+            timeout=120,
+            check=False,
+        )
+    finally:
+        os.close(write_end)
+    assert proc.returncode == 141
+    assert b"Traceback" not in proc.stderr
+    assert b"BrokenPipeError" not in proc.stderr
