@@ -678,6 +678,14 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _interrupted(command: str) -> int:
+    print(
+        f"qrgraph {command}: interrupted; outputs not yet complete were not written",
+        file=sys.stderr,
+    )
+    return EXIT_INTERRUPTED
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``qrgraph`` console script."""
     args = build_parser().parse_args(argv)
@@ -687,11 +695,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"qrgraph {args.command}: error: {err}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print(
-            f"qrgraph {args.command}: interrupted; outputs not yet complete were not written",
-            file=sys.stderr,
-        )
-        return EXIT_INTERRUPTED
+        return _interrupted(args.command)
+    except SystemError as err:
+        # Ctrl-C inside compiled code (numba) surfaces as "returned a result with an exception
+        # set", caused by the KeyboardInterrupt.
+        if not isinstance(err.__cause__ or err.__context__, KeyboardInterrupt):
+            raise
+        return _interrupted(args.command)
     except BrokenPipeError:
         # Whoever read the printout went away (``| head``): stop quietly, and keep Python from
         # complaining again when it flushes stdout at exit.

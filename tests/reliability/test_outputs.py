@@ -96,20 +96,28 @@ def test_refine_interrupted_mid_solve_or_killed_leaves_no_half_written_file(
     mid_solve_s = wall_s - 0.8 * timings["graph_s"]
     before = _digests(first)
 
-    # SIGINT (Ctrl-C) mid-solve: exit code 130, one line, no traceback, nothing half-written
-    fresh = tmp_path / "fresh"
-    proc = start("refine", *long_session, "--out", fresh)
-    time.sleep(mid_solve_s)
-    proc.send_signal(signal.SIGINT)
-    code, stdout, stderr = finish(proc)
-    assert code == EXIT_INTERRUPTED
-    assert stderr.strip().splitlines() == [
-        "qrgraph refine: interrupted; outputs not yet complete were not written"
-    ]
-    assert "Traceback" not in stderr
-    assert "wrote" not in stdout
-    assert_complete(fresh)
-    assert not [p.name for p in fresh.iterdir() if ".tmp" in p.name]
+    # SIGINT (Ctrl-C) mid-solve: exit code 130, one line, no traceback, nothing half-written.
+    # A run the signal reached too late (it finished first: the load fell) is retried earlier.
+    for attempt in range(4):
+        fresh = tmp_path / f"fresh{attempt}"
+        proc = start("refine", *long_session, "--out", fresh)
+        time.sleep(mid_solve_s / 2**attempt)
+        proc.send_signal(signal.SIGINT)
+        code, stdout, stderr = finish(proc)
+        if code == 0:
+            assert assert_complete(fresh) == list(OUTPUTS)
+            continue
+        assert code == EXIT_INTERRUPTED, stderr
+        assert stderr.strip().splitlines() == [
+            "qrgraph refine: interrupted; outputs not yet complete were not written"
+        ]
+        assert "Traceback" not in stderr
+        assert "wrote" not in stdout
+        assert_complete(fresh)
+        assert not [p.name for p in fresh.iterdir() if ".tmp" in p.name]
+        break
+    else:
+        pytest.fail("every run finished before its SIGINT")
 
     # a crash (SIGKILL) of a --force re-run mid-solve: the previous outputs are untouched,
     # or (had it reached the writing) replaced by complete new ones
@@ -146,7 +154,7 @@ def test_detect_interrupted_exits_130_and_the_rerun_resumes(tmp_path: Path) -> N
         time.sleep(0.01)
     proc.send_signal(signal.SIGINT)
     code, _, stderr = finish(proc)
-    assert code == EXIT_INTERRUPTED
+    assert code == EXIT_INTERRUPTED, stderr
     assert stderr.strip().splitlines()[-1] == (
         "qrgraph detect: interrupted; outputs not yet complete were not written"
     )
