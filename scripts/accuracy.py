@@ -25,8 +25,8 @@ wall, runs ``qrgraph audit`` on it, and compares what it reports with the truth:
 flagged ``moved``, and the online (``/amcl_pose``) position RMSE against the true one.
 
 ``--tagslam`` refines the real TagSLAM sessions in tests/data/tagslam with their map and
-compares with TagSLAM's own solution (medians, stamps within 1 ms), as tests/test_refine.py
-asserts.
+compares with TagSLAM's own solution (medians, stamps within 1 ms) with tests/test_refine.py's
+own comparison.
 """
 
 from __future__ import annotations
@@ -155,9 +155,10 @@ _TAGSLAM_RUNS: tuple[tuple[str, str, dict[str, object]], ...] = (
 
 
 def _tagslam_table(work: Path) -> None:
-    from qrgraph.geometry import quat_xyzw_to_matrix  # noqa: PLC0415
-    from qrgraph.io.tum import read_tum  # noqa: PLC0415
     from qrgraph.refine import RefineOptions, refine  # noqa: PLC0415
+
+    sys.path.insert(0, str(TAGSLAM.parents[1]))
+    from test_refine import _compare  # noqa: PLC0415 - the comparison the tests assert on
 
     print("| test | odometry | frames | matched | trajectory | rotation | landmarks |")
     print("|---|---|---|---|---|---|---|")
@@ -165,30 +166,10 @@ def _tagslam_table(work: Path) -> None:
         out = work / test
         options = RefineOptions(map_path=TAGSLAM / test / "map.json", force=True, **extra)  # type: ignore[arg-type]
         result = refine(TAGSLAM / test / "session.mcap", out, options)
-        ref = read_tum(TAGSLAM / test / "reference" / "tagslam_trajectory.tum")
-        est = read_tum(out / "trajectory.tum")
-        k = np.clip(np.searchsorted(est.stamps_ns, ref.stamps_ns), 0, len(est) - 1)
-        k_prev = np.maximum(k - 1, 0)
-        closer = np.abs(est.stamps_ns[k_prev] - ref.stamps_ns) < np.abs(
-            est.stamps_ns[k] - ref.stamps_ns
-        )
-        k = np.where(closer, k_prev, k)
-        ok = np.abs(est.stamps_ns[k] - ref.stamps_ns) < 1_000_000
-        dp = np.linalg.norm(ref.positions_xyz[ok] - est.positions_xyz[k[ok]], axis=1)
-        angles = []
-        for a, b in zip(np.flatnonzero(ok), k[ok], strict=True):
-            R = quat_xyzw_to_matrix(ref.orientations_quat_xyzw[a]).T @ quat_xyzw_to_matrix(
-                est.orientations_quat_xyzw[b]
-            )
-            angles.append(math.degrees(math.acos(min(1.0, max(-1.0, (np.trace(R) - 1) / 2)))))
-        ref_lms = json.loads((TAGSLAM / test / "reference" / "tagslam_landmarks.json").read_text())
-        by_id = {lm["id"]: lm["position_m"] for lm in ref_lms["landmarks"]}
-        est_lms = json.loads((out / "landmarks.json").read_text())["landmarks"]
-        lm_err = [np.linalg.norm(np.subtract(lm["position_m"], by_id[lm["id"]])) for lm in est_lms]
+        position_m, angle_deg, landmark_m, matched = _compare(test, out)
         print(
-            f"| {test} | {label or '-'} | {result.problem.n_frames} | {int(ok.sum())} |"
-            f" {1e3 * np.median(dp):.1f} mm | {np.median(angles):.2f}° |"
-            f" {1e3 * np.median(lm_err):.1f} mm |",
+            f"| {test} | {label or '-'} | {result.problem.n_frames} | {matched} |"
+            f" {1e3 * position_m:.1f} mm | {angle_deg:.2f}° | {1e3 * landmark_m:.1f} mm |",
             flush=True,
         )
 

@@ -19,6 +19,16 @@ from qrgraph.sim.session import simulate
 from qrgraph.sim.truth import load_truth
 
 
+def _ate_m(session: Path, out: Path) -> float:
+    """RMS position error (m) of ``out/trajectory.tum`` against the truth (no alignment)."""
+    truth = read_tum(session / "truth" / "trajectory.tum")
+    est = read_tum(out / "trajectory.tum")
+    index = {int(s): n for n, s in enumerate(truth.stamps_ns)}
+    rows = [index[int(s)] for s in est.stamps_ns]
+    errors = np.linalg.norm(truth.positions_xyz[rows] - est.positions_xyz, axis=1)
+    return float(np.sqrt(np.mean(errors**2)))
+
+
 @pytest.fixture(scope="module")
 def demo_session(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("demo")
@@ -34,14 +44,8 @@ def test_demo_session_recovers_truth_without_alignment(demo_session: Path, tmp_p
         RefineOptions(),
         detection_source=lambda _rec, _layout: dets,
     )
-    truth = read_tum(demo_session / "truth" / "trajectory.tum")
-    est = read_tum(tmp_path / "trajectory.tum")
-    index = {int(s): n for n, s in enumerate(truth.stamps_ns)}
-    rows = [index[int(s)] for s in est.stamps_ns]
-    ate = float(
-        np.sqrt(np.mean(np.sum((truth.positions_xyz[rows] - est.positions_xyz) ** 2, axis=1)))
-    )
-    assert ate <= 0.01  # no alignment: the map frame is fixed by the payloads' positions
+    # no alignment: the map frame is fixed by the payloads' positions
+    assert _ate_m(demo_session, tmp_path) <= 0.01
     truth_lm = {
         lm["id"]: lm
         for lm in json.loads((demo_session / "truth" / "landmarks.json").read_text())["landmarks"]
@@ -85,12 +89,7 @@ def test_rig_and_floor_sessions_recover_truth(rig_session: Path, tmp_path: Path)
         RefineOptions(write_mcap=False),
         detection_source=lambda _rec, _layout: dets,
     )
-    truth = read_tum(rig_session / "truth" / "trajectory.tum")
-    est = read_tum(tmp_path / "trajectory.tum")
-    index = {int(s): n for n, s in enumerate(truth.stamps_ns)}
-    rows = [index[int(s)] for s in est.stamps_ns]
-    errors = np.linalg.norm(truth.positions_xyz[rows] - est.positions_xyz, axis=1)
-    assert float(np.sqrt(np.mean(errors**2))) <= 0.01
+    assert _ate_m(rig_session, tmp_path) <= 0.01
     truth_lm = {
         lm["id"]: lm
         for lm in json.loads((rig_session / "truth" / "landmarks.json").read_text())["landmarks"]
@@ -136,14 +135,9 @@ def test_a_label_printed_25_cm_off_is_flagged_and_does_not_drag(tmp_path: Path) 
     assert any(
         "landmark '1': its payload position disagrees" in w for w in result.solution.warnings
     )
-    truth = read_tum(session / "truth" / "trajectory.tum")
-    est = read_tum(tmp_path / "out" / "trajectory.tum")
-    index = {int(s): n for n, s in enumerate(truth.stamps_ns)}
-    rows = [index[int(s)] for s in est.stamps_ns]
-    errors = np.linalg.norm(truth.positions_xyz[rows] - est.positions_xyz, axis=1)
     # 13.6 mm, the same as when label 1 states no position at all (7.9 mm when it is right):
     # the wrong payload costs its information, and drags nothing.
-    assert float(np.sqrt(np.mean(errors**2))) <= 0.015
+    assert _ate_m(session, tmp_path / "out") <= 0.015
     truth_lm = {
         lm["id"]: lm
         for lm in json.loads((session / "truth" / "landmarks.json").read_text())["landmarks"]
