@@ -12,7 +12,7 @@ import json
 import math
 import time
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
@@ -199,8 +199,6 @@ def paired_odometry(session: SessionData, topic: str | None) -> SessionData:
     approximate-time synchronizer pairs them) whose own stamps are wrong: TagSLAM's
     ``use_approximate_sync`` pairs them this way.
     """
-    from dataclasses import replace  # noqa: PLC0415
-
     if session.odometry is None:
         msg = "paired odometry needs an odometry topic; the session has none"
         raise RecordingError(msg)
@@ -301,8 +299,6 @@ def make_session_problem(
     warnings: Iterable[str] = (),
 ) -> tuple[Any, list[str]]:
     """The graph :class:`~qrgraph.graph.observations.Problem` and the rejected payloads."""
-    from dataclasses import replace  # noqa: PLC0415
-
     from qrgraph.graph.observations import landmark_priors, make_problem  # noqa: PLC0415
 
     dets: Iterable[Detection] = session.detections
@@ -329,8 +325,6 @@ def make_session_problem(
 
 def _with_default_sizes(problem: Any, default_size_m: float) -> Any:  # noqa: ANN401
     """Landmarks with no stated size take the map's default size as known."""
-    from dataclasses import replace  # noqa: PLC0415
-
     from qrgraph.graph.observations import LandmarkPrior  # noqa: PLC0415
 
     priors = dict(problem.priors)
@@ -446,11 +440,13 @@ def refine_opened(
         timings["time_offset_s"] = time.perf_counter() - t
         session = shifted_session(session, {o.camera: o.offset_ns for o in offsets})
         problem, rejected_payloads = problem_of(session)
+    two_passes = any(prior.robust for prior in problem.priors.values())
     t = time.perf_counter()
-    solution = solve(problem, settings)
+    # the first of two passes only finds contradicted labels: its sigmas would go unused
+    solution = solve(problem, replace(settings, marginals=False) if two_passes else settings)
     timings["graph_s"] = time.perf_counter() - t
     stated_problem = None
-    if any(prior.robust for prior in problem.priors.values()):
+    if two_passes:
         t = time.perf_counter()
         stated_problem = problem
         problem, solution = _solve_trusting_payloads(problem, solution, settings)
@@ -523,8 +519,6 @@ def _solve_trusting_payloads(
     Labels the first pass found contradicted by their views have their payload pose set
     aside (their size is kept), so that a moved label cannot drag the solution.
     """
-    from dataclasses import replace  # noqa: PLC0415
-
     from qrgraph.graph.init import Initial  # noqa: PLC0415
     from qrgraph.graph.solve import solve  # noqa: PLC0415
 
@@ -571,8 +565,6 @@ def _solve_trusting_payloads(
 
 def _tightened(prior: Any) -> Any:  # noqa: ANN401
     """A payload prior with :class:`PriorSettings`' sigmas instead of the first pass's."""
-    from dataclasses import replace  # noqa: PLC0415
-
     settings = PriorSettings()
     sigmas = prior.position_sigmas_m
     return replace(
@@ -588,8 +580,6 @@ def _tightened(prior: Any) -> Any:  # noqa: ANN401
 
 def _odometry_noise(options: RefineOptions) -> Any:  # noqa: ANN401
     """The odometry noise model of the options (the default where they say nothing)."""
-    from dataclasses import replace  # noqa: PLC0415
-
     from qrgraph.graph.observations import OdometryNoise  # noqa: PLC0415
 
     noise = OdometryNoise()
@@ -614,8 +604,6 @@ def shifted_session(session: SessionData, offsets_ns: dict[str, int]) -> Session
     The stamps are then capture times in the odometry's clock, so the graph interpolates
     odometry there and the trajectory is written at those times.
     """
-    from dataclasses import replace  # noqa: PLC0415
-
     dets = tuple(
         replace(d, stamp_ns=d.stamp_ns - offsets_ns.get(d.camera, 0)) for d in session.detections
     )
@@ -639,8 +627,6 @@ def estimate_time_offsets(
     within the search range of the odometry's ends are left out of the search, so that every
     trial has the same odometry edges. Cameras are searched one after the other.
     """
-    from dataclasses import replace  # noqa: PLC0415
-
     from qrgraph.graph.init import initialize  # noqa: PLC0415
     from qrgraph.graph.solve import solve  # noqa: PLC0415
     from qrgraph.graph.timeoffset import NS_PER_MS, search_offset  # noqa: PLC0415
