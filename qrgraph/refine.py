@@ -95,7 +95,7 @@ class RefineResult:
     summary: dict[str, Any] = field(default_factory=dict)
     stated_problem: Any = None
     """The first pass's problem, whose priors hold every payload as stated (loosely); None
-    when there was no second pass (see :func:`_solve_trusting_payloads`)."""
+    when there was no second pass (see :func:`_trusting_payloads`)."""
 
 
 def detect_session(
@@ -385,7 +385,7 @@ def refine_opened(
 ) -> RefineResult:
     """:func:`refine` on a recording already opened (the outputs are checked by the caller)."""
     from qrgraph.graph.build import GraphSettings  # noqa: PLC0415
-    from qrgraph.graph.solve import SolveSettings, solve  # noqa: PLC0415
+    from qrgraph.graph.solve import SolveSettings  # noqa: PLC0415
 
     _check_options(options)
     recording_path = recording.path
@@ -440,17 +440,9 @@ def refine_opened(
         timings["time_offset_s"] = time.perf_counter() - t
         session = shifted_session(session, {o.camera: o.offset_ns for o in offsets})
         problem, rejected_payloads = problem_of(session)
-    two_passes = any(prior.robust for prior in problem.priors.values())
-    t = time.perf_counter()
-    # the first of two passes only finds contradicted labels: its sigmas would go unused
-    solution = solve(problem, replace(settings, marginals=False) if two_passes else settings)
-    timings["graph_s"] = time.perf_counter() - t
-    stated_problem = None
-    if two_passes:
-        t = time.perf_counter()
-        stated_problem = problem
-        problem, solution = _solve_trusting_payloads(problem, solution, settings)
-        timings["payload_pass_s"] = time.perf_counter() - t
+    problem, solution, stated_problem, odometry_calibration = _solve_passes(
+        problem, settings, timings
+    )
     t = time.perf_counter()
     summary = make_summary(problem, solution, rejected_payloads, timings, recording_path)
     summary["rejected_views"] = {
@@ -458,6 +450,8 @@ def refine_opened(
         "examples": list(session.rejected_view_examples),
     }
     summary.update(_estimated_sensors(session, solution, offsets))
+    if odometry_calibration is not None:
+        summary["odometry_calibration"] = odometry_calibration.to_json()
     written = write_outputs(out_dir, problem, solution, summary, write_mcap=options.write_mcap)
     summary["timings_s"]["write_s"] = time.perf_counter() - t
     return RefineResult(
@@ -509,27 +503,69 @@ images contradict (the ``payload_conflict`` flag); the second pass holds the oth
 :class:`~qrgraph.graph.observations.PriorSettings`' printing precision."""
 
 
-def _solve_trusting_payloads(
+def _solve_passes(
     problem: Any,  # noqa: ANN401
-    first: Any,  # noqa: ANN401
     settings: Any,  # noqa: ANN401
-) -> tuple[Any, Any]:
-    """Solve again from ``first``, holding payloads to their printing precision.
+    timings: dict[str, float],
+) -> tuple[Any, Any, Any, Any]:
+    """Solve ``problem``, then again for each of the payload and odometry checks that apply.
 
-    Labels the first pass found contradicted by their views have their payload pose set
-    aside (their size is kept), so that a moved label cannot drag the solution.
+    1. Every payload pose held loosely (:data:`PAYLOAD_CHECK_PRIORS`) finds the labels their
+       views contradict; the second pass holds the others to their printing precision
+       (:func:`_trusting_payloads`).
+    2. With odometry, its systematic scale and turn errors are fitted to the solution
+       (:mod:`qrgraph.graph.odomcal`) and, where significant, taken out of the edges for a
+       last solve.
+
+    Returns the final problem and solution, the first pass's problem when there was a second
+    (None otherwise) and the odometry fit (None without odometry). Adds the passes' times to
+    ``timings``.
     """
-    from qrgraph.graph.init import Initial  # noqa: PLC0415
+    from qrgraph.graph.odomcal import (  # noqa: PLC0415
+        calibrated_problem,
+        estimate_odometry_calibration,
+    )
     from qrgraph.graph.solve import solve  # noqa: PLC0415
 
-    conflicts = {
+    two_passes = any(prior.robust for prior in problem.priors.values())
+    quick = replace(settings, marginals=False)  # for passes whose sigmas would go unused
+    t = time.perf_counter()
+    solution = solve(problem, quick if two_passes or problem.odometry else settings)
+    timings["graph_s"] = time.perf_counter() - t
+    stated_problem = None
+    conflicts: frozenset[str] = frozenset()
+    if two_passes:
+        t = time.perf_counter()
+        stated_problem = problem
+        problem, conflicts = _trusting_payloads(problem, solution)
+        solution = solve(problem, quick if problem.odometry else settings, _initial_of(solution))
+        timings["payload_pass_s"] = time.perf_counter() - t
+    odometry_calibration = None
+    if problem.odometry:
+        t = time.perf_counter()
+        odometry_calibration = estimate_odometry_calibration(problem, solution.T_map_base)
+        if odometry_calibration is not None and odometry_calibration.applied:
+            problem = calibrated_problem(problem, odometry_calibration)
+        solution = solve(problem, settings, _initial_of(solution))
+        timings["odometry_pass_s"] = time.perf_counter() - t
+    return problem, _with_conflicts(solution, conflicts), stated_problem, odometry_calibration
+
+
+def _trusting_payloads(problem: Any, first: Any) -> tuple[Any, frozenset[str]]:  # noqa: ANN401
+    """``problem`` with payloads held to their printing precision, and the contradicted labels.
+
+    Labels the first solve ``first`` found contradicted by their views have their payload
+    pose set aside (their size is kept), so that a moved label cannot drag the solution.
+    """
+    conflicts = frozenset(
         lid
         for lid, flags in zip(first.landmark_ids, first.flags, strict=True)
         if "payload_conflict" in flags
-    }
-    facts = {lid: pr for lid, pr in problem.priors.items() if pr.source == "payload"}
+    )
     priors = dict(problem.priors)
-    for lid, prior in facts.items():
+    for lid, prior in problem.priors.items():
+        if prior.source != "payload":
+            continue
         if lid in conflicts:
             priors[lid] = replace(
                 prior,
@@ -540,16 +576,15 @@ def _solve_trusting_payloads(
             )
         else:
             priors[lid] = _tightened(prior)
-    second = replace(problem, priors=priors)
-    initial = Initial(
-        T_map_base=first.T_map_base,
-        T_map_landmark=first.T_map_landmark,
-        size_m=first.size_m,
-        anchor=first.anchor,
-    )
-    solution = solve(second, settings, initial)
+    return replace(problem, priors=priors), conflicts
+
+
+def _with_conflicts(solution: Any, conflicts: frozenset[str]) -> Any:  # noqa: ANN401
+    """``solution`` with the labels whose payload pose was set aside flagged and explained."""
+    if not conflicts:
+        return solution
     flags = tuple(
-        (*f, "payload_conflict") if lid in conflicts else f
+        (*f, "payload_conflict") if lid in conflicts and "payload_conflict" not in f else f
         for lid, f in zip(solution.landmark_ids, solution.flags, strict=True)
     )
     warnings = (
@@ -560,7 +595,19 @@ def _solve_trusting_payloads(
             for lid in sorted(conflicts)
         ),
     )
-    return second, replace(solution, flags=flags, warnings=warnings)
+    return replace(solution, flags=flags, warnings=warnings)
+
+
+def _initial_of(solution: Any) -> Any:  # noqa: ANN401
+    """A solution as the initial values of the next solve."""
+    from qrgraph.graph.init import Initial  # noqa: PLC0415
+
+    return Initial(
+        T_map_base=solution.T_map_base,
+        T_map_landmark=solution.T_map_landmark,
+        size_m=solution.size_m,
+        anchor=solution.anchor,
+    )
 
 
 def _tightened(prior: Any) -> Any:  # noqa: ANN401

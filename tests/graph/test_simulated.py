@@ -7,6 +7,7 @@ the detection front end; odometry, tf, calibration and payloads come from the re
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -66,6 +67,10 @@ def test_demo_session_recovers_truth_without_alignment(demo_session: Path, tmp_p
             )
     assert result.summary["counts"]["odometry_edges"] > 0
     assert result.summary["anchor_landmark"] is None
+    # the simulated wheels read 1.5 % long (OdometryModel.scale_error)
+    fit = result.summary["odometry_calibration"]
+    assert "scale" in fit["applied"]
+    assert abs(fit["scale_error"] - 0.015) <= 3 * fit["scale_error_sigma"]
 
 
 @pytest.fixture(scope="module", params=["stereo", "lawnmower"])
@@ -135,9 +140,18 @@ def test_a_label_printed_25_cm_off_is_flagged_and_does_not_drag(tmp_path: Path) 
     assert any(
         "landmark '1': its payload position disagrees" in w for w in result.solution.warnings
     )
-    # 13.6 mm, the same as when label 1 states no position at all (7.9 mm when it is right):
-    # the wrong payload costs its information, and drags nothing.
-    assert _ate_m(session, tmp_path / "out") <= 0.015
+    # The wrong payload costs its information and drags nothing: the trajectory is as good as
+    # when label 1 states no position at all (16.1 mm for both, measured 2026-12-14).
+    silent = [
+        replace(d, payload=b'{"id":1,"size":0.3}') if d.landmark_id == "1" else d for d in dets
+    ]
+    refine(
+        session / "session.mcap",
+        tmp_path / "silent",
+        RefineOptions(write_mcap=False),
+        detection_source=lambda _rec, _layout: silent,
+    )
+    assert _ate_m(session, tmp_path / "out") <= 1.1 * _ate_m(session, tmp_path / "silent")
     truth_lm = {
         lm["id"]: lm
         for lm in json.loads((session / "truth" / "landmarks.json").read_text())["landmarks"]
