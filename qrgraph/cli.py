@@ -499,7 +499,10 @@ def _add_solve_arguments(parser: argparse.ArgumentParser) -> None:
     """The estimator's options: common to refine and audit."""
     parser.add_argument("--map", type=Path, help="landmark map (JSON or YAML)")
     parser.add_argument(
-        "--planar", action="store_true", help="hold z, roll and pitch near constant"
+        "--planar",
+        action=argparse.BooleanOptionalAction,
+        help="hold z, roll and pitch of the base near constant (default: when the odometry is"
+        " planar, 2D, and a landmark position is known)",
     )
     parser.add_argument(
         "--loss", choices=("huber", "cauchy", "none"), default="huber", help="robust loss"

@@ -48,11 +48,13 @@ class RefineOptions:
     ``odom_sigma_m`` and ``odom_sigma_rad`` replace the floors of the odometry noise per
     frame step (:class:`~qrgraph.graph.observations.OdometryNoise`); the parts that grow
     with distance and angle stay. ``odom_association`` is ``interpolate`` (odometry at each
-    frame's stamp) or ``paired`` (:func:`paired_odometry`).
+    frame's stamp) or ``paired`` (:func:`paired_odometry`). ``planar`` None holds the base
+    level when the odometry is 2D and a landmark position is known
+    (:func:`~qrgraph.graph.observations.planar_by_default`).
     """
 
     map_path: Path | None = None
-    planar: bool = False
+    planar: bool | None = None
     loss: str = "huber"
     sigma_px: float | None = None
     odom_sigma_m: float | None = None
@@ -292,7 +294,7 @@ def make_session_problem(
     session: SessionData,
     landmark_map: LandmarkMap | None,
     *,
-    planar: bool = False,
+    planar: bool | None = None,
     sigma_px: float | None = None,
     odometry_noise: Any = None,  # noqa: ANN401
     prior_settings: Any = None,  # noqa: ANN401
@@ -770,6 +772,7 @@ def make_summary(
         if solution.anchor is None
         else f"local frame of landmark {solution.anchor}",
         "anchor_landmark": solution.anchor,
+        "planar": problem.planar,
         "counts": {
             "frames": problem.n_frames,
             "landmarks": problem.n_landmarks,

@@ -80,6 +80,7 @@ def test_tagslam_22_with_odometry_matches_the_reference(tmp_path: Path) -> None:
     assert pos_m <= 0.01
     assert angle_deg <= 0.5
     assert lm_m <= 0.01
+    assert result.summary["planar"] is False  # a handheld T265 moves in 3D
 
 
 def test_tagslam_22_interpolated_odometry_matches_where_tags_are_seen(tmp_path: Path) -> None:

@@ -6,7 +6,8 @@ Variables (``gtsam.symbol``):
 - ``L(j)``: ``T_map_landmark`` of landmark ``j`` (Pose3);
 - ``P(4j+k)``: corner ``k`` of landmark ``j`` in map (Point3);
 - ``Q(4j+k)``: the same corner in the landmark frame (Point3);
-- ``S(j)``: the size of landmark ``j`` (double), only when it is unknown.
+- ``S(j)``: the size of landmark ``j`` (double), only when it is unknown;
+- ``G``: the level plane the base moves in (Pose3), only for planar motion.
 
 Factors, measured to be the fastest all-C++ form (see ``docs/performance.md``, "Batch solve";
 the corner points ``P`` and ``Q`` stay: no GTSAM C++ factor projects a landmark-frame corner
@@ -81,8 +82,8 @@ class GraphSettings:
 
     ``loss`` applies to corner factors with threshold ``loss_k`` (whitened units); payload
     priors always use a Cauchy loss so that one wrong payload cannot drag the solution.
-    ``planar`` holds z, roll and pitch of every base pose near their common value with
-    ``planar_sigmas`` (z m, roll/pitch rad). ``selfcal`` estimates intrinsics and/or
+    A ``planar`` problem holds z, roll and pitch of every base pose near one level plane of
+    free height (``G``) with ``planar_z_sigma_m`` and ``planar_tilt_sigma_rad``. ``selfcal`` estimates intrinsics and/or
     ``T_base_cam`` (see :mod:`qrgraph.graph.selfcal`); None keeps them fixed.
     """
 
@@ -209,7 +210,7 @@ def build_graph(
             )
         )
     if problem.planar:
-        _add_planar(problem, initial, graph, settings)
+        _add_planar(problem, initial, graph, values, settings)
     return Built(graph=graph, values=values, corner_factors=corner_factors, active=active)
 
 
@@ -290,15 +291,35 @@ def _add_priors(
         graph.add(gtsam.PriorFactorPose3(L(j), pose3(initial.T_map_landmark[j]), noise))
 
 
-def _add_planar(problem: Problem, initial: Initial, graph: Any, settings: GraphSettings) -> None:  # noqa: ANN401
-    """Hold z, roll and pitch of each base pose near the common height, level."""
-    z0 = float(np.median(initial.T_map_base[:, 2, 3]))
+def G() -> int:
+    """Key of the level plane the base moves in, with ``--planar`` (Pose3)."""
+    return int(gtsam.symbol("g", 0))
+
+
+def _add_planar(
+    problem: Problem,
+    initial: Initial,
+    graph: Any,  # noqa: ANN401
+    values: Any,  # noqa: ANN401
+    settings: GraphSettings,
+) -> None:
+    """Hold each base pose near one plane ``G``: level, at a height the views decide.
+
+    ``G`` has a level prior (roll and pitch, ``planar_tilt_sigma_rad``); each ``X(i)`` is
+    tied to it in z, roll and pitch (``planar_z_sigma_m``, ``planar_tilt_sigma_rad``) and
+    free in x, y and yaw. The plane's height is a variable, not the initial guess, so that a
+    wrong first guess (a camera height or focal length off) is not held.
+    """
     tilt, free = settings.planar_tilt_sigma_rad, 1e4
+    z0 = float(np.median(initial.T_map_base[:, 2, 3]))
+    values.insert(G(), gtsam.Pose3(gtsam.Rot3(), _point3([0.0, 0.0, z0])))
+    level = gtsam.noiseModel.Diagonal.Sigmas(np.array([tilt, tilt, 1.0, 1.0, 1.0, free]))
+    graph.add(gtsam.PriorFactorPose3(G(), gtsam.Pose3(gtsam.Rot3(), _point3([0, 0, z0])), level))
     noise = gtsam.noiseModel.Diagonal.Sigmas(
         np.array([tilt, tilt, free, free, free, settings.planar_z_sigma_m])
     )
     for i in range(problem.n_frames):
         T = initial.T_map_base[i]
         yaw = float(np.arctan2(T[1, 0], T[0, 0]))
-        level = gtsam.Pose3(gtsam.Rot3.Yaw(yaw), _point3([T[0, 3], T[1, 3], z0]))
-        graph.add(gtsam.PriorFactorPose3(X(i), level, noise))
+        on_plane = gtsam.Pose3(gtsam.Rot3.Yaw(yaw), _point3([T[0, 3], T[1, 3], 0.0]))
+        graph.add(gtsam.BetweenFactorPose3(G(), X(i), on_plane, noise))

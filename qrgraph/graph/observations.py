@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, Final, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -359,7 +359,7 @@ def make_problem(
     ignore_ids: Iterable[str] = (),
     frame_tolerance_ns: int = 1_000_000,
     camera_stamps_ns: Iterable[int] = (),
-    planar: bool = False,
+    planar: bool | None = False,
     warnings: Iterable[str] = (),
 ) -> Problem:
     """Collect detections, cameras, odometry (``T_odom_base``) and priors into a Problem.
@@ -368,7 +368,9 @@ def make_problem(
     frames read, detections or not: those without detections get a frame too when the
     odometry covers them (nothing else would constrain them; the others are counted in the
     warnings). Detections of ignored ids are dropped; a landmark seen in one detection only
-    is kept and reported (it constrains nothing but itself).
+    is kept and reported (it constrains nothing but itself). ``planar`` None holds the base
+    poses level when the odometry is planar and a landmark position fixes the map frame
+    (:func:`planar_by_default`).
     """
     ignored = frozenset(ignore_ids)
     dets = tuple(d for d in detections if d.landmark_id not in ignored)
@@ -404,6 +406,8 @@ def make_problem(
             notes.append(
                 f"{uncovered} of {len(frame_stamps)} frames lie outside the odometry's time span"
             )
+    if planar is None:
+        planar = planar_by_default(odometry, priors or {}, notes)
     return Problem(
         frame_stamps_ns=frame_stamps,
         landmark_ids=landmark_ids,
@@ -418,6 +422,49 @@ def make_problem(
         planar=planar,
         warnings=tuple(notes),
     )
+
+
+PLANAR_ODOMETRY_Z_M: Final = 1e-3
+PLANAR_ODOMETRY_TILT_RAD: Final = 1e-3
+
+
+def is_planar(odometry: Trajectory) -> bool:
+    """Whether every pose of ``odometry`` is at one height and level with the first.
+
+    2D wheel odometry reports z, roll and pitch as constants: within ``PLANAR_ODOMETRY_Z_M``
+    of each other, and z axes within ``PLANAR_ODOMETRY_TILT_RAD`` of the first pose's.
+    """
+    if len(odometry) < 2:  # one pose says nothing about motion
+        return False
+    z = odometry.positions_xyz[:, 2]
+    x, y, qz, w = odometry.orientations_quat_xyzw.T
+    axes = np.column_stack([2 * (x * qz + w * y), 2 * (y * qz - w * x), 1 - 2 * (x * x + y * y)])
+    cos = np.clip(axes @ axes[0], -1.0, 1.0)
+    return bool(np.ptp(z) <= PLANAR_ODOMETRY_Z_M) and bool(
+        np.all(np.arccos(cos) <= PLANAR_ODOMETRY_TILT_RAD)
+    )
+
+
+def planar_by_default(
+    odometry: Trajectory | None, priors: Mapping[str, LandmarkPrior], notes: list[str]
+) -> bool:
+    """Whether to hold the base poses level when the user said neither ``--planar`` nor not.
+
+    Yes when the odometry is planar (:func:`is_planar`: a ground robot's 2D odometry) and a
+    known landmark position fixes the map frame, whose z axis is then up; either way it is
+    said in ``notes``.
+    """
+    if odometry is None or not is_planar(odometry):
+        return False
+    what = (
+        f"the odometry ({odometry.frame_id} -> {odometry.child_frame_id}) is planar: z, roll"
+        f" and pitch constant over its {len(odometry)} poses"
+    )
+    if not any(p.fixes_pose or p.has_position for p in priors.values()):
+        notes.append(f"{what}, but no landmark position fixes the map frame: poses not held level")
+        return False
+    notes.append(f"{what}; base poses are held near one level plane (--no-planar: not)")
+    return True
 
 
 def _odometry_covered(

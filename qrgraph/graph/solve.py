@@ -98,6 +98,8 @@ def _describe_key(problem: Problem, key: int) -> str:
     if ch in "ce" and index < len(problem.cameras):
         what = "calibration" if ch == "c" else "T_base_cam"
         return f"the {what} of camera {sorted(problem.cameras)[index]!r}"
+    if ch == "g":
+        return "the level plane the base moves in (planar motion)"
     return f"variable {ch}{index}"
 
 
@@ -160,7 +162,10 @@ def converged(errors: list[float], settings: SolveSettings) -> bool:
 
 
 def optimize(
-    problem: Problem, built: Built, settings: SolveSettings, ordering: Any = None  # noqa: ANN401
+    problem: Problem,
+    built: Built,
+    settings: SolveSettings,
+    ordering: Any = None,  # noqa: ANN401
 ) -> tuple[Any, int, float, float]:
     """Run LM; translate an indeterminant system into a GraphError naming the variable."""
     params = gtsam.LevenbergMarquardtParams()
@@ -174,9 +179,7 @@ def optimize(
         while optimizer.iterations() < settings.max_iterations:
             optimizer.iterate()
             errors.append(float(optimizer.error()))
-            if optimizer.lambda_() >= params.getlambdaUpperBound() or converged(
-                errors, settings
-            ):
+            if optimizer.lambda_() >= params.getlambdaUpperBound() or converged(errors, settings):
                 break
         result = optimizer.values()
     except RuntimeError as err:

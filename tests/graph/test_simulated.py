@@ -67,6 +67,9 @@ def test_demo_session_recovers_truth_without_alignment(demo_session: Path, tmp_p
             )
     assert result.summary["counts"]["odometry_edges"] > 0
     assert result.summary["anchor_landmark"] is None
+    # 2D wheel odometry and payload positions: the base is held level by default
+    assert result.summary["planar"] is True
+    assert any("odometry (odom -> base_link) is planar" in w for w in result.summary["warnings"])
     # the simulated wheels read 1.5 % long (OdometryModel.scale_error)
     fit = result.summary["odometry_calibration"]
     assert "scale" in fit["applied"]

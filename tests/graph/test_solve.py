@@ -7,10 +7,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from qrgraph.geometry import invert_T, make_T, rot_x, rot_z
+from qrgraph.geometry import invert_T, make_T, matrix_to_quat_xyzw, rot_x, rot_z, yaw_of
 from qrgraph.graph.init import Initial
+from qrgraph.graph.observations import Problem, is_planar, make_problem
 from qrgraph.graph.solve import SolveSettings, converged, solve
 from qrgraph.graph.synthetic import synthetic_calibration, synthetic_session
+from qrgraph.types import Trajectory
 
 
 def _errors(problem, truth, solution):  # type: ignore[no-untyped-def]
@@ -156,3 +158,43 @@ def test_convergence_test_stops_shrinking_decreases_and_lets_a_crawl_go_on() -> 
     assert not converged([5300.0, 5200.0, 5100.0, 5000.0], settings)
     assert converged([5000.0, 5000.0 - 1e-3], settings)  # GTSAM's relative test (1e-5)
     assert converged([5000.0, 5001.0], settings)  # the error rose: stop
+
+
+def _odometry_of(problem: Problem, tilt_rad: float = 0.0) -> Trajectory:
+    """2D odometry along the problem's: z 0 and level, the second half tilted by ``tilt_rad``."""
+    assert problem.T_odom_base is not None
+    n = problem.n_frames
+    R = [
+        rot_z(yaw_of(T[:3, :3])) @ rot_x(tilt_rad * (i > n // 2))
+        for i, T in enumerate(problem.T_odom_base)
+    ]
+    xyz = problem.T_odom_base[:, :3, 3] * [1.0, 1.0, 0.0]
+    return Trajectory(
+        frame_id="odom",
+        child_frame_id="base_link",
+        stamps_ns=problem.frame_stamps_ns,
+        positions_xyz=xyz,
+        orientations_quat_xyzw=np.stack([matrix_to_quat_xyzw(r) for r in R]),
+    )
+
+
+def test_planar_by_default_needs_2d_odometry_and_a_known_position() -> None:
+    problem, _ = synthetic_session(60, seed=5)
+    flat = make_problem(
+        problem.detections, problem.cameras, odometry=_odometry_of(problem), planar=None
+    )
+    assert not flat.planar  # no priors: the map frame is a landmark's, not level
+    assert any("no landmark position fixes the map frame" in w for w in flat.warnings)
+    known = make_problem(
+        problem.detections,
+        problem.cameras,
+        odometry=_odometry_of(problem),
+        priors=problem.priors,
+        planar=None,
+    )
+    assert known.planar
+    tilted = _odometry_of(problem, tilt_rad=0.01)
+    assert not is_planar(tilted)
+    assert not make_problem(
+        problem.detections, problem.cameras, odometry=tilted, priors=problem.priors, planar=None
+    ).planar
