@@ -83,8 +83,9 @@ class GraphSettings:
     ``loss`` applies to corner factors with threshold ``loss_k`` (whitened units); payload
     priors always use a Cauchy loss so that one wrong payload cannot drag the solution.
     A ``planar`` problem holds z, roll and pitch of every base pose near one level plane of
-    free height (``G``) with ``planar_z_sigma_m`` and ``planar_tilt_sigma_rad``. ``selfcal`` estimates intrinsics and/or
-    ``T_base_cam`` (see :mod:`qrgraph.graph.selfcal`); None keeps them fixed.
+    free height (``G``) with ``planar_z_sigma_m`` and ``planar_tilt_sigma_rad``.
+    ``selfcal`` estimates intrinsics and/or ``T_base_cam`` (see :mod:`qrgraph.graph.selfcal`);
+    None keeps them fixed.
     """
 
     loss: Loss = "huber"
