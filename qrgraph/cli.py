@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from qrgraph import __version__
-from qrgraph.errors import OutputError, QrgraphError
+from qrgraph.errors import GraphError, OutputError, QrgraphError
 
 EXIT_INTERRUPTED = 130
 """Exit code of an interrupted command (128 + SIGINT, as shells report it)."""
@@ -525,6 +525,28 @@ def _add_solve_arguments(parser: argparse.ArgumentParser) -> None:
         help="odometry at each frame's stamp (interpolate, the default), or message k for "
         "camera frame k (paired: odometry synced upstream whose own stamps are wrong)",
     )
+    motion = parser.add_argument_group(
+        "motion prior",
+        "a constant-velocity prior between consecutive frames that no odometry links",
+    )
+    motion.add_argument(
+        "--motion-prior",
+        action="store_true",
+        help="tie frames without odometry to their neighbours at constant velocity; frames "
+        "with neither detections nor odometry then get a pose too",
+    )
+    motion.add_argument(
+        "--motion-accel-psd",
+        type=float,
+        metavar="M2_S3",
+        help="spectral density of the acceleration noise (m^2/s^3, default 0.5)",
+    )
+    motion.add_argument(
+        "--motion-angular-accel-psd",
+        type=float,
+        metavar="RAD2_S3",
+        help="spectral density of the angular acceleration noise (rad^2/s^3, default 2.0)",
+    )
 
     calib = parser.add_argument_group(
         "self-calibration", "estimate what the recording's CameraInfo, tf or stamps get wrong"
@@ -583,8 +605,29 @@ def _refine_options(args: argparse.Namespace) -> Any:  # noqa: ANN401
         odom_association=args.odom_association,
         force=args.force,
         write_mcap=not args.no_mcap,
+        motion_prior=_motion_prior(args),
         **_self_calibration(args),
     )
+
+
+def _motion_prior(args: argparse.Namespace) -> Any:  # noqa: ANN401
+    """The MotionPrior of ``--motion-prior`` and its noise options, or None."""
+    from qrgraph.graph.motion import MotionPrior  # noqa: PLC0415
+
+    noise = {
+        field: value
+        for field, value in (
+            ("accel_psd_m2_s3", args.motion_accel_psd),
+            ("angular_accel_psd_rad2_s3", args.motion_angular_accel_psd),
+        )
+        if value is not None
+    }
+    if not args.motion_prior:
+        if noise:
+            msg = "--motion-accel-psd and --motion-angular-accel-psd need --motion-prior"
+            raise GraphError(msg)
+        return None
+    return MotionPrior(**noise)
 
 
 def _add_refine(sub: Subparsers) -> None:

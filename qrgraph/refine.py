@@ -32,6 +32,7 @@ from qrgraph.types import Detection, LandmarkMap, Trajectory
 if TYPE_CHECKING:
     from pathlib import Path
 
+    from qrgraph.graph.motion import MotionPrior
     from qrgraph.graph.observations import Problem
     from qrgraph.graph.selfcal import SelfCalSettings
     from qrgraph.graph.solve import SolveSettings
@@ -64,6 +65,8 @@ class RefineOptions:
     """``--refine-intrinsics``/``--refine-extrinsics`` and their priors; None: held."""
     time_offset: TimeOffsetSettings | None = None
     """``--estimate-time-offset`` and its search; None: image stamps taken as they are."""
+    motion_prior: MotionPrior | None = None
+    """``--motion-prior`` and its noise (:mod:`qrgraph.graph.motion`); None: off."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -297,6 +300,7 @@ def make_session_problem(
     odometry_noise: Any = None,  # noqa: ANN401
     prior_settings: Any = None,  # noqa: ANN401
     warnings: Iterable[str] = (),
+    motion_prior: MotionPrior | None = None,
 ) -> tuple[Any, list[str]]:
     """The graph :class:`~qrgraph.graph.observations.Problem` and the rejected payloads."""
     from qrgraph.graph.observations import landmark_priors, make_problem  # noqa: PLC0415
@@ -317,6 +321,7 @@ def make_session_problem(
         camera_stamps_ns=all_camera_stamps(session),
         planar=planar,
         warnings=[*warnings, *session.warnings, *notes],
+        motion_prior=motion_prior,
     )
     if landmark_map is not None and landmark_map.default_size_m is not None:
         problem = _with_default_sizes(problem, landmark_map.default_size_m)
@@ -421,6 +426,7 @@ def refine_opened(
             odometry_noise=_odometry_noise(options),
             prior_settings=PAYLOAD_CHECK_PRIORS,
             warnings=[*layout.warnings, *recording.warnings],
+            motion_prior=options.motion_prior,
         )
 
     problem, rejected_payloads = problem_of(session)
@@ -717,6 +723,8 @@ def make_summary(
     recording_path: Path,
 ) -> dict[str, Any]:
     """The content of ``summary.json``."""
+    from qrgraph.graph.motion import motion_counts  # noqa: PLC0415
+
     return {
         "recording": str(recording_path),
         "frame": MAP_FRAME
@@ -729,6 +737,7 @@ def make_summary(
             "detections": len(problem.detections),
             "detections_used": int(np.sum(solution.observations)),
             "odometry_edges": len(problem.odometry),
+            **motion_counts(problem),
             "cameras": sorted(problem.cameras),
         },
         "solver": {

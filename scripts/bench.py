@@ -6,6 +6,7 @@
     .venv/bin/python scripts/bench.py detect [--frames 200] [--long-frames 1000] [--repeats 3]
     .venv/bin/python scripts/bench.py detect --what decoders|accuracy|photos [--frames N]
     .venv/bin/python scripts/bench.py scale [--frames 27000 216000] [--rate-hz 30]
+    .venv/bin/python scripts/bench.py motion [--frames 2000] [--repeats 3]
 
 ``detect`` measures frames/s per stage (read, JPEG decode, decode, order and refine, end to
 end) on rendered 640x480 and 1280x720 JPEG sessions with 2-4 codes per frame, and end to end
@@ -18,6 +19,10 @@ and ``--what photos`` counts exact decodes on the real photos in tests/data/qr_p
 ``scale`` writes a long synthetic session (the ``solve`` ring, recorded as AprilTag detections
 at ``--rate-hz`` with odometry, so no image is rendered) and runs ``qrgraph refine`` on it in a
 subprocess: wall time, the stage timings of its summary, and its peak RSS.
+
+``motion`` measures the cost of ``--motion-prior`` (:mod:`qrgraph.graph.motion`): ``solve()``
+of the ``solve`` ring without odometry, and ``refine`` of the TagSLAM sessions without
+odometry (test_1, test_16, test_17), each with the prior off and on, interleaved.
 
 Each case runs in a fresh subprocess so that its peak RSS is its own. Times are medians over
 the repeats; quote them together with ratios from the same run, since the machine is shared.
@@ -470,6 +475,77 @@ def _case_solve(frames: int, landmarks: int) -> dict[str, float]:
     }
 
 
+TAGSLAM = Path(__file__).parents[1] / "tests" / "data" / "tagslam"
+
+
+def _case_motion(session: str, prior: str) -> dict[str, float]:
+    """The solver's stage timings with the motion prior ``on`` or ``off``.
+
+    ``session`` is ``ring:FRAMES`` (``solve()`` of the ring without odometry) or a TagSLAM
+    session (``refine`` with its map).
+    """
+    from qrgraph.graph.motion import MotionPrior  # noqa: PLC0415
+
+    motion = MotionPrior() if prior == "on" else None
+    if session.startswith("ring:"):
+        from dataclasses import replace  # noqa: PLC0415
+
+        from qrgraph.graph.solve import solve  # noqa: PLC0415
+        from qrgraph.graph.synthetic import synthetic_session  # noqa: PLC0415
+
+        problem, truth = synthetic_session(
+            int(session[5:]), seed=0, n_landmarks=20, known_pose_ids=(0, 5, 10, 15), odometry=False
+        )
+        start = time.perf_counter()
+        solution = solve(replace(problem, motion_prior=motion))
+        total = time.perf_counter() - start
+        t, iterations = solution.timings_s, solution.iterations
+        errors = solution.T_map_base[:, :3, 3] - truth.T_map_base[:, :3, 3]
+        extra = {"ate_m": float(np.sqrt(np.mean(np.sum(errors**2, axis=1))))}
+    else:
+        from qrgraph.refine import RefineOptions, refine  # noqa: PLC0415
+
+        with tempfile.TemporaryDirectory() as tmp:
+            options = RefineOptions(
+                map_path=TAGSLAM / session / "map.json", write_mcap=False, motion_prior=motion
+            )
+            result = refine(TAGSLAM / session / "session.mcap", Path(tmp), options)
+        t, iterations = result.summary["timings_s"], result.summary["solver"]["iterations"]
+        total = t["graph_s"]
+        extra = {"frames": result.problem.n_frames}
+    return {
+        "solve_total_s": total,
+        "initialize_s": t["initialize_s"],
+        "build_s": t["build_s"],
+        "lm_s": t["solve_s"],
+        "iterations": iterations,
+        "s_per_iteration": t["solve_s"] / max(iterations, 1),
+        "marginals_s": t["marginals_s"],
+        **extra,
+    }
+
+
+def _bench_motion(args: argparse.Namespace) -> None:
+    sessions = [f"ring:{args.frames}", "test_1", "test_16", "test_17"]
+    rows: dict[tuple[str, str], list[dict[str, float]]] = {}
+    for _ in range(args.repeats):
+        for session in sessions:
+            for prior in ("off", "on"):
+                rows.setdefault((session, prior), []).append(
+                    _run_case(["motion", session, prior])
+                )
+    print(f"motion: the motion prior off and on, median of {args.repeats} interleaved runs")
+    for session in sessions:
+        off, on = (_median_table(rows[session, prior]) for prior in ("off", "on"))
+        for prior, row in (("off", off), ("on", on)):
+            print(f"  {session} {prior}: " + "  ".join(f"{k} {v:.4g}" for k, v in row.items()))
+        print(
+            f"  {session} on/off: solve() {on['solve_total_s'] / off['solve_total_s']:.2f},"
+            f" LM {on['lm_s'] / off['lm_s']:.2f},"
+            f" per iteration {on['s_per_iteration'] / off['s_per_iteration']:.2f}"
+        )
+
+
 def _run_case(args: list[str]) -> dict[str, float]:
     out = subprocess.run(  # noqa: S603 (runs this script itself)
         [sys.executable, __file__, "_case", *args], capture_output=True, text=True, check=True
@@ -636,6 +712,9 @@ def main() -> None:
     solve.add_argument("--frames", type=int, nargs="+", default=[1000, 10000, 50000])
     solve.add_argument("--landmarks", type=int, default=20)
     _add_scale(sub)
+    motion = sub.add_parser("motion", help="the cost of the motion prior, off against on")
+    for name, default in (("--frames", 2000), ("--repeats", 3)):
+        motion.add_argument(name, type=int, default=default)
     case = sub.add_parser("_case")
     case.add_argument("kind")
     case.add_argument("arg")
@@ -644,19 +723,18 @@ def main() -> None:
     args = parser.parse_args()
 
     if args.bench == "_case":
-        if args.kind == "read":
-            result = _case_read(Path(args.arg))
-        elif args.kind == "detect":
-            result = _case_detect(Path(args.arg), args.out, Path(args.extra))
-        elif args.kind == "solve":
-            result = _case_solve(int(args.arg), int(args.out))
-        else:
-            result = _case_simulate(int(args.arg), Path(args.out))
-        print(json.dumps(result))
+        cases = {
+            "read": lambda: _case_read(Path(args.arg)),
+            "detect": lambda: _case_detect(Path(args.arg), args.out, Path(args.extra)),
+            "solve": lambda: _case_solve(int(args.arg), int(args.out)),
+            "motion": lambda: _case_motion(args.arg, args.out),
+            "simulate": lambda: _case_simulate(int(args.arg), Path(args.out)),
+        }
+        print(json.dumps(cases[args.kind]()))
         return
 
-    if args.bench in ("detect", "scale"):
-        (_bench_detect if args.bench == "detect" else _bench_scale)(args)
+    if args.bench in ("detect", "scale", "motion"):
+        {"detect": _bench_detect, "scale": _bench_scale, "motion": _bench_motion}[args.bench](args)
         return
     if args.bench == "solve":
         print(f"solve: synthetic ring of {args.landmarks} codes, 2-3 per frame, odometry;"

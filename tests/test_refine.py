@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -10,6 +11,7 @@ import pytest
 
 from qrgraph.errors import OutputError, RecordingError
 from qrgraph.geometry import quat_xyzw_to_matrix
+from qrgraph.graph.motion import MotionPrior
 from qrgraph.graph.observations import interpolate_trajectory
 from qrgraph.io.recording import open_recording
 from qrgraph.io.tum import read_tum
@@ -98,6 +100,43 @@ def test_tagslam_22_interpolated_odometry_matches_where_tags_are_seen(tmp_path: 
     ok = np.isfinite(T_ref[:, 0, 0])
     error_m = np.linalg.norm(T_ref[ok, :3, 3] - result.solution.T_map_base[seen][ok, :3, 3], axis=1)
     assert np.median(error_m) <= 0.01
+
+
+def _count(warnings: list[str], text: str) -> int:
+    """The count that opens the one warning containing ``text``."""
+    (found,) = [w for w in warnings if text in w]
+    return int(found.split()[0])
+
+
+def test_tagslam_1_with_the_motion_prior_places_nearby_frames_and_matches_as_well(
+    tmp_path: Path,
+) -> None:
+    """test_1 has no odometry, and 41 of its 269 detection messages hold no tag (the first 19
+    and the last 22, over 8-10 s): without the prior they get no pose; with it those within
+    its 1 s reach of a tag view get one, and the frames that see tags match TagSLAM at least as
+    well (measured: 1.76 mm median against 2.01 mm without the prior)."""
+    test = "test_1"
+    options = RefineOptions(map_path=DATA / test / "map.json", write_mcap=False)
+    off = refine(DATA / test / "session.mcap", tmp_path / "off", options)
+    pos_off, _, _, matched_off = _compare(test, tmp_path / "off")
+    on = refine(
+        DATA / test / "session.mcap", tmp_path / "on", replace(options, motion_prior=MotionPrior())
+    )
+    pos_on, angle_on, lm_on, matched_on = _compare(test, tmp_path / "on")
+    unposed = _count(off.summary["warnings"], "nothing constrains them, so they get no pose")
+    placed = _count(on.summary["warnings"], "the motion prior places them")
+    beyond = _count(on.summary["warnings"], "(the motion prior's reach): they get no pose")
+    assert placed + beyond == unposed
+    assert 0 < placed == on.problem.n_frames - off.problem.n_frames
+    assert on.summary["counts"]["frames_by_motion_prior"] == placed
+    assert on.summary["counts"]["motion_prior_edges"] == on.problem.n_frames - 1
+    assert off.summary["counts"]["motion_prior_edges"] == 0
+    assert len(read_tum(tmp_path / "on" / "trajectory.tum")) == on.problem.n_frames
+    reference = read_tum(DATA / test / "reference" / "tagslam_trajectory.tum")
+    assert matched_on == matched_off == len(reference)
+    assert pos_on <= pos_off
+    assert angle_on <= 0.5
+    assert lm_on <= 0.01
 
 
 def test_paired_odometry_needs_one_message_per_frame(tmp_path: Path) -> None:

@@ -6,7 +6,9 @@ Variables (``gtsam.symbol``):
 - ``L(j)``: ``T_map_landmark`` of landmark ``j`` (Pose3);
 - ``P(4j+k)``: corner ``k`` of landmark ``j`` in map (Point3);
 - ``Q(4j+k)``: the same corner in the landmark frame (Point3);
-- ``S(j)``: the size of landmark ``j`` (double), only when it is unknown.
+- ``S(j)``: the size of landmark ``j`` (double), only when it is unknown;
+- ``V(i)``: the body-frame twist of ``base_link`` at frame ``i`` (6-vector: rad/s, then m/s),
+  only for the frames the motion prior links (:mod:`qrgraph.graph.motion`).
 
 Factors, measured to be the fastest all-C++ form (see ``docs/performance.md``, "Batch solve";
 the corner points ``P`` and ``Q`` stay: no GTSAM C++ factor projects a landmark-frame corner
@@ -21,7 +23,9 @@ slow):
 - per corner, ``ReferenceFrameFactorPoint3Pose3(Q, L, P)``: ``P = L.transformFrom(Q)``;
 - known size: a tight prior fixes ``Q`` on the square's corner; unknown size: a linear factor
   ``Q_k - S * c_k = 0`` with ``c_k`` the corners of the unit square;
-- ``BetweenFactorPose3`` odometry, landmark priors (full, translation or rotation), the anchor.
+- ``BetweenFactorPose3`` odometry, landmark priors (full, translation or rotation), the anchor;
+- with the motion prior, ``WnoaMotionFactorPose3`` (GTSAM's white-noise-on-acceleration
+  prior, C++) on ``X(i), V(i), X(i+1), V(i+1)`` for each pair of frames it links.
 """
 
 from __future__ import annotations
@@ -33,11 +37,13 @@ import gtsam
 import numpy as np
 import numpy.typing as npt
 
-from qrgraph.geometry import landmark_corners
+from qrgraph.geometry import invert_T, landmark_corners
 from qrgraph.graph.camera import calibration_kind, ideal_pixels
+from qrgraph.graph.motion import motion_pairs
 
 if TYPE_CHECKING:
     from qrgraph.graph.init import Initial
+    from qrgraph.graph.motion import MotionPrior
     from qrgraph.graph.observations import Problem
     from qrgraph.graph.selfcal import SelfCalSettings
     from qrgraph.types import CameraCalibration
@@ -73,6 +79,11 @@ def Q(j: int, k: int) -> int:
 def S(j: int) -> int:
     """Key of the size of landmark ``j``."""
     return int(gtsam.symbol("s", j))
+
+
+def V(i: int) -> int:
+    """Key of the velocity (body-frame twist) of frame ``i``."""
+    return int(gtsam.symbol("v", i))
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -210,6 +221,8 @@ def build_graph(
         )
     if problem.planar:
         _add_planar(problem, initial, graph, settings)
+    if problem.motion_prior is not None:
+        _add_motion(problem, problem.motion_prior, initial, graph, values)
     return Built(graph=graph, values=values, corner_factors=corner_factors, active=active)
 
 
@@ -302,3 +315,35 @@ def _add_planar(problem: Problem, initial: Initial, graph: Any, settings: GraphS
         yaw = float(np.arctan2(T[1, 0], T[0, 0]))
         level = gtsam.Pose3(gtsam.Rot3.Yaw(yaw), _point3([T[0, 3], T[1, 3], z0]))
         graph.add(gtsam.PriorFactorPose3(X(i), level, noise))
+
+
+def _add_motion(
+    problem: Problem,
+    prior: MotionPrior,
+    initial: Initial,
+    graph: Any,  # noqa: ANN401
+    values: Any,  # noqa: ANN401
+) -> None:
+    """The motion prior's factors, and each linked frame's velocity from its initial poses.
+
+    A frame's velocity starts at the twist of its step to the next frame (of the step from the
+    previous frame for the last frame of a run).
+    """
+    psd = prior.psd_diag()
+    pairs = motion_pairs(problem).tolist()
+    t_s = (problem.frame_stamps_ns - problem.frame_stamps_ns[0]) * 1e-9
+    T = initial.T_map_base
+    velocity: dict[int, F64] = {}
+    for i in pairs:
+        step = gtsam.Pose3.Logmap(pose3(invert_T(T[i]) @ T[i + 1])) / (t_s[i + 1] - t_s[i])
+        velocity[i] = step
+        velocity.setdefault(i + 1, step)
+        graph.add(
+            gtsam.WnoaMotionFactorPose3(
+                gtsam.StateData(X(i), V(i), float(t_s[i])),
+                gtsam.StateData(X(i + 1), V(i + 1), float(t_s[i + 1])),
+                psd,
+            )
+        )
+    for i, v in velocity.items():
+        values.insert(V(i), v)

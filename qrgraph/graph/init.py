@@ -22,6 +22,7 @@ import numpy.typing as npt
 from qrgraph.errors import GraphError
 from qrgraph.geometry import invert_T, landmark_corners, make_T
 from qrgraph.graph.camera import normalized_points
+from qrgraph.graph.motion import fill_uninitialized
 
 if TYPE_CHECKING:
     from qrgraph.graph.observations import Problem
@@ -449,7 +450,8 @@ def initialize(
     its ``sigma_px``-scaled allowance), i.e. whose corners are not the image of a square, is
     rejected. With odometry, frames are aligned chunk by chunk (:func:`_init_chunks`); the
     rest grows over the co-visibility graph (:func:`_grow`). ``sweeps`` optional
-    resection-intersection passes refine the result.
+    resection-intersection passes refine the result. With the motion prior, frames still
+    left out are placed in time between their neighbours (:func:`fill_uninitialized`).
     """
     sizes, notes = initial_sizes(problem)
     st = _State(problem, sizes)
@@ -464,7 +466,7 @@ def initialize(
         np.count_nonzero(st.active & (st.hyp_err_px[:, 1] < 2.0 * st.hyp_err_px[:, 0] + 0.5))
     )
     return Initial(
-        T_map_base=st.T_map_base,
+        T_map_base=fill_uninitialized(problem, st.T_map_base),
         T_map_landmark=st.T_map_landmark,
         size_m=st.sizes,
         rejected=tuple(rejected),

@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from qrgraph.errors import GraphError
+from qrgraph.graph.motion import motion_pairs
 
 if TYPE_CHECKING:
     from qrgraph.graph.observations import Problem
@@ -57,6 +58,8 @@ def diagnose(problem: Problem, rejected: tuple[int, ...] = ()) -> Diagnosis:
         uf.union(int(problem.det_frame[d]), n_f + int(problem.det_landmark[d]))
     for edge in problem.odometry:
         uf.union(edge.i, edge.j)
+    for i in motion_pairs(problem).tolist():
+        uf.union(i, i + 1)
     warnings: list[str] = []
     roots: dict[int, list[int]] = {}
     for node in range(n_f + n_l):

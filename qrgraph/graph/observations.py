@@ -28,6 +28,7 @@ from qrgraph.geometry import (
 if TYPE_CHECKING:
     from collections.abc import Iterable, Mapping
 
+    from qrgraph.graph.motion import MotionPrior
     from qrgraph.types import (
         CameraCalibration,
         Detection,
@@ -147,6 +148,8 @@ class Problem:
     - ``T_odom_base`` (F, 4, 4) or None: odometry poses interpolated at the frame stamps
       (NaN where the odometry does not cover a frame), used for initialization.
     - ``priors``: by landmark id; ``default_size_m`` initializes unknown sizes.
+    - ``motion_prior``: the constant-velocity prior between frames no odometry links
+      (:mod:`qrgraph.graph.motion`), or None.
     """
 
     frame_stamps_ns: I64
@@ -161,6 +164,7 @@ class Problem:
     default_size_m: float | None = None
     planar: bool = False
     warnings: tuple[str, ...] = ()
+    motion_prior: MotionPrior | None = None
 
     def __post_init__(self) -> None:
         d = len(self.detections)
@@ -361,14 +365,16 @@ def make_problem(
     camera_stamps_ns: Iterable[int] = (),
     planar: bool = False,
     warnings: Iterable[str] = (),
+    motion_prior: MotionPrior | None = None,
 ) -> Problem:
     """Collect detections, cameras, odometry (``T_odom_base``) and priors into a Problem.
 
     Every detection stamp gets a frame. ``camera_stamps_ns`` are the stamps of all camera
     frames read, detections or not: those without detections get a frame too when the
     odometry covers them (nothing else would constrain them; the others are counted in the
-    warnings). Detections of ignored ids are dropped; a landmark seen in one detection only
-    is kept and reported (it constrains nothing but itself).
+    warnings); with ``motion_prior``, also those it reaches (:meth:`MotionPrior.reached`).
+    Detections of ignored ids are dropped; a landmark seen in one detection only is kept and
+    reported (it constrains nothing but itself).
     """
     ignored = frozenset(ignore_ids)
     dets = tuple(d for d in detections if d.landmark_id not in ignored)
@@ -376,7 +382,10 @@ def make_problem(
         msg = "no detections to solve from (after dropping ignored ids)"
         raise GraphError(msg)
     notes = list(warnings)
-    extra = _odometry_covered(set(camera_stamps_ns) - {d.stamp_ns for d in dets}, odometry, notes)
+    blank = set(camera_stamps_ns) - {d.stamp_ns for d in dets}
+    extra = _odometry_covered(blank, odometry, notes if motion_prior is None else [])
+    if motion_prior is not None:
+        extra = motion_prior.reached(blank, [*(d.stamp_ns for d in dets), *extra], notes)
     stamps = [*(d.stamp_ns for d in dets), *extra]
     frame_stamps, frame_of = group_frames(stamps, frame_tolerance_ns)
     # One detection per (frame, camera, landmark): repeated detections keep the first.
@@ -401,8 +410,10 @@ def make_problem(
         edges = odometry_edges(T_odom_base, odometry_noise or OdometryNoise())
         uncovered = int(np.count_nonzero(~np.isfinite(T_odom_base[:, 0, 0])))
         if uncovered:
+            tied = "; the motion prior ties them to their neighbours" if motion_prior else ""
             notes.append(
                 f"{uncovered} of {len(frame_stamps)} frames lie outside the odometry's time span"
+                f"{tied}"
             )
     return Problem(
         frame_stamps_ns=frame_stamps,
@@ -417,6 +428,7 @@ def make_problem(
         default_size_m=default_size_m,
         planar=planar,
         warnings=tuple(notes),
+        motion_prior=motion_prior,
     )
 
 

@@ -89,8 +89,9 @@ _KEY_RE = re.compile(r"variable\s+(\d+)")
 def _describe_key(problem: Problem, key: int) -> str:
     sym = gtsam.Symbol(key)
     ch, index = chr(sym.chr()), int(sym.index())
-    if ch == "x" and index < problem.n_frames:
-        return f"the base pose of frame {index} (stamp {int(problem.frame_stamps_ns[index])})"
+    if ch in "xv" and index < problem.n_frames:
+        what = "base pose" if ch == "x" else "velocity (motion prior)"
+        return f"the {what} of frame {index} (stamp {int(problem.frame_stamps_ns[index])})"
     if ch in "lps" and ch != "p":
         return f"landmark {problem.landmark_ids[index]!r}"
     if ch in "pq":

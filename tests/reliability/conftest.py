@@ -48,10 +48,15 @@ def _inputs_are_never_modified() -> Iterator[None]:
 
 
 def write_tag_session(
-    out: Path, problem: Problem, truth: SyntheticTruth, detections: Sequence[Detection]
+    out: Path,
+    problem: Problem,
+    truth: SyntheticTruth,
+    detections: Sequence[Detection],
+    *,
+    odometry_span_ns: tuple[int, int] | None = None,
 ) -> tuple[Path, Path]:
     """A recording of ``detections`` as AprilTag detections, with the odometry of ``problem``
-    if it has any.
+    if it has any (only within ``odometry_span_ns``, first and last stamp, when given).
 
     Also writes a map with every landmark's size and the poses of those ``problem`` fixes.
     Returns the recording and the map.
@@ -64,6 +69,8 @@ def write_tag_session(
     odom = {}
     if problem.T_odom_base is not None:
         odom = dict(zip(problem.frame_stamps_ns.tolist(), problem.T_odom_base, strict=True))
+    if odometry_span_ns is not None:
+        odom = {t: T for t, T in odom.items() if odometry_span_ns[0] <= t <= odometry_span_ns[1]}
     path = out / "session.mcap"
     t0 = int(problem.frame_stamps_ns[0])
     with RecordingWriter(path) as writer:
