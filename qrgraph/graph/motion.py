@@ -7,10 +7,11 @@ white-noise-on-acceleration prior, ``WnoaMotionFactorPose3`` (added in
 Pose3 tangent order), so that at constant velocity ``T_map_base(t + dt) = T_map_base(t) @
 Exp(dt * V)``. Each linked pair of consecutive frames ``i``, ``j`` gets one factor holding
 
-    Log(T_map_base_i^-1 @ T_map_base_j) = dt * V(i)    and    V(j) = V(i)
+    xi = Log(T_map_base_i^-1 @ T_map_base_j) = dt * V(i)    and    J_r(xi)^-1 V(j) = V(i)
 
-with the covariance of white acceleration noise of power spectral density ``Q`` over the stamp
-interval ``dt``: ``[dt^3/3 Q, dt^2/2 Q; dt^2/2 Q, dt Q]``. Through the velocities, three
+(``J_r`` the right Jacobian of SE(3): the velocity carried along the step), with the
+covariance of white acceleration noise of power spectral density ``Q`` over the stamp interval
+``dt``: ``[dt^3/3 Q, dt^2/2 Q; dt^2/2 Q, dt Q]``. Through the velocities, three
 consecutive frames hold the motion ``i -> j`` to the motion before it scaled by the stamp
 intervals, with a noise that grows with ``dt``. A frame at the end of a linked run has one
 neighbour and gets the same two-frame factor: it continues the velocity of the frames before
