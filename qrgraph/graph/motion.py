@@ -82,13 +82,18 @@ class MotionPrior:
         return np.array([rot, rot, rot, trans, trans, trans])
 
     def reached(
-        self, blank_ns: Iterable[int], anchors_ns: Iterable[int], notes: list[str]
+        self,
+        blank_ns: Iterable[int],
+        anchors_ns: Iterable[int],
+        notes: list[str],
+        tolerance_ns: int = 0,
     ) -> list[int]:
         """The stamps of ``blank_ns`` within ``max_gap_s`` of one of ``anchors_ns``, sorted.
 
         ``blank_ns`` are camera frames without detections, ``anchors_ns`` the stamps of the
-        frames a detection or the odometry places; how many are placed by the prior alone and
-        how many are out of its reach is counted in ``notes``.
+        frames a detection or the odometry places; how many are placed by the prior alone (more
+        than ``tolerance_ns`` from an anchor, with which they would share a frame) and how many
+        are out of its reach is counted in ``notes``.
         """
         blank = np.array(sorted(set(blank_ns)), dtype=np.int64)
         anchors = np.array(sorted(set(anchors_ns)), dtype=np.int64)
@@ -99,7 +104,7 @@ class MotionPrior:
         later = anchors[np.minimum(after, anchors.size - 1)]
         nearest = np.minimum(np.abs(blank - before), np.abs(later - blank))
         near = nearest <= round(self.max_gap_s * 1e9)
-        alone = int(np.count_nonzero(near & (nearest > 0)))
+        alone = int(np.count_nonzero(near & (nearest > tolerance_ns)))
         if alone:
             notes.append(
                 f"{alone} camera frames have no detection and no odometry around them: the"

@@ -385,7 +385,8 @@ def make_problem(
     blank = set(camera_stamps_ns) - {d.stamp_ns for d in dets}
     extra = _odometry_covered(blank, odometry, notes if motion_prior is None else [])
     if motion_prior is not None:
-        extra = motion_prior.reached(blank, [*(d.stamp_ns for d in dets), *extra], notes)
+        anchors = [*(d.stamp_ns for d in dets), *extra]
+        extra = motion_prior.reached(blank, anchors, notes, frame_tolerance_ns)
     stamps = [*(d.stamp_ns for d in dets), *extra]
     frame_stamps, frame_of = group_frames(stamps, frame_tolerance_ns)
     # One detection per (frame, camera, landmark): repeated detections keep the first.

@@ -116,13 +116,16 @@ def test_the_prior_reaches_a_second_from_a_view_and_bridges_no_longer_gap() -> N
         replace(d, stamp_ns=d.stamp_ns + hour, landmark_id=str(int(d.landmark_id) + 100))
         for d in problem.detections[:20]
     ]
+    rig = int(problem.frame_stamps_ns[10]) + 500_000  # a second camera 0.5 ms after a view
     linked = make_problem(
         [*problem.detections, *far],
         problem.cameras,
         priors=problem.priors,
-        camera_stamps_ns=blank,
+        camera_stamps_ns=[*blank, rig],
         motion_prior=MotionPrior(),
     )
+    far_frames = len({d.stamp_ns for d in far})
+    assert linked.n_frames == problem.n_frames + far_frames + 3  # the rig shares frame 10
     assert set(blank[:3]) <= set(linked.frame_stamps_ns.tolist())
     assert blank[3] not in set(linked.frame_stamps_ns.tolist())
     assert (
