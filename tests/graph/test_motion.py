@@ -80,6 +80,42 @@ def test_a_constant_body_twist_costs_nothing_and_velocities_start_at_it() -> Non
     assert graph.at(motion[5]).error(built.values) > 1.0
 
 
+@pytest.mark.parametrize("scale", [0.5, 1.0, 3.0])
+def test_the_motion_factor_jacobians_match_numerical_derivatives(scale: float) -> None:
+    """GTSAM approximates the velocity row's derivative in the step by a series; at steps of
+    0.1-0.5 rad and 0.1-0.3 m (0.2 s at up to 2.4 rad/s) it is within 1e-4 of the numerical
+    one (measured: 1e-7 to 5e-5, relative)."""
+    rng = np.random.default_rng(7)
+    twist = np.array([0.2, -0.3, 0.8, 0.5, 0.1, 0.05]) * scale
+    T0 = gtsam.Pose3(gtsam.Rot3.Ypr(0.3, 0.1, -0.2), np.array([1.0, 2.0, 0.5]))
+    values = gtsam.Values()
+    values.insert(X(0), T0)
+    values.insert(X(1), T0.compose(gtsam.Pose3.Expmap(twist * 0.2 + rng.normal(0, 0.02, 6))))
+    values.insert(V(0), twist + rng.normal(0, 0.1, 6))
+    values.insert(V(1), twist + rng.normal(0, 0.1, 6))
+    factor = gtsam.WnoaMotionFactorPose3(
+        gtsam.StateData(X(0), V(0), 0.0), gtsam.StateData(X(1), V(1), 0.2), MotionPrior().psd_diag()
+    )
+    linear = factor.linearize(values)
+    keys = list(linear.keys())
+    assert keys == [X(0), V(0), X(1), V(1)]
+    A, _ = linear.jacobian()  # whitened, 12 x 24
+    numerical = np.empty_like(A)
+    eps = 1e-6
+    for column in range(24):
+        errors = []
+        for sign in (1.0, -1.0):
+            delta = gtsam.VectorValues()
+            for n, key in enumerate(keys):
+                step = np.zeros(6)
+                if n == column // 6:
+                    step[column % 6] = sign * eps
+                delta.insert(key, step)
+            errors.append(factor.whitenedError(values.retract(delta)))
+        numerical[:, column] = (errors[0] - errors[1]) / (2 * eps)
+    assert np.abs(A - numerical).max() <= 1e-4 * np.abs(numerical).max()
+
+
 def test_the_prior_links_pairs_without_odometry_and_one_odometry_step_either_side() -> None:
     problem, _ = synthetic_session(20, seed=3)
     assert len(problem.odometry) == 19
