@@ -93,7 +93,8 @@ def test_refine_interrupted_mid_solve_or_killed_leaves_no_half_written_file(
     timings = json.loads((first / "summary.json").read_text())["timings_s"]
     # early in the solve, counted back from the end of a whole run (writing is short); the
     # machine's load moves it, so the checks below hold wherever the signal lands
-    mid_solve_s = wall_s - 0.8 * timings["graph_s"]
+    solve_s = sum(timings.get(k, 0.0) for k in ("graph_s", "payload_pass_s", "odometry_pass_s"))
+    mid_solve_s = wall_s - 0.8 * solve_s
     before = _digests(first)
 
     # SIGINT (Ctrl-C) mid-solve: exit code 130, one line, no traceback, nothing half-written.
