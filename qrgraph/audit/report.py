@@ -236,6 +236,18 @@ def _data_items(document: dict[str, Any]) -> str:
         f"Rejected payloads: {len(data['rejected_payloads'])}; rejected detections:"
         f" {len(data['rejected_detections'])}; odometry jumps: {len(data['odometry_jumps'])}"
     )
+    odometry = data.get("odometry_calibration")
+    if odometry:
+        applied = ", ".join(odometry["applied"]) or "none (nothing significant)"
+        items.append(
+            f"Odometry against the refined trajectory: distances"
+            f" {100 * odometry['scale_error']:+.2f} %"
+            f" (sigma {100 * odometry['scale_error_sigma']:.2f}),"
+            f" turns {100 * odometry['yaw_scale_error']:+.2f} %"
+            f" (sigma {100 * odometry['yaw_scale_error_sigma']:.2f}), yaw drift"
+            f" {odometry['yaw_rate_bias_deg_s']:+.3f} deg/s"
+            f" (sigma {odometry['yaw_rate_bias_sigma_deg_s']:.3f}); taken out: {applied}"
+        )
     for cam, calib in data["calibration"].items():
         items.append(
             f"Camera {html.escape(cam)}: corner residual median centre"

@@ -494,6 +494,7 @@ def audit(
             if session.odometry is None
             else odometry_jumps(session.odometry, max_speed_m_s=settings.odometry_jump_m_s),
             "calibration": calibration,
+            "odometry_calibration": summary.get("odometry_calibration"),
             "warnings": summary["warnings"],
         },
         "residuals": _residual_stats(residuals),

@@ -271,6 +271,8 @@ def test_audit_flags_the_moved_label_and_only_it(audited: tuple[Path, dict[str, 
         assert key in document
     assert document["data_problems"]["damage"]["items"] == []
     assert document["data_problems"]["calibration"]["camera"]["suspect"] is False
+    odometry = document["data_problems"]["odometry_calibration"]  # the wheels read 1.5 % long
+    assert abs(odometry["scale_error"] - 0.015) <= 3 * odometry["scale_error_sigma"] + 0.002
 
 
 def test_audit_refuses_to_overwrite(audited: tuple[Path, dict[str, Any]]) -> None:

@@ -80,6 +80,16 @@ def make_report() -> str:
             "rejected_detections": [],
             "odometry_jumps": [],
             "calibration": {"camera": {"suspect": False}},
+            "odometry_calibration": {
+                "scale_error": 0.015,
+                "scale_error_sigma": 0.002,
+                "yaw_scale_error": -0.01,
+                "yaw_scale_error_sigma": 0.007,
+                "yaw_rate_bias_deg_s": 0.3,
+                "yaw_rate_bias_sigma_deg_s": 0.1,
+                "edges": 71,
+                "applied": ["scale"],
+            },
             "warnings": [],
         },
         "verdict": {"healthy": False, "reasons": ["landmark 7: moved"]},
@@ -96,6 +106,8 @@ def make_report() -> str:
 
 def test_report_is_self_contained_and_its_plots_decode() -> None:
     text = make_report()
+    assert "distances +1.50 % (sigma 0.20)" in text
+    assert "taken out: scale" in text
     assert "<script" not in text
     assert not re.search(r'(?:src|href)="(?!data:)', text)  # nothing to fetch
     images = re.findall(r'<img id="plot-([a-z-]+)"[^>]*src="data:image/png;base64,([^"]+)"', text)
