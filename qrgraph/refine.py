@@ -634,9 +634,15 @@ def _tightened(prior: Any) -> Any:  # noqa: ANN401
 
 
 def _odometry_noise(options: RefineOptions) -> Any:  # noqa: ANN401
-    """The odometry noise model of the options (the default where they say nothing)."""
+    """The odometry noise model the options set, or None when they set none.
+
+    None lets the odometry's own covariance decide where it is sane, else the default model
+    (:func:`~qrgraph.graph.observations.reported_variances`).
+    """
     from qrgraph.graph.observations import OdometryNoise  # noqa: PLC0415
 
+    if options.odom_sigma_m is None and options.odom_sigma_rad is None:
+        return None
     noise = OdometryNoise()
     for name, value in (
         ("translation_floor_m", options.odom_sigma_m),

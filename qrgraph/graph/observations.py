@@ -341,14 +341,63 @@ def interpolate_trajectory(trajectory: Trajectory, stamps_ns: I64) -> F64:
     return out
 
 
-def odometry_edges(T_odom_base: F64, noise: OdometryNoise) -> tuple[OdometryEdge, ...]:
-    """Edges between consecutive frames that both have an odometry pose."""
+COVARIANCE_UNKNOWN: Final = 1e3
+"""A reported variance this large means "not measured" (ROS drivers put 1e3 to 1e9 there)."""
+_MIN_SIGMA: Final = 1e-4
+"""Sigma floor (m, rad) of a step whose reported covariance did not grow."""
+
+
+def reported_variances(odometry: Trajectory, stamps_ns: I64, notes: list[str]) -> F64 | None:
+    """Variances (F, 3) of x, y and yaw that the odometry reports at ``stamps_ns``, if sane.
+
+    Dead reckoning's pose covariance grows along the session, and what it grows by over a
+    step is that step's noise. The covariance is used when its x, y and yaw variances are
+    finite, below :data:`COVARIANCE_UNKNOWN`, never shrink and grow in total; otherwise None,
+    and ``notes`` says why (a constant covariance is a configured guess, not a measurement).
+    Interpolated linearly in time; NaN outside the odometry's span.
+    """
+    if odometry.covariances is None:
+        return None
+    ros = np.diagonal(odometry.covariances, axis1=1, axis2=2)[:, [0, 1, 5]]  # x, y, yaw
+    why = ""
+    if not np.all(np.isfinite(ros)) or np.any(ros < 0) or np.any(ros >= COVARIANCE_UNKNOWN):
+        why = f"its x, y or yaw variance is negative, not finite or >= {COVARIANCE_UNKNOWN:g}"
+    elif np.any(np.diff(ros, axis=0) < -1e-12):
+        why = "its x, y or yaw variance shrinks somewhere (not dead reckoning)"
+    elif np.any(ros[-1] <= ros[0]):
+        why = "its x, y or yaw variance does not grow along the session"
+    if why:
+        notes.append(f"odometry covariance not used ({why}); the configured noise per step is used")
+        return None
+    t = odometry.stamps_ns.astype(np.float64)
+    out = np.column_stack(
+        [np.interp(stamps_ns.astype(np.float64), t, ros[:, k], np.nan, np.nan) for k in range(3)]
+    )
+    notes.append("odometry noise per step: the growth of the messages' covariance (x, y, yaw)")
+    return out
+
+
+def odometry_edges(
+    T_odom_base: F64, noise: OdometryNoise, variances: F64 | None = None
+) -> tuple[OdometryEdge, ...]:
+    """Edges between consecutive frames that both have an odometry pose.
+
+    With ``variances`` (F, 3) from :func:`reported_variances`, a step's x, y and yaw sigmas
+    are the square roots of what those grew by over it; z, roll and pitch, which 2D odometry
+    does not measure, keep ``noise``'s.
+    """
     edges: list[OdometryEdge] = []
     for i in range(T_odom_base.shape[0] - 1):
         if not (np.all(np.isfinite(T_odom_base[i])) and np.all(np.isfinite(T_odom_base[i + 1]))):
             continue
         T_bi_bj = invert_T(T_odom_base[i]) @ T_odom_base[i + 1]
-        edges.append(OdometryEdge(i, i + 1, T_bi_bj, noise.sigmas(T_bi_bj)))
+        sigmas = noise.sigmas(T_bi_bj)
+        if variances is not None and np.all(np.isfinite(variances[[i, i + 1]])):
+            grown = np.maximum(variances[i + 1] - variances[i], 0.0)
+            xy = math.sqrt(0.5 * float(grown[0] + grown[1]) + _MIN_SIGMA**2)
+            sigmas[2] = math.sqrt(float(grown[2]) + _MIN_SIGMA**2)  # tangent order: yaw
+            sigmas[3] = sigmas[4] = xy
+        edges.append(OdometryEdge(i, i + 1, T_bi_bj, sigmas))
     return tuple(edges)
 
 
@@ -410,7 +459,12 @@ def make_problem(
     edges: tuple[OdometryEdge, ...] = ()
     if odometry is not None:
         T_odom_base = interpolate_trajectory(odometry, frame_stamps)
-        edges = odometry_edges(T_odom_base, odometry_noise or OdometryNoise())
+        variances = (
+            None
+            if odometry_noise is not None
+            else reported_variances(odometry, frame_stamps, notes)
+        )
+        edges = odometry_edges(T_odom_base, odometry_noise or OdometryNoise(), variances)
         uncovered = int(np.count_nonzero(~np.isfinite(T_odom_base[:, 0, 0])))
         if uncovered:
             tied = "; the motion prior ties them to their neighbours" if motion_prior else ""

@@ -19,7 +19,7 @@ from qrgraph.audit.run import AuditOptions, audit
 from qrgraph.errors import GraphError
 from qrgraph.geometry import invert_T, rot_z
 from qrgraph.graph.build import GraphSettings
-from qrgraph.graph.observations import interpolate_trajectory
+from qrgraph.graph.observations import OdometryNoise, interpolate_trajectory
 from qrgraph.graph.selfcal import SelfCalSettings, calibration_document
 from qrgraph.graph.solve import SolveSettings, solve
 from qrgraph.graph.timeoffset import TimeOffsetSettings
@@ -123,7 +123,11 @@ def test_refine_extrinsics_moves_a_wrong_mount_back(fx_session: Path, tmp_path: 
     T_wrong[1, 3] += 0.03
     cameras = {"camera": replace(session.cameras["camera"], T_base_cam=T_wrong)}
     landmark_map = load_map(fx_session / "truth" / "landmarks.json")
-    problem, _ = make_session_problem(replace(session, cameras=cameras), landmark_map)
+    # The configured odometry noise, near the simulator's true noise: the covariance the
+    # simulator reports is twice as wide, and with it the mount's yaw is 2.6 sigma off.
+    problem, _ = make_session_problem(
+        replace(session, cameras=cameras), landmark_map, odometry_noise=OdometryNoise()
+    )
     selfcal = SelfCalSettings(intrinsics=False, extrinsics=True)
     solution = solve(problem, SolveSettings(graph=GraphSettings(selfcal=selfcal)))
     (estimate,) = solution.cameras
