@@ -451,6 +451,7 @@ def refine_opened(
     problem, solution, stated_problem, odometry_calibration = _solve_passes(
         problem, settings, timings
     )
+    solution = _with_weak_frames(problem, solution)
     t = time.perf_counter()
     summary = make_summary(problem, solution, rejected_payloads, timings, recording_path)
     summary["rejected_views"] = {
@@ -557,6 +558,24 @@ def _solve_passes(
         solution = solve(problem, settings, _initial_of(solution))
         timings["odometry_pass_s"] = time.perf_counter() - t
     return problem, _with_conflicts(solution, conflicts), stated_problem, odometry_calibration
+
+
+def _with_weak_frames(problem: Any, solution: Any) -> Any:  # noqa: ANN401
+    """``solution`` with a warning naming the frames whose every view is flip-prone."""
+    from qrgraph.graph.init import frames_seen_only_ambiguously  # noqa: PLC0415
+
+    weak = frames_seen_only_ambiguously(problem, solution.size_m)
+    if not weak.size:
+        return solution
+    stamps = ", ".join(str(int(problem.frame_stamps_ns[i])) for i in weak[:3])
+    note = (
+        f"{weak.size} of {problem.n_frames} frames see only codes whose two planar-pose"
+        " solutions (IPPE) fit their corners about equally (far away or seen head-on): their"
+        " own views hold their orientation, and so their position, weakly; odometry and the"
+        f" other frames hold them, and their errors can be larger (stamps {stamps}"
+        f"{', ...' if weak.size > 3 else ''})"
+    )
+    return replace(solution, warnings=(*solution.warnings, note))
 
 
 def _trusting_payloads(problem: Any, first: Any) -> tuple[Any, frozenset[str]]:  # noqa: ANN401

@@ -163,24 +163,52 @@ def ippe_square(xy: F64, size_m: F64) -> tuple[F64, F64]:
     return T, err
 
 
+def _normalized_corners(problem: Problem) -> tuple[F64, F64]:
+    """Undistorted normalized corners (D, 4, 2) of every detection, and its camera's f (D,) px."""
+    d = len(problem.detections)
+    xy, f_px = np.empty((d, 4, 2)), np.empty(d)
+    by_camera: dict[str, list[int]] = {}
+    for k, det in enumerate(problem.detections):
+        by_camera.setdefault(det.camera, []).append(k)
+    for name, ks in by_camera.items():
+        cal = problem.cameras[name].calibration
+        uv = np.concatenate([problem.detections[k].corners_px for k in ks])
+        xy[ks] = normalized_points(cal, uv).reshape(-1, 4, 2)
+        f_px[ks] = 0.5 * (cal.fx + cal.fy)
+    return xy, f_px
+
+
+def _ambiguous(hyp_err_px: F64) -> npt.NDArray[np.bool_]:
+    """Views whose second IPPE pose fits about as well as the first (flip-prone)."""
+    return hyp_err_px[:, 1] < 2.0 * hyp_err_px[:, 0] + 0.5
+
+
+def frames_seen_only_ambiguously(problem: Problem, size_m: F64) -> npt.NDArray[np.int64]:
+    """Frames whose every view is flip-prone (:func:`_ambiguous`: far or head-on codes).
+
+    Their own views leave the orientation, and through the lever arm the position, weakly
+    determined: the odometry and the other frames hold them. ``size_m`` (M,) are the sizes
+    of the landmarks.
+    """
+    xy, f_px = _normalized_corners(problem)
+    _, err = ippe_square(xy, size_m[problem.det_landmark])
+    weak = _ambiguous(err * f_px[:, None])
+    seen = np.zeros(problem.n_frames, dtype=bool)
+    strong = np.zeros(problem.n_frames, dtype=bool)
+    seen[problem.det_frame] = True
+    strong[problem.det_frame[~weak]] = True
+    return np.flatnonzero(seen & ~strong).astype(np.int64)
+
+
 class _State:
     def __init__(self, problem: Problem, sizes: F64) -> None:
         self.p = problem
         self.sizes = sizes
         d = len(problem.detections)
-        self.xy = np.empty((d, 4, 2))
-        self.f_px = np.empty(d)
         self.sigma = np.array([det.sigma_px for det in problem.detections])
         self.T_base_cam = {n: c.T_base_cam for n, c in problem.cameras.items()}
         self.T_cam_base = {n: invert_T(c.T_base_cam) for n, c in problem.cameras.items()}
-        by_camera: dict[str, list[int]] = {}
-        for k, det in enumerate(problem.detections):
-            by_camera.setdefault(det.camera, []).append(k)
-        for name, ks in by_camera.items():
-            cal = problem.cameras[name].calibration
-            uv = np.concatenate([problem.detections[k].corners_px for k in ks])
-            self.xy[ks] = normalized_points(cal, uv).reshape(-1, 4, 2)
-            self.f_px[ks] = 0.5 * (cal.fx + cal.fy)
+        self.xy, self.f_px = _normalized_corners(problem)
         self.hyp, err = ippe_square(self.xy, sizes[problem.det_landmark])
         self.hyp_err_px = err * self.f_px[:, None]
         # How unambiguous each view is: the worse IPPE hypothesis' error over the better one's.
@@ -462,9 +490,7 @@ def initialize(
     _grow(st)
     for _ in range(sweeps):
         _sweep(st, seeds)
-    ambiguous = int(
-        np.count_nonzero(st.active & (st.hyp_err_px[:, 1] < 2.0 * st.hyp_err_px[:, 0] + 0.5))
-    )
+    ambiguous = int(np.count_nonzero(st.active & _ambiguous(st.hyp_err_px)))
     return Initial(
         T_map_base=fill_uninitialized(problem, st.T_map_base),
         T_map_landmark=st.T_map_landmark,

@@ -261,6 +261,13 @@ def test_planar_flips_of_a_far_head_on_code_do_not_reach_the_solution(
     assert float(np.max(position)) < flip_m / 2
     steps = np.abs(np.diff(angles))
     assert float(np.max(steps)) < 0.2
+    # and the run says that every frame rests on flip-prone views only (120 of 120)
+    (weak,) = (
+        w
+        for w in json.loads((out / "summary.json").read_text())["warnings"]
+        if "two planar-pose solutions (IPPE)" in w
+    )
+    assert int(weak.split()[0]) == len(truth.T_map_base)
 
 
 def test_image_detection_counts_reach_summary_json_and_resume_from_the_cache(
