@@ -524,7 +524,7 @@ def _solve_passes(
        (:func:`_trusting_payloads`).
     2. With odometry, its systematic scale and turn errors are fitted to the solution
        (:mod:`qrgraph.graph.odomcal`) and, where significant, taken out of the edges for a
-       last solve.
+       last solve (whose marginals replace the previous pass's).
 
     Returns the final problem and solution, the first pass's problem when there was a second
     (None otherwise) and the odometry fit (None without odometry). Adds the passes' times to
@@ -537,9 +537,9 @@ def _solve_passes(
     from qrgraph.graph.solve import solve  # noqa: PLC0415
 
     two_passes = any(prior.robust for prior in problem.priors.values())
-    quick = replace(settings, marginals=False)  # for passes whose sigmas would go unused
     t = time.perf_counter()
-    solution = solve(problem, quick if two_passes or problem.odometry else settings)
+    # the payload check's sigmas would go unused
+    solution = solve(problem, replace(settings, marginals=False) if two_passes else settings)
     timings["graph_s"] = time.perf_counter() - t
     stated_problem = None
     conflicts: frozenset[str] = frozenset()
@@ -547,14 +547,14 @@ def _solve_passes(
         t = time.perf_counter()
         stated_problem = problem
         problem, conflicts = _trusting_payloads(problem, solution)
-        solution = solve(problem, quick if problem.odometry else settings, _initial_of(solution))
+        solution = solve(problem, settings, _initial_of(solution))
         timings["payload_pass_s"] = time.perf_counter() - t
     odometry_calibration = None
     if problem.odometry:
-        t = time.perf_counter()
         odometry_calibration = estimate_odometry_calibration(problem, solution.T_map_base)
-        if odometry_calibration is not None and odometry_calibration.applied:
-            problem = calibrated_problem(problem, odometry_calibration)
+    if odometry_calibration is not None and odometry_calibration.applied:
+        t = time.perf_counter()
+        problem = calibrated_problem(problem, odometry_calibration)
         solution = solve(problem, settings, _initial_of(solution))
         timings["odometry_pass_s"] = time.perf_counter() - t
     return problem, _with_conflicts(solution, conflicts), stated_problem, odometry_calibration
