@@ -32,6 +32,7 @@ from qrgraph.io.ros import (
     calibration_from_camera_info,
     decode_image,
     detections_from_apriltag,
+    odometry_from_cdr,
     pose_sample,
     read_pose_stream,
     transforms_from_tf,
@@ -624,3 +625,40 @@ def test_apriltag_errors_name_the_detection() -> None:
     header.stamp.nanosec = 2_000_000_000
     with pytest.raises(RecordingError, match=r"^/t: header.stamp.nanosec is 2000000000"):
         detections_from_apriltag(SimpleNamespace(header=header, detections=[]), "/t", "c")
+
+
+# --------------------------------------------------------------------------- odometry CDR
+
+TEST_22 = Path(__file__).parents[1] / "data" / "tagslam" / "test_22" / "session.mcap"
+
+
+def test_odometry_cdr_fast_path_equals_the_generic_decoder() -> None:
+    recording = open_recording(TEST_22)  # a real T265's nav_msgs/Odometry, written by ROS
+    fast = [odometry_from_cdr(m.data) for m in recording.raw_messages(["/odom"])]
+    slow = [pose_sample(m.message, m.msg_type, "/odom") for m in recording.messages(["/odom"])]
+    assert len(fast) == len(slow) == 115
+    for a, b in zip(fast, slow, strict=True):
+        assert a is not None
+        assert (a.stamp_ns, a.frame_id, a.child_frame_id) == (
+            b.stamp_ns,
+            b.frame_id,
+            b.child_frame_id,
+        )
+        assert np.array_equal(a.position_xyz, b.position_xyz)
+        assert np.allclose(a.orientation_xyzw, b.orientation_xyzw, rtol=0, atol=1e-15)
+        assert b.covariance is not None
+        assert np.array_equal(a.covariance, b.covariance)
+
+
+@settings(max_examples=300, deadline=None)
+@given(cut=st.integers(0, 500), flip=st.integers(0, 500), value=st.integers(0, 255))
+def test_damaged_odometry_cdr_gives_a_sample_or_none(cut: int, flip: int, value: int) -> None:
+    data = bytearray(next(iter(open_recording(TEST_22).raw_messages(["/odom"]))).data)
+    if flip < len(data):
+        data[flip] = value
+    sample = odometry_from_cdr(bytes(data[: len(data) - cut]))
+    if sample is not None:  # what it returns is a valid pose
+        assert np.all(np.isfinite(sample.position_xyz))
+        assert np.linalg.norm(sample.orientation_xyzw) == pytest.approx(1.0)
+        assert sample.covariance is not None
+        assert np.all(np.isfinite(sample.covariance))
