@@ -6,6 +6,7 @@ Each converter takes the object ``mcap_ros2`` decoded and the topic it came from
 
 from __future__ import annotations
 
+import math
 import struct
 from typing import TYPE_CHECKING, Any, Final, NamedTuple
 
@@ -454,8 +455,11 @@ def odometry_from_cdr(data: bytes) -> PoseSample | None:
         return None
     values = np.frombuffer(data, dtype=f"{order}f8", count=43, offset=pos).astype(np.float64)
     quat = values[3:7]
-    norm = float(np.linalg.norm(quat))
-    if not (np.all(np.isfinite(values)) and norm > 1e-9):
+    if not np.all(np.isfinite(values)):
+        return None
+    with np.errstate(over="ignore"):
+        norm = float(np.linalg.norm(quat))
+    if not (math.isfinite(norm) and norm > 1e-9):
         return None
     return PoseSample(
         stamp_ns=int(sec) * 1_000_000_000 + int(nanosec),
