@@ -534,9 +534,13 @@ def _add_solve_arguments(parser: argparse.ArgumentParser) -> None:
     )
     motion.add_argument(
         "--motion-prior",
-        action="store_true",
-        help="tie frames without odometry to their neighbours at constant velocity; frames "
-        "with neither detections nor odometry then get a pose too",
+        nargs="?",
+        choices=("auto", "on", "off"),
+        const="on",
+        default="auto",
+        help="tie frames no odometry links to their neighbours at constant velocity (frames "
+        "with neither detections nor odometry then get a pose too): on, off, or auto (the "
+        "default: on when the session has odometry, for the frames outside its span)",
     )
     motion.add_argument(
         "--motion-accel-psd",
@@ -609,12 +613,13 @@ def _refine_options(args: argparse.Namespace) -> Any:  # noqa: ANN401
         force=args.force,
         write_mcap=not args.no_mcap,
         motion_prior=_motion_prior(args),
+        motion_prior_mode=args.motion_prior,
         **_self_calibration(args),
     )
 
 
 def _motion_prior(args: argparse.Namespace) -> Any:  # noqa: ANN401
-    """The MotionPrior of ``--motion-prior`` and its noise options, or None."""
+    """The MotionPrior of the noise options, or None for the defaults."""
     from qrgraph.graph.motion import MotionPrior  # noqa: PLC0415
 
     noise = {
@@ -625,12 +630,10 @@ def _motion_prior(args: argparse.Namespace) -> Any:  # noqa: ANN401
         )
         if value is not None
     }
-    if not args.motion_prior:
-        if noise:
-            msg = "--motion-accel-psd and --motion-angular-accel-psd need --motion-prior"
-            raise GraphError(msg)
-        return None
-    return MotionPrior(**noise)
+    if noise and args.motion_prior == "off":
+        msg = "--motion-accel-psd and --motion-angular-accel-psd contradict --motion-prior off"
+        raise GraphError(msg)
+    return MotionPrior(**noise) if noise else None
 
 
 def _add_refine(sub: Subparsers) -> None:

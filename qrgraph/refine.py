@@ -68,7 +68,12 @@ class RefineOptions:
     time_offset: TimeOffsetSettings | None = None
     """``--estimate-time-offset`` and its search; None: image stamps taken as they are."""
     motion_prior: MotionPrior | None = None
-    """``--motion-prior`` and its noise (:mod:`qrgraph.graph.motion`); None: off."""
+    """The motion prior's noise (:mod:`qrgraph.graph.motion`); None: the defaults."""
+    motion_prior_mode: str = "auto"
+    """``--motion-prior``: ``on`` between every pair of frames no odometry links, ``off``, or
+    ``auto``: on when the session has odometry, so that only frames outside its span (or a
+    pair it skips) are tied by the prior; off without odometry, where the prior would tie
+    every frame (it is a trade there: ``docs/accuracy.md``, "Motion prior")."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -428,7 +433,7 @@ def refine_opened(
             odometry_noise=_odometry_noise(options),
             prior_settings=PAYLOAD_CHECK_PRIORS,
             warnings=[*layout.warnings, *recording.warnings],
-            motion_prior=options.motion_prior,
+            motion_prior=_motion_prior(options, s),
         )
 
     problem, rejected_payloads = problem_of(session)
@@ -473,10 +478,26 @@ def refine_opened(
     )
 
 
+def _motion_prior(options: RefineOptions, session: SessionData) -> MotionPrior | None:
+    """The motion prior that ``options.motion_prior_mode`` asks for in ``session``."""
+    from qrgraph.graph.motion import MotionPrior  # noqa: PLC0415
+
+    mode = options.motion_prior_mode
+    if mode == "on" or (mode == "auto" and session.odometry is not None):
+        return options.motion_prior or MotionPrior()
+    return None
+
+
 def _check_options(options: RefineOptions) -> None:
     """Refuse option values the CLI's choices would have refused."""
     if options.loss not in ("huber", "cauchy", "none"):
         msg = f"unknown loss {options.loss!r}; expected 'huber', 'cauchy' or 'none'"
+        raise GraphError(msg)
+    if options.motion_prior_mode not in ("auto", "on", "off"):
+        msg = (
+            f"unknown motion prior mode {options.motion_prior_mode!r}; expected 'auto', 'on'"
+            " or 'off'"
+        )
         raise GraphError(msg)
     if options.odom_association not in ("interpolate", "paired"):
         msg = (

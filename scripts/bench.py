@@ -507,7 +507,10 @@ def _case_motion(session: str, prior: str) -> dict[str, float]:
 
         with tempfile.TemporaryDirectory() as tmp:
             options = RefineOptions(
-                map_path=TAGSLAM / session / "map.json", write_mcap=False, motion_prior=motion
+                map_path=TAGSLAM / session / "map.json",
+                write_mcap=False,
+                motion_prior=motion,
+                motion_prior_mode="off" if motion is None else "on",
             )
             result = refine(TAGSLAM / session / "session.mcap", Path(tmp), options)
         t, iterations = result.summary["timings_s"], result.summary["solver"]["iterations"]

@@ -11,7 +11,6 @@ import pytest
 
 from qrgraph.errors import OutputError, RecordingError
 from qrgraph.geometry import quat_xyzw_to_matrix
-from qrgraph.graph.motion import MotionPrior
 from qrgraph.graph.observations import interpolate_trajectory
 from qrgraph.io.recording import open_recording
 from qrgraph.io.tum import read_tum
@@ -121,7 +120,7 @@ def test_tagslam_1_with_the_motion_prior_places_nearby_frames_and_matches_as_wel
     off = refine(DATA / test / "session.mcap", tmp_path / "off", options)
     pos_off, _, _, matched_off = _compare(test, tmp_path / "off")
     on = refine(
-        DATA / test / "session.mcap", tmp_path / "on", replace(options, motion_prior=MotionPrior())
+        DATA / test / "session.mcap", tmp_path / "on", replace(options, motion_prior_mode="on")
     )
     pos_on, angle_on, lm_on, matched_on = _compare(test, tmp_path / "on")
     unposed = _count(off.summary["warnings"], "nothing constrains them, so they get no pose")

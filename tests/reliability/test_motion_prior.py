@@ -55,7 +55,7 @@ def test_frames_outside_the_odometry_are_placed_by_the_motion_prior_and_counted(
     blank = 2 * BLANK
     outside = FRAMES - (ODOM_TO - ODOM_FROM + 1)
 
-    off = _refine(recording, map_path, tmp_path / "off")
+    off = _refine(recording, map_path, tmp_path / "off", "--motion-prior", "off")
     assert off["counts"] == {**off["counts"], "frames": FRAMES - blank, "motion_prior_edges": 0}  # type: ignore[dict-item]
     unposed = (
         f"{blank} camera frames have no detection and no odometry around them: nothing"
@@ -89,6 +89,9 @@ def test_frames_outside_the_odometry_are_placed_by_the_motion_prior_and_counted(
     # by 0.05 rad, which constant velocity does not follow).
     assert float(np.max(errors[ends])) <= 0.15
     assert float(np.median(np.delete(errors, ends))) <= 0.01
+    # with odometry in the session, the default ("auto") is the prior, for what it lacks
+    default = _refine(recording, map_path, tmp_path / "default")
+    assert default["counts"] == counts
 
 
 def test_motion_prior_options_are_checked(
@@ -98,9 +101,9 @@ def test_motion_prior_options_are_checked(
 ) -> None:
     recording, map_path, _, _ = _late_odometry_session(tmp_path, tag_session)
     base = ["refine", str(recording), "--map", str(map_path), "--out", str(tmp_path / "out")]
-    assert main([*base, "--motion-accel-psd", "0.1"]) == 1
+    assert main([*base, "--motion-prior", "off", "--motion-accel-psd", "0.1"]) == 1
     err = capsys.readouterr().err
-    assert "--motion-accel-psd and --motion-angular-accel-psd need --motion-prior" in err
+    assert "--motion-accel-psd and --motion-angular-accel-psd contradict --motion-prior off" in err
     assert main([*base, "--motion-prior", "--motion-angular-accel-psd", "0"]) == 1
     err = capsys.readouterr().err
     assert "angular_accel_psd_rad2_s3 must be a positive number, found 0.0" in err
