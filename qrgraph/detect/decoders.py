@@ -7,13 +7,23 @@ threshold (about 0.7 ms), keeping every code either pass found. On rendered fram
 the 8 codes that only the second pass reads were in a frame where the first had such an
 unread symbol, and 13-37% of frames needed the second pass. The two passes also
 cross-check each other (the detector rejects a symbol they read differently), now only in
-those frames. ``all`` always runs both zxing-cpp passes and adds a ZBar pass (the founding
-paper's decoder, about 30 ms per frame) for the last few percent of small or oblique
-codes. ZBar needs the system library libzbar0; where it is missing, :func:`zbar_problem`
-says how to install it, ``zbar`` raises and ``all`` runs without it, with a warning.
+those frames.
 
-Polygons are returned as the library gives them; putting corners into the TL, TR, BR, BL
-order of ``docs/conventions.md`` is the detector's job, not this module's.
+In the same frames a third pass, :func:`decode_located`, reads again around every located
+but unread symbol that lies outside the codes found: zxing-cpp keeps only the 256 most
+square-looking triplets of finder patterns in a frame, so an oblique code's triplet loses
+to triplets made of other codes' patterns, and most obliquely seen codes it misses are read
+once the codes found are painted out, the frame is cropped around the unread symbol and
+the crop is squashed along its longer axis so that the symbol looks square again (the
+unread symbol's outline gives that axis). ``all`` always runs the zxing-cpp passes and
+adds a ZBar pass (the founding paper's decoder, about 30 ms per frame) for the last few
+percent of small or oblique codes. ZBar needs the system library libzbar0; where it is
+missing, :func:`zbar_problem` says how to install it, ``zbar`` raises and ``all`` runs
+without it, with a warning.
+
+Polygons are returned as the library gives them (for the third pass, mapped back to the
+frame's pixels); putting corners into the TL, TR, BR, BL order of ``docs/conventions.md``
+is the detector's job, not this module's.
 """
 
 from __future__ import annotations
@@ -121,11 +131,14 @@ def decode_zxing(gray: npt.NDArray[np.uint8], *, fixed_threshold: bool = False) 
 
 def _read_zxing(
     gray: npt.NDArray[np.uint8], *, fixed_threshold: bool = False
-) -> tuple[list[RawCode], int]:
-    """:func:`decode_zxing`'s codes, and how many symbols zxing-cpp located but could not read.
+) -> tuple[list[RawCode], list[npt.NDArray[np.float64]]]:
+    """:func:`decode_zxing`'s codes, and the outlines (4, 2) of symbols located but not read.
 
-    The count comes from the same pass (``return_errors``, at no extra cost): a symbol whose
-    finder patterns were found but whose data failed its checks.
+    The unread symbols come from the same pass (``return_errors``, at no extra cost): a
+    symbol whose finder patterns were found but whose data failed its checks. Most are a
+    single finder pattern that zxing-cpp tried as a Micro QR code; rectangular rMQR
+    attempts are counted too, with an empty outline, since their shape says nothing about
+    a square symbol's.
     """
     import zxingcpp  # noqa: PLC0415 (heavy import, only where zxing-cpp is used)
 
@@ -142,13 +155,14 @@ def _read_zxing(
         return_errors=True,
     )
     out = []
-    unread = 0
+    unread = []
     for code in found:
-        if not code.valid:
-            unread += 1
-            continue
         p = code.position
         corners = (p.top_left, p.top_right, p.bottom_right, p.bottom_left)
+        if not code.valid:
+            rectangular = code.format == zxingcpp.BarcodeFormat.RMQRCode
+            unread.append(np.array([] if rectangular else [(c.x, c.y) for c in corners], float))
+            continue
         version = str(code.extra.get("Version", "")) if isinstance(code.extra, dict) else ""
         out.append(
             RawCode(
@@ -178,6 +192,147 @@ def merge_codes(first: list[RawCode], second: list[RawCode]) -> list[RawCode]:
     return [*first, *extra]
 
 
+LOCATED_CROP_SIZES: Final = 3.0
+"""The third pass crops this many unread outline sizes around each unread symbol's centre."""
+LOCATED_GROUP_SIZES: Final = 3.0
+"""Unread symbols closer than this many outline sizes share one crop."""
+MASK_GROWTH: Final = 1.15
+"""A code found is painted out over its outline scaled by this about its centre (quiet zone)."""
+MIN_CROP_PX: Final = 16
+"""A crop narrower than this (px) around unread symbols is not read."""
+MIN_SQUASH: Final = 1.15
+MAX_SQUASH: Final = 2.5
+"""An unread outline longer than ``MIN_SQUASH`` times its width has its crop squashed by
+that ratio along its longer axis, at most by ``MAX_SQUASH``; rounder ones are read as they
+are."""
+
+
+def _inside(point: npt.NDArray[np.float64], polygon_px: npt.NDArray[np.float64]) -> bool:
+    contour = np.asarray(polygon_px, dtype=np.float32).reshape(-1, 1, 2)
+    return cv2.pointPolygonTest(contour, (float(point[0]), float(point[1])), measureDist=False) >= 0
+
+
+def _outline_size(outline: npt.NDArray[np.float64]) -> float:
+    return float(np.ptp(outline, axis=0).max())
+
+
+def _groups(outlines: list[npt.NDArray[np.float64]]) -> list[list[npt.NDArray[np.float64]]]:
+    """Unread outlines grouped greedily: each joins the first group whose first is near."""
+    groups: list[list[npt.NDArray[np.float64]]] = []
+    for outline in outlines:
+        centre = outline.mean(axis=0)
+        for group in groups:
+            reach = LOCATED_GROUP_SIZES * max(_outline_size(outline), _outline_size(group[0]))
+            if np.hypot(*(group[0].mean(axis=0) - centre)) < reach:
+                group.append(outline)
+                break
+        else:
+            groups.append([outline])
+    return groups
+
+
+def _squash(group: list[npt.NDArray[np.float64]]) -> npt.NDArray[np.float64] | None:
+    """The 2x2 map that makes the group's median-elongated outline square, or None if round.
+
+    The outline's edges from its first corner span a parallelogram; its longer principal
+    axis is shrunk to the shorter one (ratio at most :data:`MAX_SQUASH`), so the crop loses
+    no resolution across the foreshortened axis. The map is symmetric positive definite:
+    it never mirrors.
+    """
+    squashes = []
+    for outline in group:
+        edges = np.column_stack([outline[1] - outline[0], outline[3] - outline[0]])
+        axes, spans, _ = np.linalg.svd(edges)
+        ratio = spans[0] / spans[1] if spans[1] > 1e-9 else MAX_SQUASH
+        squashes.append((min(float(ratio), MAX_SQUASH), axes))
+    squashes.sort(key=lambda squash: squash[0])
+    ratio, axes = squashes[len(squashes) // 2]
+    if ratio < MIN_SQUASH:
+        return None
+    return np.asarray(axes @ np.diag([1.0 / ratio, 1.0]) @ axes.T, dtype=np.float64)
+
+
+def _masked_crop(
+    gray: npt.NDArray[np.uint8], group: list[npt.NDArray[np.float64]], codes: list[RawCode]
+) -> tuple[npt.NDArray[np.uint8], tuple[int, int]] | None:
+    """The frame around a group of unread outlines with ``codes`` painted out, and its origin.
+
+    The crop reaches :data:`LOCATED_CROP_SIZES` outline sizes from each outline's centre;
+    None when it is too small to hold a symbol.
+    """
+    height, width = gray.shape
+    centres = np.array([o.mean(axis=0) for o in group])
+    reach = LOCATED_CROP_SIZES * np.array([[_outline_size(o)] for o in group])
+    u0, v0 = np.clip(np.floor((centres - reach).min(axis=0)), 0, None).astype(int).tolist()
+    u1, v1 = np.ceil((centres + reach).max(axis=0)).astype(int).tolist()
+    u1, v1 = min(u1, width), min(v1, height)
+    if min(u1 - u0, v1 - v0) < MIN_CROP_PX:
+        return None
+    crop = gray[v0:v1, u0:u1].copy()
+    for code in codes:
+        centre = code.polygon_px.mean(axis=0)
+        grown = centre + MASK_GROWTH * (code.polygon_px - centre) - (u0, v0)
+        cv2.fillConvexPoly(crop, np.round(grown).astype(np.int32), 255)
+    return crop, (u0, v0)
+
+
+def _squashed(
+    crop: npt.NDArray[np.uint8], squash: npt.NDArray[np.float64]
+) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.float64]]:
+    """``crop`` mapped by the 2x2 ``squash`` (bilinear), and the 2x3 map back to the crop."""
+    h, w = crop.shape
+    box = np.array([[0, 0], [w, 0], [w, h], [0, h]], dtype=np.float64) @ squash.T
+    shift = -box.min(axis=0)
+    size = np.ceil(box.max(axis=0) + shift).astype(int).tolist()
+    to_read = np.hstack([squash, shift[:, None]])
+    image = cv2.warpAffine(
+        crop, to_read, (size[0], size[1]), flags=cv2.INTER_LINEAR, borderValue=255
+    )
+    back = np.linalg.inv(np.vstack([to_read, [0.0, 0.0, 1.0]]))[:2]
+    return np.asarray(image, dtype=np.uint8), np.asarray(back, dtype=np.float64)
+
+
+def decode_located(
+    gray: npt.NDArray[np.uint8],
+    codes: list[RawCode],
+    unread: list[npt.NDArray[np.float64]],
+) -> list[RawCode]:
+    """Codes read around the ``unread`` symbols (outlines, pixels) that no code covers.
+
+    ``codes`` are those already found. Each group of nearby unread symbols (:func:`_groups`)
+    gets one crop with every code found so far painted out (:func:`_masked_crop`), squashed
+    by :func:`_squash`, and read by zxing-cpp's local-average pass; the outlines of the
+    codes it reads are mapped back to the frame's pixels. A group whose symbols all lie in
+    a code an earlier group's crop read is skipped.
+    """
+    found = list(codes)
+    out: list[RawCode] = []
+    usable = [o for o in unread if len(o) and _outline_size(o) > 0]
+    for group in _groups([o for o in usable if not _covered(o, found)]):
+        if all(_covered(o, out) for o in group):
+            continue
+        cropped = _masked_crop(gray, group, found)
+        if cropped is None:
+            continue
+        crop, origin = cropped
+        squash = _squash(group)
+        back = np.hstack([np.eye(2), np.zeros((2, 1))])
+        if squash is not None:
+            crop, back = _squashed(crop, squash)
+        for code in _read_zxing(crop)[0]:
+            polygon = code.polygon_px @ back[:, :2].T + back[:, 2] + origin
+            mapped = code._replace(polygon_px=polygon)
+            if not any(_same_code(c, mapped) for c in found):
+                found.append(mapped)
+                out.append(mapped)
+    return out
+
+
+def _covered(outline: npt.NDArray[np.float64], codes: list[RawCode]) -> bool:
+    """Whether the centre of an unread outline lies inside one of ``codes``."""
+    return any(_inside(outline.mean(axis=0), c.polygon_px) for c in codes)
+
+
 def disagreements(first: list[RawCode], second: list[RawCode]) -> list[tuple[RawCode, RawCode]]:
     """Pairs of codes found at the same place by two decoders with different payloads."""
     return [(a, b) for a in first for b in second if _same_code(a, b) and a.payload != b.payload]
@@ -197,11 +352,12 @@ def decode_passes(
         msg = f"unknown decoder {decoder!r}; expected one of {list(DECODERS)}"
         raise QrgraphError(msg)
     first, unread = _read_zxing(gray)
-    if decoder == "auto" and unread == 0:
+    if decoder == "auto" and not unread:
         # every symbol the first pass located was read; the second binarizer then rarely
         # adds a code (docs/accuracy.md, "Decoders on rendered frames")
         return [first]
     passes = [first, decode_zxing(gray, fixed_threshold=True)]
+    passes.append(decode_located(gray, merge_codes(*passes), unread))
     if decoder == "all":
         if zbar_problem() is None:
             passes.append(decode_zbar(gray))

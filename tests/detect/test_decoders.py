@@ -1,7 +1,8 @@
-"""zxing-cpp, ZBar and OpenCV decoders on zxing's real QR photographs."""
+"""zxing-cpp, ZBar and OpenCV decoders on zxing's real QR photographs and rendered frames."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import cv2
@@ -16,8 +17,10 @@ from qrgraph.detect.decoders import (
     decode_zxing,
     zbar_problem,
 )
+from qrgraph.detect.detector import detect_frame
+from qrgraph.geometry import make_T, rot_z
 
-from .conftest import Code, code_pose, render_frame
+from .conftest import FACING, Code, code_pose, render_frame
 
 PHOTOS = Path(__file__).parents[1] / "data" / "qr_photos"
 
@@ -76,7 +79,7 @@ def test_zxing_decodes_real_photos(folder: str, at_least: int) -> None:
 def test_merged_passes_keep_each_symbol_once() -> None:
     gray = cv2.imread(str(PHOTOS / "multi-qrcode-1" / "1.png"), cv2.IMREAD_GRAYSCALE)
     passes = decode_passes(gray, "all")
-    assert len(passes) == 3  # zxing-cpp twice (two binarizers), then ZBar
+    assert len(passes) == 4  # zxing-cpp twice (two binarizers), around unread symbols, ZBar
     merged = decode(gray, "all")
     assert len(merged) == max(len(found) for found in passes) == 4
     assert len({code.payload for code in merged}) == 4
@@ -103,10 +106,55 @@ def test_auto_runs_the_second_binarizer_only_for_an_unread_symbol() -> None:
     passes = decode_passes(frame.image, "auto")
     assert [len(found) for found in passes] == [1]
     assert decode(frame.image, "auto")[0].payload == b"LM-12"
-    assert len(decode_passes(frame.image, "all")) == 3  # 'all' always runs every pass
+    assert len(decode_passes(frame.image, "all")) == 4  # 'all' always runs every pass
     outline = frame.views[0].corners_px
     damaged = [_damaged(frame.image, outline, f) for f in (0.3, 0.35, 0.4, 0.45)]
     unread = [d for d in damaged if not decode_zxing(d)]
     assert unread, "no damage made the code unreadable"
-    # the data is destroyed, the finder patterns are not: zxing-cpp locates the symbol
-    assert any(len(decode_passes(d, "auto")) == 2 for d in unread)
+    # the data is destroyed, the finder patterns are not: zxing-cpp locates the symbol, and
+    # the fixed threshold and the read around the unread symbol run (and find nothing)
+    assert any([len(found) for found in decode_passes(d, "auto")] == [0, 0, 0] for d in unread)
+
+
+def _tilted(angle_deg: float, axis_deg: float, roll_deg: float, t: tuple[float, ...]) -> np.ndarray:
+    """T_cam_landmark of a code facing the camera, turned by ``roll_deg`` about its normal
+    and tilted by ``angle_deg`` about the image-plane axis at ``axis_deg`` from x."""
+    axis = math.radians(axis_deg)
+    rotvec = np.array([math.cos(axis), math.sin(axis), 0.0]) * math.radians(angle_deg)
+    tilt, _ = cv2.Rodrigues(rotvec)
+    return make_T(tilt @ FACING @ rot_z(math.radians(roll_deg)), t)
+
+
+def _payload(landmark_id: int, x: float, y: float) -> str:
+    return f'{{"id":{landmark_id},"x":{x},"y":{y},"z":0.8,"yaw":90,"size":0.15}}'
+
+
+def test_an_oblique_code_among_others_is_read_around_its_unread_finder_patterns() -> None:
+    """zxing-cpp reads an oblique code alone but not beside three others (their finder
+    patterns make squarer triplets than its own); the pass around the unread symbols reads
+    it, and the detector puts its corners at the truth, in TL, TR, BR, BL order."""
+    oblique = Code(_payload(1000, 13.89, 4.84), 0.15, _tilted(57, 229, 282, (0.0, 0.014, 0.4)))
+    others = [
+        Code(_payload(i, x, y), 0.15, code_pose(roll_deg=roll, yaw_deg=yaw, t=(u, v, 0.85)))
+        for i, x, y, roll, yaw, u, v in (
+            (2000, 13.12, 4.06, 23, 12, -0.34, -0.22),
+            (2001, 2.91, 4.4, -1, -18, 0.34, -0.22),
+            (2002, 3.49, 16.68, 176, 18, -0.34, 0.22),
+        )
+    ]
+    alone = render_frame([oblique], seed=0, width=640, height=480)
+    assert [c.payload for c in decode_passes(alone.image, "auto")[0]] == [oblique.payload.encode()]
+    frame = render_frame([oblique, *others], seed=0, width=640, height=480)
+    view = frame.views[0]
+    assert view.px_per_module >= 3.0
+    assert 50.0 < view.view_angle_deg < 60.0
+    first, fixed, located = decode_passes(frame.image, "auto")
+    want = oblique.payload.encode()
+    assert {c.payload for c in first} == {c.payload.encode() for c in others}
+    assert want not in {c.payload for c in fixed}
+    assert [c.payload for c in located] == [want]
+    result = detect_frame(frame.image, stamp_ns=0, camera="c", calibration=frame.calibration)
+    found = [d for d in result.detections if d.payload == want]
+    assert len(found) == 1
+    # corner k against true corner k: a wrong order would be off by the symbol's size
+    assert np.linalg.norm(found[0].corners_px - view.corners_px, axis=1).max() < 0.25
