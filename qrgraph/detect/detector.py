@@ -105,7 +105,14 @@ U8 = npt.NDArray[np.uint8]
 
 QR_FAMILY: Final = "qr"
 BORDER_MARGIN_PX: Final = 1.0
-"""A corner closer than this to the image edge means the symbol may be cut off."""
+"""A corner closer than this to the image edge means the symbol may be cut off, unless
+both edges meeting at it leave that image edge steeply (:data:`MIN_BORDER_EDGE_ANGLE_DEG`)."""
+MIN_BORDER_EDGE_ANGLE_DEG: Final = 15.0
+"""A corner inside the image but within :data:`BORDER_MARGIN_PX` of its edge is kept when
+both symbol edges meeting at it cross that image edge at this angle or more. An edge that
+runs along the image edge has the light side of its transition cut off, and its fit moves
+inward by up to 0.6 px while its scatter (so ``sigma_px``) stays small; edges at 15 degrees
+or more kept such corners within 0.08 px on rendered views (``docs/accuracy.md``)."""
 DECODER_OUTLINE_SLACK_PX: Final = 3.0
 """How far outside the image a decoder's (unrefined) outline corner may lie."""
 MIN_ANGLE_DEG: Final = 30.0
@@ -267,10 +274,12 @@ def check_views(corners_px: F64, shape: tuple[int, int]) -> list[tuple[str, str]
     ``corners_px`` (N, 4, 2) are the corners TL, TR, BR, BL of N views in an image of
     ``shape`` (H, W). The reasons are the detector's (:data:`QUAD_REASONS`), checked in its
     order: not convex, too small (an edge under :data:`MIN_EDGE_PX`), too oblique (an interior
-    angle under :data:`MIN_ANGLE_DEG`), cut by the image border (a corner within
-    :data:`BORDER_MARGIN_PX` of it), and too oblique when seen edge-on (shortest over longest
-    edge under :data:`MIN_EDGE_RATIO`). This is the gate between any source of detections
-    (recorded, files, the detector) and the graph; it is vectorized over the views.
+    angle under :data:`MIN_ANGLE_DEG`), cut by the image border (a corner outside the image,
+    or within :data:`BORDER_MARGIN_PX` of its edge where an edge meeting at the corner runs
+    within :data:`MIN_BORDER_EDGE_ANGLE_DEG` of it), and too oblique when seen edge-on
+    (shortest over longest edge under :data:`MIN_EDGE_RATIO`). This is the gate between any
+    source of detections (recorded, files, the detector) and the graph; it is vectorized
+    over the views.
     """
     q = np.asarray(corners_px, dtype=np.float64).reshape(-1, 4, 2)
     d = np.roll(q, -1, axis=1) - q  # edge k runs from corner k to corner k + 1
@@ -282,10 +291,7 @@ def check_views(corners_px: F64, shape: tuple[int, int]) -> list[tuple[str, str]
     lengths = np.sqrt((prev * prev).sum(axis=2) * (d * d).sum(axis=2))
     cos = (prev * d).sum(axis=2) / (lengths + 1e-12)
     angles = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-    height, width = shape
-    m = BORDER_MARGIN_PX - 0.5
-    u, v = q[..., 0], q[..., 1]
-    inside = (u >= m) & (u <= width - 1 - m) & (v >= m) & (v <= height - 1 - m)
+    inside = _clear_of_border(q, shape)
     shortest, ratio = edges.min(axis=1), edges.min(axis=1) / np.maximum(edges.max(axis=1), 1e-12)
     oblique = angles.min(axis=1) < MIN_ANGLE_DEG
     edge_on = ratio < MIN_EDGE_RATIO
@@ -309,15 +315,55 @@ def check_views(corners_px: F64, shape: tuple[int, int]) -> list[tuple[str, str]
     return out
 
 
-def _check_border(
-    quad: F64, shape: tuple[int, int], margin_px: float = BORDER_MARGIN_PX
-) -> tuple[str, str] | None:
+def _clear_of_border(q: F64, shape: tuple[int, int]) -> npt.NDArray[np.bool_]:
+    """Which corners (N, 4) of the quads ``q`` (N, 4, 2) the image border does not cut.
+
+    A corner is clear :data:`BORDER_MARGIN_PX` inside the image; nearer the image edge, but
+    inside the image, it is clear when both symbol edges meeting at it cross every image
+    edge it is near at :data:`MIN_BORDER_EDGE_ANGLE_DEG` or more.
+    """
     height, width = shape
-    m = margin_px - 0.5
-    for u, v in np.asarray(quad, dtype=np.float64).tolist():
-        if not (m <= u <= width - 1 - m and m <= v <= height - 1 - m):
-            return CUT_BY_BORDER, f"corner {[round(u, 1), round(v, 1)]} at the edge"
-    return None
+    u, v = q[..., 0], q[..., 1]
+    m = BORDER_MARGIN_PX - 0.5
+    in_image = (u >= -0.5) & (u <= width - 0.5) & (v >= -0.5) & (v <= height - 0.5)
+    near_side = (u < m) | (u > width - 1 - m)  # the left or right image edge (vertical)
+    near_end = (v < m) | (v > height - 1 - m)  # the top or bottom image edge (horizontal)
+    steep = math.sin(math.radians(MIN_BORDER_EDGE_ANGLE_DEG))
+    after, before = np.roll(q, -1, axis=1) - q, np.roll(q, 1, axis=1) - q
+    norm_after, norm_before = np.linalg.norm(after, axis=2), np.linalg.norm(before, axis=2)
+
+    def crossing(axis: int) -> npt.NDArray[np.bool_]:
+        # both edges leave the image edge normal to ``axis`` steeply
+        crossed = (np.abs(after[..., axis]) >= steep * norm_after) & (
+            np.abs(before[..., axis]) >= steep * norm_before
+        )
+        return np.asarray(crossed, dtype=np.bool_)
+
+    return np.asarray(
+        in_image & (~near_side | crossing(0)) & (~near_end | crossing(1)), dtype=np.bool_
+    )
+
+
+def _check_border(
+    quad: F64, shape: tuple[int, int], margin_px: float | None = None
+) -> tuple[str, str] | None:
+    """Why the corners (4, 2) are cut by the image border, or None.
+
+    ``margin_px`` None is the detector's rule (:func:`_clear_of_border`); a number asks
+    every corner to lie that far inside the image (negative: that far outside at most).
+    """
+    q = np.asarray(quad, dtype=np.float64).reshape(4, 2)
+    if margin_px is None:
+        clear = _clear_of_border(q[None], shape)[0]
+    else:
+        height, width = shape
+        m = margin_px - 0.5
+        u, v = q[:, 0], q[:, 1]
+        clear = (u >= m) & (u <= width - 1 - m) & (v >= m) & (v <= height - 1 - m)
+    if clear.all():
+        return None
+    u, v = q[~clear][0].tolist()
+    return CUT_BY_BORDER, f"corner {[round(u, 1), round(v, 1)]} at the edge"
 
 
 def _sigma_px(edge_rms_px: float, edge_points: Sequence[int]) -> float:

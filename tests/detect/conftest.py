@@ -54,7 +54,8 @@ def code_pose(
 _RAYS: dict[tuple[int, int], CameraRays] = {}
 
 
-def _rays(width: int, height: int) -> CameraRays:
+def render_rays(width: int, height: int) -> CameraRays:
+    """The test camera's rays at ``width`` x ``height`` (built once per size)."""
     if (width, height) not in _RAYS:
         cal = make_calibration(
             "cam",
@@ -72,7 +73,7 @@ def render_frame(
     codes: Sequence[Code], *, seed: int, width: int = 320, height: int = 240, jpeg: int = 85
 ) -> Frame:
     """A JPEG-compressed grey frame of ``codes`` with the renderer's corner truth."""
-    rays = _rays(width, height)
+    rays = render_rays(width, height)
     cal = rays.calibration
     rng = np.random.default_rng(seed)
     radiance = (0.4 + 0.08 * rng.standard_normal((height, width))).astype(np.float32)

@@ -11,6 +11,7 @@ import pytest
 
 from qrgraph.detect.detector import (
     CUT_BY_BORDER,
+    check_views,
     detect_frame,
     detect_recording,
     run_detect,
@@ -21,9 +22,10 @@ from qrgraph.io.recording import open_recording
 from qrgraph.io.ros import detections_from_apriltag
 from qrgraph.io.session import discover
 from qrgraph.io.writer import RecordingWriter
+from qrgraph.sim.render import label_view, qr_label_texture
 from qrgraph.types import Detection
 
-from .conftest import Code, code_pose, render_frame
+from .conftest import Code, code_pose, render_frame, render_rays
 
 DATA = Path(__file__).parents[1] / "data"
 T0 = 1_700_000_000_000_000_000
@@ -83,6 +85,67 @@ def test_code_cut_by_the_image_border_is_rejected():
     cut = detect_frame(cropped, stamp_ns=0, camera="c", decoder="zbar")
     assert cut.detections == ()
     assert [r.reason for r in cut.rejections] in ([CUT_BY_BORDER], [])
+
+
+def _square(centre: tuple[float, float], roll_deg: float, edge_px: float = 60.0) -> np.ndarray:
+    """Corners TL, TR, BR, BL (4, 2) of a square turned clockwise on screen by ``roll_deg``."""
+    a = np.radians(roll_deg)
+    axes = np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])  # x right, y down
+    unit = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]) * edge_px / 2
+    return np.asarray(centre) + unit @ axes
+
+
+def test_a_corner_near_the_border_is_kept_only_where_its_edges_cross_the_border_steeply():
+    """Within a pixel of the image edge a corner stays usable when both edges meeting at it
+    cross the image edge steeply; an edge running along the image edge, or a corner outside
+    the image, cuts the view."""
+    shape = (240, 320)
+    step = np.array([1.0, 0.0])
+    steep = _square((0.0, 0.0), 30.0)
+    steep += (319.2 - steep[:, 0].max(), 120.0)  # 0.3 px inside the image, 30 deg edges
+    along = _square((0.0, 0.0), 5.0)
+    along += (319.2 - along[:, 0].max(), 120.0)  # the same, but an edge 5 deg off the edge
+    outside = steep + 0.5 * step  # 0.2 px outside the image
+    inner = steep - step  # 1.3 px inside: clear whatever its edges
+    found = check_views(np.stack([steep, along, outside, inner, along - step]), shape)
+    assert [None if r is None else r[0] for r in found] == [
+        None,
+        CUT_BY_BORDER,
+        CUT_BY_BORDER,
+        None,
+        None,
+    ]
+
+
+def _at_right_edge(roll_deg: float, gap_px: float, width: int = 320) -> Code:
+    """A 10 cm code at 0.3 m whose rightmost corner lies ``gap_px`` inside the image."""
+    rays = render_rays(width, 240)
+    modules = qr_label_texture("LM-3", 0.1).modules
+    lo, hi = 0.0, 0.3
+    for _ in range(50):
+        tx = 0.5 * (lo + hi)
+        view = label_view(
+            rays.calibration, code_pose(roll_deg=roll_deg, t=(tx, 0.0, 0.3)), 0.1, modules,
+            r_limit=rays.fov_limit,
+        )
+        assert view is not None
+        lo, hi = (tx, hi) if view.corners_px[:, 0].max() < width - 0.5 - gap_px else (lo, tx)
+    return Code("LM-3", 0.1, code_pose(roll_deg=roll_deg, t=(lo, 0.0, 0.3)))
+
+
+def test_a_code_touching_the_border_keeps_exact_corners_or_is_rejected():
+    """A rendered code 0.6 px from the image edge with 30 deg edges is detected with its
+    corners at the truth; turned 6 deg, its right edge runs along the image edge, where the
+    fit would be pulled inward by about 0.4 px with a small sigma, so it is rejected."""
+    steep = render_frame([_at_right_edge(30.0, 0.6)], seed=3)
+    kept = detect_frame(steep.image, stamp_ns=0, camera="c", calibration=steep.calibration)
+    assert len(kept.detections) == 1
+    error = np.linalg.norm(kept.detections[0].corners_px - steep.views[0].corners_px, axis=1)
+    assert error.max() < 0.1
+    along = render_frame([_at_right_edge(6.0, 0.2)], seed=3)
+    cut = detect_frame(along.image, stamp_ns=0, camera="c", calibration=along.calibration)
+    assert cut.detections == ()
+    assert [r.reason for r in cut.rejections] == [CUT_BY_BORDER]
 
 
 def test_unknown_decoder_is_an_error():
