@@ -5,6 +5,7 @@
     .venv/bin/python scripts/bench.py solve [--frames 1000 10000 50000] [--landmarks 20]
     .venv/bin/python scripts/bench.py detect [--frames 200] [--long-frames 1000] [--repeats 3]
     .venv/bin/python scripts/bench.py detect --what decoders|accuracy|photos [--frames N]
+    .venv/bin/python scripts/bench.py detect --what accuracy [--frames 200] [--seed-offset 0]
     .venv/bin/python scripts/bench.py scale [--frames 27000 216000] [--rate-hz 30]
 
 ``detect`` measures frames/s per stage (read, JPEG decode, decode, order and refine, end to
@@ -12,8 +13,10 @@ end) on rendered 640x480 and 1280x720 JPEG sessions with 2-4 codes per frame, an
 with 1 and 2 worker processes on a longer session, with the CPU time of the main process
 and of the workers per frame. ``--what
 decoders`` compares the decoders' speed and recall on rendered frames, ``--what accuracy``
-measures corner error against the renderer's truth per px-per-module and viewing-angle bin,
-and ``--what photos`` counts exact decodes on the real photos in tests/data/qr_photos.
+measures corner error against the renderer's truth per px-per-module and viewing-angle bin
+(``--seed-offset`` renders another sample) and says why each missed view at >= 3 px per
+module and <= 60 deg was missed, and ``--what photos`` counts exact decodes on the real
+photos in tests/data/qr_photos.
 
 ``scale`` writes a long synthetic session (the ``solve`` ring, recorded as AprilTag detections
 at ``--rate-hz`` with odometry, so no image is rendered) and runs ``qrgraph refine`` on it in a
@@ -343,27 +346,39 @@ def _bench_decoders(frames: int) -> None:
                   f"{hits}/{total} ({100 * hits / total:.1f}%) | {wrong} |")
 
 
-def _bench_accuracy(frames: int) -> None:
+def _bench_accuracy(frames: int, seed_offset: int = 0) -> None:
     import cv2  # noqa: PLC0415
 
     from qrgraph.detect.detector import detect_frame  # noqa: PLC0415
+    from qrgraph.detect.payload import parse_payload  # noqa: PLC0415
 
     rows = []
+    why: dict[str, int] = {}
     for size, hard, seed in (("640x480", False, 11), ("640x480", True, 12),
                              ("1280x720", False, 13)):
-        cal, rendered = _render_frames(size, frames, seed=seed, hard=hard)
+        cal, rendered = _render_frames(size, frames, seed=seed + seed_offset, hard=hard)
         for jpeg, truth in rendered:
             image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_GRAYSCALE)
             result = detect_frame(image, stamp_ns=0, camera="c", calibration=cal)
             found = {d.landmark_id: d for d in result.detections}
+            rejected = {}
+            for rejection in result.rejections:
+                try:
+                    rejected[parse_payload(rejection.payload).landmark_id] = rejection.reason
+                except Exception:  # noqa: BLE001, S112
+                    continue
             for landmark_id, view in truth:
                 det = found.get(landmark_id)
                 err = None if det is None else np.linalg.norm(det.corners_px - view.corners_px,
                                                               axis=1)
                 rows.append((view.px_per_module, view.view_angle_deg, err,
                              None if det is None else det.sigma_px))
-    print(f"accuracy: {len(rows)} rendered codes (detector 'auto', calibration given); "
-          "corner error = distance to the renderer's truth, all four corners")
+                if det is None and view.px_per_module >= 3.0 and view.view_angle_deg < 60:
+                    reason = rejected.get(landmark_id, "not decoded")
+                    why[reason] = why.get(reason, 0) + 1
+    print(f"accuracy: {len(rows)} rendered codes (detector 'auto', calibration given, seeds "
+          f"{11 + seed_offset}-{13 + seed_offset}); corner error = distance to the renderer's"
+          " truth, all four corners")
     print("| px/module | views | recall | median px | p95 px | max px | BR median"
           " | median sigma_px |")
     print("|---|---|---|---|---|---|---|---|")
@@ -377,6 +392,8 @@ def _bench_accuracy(frames: int) -> None:
     for lo, hi in ((0, 20), (20, 40), (40, 50), (50, 60), (60, 70), (0, 60)):
         sel = [r for r in rows if lo <= r[1] < hi and r[0] >= 3.0]
         _print_bin(f"{lo}-{hi} deg", sel)
+    print("missed at >= 3 px/module and <= 60 deg: "
+          + (", ".join(f"{n} {reason}" for reason, n in sorted(why.items())) or "none"))
 
 
 def _print_bin(label: str, sel: list) -> None:
@@ -486,7 +503,7 @@ def _bench_detect(args: argparse.Namespace) -> None:
         _bench_decoders(args.frames)
         return
     if args.what == "accuracy":
-        _bench_accuracy(args.frames)
+        _bench_accuracy(args.frames, args.seed_offset)
         return
     if args.what == "photos":
         _bench_photos()
@@ -513,6 +530,8 @@ def _add_detect_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore
     det.add_argument("--decoder", default="auto")
     det.add_argument("--long-frames", type=int, default=1000,
                      help="frames of the long session for the end-to-end runs")
+    det.add_argument("--seed-offset", type=int, default=0,
+                     help="--what accuracy: add this to the render seeds (another sample)")
 
 
 def _write_long_session(out: Path, frames: int, rate_hz: float) -> tuple[Path, Path, int]:

@@ -352,18 +352,17 @@ def _check_border(
     ``margin_px`` None is the detector's rule (:func:`_clear_of_border`); a number asks
     every corner to lie that far inside the image (negative: that far outside at most).
     """
-    q = np.asarray(quad, dtype=np.float64).reshape(4, 2)
-    if margin_px is None:
-        clear = _clear_of_border(q[None], shape)[0]
-    else:
-        height, width = shape
-        m = margin_px - 0.5
-        u, v = q[:, 0], q[:, 1]
-        clear = (u >= m) & (u <= width - 1 - m) & (v >= m) & (v <= height - 1 - m)
-    if clear.all():
-        return None
-    u, v = q[~clear][0].tolist()
-    return CUT_BY_BORDER, f"corner {[round(u, 1), round(v, 1)]} at the edge"
+    height, width = shape
+    m = (BORDER_MARGIN_PX if margin_px is None else margin_px) - 0.5
+    corners = np.asarray(quad, dtype=np.float64).reshape(4, 2).tolist()
+    # plain Python first: most corners are well inside, and numpy costs more on 4 points
+    clear = [m <= u <= width - 1 - m and m <= v <= height - 1 - m for u, v in corners]
+    if margin_px is None and not all(clear):
+        clear = _clear_of_border(np.asarray([corners]), shape)[0].tolist()
+    for (u, v), ok in zip(corners, clear, strict=True):
+        if not ok:
+            return CUT_BY_BORDER, f"corner {[round(u, 1), round(v, 1)]} at the edge"
+    return None
 
 
 def _sigma_px(edge_rms_px: float, edge_points: Sequence[int]) -> float:
