@@ -394,7 +394,8 @@ def _add_detect(sub: Subparsers) -> None:
         "--decoder",
         choices=["auto", "all", "zxing", "zbar", "opencv"],
         default="auto",
-        help="auto: zxing-cpp, two binarizers (default); all: also ZBar (slower, more recall)",
+        help="auto: zxing-cpp, two binarizers and a read around unread symbols (default); "
+        "all: also ZBar (slower, more recall)",
     )
     detect.add_argument(
         "--tags",

@@ -111,8 +111,9 @@ MIN_BORDER_EDGE_ANGLE_DEG: Final = 15.0
 """A corner inside the image but within :data:`BORDER_MARGIN_PX` of its edge is kept when
 both symbol edges meeting at it cross that image edge at this angle or more. An edge that
 runs along the image edge has the light side of its transition cut off, and its fit moves
-inward by up to 0.6 px while its scatter (so ``sigma_px``) stays small; edges at 15 degrees
-or more kept such corners within 0.08 px on rendered views (``docs/accuracy.md``)."""
+inward by up to 0.5 px (at 5 degrees) while its scatter, so ``sigma_px``, stays small; on
+rendered views, edges at 10.7 degrees or more kept such corners within 0.11 px
+(``docs/accuracy.md``)."""
 DECODER_OUTLINE_SLACK_PX: Final = 3.0
 """How far outside the image a decoder's (unrefined) outline corner may lie."""
 MIN_ANGLE_DEG: Final = 30.0
