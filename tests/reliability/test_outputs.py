@@ -143,18 +143,24 @@ def test_refine_interrupted_mid_solve_or_killed_leaves_no_half_written_file(
 
 
 def test_detect_interrupted_exits_130_and_the_rerun_resumes(tmp_path: Path) -> None:
-    out = tmp_path / "out"
-    jsonl, summary = detect_outputs(out)
-    proc = start("detect", DEMO, "--out", out)
-    deadline = time.monotonic() + 60
-    while True:  # interrupt once some frames are checkpointed
-        journals = list((out / ".qrgraph-cache").glob("*.journal.jsonl")) if out.exists() else []
-        if journals and "checkpoint" in journals[0].read_text():
+    # Interrupt once some frames are checkpointed; a run that finished before the signal
+    # reached it (the machine's load) is tried again in a fresh folder.
+    for attempt in range(3):
+        out = tmp_path / f"out{attempt}"
+        jsonl, summary = detect_outputs(out)
+        proc = start("detect", DEMO, "--out", out)
+        deadline = time.monotonic() + 60
+        while True:
+            cache = out / ".qrgraph-cache"
+            journals = list(cache.glob("*.journal.jsonl")) if cache.exists() else []
+            if journals and "checkpoint" in journals[0].read_text():
+                break
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGINT)
+        code, _, stderr = finish(proc)
+        if code != 0:
             break
-        assert time.monotonic() < deadline
-        time.sleep(0.01)
-    proc.send_signal(signal.SIGINT)
-    code, _, stderr = finish(proc)
     assert code == EXIT_INTERRUPTED, stderr
     assert stderr.strip().splitlines()[-1] == (
         "qrgraph detect: interrupted; outputs not yet complete were not written"
