@@ -26,7 +26,6 @@ from pathlib import Path
 
 import numpy as np
 
-from qrgraph.graph.observations import interpolate_trajectory
 from qrgraph.graph.selfcal import SelfCalSettings
 from qrgraph.graph.timeoffset import TimeOffsetSettings
 from qrgraph.io.tum import read_tum
@@ -52,22 +51,12 @@ def calibration_scenario() -> Scenario:
     scenario = get_scenario(
         "demo", duration_s=18.0, distortion_D=(-0.11, 0.045, 0.0006, -0.0004, 0.0)
     )
-    odo = scenario.odometry
-    better = replace(
-        odo,
-        distance_noise_m2_per_m=odo.distance_noise_m2_per_m / 10,
-        yaw_noise_rad2_per_rad=odo.yaw_noise_rad2_per_rad / 10,
-        yaw_noise_rad2_per_m=odo.yaw_noise_rad2_per_m / 10,
-        lateral_noise_m2_per_m=odo.lateral_noise_m2_per_m / 10,
-    )
-    return replace(scenario, odometry=better)
+    return replace(scenario, odometry=scenario.odometry.quieter(10))
 
 
 def _ate_m(session: Path, out: Path) -> float:
-    est = read_tum(out / "trajectory.tum")
-    T = interpolate_trajectory(read_tum(session / "truth" / "trajectory.tum"), est.stamps_ns)
-    ok = np.isfinite(T[:, 0, 0])
-    return float(np.sqrt(np.mean(np.sum((T[ok, :3, 3] - est.positions_xyz[ok]) ** 2, axis=1))))
+    errors = load_truth(session).position_errors_m(read_tum(out / "trajectory.tum"))
+    return float(np.sqrt(np.mean(errors**2)))
 
 
 def _run(session: Path, out: Path, options: RefineOptions, truth_corners: bool) -> dict:

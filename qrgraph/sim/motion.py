@@ -14,7 +14,7 @@ a scale error, a yaw-rate bias and random-walk noise, and integrates the increme
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Final
 
 import numpy as np
@@ -313,6 +313,16 @@ class OdometryModel:
     yaw_noise_rad2_per_rad: float = 4e-4
     yaw_noise_rad2_per_m: float = 2.5e-5
     lateral_noise_m2_per_m: float = 4e-6
+
+    def quieter(self, factor: float) -> OdometryModel:
+        """The same odometry with every noise variance divided by ``factor`` (biases kept)."""
+        return replace(
+            self,
+            distance_noise_m2_per_m=self.distance_noise_m2_per_m / factor,
+            yaw_noise_rad2_per_rad=self.yaw_noise_rad2_per_rad / factor,
+            yaw_noise_rad2_per_m=self.yaw_noise_rad2_per_m / factor,
+            lateral_noise_m2_per_m=self.lateral_noise_m2_per_m / factor,
+        )
 
     def exact(self) -> OdometryModel:
         """The same timing with every error set to zero."""

@@ -62,6 +62,21 @@ class SimTruth:
     payloads: dict[str, str]
     corners: tuple[CornerRow, ...]
 
+    def position_errors_m(self, estimate: Trajectory) -> F64:
+        """Position errors (N,) of ``estimate`` against the true trajectory at its stamps.
+
+        The truth is interpolated at each estimated stamp; stamps outside its span are left
+        out.
+        """
+        # the pipeline's own interpolation: what an estimate is scored against
+        from qrgraph.graph.observations import interpolate_trajectory  # noqa: PLC0415
+
+        T = interpolate_trajectory(self.trajectory, estimate.stamps_ns)
+        ok = np.isfinite(T[:, 0, 0])
+        return np.asarray(
+            np.linalg.norm(T[ok, :3, 3] - estimate.positions_xyz[ok], axis=1), dtype=np.float64
+        )
+
     def detections(
         self,
         *,

@@ -19,7 +19,7 @@ from qrgraph.audit.run import AuditOptions, audit
 from qrgraph.errors import GraphError
 from qrgraph.geometry import invert_T, rot_z
 from qrgraph.graph.build import GraphSettings
-from qrgraph.graph.observations import OdometryNoise, interpolate_trajectory
+from qrgraph.graph.observations import OdometryNoise
 from qrgraph.graph.selfcal import SelfCalSettings, calibration_document
 from qrgraph.graph.solve import SolveSettings, solve
 from qrgraph.graph.timeoffset import TimeOffsetSettings
@@ -64,10 +64,8 @@ def run(
 
 def ate_m(session: Path, out: Path) -> float:
     """RMS position error against the truth interpolated at the estimate's stamps."""
-    est = read_tum(out / "trajectory.tum")
-    T = interpolate_trajectory(read_tum(session / "truth" / "trajectory.tum"), est.stamps_ns)
-    ok = np.isfinite(T[:, 0, 0])
-    return float(np.sqrt(np.mean(np.sum((T[ok, :3, 3] - est.positions_xyz[ok]) ** 2, axis=1))))
+    errors = load_truth(session).position_errors_m(read_tum(out / "trajectory.tum"))
+    return float(np.sqrt(np.mean(errors**2)))
 
 
 def test_published_calibration_is_what_the_simulator_says(fx_session: Path, tmp_path: Path) -> None:

@@ -15,7 +15,6 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pytest
 
-from qrgraph.graph.observations import interpolate_trajectory
 from qrgraph.graph.timeoffset import TimeOffsetSettings
 from qrgraph.io.tum import read_tum
 from qrgraph.refine import RefineOptions, refine
@@ -37,15 +36,7 @@ def late_session(tmp_path_factory: pytest.TempPathFactory) -> Path:
     scenario = get_scenario(
         "demo", duration_s=18.0, distortion_D=(-0.11, 0.045, 0.0006, -0.0004, 0.0)
     )
-    odo = scenario.odometry
-    better = replace(
-        odo,
-        distance_noise_m2_per_m=odo.distance_noise_m2_per_m / 10,
-        yaw_noise_rad2_per_rad=odo.yaw_noise_rad2_per_rad / 10,
-        yaw_noise_rad2_per_m=odo.yaw_noise_rad2_per_m / 10,
-        lateral_noise_m2_per_m=odo.lateral_noise_m2_per_m / 10,
-    )
-    scenario = replace(scenario, odometry=better, image_delay_ns=DELAY_NS)
+    scenario = replace(scenario, odometry=scenario.odometry.quieter(10), image_delay_ns=DELAY_NS)
     simulate(scenario, out, seed=3, force=True)
     return out
 
@@ -65,10 +56,8 @@ def run(session: Path, out: Path, options: RefineOptions, *, shift_ns: int = 0) 
 
 def ate_m(session: Path, out: Path) -> float:
     """RMS position error against the truth interpolated at the estimate's stamps."""
-    est = read_tum(out / "trajectory.tum")
-    T = interpolate_trajectory(read_tum(session / "truth" / "trajectory.tum"), est.stamps_ns)
-    ok = np.isfinite(T[:, 0, 0])
-    return float(np.sqrt(np.mean(np.sum((T[ok, :3, 3] - est.positions_xyz[ok]) ** 2, axis=1))))
+    errors = load_truth(session).position_errors_m(read_tum(out / "trajectory.tum"))
+    return float(np.sqrt(np.mean(errors**2)))
 
 
 def test_offset_of_late_images_is_recovered(late_session: Path, tmp_path: Path) -> None:
