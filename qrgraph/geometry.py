@@ -165,6 +165,40 @@ def interpolate_T(T_a_b0: npt.ArrayLike, T_a_b1: npt.ArrayLike, alpha: float) ->
     return T_from_xyz_quat_xyzw((1 - alpha) * T0[:3, 3] + alpha * T1[:3, 3], q)
 
 
+def interpolate_poses(t0_xyz: F64, q0_xyzw: F64, t1_xyz: F64, q1_xyzw: F64, alpha: F64) -> F64:
+    """Poses (N, 4, 4) between N pairs of poses, as :func:`interpolate_T` does one pair.
+
+    Translations (N, 3) are interpolated linearly and unit quaternions (N, 4, xyzw) by slerp
+    (linear and renormalised where they are within about 2 degrees); ``alpha`` (N,) in [0, 1].
+    """
+    a = np.asarray(alpha, dtype=np.float64)[:, None]
+    q0 = np.asarray(q0_xyzw, dtype=np.float64)
+    q1 = np.asarray(q1_xyzw, dtype=np.float64)
+    dot = np.sum(q0 * q1, axis=1)
+    q1 = np.where(dot[:, None] < 0.0, -q1, q1)  # the shorter way round
+    dot = np.abs(dot)
+    theta = np.arccos(np.clip(dot, -1.0, 1.0))[:, None]
+    near = dot[:, None] > 0.9995
+    sin_theta = np.where(near, 1.0, np.sin(theta))
+    w0 = np.where(near, 1.0 - a, np.sin((1.0 - a) * theta) / sin_theta)
+    w1 = np.where(near, a, np.sin(a * theta) / sin_theta)
+    q = w0 * q0 + w1 * q1
+    x, y, z, w = (q / np.linalg.norm(q, axis=1, keepdims=True)).T
+    out = np.zeros((a.shape[0], 4, 4))
+    out[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    out[:, 0, 1] = 2 * (x * y - z * w)
+    out[:, 0, 2] = 2 * (x * z + y * w)
+    out[:, 1, 0] = 2 * (x * y + z * w)
+    out[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    out[:, 1, 2] = 2 * (y * z - x * w)
+    out[:, 2, 0] = 2 * (x * z - y * w)
+    out[:, 2, 1] = 2 * (y * z + x * w)
+    out[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    out[:, :3, 3] = (1.0 - a) * np.asarray(t0_xyz) + a * np.asarray(t1_xyz)
+    out[:, 3, 3] = 1.0
+    return out
+
+
 def distort_normalized(
     xy: npt.ArrayLike, distortion_model: str, D: npt.ArrayLike
 ) -> F64:

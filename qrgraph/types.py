@@ -13,7 +13,7 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
-from qrgraph.geometry import DISTORTION_MODELS
+from qrgraph.geometry import DISTORTION_MODELS, interpolate_poses
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
@@ -167,6 +167,41 @@ class Trajectory:
 
     def __len__(self) -> int:
         return int(self.stamps_ns.shape[0])
+
+    def poses_at(self, stamps_ns: I64) -> F64:
+        """Poses (N, 4, 4) at ``stamps_ns``, interpolated; NaN outside the time span.
+
+        Between two samples the position is linear in time and the orientation a slerp;
+        a stamp equal to a sample's gets that sample. Raises ``ValueError`` naming the first
+        sample whose quaternion has no rotation (zero or non-finite norm).
+        """
+        query = np.asarray(stamps_ns, dtype=np.int64)
+        out = np.full((query.shape[0], 4, 4), np.nan)
+        if len(self) == 0:
+            return out
+        norms = np.linalg.norm(self.orientations_quat_xyzw, axis=1)
+        bad = np.flatnonzero(~np.isfinite(norms) | (norms < 1e-6))
+        if bad.size:
+            k = int(bad[0])
+            msg = (
+                f"trajectory {self.frame_id} -> {self.child_frame_id}: sample {k} (stamp"
+                f" {int(self.stamps_ns[k])} ns) has quaternion xyzw"
+                f" {self.orientations_quat_xyzw[k].tolist()}, which has no rotation"
+            )
+            raise ValueError(msg)
+        q = self.orientations_quat_xyzw / norms[:, None]
+        t = self.stamps_ns
+        b = np.searchsorted(t, query, side="left")  # first sample at or after the stamp
+        exact = np.zeros(query.shape[0], dtype=bool)
+        inside = b < len(t)
+        exact[inside] = t[b[inside]] == query[inside]
+        ok = exact | (inside & (b > 0))
+        j = b[ok]
+        i = np.where(exact[ok], j, j - 1)
+        span = (t[j] - t[i]).astype(np.float64)  # integer differences first: stamps are ~1e18
+        alpha = (query[ok] - t[i]).astype(np.float64) / np.where(span > 0, span, 1.0)
+        out[ok] = interpolate_poses(self.positions_xyz[i], q[i], self.positions_xyz[j], q[j], alpha)
+        return out
 
 
 Mount = Literal["wall", "floor", "ceiling"]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
@@ -17,6 +19,7 @@ from qrgraph.geometry import (
     project_points,
     quat_xyzw_to_matrix,
 )
+from qrgraph.types import Trajectory
 
 finite = st.floats(-1.0, 1.0, allow_nan=False)
 quats = st.tuples(finite, finite, finite, finite).filter(lambda q: sum(v * v for v in q) > 1e-3)
@@ -48,8 +51,9 @@ def test_zero_quaternion_is_rejected() -> None:
 
 @settings(derandomize=True, max_examples=100)
 @given(quats, xyz, quats, xyz)
-def test_composition_and_inverse(q1: tuple[float, ...], t1: tuple[float, ...],
-                                 q2: tuple[float, ...], t2: tuple[float, ...]) -> None:
+def test_composition_and_inverse(
+    q1: tuple[float, ...], t1: tuple[float, ...], q2: tuple[float, ...], t2: tuple[float, ...]
+) -> None:
     T_a_b = T_from_xyz_quat_xyzw(t1, q1)
     T_b_c = T_from_xyz_quat_xyzw(t2, q2)
     T_a_c = T_a_b @ T_b_c
@@ -65,6 +69,41 @@ def test_interpolation_endpoints_and_midpoint() -> None:
     mid = interpolate_T(T0, T1, 0.5)
     np.testing.assert_allclose(mid[:3, 3], [1, 0, 0], atol=1e-12)
     assert np.arctan2(mid[1, 0], mid[0, 0]) == pytest.approx(0.5)
+
+
+def test_trajectory_poses_at_match_pairwise_interpolation() -> None:
+    rng = np.random.default_rng(4)
+    n = 300
+    stamps = 1_700_000_000_000_000_000 + np.cumsum(rng.integers(1, 50_000_000, n))
+    q = rng.normal(size=(n, 4)) * rng.uniform(0.5, 2.0, (n, 1))  # not normalised
+    q[5] = -1.0000001 * q[4]  # the same rotation, opposite sign
+    q[10] = q[9] + 1e-5  # nearly equal: the linear branch
+    trajectory = Trajectory(
+        frame_id="odom",
+        child_frame_id="base_link",
+        stamps_ns=stamps.astype(np.int64),
+        positions_xyz=rng.normal(size=(n, 3)),
+        orientations_quat_xyzw=q,
+    )
+    inside = rng.integers(stamps[0], stamps[-1], 500)
+    query = np.concatenate([stamps[:20], [stamps[0] - 1, stamps[-1], stamps[-1] + 1], inside])
+    got = trajectory.poses_at(query.astype(np.int64))
+    T = [T_from_xyz_quat_xyzw(p, r) for p, r in zip(trajectory.positions_xyz, q, strict=True)]
+    for stamp, pose in zip(query.tolist(), got, strict=True):
+        if not stamps[0] <= stamp <= stamps[-1]:
+            assert np.isnan(pose).all()
+            continue
+        b = int(np.searchsorted(stamps, stamp))
+        if stamps[b] == stamp:
+            np.testing.assert_allclose(pose, T[b], atol=1e-12)
+        else:
+            alpha = (stamp - stamps[b - 1]) / (stamps[b] - stamps[b - 1])
+            np.testing.assert_allclose(pose, interpolate_T(T[b - 1], T[b], alpha), atol=1e-12)
+    broken = replace(
+        trajectory, orientations_quat_xyzw=np.where(np.arange(n)[:, None] == 7, 0.0, q)
+    )
+    with pytest.raises(ValueError, match="sample 7"):
+        broken.poses_at(query.astype(np.int64))
 
 
 def test_corner_order_is_tl_tr_br_bl() -> None:
@@ -84,8 +123,9 @@ def test_projection_matches_opencv(model: str) -> None:
     rng = np.random.default_rng(3)
     K = np.array([[610.0, 0.0, 642.5], [0.0, 605.0, 361.2], [0.0, 0.0, 1.0]])
     D = np.asarray(MODELS[model])
-    p_cam = np.column_stack([rng.uniform(-1.2, 1.2, 200), rng.uniform(-0.8, 0.8, 200),
-                             rng.uniform(1.0, 4.0, 200)])
+    p_cam = np.column_stack(
+        [rng.uniform(-1.2, 1.2, 200), rng.uniform(-0.8, 0.8, 200), rng.uniform(1.0, 4.0, 200)]
+    )
     ours = project_points(p_cam, K, model, D)
     if model == "equidistant":
         ref = cv2.fisheye.projectPoints(p_cam.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, D)[0]

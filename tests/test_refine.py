@@ -11,7 +11,6 @@ import pytest
 
 from qrgraph.errors import OutputError, RecordingError
 from qrgraph.geometry import quat_xyzw_to_matrix
-from qrgraph.graph.observations import interpolate_trajectory
 from qrgraph.io.recording import open_recording
 from qrgraph.io.tum import read_tum
 from qrgraph.refine import RefineOptions, refine
@@ -96,7 +95,7 @@ def test_tagslam_22_interpolated_odometry_matches_where_tags_are_seen(tmp_path: 
     seen = np.unique(problem.det_frame)
     assert problem.n_frames >= 110
     ref = read_tum(DATA / test / "reference" / "tagslam_trajectory.tum")
-    T_ref = interpolate_trajectory(ref, problem.frame_stamps_ns[seen])
+    T_ref = ref.poses_at(problem.frame_stamps_ns[seen])
     ok = np.isfinite(T_ref[:, 0, 0])
     error_m = np.linalg.norm(T_ref[ok, :3, 3] - result.solution.T_map_base[seen][ok, :3, 3], axis=1)
     assert np.median(error_m) <= 0.01

@@ -94,17 +94,6 @@ def _trajectory_T(trajectory: Trajectory) -> F64:
     )
 
 
-def _at(stamps_ns: I64, T: F64, query_ns: int) -> F64 | None:
-    """Pose interpolated at ``query_ns`` from poses (N, 4, 4) at ``stamps_ns``; None outside."""
-    if query_ns < stamps_ns[0] or query_ns > stamps_ns[-1]:
-        return None
-    k = int(np.searchsorted(stamps_ns, query_ns, side="right")) - 1
-    if k >= len(stamps_ns) - 1:
-        return np.asarray(T[-1])
-    t0, t1 = int(stamps_ns[k]), int(stamps_ns[k + 1])
-    return interpolate_T(T[k], T[k + 1], (query_ns - t0) / (t1 - t0))
-
-
 def refined_at(
     refined: Trajectory,
     stamps_ns: npt.ArrayLike,
@@ -126,7 +115,7 @@ def refined_at(
         return out, valid
     ts = refined.stamps_ns
     T_r = _trajectory_T(refined)
-    T_o = None if odometry is None or len(odometry) < 2 else _trajectory_T(odometry)
+    bridged = odometry is not None and len(odometry) >= 2
     for n, t in enumerate(query.tolist()):
         if t < ts[0] or t > ts[-1]:
             continue
@@ -138,11 +127,11 @@ def refined_at(
         if t1 - t0 > max_bridge_ns:
             continue
         alpha = (t - t0) / (t1 - t0)
-        if T_o is None or odometry is None:
+        if not bridged or odometry is None:
             out[n], valid[n] = interpolate_T(T_r[k], T_r[k + 1], alpha), True
             continue
-        o, o0, o1 = (_at(odometry.stamps_ns, T_o, s) for s in (t, t0, t1))
-        if o is None or o0 is None or o1 is None:
+        o, o0, o1 = odometry.poses_at(np.array([t, t0, t1], dtype=np.int64))
+        if np.isnan(o[0, 0] + o0[0, 0] + o1[0, 0]):
             continue
         Ta = T_r[k] @ invert_T(o0) @ o
         Tb = T_r[k + 1] @ invert_T(o1) @ o

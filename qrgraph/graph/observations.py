@@ -17,7 +17,6 @@ import numpy.typing as npt
 
 from qrgraph.errors import GraphError
 from qrgraph.geometry import (
-    interpolate_T,
     invert_T,
     landmark_rotation,
     make_T,
@@ -318,29 +317,6 @@ def group_frames(stamps_ns: Iterable[int], tolerance_ns: int) -> tuple[I64, dict
     return np.array(frames, dtype=np.int64), index
 
 
-def interpolate_trajectory(trajectory: Trajectory, stamps_ns: I64) -> F64:
-    """Poses (N, 4, 4) of a trajectory at ``stamps_ns``; NaN outside its time span."""
-    out = np.full((stamps_ns.shape[0], 4, 4), np.nan)
-    t = trajectory.stamps_ns
-    if len(trajectory) == 0:
-        return out
-    poses = [
-        make_T(quat_xyzw_to_matrix(q), p)
-        for q, p in zip(trajectory.orientations_quat_xyzw, trajectory.positions_xyz, strict=True)
-    ]
-    upper = np.searchsorted(t, stamps_ns, side="left")  # first sample at or after the stamp
-    for n, (stamp, b) in enumerate(zip(stamps_ns.tolist(), upper.tolist(), strict=True)):
-        if b == len(t):
-            continue
-        if int(t[b]) == stamp:
-            out[n] = poses[b]
-        elif b > 0:
-            a = b - 1
-            alpha = (stamp - int(t[a])) / int(t[b] - t[a])
-            out[n] = interpolate_T(poses[a], poses[b], alpha)
-    return out
-
-
 COVARIANCE_UNKNOWN: Final = 1e3
 """A reported variance this large means "not measured" (ROS drivers put 1e3 to 1e9 there)."""
 _MIN_SIGMA: Final = 1e-4
@@ -458,7 +434,7 @@ def make_problem(
     T_odom_base = None
     edges: tuple[OdometryEdge, ...] = ()
     if odometry is not None:
-        T_odom_base = interpolate_trajectory(odometry, frame_stamps)
+        T_odom_base = odometry.poses_at(frame_stamps)
         variances = (
             None
             if odometry_noise is not None

@@ -19,8 +19,6 @@ from typing import TYPE_CHECKING, Any, Final
 import numpy as np
 import numpy.typing as npt
 
-from qrgraph.geometry import invert_T, rot_z, yaw_of
-
 if TYPE_CHECKING:
     from qrgraph.graph.observations import Problem
 
@@ -77,6 +75,11 @@ def _weighted_fit(A: F64, b: F64, w: F64) -> tuple[F64, F64]:
     return x, np.sqrt(np.diag(np.linalg.inv(N)) * variance)
 
 
+def _yaws(R: F64) -> F64:
+    """Headings (N,) of rotations (N, 3, 3), as :func:`qrgraph.geometry.yaw_of` of each."""
+    return np.asarray(np.arctan2(R[:, 1, 0], R[:, 0, 0]), dtype=np.float64)
+
+
 def estimate_odometry_calibration(problem: Problem, T_map_base: F64) -> OdometryCalibration | None:
     """Fit the odometry's systematic errors to the relative motions of ``T_map_base`` (F, 4, 4).
 
@@ -87,23 +90,20 @@ def estimate_odometry_calibration(problem: Problem, T_map_base: F64) -> Odometry
     edges = [e for e in problem.odometry if seen[e.i] and seen[e.j]]
     if len(edges) < 10:
         return None
-    stamps = problem.frame_stamps_ns
-    true_t, meas_t, sig_t, true_yaw, meas_yaw, dt, sig_r = [], [], [], [], [], [], []
-    for edge in edges:
-        T_true = invert_T(T_map_base[edge.i]) @ T_map_base[edge.j]
-        true_t.append(T_true[:3, 3])
-        meas_t.append(edge.T_bi_bj[:3, 3])
-        sig_t.append(edge.sigmas[3])
-        true_yaw.append(yaw_of(T_true[:3, :3]))
-        meas_yaw.append(yaw_of(edge.T_bi_bj[:3, :3]))
-        sig_r.append(edge.sigmas[0])
-        dt.append(1e-9 * float(stamps[edge.j] - stamps[edge.i]))
-    t, m = np.asarray(true_t), np.asarray(meas_t)
-    w_t = np.repeat(1.0 / np.asarray(sig_t) ** 2, 3)
+    i = np.array([e.i for e in edges])
+    j = np.array([e.j for e in edges])
+    T_meas = np.array([e.T_bi_bj for e in edges])
+    sigmas = np.array([e.sigmas for e in edges])
+    R_i, R_j = T_map_base[i, :3, :3], T_map_base[j, :3, :3]
+    R_true = np.einsum("nki,nkj->nij", R_i, R_j)  # R_i^T R_j
+    t = np.einsum("nki,nk->ni", R_i, T_map_base[j, :3, 3] - T_map_base[i, :3, 3])
+    m = T_meas[:, :3, 3]
+    w_t = np.repeat(1.0 / sigmas[:, 3] ** 2, 3)
     scale, scale_sigma = _weighted_fit(t.reshape(-1, 1), (m - t).reshape(-1), w_t)
-    yaw, dts = np.asarray(true_yaw), np.asarray(dt)
+    yaw = _yaws(R_true)
+    dts = 1e-9 * (problem.frame_stamps_ns[j] - problem.frame_stamps_ns[i]).astype(np.float64)
     A = np.column_stack([yaw, dts])
-    turn, turn_sigma = _weighted_fit(A, np.asarray(meas_yaw) - yaw, 1.0 / np.asarray(sig_r) ** 2)
+    turn, turn_sigma = _weighted_fit(A, _yaws(T_meas[:, :3, :3]) - yaw, 1.0 / sigmas[:, 0] ** 2)
     applied = []
     if (
         float(np.sum(np.linalg.norm(t, axis=1))) >= MIN_DISTANCE_M
@@ -131,13 +131,18 @@ def calibrated_problem(problem: Problem, calibration: OdometryCalibration) -> Pr
     scale = 1.0 + calibration.scale_error if "scale" in calibration.applied else 1.0
     turn = 1.0 + calibration.yaw_scale_error if "yaw_scale" in calibration.applied else 1.0
     bias = calibration.yaw_rate_bias_rad_s if "yaw_rate_bias" in calibration.applied else 0.0
-    stamps = problem.frame_stamps_ns
-    edges = []
-    for edge in problem.odometry:
-        dt = 1e-9 * float(stamps[edge.j] - stamps[edge.i])
-        yaw = yaw_of(edge.T_bi_bj[:3, :3])
-        T = edge.T_bi_bj.copy()
-        T[:3, :3] = rot_z((yaw - bias * dt) / turn - yaw) @ T[:3, :3]
-        T[:3, 3] = T[:3, 3] / scale
-        edges.append(edge._replace(T_bi_bj=T))
+    if not problem.odometry:
+        return problem
+    i = np.array([e.i for e in problem.odometry])
+    j = np.array([e.j for e in problem.odometry])
+    T = np.array([e.T_bi_bj for e in problem.odometry])
+    dt = 1e-9 * (problem.frame_stamps_ns[j] - problem.frame_stamps_ns[i]).astype(np.float64)
+    yaw = _yaws(T[:, :3, :3])
+    turned = (yaw - bias * dt) / turn - yaw
+    c, s = np.cos(turned), np.sin(turned)
+    R_z = np.zeros((len(yaw), 3, 3))
+    R_z[:, 0, 0], R_z[:, 0, 1], R_z[:, 1, 0], R_z[:, 1, 1], R_z[:, 2, 2] = c, -s, s, c, 1.0
+    T[:, :3, :3] = R_z @ T[:, :3, :3]
+    T[:, :3, 3] /= scale
+    edges = [e._replace(T_bi_bj=T_e) for e, T_e in zip(problem.odometry, T, strict=True)]
     return replace(problem, odometry=tuple(edges))

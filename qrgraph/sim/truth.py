@@ -68,10 +68,7 @@ class SimTruth:
         The truth is interpolated at each estimated stamp; stamps outside its span are left
         out.
         """
-        # the pipeline's own interpolation: what an estimate is scored against
-        from qrgraph.graph.observations import interpolate_trajectory  # noqa: PLC0415
-
-        T = interpolate_trajectory(self.trajectory, estimate.stamps_ns)
+        T = self.trajectory.poses_at(estimate.stamps_ns)
         ok = np.isfinite(T[:, 0, 0])
         return np.asarray(
             np.linalg.norm(T[ok, :3, 3] - estimate.positions_xyz[ok], axis=1), dtype=np.float64

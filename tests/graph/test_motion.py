@@ -26,7 +26,7 @@ from qrgraph.graph.motion import (
     motion_pairs,
 )
 from qrgraph.graph.observability import diagnose
-from qrgraph.graph.observations import interpolate_trajectory, make_problem
+from qrgraph.graph.observations import make_problem
 from qrgraph.graph.solve import solve
 from qrgraph.graph.synthetic import synthetic_session
 from qrgraph.io.tum import read_tum
@@ -208,7 +208,7 @@ def _errors_m(problem: Problem) -> tuple[np.ndarray, np.ndarray]:
     """Position errors (F,) of the solved frames against the truth, and which see a code."""
     solution = solve(problem)
     truth = read_tum(DEMO / "truth" / "trajectory.tum")
-    T_true = interpolate_trajectory(truth, problem.frame_stamps_ns)
+    T_true = truth.poses_at(problem.frame_stamps_ns)
     seen = np.zeros(problem.n_frames, dtype=bool)
     seen[problem.det_frame] = True
     return np.linalg.norm(T_true[:, :3, 3] - solution.T_map_base[:, :3, 3], axis=1), seen

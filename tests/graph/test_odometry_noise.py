@@ -8,7 +8,6 @@ import pytest
 from qrgraph.geometry import make_T, matrix_to_quat_xyzw, rot_z
 from qrgraph.graph.observations import (
     OdometryNoise,
-    interpolate_trajectory,
     odometry_edges,
     reported_variances,
 )
@@ -44,8 +43,8 @@ def test_growing_covariance_sets_each_steps_x_y_and_yaw_sigma() -> None:
     assert variances is not None
     assert notes == ["odometry noise per step: the growth of the messages' covariance (x, y, yaw)"]
     noise = OdometryNoise()
-    edges = odometry_edges(interpolate_trajectory(odometry, frames), noise, variances)
-    configured = odometry_edges(interpolate_trajectory(odometry, frames), noise)
+    edges = odometry_edges(odometry.poses_at(frames), noise, variances)
+    configured = odometry_edges(odometry.poses_at(frames), noise)
     for edge, plain in zip(edges, configured, strict=True):
         # tangent order: roll, pitch, yaw, x, y, z; 2D odometry says nothing of roll, pitch, z
         assert edge.sigmas[[3, 4]] == pytest.approx(np.sqrt(5 * step_var_xy), rel=1e-3)
