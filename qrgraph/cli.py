@@ -227,7 +227,8 @@ def _session_inputs(args: argparse.Namespace) -> SessionInputs:
 def _cmd_refine(args: argparse.Namespace) -> int:
     from qrgraph.refine import refine  # noqa: PLC0415
 
-    result = refine(_session_inputs(args), args.out, _refine_options(args))
+    options = replace(_refine_options(args), write_report=not args.no_report)
+    result = refine(_session_inputs(args), args.out, options)
     summary = result.summary
     print(
         f"refined {summary['counts']['frames']} frames and {summary['counts']['landmarks']}"
@@ -643,11 +644,13 @@ def _add_refine(sub: Subparsers) -> None:
         help="batch-estimate the trajectory, the landmark map and unknown sizes",
         description="Build one factor graph over the whole session (QR-corner reprojection, "
         "odometry, payload and map priors), optimize it, and write DIR/trajectory.tum, "
-        "DIR/landmarks.json, DIR/summary.json and DIR/refined.mcap.",
+        "DIR/landmarks.json, DIR/summary.json, DIR/refined.mcap and a self-contained "
+        "DIR/report.html with plots (trajectory and map, residuals over time and per landmark).",
     )
     _add_run_arguments(refine)
     _add_solve_arguments(refine)
     _add_topic_overrides(refine)
+    refine.add_argument("--no-report", action="store_true", help="do not write report.html")
     refine.set_defaults(handler=_cmd_refine)
 
 

@@ -32,6 +32,7 @@ from qrgraph.types import Detection, LandmarkMap, Trajectory
 if TYPE_CHECKING:
     from pathlib import Path
 
+    from qrgraph.audit.health import CornerResiduals
     from qrgraph.graph.motion import MotionPrior
     from qrgraph.graph.observations import Problem
     from qrgraph.graph.selfcal import SelfCalSettings
@@ -63,6 +64,8 @@ class RefineOptions:
     odom_association: str = "interpolate"
     force: bool = False
     write_mcap: bool = True
+    write_report: bool = True
+    """``report.html`` with the trajectory, residual and landmark plots (``--no-report``)."""
     selfcal: SelfCalSettings | None = None
     """``--refine-intrinsics``/``--refine-extrinsics`` and their priors; None: held."""
     time_offset: TimeOffsetSettings | None = None
@@ -466,7 +469,14 @@ def refine_opened(
     summary.update(_estimated_sensors(session, solution, offsets))
     if odometry_calibration is not None:
         summary["odometry_calibration"] = odometry_calibration.to_json()
-    written = write_outputs(out_dir, problem, solution, summary, write_mcap=options.write_mcap)
+    written = write_outputs(
+        out_dir,
+        problem,
+        solution,
+        summary,
+        write_mcap=options.write_mcap,
+        write_report=options.write_report,
+    )
     summary["timings_s"]["write_s"] = time.perf_counter() - t
     return RefineResult(
         solution=solution,
@@ -696,7 +706,7 @@ def _odometry_noise(options: RefineOptions) -> Any:  # noqa: ANN401
     return noise
 
 
-OUTPUTS = ("trajectory.tum", "landmarks.json", "summary.json", "refined.mcap")
+OUTPUTS = ("trajectory.tum", "landmarks.json", "summary.json", "refined.mcap", "report.html")
 
 
 def shifted_session(session: SessionData, offsets_ns: dict[str, int]) -> SessionData:
@@ -848,6 +858,36 @@ def make_summary(
     }
 
 
+def refined_trajectory(solution: Any) -> Trajectory:  # noqa: ANN401
+    """The solution's ``T_map_base`` as a ``map -> base_link`` :class:`Trajectory`."""
+    return Trajectory(
+        frame_id=MAP_FRAME,
+        child_frame_id=BASE_FRAME,
+        stamps_ns=solution.frame_stamps_ns,
+        positions_xyz=solution.T_map_base[:, :3, 3].copy(),
+        orientations_quat_xyzw=np.stack(
+            [matrix_to_quat_xyzw(T[:3, :3]) for T in solution.T_map_base]
+        ).reshape(-1, 4),
+    )
+
+
+def solution_residuals(problem: Any, solution: Any) -> CornerResiduals:  # noqa: ANN401
+    """Corner residuals of every detection of ``problem`` at ``solution`` (outliers included)."""
+    from qrgraph.audit.health import corner_residuals  # noqa: PLC0415
+
+    index = {lid: j for j, lid in enumerate(solution.landmark_ids)}
+    T_base_cam = np.array(
+        [problem.cameras[d.camera].T_base_cam for d in problem.detections], dtype=np.float64
+    ).reshape(-1, 4, 4)
+    return corner_residuals(
+        [(d.landmark_id, d.camera, d.corners_px) for d in problem.detections],
+        solution.T_map_base[problem.det_frame] @ T_base_cam,
+        {lid: solution.T_map_landmark[j] for lid, j in index.items()},
+        {lid: float(solution.size_m[j]) for lid, j in index.items()},
+        {name: cam.calibration for name, cam in problem.cameras.items()},
+    )
+
+
 def write_outputs(
     out_dir: Path,
     problem: Any,  # noqa: ANN401
@@ -855,21 +895,18 @@ def write_outputs(
     summary: dict[str, Any],
     *,
     write_mcap: bool = True,
+    write_report: bool = True,
 ) -> tuple[Path, ...]:
-    """Write trajectory.tum, landmarks.json, summary.json and refined.mcap atomically."""
+    """Write trajectory.tum, landmarks.json, summary.json, refined.mcap and report.html.
+
+    Each is written atomically; ``write_mcap`` and ``write_report`` false leave out the
+    recording and the report.
+    """
     from qrgraph.io.atomic import atomic_write_text  # noqa: PLC0415
     from qrgraph.io.tum import write_tum  # noqa: PLC0415
     from qrgraph.io.writer import RecordingWriter  # noqa: PLC0415
 
-    trajectory = Trajectory(
-        frame_id=MAP_FRAME,
-        child_frame_id=BASE_FRAME,
-        stamps_ns=solution.frame_stamps_ns,
-        positions_xyz=solution.T_map_base[:, :3, 3].copy(),
-        orientations_quat_xyzw=np.stack(
-            [matrix_to_quat_xyzw(T[:3, :3]) for T in solution.T_map_base]
-        ),
-    )
+    trajectory = refined_trajectory(solution)
     written = [out_dir / "trajectory.tum", out_dir / "landmarks.json", out_dir / "summary.json"]
     write_tum(written[0], trajectory)
     document: dict[str, Any] = {
@@ -902,4 +939,12 @@ def write_outputs(
                 ],
             )
         written.append(path)
+    if write_report:
+        from qrgraph.audit.report import refine_report  # noqa: PLC0415
+
+        html = refine_report(
+            problem, solution, summary, document["landmarks"], solution_residuals(problem, solution)
+        )
+        atomic_write_text(out_dir / "report.html", html)
+        written.append(out_dir / "report.html")
     return tuple(written)

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import base64
 import json
+import re
 from dataclasses import replace
 from pathlib import Path
 
@@ -155,9 +157,22 @@ def test_outputs_are_complete_and_not_overwritten_without_force(tmp_path: Path) 
         "landmarks.json",
         "summary.json",
         "refined.mcap",
+        "report.html",
     }
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["counts"]["frames"] == 297
+    report = (tmp_path / "report.html").read_text()
+    assert "297 frames placed" in report
+    assert not re.search(r'(?:src|href)="(?!data:)', report)  # self-contained
+    plots = re.findall(r'<img id="plot-([a-z-]+)"[^>]*src="data:image/png;base64,([^"]+)"', report)
+    assert [name for name, _ in plots] == [
+        "map",
+        "residuals-over-time",
+        "landmark-residuals",
+        "corner-histogram",
+    ]
+    assert all(base64.b64decode(data).startswith(b"\x89PNG") for _, data in plots)
+    assert report.count("<tr data-landmark=") == summary["counts"]["landmarks"]
     assert summary["counts"]["landmarks"] == 5
     assert summary["solver"]["final_error"] < summary["solver"]["initial_error"]
     assert {"initialize_s", "build_s", "solve_s", "read_s"} <= set(summary["timings_s"])

@@ -518,22 +518,27 @@ def corner_residuals(
     ``T_map_cam`` (D, 4, 4) is the camera pose of each detection.
     """
     D = len(detections)
-    measured = np.zeros((D, 4, 2))
+    measured = np.array([d[2] for d in detections], dtype=np.float64).reshape(D, 4, 2)
     residual = np.zeros((D, 4, 2))
     radius = np.zeros((D, 4))
-    for d, (lid, cam, corners_px) in enumerate(detections):
-        cal = calibrations[cam]
-        p_landmark = landmark_corners(size_m[lid])
-        T_cam_landmark = invert_T(T_map_cam[d]) @ T_map_landmark[lid]
-        p_cam = p_landmark @ T_cam_landmark[:3, :3].T + T_cam_landmark[:3, 3]
-        uv = project_points(p_cam, cal.K, cal.distortion_model, cal.D)
-        measured[d] = corners_px
-        residual[d] = corners_px - uv
+    T_l = np.array([T_map_landmark[d[0]] for d in detections], dtype=np.float64).reshape(D, 4, 4)
+    T_c = np.asarray(T_map_cam, dtype=np.float64).reshape(D, 4, 4)
+    R_cl = np.einsum("dki,dkj->dij", T_c[:, :3, :3], T_l[:, :3, :3])  # R_map_cam^T R_map_lm
+    t_cl = np.einsum("dki,dk->di", T_c[:, :3, :3], T_l[:, :3, 3] - T_c[:, :3, 3])
+    sizes = np.array([size_m[d[0]] for d in detections], dtype=np.float64)
+    p_landmark = sizes[:, None, None] * landmark_corners(1.0)[None]
+    p_cam = np.einsum("dij,dkj->dki", R_cl, p_landmark) + t_cl[:, None, :]
+    cams = np.array([d[1] for d in detections], dtype=object)
+    for name in sorted(set(cams.tolist())):
+        sel = cams == name
+        cal = calibrations[name]
+        uv = project_points(p_cam[sel].reshape(-1, 3), cal.K, cal.distortion_model, cal.D)
+        residual[sel] = measured[sel] - uv.reshape(-1, 4, 2)
         c = np.array([cal.cx, cal.cy])
         w, h = cal.width_px - 1, cal.height_px - 1
         image_corners = np.array([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]])
         r_max = float(np.max(np.linalg.norm(image_corners - c, axis=1)))
-        radius[d] = np.linalg.norm(corners_px - c, axis=1) / r_max
+        radius[sel] = np.linalg.norm(measured[sel] - c, axis=2) / r_max
     return CornerResiduals(
         landmark_ids=tuple(d[0] for d in detections),
         cameras=tuple(d[1] for d in detections),

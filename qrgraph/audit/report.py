@@ -1,7 +1,9 @@
-"""The audit's self-contained ``report.html``: verdict, tables and matplotlib plots.
+"""Self-contained ``report.html`` files: tables and matplotlib plots.
 
-The plots are PNGs embedded as base64 ``data:`` URIs, so the file opens offline with no
-other files and no scripts.
+:func:`write_report` is the audit's (verdict, online localization, labels, coverage, data);
+:func:`refine_report` is refine's (trajectory and map, residuals over time and per landmark,
+the landmark table). The plots are PNGs embedded as base64 ``data:`` URIs, so the file opens
+offline with no other files and no scripts.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import math
 from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
+import numpy.typing as npt
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
@@ -23,6 +26,7 @@ if TYPE_CHECKING:
     from qrgraph.audit.health import CornerResiduals, OnlineComparison
     from qrgraph.types import Trajectory
 
+F64 = npt.NDArray[np.float64]
 NS_PER_S: Final = 1_000_000_000
 BAD_FLAGS: Final = ("moved", "size_mismatch", "high_residual")
 
@@ -147,8 +151,8 @@ def plot_online_error(online: Sequence[OnlineComparison]) -> str:
     return _png(fig)
 
 
-def plot_landmark_residuals(landmarks: Sequence[dict[str, Any]], threshold_px: float) -> str:
-    """RMS reprojection error per landmark, flagged ones red."""
+def plot_landmark_residuals(landmarks: Sequence[dict[str, Any]], threshold_px: float | None) -> str:
+    """RMS reprojection error per landmark, flagged ones red (and the audit's threshold)."""
     fig, ax = _figure()
     seen = [lm for lm in landmarks if lm.get("reprojection_rms_px") is not None]
     names = [str(lm["id"]) for lm in seen]
@@ -156,11 +160,14 @@ def plot_landmark_residuals(landmarks: Sequence[dict[str, Any]], threshold_px: f
     colors = ["#c22" if any(f in BAD_FLAGS for f in lm["flags"]) else "#1f5fbf" for lm in seen]
     ax.bar(range(len(values)), values, color=colors)
     ax.set_xticks(range(len(values)), names, rotation=45 if len(names) > 10 else 0)
-    ax.axhline(threshold_px, color="#c22", ls="--", lw=1, label=f"high_residual {threshold_px} px")
+    if threshold_px is not None:
+        ax.axhline(
+            threshold_px, color="#c22", ls="--", lw=1, label=f"high_residual {threshold_px} px"
+        )
+        ax.legend(fontsize=8)
     ax.set_ylabel("RMS reprojection error (px)")
     ax.set_xlabel("landmark")
     ax.set_title("Residuals per landmark (red = flagged)")
-    ax.legend(fontsize=8)
     ax.grid(alpha=0.3, axis="y")
     return _png(fig)
 
@@ -238,16 +245,7 @@ def _data_items(document: dict[str, Any]) -> str:
     )
     odometry = data.get("odometry_calibration")
     if odometry:
-        applied = ", ".join(odometry["applied"]) or "none (nothing significant)"
-        items.append(
-            f"Odometry against the refined trajectory: distances"
-            f" {100 * odometry['scale_error']:+.2f} %"
-            f" (sigma {100 * odometry['scale_error_sigma']:.2f}),"
-            f" turns {100 * odometry['yaw_scale_error']:+.2f} %"
-            f" (sigma {100 * odometry['yaw_scale_error_sigma']:.2f}), yaw drift"
-            f" {odometry['yaw_rate_bias_deg_s']:+.3f} deg/s"
-            f" (sigma {odometry['yaw_rate_bias_sigma_deg_s']:.3f}); taken out: {applied}"
-        )
+        items.append(_odometry_item(odometry))
     for cam, calib in data["calibration"].items():
         items.append(
             f"Camera {html.escape(cam)}: corner residual median centre"
@@ -257,6 +255,20 @@ def _data_items(document: dict[str, Any]) -> str:
         )
     items.extend(html.escape(f"warning: {w}") for w in data["warnings"])
     return "".join(f"<li>{i}</li>" for i in items)
+
+
+def _odometry_item(odometry: dict[str, Any]) -> str:
+    """One line on the fitted odometry errors (``summary.json`` ``odometry_calibration``)."""
+    applied = ", ".join(odometry["applied"]) or "none (nothing significant)"
+    return (
+        f"Odometry against the refined trajectory: distances"
+        f" {100 * odometry['scale_error']:+.2f} %"
+        f" (sigma {100 * odometry['scale_error_sigma']:.2f}),"
+        f" turns {100 * odometry['yaw_scale_error']:+.2f} %"
+        f" (sigma {100 * odometry['yaw_scale_error_sigma']:.2f}), yaw drift"
+        f" {odometry['yaw_rate_bias_deg_s']:+.3f} deg/s"
+        f" (sigma {odometry['yaw_rate_bias_sigma_deg_s']:.3f}); taken out: {applied}"
+    )
 
 
 def _calibration_section(document: dict[str, Any]) -> str:
@@ -343,5 +355,161 @@ longest {_fmt(cov.get("longest_gap_s"), 1)} s.</p>
 <th>from (m)</th><th>to (m)</th></tr>{gaps}</table>
 <h2>Data problems</h2><ul id="data-problems">{_data_items(document)}</ul>
 {_calibration_section(document)}
+</body></html>
+"""
+
+
+# --------------------------------------------------------------------------- refine's report
+
+
+def plot_refined_map(
+    refined: Trajectory, seen: npt.NDArray[np.bool_], landmarks: Sequence[dict[str, Any]]
+) -> str:
+    """Top view: the refined trajectory (dots where a code is in view) and the landmarks.
+
+    Landmarks whose position a payload or the map gave are green, estimated ones blue with
+    a circle of 3 sigma (largest axis) drawn to scale.
+    """
+    import matplotlib.patches as mpatches  # noqa: PLC0415
+
+    fig, ax = _figure()
+    p = refined.positions_xyz
+    ax.plot(p[:, 0], p[:, 1], "-", color="#9ab", lw=1.2, label="refined base_link")
+    ax.plot(p[seen, 0], p[seen, 1], ".", color="#1f5fbf", ms=3, label="frames seeing a code")
+    for lm in landmarks:
+        x, y = lm["position_m"][:2]
+        estimated = lm["position_estimated"]
+        color = "#c22" if lm["flags"] else ("#1f5fbf" if estimated else "#2a8a2a")
+        ax.plot(x, y, "s", color=color, ms=7)
+        sigma = lm.get("position_sigma_m")
+        text = str(lm["id"])
+        if estimated and sigma is not None:
+            ax.add_patch(mpatches.Circle((x, y), 3 * sigma, fill=False, color=color, lw=0.8))
+            text += f" ±{1e3 * sigma:.0f} mm"
+        if lm["size_estimated"]:
+            text += f", {1e3 * lm['size_m']:.0f} mm wide"
+        ax.annotate(text, (x, y), textcoords="offset points", xytext=(4, 4), fontsize=8)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title("Trajectory and landmarks (green: position given; blue: estimated, ring 3 sigma)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="best")
+    return _png(fig)
+
+
+def plot_residuals_over_time(
+    stamps_ns: npt.NDArray[np.int64], rms_px: F64, seen: npt.NDArray[np.bool_]
+) -> str:
+    """RMS corner residual of each frame over time; frames without a code marked below."""
+    fig, ax = _figure()
+    t = (stamps_ns - stamps_ns[0]) / NS_PER_S if stamps_ns.size else np.zeros(0)
+    ax.plot(t[seen], rms_px[seen], ".", color="#1f5fbf", ms=3, label="frame RMS")
+    if seen.any():
+        median = float(np.median(rms_px[seen]))
+        ax.axhline(median, color="k", ls="--", lw=1, label=f"median {median:.2f} px")
+    if (~seen).any():
+        ax.plot(
+            t[~seen],
+            np.zeros(int((~seen).sum())),
+            "|",
+            color="#c22",
+            ms=8,
+            label="no code in view (odometry only)",
+        )
+    ax.set_xlabel("time from the first frame (s)")
+    ax.set_ylabel("RMS corner residual (px)")
+    ax.set_title("Reprojection residuals over time")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="best")
+    return _png(fig)
+
+
+def _refined_landmark_rows(landmarks: Sequence[dict[str, Any]]) -> str:
+    rows = []
+    for lm in landmarks:
+        flags = "".join(f'<span class="flag">{html.escape(f)}</span>' for f in lm["flags"])
+        sigma = lm.get("position_sigma_m")
+        size = _fmt(lm["size_m"])
+        if lm["size_estimated"]:
+            size += f" ± {_fmt(lm.get('size_sigma_m'), 4)} (estimated)"
+        rows.append(
+            f'<tr data-landmark="{html.escape(str(lm["id"]))}"><td>{_fmt(lm["id"])}</td>'
+            f"<td>{_fmt(lm['position_m'])}</td>"
+            f"<td>{'estimated' if lm['position_estimated'] else 'given'}</td>"
+            f"<td>{_fmt(None if sigma is None else 1e3 * sigma, 1)}</td><td>{size}</td>"
+            f"<td>{_fmt(lm['observations'])}</td><td>{_fmt(lm['reprojection_rms_px'], 2)}</td>"
+            f"<td>{flags or 'ok'}</td></tr>"
+        )
+    return "".join(rows)
+
+
+def refine_report(
+    problem: Any,  # noqa: ANN401
+    solution: Any,  # noqa: ANN401
+    summary: dict[str, Any],
+    landmarks: Sequence[dict[str, Any]],
+    residuals: CornerResiduals,
+) -> str:
+    """The text of refine's ``report.html``.
+
+    ``landmarks`` are the entries of ``landmarks.json``; ``residuals`` the corner residuals of
+    every detection of ``problem`` (in its order) at ``solution``.
+    """
+    from qrgraph.refine import refined_trajectory  # noqa: PLC0415
+
+    n = problem.n_frames
+    seen = np.zeros(n, dtype=bool)
+    seen[problem.det_frame] = True
+    squares = np.sum(residuals.residual_px**2, axis=(1, 2))
+    total = np.bincount(problem.det_frame, weights=squares, minlength=n)
+    corners = 4 * np.bincount(problem.det_frame, minlength=n)
+    rms_px = np.sqrt(total / np.maximum(corners, 1))
+    given = {lid for lid, prior in problem.priors.items() if prior.has_position}
+    marked = [{**lm, "position_estimated": lm["id"] not in given} for lm in landmarks]
+    plots = [
+        ("map", plot_refined_map(refined_trajectory(solution), seen, marked), "Map"),
+        (
+            "residuals-over-time",
+            plot_residuals_over_time(solution.frame_stamps_ns, rms_px, seen),
+            "Residuals over time",
+        ),
+        ("landmark-residuals", plot_landmark_residuals(landmarks, None), "Residuals per landmark"),
+        ("corner-histogram", plot_corner_histogram(residuals), "Corner residuals"),
+    ]
+    figures = "".join(
+        f'<figure><img id="plot-{name}" alt="{html.escape(caption)}" src="{uri}">'
+        f"<figcaption>{html.escape(caption)}</figcaption></figure>"
+        for name, uri, caption in plots
+    )
+    counts, solver = summary["counts"], summary["solver"]
+    items = [
+        (
+            f"{counts['frames']} frames placed, {int(seen.sum())} of them seeing a code;"
+            f" {counts['landmarks']} landmarks ({len(given)} with a given position,"
+            f" {int(np.sum(solution.size_estimated))} sizes estimated);"
+            f" {counts['detections_used']} of {counts['detections']} detections used"
+        ),
+        (
+            f"{solver['iterations']} iterations, error {solver['initial_error']:.4g} →"
+            f" {solver['final_error']:.4g}; level plane {'on' if summary['planar'] else 'off'}"
+        ),
+    ]
+    if summary.get("odometry_calibration"):
+        items.append(_odometry_item(summary["odometry_calibration"]))
+    items.extend(html.escape(f"warning: {w}") for w in summary["warnings"])
+    listed = "".join(f"<li>{i}</li>" for i in items)
+    return f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>qrgraph refine</title>
+<style>{_CSS}</style></head><body>
+<h1>qrgraph refine</h1>
+<p>{html.escape(summary["recording"])} — frame {html.escape(str(summary["frame"]))}</p>
+<ul id="summary">{listed}</ul>
+<div class="plots">{figures}</div>
+<h2>Landmarks</h2>
+<table id="landmarks"><tr><th>id</th><th>position (m)</th><th>position</th>
+<th>sigma (mm)</th><th>size (m)</th><th>views</th><th>RMS (px)</th><th>flags</th></tr>
+{_refined_landmark_rows(marked)}</table>
+{_calibration_section(summary)}
 </body></html>
 """

@@ -26,16 +26,14 @@ from qrgraph.audit.health import (
     LandmarkHealth,
     calibration_suspicion,
     compare_online,
-    corner_residuals,
     coverage_gaps,
     landmark_health,
     moved_test,
     odometry_jumps,
 )
 from qrgraph.errors import GraphError, OutputError, QrgraphError
-from qrgraph.geometry import BASE_FRAME, MAP_FRAME, matrix_to_quat_xyzw
+from qrgraph.geometry import MAP_FRAME
 from qrgraph.pipeline import SessionInputs, check_outputs, open_session
-from qrgraph.types import Trajectory
 
 if TYPE_CHECKING:
     from collections.abc import Iterable
@@ -43,7 +41,7 @@ if TYPE_CHECKING:
 
     from qrgraph.audit.health import CornerResiduals, OnlineComparison
     from qrgraph.refine import DetectionSource, RefineOptions, RefineResult
-    from qrgraph.types import LandmarkMap
+    from qrgraph.types import LandmarkMap, Trajectory
 
 AUDIT_OUTPUTS: Final = ("audit.json", "report.html")
 HEALTHY_ONLINE_RMSE_M: Final = 0.10
@@ -299,38 +297,6 @@ def landmark_evidence(
     return out, moved
 
 
-def _residuals(problem: Any, solution: Any) -> CornerResiduals:  # noqa: ANN401
-    index = {lid: j for j, lid in enumerate(solution.landmark_ids)}
-    dets = [(d.landmark_id, d.camera, d.corners_px) for d in problem.detections]
-    T_map_cam = np.stack(
-        [
-            solution.T_map_base[problem.det_frame[d]]
-            @ problem.cameras[problem.detections[d].camera].T_base_cam
-            for d in range(len(problem.detections))
-        ]
-    ).reshape(-1, 4, 4)
-    return corner_residuals(
-        dets,
-        T_map_cam,
-        {lid: solution.T_map_landmark[j] for lid, j in index.items()},
-        {lid: float(solution.size_m[j]) for lid, j in index.items()},
-        {name: cam.calibration for name, cam in problem.cameras.items()},
-    )
-
-
-def _trajectory(solution: Any) -> Trajectory:  # noqa: ANN401
-    """The refined ``T_map_base`` as a :class:`Trajectory`."""
-    return Trajectory(
-        frame_id=MAP_FRAME,
-        child_frame_id=BASE_FRAME,
-        stamps_ns=solution.frame_stamps_ns,
-        positions_xyz=solution.T_map_base[:, :3, 3].copy(),
-        orientations_quat_xyzw=np.stack(
-            [matrix_to_quat_xyzw(T[:3, :3]) for T in solution.T_map_base]
-        ),
-    )
-
-
 def _online(
     recording: Any,  # noqa: ANN401
     layout: Any,  # noqa: ANN401
@@ -428,14 +394,25 @@ def audit(
     from qrgraph.io.atomic import atomic_write_text  # noqa: PLC0415
     from qrgraph.io.mapfile import load_map  # noqa: PLC0415
     from qrgraph.io.timing import check_timing  # noqa: PLC0415
-    from qrgraph.refine import OUTPUTS, RefineOptions, all_camera_stamps, refine_opened  # noqa: PLC0415
+    from qrgraph.refine import (  # noqa: PLC0415
+        OUTPUTS,
+        RefineOptions,
+        all_camera_stamps,
+        refine_opened,
+        refined_trajectory,
+        solution_residuals,
+    )
 
     options = options or AuditOptions()
     refine_options = options.refine or RefineOptions()
     settings = options.settings
     if not isinstance(inputs, SessionInputs):
         inputs = SessionInputs(recording_path=inputs)
-    check_outputs(out_dir, (*AUDIT_OUTPUTS, *OUTPUTS), force=refine_options.force)
+    check_outputs(
+        out_dir, tuple(dict.fromkeys((*AUDIT_OUTPUTS, *OUTPUTS))), force=refine_options.force
+    )
+    # the audit's report.html, a superset, takes the place of refine's
+    refine_options = replace(refine_options, write_report=False)
     recording, layout, tf = open_session(inputs)
     detections = None if detection_source is None else list(detection_source(recording, layout))
     landmark_map = load_map(refine_options.map_path) if refine_options.map_path else None
@@ -457,9 +434,9 @@ def audit(
     )
     evidence, moved = landmark_evidence(problem, solution, solve_settings, options, landmark_map)
     health: list[LandmarkHealth] = [landmark_health(e, settings) for e in evidence]
-    refined = _trajectory(solution)
+    refined = refined_trajectory(solution)
     online, online_notes = _online(recording, layout, refined, session.odometry, settings)
-    residuals = _residuals(problem, solution)
+    residuals = solution_residuals(problem, solution)
     calibration = _calibration(residuals, sorted(problem.cameras))
     positions_at = {
         int(t): solution.T_map_base[i][:3, 3] for i, t in enumerate(solution.frame_stamps_ns)

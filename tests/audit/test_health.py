@@ -8,6 +8,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import pytest
 
@@ -17,6 +18,7 @@ from qrgraph.audit.health import (
     LandmarkEvidence,
     calibration_suspicion,
     compare_online,
+    corner_residuals,
     coverage_gaps,
     landmark_health,
     odometry_jumps,
@@ -26,14 +28,14 @@ from qrgraph.audit.health import (
 from qrgraph.audit.run import audit
 from qrgraph.cli import main
 from qrgraph.errors import OutputError, SimulationError
-from qrgraph.geometry import matrix_to_quat_xyzw, rot_z
+from qrgraph.geometry import landmark_corners, make_T, matrix_to_quat_xyzw, rot_z
 from qrgraph.io.recording import open_recording
 from qrgraph.io.ros import read_pose_stream
 from qrgraph.io.tum import read_tum
 from qrgraph.sim.scenarios import get_scenario
 from qrgraph.sim.scene import shift_payload
 from qrgraph.sim.session import simulate
-from qrgraph.types import Trajectory
+from qrgraph.types import CameraCalibration, Trajectory
 
 S = 1_000_000_000
 
@@ -156,6 +158,54 @@ def test_size_views_and_residual_flags() -> None:
 
 
 # --------------------------------------------------------------------------- residuals, coverage
+
+
+def test_corner_residuals_are_measured_minus_opencv_projection() -> None:
+    rng = np.random.default_rng(8)
+    K = np.array([[600.0, 0.0, 330.0], [0.0, 590.0, 245.0], [0.0, 0.0, 1.0]])
+    cams = {
+        "left": CameraCalibration(
+            frame_id="left",
+            width_px=640,
+            height_px=480,
+            K=K,
+            distortion_model="plumb_bob",
+            D=np.array([-0.2, 0.05, 0.001, -0.001, 0.0]),
+        ),
+        "fish": CameraCalibration(
+            frame_id="fish",
+            width_px=640,
+            height_px=480,
+            K=K,
+            distortion_model="equidistant",
+            D=np.array([0.02, -0.01, 0.003, -0.001]),
+        ),
+    }
+    T_map_landmark = {
+        "a": make_T(rot_z(0.3), [0.1, -0.2, 2.5]),
+        "b": make_T(rot_z(-0.5), [-0.3, 0.2, 3.0]),
+    }
+    size_m = {"a": 0.2, "b": 0.35}
+    dets, T_map_cam, offsets = [], [], []
+    for d in range(12):
+        lid, cam = ("a", "b")[d % 2], ("left", "fish")[d // 6]
+        T_c = make_T(rot_z(rng.uniform(-0.1, 0.1)), rng.uniform(-0.2, 0.2, 3))
+        T_cl = np.linalg.inv(T_c) @ T_map_landmark[lid]
+        rvec, _ = cv2.Rodrigues(T_cl[:3, :3])
+        corners = landmark_corners(size_m[lid]).reshape(-1, 1, 3)
+        cal = cams[cam]
+        if cal.distortion_model == "equidistant":
+            uv, _ = cv2.fisheye.projectPoints(corners, rvec, T_cl[:3, 3], K, cal.D)
+        else:
+            uv, _ = cv2.projectPoints(corners, rvec, T_cl[:3, 3], K, cal.D)
+        offset = rng.normal(0, 0.5, (4, 2))
+        dets.append((lid, cam, uv.reshape(4, 2) + offset))
+        T_map_cam.append(T_c)
+        offsets.append(offset)
+    got = corner_residuals(dets, np.array(T_map_cam), T_map_landmark, size_m, cams)
+    np.testing.assert_allclose(got.residual_px, np.array(offsets), atol=1e-6)
+    assert got.cameras == tuple(d[1] for d in dets)
+    assert np.all((got.radius_norm >= 0) & (got.radius_norm <= 1))
 
 
 def test_calibration_suspicion_sees_residuals_growing_toward_the_border() -> None:

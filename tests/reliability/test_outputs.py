@@ -98,11 +98,12 @@ def test_refine_interrupted_mid_solve_or_killed_leaves_no_half_written_file(
     before = _digests(first)
 
     # SIGINT (Ctrl-C) mid-solve: exit code 130, one line, no traceback, nothing half-written.
-    # A run the signal reached too late (it finished first: the load fell) is retried earlier.
+    # A run the signal reached too late (it finished first: the load fell) is retried earlier,
+    # but not before the interpreter has started (a signal then kills it outright).
     for attempt in range(4):
         fresh = tmp_path / f"fresh{attempt}"
         proc = start("refine", *long_session, "--out", fresh)
-        time.sleep(mid_solve_s / 2**attempt)
+        time.sleep(max(mid_solve_s / 2**attempt, 0.5))
         proc.send_signal(signal.SIGINT)
         code, stdout, stderr = finish(proc)
         if code == 0:
