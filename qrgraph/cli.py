@@ -191,7 +191,11 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from qrgraph.audit.evaluate_files import evaluate_files, format_evaluation  # noqa: PLC0415
+    from qrgraph.audit.evaluate_files import (  # noqa: PLC0415
+        evaluate_files,
+        format_evaluation,
+        write_evaluation_plot,
+    )
 
     result = evaluate_files(
         args.estimate,
@@ -206,6 +210,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         print(json.dumps(result.to_json(), indent=2, allow_nan=False))
     else:
         print(format_evaluation(result), end="")
+    if args.plot is not None:
+        write_evaluation_plot(args.plot, result)
+        if not args.json:
+            print(f"wrote {args.plot}")
     return 0
 
 
@@ -487,6 +495,13 @@ def _add_evaluate(sub: Subparsers) -> None:
         help="unit of --rpe-delta: associated poses or metres of reference path",
     )
     evaluate.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    evaluate.add_argument(
+        "--plot",
+        type=Path,
+        metavar="FILE.png",
+        help="also write a picture: trajectories from above and the error over time, or the"
+        " error per landmark",
+    )
     evaluate.set_defaults(handler=_cmd_evaluate)
 
 

@@ -22,6 +22,7 @@ from qrgraph.audit.evaluate import (
     evaluate_trajectories,
 )
 from qrgraph.errors import QrgraphError
+from qrgraph.io.atomic import atomic_write_bytes
 from qrgraph.io.mapfile import load_map
 from qrgraph.io.tum import read_tum
 
@@ -130,6 +131,27 @@ def evaluate_files(
         rpe_unit=rpe_unit,
     )
     return EvaluationResult(estimate_path=estimate, reference_path=reference, trajectory=evaluation)
+
+
+def write_evaluation_plot(path: Path, result: EvaluationResult) -> None:
+    """Write a PNG of ``result`` to ``path`` (atomically).
+
+    Trajectories: the top view (estimate aligned) and the position and heading errors over
+    time; maps: the position and size error per landmark.
+    """
+    from qrgraph.audit.report import map_comparison_png, trajectory_evaluation_png  # noqa: PLC0415
+
+    if path.suffix.lower() != ".png":
+        msg = f"--plot {path}: expected a .png file name, found suffix {path.suffix!r}"
+        raise QrgraphError(msg)
+    if result.trajectory is not None:
+        png = trajectory_evaluation_png(
+            result.trajectory, read_tum(result.estimate_path), read_tum(result.reference_path)
+        )
+    else:
+        assert result.landmarks is not None  # exactly one of the two is set
+        png = map_comparison_png(result.landmarks)
+    atomic_write_bytes(path, png)
 
 
 _KIND_TEXT: Final = {"trajectory": "trajectory (TUM)", "map": "landmark map"}

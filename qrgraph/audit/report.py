@@ -20,9 +20,9 @@ import numpy.typing as npt
 if TYPE_CHECKING:
     from collections.abc import Sequence
 
-    from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
+    from qrgraph.audit.evaluate import MapComparison, TrajectoryEvaluation
     from qrgraph.audit.health import CornerResiduals, OnlineComparison
     from qrgraph.types import Trajectory
 
@@ -44,23 +44,29 @@ border:1px solid #ddd} figcaption{font-size:0.9em;color:#555}
 """
 
 
-def _png(fig: Figure) -> str:
-    """The figure as a base64 PNG data URI (the figure is closed)."""
+def _png_bytes(fig: Figure) -> bytes:
+    """The figure as PNG bytes (the figure is closed)."""
     import matplotlib.pyplot as plt  # noqa: PLC0415
 
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=90, bbox_inches="tight")
     plt.close(fig)
-    return "data:image/png;base64," + base64.b64encode(buffer.getvalue()).decode("ascii")
+    return buffer.getvalue()
 
 
-def _figure() -> tuple[Figure, Axes]:
+def _png(fig: Figure) -> str:
+    """The figure as a base64 PNG data URI (the figure is closed)."""
+    return "data:image/png;base64," + base64.b64encode(_png_bytes(fig)).decode("ascii")
+
+
+def _figure(columns: int = 1) -> tuple[Figure, Any]:
+    """A figure of ``columns`` axes side by side (one ``Axes``, or an array of them)."""
     import matplotlib as mpl  # noqa: PLC0415
 
     mpl.use("Agg")
     import matplotlib.pyplot as plt  # noqa: PLC0415
 
-    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    fig, ax = plt.subplots(1, columns, figsize=(6.4 * columns, 4.4))
     return fig, ax
 
 
@@ -513,3 +519,63 @@ def refine_report(
 {_calibration_section(summary)}
 </body></html>
 """
+
+
+# --------------------------------------------------------------------------- evaluate --plot
+
+
+def trajectory_evaluation_png(
+    evaluation: TrajectoryEvaluation, estimate: Trajectory, reference: Trajectory
+) -> bytes:
+    """Top view of both trajectories (the estimate aligned) and the errors over time."""
+    a = evaluation.association
+    fig, (top, errors) = _figure(2)
+    ref = reference.positions_xyz
+    est = evaluation.S_ref_est.apply_points(estimate.positions_xyz)
+    top.plot(ref[:, 0], ref[:, 1], "-", color="#888", lw=2.0, label="reference")
+    top.plot(est[:, 0], est[:, 1], "-", color="#1f5fbf", lw=1.0, label="estimate")
+    top.set_aspect("equal", adjustable="datalim")
+    top.set_xlabel("x (m)")
+    top.set_ylabel("y (m)")
+    top.set_title(f"Trajectories (alignment: {evaluation.alignment})")
+    top.grid(alpha=0.3)
+    top.legend(fontsize=8, loc="best")
+    t = (a.stamps_ns - a.stamps_ns[0]) / NS_PER_S if len(a) else np.zeros(0)
+    errors.plot(t, 1e3 * evaluation.ate_errors_m, "-", color="#1f5fbf", lw=1.0)
+    errors.set_xlabel("time from the first associated pose (s)")
+    errors.set_ylabel("position error (mm)", color="#1f5fbf")
+    errors.set_title(
+        f"Error over time: ATE RMSE {1e3 * evaluation.ate_m.rmse:.1f} mm,"
+        f" heading RMSE {evaluation.heading_deg.rmse:.2f} deg"
+    )
+    errors.grid(alpha=0.3)
+    heading = errors.twinx()
+    heading.plot(t, evaluation.heading_errors_deg, "-", color="#e08a00", lw=0.8)
+    heading.set_ylabel("heading error (deg)", color="#e08a00")
+    return _png_bytes(fig)
+
+
+def map_comparison_png(comparison: MapComparison) -> bytes:
+    """Position error per landmark, and the size error where both maps give a size."""
+    fig, (positions, sizes) = _figure(2)
+    names = [e.landmark_id for e in comparison.landmarks]
+    ticks = range(len(names))
+    values = [
+        np.nan if e.position_error_m is None else 1e3 * e.position_error_m
+        for e in comparison.landmarks
+    ]
+    positions.bar(ticks, values, color="#1f5fbf")
+    positions.set_xticks(ticks, names, rotation=45 if len(names) > 10 else 0)
+    positions.set_ylabel("position error (mm)")
+    positions.set_title(f"Position error per landmark (alignment: {comparison.alignment})")
+    positions.grid(alpha=0.3, axis="y")
+    values = [
+        np.nan if e.size_error_m is None else 1e3 * e.size_error_m for e in comparison.landmarks
+    ]
+    sizes.bar(ticks, values, color="#2a8a2a")
+    sizes.axhline(0.0, color="k", lw=0.8)
+    sizes.set_xticks(ticks, names, rotation=45 if len(names) > 10 else 0)
+    sizes.set_ylabel("size error, estimate - reference (mm)")
+    sizes.set_title("Size error per landmark")
+    sizes.grid(alpha=0.3, axis="y")
+    return _png_bytes(fig)

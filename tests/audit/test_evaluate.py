@@ -8,6 +8,7 @@ import json
 import math
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -23,6 +24,7 @@ from qrgraph.audit.evaluate import (
     umeyama_alignment,
 )
 from qrgraph.audit.evaluate_files import evaluate_files, format_evaluation
+from qrgraph.cli import main
 from qrgraph.errors import MapError, QrgraphError, RecordingError
 from qrgraph.geometry import matrix_to_quat_xyzw, quat_xyzw_to_matrix, rot_x, rot_z
 from qrgraph.io.mapfile import load_map, write_map
@@ -547,3 +549,40 @@ def test_map_errors_are_pinned() -> None:
         r" reference ids \['0', '1', '2', '3'\]$",
     ):
         compare_maps(other, load_map(estimate))
+
+
+def test_plots_of_a_trajectory_and_a_map_through_the_cli(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    folder = REFERENCES[0]
+    reference = folder / "tagslam_trajectory.tum"
+    traj = read_tum(reference)
+    shifted = tmp_path / "shifted.tum"
+    write_tum(shifted, dataclasses.replace(traj, positions_xyz=traj.positions_xyz + 0.05))
+    picture = tmp_path / "trajectory.png"
+    assert (
+        main(["evaluate", str(shifted), "--reference", str(reference), "--plot", str(picture)]) == 0
+    )
+    assert f"wrote {picture}" in capsys.readouterr().out
+    image = cv2.imread(str(picture))
+    assert image is not None
+    assert image.shape[1] > 1.8 * image.shape[0]  # two panels side by side
+    maps = tmp_path / "map.png"
+    estimate, survey = folder / "tagslam_landmarks.json", folder / "survey_landmarks.json"
+    assert main(["evaluate", str(estimate), "--reference", str(survey), "--plot", str(maps)]) == 0
+    assert cv2.imread(str(maps)) is not None
+    assert (
+        main(
+            [
+                "evaluate",
+                str(shifted),
+                "--reference",
+                str(reference),
+                "--plot",
+                str(tmp_path / "x.jpg"),
+            ]
+        )
+        == 1
+    )
+    assert "expected a .png file name" in capsys.readouterr().err
+    assert not (tmp_path / "x.jpg").exists()
