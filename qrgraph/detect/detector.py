@@ -85,6 +85,7 @@ from qrgraph.detect.records import (
 )
 from qrgraph.detect.tags import TAG_DICTIONARIES, detect_tags, tag_warnings
 from qrgraph.errors import OutputError, PayloadError, QrgraphError, RecordingError
+from qrgraph.io.ros import RecordedFrame, detections_from_apriltag, recorded_frames
 from qrgraph.types import Detection
 
 if TYPE_CHECKING:
@@ -95,9 +96,7 @@ if TYPE_CHECKING:
     from qrgraph.io.session import SessionLayout
     from qrgraph.types import Camera, CameraCalibration
 
-    RowSource = Callable[
-        ["DetectTally", int, Callable[[int], None] | None], Iterable[DetectionRow]
-    ]
+    RowSource = Callable[["DetectTally", int, Callable[[int], None] | None], Iterable[DetectionRow]]
     """``(tally, start, checkpoint) -> rows``: a detection run from its ``start``-th input on."""
 
 F64 = npt.NDArray[np.float64]
@@ -465,9 +464,7 @@ def _score_at(gray: U8, quad: OrderedQuad, sampled: OrderedQuad, corners_px: F64
     more than :data:`RESAMPLE_MOVE_MODULES` from them, every module centre stays inside its
     module and ``sampled``'s score stands; otherwise the grid is sampled again.
     """
-    if _largest_move_px(corners_px, sampled.corners_px) <= RESAMPLE_MOVE_MODULES * _module_px(
-        quad
-    ):
+    if _largest_move_px(corners_px, sampled.corners_px) <= RESAMPLE_MOVE_MODULES * _module_px(quad):
         return sampled.grid_score
     return grid_score(gray, corners_px, quad)
 
@@ -905,11 +902,19 @@ def detect_recording_rows(
         return
     settings = DetectSettings(decoder=decoder, tags=tuple(tags))
 
-    def run(pool: Pool | None, batch: list[RawMessage]) -> Iterator[DetectionRow]:
-        return _run_batch(pool, batch, images, recorded, settings, tally)
+    def run(pool: Pool | None, batch: list[RawMessage | RecordedFrame]) -> Iterator[DetectionRow]:
+        return _run_batch(pool, batch, images, settings, tally)
 
-    messages = itertools.islice(recording.messages([*images, *recorded]), start, None)
-    yield from _batched(messages, run, workers, on_frame, checkpoint)
+    cameras = {topic: camera.name for topic, camera in recorded.items()}
+    messages: Iterator[RawMessage | RecordedFrame]
+    if images:
+        messages = (
+            m if m.topic in images else _converted(m, cameras[m.topic])
+            for m in recording.messages([*images, *recorded])
+        )
+    else:  # recorded detections only: read straight from their bytes
+        messages = recorded_frames(recording, cameras)
+    yield from _batched(itertools.islice(messages, start, None), run, workers, on_frame, checkpoint)
 
 
 BATCH_PER_WORKER: Final = 16
@@ -1069,28 +1074,26 @@ def _tallied(result: FrameResult | str, tally: DetectTally) -> list[DetectionRow
     return result.rows()
 
 
-def _run_batch(  # noqa: PLR0917 - internal helper of detect_recording
+def _run_batch(
     pool: Pool | None,
-    batch: list[RawMessage],
+    batch: list[RawMessage | RecordedFrame],
     images: Mapping[str, Camera],
-    recorded: Mapping[str, Camera],
     settings: DetectSettings,
     tally: DetectTally,
 ) -> Iterator[DetectionRow]:
-    jobs = [_job(m, images[m.topic], settings) for m in batch if m.topic not in recorded]
-    return _batch_rows(batch, _started(pool, _run_job, jobs), recorded, tally)
+    jobs = [_job(m, images[m.topic], settings) for m in batch if not isinstance(m, RecordedFrame)]
+    return _batch_rows(batch, _started(pool, _run_job, jobs), tally)
 
 
 def _batch_rows(
-    batch: list[RawMessage],
+    batch: list[RawMessage | RecordedFrame],
     results: Callable[[], list[FrameResult | str]],
-    recorded: Mapping[str, Camera],
     tally: DetectTally,
 ) -> Iterator[DetectionRow]:
     detected = iter(results())
     for message in batch:
-        if message.topic in recorded:
-            yield from _recorded(message, recorded[message.topic], tally)
+        if isinstance(message, RecordedFrame):
+            yield from _recorded(message, tally)
         else:
             yield from _tallied(next(detected), tally)
 
@@ -1107,18 +1110,24 @@ def _started(
     return pool.map_async(function, jobs, chunksize=max(1, len(jobs) // 8)).get
 
 
-def _recorded(message: RawMessage, camera: Camera, tally: DetectTally) -> list[DetectionRow]:
-    from qrgraph.io.ros import detections_from_apriltag  # noqa: PLC0415
-
+def _converted(message: RawMessage, camera: str) -> RecordedFrame:
+    """A decoded recorded detection message as a :class:`RecordedFrame`."""
     try:
-        found = detections_from_apriltag(message.message, message.topic, camera.name)
+        return RecordedFrame(
+            message.topic, detections_from_apriltag(message.message, message.topic, camera)
+        )
     except RecordingError as err:
-        tally.skip(err)
+        return RecordedFrame(message.topic, err)
+
+
+def _recorded(frame: RecordedFrame, tally: DetectTally) -> list[DetectionRow]:
+    if isinstance(frame.detections, RecordingError):
+        tally.skip(frame.detections)
         return []
     tally.frames += 1
-    for det in found:
+    for det in frame.detections:
         tally.add_detection(det, recorded=True)
-    return [DetectionRow(det, Quality(decoder=det.source)) for det in found]
+    return [DetectionRow(det, Quality(decoder=det.source)) for det in frame.detections]
 
 
 # --------------------------------------------------------------------------- image files

@@ -6,6 +6,7 @@ Each converter takes the object ``mcap_ros2`` decoded and the topic it came from
 
 from __future__ import annotations
 
+import itertools
 import math
 import struct
 from typing import TYPE_CHECKING, Any, Final, NamedTuple
@@ -19,6 +20,8 @@ from qrgraph.geometry import T_from_xyz_quat_xyzw
 from qrgraph.types import CameraCalibration, Detection, Trajectory
 
 if TYPE_CHECKING:
+    from collections.abc import Iterator
+
     from qrgraph.io.recording import Recording
 
 F64 = npt.NDArray[np.float64]
@@ -553,6 +556,21 @@ def read_pose_stream(
 # --------------------------------------------------------------------------- detections
 
 
+def _apriltag_detection(
+    stamp_ns: int, camera: str, family: str, tag_id: int, corners_px: F64
+) -> Detection:
+    """A recorded tag's :class:`Detection`; ``corners_px`` (4, 2) already TL, TR, BR, BL."""
+    return Detection(
+        stamp_ns=stamp_ns,
+        camera=camera,
+        family="apriltag",
+        landmark_id=str(tag_id),
+        corners_px=corners_px,
+        sigma_px=1.0,
+        source=f"apriltag_msgs:{family}",
+    )
+
+
 def detections_from_apriltag(msg: object, topic: str, camera: str) -> list[Detection]:
     """The detections of an ``apriltag_msgs/AprilTagDetectionArray`` (apriltag_msgs 2.x).
 
@@ -576,14 +594,96 @@ def detections_from_apriltag(msg: object, topic: str, camera: str) -> list[Detec
             raise RecordingError(text)
         family = str(_get(det, "family", where))
         out.append(
-            Detection(
-                stamp_ns=stamp_ns,
-                camera=camera,
-                family="apriltag",
-                landmark_id=str(int(_get(det, "id", where))),
-                corners_px=recorded[[3, 2, 1, 0]],
-                sigma_px=1.0,
-                source=f"apriltag_msgs:{family}",
+            _apriltag_detection(
+                stamp_ns, camera, family, int(_get(det, "id", where)), recorded[[3, 2, 1, 0]]
             )
         )
     return out
+
+
+_APRILTAG_DOUBLES: Final = 2 + 8 + 9
+"""float64 values per detection after its four 32-bit fields: centre, 4 corners, homography."""
+
+
+_CORNERS: Final = {order: struct.Struct(f"{order}8d") for order in ("<", ">")}
+
+
+def _apriltag_entry(data: bytes, pos: int, order: str) -> tuple[str, int, F64, int] | None:
+    """Family, id and corners (4, 2, TL TR BR BL) of the detection at ``pos``, and its end."""
+    family = _cdr_string(data, pos, order)
+    if family is None:
+        return None
+    pos = _aligned(family[1], 4)
+    end = _aligned(pos + 16, 8) + 8 * _APRILTAG_DOUBLES
+    if end > len(data):
+        return None
+    (tag_id,) = struct.unpack_from(f"{order}i", data, pos)
+    # x, y of BL, BR, TR, TL after the centre
+    c = _CORNERS[order].unpack_from(data, end - 8 * (_APRILTAG_DOUBLES - 2))
+    if not all(map(math.isfinite, c)):
+        return None
+    corners = np.array([[c[6], c[7]], [c[4], c[5]], [c[2], c[3]], [c[0], c[1]]])
+    return family[0], int(tag_id), corners, end
+
+
+def apriltag_detections_from_cdr(data: bytes, camera: str) -> list[Detection] | None:
+    """:func:`detections_from_apriltag` read straight from a message's CDR bytes.
+
+    A fast path (a topic reads about 4 times faster than through the generic decoder) for
+    apriltag_msgs 2.x's fixed layout, little- or big-endian XCDR1: header, then per
+    detection family (string), id, hamming (int32), goodness, decision_margin (float32),
+    centre and corners (float64 x, y) and homography (9 float64). The message must end where
+    that layout ends. None for anything else (other encapsulations or layouts, strings that
+    are not UTF-8, corners that are not finite), so that the generic decoder reads, and
+    reports, that message instead.
+    """
+    order = _XCDR1_BYTE_ORDER.get(int.from_bytes(data[:2], "big")) if len(data) >= 12 else None
+    if order is None:
+        return None
+    sec, nanosec = struct.unpack_from(f"{order}iI", data, 4)
+    frame = _cdr_string(data, 12, order)
+    if frame is None or nanosec >= 1_000_000_000:
+        return None
+    pos = _aligned(frame[1], 4)
+    if pos + 4 > len(data):
+        return None
+    (count,) = struct.unpack_from(f"{order}I", data, pos)
+    pos += 4
+    stamp_ns = int(sec) * 1_000_000_000 + int(nanosec)
+    out: list[Detection] = []
+    for _ in range(count):
+        entry = _apriltag_entry(data, pos, order)
+        if entry is None:
+            return None
+        family, tag_id, corners, pos = entry
+        out.append(_apriltag_detection(stamp_ns, camera, family, tag_id, corners))
+    return out if pos == len(data) else None
+
+
+class RecordedFrame(NamedTuple):
+    """The detections of one recorded detection message, or why it cannot be used."""
+
+    topic: str
+    detections: list[Detection] | RecordingError
+
+
+def recorded_frames(recording: Recording, cameras: dict[str, str]) -> Iterator[RecordedFrame]:
+    """The detection messages of the topics of ``cameras`` (topic -> camera), in log order.
+
+    Messages are read through :func:`apriltag_detections_from_cdr`; from the first it cannot
+    read on, through the generic decoder and :func:`detections_from_apriltag`, whose errors
+    come back in place of the detections.
+    """
+    topics = list(cameras)
+    for k, raw in enumerate(recording.raw_messages(topics)):
+        found = apriltag_detections_from_cdr(raw.data, cameras[raw.topic])
+        if found is None:
+            for m in itertools.islice(recording.messages(topics), k, None):
+                try:
+                    yield RecordedFrame(
+                        m.topic, detections_from_apriltag(m.message, m.topic, cameras[m.topic])
+                    )
+                except RecordingError as err:
+                    yield RecordedFrame(m.topic, err)
+            return
+        yield RecordedFrame(raw.topic, found)

@@ -32,9 +32,9 @@ from qrgraph.io.ros import (
     POSE_WITH_COVARIANCE_STAMPED,
     TF_MESSAGE,
     calibration_from_camera_info,
-    detections_from_apriltag,
     frame_name,
     header_of,
+    recorded_frames,
 )
 from qrgraph.io.tf import TfTree
 from qrgraph.io.timing import TimingReport, check_timing, format_timing
@@ -592,10 +592,12 @@ def _detection_stats(recording: Recording, cameras: Sequence[Camera]) -> dict[st
     stats = {topic: _DetectionStats() for topic in by_topic}
     if not by_topic:
         return stats
-    for m in recording.messages(list(by_topic)):
-        camera = by_topic[m.topic]
-        s = stats[m.topic]
-        for det in detections_from_apriltag(m.message, m.topic, camera.name):
+    for frame in recorded_frames(recording, {t: c.name for t, c in by_topic.items()}):
+        if isinstance(frame.detections, RecordingError):
+            continue  # the detector skips, counts and reports it
+        camera = by_topic[frame.topic]
+        s = stats[frame.topic]
+        for det in frame.detections:
             s.count += 1
             s.ids.add(det.landmark_id)
             s.min_uv = np.minimum(s.min_uv, det.corners_px.min(axis=0))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -29,12 +30,14 @@ from qrgraph.io.ros import (
     COMPRESSED_IMAGE,
     IMAGE,
     IMAGE_ENCODINGS,
+    apriltag_detections_from_cdr,
     calibration_from_camera_info,
     decode_image,
     detections_from_apriltag,
     odometry_from_cdr,
     pose_sample,
     read_pose_stream,
+    recorded_frames,
     transforms_from_tf,
 )
 from qrgraph.io.writer import RecordingWriter, header_msg
@@ -662,3 +665,72 @@ def test_damaged_odometry_cdr_gives_a_sample_or_none(cut: int, flip: int, value:
         assert np.linalg.norm(sample.orientation_xyzw) == pytest.approx(1.0)
         assert sample.covariance is not None
         assert np.all(np.isfinite(sample.covariance))
+
+
+TEST_16 = TAGSLAM / "test_16" / "session.mcap"
+
+
+def _same_detections(a: list[Detection], b: list[Detection]) -> bool:
+    return len(a) == len(b) and all(
+        (x.stamp_ns, x.camera, x.family, x.landmark_id, x.source)
+        == (y.stamp_ns, y.camera, y.family, y.landmark_id, y.source)
+        and np.array_equal(x.corners_px, y.corners_px)
+        for x, y in zip(a, b, strict=True)
+    )
+
+
+@pytest.mark.parametrize("test", ["test_1", "test_16", "test_17", "test_22"])
+def test_apriltag_cdr_fast_path_equals_the_generic_decoder(test: str) -> None:
+    recording = open_recording(TAGSLAM / test / "session.mcap")  # real apriltag_msgs 2.x
+    fast = [
+        apriltag_detections_from_cdr(m.data, "cam0") for m in recording.raw_messages(["/cam0/tags"])
+    ]
+    slow = [
+        detections_from_apriltag(m.message, m.topic, "cam0")
+        for m in recording.messages(["/cam0/tags"])
+    ]
+    assert len(fast) == len(slow) > 100
+    assert sum(map(len, slow)) > 100
+    for a, b in zip(fast, slow, strict=True):
+        assert a is not None
+        assert _same_detections(a, b)
+    frames = list(recorded_frames(recording, {"/cam0/tags": "cam0"}))
+    assert all(_same_detections(f.detections, b) for f, b in zip(frames, slow, strict=True))
+
+
+@settings(max_examples=300, deadline=None)
+@given(cut=st.integers(0, 300), flip=st.integers(0, 300), value=st.integers(0, 255))
+def test_damaged_apriltag_cdr_gives_detections_or_none(cut: int, flip: int, value: int) -> None:
+    raw = next(m for m in open_recording(TEST_16).raw_messages(["/cam0/tags"]) if len(m.data) > 300)
+    data = bytearray(raw.data)
+    if flip < len(data):
+        data[flip] = value
+    found = apriltag_detections_from_cdr(bytes(data[: len(data) - cut]), "cam0")
+    if found is not None:  # what it returns are valid detections
+        assert all(
+            np.all(np.isfinite(d.corners_px)) and d.corners_px.shape == (4, 2) for d in found
+        )
+
+
+def test_recorded_frames_fall_back_to_the_generic_decoder(tmp_path: Path) -> None:
+    # a detection with a NaN corner: the fast path declines it, the generic decoder says why,
+    # and the messages after it still come through
+    path = tmp_path / "tags.mcap"
+    corners = np.array([[10.0, 10.0], [20.0, 10.0], [20.0, 20.0], [10.0, 20.0]])
+    good = Detection(
+        stamp_ns=1, camera="cam0", family="tag36h11", landmark_id="3", corners_px=corners
+    )
+    bad = Detection(
+        stamp_ns=2, camera="cam0", family="tag36h11", landmark_id="4", corners_px=corners
+    )
+    with RecordingWriter(path) as writer:
+        writer.write_apriltag_detections("/tags", 1_000, "cam", [good])
+        writer.write_apriltag_detections(
+            "/tags", 2_000, "cam", [replace(bad, corners_px=corners * np.nan)]
+        )
+        writer.write_apriltag_detections("/tags", 3_000, "cam", [good, good])
+    frames = list(recorded_frames(open_recording(path), {"/tags": "cam0"}))
+    assert [f.topic for f in frames] == ["/tags"] * 3
+    assert isinstance(frames[1].detections, RecordingError)
+    assert "corners are not finite" in str(frames[1].detections)
+    assert [len(f.detections) for f in (frames[0], frames[2])] == [1, 2]
