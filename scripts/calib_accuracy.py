@@ -1,14 +1,17 @@
 """True against estimated calibration and time offset on rendered sessions (docs/accuracy.md).
 
     PYTHONPATH=$PWD .venv/bin/python scripts/calib_accuracy.py [--seed 1] [--truth-corners]
+        [--default-odometry]
     PYTHONPATH=$PWD .venv/bin/python scripts/calib_accuracy.py --speed [--frames 1000 10000]
 
 Each case renders the demo scenario (k3-free plumb_bob lens, low-noise odometry; see
-``calibration_scenario``) with one published-CameraInfo error or image delay, then runs
+``calibration_scenario``; ``--default-odometry`` keeps the demo's own odometry noise) with one
+published-CameraInfo error or image delay, then runs
 ``qrgraph refine --refine-intrinsics --estimate-time-offset --map truth/landmarks.json``
 (the real detector, unless ``--truth-corners`` feeds the truth corners plus 0.5 px noise)
 and prints a markdown table of true and estimated fx, cx, cy, k1 and offset with 1-sigma,
-the ATE with and without the estimation, and the seconds taken.
+the ATE without the estimation, on time (the intrinsics estimated, the images re-stamped by
+the true delay) and with the estimation, and the seconds taken.
 
 ``--speed`` times build and LM on the synthetic sessions of ``bench.py solve`` (2-3 codes
 per frame, odometry) with the default corner factors, with the self-calibration factors
@@ -29,7 +32,7 @@ import numpy as np
 from qrgraph.graph.selfcal import SelfCalSettings
 from qrgraph.graph.timeoffset import TimeOffsetSettings
 from qrgraph.io.tum import read_tum
-from qrgraph.refine import RefineOptions, refine
+from qrgraph.refine import RefineOptions, detect_session, refine
 from qrgraph.sim.scenarios import CalibrationError, Scenario, get_scenario
 from qrgraph.sim.session import simulate
 from qrgraph.sim.truth import load_truth
@@ -42,15 +45,17 @@ CASES = (
 )
 
 
-def calibration_scenario() -> Scenario:
+def calibration_scenario(*, default_odometry: bool = False) -> Scenario:
     """The demo loop, 18 s at 5 Hz, a k3-free lens, odometry with 10x lower noise variance.
 
     The same session as ``tests/graph/test_time_offset.py``; the default odometry noise
-    limits the time offset to about +-12 ms (docs/accuracy.md).
+    (``default_odometry``) limits the time offset to about +-10 ms (docs/accuracy.md).
     """
     scenario = get_scenario(
         "demo", duration_s=18.0, distortion_D=(-0.11, 0.045, 0.0006, -0.0004, 0.0)
     )
+    if default_odometry:
+        return scenario
     return replace(scenario, odometry=scenario.odometry.quieter(10))
 
 
@@ -59,13 +64,20 @@ def _ate_m(session: Path, out: Path) -> float:
     return float(np.sqrt(np.mean(errors**2)))
 
 
-def _run(session: Path, out: Path, options: RefineOptions, truth_corners: bool) -> dict:
+def _run(
+    session: Path, out: Path, options: RefineOptions, truth_corners: bool, shift_ns: int = 0
+) -> dict:
+    """Refine ``session``; ``shift_ns`` re-stamps the detections (the on-time reference)."""
     source = None
-    if truth_corners:
-        dets = load_truth(session).detections(sigma_px=0.5, seed=0)
+    if truth_corners or shift_ns:
 
-        def source(_rec, _layout):  # noqa: ANN001, ANN202
-            return dets
+        def source(recording, layout):  # noqa: ANN001, ANN202
+            dets = (
+                load_truth(session).detections(sigma_px=0.5, seed=0)
+                if truth_corners
+                else detect_session(recording, layout, out)[0]
+            )
+            return [replace(d, stamp_ns=d.stamp_ns - shift_ns) for d in dets]
 
     started = time.perf_counter()
     result = refine(
@@ -118,6 +130,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--truth-corners", action="store_true")
+    parser.add_argument("--default-odometry", action="store_true")
     parser.add_argument("--speed", action="store_true")
     parser.add_argument("--frames", type=int, nargs="+", default=[1000, 10000])
     args = parser.parse_args()
@@ -128,21 +141,27 @@ def main() -> None:
             _speed(frames)
         return
     estimate = RefineOptions(selfcal=SelfCalSettings(), time_offset=TimeOffsetSettings())
+    held = replace(estimate, time_offset=None)  # the images re-stamped by the true delay
     print(
         "| session | fx true / est (px) | cx | cy | k1 | offset true / est (ms) |"
-        " ATE plain / estimated (mm) | refine s plain / estimated |"
+        " ATE plain / on time / estimated (mm) | refine s plain / estimated |"
     )
     print("|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         for n, (name, error, delay_ns) in enumerate(CASES):
             session = Path(tmp) / f"s{n}"
             scenario = replace(
-                calibration_scenario(), calibration_error=error, image_delay_ns=delay_ns
+                calibration_scenario(default_odometry=args.default_odometry),
+                calibration_error=error,
+                image_delay_ns=delay_ns,
             )
             simulate(scenario, session, seed=args.seed)
             truth = load_truth(session).cameras[0].calibration
             plain = _run(session, session / "plain", RefineOptions(), args.truth_corners)
             est = _run(session, session / "est", estimate, args.truth_corners)
+            on_time = _run(
+                session, session / "on_time", held, args.truth_corners, shift_ns=delay_ns
+            )
             (cal,) = est["summary"]["calibration"]
             (offset,) = est["summary"]["time_offset"]
             p = cal["intrinsics"]
@@ -150,7 +169,7 @@ def main() -> None:
                 f"| {name} | {_cell(truth.fx, p['fx'], 1)} | {_cell(truth.cx, p['cx'], 1)} |"
                 f" {_cell(truth.cy, p['cy'], 1)} | {_cell(float(truth.D[0]), p['k1'], 3)} |"
                 f" {delay_ns / 1e6:.1f} / {offset['offset_ms']:.1f} ± {offset['sigma_ms']:.1f} |"
-                f" {plain['ate_mm']:.1f} / {est['ate_mm']:.1f} |"
+                f" {plain['ate_mm']:.1f} / {on_time['ate_mm']:.1f} / {est['ate_mm']:.1f} |"
                 f" {plain['seconds']:.1f} / {est['seconds']:.1f} |"
             )
             sys.stdout.flush()

@@ -3,9 +3,18 @@
 The offset of a camera is ``offset_ns = image stamp - true capture time`` in the odometry's
 clock: positive when image stamps are late. For a trial offset the caller re-stamps the
 camera's detections (``stamp - offset``), re-interpolates odometry at those times, solves the
-graph and returns its total error; :func:`search_offset` minimizes that cost with a coarse
-grid, then golden-section search, and takes the sigma from the cost's curvature at the
-minimum (the cost is a negative log-likelihood, ``sigma^2 = 1 / cost''``).
+graph and returns its total error; :func:`search_offset` evaluates that cost on a coarse
+grid, then at evenly spaced offsets around the grid's best, and fits a parabola to those: its
+vertex is the offset and its curvature the sigma (the cost is a negative log-likelihood,
+``sigma^2 = 1 / cost''``).
+
+The fit, not a local minimizer, because the cost is ripply at the odometry's period: odometry
+is interpolated linearly between its messages, so as the trial offset moves the frames across
+one message period, each edge takes a different share of the noise of the steps at its ends
+(all frames at once when the camera's rate divides the odometry's). On the 18 s demo with its
+default wheel odometry those ripples (about one unit of error, 20 ms apart) gave local minima
+up to 20 ms from the broad one and a local curvature that put the sigma at half the scatter
+over seeds; a parabola over +-50 ms averages them (``docs/accuracy.md``).
 
 A search was measured better than an offset variable in the graph (see
 ``docs/accuracy.md``): GTSAM has no C++ factor whose odometry measurement depends on a time
@@ -18,21 +27,26 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Final
 
+import numpy as np
+
 if TYPE_CHECKING:
     from collections.abc import Callable
 
 NS_PER_MS: Final = 1_000_000
-_GOLDEN: Final = (math.sqrt(5.0) - 1.0) / 2.0
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class TimeOffsetSettings:
-    """The search: ``range_ms`` either side of zero, a grid, then golden section."""
+    """The search: a grid over ``range_ms`` either side of zero, then a parabola.
+
+    The parabola is fitted to ``fit_points`` offsets (and the grid's) within
+    ``fit_half_width_ms`` of the grid's best, clipped to the range.
+    """
 
     range_ms: float = 100.0
     grid_points: int = 9
-    tolerance_ms: float = 0.2
-    curvature_step_ms: float = 2.0
+    fit_half_width_ms: float = 50.0
+    fit_points: int = 11
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -78,24 +92,23 @@ def search_offset(
     n = max(3, settings.grid_points)
     step = 2 * limit / (n - 1)
     grid = [-limit + k * step for k in range(n)]
-    best = min(range(n), key=lambda k: f(grid[k]))
-    a, b = grid[max(0, best - 1)], grid[min(n - 1, best + 1)]
-    c, d = b - _GOLDEN * (b - a), a + _GOLDEN * (b - a)
-    while b - a > settings.tolerance_ms * NS_PER_MS:
-        if f(c) < f(d):
-            b, d = d, c
-            c = b - _GOLDEN * (b - a)
-        else:
-            a, c = c, d
-            d = a + _GOLDEN * (b - a)
-    x = min((a, b, c, d), key=f)
-    h = settings.curvature_step_ms * NS_PER_MS
-    curvature = (f(x + h) - 2 * f(x) + f(x - h)) / (h * h)  # per ns^2
-    sigma = 1.0 / math.sqrt(curvature) if curvature > 0 else math.inf
+    best = grid[min(range(n), key=lambda k: f(grid[k]))]
+    half = settings.fit_half_width_ms * NS_PER_MS
+    lo, hi = max(-limit, best - half), min(limit, best + half)
+    m = max(3, settings.fit_points)
+    for k in range(m):
+        f(lo + k * (hi - lo) / (m - 1))
+    x, y = np.array([(o, c) for o, c in order if lo <= o <= hi], dtype=np.float64).T
+    curvature, slope, _ = np.polyfit((x - best) / NS_PER_MS, y, 2)  # per ms^2, per ms
+    if curvature > 0:
+        offset = float(np.clip(best - 0.5 * slope / curvature * NS_PER_MS, lo, hi))
+        sigma = NS_PER_MS / math.sqrt(2.0 * curvature)
+    else:  # no minimum in the window: the best sample, unknown sigma
+        offset, sigma = float(x[np.argmin(y)]), math.inf
     return TimeOffset(
         camera=camera,
-        offset_ns=round(x),
+        offset_ns=round(offset),
         sigma_ns=sigma,
         samples=tuple(order),
-        at_range_limit=abs(x) >= limit - step / 2,
+        at_range_limit=abs(offset) >= limit - step / 2,
     )

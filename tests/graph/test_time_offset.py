@@ -1,10 +1,11 @@
 """--estimate-time-offset on a rendered session whose image stamps are 30 ms late.
 
 Detections are the truth corners plus 0.5 px noise; the map is the surveyed truth map. The
-offset is observed only where the motion changes (turns), against odometry, so the
-odometry's noise sets the accuracy: with the demo's default wheel odometry the estimate
-scatters by about +-12 ms over seeds (docs/accuracy.md); this session's odometry has 10x
-lower noise variance (same systematic scale and yaw errors), which gives about +-3 ms.
+offset is observed only where the motion changes (turns, speed changes), against odometry, so
+the odometry's noise sets the accuracy: with the demo's default wheel odometry the estimate
+scatters by about +-10 ms over seeds on this 18 s session (docs/accuracy.md), so this
+session's odometry has 10x lower noise variance (same systematic scale and yaw errors), which
+gives about +-3 ms.
 """
 
 from __future__ import annotations
