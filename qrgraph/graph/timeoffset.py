@@ -8,13 +8,13 @@ grid, then at evenly spaced offsets around the grid's best, and fits a parabola 
 vertex is the offset and its curvature the sigma (the cost is a negative log-likelihood,
 ``sigma^2 = 1 / cost''``).
 
-The fit, not a local minimizer, because the cost is ripply at the odometry's period: odometry
-is interpolated linearly between its messages, so as the trial offset moves the frames across
-one message period, each edge takes a different share of the noise of the steps at its ends
-(all frames at once when the camera's rate divides the odometry's). On the 18 s demo with its
-default wheel odometry those ripples (about one unit of error, 20 ms apart) gave local minima
-up to 20 ms from the broad one and a local curvature that put the sigma at half the scatter
-over seeds; a parabola over +-50 ms averages them (``docs/accuracy.md``).
+The fit, not a local minimizer, because the cost is ripply at the odometry's period, most
+likely as odometry is interpolated linearly between its messages: as the trial offset moves
+the frames across one message period, each edge takes a different share of the noise of the
+steps at its ends (all frames at once when the camera's rate divides the odometry's). On the
+18 s demo with its default wheel odometry those ripples (about one unit of error, 20 ms
+apart) gave local minima 16 ms from the broad one and a local curvature that put the sigma
+at half the scatter over seeds; a parabola over +-50 ms averages them (``docs/accuracy.md``).
 
 A search was measured better than an offset variable in the graph (see
 ``docs/accuracy.md``): GTSAM has no C++ factor whose odometry measurement depends on a time
