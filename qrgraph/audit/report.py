@@ -28,6 +28,8 @@ if TYPE_CHECKING:
 
 F64 = npt.NDArray[np.float64]
 NS_PER_S: Final = 1_000_000_000
+MAX_MARKERS: Final = 2000
+"""Frames drawn as markers in the residuals-over-time plot; a line beyond."""
 BAD_FLAGS: Final = ("moved", "size_mismatch", "high_residual")
 
 _CSS: Final = """
@@ -371,17 +373,19 @@ longest {_fmt(cov.get("longest_gap_s"), 1)} s.</p>
 def plot_refined_map(
     refined: Trajectory, seen: npt.NDArray[np.bool_], landmarks: Sequence[dict[str, Any]]
 ) -> str:
-    """Top view: the refined trajectory (dots where a code is in view) and the landmarks.
+    """Top view: the refined trajectory (dark where a code is in view) and the landmarks.
 
     Landmarks whose position a payload or the map gave are green, estimated ones blue with
-    a circle of 3 sigma (largest axis) drawn to scale.
+    a circle of 3 sigma (largest axis) drawn to scale. Lines, not markers, so that a
+    session of 100k frames draws as fast as a short one.
     """
     import matplotlib.patches as mpatches  # noqa: PLC0415
 
     fig, ax = _figure()
     p = refined.positions_xyz
-    ax.plot(p[:, 0], p[:, 1], "-", color="#9ab", lw=1.2, label="refined base_link")
-    ax.plot(p[seen, 0], p[seen, 1], ".", color="#1f5fbf", ms=3, label="frames seeing a code")
+    ax.plot(p[:, 0], p[:, 1], "-", color="#f0a0a0", lw=2.2, label="no code in view (odometry)")
+    with_code = np.where(seen[:, None], p[:, :2], np.nan)
+    ax.plot(with_code[:, 0], with_code[:, 1], "-", color="#1f5fbf", lw=1.4, label="code in view")
     for lm in landmarks:
         x, y = lm["position_m"][:2]
         estimated = lm["position_estimated"]
@@ -407,21 +411,29 @@ def plot_refined_map(
 def plot_residuals_over_time(
     stamps_ns: npt.NDArray[np.int64], rms_px: F64, seen: npt.NDArray[np.bool_]
 ) -> str:
-    """RMS corner residual of each frame over time; frames without a code marked below."""
+    """RMS corner residual of each frame over time; stretches without a code shaded.
+
+    Markers for up to :data:`MAX_MARKERS` frames, a line beyond (as fast for 100k frames).
+    """
     fig, ax = _figure()
     t = (stamps_ns - stamps_ns[0]) / NS_PER_S if stamps_ns.size else np.zeros(0)
-    ax.plot(t[seen], rms_px[seen], ".", color="#1f5fbf", ms=3, label="frame RMS")
+    style = ".-" if seen.sum() <= MAX_MARKERS else "-"
+    ax.plot(
+        t, np.where(seen, rms_px, np.nan), style, color="#1f5fbf", ms=3, lw=0.6, label="frame RMS"
+    )
     if seen.any():
         median = float(np.median(rms_px[seen]))
         ax.axhline(median, color="k", ls="--", lw=1, label=f"median {median:.2f} px")
-    if (~seen).any():
-        ax.plot(
-            t[~seen],
-            np.zeros(int((~seen).sum())),
-            "|",
-            color="#c22",
-            ms=8,
-            label="no code in view (odometry only)",
+    # one shaded span per run of frames without a code
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], (~seen).astype(np.int8), [0]])))
+    for k, (a, b) in enumerate(zip(edges[::2], edges[1::2], strict=True)):
+        ax.axvspan(
+            t[a],
+            t[b - 1],
+            color="#f0a0a0",
+            alpha=0.5,
+            lw=0,
+            label="no code in view (odometry only)" if k == 0 else None,
         )
     ax.set_xlabel("time from the first frame (s)")
     ax.set_ylabel("RMS corner residual (px)")
