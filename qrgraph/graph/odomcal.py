@@ -98,12 +98,13 @@ def estimate_odometry_calibration(problem: Problem, T_map_base: F64) -> Odometry
     R_true = np.einsum("nki,nkj->nij", R_i, R_j)  # R_i^T R_j
     t = np.einsum("nki,nk->ni", R_i, T_map_base[j, :3, 3] - T_map_base[i, :3, 3])
     m = T_meas[:, :3, 3]
-    w_t = np.repeat(1.0 / sigmas[:, 3] ** 2, 3)
+    w_t = (1.0 / sigmas[:, 3:] ** 2).reshape(-1)  # x, y, z of each edge
     scale, scale_sigma = _weighted_fit(t.reshape(-1, 1), (m - t).reshape(-1), w_t)
     yaw = _yaws(R_true)
     dts = 1e-9 * (problem.frame_stamps_ns[j] - problem.frame_stamps_ns[i]).astype(np.float64)
     A = np.column_stack([yaw, dts])
-    turn, turn_sigma = _weighted_fit(A, _yaws(T_meas[:, :3, :3]) - yaw, 1.0 / sigmas[:, 0] ** 2)
+    # the yaw's own sigma: the third of the rotation's (GTSAM's tangent order)
+    turn, turn_sigma = _weighted_fit(A, _yaws(T_meas[:, :3, :3]) - yaw, 1.0 / sigmas[:, 2] ** 2)
     applied = []
     if (
         float(np.sum(np.linalg.norm(t, axis=1))) >= MIN_DISTANCE_M

@@ -69,3 +69,32 @@ def test_unbiased_odometry_is_left_as_it_is(
     assert calibrated_problem(problem, fit).odometry[5].T_bi_bj == pytest.approx(
         problem.odometry[5].T_bi_bj
     )
+
+
+def test_each_term_is_weighed_by_its_own_sigmas(
+    session: tuple[Problem, SyntheticTruth],
+) -> None:
+    # The turn terms by the yaw's sigma, the scale by the translation's: roll, pitch (and the
+    # yaw for the scale) do not enter, however wrong they are.
+    problem, truth = session
+    biased = _biased(problem)
+
+    def scaled(factors: list[float], every: int = 1) -> Problem:
+        edges = tuple(
+            e._replace(sigmas=e.sigmas * np.array(factors)) if k % every == 0 else e
+            for k, e in enumerate(biased.odometry)
+        )
+        return replace(biased, odometry=edges)
+
+    def fitted(p: Problem) -> np.ndarray:
+        fit = estimate_odometry_calibration(p, truth.T_map_base)
+        assert fit is not None
+        return np.array([fit.scale_error, fit.yaw_scale_error, fit.yaw_rate_bias_rad_s])
+
+    reference = fitted(biased)
+    np.testing.assert_allclose(fitted(scaled([50.0, 0.02, 1, 1, 1, 1], every=2)), reference)
+    np.testing.assert_allclose(
+        fitted(scaled([1, 1, 50.0, 1, 1, 1], every=2))[0], reference[0], rtol=1e-12
+    )
+    turns = fitted(scaled([1, 1, 50.0, 1, 1, 1], every=2))[1:]
+    assert not np.allclose(turns, reference[1:], rtol=1e-6)  # the yaw sigmas do weigh the turns
