@@ -371,7 +371,7 @@ longest {_fmt(cov.get("longest_gap_s"), 1)} s.</p>
 
 
 def plot_refined_map(
-    refined: Trajectory, seen: npt.NDArray[np.bool_], landmarks: Sequence[dict[str, Any]]
+    positions_xyz: F64, seen: npt.NDArray[np.bool_], landmarks: Sequence[dict[str, Any]]
 ) -> str:
     """Top view: the refined trajectory (dark where a code is in view) and the landmarks.
 
@@ -382,7 +382,7 @@ def plot_refined_map(
     import matplotlib.patches as mpatches  # noqa: PLC0415
 
     fig, ax = _figure()
-    p = refined.positions_xyz
+    p = positions_xyz
     ax.plot(p[:, 0], p[:, 1], "-", color="#f0a0a0", lw=2.2, label="no code in view (odometry)")
     with_code = np.where(seen[:, None], p[:, :2], np.nan)
     ax.plot(with_code[:, 0], with_code[:, 1], "-", color="#1f5fbf", lw=1.4, label="code in view")
@@ -474,8 +474,6 @@ def refine_report(
     ``landmarks`` are the entries of ``landmarks.json``; ``residuals`` the corner residuals of
     every detection of ``problem`` (in its order) at ``solution``.
     """
-    from qrgraph.refine import refined_trajectory  # noqa: PLC0415
-
     n = problem.n_frames
     seen = np.zeros(n, dtype=bool)
     seen[problem.det_frame] = True
@@ -486,7 +484,7 @@ def refine_report(
     given = {lid for lid, prior in problem.priors.items() if prior.has_position}
     marked = [{**lm, "position_estimated": lm["id"] not in given} for lm in landmarks]
     plots = [
-        ("map", plot_refined_map(refined_trajectory(solution), seen, marked), "Map"),
+        ("map", plot_refined_map(solution.T_map_base[:, :3, 3], seen, marked), "Map"),
         (
             "residuals-over-time",
             plot_residuals_over_time(solution.frame_stamps_ns, rms_px, seen),
