@@ -39,8 +39,7 @@ from qrgraph.detect.errors import DetectionsFileError
 from qrgraph.detect.records import (
     DetectionRow,
     detection_row,
-    detections_jsonl,
-    read_detection_rows,
+    detection_rows,
 )
 
 if TYPE_CHECKING:
@@ -123,31 +122,38 @@ def entry_paths(cache_dir: Path, key: str) -> tuple[Path, Path]:
     return cache_dir / f"{key}.jsonl", cache_dir / f"{key}.report.json"
 
 
-def load_entry(cache_dir: Path, key: str) -> tuple[list[DetectionRow], dict[str, Any]] | None:
-    """The rows and the report (JSON data) of a complete, readable entry, else None."""
+class Entry(NamedTuple):
+    """A complete cache entry: its rows, its report (JSON data) and its detections file's text."""
+
+    rows: list[DetectionRow]
+    report: dict[str, Any]
+    jsonl: str
+
+
+def load_entry(cache_dir: Path, key: str) -> Entry | None:
+    """A complete, readable entry, else None."""
     rows_path, report_path = entry_paths(Path(cache_dir), key)
     try:
         report = json.loads(report_path.read_text(encoding="utf-8"))
-        rows = read_detection_rows(rows_path)
+        jsonl = rows_path.read_text(encoding="utf-8")
+        rows = detection_rows(jsonl.split("\n"), str(rows_path))
     except (OSError, ValueError, DetectionsFileError):
         return None
     if not isinstance(report, dict) or report.get("cache_key") != key:
         return None
     if report.get("detections") != len(rows):
         return None
-    return rows, report
+    return Entry(rows, report, jsonl)
 
 
-def store_entry(
-    cache_dir: Path, key: str, rows: Sequence[DetectionRow], report: Mapping[str, Any]
-) -> None:
-    """Write one entry (detections first, then the report that completes it)."""
+def store_entry(cache_dir: Path, key: str, jsonl: str, report: Mapping[str, Any]) -> None:
+    """Write one entry (the detections file's text first, then the report that completes it)."""
     from qrgraph.io.atomic import atomic_write_text  # noqa: PLC0415
 
     cache_dir = Path(cache_dir)
     cache_dir.mkdir(parents=True, exist_ok=True)
     rows_path, report_path = entry_paths(cache_dir, key)
-    atomic_write_text(rows_path, detections_jsonl(rows))
+    atomic_write_text(rows_path, jsonl)
     body = {**report, "cache_key": key}
     atomic_write_text(report_path, json.dumps(body, indent=2) + "\n")
 
@@ -158,9 +164,13 @@ def journal_path(cache_dir: Path, key: str) -> Path:
 
 
 class Resumed(NamedTuple):
-    """What a journal held: rows and counts of the first ``done`` inputs, and the dropped tail."""
+    """What a journal held: rows and counts of the first ``done`` inputs, and the dropped tail.
+
+    ``lines`` holds each row's line as written (newline included).
+    """
 
     rows: list[DetectionRow]
+    lines: list[str]
     done: int
     state: dict[str, Any]
     dropped_bytes: int
@@ -224,6 +234,7 @@ class Journal:
         if header != {"journal": self.key, "format": CACHE_FORMAT}:
             return None
         rows: list[DetectionRow] = []
+        texts: list[str] = []
         best: tuple[int, int, dict[str, Any], int] | None = None  # rows, done, state, end
         offset = len(lines[0]) + 1
         for number, line in enumerate(lines[1:-1], start=2):  # the last piece has no newline
@@ -232,6 +243,7 @@ class Journal:
                 mark = _checkpoint(obj, len(rows))
                 if mark is None:
                     rows.append(detection_row(obj, f"{self.path}:{number}"))
+                    texts.append(line.decode("utf-8") + "\n")
             except (ValueError, DetectionsFileError):
                 break
             offset += len(line) + 1
@@ -240,12 +252,12 @@ class Journal:
         if best is None:
             return None
         n, done, state, end = best
-        return Resumed(rows[:n], done, state, len(data) - end)
+        return Resumed(rows[:n], texts[:n], done, state, len(data) - end)
 
     def checkpoint(
-        self, done: int, rows: Sequence[DetectionRow], state: Callable[[], dict[str, Any]]
+        self, done: int, lines: Sequence[str], state: Callable[[], dict[str, Any]]
     ) -> bool:
-        """Append ``rows`` beyond those written, and a checkpoint after ``done`` inputs.
+        """Append the rows' ``lines`` beyond those written, and a checkpoint after ``done`` inputs.
 
         Writes at most every ``interval_s`` (``interval_s`` 0 writes every time); returns
         whether it wrote.
@@ -254,11 +266,10 @@ class Journal:
         if self._stream is None or now - self._last < self.interval_s:
             return False
         self._last = now
-        new = rows[self._written :]
-        if new:
-            self._stream.write(detections_jsonl(new))
-        self._written = len(rows)
-        self._write_line({"checkpoint": {"done": done, "rows": len(rows), "state": state()}})
+        if len(lines) > self._written:
+            self._stream.write("".join(lines[self._written :]))
+        self._written = len(lines)
+        self._write_line({"checkpoint": {"done": done, "rows": len(lines), "state": state()}})
         return True
 
     def _write_line(self, obj: Mapping[str, Any]) -> None:

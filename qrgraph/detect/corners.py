@@ -384,8 +384,9 @@ def _border_candidates(n: int) -> tuple[F64, F64, npt.NDArray[np.intp], npt.NDAr
     """Every candidate edge point of an n-module border, with normals, edges and modules.
 
     Points (4 n 3, 2) in grid coordinates, edge by edge (TL-TR, TR-BR, BR-BL, BL-TL), module
-    by module along each edge in the order of ``_border_cells``; ``module`` (4 n 3,) is the
-    index of the point's module in the concatenated border cells.
+    by module along each edge (grid row 0, column n - 1, row n - 1, column 0, each in
+    increasing order); ``module`` (4 n 3,) is the index of the point's module in those
+    concatenated border cells.
     """
     if n not in _BORDER:
         along = (np.arange(n)[:, None] + _BORDER_OFFSETS[None, :]).ravel()
@@ -402,19 +403,6 @@ def _border_candidates(n: int) -> tuple[F64, F64, npt.NDArray[np.intp], npt.NDAr
         module = np.repeat(np.arange(4 * n, dtype=np.intp), _BORDER_OFFSETS.size)
         _BORDER[n] = (pts, _NORMALS[edge], edge, module)
     return _BORDER[n]
-
-
-def _border_samples(grid: BoolGrid) -> tuple[F64, F64, npt.NDArray[np.intp]]:
-    """Points on the outer edge of every dark border module (M, 2), grid coordinates.
-
-    Three points per module, at a quarter, half and three quarters of its edge; with their
-    inward normals (M, 2) and edge index (M,) 0..3 for TL-TR, TR-BR, BR-BL, BL-TL.
-    """
-    n = grid.shape[0]
-    pts, normals, edge, module = _border_candidates(n)
-    dark = np.concatenate([grid[0, :], grid[:, n - 1], grid[n - 1, :], grid[:, 0]])
-    use = dark[module]
-    return pts[use], normals[use], edge[use]
 
 
 @_compiled
@@ -483,9 +471,9 @@ def _edge_points(
     length = 0.0
     for k in range(m):
         x, y, nx, ny = pts[k, 0], pts[k, 1], normal[k, 0], normal[k, 1]
-        a[k] = _map_h(H, x + profile_from * nx, y + profile_from * ny)
-        ab[k] = _map_h(H, x + profile_to * nx, y + profile_to * ny)
-        ab[k] -= a[k]
+        a[k, 0], a[k, 1] = _map_h(H, x + profile_from * nx, y + profile_from * ny)
+        u_to, v_to = _map_h(H, x + profile_to * nx, y + profile_to * ny)
+        ab[k, 0], ab[k, 1] = u_to - a[k, 0], v_to - a[k, 1]
         length += math.sqrt(ab[k, 0] ** 2 + ab[k, 1] ** 2) / m
     steps = max(8, math.ceil(length / _PROFILE_STEP_PX))
     # gradient sample g lies at t = (g + 1) / steps along the profile
@@ -499,38 +487,127 @@ def _edge_points(
     found = np.zeros((m, 2))
     ok = np.zeros(m, dtype=np.bool_)
     values = np.empty(steps + 1)
+    grad = np.empty(steps - 1)
     for k in range(m):
         grey_range = _sample_profile(gray, a[k], ab[k], values)
-        grad = values[:-2] - values[2:]  # light outside, dark inside: positive at the edge
+        for g in range(steps - 1):  # light outside, dark inside: positive at the edge
+            grad[g] = values[g] - values[g + 2]
         peak, centre = _lobe(grad, first, last, half)
         if peak > min_peak_per_range * grey_range and not np.isnan(centre):
             ok[k] = True
-            found[k] = a[k] + (centre + 1) / steps * ab[k]
+            t = (centre + 1) / steps
+            found[k, 0], found[k, 1] = a[k, 0] + t * ab[k, 0], a[k, 1] + t * ab[k, 1]
     return found, ok
 
 
-def _to_normalized(cal: CameraCalibration | None, uv_px: F64) -> F64:
-    if cal is None or not np.any(cal.D):
-        return uv_px
-    pts = uv_px.reshape(-1, 1, 2).astype(np.float64)
-    if cal.distortion_model == "equidistant":
-        out = cv2.fisheye.undistortPoints(pts, cal.K, cal.D[:4], P=cal.K)
-    else:
-        out = cv2.undistortPoints(pts, cal.K, cal.D, P=cal.K)
-    return np.asarray(out, dtype=np.float64).reshape(-1, 2)
+_NO_LENS: Final = 0
+_RADIAL_TANGENTIAL: Final = 1
+_EQUIDISTANT: Final = 2
+_UNDISTORT_ITERATIONS: Final = 5
+"""Fixed-point rounds for plumb_bob and rational_polynomial (OpenCV's ``undistortPoints``)."""
+_FISHEYE_ITERATIONS: Final = 10
+_FISHEYE_EPS: Final = 1e-8
+"""Newton rounds and step tolerance for equidistant (OpenCV's ``fisheye.undistortPoints``)."""
 
 
-def _to_pixels(cal: CameraCalibration | None, xy: F64) -> F64:
-    if cal is None or not np.any(cal.D):
-        return xy
-    norm = (xy - cal.K[:2, 2]) / np.array([cal.fx, cal.fy])
-    obj = np.column_stack([norm, np.ones(len(norm))]).reshape(-1, 1, 3)
-    zero = np.zeros(3)
-    if cal.distortion_model == "equidistant":
-        uv, _ = cv2.fisheye.projectPoints(obj, zero, zero, cal.K, cal.D[:4])
+def _lens(calibration: CameraCalibration | None) -> tuple[int, F64]:
+    """The lens model (``_NO_LENS``, ...) and its numbers for the compiled code.
+
+    The numbers (13,) are fx, fy, cx, cy, the skew K[0, 1], then the distortion coefficients
+    in ROS order (k1 k2 p1 p2 k3 k4 k5 k6, or k1 k2 k3 k4 for equidistant), zero-padded.
+    """
+    params = np.zeros(13)
+    if calibration is None or not np.any(calibration.D):
+        return _NO_LENS, params
+    K = calibration.K
+    params[:5] = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
+    fisheye = calibration.distortion_model == "equidistant"
+    coefficients = np.asarray(calibration.D, dtype=np.float64)[: 4 if fisheye else 8]
+    params[5 : 5 + coefficients.size] = coefficients
+    return (_EQUIDISTANT if fisheye else _RADIAL_TANGENTIAL), params
+
+
+@_compiled
+def _undistorted(lens: int, params: F64, u: float, v: float) -> tuple[float, float]:
+    """Pixel (u, v) with the lens distortion removed, in the pixels of the same K.
+
+    The same iterations as OpenCV's ``undistortPoints`` (5 fixed-point rounds) and
+    ``fisheye.undistortPoints`` (Newton on the angle, at most 10 rounds, 1e-8 tolerance;
+    an unconverged or flipped point goes to -1e6 px as there), with ``P = K``.
+    """
+    fx, fy, cx, cy, skew = params[0], params[1], params[2], params[3], params[4]
+    k = params[5:]
+    if lens == _NO_LENS:
+        return u, v
+    if lens == _RADIAL_TANGENTIAL:
+        x0 = x = (u - cx) * (1.0 / fx)
+        y0 = y = (v - cy) * (1.0 / fy)
+        for _ in range(_UNDISTORT_ITERATIONS):
+            r2 = x * x + y * y
+            icdist = (1 + ((k[7] * r2 + k[6]) * r2 + k[5]) * r2) / (
+                1 + ((k[4] * r2 + k[1]) * r2 + k[0]) * r2
+            )
+            if icdist < 0:
+                x, y = x0, y0
+                break
+            delta_x = 2 * k[2] * x * y + k[3] * (r2 + 2 * x * x)
+            delta_y = k[2] * (r2 + 2 * y * y) + 2 * k[3] * x * y
+            x, y = (x0 - delta_x) * icdist, (y0 - delta_y) * icdist
+        return fx * x + skew * y + cx, fy * y + cy
+    wx, wy = (u - cx) / fx, (v - cy) / fy
+    theta_d = min(max(-0.5 * math.pi, math.sqrt(wx * wx + wy * wy)), 0.5 * math.pi)
+    theta, scale, converged = theta_d, 0.0, False
+    if abs(theta_d) > _FISHEYE_EPS:
+        for _ in range(_FISHEYE_ITERATIONS):
+            t2 = theta * theta
+            t4 = t2 * t2
+            t6, t8 = t4 * t2, t4 * t4
+            a2, a4, a6, a8 = k[0] * t2, k[1] * t4, k[2] * t6, k[3] * t8
+            fix = (theta * (1 + a2 + a4 + a6 + a8) - theta_d) / (
+                1 + 3 * a2 + 5 * a4 + 7 * a6 + 9 * a8
+            )
+            theta -= fix
+            if abs(fix) < _FISHEYE_EPS:
+                converged = True
+                break
+        scale = math.tan(theta) / theta_d
     else:
-        uv, _ = cv2.projectPoints(obj, zero, zero, cal.K, cal.D)
-    return np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        converged = True
+    if not converged or (theta_d < 0 < theta) or (theta < 0 < theta_d):
+        return -1e6, -1e6
+    x, y = wx * scale, wy * scale
+    return fx * x + skew * y + cx, fy * y + cy
+
+
+@_compiled
+def _distorted(lens: int, params: F64, u: float, v: float) -> tuple[float, float]:
+    """An undistorted pixel (u, v) of :func:`_undistorted` back through the lens.
+
+    As OpenCV's ``projectPoints`` and ``fisheye.projectPoints`` (which ignore the skew) of
+    the ray ``((u - cx) / fx, (v - cy) / fy, 1)``.
+    """
+    fx, fy, cx, cy = params[0], params[1], params[2], params[3]
+    k = params[5:]
+    if lens == _NO_LENS:
+        return u, v
+    x, y = (u - cx) / fx, (v - cy) / fy
+    r2 = x * x + y * y
+    if lens == _RADIAL_TANGENTIAL:
+        r4 = r2 * r2
+        r6 = r4 * r2
+        cdist = 1 + k[0] * r2 + k[1] * r4 + k[4] * r6
+        icdist2 = 1.0 / (1 + k[5] * r2 + k[6] * r4 + k[7] * r6)
+        xd = x * cdist * icdist2 + k[2] * 2 * x * y + k[3] * (r2 + 2 * x * x)
+        yd = y * cdist * icdist2 + k[2] * (r2 + 2 * y * y) + k[3] * 2 * x * y
+        return xd * fx + cx, yd * fy + cy
+    r = math.sqrt(r2)
+    theta = math.atan(r)
+    t2 = theta * theta
+    t3 = t2 * theta
+    t5, t7, t9 = t3 * t2, t3 * t2 * t2, t3 * t3 * t3
+    theta_d = theta + k[0] * t3 + k[1] * t5 + k[2] * t7 + k[3] * t9
+    cdist = theta_d / r if r > 1e-8 else 1.0
+    return x * cdist * fx + cx, y * cdist * fy + cy
 
 
 @_compiled
@@ -608,6 +685,57 @@ def _fit_quad(points: F64, edge: npt.NDArray[np.intp]) -> tuple[F64, F64, BoolMa
     return corners, residual, keep, True
 
 
+@_compiled
+def _refine_pass(  # noqa: PLR0917 - the arrays of one compiled call
+    gray: U8,
+    H: F64,
+    grid: BoolGrid,
+    candidates: F64,
+    normals: F64,
+    edges: npt.NDArray[np.intp],
+    modules: npt.NDArray[np.intp],
+    search: float,
+    lens: int,
+    params: F64,
+) -> tuple[F64, float, npt.NDArray[np.int64], bool]:
+    """One refinement pass: edge points, undistorted, fitted, corners distorted back.
+
+    ``candidates``, ``normals``, ``edges`` and ``modules`` are :func:`_border_candidates`;
+    those on the outer edge of a dark border module of ``grid`` are used. Returns the corners
+    (4, 2) px, the largest per-edge RMS of the kept points about their line, the kept points
+    per edge (4,) and whether the fit holds (:func:`_fit_quad`).
+    """
+    n = grid.shape[0]
+    dark = np.empty(4 * n, dtype=np.bool_)
+    for i in range(n):
+        dark[i], dark[n + i] = grid[0, i], grid[i, n - 1]
+        dark[2 * n + i], dark[3 * n + i] = grid[n - 1, i], grid[i, 0]
+    use = np.empty(len(modules), dtype=np.bool_)
+    for p in range(len(modules)):
+        use[p] = dark[modules[p]]
+    found, ok = _edge_points(gray, H, candidates[use], normals[use], search)
+    edge_of = edges[use][ok]
+    points = np.empty((len(edge_of), 2))
+    j = 0
+    for k in range(len(ok)):
+        if ok[k]:
+            points[j, 0], points[j, 1] = _undistorted(lens, params, found[k, 0], found[k, 1])
+            j += 1
+    corners, residual, keep, fitted = _fit_quad(points, edge_of)
+    counts = np.zeros(4, dtype=np.int64)
+    if not fitted:
+        return corners, 0.0, counts, False
+    squares = np.zeros(4)
+    for p in range(len(edge_of)):
+        if keep[p]:
+            counts[edge_of[p]] += 1
+            squares[edge_of[p]] += residual[p] ** 2
+    rms = math.sqrt(np.max(squares / counts))
+    for k in range(4):
+        corners[k, 0], corners[k, 1] = _distorted(lens, params, corners[k, 0], corners[k, 1])
+    return corners, rms, counts, True
+
+
 def refine_corners(
     gray: U8,
     quad: OrderedQuad,
@@ -621,21 +749,19 @@ def refine_corners(
     module (three points per module), found as the centroid of the gradient lobe along the
     edge normal, within ``search_modules`` of the initial outline. With a calibration the
     points are undistorted before the line fits and the intersections are distorted back,
-    so lens distortion does not bend the edges.
+    so lens distortion does not bend the edges. The whole pass is one compiled call.
     """
     H = _homography(quad.corners_px, quad.modules)
-    pts, normals, edge = _border_samples(quad.grid)
-    found, ok = _edge_points(gray, H, pts, normals, search_modules)
-    edge = edge[ok]
-    corners, residual, keep, fitted = _fit_quad(_to_normalized(calibration, found[ok]), edge)
+    candidates, normals, edges, modules = _border_candidates(quad.modules)
+    lens, params = _lens(calibration)
+    corners_px, rms, counts, fitted = _refine_pass(
+        gray, H, quad.grid, candidates, normals, edges, modules, search_modules, lens, params
+    )
     if not fitted:
         return None
-    corners_px = _to_pixels(calibration, corners)
-    squares = np.bincount(edge[keep], residual[keep] ** 2, 4)
-    counts = np.bincount(edge[keep], minlength=4)
-    rms = float(np.sqrt(np.max(squares / counts)))
+    kept = counts.tolist()
     return RefinedCorners(
         corners_px=corners_px,
-        edge_rms_px=rms,
-        edge_points=(int(counts[0]), int(counts[1]), int(counts[2]), int(counts[3])),
+        edge_rms_px=float(rms),
+        edge_points=(kept[0], kept[1], kept[2], kept[3]),
     )

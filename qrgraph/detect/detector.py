@@ -79,7 +79,7 @@ from qrgraph.detect.payload import parse_payload
 from qrgraph.detect.records import (
     DetectionRow,
     Quality,
-    detections_jsonl,
+    detection_line,
     payload_bytes,
     payload_text,
 )
@@ -1236,18 +1236,24 @@ def detect_outputs(out: Path) -> tuple[Path, Path]:
 
 
 class DetectRun(NamedTuple):
-    """The rows of a detection run and its report."""
+    """The rows of a detection run, its report and the text of its detections file."""
 
     rows: list[DetectionRow]
     report: DetectReport
+    jsonl: str
 
 
 def _resumable(
     journal: Journal | None, tally: DetectTally, rows_of: RowSource
-) -> tuple[list[DetectionRow], DetectTally]:
-    """The rows and counts of a run, resumed from ``journal`` and checkpointed into it."""
+) -> tuple[list[DetectionRow], str, DetectTally]:
+    """The rows, detections file text and counts of a run, resumed from ``journal``.
+
+    Each row is written into its line once, as it comes; the journal's checkpoints and the
+    detections file take those lines.
+    """
     resumed = None if journal is None else journal.resume()
     rows: list[DetectionRow] = []
+    lines: list[str] = []
     start = 0
     if resumed is not None:
         try:
@@ -1258,7 +1264,7 @@ def _resumable(
             journal.close(remove=True)
             journal.resume()
     if resumed is not None:
-        rows, start = resumed.rows, resumed.done
+        rows, lines, start = resumed.rows, resumed.lines, resumed.done
         note = (
             f"resumed an interrupted run after {start} frames ({len(rows)} detections) from"
             f" the cache's journal"
@@ -1269,15 +1275,16 @@ def _resumable(
 
     def checkpoint(done: int) -> None:
         assert journal is not None
-        journal.checkpoint(start + done, rows, tally.state)
+        journal.checkpoint(start + done, lines, tally.state)
 
     try:
         for row in rows_of(tally, start, None if journal is None else checkpoint):
             rows.append(row)
+            lines.append(detection_line(row))
     finally:
         if journal is not None:
             journal.close(remove=False)
-    return rows, tally
+    return rows, "".join(lines), tally
 
 
 def _through_cache(
@@ -1290,18 +1297,18 @@ def _through_cache(
     if cache_dir is not None:
         entry = load_entry(cache_dir, key)
         if entry is not None:
-            rows, data = entry
             try:
-                report = DetectReport.from_json(data)
+                report = DetectReport.from_json(entry.report)
             except (KeyError, TypeError, ValueError, QrgraphError):
                 pass
             else:
                 elapsed = time.perf_counter() - started
-                return DetectRun(rows, replace(report, cached=True, elapsed_s=elapsed))
+                cached = replace(report, cached=True, elapsed_s=elapsed)
+                return DetectRun(entry.rows, cached, entry.jsonl)
     journal = None if cache_dir is None else Journal(cache_dir, key)
     run = detect(journal)
     if cache_dir is not None and journal is not None:
-        store_entry(cache_dir, key, run.rows, run.report.to_json())
+        store_entry(cache_dir, key, run.jsonl, run.report.to_json())
         journal.close(remove=True)
     return run
 
@@ -1348,11 +1355,10 @@ def detect_cached(
         tally = DetectTally(
             warnings=[*recording.warnings, *layout.warnings, *tag_warnings(settings.tags)]
         )
-        rows, tally = _resumable(journal, tally, rows_of)
+        rows, jsonl, tally = _resumable(journal, tally, rows_of)
         elapsed = time.perf_counter() - started
-        return DetectRun(
-            rows, tally.report(str(recording.path), settings.decoder, elapsed, tags=settings.tags)
-        )
+        report = tally.report(str(recording.path), settings.decoder, elapsed, tags=settings.tags)
+        return DetectRun(rows, report, jsonl)
 
     return _through_cache(material, cache_dir, detect)
 
@@ -1408,9 +1414,10 @@ def _images_cached(
     def detect(journal: Journal | None) -> DetectRun:
         started = time.perf_counter()
         tally = DetectTally(warnings=tag_warnings(settings.tags))
-        rows, tally = _resumable(journal, tally, rows_of)
+        rows, jsonl, tally = _resumable(journal, tally, rows_of)
         elapsed = time.perf_counter() - started
-        return DetectRun(rows, tally.report(label, settings.decoder, elapsed, tags=settings.tags))
+        report = tally.report(label, settings.decoder, elapsed, tags=settings.tags)
+        return DetectRun(rows, report, jsonl)
 
     return _through_cache(material, cache_dir, detect)
 
@@ -1500,7 +1507,7 @@ def run_detect(
                 on_frame=lambda: bar.update(1),
             )
     jsonl_path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(jsonl_path, detections_jsonl(run.rows))
+    atomic_write_text(jsonl_path, run.jsonl)
     atomic_write_text(summary_path, json.dumps(run.report.to_json(), indent=2) + "\n")
     return run.report
 

@@ -108,7 +108,7 @@ def detection_json(det: Detection, quality: Quality | None = None) -> dict[str, 
         "camera": det.camera,
         "family": det.family,
         "id": det.landmark_id,
-        "corners_px": [[float(u), float(v)] for u, v in det.corners_px],
+        "corners_px": np.asarray(det.corners_px, dtype=np.float64).tolist(),
         "payload": None,
         "payload_encoding": None,
     }
@@ -130,6 +130,17 @@ def detection_json(det: Detection, quality: Quality | None = None) -> dict[str, 
     return row
 
 
+def detection_line(row: DetectionRow) -> str:
+    """One line of a detections file, its newline included (see :func:`detections_jsonl`)."""
+    text = json.dumps(
+        detection_json(row.detection, row.quality),
+        ensure_ascii=False,
+        allow_nan=False,
+        separators=(",", ":"),
+    )
+    return text.translate(_LINE_BREAKS) + "\n"
+
+
 def detections_jsonl(rows: Iterable[DetectionRow]) -> str:
     """The text of a detections file: one compact JSON object per line, UTF-8.
 
@@ -138,16 +149,7 @@ def detections_jsonl(rows: Iterable[DetectionRow]) -> str:
     Raises :class:`ValueError` for a detection with non-finite corners or sigma, which JSON
     cannot hold (the detector never makes one).
     """
-    lines = [
-        json.dumps(
-            detection_json(row.detection, row.quality),
-            ensure_ascii=False,
-            allow_nan=False,
-            separators=(",", ":"),
-        ).translate(_LINE_BREAKS)
-        for row in rows
-    ]
-    return "".join(line + "\n" for line in lines)
+    return "".join(map(detection_line, rows))
 
 
 _LINE_BREAKS: Final = {0x85: "\\u0085", 0x2028: "\\u2028", 0x2029: "\\u2029"}
@@ -226,22 +228,27 @@ def detection_row(obj: object, where: str) -> DetectionRow:
     )
 
 
+def detection_rows(lines: Iterable[str], name: str) -> list[DetectionRow]:
+    """The rows of the lines of a detections file named ``name``; blank lines are skipped."""
+    rows: list[DetectionRow] = []
+    for number, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
+        where = f"{name}:{number}"
+        try:
+            obj = json.loads(line)
+        except json.JSONDecodeError as err:
+            msg = f"{where}: not valid JSON ({err.msg} at column {err.colno})"
+            raise DetectionsFileError(msg) from err
+        rows.append(detection_row(obj, where))
+    return rows
+
+
 def read_detection_rows(path: Path) -> list[DetectionRow]:
     """Every line of a detections file, with its quality; blank lines are skipped."""
     path = Path(path)
-    rows: list[DetectionRow] = []
     with path.open(encoding="utf-8") as stream:
-        for number, line in enumerate(stream, start=1):
-            if not line.strip():
-                continue
-            where = f"{path}:{number}"
-            try:
-                obj = json.loads(line)
-            except json.JSONDecodeError as err:
-                msg = f"{where}: not valid JSON ({err.msg} at column {err.colno})"
-                raise DetectionsFileError(msg) from err
-            rows.append(detection_row(obj, where))
-    return rows
+        return detection_rows(stream, str(path))
 
 
 def read_detections_jsonl(path: Path) -> list[Detection]:
