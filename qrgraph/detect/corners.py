@@ -187,14 +187,34 @@ def _grid_values(gray: U8, H: F64, modules: int) -> F64:
     return values
 
 
-def _sample_grid(gray: U8, corners_px: F64, modules: int) -> tuple[BoolGrid, float]:
-    """Dark modules (n, n) sampled at module centres, and the contrast of the samples."""
+def _sample_grid(gray: U8, corners_px: F64, modules: int) -> BoolGrid:
+    """Dark modules (n, n) sampled at module centres through the outline ``corners_px``.
+
+    A module is dark below halfway between the 10th and the 90th percentile of the samples.
+    """
     values = _grid_values(gray, _homography(corners_px, modules), modules)
-    flat = values.reshape(-1)
-    k_low, k_high = flat.size // 10, (9 * flat.size) // 10
-    ranked = np.partition(flat, (k_low, k_high))
-    low, high = float(ranked[k_low]), float(ranked[k_high])
-    return values < 0.5 * (low + high), high - low
+    ranked = np.sort(values.reshape(-1))  # faster than np.partition at two ranks
+    k_low, k_high = ranked.size // 10, (9 * ranked.size) // 10
+    dark: BoolGrid = values < 0.5 * (ranked[k_low] + ranked[k_high])
+    return dark
+
+
+@_compiled
+def _pattern_scores(
+    grid: BoolGrid, cells: npt.NDArray[np.intp], expected: BoolGrid
+) -> F64:
+    """Per row of ``cells`` (R, K), the fraction of ``grid`` matching ``expected`` (R, K).
+
+    ``cells`` are flat indices into ``grid``.
+    """
+    flat = grid.ravel()
+    scores = np.zeros(cells.shape[0])
+    for r in range(cells.shape[0]):
+        hits = 0
+        for j in range(cells.shape[1]):
+            hits += flat[cells[r, j]] == expected[r, j]
+        scores[r] = hits / cells.shape[1]
+    return scores
 
 
 def _fixed_pattern(modules: int) -> tuple[BoolGrid, BoolGrid]:
@@ -252,11 +272,11 @@ def grid_score(gray: U8, corners_px: F64, quad: OrderedQuad) -> float:
 
 def resampled(gray: U8, quad: OrderedQuad, corners_px: F64) -> OrderedQuad:
     """``quad`` with new corners, its grid and score sampled again through them."""
-    dark, known = _pattern(quad.modules)
-    grid, _ = _sample_grid(gray, corners_px, quad.modules)
+    cells, expected = _rotated_pattern(quad.modules)
+    grid = _sample_grid(gray, corners_px, quad.modules)
     if quad.mirrored:
         grid = grid.T.copy()
-    score = float(np.mean(grid[known] == dark[known]))
+    score = float(_pattern_scores(grid, cells[:1], expected[:1])[0])  # unturned
     return quad._replace(
         corners_px=np.asarray(corners_px, dtype=np.float64), grid=grid, grid_score=score
     )
@@ -273,7 +293,6 @@ def finder_only(quad: OrderedQuad) -> OrderedQuad:
 
 
 _FORMAT_CELLS: dict[int, tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]] = {}
-_FORMAT_BITS: Final = (1 << np.arange(14, -1, -1)).astype(np.int64)
 
 
 def _format_cells(n: int) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
@@ -283,23 +302,46 @@ def _format_cells(n: int) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
         first += [(r, 8) for r in range(5, -1, -1)]
         second = [(n - 1 - i, 8) for i in range(7)] + [(8, n - 8 + i) for i in range(8)]
         cells = np.array([first, second], dtype=np.intp)
-        _FORMAT_CELLS[n] = (cells[:, :, 0], cells[:, :, 1])
+        _FORMAT_CELLS[n] = (cells[:, :, 0].copy(), cells[:, :, 1].copy())
     return _FORMAT_CELLS[n]
 
 
-def _format_distance(grid: BoolGrid) -> int:
+@_compiled
+def _format_hamming(
+    grid: BoolGrid,
+    rows: npt.NDArray[np.intp],
+    cols: npt.NDArray[np.intp],
+    words: npt.NDArray[np.int64],
+) -> int:
+    """Smallest Hamming distance of the two reads ``grid[rows[i], cols[i]]`` to one of ``words``."""
+    first = second = 0
+    for i in range(rows.shape[1]):
+        first = (first << 1) | int(grid[rows[0, i], cols[0, i]])
+        second = (second << 1) | int(grid[rows[1, i], cols[1, i]])
+    best = 2 * rows.shape[1]
+    for word in words:
+        distance = 0
+        for read in (first, second):
+            bits = word ^ read
+            while bits:
+                bits &= bits - 1
+                distance += 1
+        best = min(best, distance)
+    return best
+
+
+def _format_distance(grid: BoolGrid, *, transposed: bool = False) -> int:
     """Hamming distance of both format-information copies together to one codeword.
 
     The two copies (around the TL finder, and split between the TR and BL finders) must
     agree; reading a mirrored symbol untransposed reverses the first copy, which can come
-    close to another codeword, but not both copies to the same one.
+    close to another codeword, but not both copies to the same one. ``transposed`` reads
+    them from ``grid.T``.
     """
     rows, cols = _format_cells(grid.shape[0])
-    words = grid[rows, cols].astype(np.int64) @ _FORMAT_BITS
-    distance = np.bitwise_count(_FORMAT_WORDS ^ words[0]) + np.bitwise_count(
-        _FORMAT_WORDS ^ words[1]
-    )
-    return int(distance.min())
+    if transposed:
+        rows, cols = cols, rows
+    return int(_format_hamming(grid, rows, cols, _FORMAT_WORDS))
 
 
 def order_corners(
@@ -329,11 +371,11 @@ def order_corners(
     bases: dict[int, BoolGrid] = {}
     for n in counts:
         cells, expected = _rotated_pattern(n)
-        base, _ = _sample_grid(gray, quad, n)
+        base = _sample_grid(gray, quad, n)
         bases[n] = base
         # starting the outline k corners later turns the sampled grid by k quarter turns
-        scores = (base.reshape(-1)[cells] == expected).mean(axis=1)
-        scored.extend((float(scores[k]), n, k) for k in range(4))
+        scores = _pattern_scores(base, cells, expected).tolist()
+        scored.extend((scores[k], n, k) for k in range(4))
     if not scored:
         return None
     scored.sort(key=lambda item: -item[0])
@@ -342,7 +384,7 @@ def order_corners(
     runner_up = scored[1][0] if len(scored) > 1 else 0.0
     corners = quad[(np.arange(4) + k) % 4]
     straight = _format_distance(grid)
-    transposed = _format_distance(grid.T)
+    transposed = _format_distance(grid, transposed=True)
     distance = min(straight, transposed)
     # A poor outline of a small symbol (under about 2.5 px per module) misplaces the samples
     # enough to lose some matches; a clear winner whose format information reads is kept.

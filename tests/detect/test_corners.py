@@ -199,7 +199,8 @@ def test_vectorised_grid_reads_match_cell_by_cell_reads(version, seed, k):
     cells, expected = corners._rotated_pattern(n)
     turned = np.rot90(grid, k)
     direct = np.mean(turned[known] == dark[known])
-    assert np.mean(grid.reshape(-1)[cells[k]] == expected[k]) == pytest.approx(direct)
+    assert corners._pattern_scores(grid, cells, expected)[k] == pytest.approx(direct)
+    assert corners._format_distance(grid, transposed=True) == _format_distance_by_loops(grid.T)
 
 
 def test_compiled_sampling_is_exact_bilinear_with_replicated_edges():
