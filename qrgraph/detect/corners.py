@@ -327,7 +327,7 @@ def _format_hamming(
                 bits &= bits - 1
                 distance += 1
         best = min(best, distance)
-    return best
+    return int(best)
 
 
 def _format_distance(grid: BoolGrid, *, transposed: bool = False) -> int:
