@@ -138,7 +138,9 @@ def detection_line(row: DetectionRow) -> str:
         allow_nan=False,
         separators=(",", ":"),
     )
-    return text.translate(_LINE_BREAKS) + "\n"
+    if any(char in text for char in _LINE_BREAK_CHARS):  # rare: str.translate is slow
+        text = text.translate(_LINE_BREAKS)
+    return text + "\n"
 
 
 def detections_jsonl(rows: Iterable[DetectionRow]) -> str:
@@ -154,6 +156,7 @@ def detections_jsonl(rows: Iterable[DetectionRow]) -> str:
 
 _LINE_BREAKS: Final = {0x85: "\\u0085", 0x2028: "\\u2028", 0x2029: "\\u2029"}
 """Characters some readers take for line breaks, escaped (JSON escapes the others)."""
+_LINE_BREAK_CHARS: Final = tuple(map(chr, _LINE_BREAKS))
 
 
 def _field(obj: dict[str, Any], key: str, kind: type | tuple[type, ...], where: str) -> Any:  # noqa: ANN401
