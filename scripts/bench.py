@@ -407,6 +407,62 @@ def _bench_accuracy(frames: int, seed_offset: int = 0) -> None:
           + (", ".join(f"{n} {reason}" for reason, n in sorted(why.items())) or "none"))
 
 
+def _bench_stages(size: str) -> None:
+    """CPU per frame of each stage and per code of the corner chain, in this process.
+
+    On the speed bench's 20 distinct renders (``time.process_time``, medians of 5).
+    """
+    import cv2  # noqa: PLC0415
+
+    from qrgraph.detect import corners, detector  # noqa: PLC0415
+    from qrgraph.detect.decoders import decode  # noqa: PLC0415
+
+    cal, rendered = _render_frames(size, 20, seed=1)
+    jpegs = [np.frombuffer(jpeg, np.uint8) for jpeg, _ in rendered]
+    images = [cv2.imdecode(j, cv2.IMREAD_GRAYSCALE) for j in jpegs]
+    codes = [(im, c) for im in images for c in detector._decoded(im, "auto")[0]]  # noqa: SLF001
+    for image in images:  # load the compiled kernels
+        detector.detect_frame(image, stamp_ns=0, camera="c", calibration=cal)
+    quads = [(im, detector._ordered(im, c)) for im, c in codes]  # noqa: SLF001
+    ordered = [(im, q) for im, q in quads if isinstance(q, corners.OrderedQuad)]
+    first = [(im, q, corners.refine_corners(im, corners.finder_only(q), cal, search_modules=1.0))
+             for im, q in ordered]
+    again = [(im, corners.resampled(im, q, r.corners_px)) for im, q, r in first if r is not None]
+
+    def cpu_ms(work, count: int) -> float:  # noqa: ANN001
+        times = []
+        for _ in range(5):
+            start = time.process_time()
+            work()
+            times.append(time.process_time() - start)
+        return 1000 * statistics.median(times) / count
+
+    n, k = len(images), len(codes)
+    print(f"stages {size}: CPU ms, {n} distinct renders, {k} codes ({k / n:.2f} per frame)")
+    for label, work, count in (
+        ("JPEG decode (cv2.imdecode, grey), per frame",
+         lambda: [cv2.imdecode(j, cv2.IMREAD_GRAYSCALE) for j in jpegs], n),
+        ("zxing-cpp (auto), per frame", lambda: [decode(im, "auto") for im in images], n),
+        ("detect_frame, per frame",
+         lambda: [detector.detect_frame(im, stamp_ns=0, camera="c", calibration=cal)
+                  for im in images], n),
+        ("order + two passes + checks, per code",
+         lambda: [detector._measure(im, c, cal) for im, c in codes], k),  # noqa: SLF001
+        ("  outline checks and ordering",
+         lambda: [detector._ordered(im, c) for im, c in codes], k),  # noqa: SLF001
+        ("  first pass", lambda: [corners.refine_corners(
+            im, corners.finder_only(q), cal, search_modules=1.0) for im, q in ordered],
+         len(ordered)),
+        ("  resampling the grid",
+         lambda: [corners.resampled(im, q, r.corners_px) for im, q, r in first if r is not None],
+         len(again)),
+        ("  second pass",
+         lambda: [corners.refine_corners(im, q, cal, search_modules=0.5) for im, q in again],
+         len(again)),
+    ):
+        print(f"  {label:>45}: {cpu_ms(work, count):.3f}")
+
+
 def _print_bin(label: str, sel: list) -> None:
     found = [r for r in sel if r[2] is not None]
     if not found:
@@ -593,6 +649,10 @@ def _bench_detect(args: argparse.Namespace) -> None:
     if args.what == "photos":
         _bench_photos()
         return
+    if args.what == "stages":
+        for size in _SIZES:
+            _bench_stages(size)
+        return
     with tempfile.TemporaryDirectory() as tmp:
         for size in _SIZES:
             path, long_path = Path(tmp) / f"{size}.mcap", Path(tmp) / f"{size}-long.mcap"
@@ -608,7 +668,7 @@ def _bench_detect(args: argparse.Namespace) -> None:
 
 def _add_detect_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     det = sub.add_parser("detect", help="detection speed per stage, decoders, accuracy, photos")
-    det.add_argument("--what", choices=["speed", "decoders", "accuracy", "photos"],
+    det.add_argument("--what", choices=["speed", "decoders", "accuracy", "photos", "stages"],
                      default="speed")
     det.add_argument("--frames", type=int, default=200)
     det.add_argument("--repeats", type=int, default=3)
