@@ -865,9 +865,8 @@ def detect_recording(
     is called once per message read (for a progress bar). With ``workers`` > 1, images are
     decoded and detected by that many processes, :data:`BATCH_PER_WORKER` frames each at a
     time, so memory stays bounded; the output is the same, in the same order. Workers are
-    forked from a server process that has the detector loaded (:mod:`qrgraph.detect.preload`),
-    or spawned where ``forkserver`` is not available; a script that asks for them must guard
-    its entry point with ``if __name__ == "__main__":`` (the ``qrgraph`` console script does).
+    spawned, so a script that asks for them must guard its entry point with
+    ``if __name__ == "__main__":`` (the ``qrgraph`` console script does).
     """
     for row in detect_recording_rows(
         recording,
