@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing.forkserver
 import resource
 import statistics
 import subprocess
@@ -240,11 +239,6 @@ def _run_detect_timed(path: Path, decoder: str, workers: int) -> tuple[float, fl
             resource.RUSAGE_CHILDREN)
         run_detect(path, Path(tmp), decoder=decoder, progress=False,  # type: ignore[arg-type]
                    workers=workers)
-        # the workers are forked by a server process that outlives the run: stop it, so that
-        # its CPU and its workers' is counted, and the next run starts its own as a CLI run does
-        forkserver = getattr(multiprocessing.forkserver, "_forkserver", None)
-        if forkserver is not None:
-            forkserver._stop()  # noqa: SLF001 (no public way to stop it)
         return (time.perf_counter() - start, cpu(resource.RUSAGE_SELF) - own,
                 cpu(resource.RUSAGE_CHILDREN) - children)
 

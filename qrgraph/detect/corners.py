@@ -807,16 +807,3 @@ def refine_corners(
         edge_rms_px=float(rms),
         edge_points=(kept[0], kept[1], kept[2], kept[3]),
     )
-
-
-def load_kernels() -> None:
-    """Load every compiled kernel of this module (compiling it if its cache is stale).
-
-    The first call of a kernel in a process starts numba and reads the kernel from its
-    cache; a server that forks worker processes calls this once, so that they need not.
-    """
-    gray = np.zeros((32, 32), dtype=np.uint8)
-    outline = np.array([[4.0, 4.0], [28.0, 4.0], [28.0, 28.0], [4.0, 28.0]])
-    order_corners(gray, outline, modules_hint=21)
-    dark, _ = _pattern(21)
-    refine_corners(gray, OrderedQuad(outline, 21, dark.copy(), 1.0, None, mirrored=False))

@@ -938,7 +938,21 @@ def _batched(
             if checkpoint is not None:
                 checkpoint(done)
         return
-    pool = _new_pool(workers)
+    import multiprocessing  # noqa: PLC0415
+    import signal  # noqa: PLC0415
+    import threading  # noqa: PLC0415
+
+    # Ctrl-C reaches the whole process group. Workers start with SIGINT ignored (a spawned
+    # interpreter keeps it so), so that only this process handles it, ends the pool on the
+    # way out, and no worker prints a traceback of its own. (A Ctrl-C in the few
+    # milliseconds of starting them is ignored here too.)
+    in_main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if in_main else None
+    try:
+        pool = multiprocessing.get_context("spawn").Pool(workers)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
     with pool:
         # one batch runs on the workers while the next is read and the last one's results
         # are handed on, so the workers do not wait for this process
@@ -959,51 +973,6 @@ def _batched(
         started = run(pool, batch)
         yield from in_flight
         yield from started
-
-
-def _new_pool(workers: int) -> Pool:
-    """A pool of ``workers`` processes that leave Ctrl-C to this process."""
-    import multiprocessing  # noqa: PLC0415
-    import multiprocessing.forkserver  # noqa: PLC0415
-    import signal  # noqa: PLC0415
-    import threading  # noqa: PLC0415
-
-    # Ctrl-C reaches the whole process group. Workers start with SIGINT ignored (a spawned
-    # interpreter keeps it so, and a fork server passes it on to the workers it forks), so
-    # that only this process handles it, ends the pool on the way out, and no worker prints
-    # a traceback of its own. (A Ctrl-C in the few milliseconds of starting them, or the
-    # server, is ignored here too.)
-    forked = "forkserver" in multiprocessing.get_all_start_methods()
-    in_main = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if in_main else None
-    try:
-        if forked:
-            # The server imports the detector and loads its compiled kernels once
-            # (qrgraph.detect.preload); each worker forked from it starts with them.
-            context = multiprocessing.get_context("forkserver")
-            context.set_forkserver_preload(["qrgraph.detect.preload"])
-            multiprocessing.forkserver.ensure_running()
-        else:
-            pool = multiprocessing.get_context("spawn").Pool(workers)
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGINT, previous)
-    if not forked:
-        return pool
-    # The workers are forked once the server has its imports (about a second): a Ctrl-C
-    # meanwhile is held until every worker has been handed its start, then raised, so that
-    # no worker starts after this process has gone.
-    interrupted: list[int] = []
-    held = signal.signal(signal.SIGINT, lambda n, _: interrupted.append(n)) if in_main else None
-    try:
-        pool = context.Pool(workers)
-    finally:
-        if held is not None:
-            signal.signal(signal.SIGINT, held)
-    if interrupted:
-        pool.terminate()
-        raise KeyboardInterrupt
-    return pool
 
 
 def _topics(layout: SessionLayout) -> tuple[dict[str, Camera], dict[str, Camera]]:

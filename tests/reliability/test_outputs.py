@@ -251,15 +251,6 @@ def test_force_overwrites_and_evaluate_writes_nothing(
     assert sorted(p.name for p in folder.iterdir()) == ["truth.tum"]
 
 
-def _descendants(pid: int) -> list[int]:
-    """The processes ``pid`` started, and those they started, that still run."""
-    try:
-        children = [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
-    except OSError:
-        return []
-    return children + [d for child in children for d in _descendants(child)]
-
-
 @pytest.mark.parametrize("when", ["workers starting", "workers busy"])
 def test_ctrl_c_to_the_process_group_with_workers_is_one_line(when: str, tmp_path: Path) -> None:
     out = tmp_path / "out"
@@ -272,11 +263,12 @@ def test_ctrl_c_to_the_process_group_with_workers_is_one_line(when: str, tmp_pat
         env=env,
         start_new_session=True,  # its own process group, as a terminal's foreground job
     )
+    children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
     deadline = time.monotonic() + 60
-    while True:  # the workers exist (still starting), or have done a first batch
+    while True:  # the workers exist (still importing), or have done a first batch
         journals = list((out / ".qrgraph-cache").glob("*.journal.jsonl")) if out.exists() else []
-        # the fork server, the two workers it forked and multiprocessing's resource tracker
-        started = len(_descendants(proc.pid)) >= 4
+        # two workers and multiprocessing's resource tracker
+        started = len(children.read_text().split()) >= 3 if children.exists() else False
         busy = bool(journals) and '"checkpoint"' in journals[0].read_text()
         if busy or (started and when == "workers starting"):
             break
