@@ -21,6 +21,7 @@ from qrgraph.detect.corners import (
 )
 from qrgraph.detect.decoders import decode_opencv, decode_zbar, decode_zxing
 from qrgraph.detect.detector import MIRRORED, detect_frame
+from qrgraph.types import CameraCalibration
 
 from .conftest import Code, code_pose, render_frame
 
@@ -236,3 +237,36 @@ def test_line_fit_drops_outliers_and_intersects_at_the_corners():
     assert keep.sum() >= 4 * 27
     assert np.abs(residual[::30]).min() > 2.5
     assert np.linalg.norm(found - truth, axis=1).max() < 0.03
+
+
+@pytest.mark.parametrize(
+    ("model", "D"),
+    [
+        ("plumb_bob", [-0.3, 0.12, 0.001, -0.002, -0.02]),
+        ("rational_polynomial", [-0.3, 0.12, 0.001, -0.002, -0.02, 0.01, 0.002, 0.001]),
+        ("equidistant", [0.05, -0.01, 0.003, -0.001]),
+    ],
+)
+def test_compiled_lens_is_opencvs(model: str, D: list[float]) -> None:
+    """The refinement's compiled undistortion and distortion give OpenCV's pixels."""
+    import cv2  # noqa: PLC0415
+
+    K = np.array([[700.0, 0.3, 640.5], [0.0, 705.0, 360.2], [0.0, 0.0, 1.0]])
+    cal = CameraCalibration(
+        frame_id="c", width_px=1280, height_px=720, K=K, distortion_model=model, D=np.array(D)
+    )
+    uv = np.random.default_rng(0).uniform([0.0, 0.0], [1280.0, 720.0], (500, 2))
+    lens, params = corners._lens(cal)
+    mine = np.array([corners._undistorted(lens, params, u, v) for u, v in uv])
+    back = np.array([corners._distorted(lens, params, u, v) for u, v in mine])
+    rays = np.column_stack([(mine - K[:2, 2]) / [K[0, 0], K[1, 1]], np.ones(len(mine))])
+    zero = np.zeros(3)
+    if model == "equidistant":
+        ref = cv2.fisheye.undistortPoints(uv.reshape(-1, 1, 2), K, cal.D, P=K)
+        ref_back, _ = cv2.fisheye.projectPoints(rays.reshape(-1, 1, 3), zero, zero, K, cal.D)
+    else:
+        ref = cv2.undistortPoints(uv.reshape(-1, 1, 2), K, cal.D, P=K)
+        ref_back, _ = cv2.projectPoints(rays.reshape(-1, 1, 3), zero, zero, K, cal.D)
+    assert np.abs(mine - ref.reshape(-1, 2)).max() < 1e-9
+    assert np.abs(back - ref_back.reshape(-1, 2)).max() < 1e-9
+    assert np.abs(back - uv).max() > 0.0  # the lens is not the identity here
