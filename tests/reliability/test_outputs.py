@@ -103,7 +103,7 @@ def test_refine_interrupted_mid_solve_or_killed_leaves_no_half_written_file(
     for attempt in range(4):
         fresh = tmp_path / f"fresh{attempt}"
         proc = start("refine", *long_session, "--out", fresh)
-        time.sleep(max(mid_solve_s / 2**attempt, 0.5))
+        time.sleep(max(mid_solve_s / 2**attempt, 1.0))
         proc.send_signal(signal.SIGINT)
         code, stdout, stderr = finish(proc)
         if code == 0:
