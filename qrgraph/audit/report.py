@@ -72,6 +72,16 @@ def _figure(columns: int = 1) -> tuple[Figure, Any]:
     return fig, ax
 
 
+def _top_view(ax: Any, title: str) -> None:  # noqa: ANN401 - a matplotlib Axes
+    """Equal scales, map x and y in metres, the title, a grid and the legend."""
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("map x (m)")
+    ax.set_ylabel("map y (m)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="best")
+
+
 def plot_map(
     landmarks: Sequence[dict[str, Any]],
     refined: Trajectory,
@@ -118,12 +128,7 @@ def plot_map(
                 arrowprops={"arrowstyle": "->", "color": "#c22"},
             )
             ax.plot(stated[0], stated[1], "x", color="#c22", ms=8, label=f"label {lm['id']} says")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("map x (m)")
-    ax.set_ylabel("map y (m)")
-    ax.set_title("Map: landmarks (red = flagged) and trajectories; dotted = no code in view")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="best")
+    _top_view(ax, "Map: landmarks (red = flagged) and trajectories; dotted = no code in view")
     return _png(fig)
 
 
@@ -194,6 +199,15 @@ def plot_corner_histogram(residuals: CornerResiduals) -> str:
     ax.set_title(f"Corner residuals ({mag.size} corners)")
     ax.grid(alpha=0.3)
     return _png(fig)
+
+
+def _figures(plots: Sequence[tuple[str, str, str]]) -> str:
+    """``<figure>`` elements of ``(name, data URI, caption)`` plots, ids ``plot-NAME``."""
+    return "".join(
+        f'<figure><img id="plot-{name}" alt="{html.escape(caption)}" src="{uri}">'
+        f"<figcaption>{html.escape(caption)}</figcaption></figure>"
+        for name, uri, caption in plots
+    )
 
 
 def _fmt(value: Any, digits: int = 3) -> str:  # noqa: ANN401
@@ -319,11 +333,7 @@ def write_report(
         ("landmark-residuals", plot_landmark_residuals(landmarks, threshold), "Residuals"),
         ("corner-histogram", plot_corner_histogram(residuals), "Corner residuals"),
     ]
-    figures = "".join(
-        f'<figure><img id="plot-{name}" alt="{html.escape(caption)}" src="{uri}">'
-        f"<figcaption>{html.escape(caption)}</figcaption></figure>"
-        for name, uri, caption in plots
-    )
+    figures = _figures(plots)
     cls = "ok" if verdict["healthy"] else "bad"
     headline = (
         "Healthy: nothing needs attention"
@@ -399,12 +409,7 @@ def plot_refined_map(
         if lm["size_estimated"]:
             text += f", {1e3 * lm['size_m']:.0f} mm wide"
         ax.annotate(text, (x, y), textcoords="offset points", xytext=(4, 4), fontsize=8)
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.set_title("Trajectory and landmarks (green: position given; blue: estimated, ring 3 sigma)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="best")
+    _top_view(ax, "Trajectory and landmarks (green: position given; blue: estimated, ring 3 sigma)")
     return _png(fig)
 
 
@@ -493,11 +498,7 @@ def refine_report(
         ("landmark-residuals", plot_landmark_residuals(landmarks, None), "Residuals per landmark"),
         ("corner-histogram", plot_corner_histogram(residuals), "Corner residuals"),
     ]
-    figures = "".join(
-        f'<figure><img id="plot-{name}" alt="{html.escape(caption)}" src="{uri}">'
-        f"<figcaption>{html.escape(caption)}</figcaption></figure>"
-        for name, uri, caption in plots
-    )
+    figures = _figures(plots)
     counts, solver = summary["counts"], summary["solver"]
     items = [
         (
@@ -544,12 +545,7 @@ def trajectory_evaluation_png(
     est = evaluation.S_ref_est.apply_points(estimate.positions_xyz)
     top.plot(ref[:, 0], ref[:, 1], "-", color="#888", lw=2.0, label="reference")
     top.plot(est[:, 0], est[:, 1], "-", color="#1f5fbf", lw=1.0, label="estimate")
-    top.set_aspect("equal", adjustable="datalim")
-    top.set_xlabel("x (m)")
-    top.set_ylabel("y (m)")
-    top.set_title(f"Trajectories (alignment: {evaluation.alignment})")
-    top.grid(alpha=0.3)
-    top.legend(fontsize=8, loc="best")
+    _top_view(top, f"Trajectories (alignment: {evaluation.alignment})")
     t = (a.stamps_ns - a.stamps_ns[0]) / NS_PER_S if len(a) else np.zeros(0)
     errors.plot(t, 1e3 * evaluation.ate_errors_m, "-", color="#1f5fbf", lw=1.0)
     errors.set_xlabel("time from the first associated pose (s)")
