@@ -43,6 +43,21 @@ def quat_xyzw_to_matrix(q_xyzw: npt.ArrayLike) -> F64:
     )
 
 
+def quats_xyzw_to_matrices(quats_xyzw: npt.ArrayLike) -> F64:
+    """Rotation matrices (N, 3, 3) of quaternions (N, 4) in xyzw order (need not be unit)."""
+    q = np.asarray(quats_xyzw, dtype=np.float64).reshape(-1, 4)
+    x, y, z, w = q.T
+    s = 2.0 / np.sum(q * q, axis=1)
+    return np.stack(
+        [
+            np.stack([1 - s * (y * y + z * z), s * (x * y - z * w), s * (x * z + y * w)], -1),
+            np.stack([s * (x * y + z * w), 1 - s * (x * x + z * z), s * (y * z - x * w)], -1),
+            np.stack([s * (x * z - y * w), s * (y * z + x * w), 1 - s * (x * x + y * y)], -1),
+        ],
+        axis=1,
+    )
+
+
 def matrix_to_quat_xyzw(R: npt.ArrayLike) -> F64:
     """Unit quaternion (4,) in xyzw order with w >= 0 for a rotation matrix (3, 3)."""
     m = np.asarray(R, dtype=np.float64)
@@ -106,6 +121,12 @@ def yaw_of(R: npt.ArrayLike) -> float:
     """Heading (rad) of a rotation: the angle of its x axis in the xy-plane."""
     m = np.asarray(R, dtype=np.float64)
     return float(np.arctan2(m[1, 0], m[0, 0]))
+
+
+def yaws_of(R: npt.ArrayLike) -> F64:
+    """Headings (N,) of rotations (N, 3, 3), as :func:`yaw_of` of each."""
+    m = np.asarray(R, dtype=np.float64)
+    return np.asarray(np.arctan2(m[:, 1, 0], m[:, 0, 0]), dtype=np.float64)
 
 
 def transform_points(T_a_b: npt.ArrayLike, p_b: npt.ArrayLike) -> F64:
@@ -182,18 +203,8 @@ def interpolate_poses(t0_xyz: F64, q0_xyzw: F64, t1_xyz: F64, q1_xyzw: F64, alph
     sin_theta = np.where(near, 1.0, np.sin(theta))
     w0 = np.where(near, 1.0 - a, np.sin((1.0 - a) * theta) / sin_theta)
     w1 = np.where(near, a, np.sin(a * theta) / sin_theta)
-    q = w0 * q0 + w1 * q1
-    x, y, z, w = (q / np.linalg.norm(q, axis=1, keepdims=True)).T
     out = np.zeros((a.shape[0], 4, 4))
-    out[:, 0, 0] = 1 - 2 * (y * y + z * z)
-    out[:, 0, 1] = 2 * (x * y - z * w)
-    out[:, 0, 2] = 2 * (x * z + y * w)
-    out[:, 1, 0] = 2 * (x * y + z * w)
-    out[:, 1, 1] = 1 - 2 * (x * x + z * z)
-    out[:, 1, 2] = 2 * (y * z - x * w)
-    out[:, 2, 0] = 2 * (x * z - y * w)
-    out[:, 2, 1] = 2 * (y * z + x * w)
-    out[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    out[:, :3, :3] = quats_xyzw_to_matrices(w0 * q0 + w1 * q1)
     out[:, :3, 3] = (1.0 - a) * np.asarray(t0_xyz) + a * np.asarray(t1_xyz)
     out[:, 3, 3] = 1.0
     return out

@@ -36,7 +36,12 @@ import numpy as np
 import numpy.typing as npt
 
 from qrgraph.errors import MapError, QrgraphError, RecordingError
-from qrgraph.geometry import matrix_to_quat_xyzw, quat_xyzw_to_matrix
+from qrgraph.geometry import (
+    matrix_to_quat_xyzw,
+    quat_xyzw_to_matrix,
+    quats_xyzw_to_matrices,
+    yaws_of,
+)
 
 if TYPE_CHECKING:
     from collections.abc import Iterable, Sequence
@@ -437,9 +442,9 @@ def evaluate_trajectories(
         )
         raise RecordingError(msg)
     p_est = estimate.positions_xyz[association.indices_estimate]
-    R_est = _rotations(estimate.orientations_quat_xyzw[association.indices_estimate])
+    R_est = quats_xyzw_to_matrices(estimate.orientations_quat_xyzw[association.indices_estimate])
     p_ref = reference.positions_xyz[association.indices_reference]
-    R_ref = _rotations(reference.orientations_quat_xyzw[association.indices_reference])
+    R_ref = quats_xyzw_to_matrices(reference.orientations_quat_xyzw[association.indices_reference])
 
     method: Literal["none", "se3", "sim3", "origin"] = align
     if align != "none":
@@ -458,7 +463,7 @@ def evaluate_trajectories(
     R_est = S_ref_est.apply_rotations(R_est)
 
     ate_errors = np.linalg.norm(p_est - p_ref, axis=1)
-    heading_errors = np.degrees(_wrap_angle(_yaws(R_est) - _yaws(R_ref)))
+    heading_errors = np.degrees(_wrap_angle(yaws_of(R_est) - yaws_of(R_ref)))
     notes: list[str] = []
     rpe = _relative_error(
         p_est, R_est, p_ref, R_ref, delta=rpe_delta, unit=rpe_unit, frame_delta=frame_delta
@@ -576,26 +581,6 @@ def _check_rpe_delta(delta: float, unit: str) -> int:
 def _span(trajectory: Trajectory) -> str:
     first, last = int(trajectory.stamps_ns[0]), int(trajectory.stamps_ns[-1])
     return f"[{first / _NS_PER_S:.3f}, {last / _NS_PER_S:.3f}]"
-
-
-def _rotations(quats_xyzw: F64) -> F64:
-    """Rotation matrices (N, 3, 3) of quaternions (N, 4) in xyzw order (need not be unit)."""
-    q = np.asarray(quats_xyzw, dtype=np.float64).reshape(-1, 4)
-    x, y, z, w = q.T
-    s = 2.0 / np.sum(q * q, axis=1)
-    return np.stack(
-        [
-            np.stack([1 - s * (y * y + z * z), s * (x * y - z * w), s * (x * z + y * w)], -1),
-            np.stack([s * (x * y + z * w), 1 - s * (x * x + z * z), s * (y * z - x * w)], -1),
-            np.stack([s * (x * z - y * w), s * (y * z + x * w), 1 - s * (x * x + y * y)], -1),
-        ],
-        axis=1,
-    )
-
-
-def _yaws(R: F64) -> F64:
-    """Heading (rad) of rotations (N, 3, 3): the angle of their x axis in the xy-plane."""
-    return np.arctan2(R[:, 1, 0], R[:, 0, 0])
 
 
 def _wrap_angle(angle_rad: F64) -> F64:

@@ -25,10 +25,9 @@ from qrgraph.geometry import (
     interpolate_T,
     invert_T,
     landmark_corners,
-    make_T,
     matrix_to_quat_xyzw,
     project_points,
-    quat_xyzw_to_matrix,
+    quats_xyzw_to_matrices,
 )
 from qrgraph.types import Trajectory
 
@@ -84,14 +83,10 @@ class AuditSettings:
 
 def _trajectory_T(trajectory: Trajectory) -> F64:
     """Poses (N, 4, 4) of a trajectory."""
-    return np.stack(
-        [
-            make_T(quat_xyzw_to_matrix(q), p)
-            for p, q in zip(
-                trajectory.positions_xyz, trajectory.orientations_quat_xyzw, strict=True
-            )
-        ]
-    )
+    T = np.tile(np.eye(4), (len(trajectory), 1, 1))
+    T[:, :3, :3] = quats_xyzw_to_matrices(trajectory.orientations_quat_xyzw)
+    T[:, :3, 3] = trajectory.positions_xyz
+    return T
 
 
 def refined_at(

@@ -22,6 +22,7 @@ from qrgraph.geometry import (
     make_T,
     matrix_to_quat_xyzw,
     quat_xyzw_to_matrix,
+    quats_xyzw_to_matrices,
 )
 
 if TYPE_CHECKING:
@@ -480,8 +481,7 @@ def is_planar(odometry: Trajectory) -> bool:
     if len(odometry) < 2:  # one pose says nothing about motion
         return False
     z = odometry.positions_xyz[:, 2]
-    x, y, qz, w = odometry.orientations_quat_xyzw.T
-    axes = np.column_stack([2 * (x * qz + w * y), 2 * (y * qz - w * x), 1 - 2 * (x * x + y * y)])
+    axes = quats_xyzw_to_matrices(odometry.orientations_quat_xyzw)[:, :, 2]
     cos = np.clip(axes @ axes[0], -1.0, 1.0)
     return bool(np.ptp(z) <= PLANAR_ODOMETRY_Z_M) and bool(
         np.all(np.arccos(cos) <= PLANAR_ODOMETRY_TILT_RAD)

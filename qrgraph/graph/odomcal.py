@@ -19,6 +19,8 @@ from typing import TYPE_CHECKING, Any, Final
 import numpy as np
 import numpy.typing as npt
 
+from qrgraph.geometry import yaws_of
+
 if TYPE_CHECKING:
     from qrgraph.graph.observations import Problem
 
@@ -75,11 +77,6 @@ def _weighted_fit(A: F64, b: F64, w: F64) -> tuple[F64, F64]:
     return x, np.sqrt(np.diag(np.linalg.inv(N)) * variance)
 
 
-def _yaws(R: F64) -> F64:
-    """Headings (N,) of rotations (N, 3, 3), as :func:`qrgraph.geometry.yaw_of` of each."""
-    return np.asarray(np.arctan2(R[:, 1, 0], R[:, 0, 0]), dtype=np.float64)
-
-
 def estimate_odometry_calibration(problem: Problem, T_map_base: F64) -> OdometryCalibration | None:
     """Fit the odometry's systematic errors to the relative motions of ``T_map_base`` (F, 4, 4).
 
@@ -100,11 +97,11 @@ def estimate_odometry_calibration(problem: Problem, T_map_base: F64) -> Odometry
     m = T_meas[:, :3, 3]
     w_t = (1.0 / sigmas[:, 3:] ** 2).reshape(-1)  # x, y, z of each edge
     scale, scale_sigma = _weighted_fit(t.reshape(-1, 1), (m - t).reshape(-1), w_t)
-    yaw = _yaws(R_true)
+    yaw = yaws_of(R_true)
     dts = 1e-9 * (problem.frame_stamps_ns[j] - problem.frame_stamps_ns[i]).astype(np.float64)
     A = np.column_stack([yaw, dts])
     # the yaw's own sigma: the third of the rotation's (GTSAM's tangent order)
-    turn, turn_sigma = _weighted_fit(A, _yaws(T_meas[:, :3, :3]) - yaw, 1.0 / sigmas[:, 2] ** 2)
+    turn, turn_sigma = _weighted_fit(A, yaws_of(T_meas[:, :3, :3]) - yaw, 1.0 / sigmas[:, 2] ** 2)
     applied = []
     if (
         float(np.sum(np.linalg.norm(t, axis=1))) >= MIN_DISTANCE_M
@@ -138,7 +135,7 @@ def calibrated_problem(problem: Problem, calibration: OdometryCalibration) -> Pr
     j = np.array([e.j for e in problem.odometry])
     T = np.array([e.T_bi_bj for e in problem.odometry])
     dt = 1e-9 * (problem.frame_stamps_ns[j] - problem.frame_stamps_ns[i]).astype(np.float64)
-    yaw = _yaws(T[:, :3, :3])
+    yaw = yaws_of(T[:, :3, :3])
     turned = (yaw - bias * dt) / turn - yaw
     c, s = np.cos(turned), np.sin(turned)
     R_z = np.zeros((len(yaw), 3, 3))
