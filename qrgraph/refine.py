@@ -136,7 +136,7 @@ def detect_session(
 
 def camera_stamps(recording: Any, layout: Any) -> dict[str, tuple[int, ...]]:  # noqa: ANN401
     """The header stamps of every frame of each camera (images or recorded detections)."""
-    from qrgraph.io.timing import header_stamp_ns  # noqa: PLC0415
+    from qrgraph.io.ros import header_stamp_ns  # noqa: PLC0415
 
     topics = {c.image_topic or c.detection_topic: c.name for c in layout.cameras}
     topics.pop(None, None)

@@ -411,6 +411,28 @@ def pose_sample(msg: object, msg_type: str, topic: str) -> PoseSample:
     )
 
 
+# CDR encapsulation ids whose body is plain (not a parameter list): CDR and XCDR2, BE and LE.
+_PLAIN_ENCAPSULATIONS: Final = {0x0000: ">", 0x0001: "<", 0x0006: ">", 0x0007: "<"}
+
+
+def header_stamp_ns(data: bytes) -> int | None:
+    """The ``header.stamp`` (ns) of a CDR message that starts with a ``std_msgs/Header``.
+
+    CDR: a 4-byte encapsulation header (id big-endian, 2 option bytes), then ``int32 sec``
+    and ``uint32 nanosec`` in the byte order the id gives. None when the bytes are too short,
+    use another encapsulation, or hold a nanosecond count out of range.
+    """
+    if len(data) < 12:
+        return None
+    order = _PLAIN_ENCAPSULATIONS.get(int.from_bytes(data[:2], "big"))
+    if order is None:
+        return None
+    sec, nanosec = struct.unpack_from(f"{order}iI", data, 4)
+    if nanosec >= 1_000_000_000:
+        return None
+    return int(sec) * 1_000_000_000 + int(nanosec)
+
+
 _XCDR1_BYTE_ORDER: Final = {0x0000: ">", 0x0001: "<"}
 """Plain CDR (XCDR1) encapsulation ids and their byte order; 8-byte values align to 8."""
 
@@ -435,6 +457,17 @@ def _cdr_string(data: bytes, pos: int, order: str) -> tuple[str, int] | None:
         return None
 
 
+def _cdr_header(data: bytes) -> tuple[str, int, str, int] | None:
+    """Byte order, stamp (ns), frame_id and end of an XCDR1 message's ``std_msgs/Header``."""
+    order = _XCDR1_BYTE_ORDER.get(int.from_bytes(data[:2], "big")) if len(data) >= 12 else None
+    if order is None:
+        return None
+    stamp_ns, frame = header_stamp_ns(data), _cdr_string(data, 12, order)
+    if stamp_ns is None or frame is None:
+        return None
+    return order, stamp_ns, frame[0], frame[1]
+
+
 def odometry_from_cdr(data: bytes) -> PoseSample | None:
     """The :class:`PoseSample` of a ``nav_msgs/msg/Odometry`` read straight from its CDR bytes.
 
@@ -445,13 +478,12 @@ def odometry_from_cdr(data: bytes) -> PoseSample | None:
     encapsulations, short data, strings that are not UTF-8, values that are not finite or a
     zero quaternion), so that the generic decoder reads, and reports, that message instead.
     """
-    order = _XCDR1_BYTE_ORDER.get(int.from_bytes(data[:2], "big")) if len(data) >= 12 else None
-    if order is None:
+    header = _cdr_header(data)
+    if header is None:
         return None
-    sec, nanosec = struct.unpack_from(f"{order}iI", data, 4)
-    frame = _cdr_string(data, 12, order)
-    child = None if frame is None else _cdr_string(data, frame[1], order)
-    if frame is None or child is None or nanosec >= 1_000_000_000:
+    order, stamp_ns, frame_id, end = header
+    child = _cdr_string(data, end, order)
+    if child is None:
         return None
     pos = _aligned(child[1], 8)
     if pos + 43 * 8 > len(data):
@@ -465,8 +497,8 @@ def odometry_from_cdr(data: bytes) -> PoseSample | None:
     if not (math.isfinite(norm) and norm > 1e-9):
         return None
     return PoseSample(
-        stamp_ns=int(sec) * 1_000_000_000 + int(nanosec),
-        frame_id=frame_name(frame[0]),
+        stamp_ns=stamp_ns,
+        frame_id=frame_name(frame_id),
         child_frame_id=frame_name(child[0]),
         position_xyz=values[:3],
         orientation_xyzw=quat / norm,
@@ -637,19 +669,15 @@ def apriltag_detections_from_cdr(data: bytes, camera: str) -> list[Detection] | 
     are not UTF-8, corners that are not finite), so that the generic decoder reads, and
     reports, that message instead.
     """
-    order = _XCDR1_BYTE_ORDER.get(int.from_bytes(data[:2], "big")) if len(data) >= 12 else None
-    if order is None:
+    header = _cdr_header(data)
+    if header is None:
         return None
-    sec, nanosec = struct.unpack_from(f"{order}iI", data, 4)
-    frame = _cdr_string(data, 12, order)
-    if frame is None or nanosec >= 1_000_000_000:
-        return None
-    pos = _aligned(frame[1], 4)
+    order, stamp_ns, _, end = header
+    pos = _aligned(end, 4)
     if pos + 4 > len(data):
         return None
     (count,) = struct.unpack_from(f"{order}I", data, pos)
     pos += 4
-    stamp_ns = int(sec) * 1_000_000_000 + int(nanosec)
     out: list[Detection] = []
     for _ in range(count):
         entry = _apriltag_entry(data, pos, order)

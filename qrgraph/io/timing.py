@@ -21,12 +21,13 @@ Nothing is raised for weak timing: each problem is a finding with its reason, in
 
 from __future__ import annotations
 
-import struct
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Final, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
+
+from qrgraph.io.ros import header_stamp_ns
 
 if TYPE_CHECKING:
     from qrgraph.io.recording import Recording
@@ -44,27 +45,6 @@ SPREAD_FINDING_NS: Final = 500_000_000
 """A 5th-to-95th percentile spread of log-time offsets larger than this is reported."""
 _LISTED: Final = 5
 """Gaps, jumps and ranges listed one by one in the findings of a topic; all are counted."""
-
-# CDR encapsulation ids whose body is plain (not a parameter list): CDR and XCDR2, BE and LE.
-_PLAIN_ENCAPSULATIONS: Final = {0x0000: ">", 0x0001: "<", 0x0006: ">", 0x0007: "<"}
-
-
-def header_stamp_ns(data: bytes) -> int | None:
-    """The ``header.stamp`` (ns) of a CDR message that starts with a ``std_msgs/Header``.
-
-    CDR: a 4-byte encapsulation header (id big-endian, 2 option bytes), then ``int32 sec``
-    and ``uint32 nanosec`` in the byte order the id gives. None when the bytes are too short,
-    use another encapsulation, or hold a nanosecond count out of range.
-    """
-    if len(data) < 12:
-        return None
-    order = _PLAIN_ENCAPSULATIONS.get(int.from_bytes(data[:2], "big"))
-    if order is None:
-        return None
-    sec, nanosec = struct.unpack_from(f"{order}iI", data, 4)
-    if nanosec >= 1_000_000_000:
-        return None
-    return int(sec) * 1_000_000_000 + int(nanosec)
 
 
 class Gap(NamedTuple):

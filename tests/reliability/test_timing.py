@@ -18,9 +18,9 @@ from mcap_ros2.writer import Writer
 
 from qrgraph.io.msgdefs import msgdef
 from qrgraph.io.recording import Recording, open_recording
-from qrgraph.io.ros import COMPRESSED_IMAGE
+from qrgraph.io.ros import COMPRESSED_IMAGE, header_stamp_ns
 from qrgraph.io.session import discover, format_inspect, inspect_recording
-from qrgraph.io.timing import check_timing, header_stamp_ns
+from qrgraph.io.timing import check_timing
 from qrgraph.io.writer import RecordingWriter, header_msg
 
 ROOT = Path(__file__).parents[2]
