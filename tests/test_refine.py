@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import base64
 import json
-import re
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
@@ -16,6 +15,9 @@ from qrgraph.geometry import quat_xyzw_to_matrix
 from qrgraph.io.recording import open_recording
 from qrgraph.io.tum import read_tum
 from qrgraph.refine import RefineOptions, refine
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
 
 DATA = Path(__file__).parent / "data" / "tagslam"
 
@@ -147,7 +149,9 @@ def test_paired_odometry_needs_one_message_per_frame(tmp_path: Path) -> None:
         refine(DATA / test / "session.mcap", tmp_path, options)
 
 
-def test_outputs_are_complete_and_not_overwritten_without_force(tmp_path: Path) -> None:
+def test_outputs_are_complete_and_not_overwritten_without_force(
+    tmp_path: Path, report_plots: Callable[[str], list[str]]
+) -> None:
     test = "test_16"
     result = refine(
         DATA / test / "session.mcap", tmp_path, RefineOptions(map_path=DATA / test / "map.json")
@@ -163,15 +167,12 @@ def test_outputs_are_complete_and_not_overwritten_without_force(tmp_path: Path) 
     assert summary["counts"]["frames"] == 297
     report = (tmp_path / "report.html").read_text()
     assert "297 frames placed" in report
-    assert not re.search(r'(?:src|href)="(?!data:)', report)  # self-contained
-    plots = re.findall(r'<img id="plot-([a-z-]+)"[^>]*src="data:image/png;base64,([^"]+)"', report)
-    assert [name for name, _ in plots] == [
+    assert report_plots(report) == [
         "map",
         "residuals-over-time",
         "landmark-residuals",
         "corner-histogram",
     ]
-    assert all(base64.b64decode(data).startswith(b"\x89PNG") for _, data in plots)
     assert report.count("<tr data-landmark=") == summary["counts"]["landmarks"]
     assert summary["counts"]["landmarks"] == 5
     assert summary["solver"]["final_error"] < summary["solver"]["initial_error"]

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import functools
 import json
-import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final, Literal, NamedTuple
 
@@ -261,8 +260,3 @@ def read_detections_jsonl(path: Path) -> list[Detection]:
     malformed one, and :class:`FileNotFoundError` if the file is missing.
     """
     return [row.detection for row in read_detection_rows(path)]
-
-
-def is_finite_detection(det: Detection) -> bool:
-    """Whether a detection can be written (finite corners and sigma)."""
-    return bool(np.isfinite(det.corners_px).all()) and math.isfinite(det.sigma_px)

@@ -20,7 +20,6 @@ from qrgraph.geometry import (
     invert_T,
     landmark_rotation,
     make_T,
-    matrix_to_quat_xyzw,
     quat_xyzw_to_matrix,
     quats_xyzw_to_matrices,
 )
@@ -530,8 +529,3 @@ def _odometry_covered(
 
 def _id_key(landmark_id: str) -> tuple[int, int, str]:
     return (0, int(landmark_id), "") if landmark_id.isdigit() else (1, 0, landmark_id)
-
-
-def quat_of(T: F64) -> F64:
-    """Quaternion xyzw (4,) of a pose's rotation."""
-    return matrix_to_quat_xyzw(T[:3, :3])

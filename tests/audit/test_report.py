@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import base64
-import re
 import shutil
 import subprocess
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
@@ -20,6 +19,9 @@ from qrgraph.audit.health import (
 )
 from qrgraph.audit.report import write_report
 from qrgraph.types import Trajectory
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
 
 S = 1_000_000_000
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
@@ -104,21 +106,14 @@ def make_report() -> str:
     return write_report(document, refined, [comparison], residuals, None)
 
 
-def test_report_is_self_contained_and_its_plots_decode() -> None:
+def test_report_is_self_contained_and_its_plots_decode(
+    report_plots: Callable[[str], list[str]],
+) -> None:
     text = make_report()
     assert "distances +1.50 % (sigma 0.20)" in text
     assert "taken out: scale" in text
     assert "<script" not in text
-    assert not re.search(r'(?:src|href)="(?!data:)', text)  # nothing to fetch
-    images = re.findall(r'<img id="plot-([a-z-]+)"[^>]*src="data:image/png;base64,([^"]+)"', text)
-    assert [name for name, _ in images] == [
-        "map",
-        "online-error",
-        "landmark-residuals",
-        "corner-histogram",
-    ]
-    for _, data in images:
-        assert base64.b64decode(data).startswith(b"\x89PNG\r\n\x1a\n")
+    assert report_plots(text) == ["map", "online-error", "landmark-residuals", "corner-histogram"]
     assert 'data-landmark="7"' in text
     assert '<span class="flag flag-moved">moved</span>' in text
     assert "Needs attention" in text
