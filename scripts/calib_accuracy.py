@@ -2,6 +2,8 @@
 
     PYTHONPATH=$PWD .venv/bin/python scripts/calib_accuracy.py [--seed 1] [--truth-corners]
         [--default-odometry]
+    PYTHONPATH=$PWD .venv/bin/python scripts/calib_accuracy.py --ratios [--seeds 1 2 3]
+        [--duration 18]
     PYTHONPATH=$PWD .venv/bin/python scripts/calib_accuracy.py --speed [--frames 1000 10000]
 
 Each case renders the demo scenario (k3-free plumb_bob lens, low-noise odometry; see
@@ -12,6 +14,11 @@ published-CameraInfo error or image delay, then runs
 and prints a markdown table of true and estimated fx, cx, cy, k1 and offset with 1-sigma,
 the ATE without the estimation, on time (the intrinsics estimated, the images re-stamped by
 the true delay) and with the estimation, and the seconds taken.
+
+``--ratios`` runs the issue's two ATE checks on the real detector, seed by seed (``--seeds``,
+``--duration``): fx and fy published 2 % too large, self-calibrated against the true
+calibration; images 30 ms late, the offset estimated against the images re-stamped by the
+true delay. It prints the errors and the ATE ratios (the checks ask for at most 1.2).
 
 ``--speed`` times build and LM on the synthetic sessions of ``bench.py solve`` (2-3 codes
 per frame, odometry) with the default corner factors, with the self-calibration factors
@@ -32,6 +39,7 @@ import numpy as np
 from qrgraph.graph.selfcal import SelfCalSettings
 from qrgraph.graph.timeoffset import TimeOffsetSettings
 from qrgraph.io.tum import read_tum
+from qrgraph.pipeline import SessionInputs
 from qrgraph.refine import RefineOptions, detect_session, refine
 from qrgraph.sim.scenarios import CalibrationError, Scenario, get_scenario
 from qrgraph.sim.session import simulate
@@ -45,14 +53,14 @@ CASES = (
 )
 
 
-def calibration_scenario(*, default_odometry: bool = False) -> Scenario:
+def calibration_scenario(*, default_odometry: bool = False, duration_s: float = 18.0) -> Scenario:
     """The demo loop, 18 s at 5 Hz, a k3-free lens, odometry with 10x lower noise variance.
 
     The same session as ``tests/graph/test_time_offset.py``; the default odometry noise
     (``default_odometry``) limits the time offset to about +-10 ms (docs/accuracy.md).
     """
     scenario = get_scenario(
-        "demo", duration_s=18.0, distortion_D=(-0.11, 0.045, 0.0006, -0.0004, 0.0)
+        "demo", duration_s=duration_s, distortion_D=(-0.11, 0.045, 0.0006, -0.0004, 0.0)
     )
     if default_odometry:
         return scenario
@@ -65,9 +73,19 @@ def _ate_m(session: Path, out: Path) -> float:
 
 
 def _run(
-    session: Path, out: Path, options: RefineOptions, truth_corners: bool, shift_ns: int = 0
+    session: Path,
+    out: Path,
+    options: RefineOptions,
+    *,
+    truth_corners: bool = False,
+    shift_ns: int = 0,
+    true_calibration: bool = False,
 ) -> dict:
-    """Refine ``session``; ``shift_ns`` re-stamps the detections (the on-time reference)."""
+    """Refine ``session``; ``shift_ns`` re-stamps the detections (the on-time reference).
+
+    ``true_calibration`` detects and solves with the simulator's calibration instead of the
+    published CameraInfo.
+    """
     source = None
     if truth_corners or shift_ns:
 
@@ -79,9 +97,10 @@ def _run(
             )
             return [replace(d, stamp_ns=d.stamp_ns - shift_ns) for d in dets]
 
+    calibrations = {"": load_truth(session).cameras[0].calibration} if true_calibration else None
     started = time.perf_counter()
     result = refine(
-        session / "session.mcap",
+        SessionInputs(recording_path=session / "session.mcap", calibrations=calibrations),
         out,
         replace(options, map_path=session / "truth" / "landmarks.json", write_mcap=False),
         detection_source=source,
@@ -125,15 +144,58 @@ def _speed(frames: int) -> None:
         )
 
 
+def _ratios(seeds: list[int], duration_s: float) -> None:
+    """The fx and time-offset checks on the real detector, one row per seed."""
+    print(
+        "| seed | fx error (sigma) | ATE true cal / self-cal (mm) | ratio |"
+        " offset error (sigma) ms | ATE on time / estimated (mm) | ratio |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    delay_ns = 30_000_000
+    with tempfile.TemporaryDirectory() as tmp:
+        for seed in seeds:
+            scenario = calibration_scenario(duration_s=duration_s)
+            fx_session, late_session = Path(tmp) / f"fx{seed}", Path(tmp) / f"late{seed}"
+            error = CalibrationError(fx_scale=1.02, fy_scale=1.02)
+            simulate(replace(scenario, calibration_error=error), fx_session, seed=seed)
+            simulate(replace(scenario, image_delay_ns=delay_ns), late_session, seed=seed)
+            true_fx = load_truth(fx_session).cameras[0].calibration.fx
+            true = _run(fx_session, fx_session / "true", RefineOptions(), true_calibration=True)
+            self_cal = RefineOptions(selfcal=SelfCalSettings())
+            est = _run(fx_session, fx_session / "est", self_cal)
+            fx = est["summary"]["calibration"][0]["intrinsics"]["fx"]
+            on_time = _run(
+                late_session, late_session / "on_time", RefineOptions(), shift_ns=delay_ns
+            )
+            offset_options = RefineOptions(time_offset=TimeOffsetSettings())
+            late = _run(late_session, late_session / "est", offset_options)
+            (offset,) = late["summary"]["time_offset"]
+            print(
+                f"| {seed} | {100 * (fx['estimated'] - true_fx) / true_fx:+.3f} %"
+                f" ({100 * fx['sigma'] / true_fx:.3f} %) | {true['ate_mm']:.2f} /"
+                f" {est['ate_mm']:.2f} | {est['ate_mm'] / true['ate_mm']:.2f} |"
+                f" {offset['offset_ms'] - delay_ns / 1e6:+.1f} ({offset['sigma_ms']:.1f}) |"
+                f" {on_time['ate_mm']:.2f} / {late['ate_mm']:.2f} |"
+                f" {late['ate_mm'] / on_time['ate_mm']:.2f} |"
+            )
+            sys.stdout.flush()
+
+
 def main() -> None:
     """Render each case, refine it with and without the estimation, print the table."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--truth-corners", action="store_true")
     parser.add_argument("--default-odometry", action="store_true")
+    parser.add_argument("--ratios", action="store_true")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    parser.add_argument("--duration", type=float, default=18.0)
     parser.add_argument("--speed", action="store_true")
     parser.add_argument("--frames", type=int, nargs="+", default=[1000, 10000])
     args = parser.parse_args()
+    if args.ratios:
+        _ratios(args.seeds, args.duration)
+        return
     if args.speed:
         print("| frames | corner factors | build s | LM s | iterations | s/iteration | error |")
         print("|---|---|---|---|---|---|---|")
@@ -157,10 +219,11 @@ def main() -> None:
             )
             simulate(scenario, session, seed=args.seed)
             truth = load_truth(session).cameras[0].calibration
-            plain = _run(session, session / "plain", RefineOptions(), args.truth_corners)
-            est = _run(session, session / "est", estimate, args.truth_corners)
+            corners = args.truth_corners
+            plain = _run(session, session / "plain", RefineOptions(), truth_corners=corners)
+            est = _run(session, session / "est", estimate, truth_corners=corners)
             on_time = _run(
-                session, session / "on_time", held, args.truth_corners, shift_ns=delay_ns
+                session, session / "on_time", held, truth_corners=corners, shift_ns=delay_ns
             )
             (cal,) = est["summary"]["calibration"]
             (offset,) = est["summary"]["time_offset"]
