@@ -1,14 +1,23 @@
-"""Read ROS 2 recordings: one MCAP file, or a rosbag2 folder of MCAP files.
+"""Read ROS 2 recordings: one MCAP file, one rosbag2 ``.db3`` file, or a rosbag2 folder of either.
 
 :func:`open_recording` indexes the files once and :meth:`Recording.messages` then streams
 messages in log-time order across split files, decoding them with ``mcap_ros2``. Nothing is
-held in memory beyond the chunks that overlap in time.
+held in memory beyond the chunks that overlap in time (for a ``.db3`` file, a batch of rows).
 
 Each file is indexed from its summary section (statistics, chunk and message indexes) when it
 has one. A file without a usable summary (a recorder that crashed, a writer that wrote none) is
 scanned record by record instead; a truncated tail ends the scan with a warning that names the
 byte offset, and every complete message before it is kept, including those in the readable
 part of a cut-off chunk.
+
+A ``.db3`` file (rosbag2's sqlite3 storage) is read with the standard library's ``sqlite3``,
+opened read-only and immutable (no lock, no ``-shm`` or ``-journal`` file; a ``-wal`` file
+beside it is not read, and a warning says so). Its ``topics`` table gives the channels and one
+``GROUP BY`` query the counts and first and last times; messages are queried in batches in
+``(timestamp, id)`` order. The message definitions come from its ``message_definitions`` table
+(schema version 4, ROS 2 Iron and later) or, when it has none (Humble and older) or an empty
+one, from :mod:`qrgraph.io.msgdefs`; a type known to neither is undecodable, like an MCAP
+channel without a schema. The CDR bytes are decoded exactly as MCAP's are.
 
 The framing of MCAP records is read here rather than through ``mcap.reader``: its non-seeking
 reader cannot report byte offsets or survive a cut-off record, and for files without chunk
@@ -17,12 +26,15 @@ with ``mcap.records``.
 
 Damage is skipped and counted, never fatal while anything is left to read: a chunk whose CRC,
 compression or records are wrong is skipped; a message that cannot be decoded is skipped; a
-rosbag2 split file that is missing or not MCAP is left out. Each such place is a
-:class:`Damage` in :attr:`Recording.damage` (a :class:`DamageReport`, with counters) and a line
-in :attr:`Recording.warnings`. ``open_recording(path, strict=True)`` raises
-:class:`RecordingError` at the first unreadable chunk or message instead. A chunk compression
-other than '', zstd or lz4 is not damage: it raises :class:`RecordingError` naming the file and
-the compression.
+row of a ``.db3`` file that SQLite cannot read is skipped (a damaged timestamp index is read
+around, a damaged or truncated table ends that file's messages; a file cut inside a page is
+read from a temporary copy of its whole pages, since SQLite reads the missing bytes of a page
+as zeros); a rosbag2 split file that is missing or neither MCAP nor a rosbag2 sqlite3 database
+is left out. Each such place is a :class:`Damage` in :attr:`Recording.damage` (a
+:class:`DamageReport`, with counters) and a line in :attr:`Recording.warnings`.
+``open_recording(path, strict=True)`` raises :class:`RecordingError` at the first unreadable
+chunk, row or message instead. A chunk compression other than '', zstd or lz4 is not damage:
+it raises :class:`RecordingError` naming the file and the compression.
 """
 
 from __future__ import annotations
@@ -31,7 +43,11 @@ import contextlib
 import heapq
 import io
 import re
+import shutil
+import sqlite3
 import struct
+import tempfile
+import weakref
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,6 +65,7 @@ from mcap.records import Channel, Schema
 from mcap_ros2.decoder import DecoderFactory
 
 from qrgraph.errors import RecordingError
+from qrgraph.io.msgdefs import known_types, msgdef
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Generator, Iterable, Iterator
@@ -57,6 +74,13 @@ if TYPE_CHECKING:
     from mcap.summary import Summary
 
 MCAP_MAGIC: Final = b"\x89MCAP0\r\n"
+SQLITE_MAGIC: Final = b"SQLite format 3\x00"
+_DB3_BATCH: Final = 256
+"""Rows of a ``.db3`` file fetched per key query step; their data is fetched up to
+``_LOOSE_SEGMENT_BYTES`` at a time."""
+_UNREADABLE_ROW: Final = -2
+_UNREADABLE_AFTER: Final = -3
+"""Second parts of the keys of :attr:`_FileIndex.reported` for damage met in a ``.db3`` file."""
 _FOOTER_SIZE: Final = 1 + 8 + 8 + 8 + 4
 _LOOSE_SEGMENT_MESSAGES: Final = 1024
 _LOOSE_SEGMENT_BYTES: Final = 8 << 20
@@ -98,8 +122,16 @@ magic with one or two damaged bytes (the file is read anyway).
 ``message_skipped``: a message that refers to an undefined channel or cannot be decoded.
 ``summary_unusable``: the summary section is damaged and the file was scanned instead (no data
 is lost). ``file_missing``: a split file that ``metadata.yaml`` lists is absent.
-``file_unreadable``: a split file is not MCAP. A chunk compression name one character away
-from a known one ('zstc') is damage; any other unknown name raises.
+``file_unreadable``: a split file is neither MCAP nor a rosbag2 sqlite3 database. A chunk
+compression name one character away from a known one ('zstc') is damage; any other unknown
+name raises.
+
+In a ``.db3`` file: ``truncated``, the file is shorter than its header says, and its rows
+are read up to the first one SQLite cannot read; ``framing_lost``, its messages table cannot
+be read past a message (the rest of the file is not read); ``record_skipped``, a message row
+whose data cannot be read, or a damaged timestamp index (no message is lost: the rest is read
+in table order); ``message_skipped``, rows whose topic id is not in its topics table, or as
+for MCAP.
 """
 
 
@@ -113,8 +145,8 @@ class _UnknownCompressionError(ValueError):
         self.compression = compression
 
 
-class _NotMcapError(RecordingError):
-    """A file that does not start with the MCAP magic."""
+class _UnreadableFileError(RecordingError):
+    """A file that is neither MCAP nor a rosbag2 sqlite3 database."""
 
 
 class Damage(NamedTuple):
@@ -124,7 +156,8 @@ class Damage(NamedTuple):
     ``kind`` is one of :data:`DAMAGE_KINDS`. ``bytes_unreadable`` counts the bytes of the
     records that were skipped or cut off (a cut-off chunk counts whole, although its complete
     messages are read). ``messages_lost`` is the number of messages known to be lost (from the
-    message indexes), None when the file does not say.
+    message indexes), None when the file does not say. In a ``.db3`` file ``offset`` is 0 and
+    ``message_id`` is the id of the message row where the damage was met, when known.
     """
 
     file: Path
@@ -133,6 +166,7 @@ class Damage(NamedTuple):
     reason: str
     bytes_unreadable: int = 0
     messages_lost: int | None = None
+    message_id: int | None = None
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -213,6 +247,7 @@ class DamageReport:
                     "reason": item.reason,
                     "bytes_unreadable": item.bytes_unreadable,
                     "messages_lost": item.messages_lost,
+                    "message_id": item.message_id,
                 }
                 for item in self.items
             ],
@@ -265,6 +300,8 @@ class _Segment(NamedTuple):
 
 
 class _Item(NamedTuple):
+    """One message read: ``offset`` is its segment's byte offset, or its id in a ``.db3`` file."""
+
     log_time_ns: int
     offset: int
     position: int
@@ -272,10 +309,20 @@ class _Item(NamedTuple):
     data: bytes
 
 
-@dataclass(slots=True)
+@dataclass(slots=True, weakref_slot=True)
 class _FileIndex:
+    """What indexing one file found.
+
+    ``storage`` is ``mcap`` or ``sqlite3``. ``undecodable`` gives the channels known to be
+    undecodable and why. ``readable_to`` is, for a damaged ``.db3`` file, the id of the last
+    message row that could be read (its rows after it are not read; -1: none), else None.
+    ``copy`` is the page-aligned temporary copy SQLite reads of a ``.db3`` file cut inside a
+    page (SQLite would read the missing part of that page as zeros), removed with the index.
+    """
+
     path: Path
     size: int
+    storage: str = "mcap"
     schemas: dict[int, Schema] = field(default_factory=dict)
     channels: dict[int, Channel] = field(default_factory=dict)
     segments: list[_Segment] = field(default_factory=list)
@@ -287,6 +334,9 @@ class _FileIndex:
     bad_offsets: set[int] = field(default_factory=set)
     reported: set[tuple[int, int]] = field(default_factory=set)
     scanned: bool = False
+    undecodable: dict[int, str] = field(default_factory=dict)
+    readable_to: int | None = None
+    copy: Path | None = None
 
     def damaged(  # noqa: PLR0917 - one call per damaged place
         self,
@@ -298,8 +348,28 @@ class _FileIndex:
         warning: str | None = None,
     ) -> None:
         """Record a damaged place, and its warning (``warning``, else one made of ``reason``)."""
-        self.damage.append(Damage(self.path, offset, kind, reason, bytes_unreadable, messages_lost))
+        self.damage.append(self.damage_at(offset, kind, reason, bytes_unreadable, messages_lost))
         self.warnings.append(warning if warning is not None else f"{self.path}: {reason}")
+
+    def damage_at(
+        self,
+        offset: int,
+        kind: str,
+        reason: str,
+        bytes_unreadable: int = 0,
+        messages_lost: int | None = None,
+    ) -> Damage:
+        """The :class:`Damage` at ``offset``: a byte offset, or a message id in a ``.db3`` file."""
+        if self.storage == "sqlite3":
+            message_id = offset or None  # ids start at 1
+            return Damage(self.path, 0, kind, reason, bytes_unreadable, messages_lost, message_id)
+        return Damage(self.path, offset, kind, reason, bytes_unreadable, messages_lost)
+
+    def where(self, offset: int) -> str:
+        """Where the message of an :class:`_Item` ``offset`` is, in words."""
+        if self.storage == "sqlite3":
+            return f"message id {offset}"
+        return f"the records at byte {offset}"
 
     def add(self, channel_id: int, log_time_ns: int) -> None:
         self.counts[channel_id] = self.counts.get(channel_id, 0) + 1
@@ -410,13 +480,22 @@ def _read_magic(stream: IO[bytes], index: _FileIndex) -> None:
         )
         return
     msg = f"{path} is not an MCAP file: it starts with {magic!r}, expected {MCAP_MAGIC!r}"
-    raise _NotMcapError(msg)
+    raise _UnreadableFileError(msg)
 
 
 # --------------------------------------------------------------------------- indexing
 
 
 def _index_file(path: Path) -> _FileIndex:
+    with path.open("rb") as stream:
+        head = stream.read(len(SQLITE_MAGIC))
+    if head == SQLITE_MAGIC:
+        return _index_db3(path)
+    if path.suffix == ".db3":
+        msg = (
+            f"{path} is not an SQLite database: it starts with {head!r}, expected {SQLITE_MAGIC!r}"
+        )
+        raise _UnreadableFileError(msg)
     size = path.stat().st_size
     index = _FileIndex(path=path, size=size)
     with path.open("rb") as stream:
@@ -915,8 +994,11 @@ def _iter_file(
     """Messages of one file in log-time order, loading segments only as the merge reaches them.
 
     A damaged segment is skipped and passed to ``on_damage`` (once per segment); with
-    ``on_damage`` None it raises :class:`RecordingError`.
+    ``on_damage`` None it raises :class:`RecordingError`. A ``.db3`` file is queried instead.
     """
+    if index.storage == "sqlite3":
+        yield from _iter_db3(index, channel_ids, start_ns, end_ns, on_damage)
+        return
     segments = sorted(
         (
             s
@@ -949,16 +1031,317 @@ def _iter_file(
                 yield heapq.heappop(heap)
 
 
+# --------------------------------------------------------------------------- rosbag2 sqlite3
+
+
+def _db3_connect(index: _FileIndex) -> sqlite3.Connection:
+    """A read-only connection to a ``.db3`` file that takes no lock and creates no file.
+
+    ``immutable=1`` skips locking, ``-shm``/``-journal`` files and any ``-wal`` file.
+    ``writable_schema`` only makes SQLite read a file shorter than its header says as far as
+    it goes (pages past its end are then damage) instead of refusing it; ``mode=ro`` still
+    forbids any write.
+    """
+    path = index.path if index.copy is None else index.copy
+    db = sqlite3.connect(f"{path.absolute().as_uri()}?mode=ro&immutable=1", uri=True)
+    db.execute("PRAGMA writable_schema=ON")
+    return db
+
+
+def _db3_expected_size(path: Path) -> tuple[int, int]:
+    """``(page size, file size)`` that the header of a ``.db3`` file gives."""
+    with path.open("rb") as stream:
+        header = stream.read(32)
+    page_size = int.from_bytes(header[16:18], "big") if len(header) == 32 else 0
+    page_size = 65536 if page_size == 1 else page_size
+    return page_size, page_size * int.from_bytes(header[28:32], "big") if page_size else 0
+
+
+def _index_db3(path: Path) -> _FileIndex:
+    """Index a rosbag2 sqlite3 file from its topics, message_definitions and messages tables."""
+    index = _FileIndex(path=path, size=path.stat().st_size, storage="sqlite3")
+    page_size, expected = _db3_expected_size(path)
+    if index.size < expected and index.size % page_size:
+        folder = tempfile.mkdtemp(prefix="qrgraph-db3-")
+        weakref.finalize(index, shutil.rmtree, folder, ignore_errors=True)
+        index.copy = Path(folder) / path.name
+        shutil.copyfile(path, index.copy)
+        with index.copy.open("r+b") as stream:
+            stream.truncate(index.size - index.size % page_size)
+    wal = path.with_name(f"{path.name}-wal")
+    if wal.is_file() and wal.stat().st_size:
+        index.warnings.append(
+            f"{wal} ({wal.stat().st_size} bytes) holds writes not checkpointed into {path.name};"
+            " they are not read (the bag is opened read-only and immutable). To read them, copy"
+            " both files and run `sqlite3 COPY.db3 'PRAGMA wal_checkpoint'` on the copy"
+        )
+    with contextlib.closing(_db3_connect(index)) as db:
+        try:
+            tables = {row[0] for row in db.execute("SELECT name FROM sqlite_master")}
+            if {"topics", "messages"} <= tables:
+                _db3_topics(db, index, tables)
+        except sqlite3.DatabaseError as err:
+            msg = f"{path}: cannot read it as a rosbag2 sqlite3 file: {err}"
+            raise _UnreadableFileError(msg) from err
+        if not {"topics", "messages"} <= tables:
+            names = sorted(name for name in tables if isinstance(name, str))
+            msg = (
+                f"{path} is an SQLite database but not a rosbag2 bag: it has tables {names},"
+                " expected 'topics' and 'messages'"
+            )
+            raise _UnreadableFileError(msg)
+        _db3_counts(db, index)
+    return index
+
+
+def _db3_topics(db: sqlite3.Connection, index: _FileIndex, tables: set[Any]) -> None:
+    """Channels and schemas of a ``.db3`` file (one schema per type), like an MCAP file's."""
+    columns = {str(row[1]) for row in db.execute("PRAGMA table_info(topics)")}
+    qos = "offered_qos_profiles" if "offered_qos_profiles" in columns else "''"
+    topics = db.execute(
+        f"SELECT id, name, type, serialization_format, {qos} FROM topics ORDER BY id"  # noqa: S608 - a column name
+    ).fetchall()
+    stored: dict[str, tuple[str, str]] = {}
+    if "message_definitions" in tables:
+        rows = db.execute(
+            "SELECT topic_type, encoding, encoded_message_definition FROM message_definitions"
+        )
+        stored = {str(t): (str(encoding), str(text)) for t, encoding, text in rows}
+    known = set(known_types())
+    schema_ids: dict[str, int] = {}
+    for topic_id, name, msg_type, serialization, qos_text in topics:
+        schema_id = schema_ids.setdefault(str(msg_type), len(schema_ids) + 1)
+        index.channels[topic_id] = Channel(
+            id=topic_id,
+            topic=str(name),
+            message_encoding=str(serialization),
+            metadata={"offered_qos_profiles": str(qos_text)} if qos_text else {},
+            schema_id=schema_id,
+        )
+        encoding, text = stored.get(str(msg_type), ("", ""))
+        if not (encoding == "ros2msg" and text.strip()) and str(msg_type) in known:
+            encoding, text = "ros2msg", msgdef(str(msg_type))
+        elif not text.strip():
+            encoding = "ros2msg"
+            index.undecodable[topic_id] = (
+                f"the file holds no message definition of {msg_type!r} and qrgraph knows none"
+            )
+        index.schemas[schema_id] = Schema(
+            id=schema_id, name=str(msg_type), encoding=encoding, data=text.encode()
+        )
+
+
+def _db3_counts(db: sqlite3.Connection, index: _FileIndex) -> None:
+    """Counts and first and last log times per topic; a damaged table is read up to its damage."""
+    try:
+        rows = db.execute(
+            "SELECT topic_id, COUNT(*), MIN(timestamp), MAX(timestamp) FROM messages"
+            " GROUP BY topic_id"
+        ).fetchall()
+    except sqlite3.DatabaseError as err:
+        rows = _db3_scan(db, index, err)
+    for topic_id, count, first, last in rows:
+        if topic_id in index.channels:
+            index.counts[topic_id] = count
+            index.first_ns[topic_id] = first
+            index.last_ns[topic_id] = last
+        else:
+            index.damaged(
+                0,
+                "message_skipped",
+                f"{count} messages refer to topic id {topic_id}, which is not in its topics"
+                " table; they were skipped",
+                messages_lost=count,
+            )
+
+
+def _db3_scan(
+    db: sqlite3.Connection, index: _FileIndex, err: sqlite3.DatabaseError
+) -> list[tuple[int, int, int, int]]:
+    """Count a damaged messages table row by row in id order, up to the first unreadable row."""
+    stats: dict[int, list[int]] = {}  # topic id -> [count, first, last]
+    last_id: int | None = None
+    try:
+        for message_id, topic_id, log_time in db.execute(
+            "SELECT id, topic_id, timestamp FROM messages NOT INDEXED ORDER BY id"
+        ):
+            last_id = message_id
+            if not isinstance(log_time, int):
+                continue
+            entry = stats.setdefault(topic_id, [0, log_time, log_time])
+            entry[0] += 1
+            entry[1] = min(entry[1], log_time)
+            entry[2] = max(entry[2], log_time)
+    except sqlite3.DatabaseError as scan_err:
+        err = scan_err
+    else:
+        return [(topic_id, n, first, last) for topic_id, (n, first, last) in stats.items()]
+    index.readable_to = -1 if last_id is None else last_id
+    kept = sum(entry[0] for entry in stats.values())
+    upto = "no message" if last_id is None else f"the {kept} messages up to message id {last_id}"
+    expected = _db3_expected_size(index.path)[1]
+    if index.size < expected:
+        partial = "" if index.copy is None else ", its last page cut off and left out"
+        index.damaged(
+            last_id or 0,
+            "truncated",
+            f"truncated at byte {index.size} (its header gives {expected} bytes{partial});"
+            f" kept {upto} ({err})",
+            bytes_unreadable=expected - index.size,
+        )
+    else:
+        index.damaged(
+            last_id or 0,
+            "framing_lost",
+            f"its messages table cannot be read past {upto}; kept them ({err})",
+        )
+    return [(topic_id, n, first, last) for topic_id, (n, first, last) in stats.items()]
+
+
+def _iter_db3(
+    index: _FileIndex,
+    channel_ids: frozenset[int] | None,
+    start_ns: int | None,
+    end_ns: int | None,
+    on_damage: Callable[[Damage, str], None] | None,
+) -> Iterator[_Item]:
+    """Messages of a ``.db3`` file in ``(timestamp, id)`` order, fetched in batches.
+
+    The timestamp index orders them without a sort; when it is damaged (or the file is), the
+    rest is read in table order and sorted by SQLite, which holds only the keys.
+    """
+    wanted = index.channels.keys() if channel_ids is None else channel_ids & index.channels.keys()
+    ids = sorted(wanted)
+    if not ids or index.readable_to == -1:
+        return
+    conditions = [f"topic_id IN ({', '.join('?' * len(ids))})"]
+    params: list[int] = list(ids)
+    for condition, bound in (("timestamp >= ?", start_ns), ("timestamp < ?", end_ns)):
+        if bound is not None:
+            conditions.append(condition)
+            params.append(bound)
+    if index.readable_to is not None:
+        conditions.append("id <= ?")
+        params.append(index.readable_to)
+    indexed = index.readable_to is None
+    last: tuple[int, int] | None = None  # (timestamp, id) of the last message yielded
+    with contextlib.closing(_db3_connect(index)) as db:
+        while True:
+            where, args = list(conditions), list(params)
+            if last is not None:
+                where.append("(timestamp, id) > (?, ?)")
+                args.extend(last)
+            query = (
+                "SELECT id, topic_id, timestamp, length(data) FROM"  # noqa: S608 - no input in it
+                f" messages{'' if indexed else ' NOT INDEXED'} WHERE {' AND '.join(where)}"
+                " ORDER BY timestamp, id"
+            )
+            try:
+                keys = db.execute(query, args)
+                while rows := keys.fetchmany(_DB3_BATCH):
+                    yield from _db3_rows(db, index, rows, on_damage)
+                    last = (rows[-1][2], rows[-1][0])
+            except sqlite3.DatabaseError as err:
+                after = "" if last is None else f" after message id {last[1]} (in log-time order)"
+                if indexed:
+                    reason = (
+                        f"its timestamp index cannot be read{after} ({err}); the rest of the"
+                        " file is read in table order, no message is lost"
+                    )
+                    _db3_damage(index, "record_skipped", reason, last, 0, on_damage, err)
+                    indexed = False
+                    continue
+                reason = f"its messages table cannot be read{after} ({err}); the rest is not read"
+                _db3_damage(index, "framing_lost", reason, last, None, on_damage, err)
+            return
+
+
+def _db3_damage(  # noqa: PLR0917 - one call per damaged place
+    index: _FileIndex,
+    kind: str,
+    reason: str,
+    last: tuple[int, int] | None,
+    lost: int | None,
+    on_damage: Callable[[Damage, str], None] | None,
+    err: Exception,
+) -> None:
+    """Report damage met reading a ``.db3`` file after ``last``, once; raise when strict.
+
+    ``lost`` is the number of messages it loses (None: unknown).
+    """
+    text = f"{index.path}: {reason}"
+    if on_damage is None:
+        raise RecordingError(text) from err
+    message_id = None if last is None else last[1]
+    key = (message_id or 0, _UNREADABLE_AFTER)
+    if key not in index.reported:
+        index.reported.add(key)
+        on_damage(Damage(index.path, 0, kind, reason, 0, lost, message_id), text)
+
+
+def _db3_rows(
+    db: sqlite3.Connection,
+    index: _FileIndex,
+    rows: list[Any],
+    on_damage: Callable[[Damage, str], None] | None,
+) -> Iterator[_Item]:
+    """The messages of key rows ``(id, topic_id, timestamp, size)``, data fetched by size."""
+    start = 0
+    while start < len(rows):
+        end, size = start + 1, rows[start][3] or 0
+        while end < len(rows) and size + (rows[end][3] or 0) <= _LOOSE_SEGMENT_BYTES:
+            size += rows[end][3] or 0
+            end += 1
+        group = rows[start:end]
+        start = end
+        marks = ", ".join("?" * len(group))
+        try:
+            data = dict(
+                db.execute(
+                    f"SELECT id, data FROM messages WHERE id IN ({marks})",  # noqa: S608 - marks
+                    [row[0] for row in group],
+                ).fetchall()
+            )
+        except sqlite3.DatabaseError:
+            data = {}
+        for message_id, topic_id, log_time, _size in group:
+            blob = data.get(message_id)
+            if not isinstance(blob, bytes):
+                blob = _db3_row(db, index, message_id, topic_id, on_damage)
+            if blob is not None and isinstance(log_time, int):
+                yield _Item(log_time, message_id, 0, topic_id, blob)
+
+
+def _db3_row(
+    db: sqlite3.Connection,
+    index: _FileIndex,
+    message_id: int,
+    topic_id: int,
+    on_damage: Callable[[Damage, str], None] | None,
+) -> bytes | None:
+    """The data of one message row, or None (reported once) when it cannot be read."""
+    try:
+        row = db.execute("SELECT data FROM messages WHERE id = ?", (message_id,)).fetchone()
+    except sqlite3.DatabaseError as err:
+        problem = f"cannot be read ({err})"
+    else:
+        if row is not None and isinstance(row[0], bytes):
+            return row[0]
+        problem = "is gone" if row is None else f"holds {type(row[0]).__name__}, not a BLOB"
+    topic = index.channels[topic_id].topic
+    reason = f"the data of message id {message_id} on {topic!r} {problem}; skipped"
+    text = f"{index.path}: {reason}"
+    if on_damage is None:
+        raise RecordingError(text)
+    key = (message_id, _UNREADABLE_ROW)
+    if key not in index.reported:
+        index.reported.add(key)
+        damage = Damage(index.path, 0, "record_skipped", reason, 0, 1, message_id)
+        on_damage(damage, text)
+    return None
+
+
 # --------------------------------------------------------------------------- rosbag2
-
-
-def _sqlite_error(path: Path, files: Iterable[str]) -> RecordingError:
-    msg = (
-        f"{path} is a rosbag2 bag with sqlite3 storage ({', '.join(files)}); qrgraph reads only"
-        " MCAP storage. Convert it with `ros2 bag convert -i BAG -o out.yaml`, where out.yaml"
-        " holds `output_bags: [{uri: BAG_mcap, storage_id: mcap}]`"
-    )
-    return RecordingError(msg)
 
 
 def _read_metadata(path: Path) -> dict[str, Any]:
@@ -980,12 +1363,11 @@ def _bag_files(
     """Files of a rosbag2 folder, its metadata (if any), warnings and the files it lacks."""
     metadata_path = folder / "metadata.yaml"
     if not metadata_path.exists():
-        files = sorted(folder.glob("*.mcap"), key=_natural_key)
+        files = sorted(folder.glob("*.mcap"), key=_natural_key) or sorted(
+            folder.glob("*.db3"), key=_natural_key
+        )
         if not files:
-            db3 = sorted(p.name for p in folder.glob("*.db3"))
-            if db3:
-                raise _sqlite_error(folder, db3)
-            msg = f"{folder} holds neither metadata.yaml nor any .mcap file"
+            msg = f"{folder} holds neither metadata.yaml nor any .mcap or .db3 file"
             raise RecordingError(msg)
         return files, None, [], []
     info = _read_metadata(metadata_path)
@@ -995,10 +1377,11 @@ def _bag_files(
         msg = f"{metadata_path}: relative_file_paths must be a list, found {listed!r:.80}"
         raise RecordingError(msg)
     relative = [str(p) for p in listed]
-    if storage == "sqlite3" or any(p.endswith(".db3") for p in relative):
-        raise _sqlite_error(folder, relative or ["?"])
-    if storage not in ("mcap", ""):
-        msg = f"{metadata_path}: storage_identifier is {storage!r}; qrgraph reads only 'mcap'"
+    if storage not in ("mcap", "sqlite3", ""):
+        msg = (
+            f"{metadata_path}: storage_identifier is {storage!r}; qrgraph reads 'mcap' and"
+            " 'sqlite3'"
+        )
         raise RecordingError(msg)
     mode = str(info.get("compression_mode") or "").lower()
     if mode not in ("", "none"):
@@ -1010,8 +1393,9 @@ def _bag_files(
         )
         raise RecordingError(msg)
     if not relative:
-        warning = f"{metadata_path} lists no relative_file_paths; using every *.mcap file"
-        return sorted(folder.glob("*.mcap"), key=_natural_key), info, [warning], []
+        pattern = "*.db3" if storage == "sqlite3" else "*.mcap"
+        warning = f"{metadata_path} lists no relative_file_paths; using every {pattern} file"
+        return sorted(folder.glob(pattern), key=_natural_key), info, [warning], []
     files, missing = _listed_files(folder, relative, metadata_path)
     return files, info, [], missing
 
@@ -1118,7 +1502,7 @@ class Recording:
         msg_type = ros_type_name(schema.name) if schema is not None else ""
         self._msg_types[file_number, channel_id] = msg_type
         count = index.counts.get(channel_id, 0)
-        reason = _undecodable_reason(channel, schema)
+        reason = index.undecodable.get(channel_id) or _undecodable_reason(channel, schema)
         if reason is not None:
             self._undecodable[file_number, channel_id] = reason
             if count:
@@ -1150,12 +1534,11 @@ class Recording:
     def damage(self) -> DamageReport:
         """What could not be read so far: found when opening, and while reading messages."""
         more = [
-            Damage(
-                self.files[file_number],
+            self._indexes[file_number].damage_at(
                 offset,
                 "message_skipped",
-                f"{count} more messages on {topic!r} cannot be decoded (the first in the"
-                f" records at byte {offset})",
+                f"{count} more messages on {topic!r} cannot be decoded (the first in"
+                f" {self._indexes[file_number].where(offset)})",
                 size,
                 count,
             )
@@ -1284,8 +1667,8 @@ class Recording:
         warned = self._undecodable_warned.get((file_number, topic), 0)
         self._undecodable_warned[file_number, topic] = warned + 1
         if warned < _WARNED_MESSAGES:
-            self._damage.append(Damage(index.path, item.offset, "message_skipped", text, size, 1))
-            self.warnings.append(f"{text}; skipped (in the records at byte {item.offset})")
+            self._damage.append(index.damage_at(item.offset, "message_skipped", text, size, 1))
+            self.warnings.append(f"{text}; skipped (in {index.where(item.offset)})")
             return
         if warned == _WARNED_MESSAGES:
             self.warnings.append(
@@ -1350,13 +1733,14 @@ def _undecodable_reason(channel: Channel, schema: Schema | None) -> str | None:
 
 
 def open_recording(path: Path, *, strict: bool = False) -> Recording:
-    """Open an MCAP file or a rosbag2 folder (with or without ``metadata.yaml``).
+    """Open an MCAP file, a rosbag2 ``.db3`` file or a rosbag2 folder (with or without metadata).
 
-    Only MCAP storage is read; an sqlite3 bag raises :class:`RecordingError` saying how to
-    convert it. A missing path raises :class:`FileNotFoundError`. Damage is skipped and
-    counted in :attr:`Recording.damage` (see the module docstring); a split file of a rosbag2
-    folder that is missing or not MCAP is left out, unless no file is left. With ``strict``,
-    a damaged chunk or message raises :class:`RecordingError` when it is read.
+    A rosbag2 folder's storage is MCAP or sqlite3; a folder without ``metadata.yaml`` is read
+    as its ``.mcap`` files, else its ``.db3`` files. A missing path raises
+    :class:`FileNotFoundError`. Damage is skipped and counted in :attr:`Recording.damage` (see
+    the module docstring); a split file of a rosbag2 folder that is missing or neither MCAP nor
+    a rosbag2 sqlite3 database is left out, unless no file is left. With ``strict``, a damaged
+    chunk, row or message raises :class:`RecordingError` when it is read.
     """
     path = Path(path)
     if not path.exists():
@@ -1369,8 +1753,6 @@ def open_recording(path: Path, *, strict: bool = False) -> Recording:
     damage: list[Damage] = []
     if path.is_dir():
         files, info, warnings, damage = _bag_files(path)
-    elif path.suffix == ".db3":
-        raise _sqlite_error(path, [path.name])
     else:
         files = [path]
     warnings.extend(d.reason for d in damage)
@@ -1378,7 +1760,7 @@ def open_recording(path: Path, *, strict: bool = False) -> Recording:
     for file in files:
         try:
             indexes.append(_index_file(file))
-        except _NotMcapError as err:
+        except _UnreadableFileError as err:
             if len(files) == 1:
                 raise
             size = file.stat().st_size
@@ -1386,7 +1768,10 @@ def open_recording(path: Path, *, strict: bool = False) -> Recording:
             damage.append(Damage(file, 0, "file_unreadable", text, size))
             warnings.append(text)
     if not indexes:
-        msg = f"none of the files of {path} is an MCAP file: {[f.name for f in files]}"
+        msg = (
+            f"none of the files of {path} is an MCAP file or a rosbag2 sqlite3 database:"
+            f" {[f.name for f in files]}"
+        )
         raise RecordingError(msg)
     recording = Recording(path, indexes, warnings, damage, strict=strict)
     if info is not None:

@@ -24,10 +24,6 @@ DATA = Path(__file__).parents[1] / "data"
 ROSBAG2 = DATA / "rosbag2"
 PY_MCAP = ROSBAG2 / "rosbag2_py" / "test" / "resources" / "mcap"
 TESTS_MCAP = ROSBAG2 / "rosbag2_tests" / "resources" / "mcap"
-SQLITE = [
-    ROSBAG2 / "rosbag2_py" / "test" / "resources" / "sqlite3" / "talker",
-    ROSBAG2 / "rosbag2_tests" / "resources" / "sqlite3" / "cdr_test",
-]
 MCAP_BAGS = sorted(
     p.parent
     for p in ROSBAG2.rglob("metadata.yaml")
@@ -162,25 +158,6 @@ def test_metadata_yaml_itself_opens_its_folder() -> None:
 
 
 # --------------------------------------------------------------------------- refusals
-
-
-@pytest.mark.parametrize("folder", SQLITE, ids=lambda p: p.name)
-def test_sqlite3_bags_are_refused_with_how_to_convert(folder: Path) -> None:
-    with pytest.raises(
-        RecordingError,
-        match=r"is a rosbag2 bag with sqlite3 storage \(\w+\.db3\); qrgraph reads only MCAP"
-        r" storage\. Convert it with `ros2 bag convert -i BAG -o out\.yaml`",
-    ):
-        open_recording(folder)
-
-
-def test_a_db3_file_and_a_db3_folder_without_metadata_are_refused(tmp_path: Path) -> None:
-    db3 = SQLITE[0] / "talker.db3"
-    with pytest.raises(RecordingError, match=r"talker\.db3 is a rosbag2 bag with sqlite3"):
-        open_recording(db3)
-    shutil.copy(db3, tmp_path / "talker.db3")
-    with pytest.raises(RecordingError, match=r"sqlite3 storage \(talker\.db3\)"):
-        open_recording(tmp_path)
 
 
 def test_missing_path_raises_file_not_found(tmp_path: Path) -> None:
