@@ -1,6 +1,6 @@
 """Benchmarks of qrgraph's stages: speed and peak memory, measured in one run.
 
-    .venv/bin/python scripts/bench.py read [--frames 3000] [--repeats 3]
+    .venv/bin/python scripts/bench.py read [--frames 3000] [--repeats 3] [--storage mcap sqlite3]
     .venv/bin/python scripts/bench.py simulate [--frames 30] [--repeats 3]
     .venv/bin/python scripts/bench.py solve [--frames 1000 10000 50000] [--landmarks 20]
     .venv/bin/python scripts/bench.py detect [--frames 200] [--long-frames 1000] [--repeats 3]
@@ -8,6 +8,9 @@
     .venv/bin/python scripts/bench.py detect --what accuracy [--frames 200] [--seed-offset 0]
     .venv/bin/python scripts/bench.py scale [--frames 27000 216000] [--rate-hz 30]
     .venv/bin/python scripts/bench.py motion [--frames 2000] [--repeats 3]
+
+``read --storage mcap sqlite3`` also reads the session as a rosbag2 Humble ``.db3`` file (written
+by the tests' ``write_humble_bag``), alternating with the MCAP file, and gives the ratio.
 
 ``detect`` measures frames/s per stage (read, JPEG decode, decode, order and refine, end to
 end) on rendered 640x480 and 1280x720 JPEG sessions with 2-4 codes per frame, and end to end
@@ -94,6 +97,45 @@ def _case_read(path: Path) -> dict[str, float]:
         "messages_per_s": messages / (done - opened),
         "peak_rss_mib": _peak_rss_mib(),
     }
+
+
+def _case_sqlite3_copy(source: Path, folder: Path) -> dict[str, float]:
+    """Write a Humble-layout copy of ``source`` in ``folder``, by the tests' own writer.
+
+    It runs as a case so that the writer's memory stays out of the benchmark's process, whose
+    peak RSS the read cases would inherit.
+    """
+    import importlib.util  # noqa: PLC0415
+
+    tests = Path(__file__).parents[1] / "tests" / "io" / "test_sqlite_bags.py"
+    spec = importlib.util.spec_from_file_location("test_sqlite_bags", tests)
+    assert spec is not None
+    assert spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    path = module.write_humble_bag(source, folder, metadata=False) / "bag_0.db3"
+    return {"size_mib": path.stat().st_size / 2**20}
+
+
+def _bench_read(args: argparse.Namespace) -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        paths = {"mcap": Path(tmp) / "synthetic.mcap"}
+        _write_synthetic(paths["mcap"], args.frames)
+        if "sqlite3" in args.storage:
+            _run_case(["sqlite3", str(paths["mcap"]), str(Path(tmp) / "db3")])
+            paths["sqlite3"] = Path(tmp) / "db3" / "bag_0.db3"
+        runs: dict[str, list[dict[str, float]]] = {name: [] for name in args.storage}
+        for _ in range(args.repeats):  # alternated, so that both see the same machine load
+            for name in args.storage:
+                runs[name].append(_run_case(["read", str(paths[name])]))
+        for name in args.storage:
+            print(f"read {name}: {args.frames} JPEG frames 640x480 + odometry at 50 Hz, "
+                  f"{paths[name].stat().st_size / 2**20:.1f} MiB, median of {args.repeats}")
+            for key, value in _median_table(runs[name]).items():
+                print(f"  {key:>16}: {value:.4g}")
+    if len(runs) == 2:
+        sqlite3, mcap = (_median_table(runs[name])["stream_s"] for name in ("sqlite3", "mcap"))
+        print(f"stream_s sqlite3/mcap: {sqlite3 / mcap:.3f}")
 
 
 def _case_simulate(frames: int, out: Path) -> dict[str, float]:
@@ -786,6 +828,7 @@ def main() -> None:
     read = sub.add_parser("read", help="stream and decode a synthetic recording")
     read.add_argument("--frames", type=int, default=3000)
     read.add_argument("--repeats", type=int, default=3)
+    read.add_argument("--storage", nargs="+", choices=["mcap", "sqlite3"], default=["mcap"])
     sim = sub.add_parser("simulate", help="render the demo scenario")
     sim.add_argument("--frames", type=int, default=30)
     sim.add_argument("--repeats", type=int, default=3)
@@ -807,6 +850,7 @@ def main() -> None:
     if args.bench == "_case":
         cases = {
             "read": lambda: _case_read(Path(args.arg)),
+            "sqlite3": lambda: _case_sqlite3_copy(Path(args.arg), Path(args.out)),
             "detect": lambda: _case_detect(Path(args.arg), args.out, Path(args.extra)),
             "solve": lambda: _case_solve(int(args.arg), int(args.out)),
             "motion": lambda: _case_motion(args.arg, args.out),
@@ -815,8 +859,10 @@ def main() -> None:
         print(json.dumps(cases[args.kind]()))
         return
 
-    if args.bench in ("detect", "scale", "motion"):
-        {"detect": _bench_detect, "scale": _bench_scale, "motion": _bench_motion}[args.bench](args)
+    if args.bench in ("read", "detect", "scale", "motion"):
+        benches = {"read": _bench_read, "detect": _bench_detect, "scale": _bench_scale,
+                   "motion": _bench_motion}
+        benches[args.bench](args)
         return
     if args.bench == "solve":
         print(f"solve: synthetic ring of {args.landmarks} codes, 2-3 per frame, odometry;"
@@ -827,17 +873,9 @@ def main() -> None:
         return
 
     with tempfile.TemporaryDirectory() as tmp:
-        if args.bench == "read":
-            path = Path(tmp) / "synthetic.mcap"
-            _write_synthetic(path, args.frames)
-            size_mib = path.stat().st_size / 2**20
-            rows = [_run_case(["read", str(path)]) for _ in range(args.repeats)]
-            print(f"read: {args.frames} JPEG frames 640x480 + odometry at 50 Hz, "
-                  f"{size_mib:.1f} MiB, median of {args.repeats}")
-        else:
-            rows = [_run_case(["simulate", str(args.frames), str(Path(tmp) / f"s{i}")])
-                    for i in range(args.repeats)]
-            print(f"simulate: demo scenario, {args.frames} frames, median of {args.repeats}")
+        rows = [_run_case(["simulate", str(args.frames), str(Path(tmp) / f"s{i}")])
+                for i in range(args.repeats)]
+        print(f"simulate: demo scenario, {args.frames} frames, median of {args.repeats}")
     for key, value in _median_table(rows).items():
         print(f"  {key:>16}: {value:.4g}")
 

@@ -306,6 +306,21 @@ def test_empty_definitions_of_known_types_fall_back_to_qrgraphs(
     assert recording.warnings == []
 
 
+def test_a_foxy_layout_without_schema_table_or_qos_reads(
+    tmp_path: Path, demo_rows: list[Row]
+) -> None:
+    path = write_humble_bag(DEMO, tmp_path, metadata=False) / "bag_0.db3"
+    with sqlite3.connect(path) as db:
+        db.execute("DROP TABLE schema")
+        db.execute("DROP TABLE metadata")
+        db.execute("ALTER TABLE topics DROP COLUMN offered_qos_profiles")
+    db.close()
+    recording = open_recording(path)
+    assert _rows(recording) == demo_rows
+    assert sum(1 for _ in recording.messages()) == len(demo_rows)
+    assert recording.warnings == []
+
+
 def test_metadata_that_disagrees_and_file_compression_are_reported(
     tmp_path: Path, humble: Path
 ) -> None:
