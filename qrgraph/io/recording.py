@@ -129,9 +129,9 @@ name raises.
 In a ``.db3`` file: ``truncated``, the file is shorter than its header says, and its rows
 are read up to the first one SQLite cannot read; ``framing_lost``, its messages table cannot
 be read past a message (the rest of the file is not read); ``record_skipped``, a message row
-whose data cannot be read, or a damaged timestamp index (no message is lost: the rest is read
-in table order); ``message_skipped``, rows whose topic id is not in its topics table, or as
-for MCAP.
+whose data cannot be read, rows whose timestamp is not an integer, or a damaged timestamp index
+(no message is lost: the rest is read in table order); ``message_skipped``, rows whose topic
+id is not in its topics table, or as for MCAP.
 """
 
 
@@ -1135,16 +1135,25 @@ def _db3_counts(db: sqlite3.Connection, index: _FileIndex) -> None:
     """Counts and first and last log times per topic; a damaged table is read up to its damage."""
     try:
         rows = db.execute(
-            "SELECT topic_id, COUNT(*), MIN(timestamp), MAX(timestamp) FROM messages"
-            " GROUP BY topic_id"
+            "SELECT topic_id, typeof(timestamp) = 'integer', COUNT(*), MIN(timestamp),"
+            " MAX(timestamp) FROM messages GROUP BY 1, 2"
         ).fetchall()
     except sqlite3.DatabaseError as err:
         rows = _db3_scan(db, index, err)
-    for topic_id, count, first, last in rows:
-        if topic_id in index.channels:
+    for topic_id, timed, count, first, last in rows:
+        if topic_id in index.channels and timed:
             index.counts[topic_id] = count
             index.first_ns[topic_id] = first
             index.last_ns[topic_id] = last
+        elif topic_id in index.channels:
+            topic = index.channels[topic_id].topic
+            index.damaged(
+                0,
+                "record_skipped",
+                f"{count} messages on {topic!r} have a timestamp that is not an integer; they"
+                " were skipped",
+                messages_lost=count,
+            )
         else:
             index.damaged(
                 0,
@@ -1157,25 +1166,28 @@ def _db3_counts(db: sqlite3.Connection, index: _FileIndex) -> None:
 
 def _db3_scan(
     db: sqlite3.Connection, index: _FileIndex, err: sqlite3.DatabaseError
-) -> list[tuple[int, int, int, int]]:
-    """Count a damaged messages table row by row in id order, up to the first unreadable row."""
-    stats: dict[int, list[int]] = {}  # topic id -> [count, first, last]
+) -> list[tuple[Any, bool, int, int, int]]:
+    """Count a damaged messages table row by row in id order, up to the first unreadable row.
+
+    Rows as the ``GROUP BY`` of :func:`_db3_counts` gives them.
+    """
+    stats: dict[tuple[Any, bool], list[int]] = {}  # (topic id, timed) -> [count, first, last]
     last_id: int | None = None
     try:
         for message_id, topic_id, log_time in db.execute(
             "SELECT id, topic_id, timestamp FROM messages NOT INDEXED ORDER BY id"
         ):
             last_id = message_id
-            if not isinstance(log_time, int):
-                continue
-            entry = stats.setdefault(topic_id, [0, log_time, log_time])
+            timed = isinstance(log_time, int)
+            entry = stats.setdefault((topic_id, timed), [0, log_time, log_time])
             entry[0] += 1
-            entry[1] = min(entry[1], log_time)
-            entry[2] = max(entry[2], log_time)
+            if timed:
+                entry[1] = min(entry[1], log_time)
+                entry[2] = max(entry[2], log_time)
     except sqlite3.DatabaseError as scan_err:
         err = scan_err
     else:
-        return [(topic_id, n, first, last) for topic_id, (n, first, last) in stats.items()]
+        return [(*key, n, first, last) for key, (n, first, last) in stats.items()]
     index.readable_to = -1 if last_id is None else last_id
     kept = sum(entry[0] for entry in stats.values())
     upto = "no message" if last_id is None else f"the {kept} messages up to message id {last_id}"
@@ -1195,7 +1207,7 @@ def _db3_scan(
             "framing_lost",
             f"its messages table cannot be read past {upto}; kept them ({err})",
         )
-    return [(topic_id, n, first, last) for topic_id, (n, first, last) in stats.items()]
+    return [(*key, n, first, last) for key, (n, first, last) in stats.items()]
 
 
 def _iter_db3(

@@ -515,22 +515,29 @@ def test_a_split_file_that_is_no_bag_is_left_out(tmp_path: Path, humble: Path) -
         open_recording(other)
 
 
-def test_rows_of_a_topic_id_not_in_the_topics_table_are_counted(tmp_path: Path) -> None:
+def test_rows_of_an_unknown_topic_or_without_an_integer_time_are_counted(tmp_path: Path) -> None:
     path = tmp_path / "talker.db3"
     shutil.copy(TALKER / "talker.db3", path)
     with sqlite3.connect(path) as db:
         db.execute("UPDATE messages SET topic_id = 9 WHERE topic_id = 1")
+        (odd,) = db.execute("SELECT MAX(id) FROM messages WHERE topic_id = 3").fetchone()
+        db.execute("UPDATE messages SET timestamp = 'soon' WHERE id = ?", (odd,))
     db.close()
     recording = open_recording(path)
-    assert [t.message_count for t in recording.topics.values()] == [0, 0, 10]
-    assert recording.damage.messages_skipped == 10
-    assert recording.warnings == [
+    assert [t.message_count for t in recording.topics.values()] == [0, 0, 9]
+    assert recording.damage.counts()["messages_lost"] == 11
+    assert sorted(recording.warnings) == [
+        (
+            f"{path}: 1 messages on '/topic' have a timestamp that is not an integer; they were"
+            " skipped"
+        ),
         (
             f"{path}: 10 messages refer to topic id 9, which is not in its topics table; they were"
             " skipped"
-        )
+        ),
     ]
-    assert len(_rows(recording)) == 10
+    texts = [m.message.data for m in recording.messages()]
+    assert texts == [f"Hello, world! {i}" for i in range(9)]
 
 
 @settings(max_examples=60, suppress_health_check=[HealthCheck.function_scoped_fixture])
