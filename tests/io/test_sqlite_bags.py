@@ -264,6 +264,9 @@ def test_refine_on_a_humble_bag_writes_the_mcaps_trajectory(humble: Path, tmp_pa
     assert len(ours) == len(theirs) >= 80
     np.testing.assert_array_equal(ours.stamps_ns, theirs.stamps_ns)
     np.testing.assert_allclose(ours.positions_xyz, theirs.positions_xyz, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(
+        ours.orientations_quat_xyzw, theirs.orientations_quat_xyzw, rtol=0, atol=1e-9
+    )
     assert _state(humble) == before
 
 
