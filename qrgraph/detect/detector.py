@@ -21,7 +21,9 @@ detected too when ``tags`` names their dictionaries (:mod:`qrgraph.detect.tags`)
 instead of detecting again.
 
 Quality: ``sigma_px`` is the standard deviation of each corner coordinate. For refined
-corners it comes from the scatter of the edge points about their fitted lines; a code whose
+corners it comes from the scatter of the edge points about their fitted lines, and is at least
+a floor that grows as the code gets smaller than 3.8 px per module
+(:func:`_sigma_px`); a code whose
 edges could not be fitted keeps the decoder's corners with a sigma of 0.75 module (at least
 1 px), and is counted as ``unrefined``.
 """
@@ -132,6 +134,11 @@ RESAMPLE_MOVE_MODULES: Final = 0.2
 MAX_DECODER_DISAGREEMENT_MODULES: Final = 2.0
 """Two decoders placing one symbol's corners further apart than this (modules) disagree."""
 MIN_SIGMA_PX: Final = 0.05
+"""Smallest ``sigma_px`` of a refined corner (codes of :data:`SIGMA_FLOOR_MODULE_PX` or more)."""
+SIGMA_FLOOR_MODULE_PX: Final = 3.8
+"""Below this many px per module the floor of ``sigma_px`` grows as
+``(SIGMA_FLOOR_MODULE_PX / px_per_module) ** SIGMA_FLOOR_EXPONENT``."""
+SIGMA_FLOOR_EXPONENT: Final = 2.5
 
 NOT_CONVEX: Final = "not convex"
 TOO_SMALL: Final = "too small"
@@ -365,15 +372,21 @@ def _check_border(
     return None
 
 
-def _sigma_px(edge_rms_px: float, edge_points: Sequence[int]) -> float:
-    """Standard deviation of a refined corner coordinate from its edge fits.
+def _sigma_px(edge_rms_px: float, edge_points: Sequence[int], module_px: float) -> float:
+    """Standard deviation of a refined corner coordinate from its edge fits and its code's size.
 
     A line fitted to N points of scatter r has its offset known to about r / sqrt(N) and
     its direction to about r sqrt(12 / N) / L; the corner sits at an end of the line, which
-    roughly doubles the offset term. The floor covers the renderer-verified residual bias.
+    roughly doubles the offset term. The floor covers what the scatter does not show: the
+    renderer-verified residual bias, and the blur and sampling of small modules, which make
+    the corner error grow about as ``module_px ** -2.5`` below 3.8 px per module (median
+    0.070, 0.037 and 0.020 px at 1.8-2.5, 2.5-3 and 3-4 px per module against 0.017 px from
+    3 to 9 on rendered views; docs/accuracy.md), while the scatter stays about the same.
     """
     n = max(4, min(edge_points))
-    return max(MIN_SIGMA_PX, 2.0 * edge_rms_px / math.sqrt(n))
+    growth = math.pow(max(1.0, SIGMA_FLOOR_MODULE_PX / module_px), SIGMA_FLOOR_EXPONENT)
+    floor = MIN_SIGMA_PX * growth
+    return max(floor, 2.0 * edge_rms_px / math.sqrt(n))
 
 
 def _ordered(gray: U8, code: RawCode) -> OrderedQuad | tuple[str, str]:
@@ -441,7 +454,7 @@ def _measure(
         return _Measured(
             quad.corners_px, fallback_sigma, refined=False, edge_rms_px=None, module_px=module_px
         )
-    sigma_px = _sigma_px(refined.edge_rms_px, refined.edge_points)
+    sigma_px = _sigma_px(refined.edge_rms_px, refined.edge_points, module_px)
     return _Measured(
         refined.corners_px,
         sigma_px,

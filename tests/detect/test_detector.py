@@ -64,6 +64,30 @@ def test_frame_gives_both_codes_with_ids_and_sigmas():
     assert by_id["7"].payload == GOOD_A.encode()
 
 
+def test_sigma_follows_the_corner_error_of_small_codes():
+    # One code rendered at 2.3 and 4.4 px per module, turned and shifted: the corner error
+    # grows toward 2 px per module (here 0.053 against 0.025 px RMS), and so must sigma_px,
+    # or the graph weighs the small codes' corners as if they were as good as the large ones'.
+    normalized: dict[str, list[float]] = {"small": [], "large": []}
+    sigmas: dict[str, list[float]] = {"small": [], "large": []}
+    for seed in range(12):
+        for name, z_m in (("small", 0.46), ("large", 0.23)):
+            t = (0.01 * (seed % 4 - 1.5), 0.008 * (seed % 3 - 1), z_m)
+            pose = code_pose(roll_deg=30 * seed, yaw_deg=15 * (seed % 3 - 1), t=t)
+            frame = render_frame([Code("LM-3", 0.1, pose)], seed=seed)
+            found = detect_frame(
+                frame.image, stamp_ns=0, camera="cam", calibration=frame.calibration
+            )
+            (det,) = found.detections
+            error = det.corners_px - frame.views[0].corners_px
+            normalized[name].append(float(np.sqrt(np.mean(error**2))) / det.sigma_px)
+            sigmas[name].append(det.sigma_px)
+    assert np.median(sigmas["small"]) > 2.0 * np.median(sigmas["large"])
+    small, large = (float(np.sqrt(np.mean(np.square(normalized[k])))) for k in ("small", "large"))
+    assert small < 1.5
+    assert small < 2.0 * large
+
+
 def test_bad_payload_is_counted_never_raised():
     frame = _two_codes(GOOD_A, ABSURD, seed=2)
     result = detect_frame(frame.image, stamp_ns=0, camera="cam")
