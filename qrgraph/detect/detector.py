@@ -22,10 +22,9 @@ instead of detecting again.
 
 Quality: ``sigma_px`` is the standard deviation of each corner coordinate. For refined
 corners it comes from the scatter of the edge points about their fitted lines, and is at least
-a floor that grows as the code gets smaller than 3.8 px per module
-(:func:`_sigma_px`); a code whose
-edges could not be fitted keeps the decoder's corners with a sigma of 0.75 module (at least
-1 px), and is counted as ``unrefined``.
+a floor that grows as the code gets smaller than 3.8 px per module (:func:`_sigma_px`); a
+code whose edges could not be fitted keeps the decoder's corners with a sigma of 0.75 module
+(at least 1 px), and is counted as ``unrefined``.
 """
 
 from __future__ import annotations
