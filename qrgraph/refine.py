@@ -227,6 +227,34 @@ def paired_odometry(session: SessionData, topic: str | None) -> SessionData:
     return replace(session, odometry=odometry)
 
 
+def check_odometry_overlap(session: SessionData, topic: str | None, recording_path: Path) -> None:
+    """Raise :class:`RecordingError` when no camera frame lies in the odometry's time span.
+
+    Frames outside the span are bridged by the motion prior; when every frame is, the
+    odometry cannot serve at all and the clocks, not the robot, are what is off.
+    """
+    if session.odometry is None or not len(session.odometry):
+        return
+    frames = np.array(
+        all_camera_stamps(session) or [d.stamp_ns for d in session.detections], dtype=np.int64
+    )
+    start, end = int(session.odometry.stamps_ns[0]), int(session.odometry.stamps_ns[-1])
+    if not frames.size or ((frames >= start) & (frames <= end)).any():
+        return
+    first, last = int(frames.min()), int(frames.max())
+    gap_s = 1e-9 * (first - end if first > end else start - last)
+    side = "ends" if first > end else "starts"
+    where = "before the first" if first > end else "after the last"
+    msg = (
+        f"{recording_path}: none of the {frames.size} camera frames (stamps {first} to {last}"
+        f" ns) lies within the time span of the odometry {topic!r} ({start} to {end} ns): it"
+        f" {side} {gap_s:.3f} s {where} frame. The camera and odometry clocks disagree, or the"
+        " odometry is of another run; fix the header stamps, or solve without odometry"
+        " (--odom-topic '')"
+    )
+    raise RecordingError(msg)
+
+
 def all_camera_stamps(session: SessionData) -> list[int]:
     """The stamps of every camera frame read, of the cameras with a calibration."""
     return [t for name in session.cameras for t in session.camera_stamps_ns.get(name, ())]
@@ -422,6 +450,7 @@ def refine_opened(
     timings["read_s"] = time.perf_counter() - t
     if options.odom_association == "paired":
         session = paired_odometry(session, layout.odom_topic)
+    check_odometry_overlap(session, layout.odom_topic, recording_path)
     if not session.detections:
         names = [c.name for c in layout.cameras]
         msg = f"{recording_path} has no usable detections (cameras: {names})"

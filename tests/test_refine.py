@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -14,10 +15,14 @@ from qrgraph.errors import OutputError, RecordingError
 from qrgraph.geometry import quat_xyzw_to_matrix
 from qrgraph.io.recording import open_recording
 from qrgraph.io.tum import read_tum
-from qrgraph.refine import RefineOptions, refine
+from qrgraph.refine import RefineOptions, detect_session, refine
 
 if TYPE_CHECKING:
     from collections.abc import Callable
+
+    from qrgraph.io.recording import Recording
+    from qrgraph.io.session import SessionLayout
+    from qrgraph.types import Detection
 
 DATA = Path(__file__).parent / "data" / "tagslam"
 
@@ -147,6 +152,25 @@ def test_paired_odometry_needs_one_message_per_frame(tmp_path: Path) -> None:
     options = RefineOptions(map_path=DATA / test / "map.json", odom_association="paired")
     with pytest.raises(RecordingError, match="paired odometry needs an odometry topic"):
         refine(DATA / test / "session.mcap", tmp_path, options)
+
+
+def test_odometry_on_another_clock_is_an_error_not_a_silent_run(tmp_path: Path) -> None:
+    # test_22's detections 200 s late against its T265 odometry: no frame overlaps it
+    test = "test_22"
+
+    def late(recording: Recording, layout: SessionLayout) -> list[Detection]:
+        found, _ = detect_session(recording, layout, tmp_path)
+        return [replace(d, stamp_ns=d.stamp_ns + 200 * 10**9) for d in found]
+
+    options = RefineOptions(map_path=DATA / test / "map.json", write_mcap=False)
+    with pytest.raises(RecordingError, match=r"none of the \d+ camera frames") as err:
+        refine(DATA / test / "session.mcap", tmp_path, options, detection_source=late)
+    assert "'/odom'" in str(err.value)
+    gap = re.search(r"ends ([\d.]+) s before the first frame", str(err.value))
+    assert gap is not None
+    assert 150 < float(gap.group(1)) < 200  # 200 s less the session's 35 s
+    assert "--odom-topic ''" in str(err.value)
+    assert not (tmp_path / "trajectory.tum").exists()
 
 
 def test_outputs_are_complete_and_not_overwritten_without_force(
