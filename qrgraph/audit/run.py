@@ -359,7 +359,13 @@ def _verdict(document: dict[str, Any]) -> dict[str, Any]:
             reasons.append(f"landmark {lm['id']}: {', '.join(bad)}")
     for entry in document["online"]:
         rmse = entry["position_rmse_m"]
-        if rmse is not None and rmse > HEALTHY_ONLINE_RMSE_M:
+        if not entry["compared_count"]:
+            reasons.append(
+                f"online localization {entry['topic']}: none of its {entry['pose_count']} poses"
+                " lies within the refined trajectory's time span, so it was not audited (its"
+                " clock, or the topic?)"
+            )
+        elif rmse is not None and rmse > HEALTHY_ONLINE_RMSE_M:
             reasons.append(
                 f"online localization {entry['topic']}: position RMSE {rmse:.3f} m over"
                 f" {HEALTHY_ONLINE_RMSE_M} m"

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -330,3 +331,23 @@ def test_audit_refuses_to_overwrite(audited: tuple[Path, dict[str, Any]]) -> Non
     out = root / "out"
     with pytest.raises(OutputError, match=r"already holds .*pass --force"):
         audit(root / "sim" / "session.mcap", out)
+
+
+def test_online_poses_on_another_clock_are_a_finding_not_a_healthy_verdict(
+    tmp_path: Path,
+) -> None:
+    # Images (and so the refined trajectory) 100 s after the odometry and /amcl_pose clock;
+    # solved without the odometry, the online poses overlap nothing and cannot be audited.
+    scenario = get_scenario("demo", duration_s=3, width_px=640, height_px=360, supersampling=1)
+    simulate(replace(scenario, image_delay_ns=100 * S), tmp_path / "sim", seed=1)
+    out = tmp_path / "out"
+    args = ["audit", str(tmp_path / "sim" / "session.mcap"), "--out", str(out), "--no-mcap"]
+    assert main([*args, "--odom-topic", ""]) == 0
+    document = json.loads((out / "audit.json").read_text())
+    (entry,) = document["online"]
+    assert (entry["compared_count"], entry["position_rmse_m"]) == (0, None)
+    assert document["verdict"]["healthy"] is False
+    assert any(
+        r.startswith("online localization /amcl_pose: none of its") and "not audited" in r
+        for r in document["verdict"]["reasons"]
+    )
