@@ -43,7 +43,11 @@ class SessionInputs:
 def open_session(inputs: SessionInputs) -> tuple[Recording, SessionLayout, TfTree]:
     """Open a recording, read its tf, and find what qrgraph will use in it."""
     from qrgraph.io.recording import open_recording  # noqa: PLC0415
-    from qrgraph.io.session import discover, require_observations  # noqa: PLC0415
+    from qrgraph.io.session import (  # noqa: PLC0415
+        discover,
+        require_image_sizes,
+        require_observations,
+    )
     from qrgraph.io.tf import TfTree  # noqa: PLC0415
 
     recording = open_recording(inputs.recording_path)
@@ -60,6 +64,7 @@ def open_session(inputs: SessionInputs) -> tuple[Recording, SessionLayout, TfTre
         calibrations=inputs.calibrations,
     )
     require_observations(layout, recording)
+    require_image_sizes(recording, layout)
     return recording, layout, tf
 
 

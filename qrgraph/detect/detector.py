@@ -1474,7 +1474,7 @@ def run_detect(
 
     from qrgraph.io.atomic import atomic_write_text  # noqa: PLC0415
     from qrgraph.io.recording import open_recording  # noqa: PLC0415
-    from qrgraph.io.session import discover  # noqa: PLC0415
+    from qrgraph.io.session import discover, require_image_sizes  # noqa: PLC0415
 
     settings = DetectSettings(decoder=decoder, tags=tuple(tags))
     jsonl_path, summary_path = detect_outputs(out)
@@ -1500,6 +1500,7 @@ def run_detect(
             detection_topics=detection_topics,
             calibrations=calibrations,
         )
+        require_image_sizes(recording, layout)
         topics = [c.image_topic or c.detection_topic for c in layout.cameras]
         total = sum(recording.topics[t].message_count for t in topics if t is not None)
         with tqdm(total=total, unit="frame", desc="detect", disable=disable) as bar:

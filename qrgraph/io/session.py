@@ -32,6 +32,7 @@ from qrgraph.io.ros import (
     POSE_WITH_COVARIANCE_STAMPED,
     TF_MESSAGE,
     calibration_from_camera_info,
+    decode_image,
     frame_name,
     header_of,
     recorded_frames,
@@ -379,6 +380,36 @@ def require_calibrations(layout: SessionLayout) -> None:
         " cameras)"
     )
     raise RecordingError(msg)
+
+
+def require_image_sizes(recording: Recording, layout: SessionLayout) -> None:
+    """Raise :class:`RecordingError` when a camera's images are not its calibration's size.
+
+    The first image of each calibrated camera is decoded and compared with the calibration's
+    width and height (a calibration of another resolution puts every ray wrong; CameraInfo
+    binning and ROI are not applied). A first image that cannot be decoded is left to the
+    detector, which skips and counts such frames.
+    """
+    for camera in layout.cameras:
+        cal = camera.calibration
+        if camera.image_topic is None or cal is None:
+            continue
+        first = recording.first_message(camera.image_topic)
+        if first is None:
+            continue
+        try:
+            height, width = decode_image(first.message, first.msg_type, camera.image_topic).shape
+        except RecordingError:
+            continue
+        if (width, height) == (cal.width_px, cal.height_px):
+            continue
+        msg = (
+            f"camera {camera.name!r}: the images on {camera.image_topic!r} are {width}x{height}"
+            f" (width x height), but its calibration is for {cal.width_px}x{cal.height_px};"
+            " give the calibration of this resolution with --camera-info [CAMERA=]FILE"
+            " (CameraInfo binning and ROI are not applied)"
+        )
+        raise RecordingError(msg)
 
 
 def require_camera_frames(layout: SessionLayout, tf: TfTree) -> None:

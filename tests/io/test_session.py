@@ -17,6 +17,7 @@ from qrgraph.io.session import (
     discover,
     format_inspect,
     inspect_recording,
+    require_image_sizes,
     topic_namespace,
 )
 from qrgraph.io.writer import RecordingWriter, header_msg
@@ -501,3 +502,20 @@ def test_given_calibration_replaces_the_recorded_one() -> None:
     assert any("the given calibration replaces '/cam0/camera_info'" in w for w in layout.warnings)
     with pytest.raises(RecordingError, match=r"names cameras \['cam7'\] that are not in"):
         discover(recording, calibrations={"cam7": given})
+
+
+def test_images_of_another_size_than_their_calibration_are_refused(tmp_path: Path) -> None:
+    def write(w: RecordingWriter) -> None:
+        w.write_camera_info("/cam0/camera_info", 1, _cal("cam0_optical", width=320, height=240))
+        w.write_compressed_image("/cam0/image_raw/compressed", 1, "cam0_optical", GREY)
+
+    recording = _record(tmp_path, write)
+    layout = discover(recording)
+    with pytest.raises(
+        RecordingError,
+        match=r"camera 'cam0': the images on '/cam0/image_raw/compressed' are 640x480 \(width x"
+        r" height\), but its calibration is for 320x240; give the calibration of this"
+        r" resolution with --camera-info",
+    ):
+        require_image_sizes(recording, layout)
+    require_image_sizes(recording, discover(recording, calibrations={"": _cal("x")}))
