@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
 
-from qrgraph.errors import GraphError, OutputError, RecordingError
+from qrgraph.errors import GraphError, MapError, OutputError, RecordingError
 from qrgraph.geometry import (
     BASE_FRAME,
     MAP_FRAME,
@@ -225,6 +225,29 @@ def paired_odometry(session: SessionData, topic: str | None) -> SessionData:
         raise RecordingError(msg)
     odometry = replace(session.odometry, stamps_ns=np.array(frames, dtype=np.int64))
     return replace(session, odometry=odometry)
+
+
+def check_map_seen(
+    landmark_map: LandmarkMap | None, seen_ids: Sequence[str], map_path: Path | None
+) -> None:
+    """Raise :class:`MapError` when the map lists landmarks and the session sees none of them.
+
+    That is the map of another site, or ids written another way than the detections read
+    them; solving on would ignore the map without a word.
+    """
+    if landmark_map is None or not landmark_map.landmarks:
+        return
+    listed = sorted({lm.landmark_id for lm in landmark_map.landmarks})
+    if set(listed) & set(seen_ids):
+        return
+    msg = (
+        f"{map_path}: none of its {len(listed)} landmarks is seen in the session: it lists ids"
+        f" {listed[:10]}{' ...' if len(listed) > 10 else ''}, the detections read"
+        f" {list(seen_ids[:10])}{' ...' if len(seen_ids) > 10 else ''}; give the map of this"
+        " site, or write its ids as the detections read them (a QR payload's id, an AprilTag's"
+        " number)"
+    )
+    raise MapError(msg)
 
 
 def check_odometry_overlap(session: SessionData, topic: str | None, recording_path: Path) -> None:
@@ -469,6 +492,7 @@ def refine_opened(
         )
 
     problem, rejected_payloads = problem_of(session)
+    check_map_seen(landmark_map, problem.landmark_ids, options.map_path)
     settings = SolveSettings(
         graph=GraphSettings(loss=options.loss, selfcal=options.selfcal)  # type: ignore[arg-type]
     )

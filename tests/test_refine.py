@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pytest
 
-from qrgraph.errors import OutputError, RecordingError
+from qrgraph.errors import MapError, OutputError, RecordingError
 from qrgraph.geometry import quat_xyzw_to_matrix
 from qrgraph.io.recording import open_recording
 from qrgraph.io.tum import read_tum
@@ -171,6 +171,19 @@ def test_odometry_on_another_clock_is_an_error_not_a_silent_run(tmp_path: Path) 
     assert 150 < float(gap.group(1)) < 200  # 200 s less the session's 35 s
     assert "--odom-topic ''" in str(err.value)
     assert not (tmp_path / "trajectory.tum").exists()
+
+
+def test_a_map_none_of_whose_landmarks_is_seen_is_an_error(tmp_path: Path) -> None:
+    # test_16's own map with every id renamed, as a map of another site would be
+    document = json.loads((DATA / "test_16" / "map.json").read_text())
+    for lm in document["landmarks"]:
+        lm["id"] = f"site2-{lm['id']}"
+    other = tmp_path / "other_site.json"
+    other.write_text(json.dumps(document))
+    with pytest.raises(MapError, match=r"other_site.json: none of its \d+ landmarks is seen") as e:
+        refine(DATA / "test_16" / "session.mcap", tmp_path / "out", RefineOptions(map_path=other))
+    assert "'site2-" in str(e.value)
+    assert "the detections read [" in str(e.value)
 
 
 def test_outputs_are_complete_and_not_overwritten_without_force(
