@@ -227,6 +227,30 @@ def paired_odometry(session: SessionData, topic: str | None) -> SessionData:
     return replace(session, odometry=odometry)
 
 
+def _why_none(session: SessionData) -> str:
+    """What the detection run and the view screening counted, for a session left with none."""
+    parts = []
+    counts = session.detection or {}
+    if counts:
+        parts.append(
+            f"{counts.get('frames', 0)} frames detected in, {counts.get('codes_found', 0)} codes"
+            f" decoded, {counts.get('detections', 0)} detections"
+        )
+        for key, what in (
+            ("frames_skipped", "frames skipped"),
+            ("quad_rejections", "codes rejected"),
+            ("payload_rejections", "payloads rejected"),
+        ):
+            reasons = counts.get(key) or {}
+            if reasons:
+                listed = "; ".join(f"{reason}: {n}" for reason, n in sorted(reasons.items()))
+                parts.append(f"{what}: {listed}")
+    if session.rejected_views:
+        listed = "; ".join(f"{r}: {n}" for r, n in sorted(session.rejected_views.items()))
+        parts.append(f"views rejected before the graph: {listed}")
+    return "; ".join(["", *parts]) if parts else ""
+
+
 def check_map_seen(
     landmark_map: LandmarkMap | None, seen_ids: Sequence[str], map_path: Path | None
 ) -> None:
@@ -476,7 +500,7 @@ def refine_opened(
     check_odometry_overlap(session, layout.odom_topic, recording_path)
     if not session.detections:
         names = [c.name for c in layout.cameras]
-        msg = f"{recording_path} has no usable detections (cameras: {names})"
+        msg = f"{recording_path} has no usable detections (cameras: {names}){_why_none(session)}"
         raise GraphError(msg)
 
     def problem_of(s: SessionData) -> tuple[Any, list[str]]:

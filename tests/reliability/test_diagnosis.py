@@ -16,9 +16,12 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
 import pytest
 
 from qrgraph.graph.synthetic import synthetic_session
+from qrgraph.io.writer import RecordingWriter, header_msg
+from qrgraph.types import CameraCalibration
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -102,3 +105,30 @@ def test_a_session_with_nothing_to_solve_is_one_line(
     result = qrgraph(*args)
     pattern = r"has no usable detections" if case == "no detections" else r"/nothing/camera_info"
     _refuses(result, pattern, out)
+
+
+IMAGE_TYPE = "sensor_msgs/msg/CompressedImage"
+
+
+def test_a_session_whose_every_frame_is_skipped_says_why(tmp_path: Path) -> None:
+    K = np.array([[400.0, 0.0, 319.5], [0.0, 400.0, 239.5], [0.0, 0.0, 1.0]])
+    cal = CameraCalibration(
+        frame_id="cam0_optical", width_px=640, height_px=480, K=K, distortion_model="plumb_bob",
+        D=np.zeros(5),
+    )
+    recording = tmp_path / "broken_images.mcap"
+    with RecordingWriter(recording) as w:
+        w.write_tf(1, [("base_link", "cam0_optical", np.eye(4))], static=True)
+        w.write_camera_info("/cam0/camera_info", 1, cal)
+        for i in range(3):  # the JPEG bytes were lost: every frame is undecodable
+            header = header_msg(10 + i, "cam0_optical")
+            message = {"header": header, "format": "jpeg", "data": b"?"}
+            w.write("/cam0/image_raw/compressed", IMAGE_TYPE, message, 10 + i)
+    out = tmp_path / "out"
+    _refuses(
+        qrgraph("refine", recording, "--out", out),
+        r"has no usable detections \(cameras: \['cam0'\]\); 0 frames detected in, 0 codes"
+        r" decoded, 0 detections; frames skipped: cannot decode the 'jpeg' compressed image"
+        r" \(N bytes\); expected JPEG or PNG data: 3",
+        out,
+    )
