@@ -251,7 +251,7 @@ def _why_none(session: SessionData) -> str:
     return "; ".join(["", *parts]) if parts else ""
 
 
-def check_map_seen(
+def _check_map_seen(
     landmark_map: LandmarkMap | None, seen_ids: Sequence[str], map_path: Path | None
 ) -> None:
     """Raise :class:`MapError` when the map lists landmarks and the session sees none of them.
@@ -274,7 +274,7 @@ def check_map_seen(
     raise MapError(msg)
 
 
-def check_odometry_overlap(session: SessionData, topic: str | None, recording_path: Path) -> None:
+def _check_odometry_overlap(session: SessionData, topic: str | None, recording_path: Path) -> None:
     """Raise :class:`RecordingError` when no camera frame lies in the odometry's time span.
 
     Frames outside the span are bridged by the motion prior; when every frame is, the
@@ -497,7 +497,7 @@ def refine_opened(
     timings["read_s"] = time.perf_counter() - t
     if options.odom_association == "paired":
         session = paired_odometry(session, layout.odom_topic)
-    check_odometry_overlap(session, layout.odom_topic, recording_path)
+    _check_odometry_overlap(session, layout.odom_topic, recording_path)
     if not session.detections:
         names = [c.name for c in layout.cameras]
         msg = f"{recording_path} has no usable detections (cameras: {names}){_why_none(session)}"
@@ -516,7 +516,7 @@ def refine_opened(
         )
 
     problem, rejected_payloads = problem_of(session)
-    check_map_seen(landmark_map, problem.landmark_ids, options.map_path)
+    _check_map_seen(landmark_map, problem.landmark_ids, options.map_path)
     settings = SolveSettings(
         graph=GraphSettings(loss=options.loss, selfcal=options.selfcal)  # type: ignore[arg-type]
     )
