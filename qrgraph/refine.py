@@ -32,6 +32,8 @@ from qrgraph.types import Detection, LandmarkMap, Trajectory
 if TYPE_CHECKING:
     from pathlib import Path
 
+    import numpy.typing as npt
+
     from qrgraph.audit.health import CornerResiduals
     from qrgraph.graph.motion import MotionPrior
     from qrgraph.graph.observations import Problem
@@ -183,10 +185,13 @@ def read_session(
         stamp = (
             None if tf.is_static(base_frame, camera.frame_id) else _first_stamp(dets, camera.name)
         )
+        T_base_cam = tf.lookup(base_frame, camera.frame_id, stamp)
+        if stamp is not None:
+            warnings.extend(
+                _moving_mount(tf, base_frame, camera, dets, T_base_cam=T_base_cam, stamp_ns=stamp)
+            )
         cameras[camera.name] = CameraModel(
-            name=camera.name,
-            calibration=camera.calibration,
-            T_base_cam=tf.lookup(base_frame, camera.frame_id, stamp),
+            name=camera.name, calibration=camera.calibration, T_base_cam=T_base_cam
         )
     usable, rejected, examples = screen_views([d for d in dets if d.camera in cameras], cameras)
     odometry = None
@@ -342,6 +347,42 @@ def screen_views(
             )
     kept = tuple(det for det, reason in zip(detections, found, strict=True) if reason is None)
     return kept, counts, tuple(examples)
+
+
+MOUNT_MOVE_M: Final = 1e-3
+MOUNT_TURN_RAD: Final = math.radians(0.1)
+"""A camera mount that tf moves by more than this over the session is warned about."""
+
+
+def _moving_mount(
+    tf: Any,  # noqa: ANN401
+    base_frame: str,
+    camera: Any,  # noqa: ANN401
+    dets: Sequence[Detection],
+    *,
+    T_base_cam: npt.NDArray[np.float64],
+    stamp_ns: int,
+) -> list[str]:
+    """A warning when a camera's tf mount, held at ``stamp_ns``, moves during its detections.
+
+    The graph holds one ``T_base_cam`` per camera; a mount on a pan-tilt head, or a tf that
+    drifts, is not modelled. The mount is sampled at up to 200 of the camera's stamps.
+    """
+    stamps = sorted({d.stamp_ns for d in dets if d.camera == camera.name})
+    picked = [stamps[k] for k in np.linspace(0, len(stamps) - 1, min(200, len(stamps))).astype(int)]
+    T = np.array([tf.lookup(base_frame, camera.frame_id, t) for t in picked])
+    moved = float(np.max(np.linalg.norm(T[:, :3, 3] - T_base_cam[:3, 3], axis=1)))
+    R = np.einsum("ji,njk->nik", T_base_cam[:3, :3], T[:, :3, :3])
+    turned = float(np.max(np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1, 1))))
+    if moved <= MOUNT_MOVE_M and turned <= MOUNT_TURN_RAD:
+        return []
+    note = (
+        f"camera {camera.name!r}: its mount (tf {base_frame!r} -> {camera.frame_id!r}) is not"
+        f" static and moves by up to {1000 * moved:.1f} mm and {math.degrees(turned):.2f} deg"
+        f" over the session; the graph holds one mount per camera, the one at stamp {stamp_ns}"
+        " (a moving mount, such as a pan-tilt head, is not modelled)"
+    )
+    return [note]
 
 
 def _first_stamp(dets: Iterable[Detection], camera: str) -> int | None:

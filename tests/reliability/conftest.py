@@ -10,6 +10,7 @@ import hashlib
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
 import pytest
 
 from qrgraph.geometry import matrix_to_quat_xyzw
@@ -54,9 +55,13 @@ def write_tag_session(
     detections: Sequence[Detection],
     *,
     odometry_span_ns: tuple[int, int] | None = None,
+    mount: Callable[[int], np.ndarray] | None = None,
 ) -> tuple[Path, Path]:
     """A recording of ``detections`` as AprilTag detections, with the odometry of ``problem``
     if it has any (only within ``odometry_span_ns``, first and last stamp, when given).
+
+    ``mount(stamp_ns)``, when given, is ``T_base_cam`` at each frame, written on ``/tf``
+    instead of the problem's static mount on ``/tf_static``.
 
     Also writes a map with every landmark's size and the poses of those ``problem`` fixes.
     Returns the recording and the map.
@@ -74,9 +79,12 @@ def write_tag_session(
     path = out / "session.mcap"
     t0 = int(problem.frame_stamps_ns[0])
     with RecordingWriter(path) as writer:
-        writer.write_tf(t0, [("base_link", frame_id, camera.T_base_cam)], static=True)
+        if mount is None:
+            writer.write_tf(t0, [("base_link", frame_id, camera.T_base_cam)], static=True)
         writer.write_camera_info("/cam0/camera_info", t0, camera.calibration)
         for stamp in sorted(by_stamp):
+            if mount is not None:
+                writer.write_tf(stamp, [("base_link", frame_id, mount(stamp))])
             if stamp in odom:
                 writer.write_odometry("/odom", stamp, "odom", "base_link", odom[stamp])
             writer.write_apriltag_detections("/cam0/tags", stamp, frame_id, by_stamp[stamp])

@@ -287,3 +287,29 @@ def test_image_detection_counts_reach_summary_json_and_resume_from_the_cache(
     again = json.loads((tmp_path / "summary.json").read_text())
     assert again["detection"]["cached"] is True
     assert again["counts"] == summary["counts"]
+
+
+@pytest.mark.parametrize("turn_deg", [0.0, 3.0])
+def test_a_camera_mount_that_tf_moves_is_warned_about(
+    turn_deg: float, tmp_path: Path, tag_session: Callable[..., tuple[Path, Path]]
+) -> None:
+    # The mount on /tf instead of /tf_static: held still (no warning), or panned 3 degrees
+    # over the session, which one T_base_cam per camera cannot follow.
+    problem, truth = synthetic_session(60, seed=4)
+    T_base_cam = problem.cameras["camera"].T_base_cam
+    span = float(problem.frame_stamps_ns[-1] - problem.frame_stamps_ns[0])
+
+    def mount(stamp_ns: int) -> np.ndarray:
+        pan = math.radians(turn_deg) * (stamp_ns - int(problem.frame_stamps_ns[0])) / span
+        return make_T(rot_z(pan), np.zeros(3)) @ T_base_cam
+
+    recording, map_path = tag_session(tmp_path, problem, truth, problem.detections, mount=mount)
+    result = refine(recording, tmp_path / "out", RefineOptions(map_path=map_path))
+    warned = [w for w in result.summary["warnings"] if "its mount (tf 'base_link' ->" in w]
+    if turn_deg == 0.0:
+        assert warned == []
+        return
+    (warning,) = warned
+    assert "moves by up to" in warning
+    assert "3.00 deg" in warning
+    assert "pan-tilt head, is not modelled" in warning

@@ -122,9 +122,17 @@ def test_refine_interrupted_mid_solve_or_killed_leaves_no_half_written_file(
         pytest.fail("every run finished before its SIGINT")
 
     # a crash (SIGKILL) of a --force re-run mid-solve: the previous outputs are untouched,
-    # or (had it reached the writing) replaced by complete new ones
-    proc = start("refine", *long_session, "--out", first, "--force")
-    time.sleep(mid_solve_s)
+    # or (had it reached the writing) replaced by complete new ones. A re-run that finished
+    # before the kill (warm caches make it faster than the first) is tried again earlier.
+    for attempt in range(4):
+        before = _digests(first)
+        proc = start("refine", *long_session, "--out", first, "--force")
+        time.sleep(max(mid_solve_s / 2**attempt, 1.0))
+        if proc.poll() is None:
+            break
+        finish(proc)
+    else:
+        pytest.fail("every --force re-run finished before its SIGKILL")
     proc.kill()
     finish(proc)
     assert assert_complete(first) == list(OUTPUTS)
