@@ -256,6 +256,38 @@ def _why_none(session: SessionData) -> str:
     return "; ".join(["", *parts]) if parts else ""
 
 
+MISFIT_SIGMAS: Final = 100.0
+"""A solution whose residuals are this many sigmas RMS, or more, fits nothing: an error."""
+
+
+def _check_fit(problem: Any, solution: Any, map_path: Path | None) -> None:  # noqa: ANN401
+    """Raise :class:`GraphError` when the solution contradicts its own measurements wholesale.
+
+    ``final_error`` is half the sum of the squared whitened residuals; over the corner and
+    odometry residuals it gives an RMS in sigmas, about 1 or less for a sound session
+    (0.07-2.2 on the bundled demo and TagSLAM's four sessions). Beyond :data:`MISFIT_SIGMAS`
+    the map, the payloads, the calibration or the odometry contradict each other (a map in
+    millimetres, the map of another frame), and the outputs would be nonsense.
+    """
+    used = int(np.sum(solution.observations))
+    dims = 8 * used + 6 * len(problem.odometry)
+    if not dims:
+        return
+    rms = math.sqrt(2.0 * max(solution.final_error, 0.0) / dims)
+    if rms < MISFIT_SIGMAS:
+        return
+    where = f" the map ({map_path})," if map_path is not None else ""
+    msg = (
+        f"the solution does not fit the measurements: its residuals are {rms:.3g} sigmas RMS"
+        f" (final error {solution.final_error:.3g} over {dims} corner and odometry residuals;"
+        f" {used} of {len(problem.detections)} detections kept, after {solution.iterations}"
+        f" iterations), so the known landmark positions, the views and the odometry contradict"
+        f" each other. Check{where} the payloads' positions and units (the map is in metres, in"
+        " the session's map frame), the camera calibration and the odometry"
+    )
+    raise GraphError(msg)
+
+
 def _check_map_seen(
     landmark_map: LandmarkMap | None, seen_ids: Sequence[str], map_path: Path | None
 ) -> None:
@@ -577,6 +609,7 @@ def refine_opened(
     problem, solution, stated_problem, odometry_calibration = _solve_passes(
         problem, settings, timings
     )
+    _check_fit(problem, solution, options.map_path)
     solution = _with_weak_frames(problem, solution)
     t = time.perf_counter()
     summary = make_summary(problem, solution, rejected_payloads, timings, recording_path)

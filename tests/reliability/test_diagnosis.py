@@ -8,6 +8,7 @@ output is written.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import subprocess
@@ -132,3 +133,25 @@ def test_a_session_whose_every_frame_is_skipped_says_why(tmp_path: Path) -> None
         r" \(N bytes\); expected JPEG or PNG data: 3",
         out,
     )
+
+
+def test_a_map_in_millimetres_is_refused_not_solved_into_nonsense(
+    tmp_path: Path, tag_session: Callable[..., tuple[Path, Path]]
+) -> None:
+    problem, truth = synthetic_session(60, seed=5)
+    recording, map_path = tag_session(tmp_path, problem, truth, problem.detections)
+    document = json.loads(map_path.read_text())
+    for landmark in document["landmarks"]:
+        if "position_m" in landmark:
+            landmark["position_m"] = [1000 * v for v in landmark["position_m"]]
+    in_mm = tmp_path / "map_mm.json"
+    in_mm.write_text(json.dumps(document))
+    out = tmp_path / "out"
+    _refuses(
+        qrgraph("refine", recording, "--out", out, "--map", in_mm),
+        r"the solution does not fit the measurements: its residuals are [\d.e+]+ sigmas RMS"
+        r" .* Check the map \(.*map_mm\.json\), the payloads' positions and units \(the map is"
+        r" in metres",
+        out,
+    )
+    assert qrgraph("refine", recording, "--out", out, "--map", map_path).returncode == 0
