@@ -258,6 +258,8 @@ def _why_none(session: SessionData) -> str:
 
 MISFIT_SIGMAS: Final = 100.0
 """A solution whose residuals are this many sigmas RMS, or more, fits nothing: an error."""
+MISFIT_PX: Final = 20.0
+"""Most landmarks (3 or more) flagged ``high_reprojection`` at this median RMS: an error."""
 
 
 def _check_fit(problem: Any, solution: Any, map_path: Path | None) -> None:  # noqa: ANN401
@@ -267,23 +269,35 @@ def _check_fit(problem: Any, solution: Any, map_path: Path | None) -> None:  # n
     odometry residuals it gives an RMS in sigmas, about 1 or less for a sound session
     (0.07-2.2 on the bundled demo and TagSLAM's four sessions). Beyond :data:`MISFIT_SIGMAS`
     the map, the payloads, the calibration or the odometry contradict each other (a map in
-    millimetres, the map of another frame), and the outputs would be nonsense.
+    millimetres), and the outputs would be nonsense. A map scaled less (in feet: 29 sigmas,
+    as much as one label moved by 1 m) shows instead as most landmarks reprojecting tens of
+    pixels off (:data:`MISFIT_PX`), where a moved label leaves its neighbours' views sound.
     """
     used = int(np.sum(solution.observations))
     dims = 8 * used + 6 * len(problem.odometry)
-    if not dims:
-        return
-    rms = math.sqrt(2.0 * max(solution.final_error, 0.0) / dims)
-    if rms < MISFIT_SIGMAS:
+    rms = math.sqrt(2.0 * max(solution.final_error, 0.0) / max(dims, 1))
+    reprojection = np.asarray(solution.reprojection_rms_px, dtype=np.float64)
+    flagged = sum("high_reprojection" in f for f in solution.flags)
+    typical_px = float(np.nanmedian(reprojection)) if np.isfinite(reprojection).any() else 0.0
+    if rms >= MISFIT_SIGMAS:
+        found = (
+            f"its residuals are {rms:.3g} sigmas RMS (final error {solution.final_error:.3g}"
+            f" over {dims} corner and odometry residuals; {used} of {len(problem.detections)}"
+            f" detections kept, after {solution.iterations} iterations)"
+        )
+    elif len(reprojection) >= 3 and flagged > len(reprojection) / 2 and typical_px >= MISFIT_PX:
+        found = (
+            f"{flagged} of its {len(reprojection)} landmarks reproject far off their views"
+            f" (median RMS {typical_px:.1f} px)"
+        )
+    else:
         return
     where = f" the map ({map_path})," if map_path is not None else ""
     msg = (
-        f"the solution does not fit the measurements: its residuals are {rms:.3g} sigmas RMS"
-        f" (final error {solution.final_error:.3g} over {dims} corner and odometry residuals;"
-        f" {used} of {len(problem.detections)} detections kept, after {solution.iterations}"
-        f" iterations), so the known landmark positions, the views and the odometry contradict"
-        f" each other. Check{where} the payloads' positions and units (the map is in metres, in"
-        " the session's map frame), the camera calibration and the odometry"
+        f"the solution does not fit the measurements: {found}, so the known landmark"
+        f" positions, the views and the odometry contradict each other. Check{where} the"
+        " payloads' positions and units (the map is in metres, in the session's map frame),"
+        " the camera calibration and the odometry"
     )
     raise GraphError(msg)
 

@@ -135,23 +135,26 @@ def test_a_session_whose_every_frame_is_skipped_says_why(tmp_path: Path) -> None
     )
 
 
-def test_a_map_in_millimetres_is_refused_not_solved_into_nonsense(
-    tmp_path: Path, tag_session: Callable[..., tuple[Path, Path]]
+@pytest.mark.parametrize(("unit", "scale"), [("mm", 1000.0), ("ft", 1 / 0.3048)])
+def test_a_map_in_other_units_is_refused_not_solved_into_nonsense(
+    unit: str, scale: float, tmp_path: Path, tag_session: Callable[..., tuple[Path, Path]]
 ) -> None:
+    # the residuals' RMS (558 sigmas for this ring in feet) or most landmarks reprojecting
+    # far off (the bundled demo in feet: 8 of 8, median 50 px): either says it does not fit
+    found = r"(its residuals are [\d.e+]+ sigmas RMS|\d+ of its \d+ landmarks reproject far)"
     problem, truth = synthetic_session(60, seed=5)
     recording, map_path = tag_session(tmp_path, problem, truth, problem.detections)
     document = json.loads(map_path.read_text())
     for landmark in document["landmarks"]:
         if "position_m" in landmark:
-            landmark["position_m"] = [1000 * v for v in landmark["position_m"]]
-    in_mm = tmp_path / "map_mm.json"
-    in_mm.write_text(json.dumps(document))
+            landmark["position_m"] = [scale * v for v in landmark["position_m"]]
+    other = tmp_path / f"map_{unit}.json"
+    other.write_text(json.dumps(document))
     out = tmp_path / "out"
     _refuses(
-        qrgraph("refine", recording, "--out", out, "--map", in_mm),
-        r"the solution does not fit the measurements: its residuals are [\d.e+]+ sigmas RMS"
-        r" .* Check the map \(.*map_mm\.json\), the payloads' positions and units \(the map is"
-        r" in metres",
+        qrgraph("refine", recording, "--out", out, "--map", other),
+        rf"the solution does not fit the measurements: {found}.* Check the map"
+        rf" \(.*map_{unit}\.json\), the payloads' positions and units \(the map is in metres",
         out,
     )
     assert qrgraph("refine", recording, "--out", out, "--map", map_path).returncode == 0
