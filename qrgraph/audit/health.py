@@ -111,6 +111,8 @@ def refined_at(
     ts = refined.stamps_ns
     T_r = _trajectory_T(refined)
     bridged = odometry is not None and len(odometry) >= 2
+    if odometry is not None and bridged:  # the odometry at every stamp needed, in two calls
+        T_o_query, T_o_refined = odometry.poses_at(query), odometry.poses_at(ts)
     for n, t in enumerate(query.tolist()):
         if t < ts[0] or t > ts[-1]:
             continue
@@ -125,7 +127,7 @@ def refined_at(
         if not bridged or odometry is None:
             out[n], valid[n] = interpolate_T(T_r[k], T_r[k + 1], alpha), True
             continue
-        o, o0, o1 = odometry.poses_at(np.array([t, t0, t1], dtype=np.int64))
+        o, o0, o1 = T_o_query[n], T_o_refined[k], T_o_refined[k + 1]
         if np.isnan(o[0, 0] + o0[0, 0] + o1[0, 0]):
             continue
         Ta = T_r[k] @ invert_T(o0) @ o
