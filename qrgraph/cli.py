@@ -362,8 +362,8 @@ def _add_simulate(sub: Subparsers) -> None:
         "sensor errors", "what the recording gets wrong (the truth is in DIR/truth/rig.json)"
     )
     for flag, unit, what in (
-        ("--info-fx-error-pct", "%", "published fx too large by this much"),
-        ("--info-fy-error-pct", "%", "published fy too large by this much"),
+        ("--info-fx-error-pct", "%%", "published fx too large by this much"),
+        ("--info-fy-error-pct", "%%", "published fy too large by this much"),
         ("--info-cx-error-px", "px", "published cx shifted by this much"),
         ("--info-cy-error-px", "px", "published cy shifted by this much"),
         ("--info-k1-error", "", "added to the published k1"),

@@ -25,6 +25,17 @@ def test_help_lists_the_commands() -> None:
         assert command in out
 
 
+@pytest.mark.parametrize(
+    "command",
+    ["inspect", "simulate", "detect", "calibrate", "evaluate", "refine", "baseline", "audit"],
+)
+def test_every_command_prints_its_help(command: str, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main([command, "--help"])
+    assert exc.value.code == 0
+    assert f"usage: qrgraph {command}" in capsys.readouterr().out
+
+
 def test_help_does_not_import_heavy_modules() -> None:
     code = (
         "import sys; from qrgraph.cli import build_parser; build_parser(); "
