@@ -126,6 +126,8 @@ def find_board(
     if ids is None or len(ids) < _MIN_CHARUCO_CORNERS:
         found = 0 if ids is None else len(ids)
         return f"only {found} ChArUco corners found, need {_MIN_CHARUCO_CORNERS}"
-    points_board = np.asarray(charuco.getChessboardCorners(), np.float64)[ids.ravel()]
+    points_board = np.asarray(charuco.getChessboardCorners(), np.float64)[
+        np.asarray(ids, dtype=np.intp).ravel()
+    ]
     points_px = np.asarray(charuco_px, np.float64).reshape(-1, 2)
     return BoardView(points_board=points_board, points_px=points_px)

@@ -592,7 +592,7 @@ def _chunk_candidates(
         R = Vt.T @ D @ U.T
         out.append(make_T(R, mu_m - R @ mu_o)[None])
     candidates = np.concatenate(out)
-    return candidates[np.all(np.isfinite(candidates), axis=(1, 2))]
+    return np.asarray(candidates[np.all(np.isfinite(candidates), axis=(1, 2))], dtype=np.float64)
 
 
 def _score_chunk(st: _State, dets: I64, T_odom_cam: F64, candidates: F64) -> F64:

@@ -302,7 +302,7 @@ def _decode_raw(msg: object, topic: str) -> U8:
     if conversion == "mono16":
         big = bool(int(getattr(msg, "is_bigendian", 0) or 0))
         values = np.ascontiguousarray(rows).view(">u2" if big else "<u2")
-        return (values >> 8).astype(np.uint8)
+        return np.asarray(values >> 8, dtype=np.uint8)
     pixels = np.ascontiguousarray(rows).reshape(height, width, channels_bytes)
     if channels_bytes == 1:
         pixels = pixels[:, :, 0]
@@ -355,7 +355,7 @@ def _xyzw(msg: object, path: str, topic: str) -> F64:
     if not np.isfinite(norm) or norm < 1e-9:
         text = f"{topic}: field {path!r} is not a rotation quaternion (xyzw {values.tolist()})"
         raise RecordingError(text)
-    return values / norm
+    return np.asarray(values / norm, dtype=np.float64)
 
 
 def transforms_from_tf(msg: object, topic: str = "/tf") -> list[StampedTransform]:

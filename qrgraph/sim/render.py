@@ -823,7 +823,7 @@ def finish_image(
         )
     if rng is not None and (p.read_noise_dn > 0 or p.shot_noise_dn > 0):
         sigma = np.sqrt(p.read_noise_dn**2 + p.shot_noise_dn * np.clip(dn, 0.0, None))
-        dn = dn + sigma * rng.standard_normal(dn.shape, dtype=np.float32)
+        dn = np.asarray(dn + sigma * rng.standard_normal(dn.shape, dtype=np.float32), np.float32)
     return np.asarray(np.clip(np.rint(dn), 0, 255), dtype=np.uint8)
 
 
