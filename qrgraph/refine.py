@@ -625,6 +625,7 @@ def refine_opened(
     )
     _check_fit(problem, solution, options.map_path)
     solution = _with_weak_frames(problem, solution)
+    solution, odometry_misfit = _with_odometry_misfit(problem, solution, layout.odom_topic)
     t = time.perf_counter()
     summary = make_summary(problem, solution, rejected_payloads, timings, recording_path)
     summary["rejected_views"] = {
@@ -634,6 +635,8 @@ def refine_opened(
     summary.update(_estimated_sensors(session, solution, offsets))
     if odometry_calibration is not None:
         summary["odometry_calibration"] = odometry_calibration.to_json()
+    if odometry_misfit is not None:
+        summary["odometry_misfit"] = odometry_misfit.to_json()
     written = write_outputs(
         out_dir,
         problem,
@@ -772,6 +775,40 @@ def _with_weak_frames(problem: Any, solution: Any) -> Any:  # noqa: ANN401
         f"{', ...' if weak.size > 3 else ''})"
     )
     return replace(solution, warnings=(*solution.warnings, note))
+
+
+def _with_odometry_misfit(
+    problem: Any,  # noqa: ANN401
+    solution: Any,  # noqa: ANN401
+    topic: str | None,
+) -> tuple[Any, Any]:
+    """``solution`` with a warning when the odometry contradicts its own noise model.
+
+    The odometry's residuals against the solution, between frames the codes place
+    (:func:`~qrgraph.graph.odomcal.odometry_misfit`), are about 1 sigma where its noise model
+    fits. Far beyond that the model is too confident (a visual-inertial odometry given the
+    wheel-odometry default: TagSLAM's test_22 is 5.3 sigmas off in rotation, 12 cm from
+    TagSLAM's solution, against 1.6 sigmas and 1.7 cm with its noise given), or the images
+    are stamped late, or the camera mount is wrong, and the frames between codes follow the
+    odometry's path. Returns the solution and the misfit (None without enough edges).
+    """
+    from qrgraph.graph.odomcal import MISFIT_FACTOR, odometry_misfit  # noqa: PLC0415
+
+    misfit = odometry_misfit(problem, solution.T_map_base) if problem.odometry else None
+    if misfit is None or misfit.factor < MISFIT_FACTOR:
+        return solution, misfit
+    rot, trans = float(np.max(misfit.rotation)), float(np.max(misfit.translation))
+    note = (
+        f"the odometry ({topic}) disagrees with the codes by more than its noise model allows:"
+        f" between the {misfit.edges} pairs of consecutive frames that both see a code, its"
+        f" relative motions are {rot:.1f} sigmas off in rotation and {trans:.1f} in translation"
+        f" (robust RMS of the whitened residuals, about 1 where the model fits), so the frames"
+        " between codes follow its path more than they should. Give its noise per frame step"
+        " (--odom-sigma-m, --odom-sigma-rad; the default, 2 mm and 2 mrad plus 2 % of the step,"
+        " is wheel odometry's), or check the image stamps (--estimate-time-offset) and the"
+        " camera mount (--refine-extrinsics)"
+    )
+    return replace(solution, warnings=(*solution.warnings, note)), misfit
 
 
 def _trusting_payloads(problem: Any, first: Any) -> tuple[Any, frozenset[str]]:  # noqa: ANN401

@@ -90,6 +90,24 @@ def test_tagslam_22_with_odometry_matches_the_reference(tmp_path: Path) -> None:
     assert angle_deg <= 0.5
     assert lm_m <= 0.01
     assert result.summary["planar"] is False  # a handheld T265 moves in 3D
+    assert result.summary["odometry_misfit"]["flagged"] is False
+    assert not [w for w in result.summary["warnings"] if "disagrees with the codes" in w]
+
+
+def test_odometry_more_noisy_than_its_model_is_reported(tmp_path: Path) -> None:
+    """test_22's T265 under the wheel-odometry default noise (10 times too confident) pulls
+    the frames 12 cm off TagSLAM's; the run says so, naming the odometry and the flags."""
+    test = "test_22"
+    result = refine(
+        DATA / test / "session.mcap", tmp_path, RefineOptions(map_path=DATA / test / "map.json")
+    )
+    misfit = result.summary["odometry_misfit"]
+    assert misfit["flagged"] is True
+    assert max(misfit["rotation_rms_sigmas"]) > 3.0
+    (warning,) = [w for w in result.summary["warnings"] if "disagrees with the codes" in w]
+    assert "(/odom)" in warning
+    assert "--odom-sigma-rad" in warning
+    assert warning in json.loads((tmp_path / "summary.json").read_text())["warnings"]
 
 
 def test_tagslam_22_interpolated_odometry_matches_where_tags_are_seen(tmp_path: Path) -> None:

@@ -268,6 +268,8 @@ def _data_items(document: dict[str, Any]) -> str:
     odometry = data.get("odometry_calibration")
     if odometry:
         items.append(_odometry_item(odometry))
+    if data.get("odometry_misfit"):
+        items.append(_misfit_item(data["odometry_misfit"]))
     for cam, calib in data["calibration"].items():
         items.append(
             f"Camera {html.escape(cam)}: corner residual median centre"
@@ -290,6 +292,20 @@ def _odometry_item(odometry: dict[str, Any]) -> str:
         f" (sigma {100 * odometry['yaw_scale_error_sigma']:.2f}), yaw drift"
         f" {odometry['yaw_rate_bias_deg_s']:+.3f} deg/s"
         f" (sigma {odometry['yaw_rate_bias_sigma_deg_s']:.3f}); taken out: {applied}"
+    )
+
+
+def _misfit_item(misfit: dict[str, Any]) -> str:
+    """One line on the odometry's residuals (``summary.json`` ``odometry_misfit``)."""
+
+    def axes(values: list[float]) -> str:
+        return "/".join(f"{v:.1f}" for v in values)
+
+    return (
+        f"Odometry residuals between frames that see a code ({misfit['edges']} edges, robust"
+        f" RMS in sigmas, x/y/z): rotation {axes(misfit['rotation_rms_sigmas'])}, translation"
+        f" {axes(misfit['translation_rms_sigmas'])}; about 1 where its noise model fits"
+        + (" — <b>noise model too confident?</b>" if misfit["flagged"] else "")
     )
 
 
@@ -514,6 +530,8 @@ def refine_report(
     ]
     if summary.get("odometry_calibration"):
         items.append(_odometry_item(summary["odometry_calibration"]))
+    if summary.get("odometry_misfit"):
+        items.append(_misfit_item(summary["odometry_misfit"]))
     items.extend(html.escape(f"warning: {w}") for w in summary["warnings"])
     listed = "".join(f"<li>{i}</li>" for i in items)
     return f"""<!DOCTYPE html>

@@ -383,6 +383,14 @@ def _verdict(document: dict[str, Any]) -> dict[str, Any]:
     )
     reasons.extend(data["timing"]["findings"])
     reasons.extend(f"odometry jump at {j['stamp_ns']}" for j in data["odometry_jumps"])
+    misfit = data["odometry_misfit"]
+    if misfit and misfit["flagged"]:
+        worst = max(*misfit["rotation_rms_sigmas"], *misfit["translation_rms_sigmas"])
+        reasons.append(
+            f"odometry: its residuals against the refined trajectory are {worst:.1f} sigmas"
+            " (robust RMS) where about 1 is expected: its noise model is too confident, or the"
+            " image stamps or the camera mount are off"
+        )
     return {"healthy": not reasons, "reasons": reasons}
 
 
@@ -478,6 +486,7 @@ def audit(
             else odometry_jumps(session.odometry, max_speed_m_s=settings.odometry_jump_m_s),
             "calibration": calibration,
             "odometry_calibration": summary.get("odometry_calibration"),
+            "odometry_misfit": summary.get("odometry_misfit"),
             "warnings": summary["warnings"],
         },
         "residuals": _residual_stats(residuals),

@@ -144,3 +144,77 @@ def calibrated_problem(problem: Problem, calibration: OdometryCalibration) -> Pr
     T[:, :3, 3] /= scale
     edges = [e._replace(T_bi_bj=T_e) for e, T_e in zip(problem.odometry, T, strict=True)]
     return replace(problem, odometry=tuple(edges))
+
+
+MISFIT_FACTOR: Final = 3.0
+"""Odometry residuals this many times their sigmas (robust RMS) contradict its noise model."""
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class OdometryMisfit:
+    """How far the odometry's relative motions are from a solved trajectory's, in sigmas.
+
+    ``rotation`` and ``translation`` (3,) are robust RMS values of the whitened residuals per
+    axis of the base frame (x, y, z): ``sqrt(median(e^2) / 0.455)``, about 1 where the noise
+    model fits, over the ``edges`` edges whose two frames both see a code.
+    """
+
+    rotation: F64
+    translation: F64
+    edges: int
+
+    @property
+    def factor(self) -> float:
+        """The largest of the six robust RMS values."""
+        return float(max(np.max(self.rotation), np.max(self.translation)))
+
+    def to_json(self) -> dict[str, Any]:
+        """The summary's ``odometry_misfit`` entry (``rotation``/``translation``: x, y, z)."""
+        return {
+            "rotation_rms_sigmas": self.rotation.tolist(),
+            "translation_rms_sigmas": self.translation.tolist(),
+            "edges": self.edges,
+            "flagged": self.factor >= MISFIT_FACTOR,
+        }
+
+
+def odometry_misfit(problem: Problem, T_map_base: F64) -> OdometryMisfit | None:
+    """The odometry's whitened residuals against ``T_map_base`` (F, 4, 4), robustly summed.
+
+    Only edges between two frames that see a code count: there the codes, not the odometry,
+    place both ends. None with fewer than 10 such edges.
+    """
+    seen = np.zeros(problem.n_frames, dtype=bool)
+    seen[problem.det_frame] = True
+    edges = [e for e in problem.odometry if seen[e.i] and seen[e.j]]
+    if len(edges) < 10:
+        return None
+    i = np.array([e.i for e in edges])
+    j = np.array([e.j for e in edges])
+    T_meas = np.array([e.T_bi_bj for e in edges])
+    sigmas = np.array([e.sigmas for e in edges])
+    R_i, R_j = T_map_base[i, :3, :3], T_map_base[j, :3, :3]
+    R_rel = np.einsum("nki,nkj->nij", R_i, R_j)  # R_i^T R_j
+    t_rel = np.einsum("nki,nk->ni", R_i, T_map_base[j, :3, 3] - T_map_base[i, :3, 3])
+    R_meas_t = np.transpose(T_meas[:, :3, :3], (0, 2, 1))
+    R_err = R_meas_t @ R_rel
+    cos = np.clip((np.trace(R_err, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    angle = np.arccos(cos)
+    skew = np.stack(
+        [
+            R_err[:, 2, 1] - R_err[:, 1, 2],
+            R_err[:, 0, 2] - R_err[:, 2, 0],
+            R_err[:, 1, 0] - R_err[:, 0, 1],
+        ],
+        axis=1,
+    )
+    scale = np.where(angle > 1e-9, angle / np.maximum(2.0 * np.sin(angle), 1e-300), 0.5)
+    rot = skew * scale[:, None]
+    trans = np.einsum("nij,nj->ni", R_meas_t, t_rel - T_meas[:, :3, 3])
+    whitened = np.concatenate([rot, trans], axis=1) / sigmas
+    robust = np.sqrt(np.median(whitened**2, axis=0) / 0.455)
+    return OdometryMisfit(
+        rotation=robust[:3],
+        translation=robust[3:],
+        edges=len(edges),
+    )

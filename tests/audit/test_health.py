@@ -26,13 +26,14 @@ from qrgraph.audit.health import (
     refined_at,
     view_spread_deg,
 )
-from qrgraph.audit.run import audit
+from qrgraph.audit.run import AuditOptions, audit
 from qrgraph.cli import main
 from qrgraph.errors import OutputError, SimulationError
 from qrgraph.geometry import landmark_corners, make_T, matrix_to_quat_xyzw, rot_z
 from qrgraph.io.recording import open_recording
 from qrgraph.io.ros import read_pose_stream
 from qrgraph.io.tum import read_tum
+from qrgraph.refine import RefineOptions
 from qrgraph.sim.scenarios import get_scenario
 from qrgraph.sim.scene import shift_payload
 from qrgraph.sim.session import simulate
@@ -324,6 +325,8 @@ def test_audit_flags_the_moved_label_and_only_it(audited: tuple[Path, dict[str, 
     assert document["data_problems"]["calibration"]["camera"]["suspect"] is False
     odometry = document["data_problems"]["odometry_calibration"]  # the wheels read 1.5 % long
     assert abs(odometry["scale_error"] - 0.015) <= 3 * odometry["scale_error_sigma"] + 0.002
+    assert document["data_problems"]["odometry_misfit"]["flagged"] is False
+    assert not [r for r in document["verdict"]["reasons"] if r.startswith("odometry:")]
 
 
 def test_audit_refuses_to_overwrite(audited: tuple[Path, dict[str, Any]]) -> None:
@@ -351,3 +354,14 @@ def test_online_poses_on_another_clock_are_a_finding_not_a_healthy_verdict(
         r.startswith("online localization /amcl_pose: none of its") and "not audited" in r
         for r in document["verdict"]["reasons"]
     )
+
+
+def test_odometry_more_noisy_than_its_model_is_a_finding(tmp_path: Path) -> None:
+    # TagSLAM's test_22: a T265 under the wheel-odometry default noise, 10 times too confident
+    data = Path(__file__).parents[1] / "data" / "tagslam" / "test_22"
+    options = AuditOptions(refine=RefineOptions(map_path=data / "map.json"))
+    document = audit(data / "session.mcap", tmp_path, options).document
+    assert document["data_problems"]["odometry_misfit"]["flagged"] is True
+    (reason,) = [r for r in document["verdict"]["reasons"] if r.startswith("odometry:")]
+    assert "noise model is too confident" in reason
+    assert document["verdict"]["healthy"] is False

@@ -92,6 +92,12 @@ def make_report() -> str:
                 "edges": 71,
                 "applied": ["scale"],
             },
+            "odometry_misfit": {
+                "rotation_rms_sigmas": [3.9, 5.3, 1.3],
+                "translation_rms_sigmas": [1.8, 1.3, 0.7],
+                "edges": 57,
+                "flagged": True,
+            },
             "warnings": [],
         },
         "verdict": {"healthy": False, "reasons": ["landmark 7: moved"]},
@@ -112,6 +118,8 @@ def test_report_is_self_contained_and_its_plots_decode(
     text = make_report()
     assert "distances +1.50 % (sigma 0.20)" in text
     assert "taken out: scale" in text
+    assert "rotation 3.9/5.3/1.3, translation 1.8/1.3/0.7" in text
+    assert "noise model too confident?" in text
     assert "<script" not in text
     assert report_plots(text) == ["map", "online-error", "landmark-residuals", "corner-histogram"]
     assert 'data-landmark="7"' in text
