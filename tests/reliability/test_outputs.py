@@ -98,16 +98,22 @@ def test_refine_interrupted_mid_solve_or_killed_leaves_no_half_written_file(
     before = _digests(first)
 
     # SIGINT (Ctrl-C) mid-solve: exit code 130, one line, no traceback, nothing half-written.
-    # A run the signal reached too late (it finished first: the load fell) is retried earlier,
-    # but not before the interpreter has started (a signal then kills it outright).
-    for attempt in range(4):
+    # A run the signal reached too late (the load fell) is retried earlier: it finished first
+    # (exit code 0), or the signal reached Python as it shut down, after the outputs (it then
+    # dies of the signal, exit code -2). One the signal reached before the command line had
+    # started (the load rose; -2 too, nothing written) is retried later.
+    delay_s = max(mid_solve_s, 1.0)
+    for attempt in range(5):
         fresh = tmp_path / f"fresh{attempt}"
         proc = start("refine", *long_session, "--out", fresh)
-        time.sleep(max(mid_solve_s / 2**attempt, 1.0))
+        time.sleep(delay_s)
         proc.send_signal(signal.SIGINT)
         code, stdout, stderr = finish(proc)
-        if code == 0:
-            assert assert_complete(fresh) == list(OUTPUTS)
+        if code in {0, -signal.SIGINT}:
+            written = assert_complete(fresh) if fresh.exists() else []
+            assert written in ([], list(OUTPUTS))
+            assert code == -signal.SIGINT or written
+            delay_s = max(delay_s / 2, 1.0) if written else delay_s * 2
             continue
         assert code == EXIT_INTERRUPTED, stderr
         assert stderr.strip().splitlines() == [
@@ -152,14 +158,17 @@ def test_refine_interrupted_mid_solve_or_killed_leaves_no_half_written_file(
 
 
 def test_detect_interrupted_exits_130_and_the_rerun_resumes(tmp_path: Path) -> None:
-    # Interrupt once some frames are checkpointed; a run that finished before the signal
-    # reached it (the machine's load) is tried again in a fresh folder.
+    # Interrupt once some frames are checkpointed (at most every 0.5 s). The demo's 90 frames
+    # take about that long with the default decoder, so every run here adds ZBar ('all',
+    # 20-30 ms a frame); a run that finished before the signal reached it is tried again in
+    # a fresh folder.
+    settings = ("--decoder", "all")
     for attempt in range(3):
         out = tmp_path / f"out{attempt}"
         jsonl, summary = detect_outputs(out)
-        proc = start("detect", DEMO, "--out", out)
+        proc = start("detect", DEMO, "--out", out, *settings)
         deadline = time.monotonic() + 60
-        while True:
+        while proc.poll() is None:
             cache = out / ".qrgraph-cache"
             journals = list(cache.glob("*.journal.jsonl")) if cache.exists() else []
             if journals and "checkpoint" in journals[0].read_text():
@@ -178,11 +187,11 @@ def test_detect_interrupted_exits_130_and_the_rerun_resumes(tmp_path: Path) -> N
     assert not jsonl.exists()
     assert not summary.exists()
 
-    code, stdout, _ = finish(start("detect", DEMO, "--out", out))
+    code, stdout, _ = finish(start("detect", DEMO, "--out", out, *settings))
     assert code == 0
     assert "resumed an interrupted run after" in stdout
     reference = tmp_path / "reference"
-    assert finish(start("detect", DEMO, "--out", reference, "--no-cache"))[0] == 0
+    assert finish(start("detect", DEMO, "--out", reference, "--no-cache", *settings))[0] == 0
     resumed_rows = read_detection_rows(jsonl)
     reference_rows = read_detection_rows(detect_outputs(reference)[0])
     assert [r.detection.stamp_ns for r in resumed_rows] == [
