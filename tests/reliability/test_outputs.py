@@ -81,27 +81,14 @@ def long_session(tmp_path: Path, tag_session: Callable[..., tuple[Path, Path]]) 
     return [str(recording), "--map", str(map_path)]
 
 
-def test_refine_interrupted_mid_solve_or_killed_leaves_no_half_written_file(
-    tmp_path: Path, long_session: list[str]
-) -> None:
-    first = tmp_path / "first"
-    started = time.perf_counter()
-    code, _, _ = finish(start("refine", *long_session, "--out", first))
-    wall_s = time.perf_counter() - started
-    assert code == 0
-    assert assert_complete(first) == list(OUTPUTS)
-    timings = json.loads((first / "summary.json").read_text())["timings_s"]
-    # early in the solve, counted back from the end of a whole run (writing is short); the
-    # machine's load moves it, so the checks below hold wherever the signal lands
-    solve_s = sum(timings.get(k, 0.0) for k in ("graph_s", "payload_pass_s", "odometry_pass_s"))
-    mid_solve_s = wall_s - 0.8 * solve_s
-    before = _digests(first)
+def _interrupt_mid_solve(tmp_path: Path, long_session: list[str], mid_solve_s: float) -> None:
+    """SIGINT (Ctrl-C) mid-solve: exit code 130, one line, no traceback, nothing half-written.
 
-    # SIGINT (Ctrl-C) mid-solve: exit code 130, one line, no traceback, nothing half-written.
-    # A run the signal reached too late (the load fell) is retried earlier: it finished first
-    # (exit code 0), or the signal reached Python as it shut down, after the outputs (it then
-    # dies of the signal, exit code -2). One the signal reached before the command line had
-    # started (the load rose; -2 too, nothing written) is retried later.
+    A run the signal reached too late (the load fell) is retried earlier: it finished first
+    (exit code 0), or the signal reached Python as it shut down, after the outputs (it then
+    dies of the signal, exit code -2). One the signal reached before the command line had
+    started (the load rose; -2 too, nothing written) is retried later.
+    """
     delay_s = max(mid_solve_s, 1.0)
     for attempt in range(5):
         fresh = tmp_path / f"fresh{attempt}"
@@ -126,6 +113,25 @@ def test_refine_interrupted_mid_solve_or_killed_leaves_no_half_written_file(
         break
     else:
         pytest.fail("every run finished before its SIGINT")
+
+
+def test_refine_interrupted_mid_solve_or_killed_leaves_no_half_written_file(
+    tmp_path: Path, long_session: list[str]
+) -> None:
+    first = tmp_path / "first"
+    started = time.perf_counter()
+    code, _, _ = finish(start("refine", *long_session, "--out", first))
+    wall_s = time.perf_counter() - started
+    assert code == 0
+    assert assert_complete(first) == list(OUTPUTS)
+    timings = json.loads((first / "summary.json").read_text())["timings_s"]
+    # early in the solve, counted back from the end of a whole run (writing is short); the
+    # machine's load moves it, so the checks below hold wherever the signal lands
+    solve_s = sum(timings.get(k, 0.0) for k in ("graph_s", "payload_pass_s", "odometry_pass_s"))
+    mid_solve_s = wall_s - 0.8 * solve_s
+    before = _digests(first)
+
+    _interrupt_mid_solve(tmp_path, long_session, mid_solve_s)
 
     # a crash (SIGKILL) of a --force re-run mid-solve: the previous outputs are untouched,
     # or (had it reached the writing) replaced by complete new ones. A re-run that finished
