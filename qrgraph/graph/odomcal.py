@@ -25,11 +25,14 @@ if TYPE_CHECKING:
     from qrgraph.graph.observations import Problem
 
 F64 = npt.NDArray[np.float64]
+I64 = npt.NDArray[np.int64]
 
 SIGNIFICANCE: Final = 3.0
 """An error is taken out of the odometry when its estimate exceeds this many sigmas."""
 MIN_DISTANCE_M: Final = 1.0
 """Less travel than this (summed over the edges) leaves the scale unestimated."""
+MIN_EDGES: Final = 10
+"""Fewer odometry edges between frames that see a code leave the fit and the misfit unmade."""
 MIN_TURN_RAD: Final = math.pi / 2
 """Less turning than this (summed over the edges) leaves the turn scale unestimated."""
 
@@ -77,23 +80,37 @@ def _weighted_fit(A: F64, b: F64, w: F64) -> tuple[F64, F64]:
     return x, np.sqrt(np.diag(np.linalg.inv(N)) * variance)
 
 
+def _seen_motions(problem: Problem, T_map_base: F64) -> tuple[I64, I64, F64, F64, F64, F64] | None:
+    """The odometry edges whose two frames both see a code, against ``T_map_base`` (F, 4, 4).
+
+    ``(i, j, T_meas, sigmas, R_rel, t_rel)``: frame indices (N,), the measured motions
+    (N, 4, 4) and their sigmas (N, 6), and the solution's relative rotations ``R_i^T R_j``
+    (N, 3, 3) and translations in frame i (N, 3). None with fewer than 10 such edges.
+    """
+    seen = np.zeros(problem.n_frames, dtype=bool)
+    seen[problem.det_frame] = True
+    edges = [e for e in problem.odometry if seen[e.i] and seen[e.j]]
+    if len(edges) < MIN_EDGES:
+        return None
+    i = np.array([e.i for e in edges], dtype=np.int64)
+    j = np.array([e.j for e in edges], dtype=np.int64)
+    T_meas = np.array([e.T_bi_bj for e in edges])
+    sigmas = np.array([e.sigmas for e in edges])
+    R_i, R_j = T_map_base[i, :3, :3], T_map_base[j, :3, :3]
+    R_rel = np.einsum("nki,nkj->nij", R_i, R_j)
+    t_rel = np.einsum("nki,nk->ni", R_i, T_map_base[j, :3, 3] - T_map_base[i, :3, 3])
+    return i, j, T_meas, sigmas, R_rel, t_rel
+
+
 def estimate_odometry_calibration(problem: Problem, T_map_base: F64) -> OdometryCalibration | None:
     """Fit the odometry's systematic errors to the relative motions of ``T_map_base`` (F, 4, 4).
 
     None when the problem has fewer than 10 odometry edges.
     """
-    seen = np.zeros(problem.n_frames, dtype=bool)
-    seen[problem.det_frame] = True
-    edges = [e for e in problem.odometry if seen[e.i] and seen[e.j]]
-    if len(edges) < 10:
+    motions = _seen_motions(problem, T_map_base)
+    if motions is None:
         return None
-    i = np.array([e.i for e in edges])
-    j = np.array([e.j for e in edges])
-    T_meas = np.array([e.T_bi_bj for e in edges])
-    sigmas = np.array([e.sigmas for e in edges])
-    R_i, R_j = T_map_base[i, :3, :3], T_map_base[j, :3, :3]
-    R_true = np.einsum("nki,nkj->nij", R_i, R_j)  # R_i^T R_j
-    t = np.einsum("nki,nk->ni", R_i, T_map_base[j, :3, 3] - T_map_base[i, :3, 3])
+    i, j, T_meas, sigmas, R_true, t = motions
     m = T_meas[:, :3, 3]
     w_t = (1.0 / sigmas[:, 3:] ** 2).reshape(-1)  # x, y, z of each edge
     scale, scale_sigma = _weighted_fit(t.reshape(-1, 1), (m - t).reshape(-1), w_t)
@@ -119,7 +136,7 @@ def estimate_odometry_calibration(problem: Problem, T_map_base: F64) -> Odometry
         yaw_scale_error_sigma=float(turn_sigma[0]),
         yaw_rate_bias_rad_s=float(turn[1]),
         yaw_rate_bias_sigma_rad_s=float(turn_sigma[1]),
-        edges=len(edges),
+        edges=len(i),
         applied=tuple(applied),
     )
 
@@ -184,18 +201,10 @@ def odometry_misfit(problem: Problem, T_map_base: F64) -> OdometryMisfit | None:
     Only edges between two frames that see a code count: there the codes, not the odometry,
     place both ends. None with fewer than 10 such edges.
     """
-    seen = np.zeros(problem.n_frames, dtype=bool)
-    seen[problem.det_frame] = True
-    edges = [e for e in problem.odometry if seen[e.i] and seen[e.j]]
-    if len(edges) < 10:
+    motions = _seen_motions(problem, T_map_base)
+    if motions is None:
         return None
-    i = np.array([e.i for e in edges])
-    j = np.array([e.j for e in edges])
-    T_meas = np.array([e.T_bi_bj for e in edges])
-    sigmas = np.array([e.sigmas for e in edges])
-    R_i, R_j = T_map_base[i, :3, :3], T_map_base[j, :3, :3]
-    R_rel = np.einsum("nki,nkj->nij", R_i, R_j)  # R_i^T R_j
-    t_rel = np.einsum("nki,nk->ni", R_i, T_map_base[j, :3, 3] - T_map_base[i, :3, 3])
+    _, _, T_meas, sigmas, R_rel, t_rel = motions
     R_meas_t = np.transpose(T_meas[:, :3, :3], (0, 2, 1))
     R_err = R_meas_t @ R_rel
     cos = np.clip((np.trace(R_err, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
@@ -213,8 +222,4 @@ def odometry_misfit(problem: Problem, T_map_base: F64) -> OdometryMisfit | None:
     trans = np.einsum("nij,nj->ni", R_meas_t, t_rel - T_meas[:, :3, 3])
     whitened = np.concatenate([rot, trans], axis=1) / sigmas
     robust = np.sqrt(np.median(whitened**2, axis=0) / 0.455)
-    return OdometryMisfit(
-        rotation=robust[:3],
-        translation=robust[3:],
-        edges=len(edges),
-    )
+    return OdometryMisfit(rotation=robust[:3], translation=robust[3:], edges=len(sigmas))
