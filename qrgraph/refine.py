@@ -626,6 +626,7 @@ def refine_opened(
     _check_fit(problem, solution, options.map_path)
     solution = _with_weak_frames(problem, solution)
     solution, odometry_misfit = _with_odometry_misfit(problem, solution, layout.odom_topic)
+    solution = _with_frame_sigmas(problem, solution)
     t = time.perf_counter()
     summary = make_summary(problem, solution, rejected_payloads, timings, recording_path)
     summary["rejected_views"] = {
@@ -773,6 +774,37 @@ def _with_weak_frames(problem: Any, solution: Any) -> Any:  # noqa: ANN401
         " own views hold their orientation, and so their position, weakly; odometry and the"
         f" other frames hold them, and their errors can be larger (stamps {stamps}"
         f"{', ...' if weak.size > 3 else ''})"
+    )
+    return replace(solution, warnings=(*solution.warnings, note))
+
+
+WEAK_FRAME_SIGMA_M: Final = 0.05
+"""A sampled frame whose 1-sigma position exceeds this is warned about."""
+
+
+def _with_frame_sigmas(problem: Any, solution: Any) -> Any:  # noqa: ANN401
+    """``solution`` with a warning when a sampled frame's pose is held weakly.
+
+    The frames of :func:`~qrgraph.graph.solve.sampled_frames` have their marginal sigmas in
+    ``solution``. Beyond :data:`WEAK_FRAME_SIGMA_M`, the views, the map and the odometry
+    leave the trajectory free to move that far: far codes seen head-on (two 0.3 m codes 12 m
+    ahead: 0.19-0.23 m; the frames 0.04-0.85 m off at 0.5-2 px of corner noise, since that
+    ambiguity is not linear), a long stretch without codes, or one small code far away.
+    """
+    position = np.asarray(solution.frame_position_sigma_m, dtype=np.float64)
+    if not np.isfinite(position).any() or float(np.nanmax(position)) <= WEAK_FRAME_SIGMA_M:
+        return solution
+    k = int(np.nanargmax(position))
+    frame = int(solution.sigma_frames[k])
+    degrees = math.degrees(float(solution.frame_orientation_sigma_rad[k]))
+    note = (
+        f"the trajectory is held weakly: of {position.size} frames sampled, the frame at stamp"
+        f" {int(problem.frame_stamps_ns[frame])} has a 1-sigma position uncertainty of"
+        f" {position[k]:.3f} m and orientation of {degrees:.2f} deg (the sample's median"
+        f" {float(np.nanmedian(position)):.3f} m; linearized, the map's uncertainty included),"
+        " so errors that large or larger are possible: the codes it and its neighbours see"
+        " (far, seen head-on, or none nearby), the map and the odometry do not fix it better."
+        " Add codes nearer or seen at an angle, odometry, or known landmark positions"
     )
     return replace(solution, warnings=(*solution.warnings, note))
 
@@ -1052,6 +1084,13 @@ def make_summary(
             "iterations": solution.iterations,
             "initial_error": solution.initial_error,
             "final_error": solution.final_error,
+        },
+        "frame_sigmas": {
+            "stamps_ns": [int(problem.frame_stamps_ns[i]) for i in solution.sigma_frames],
+            "position_m": [_finite(v) for v in solution.frame_position_sigma_m],
+            "orientation_deg": [
+                _finite(math.degrees(v)) for v in solution.frame_orientation_sigma_rad
+            ],
         },
         "timings_s": {**timings, **solution.timings_s},
         "rejected_detections": list(solution.rejected),

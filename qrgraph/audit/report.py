@@ -532,6 +532,12 @@ def refine_report(
         items.append(_odometry_item(summary["odometry_calibration"]))
     if summary.get("odometry_misfit"):
         items.append(_misfit_item(summary["odometry_misfit"]))
+    sigmas = [v for v in summary.get("frame_sigmas", {}).get("position_m", []) if v is not None]
+    if sigmas:
+        items.append(
+            f"Pose uncertainty of {len(sigmas)} sampled frames (1 sigma, largest axis): median"
+            f" {1000 * float(np.median(sigmas)):.1f} mm, largest {1000 * max(sigmas):.1f} mm"
+        )
     items.extend(html.escape(f"warning: {w}") for w in summary["warnings"])
     listed = "".join(f"<li>{i}</li>" for i in items)
     return f"""<!DOCTYPE html>

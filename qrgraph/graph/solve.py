@@ -58,7 +58,8 @@ class Solution:
       known), ``observations`` (detections used), ``reprojection_rms_px`` and ``flags``;
     - ``anchor``: the landmark fixing a local frame, when no landmark pose was known;
     - ``cameras``: published against estimated calibrations when the graph estimated them
-      (``GraphSettings.selfcal``), else empty.
+      (``GraphSettings.selfcal``), else empty;
+    - ``sigma_frames`` and their pose sigmas: a sample of the trajectory's uncertainty.
     """
 
     frame_stamps_ns: npt.NDArray[np.int64]
@@ -81,6 +82,12 @@ class Solution:
     warnings: tuple[str, ...]
     timings_s: dict[str, float]
     cameras: tuple[CameraEstimate, ...] = ()
+    sigma_frames: npt.NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+    """Frames (indices) whose marginal pose sigmas were computed (:func:`sampled_frames`)."""
+    frame_position_sigma_m: F64 = field(default_factory=lambda: np.zeros(0))
+    """1-sigma position (m, largest axis) of each of ``sigma_frames``."""
+    frame_orientation_sigma_rad: F64 = field(default_factory=lambda: np.zeros(0))
+    """1-sigma orientation (rad, largest axis) of each of ``sigma_frames``."""
 
 
 _KEY_RE = re.compile(r"variable\s+(\d+)")
@@ -332,6 +339,30 @@ def _solve_robustly(
     return result, built, initial, reasons, (iterations, e0, e1), ordering
 
 
+FRAME_SIGMA_SAMPLES: Final = 8
+"""Frames spread evenly over the session whose pose marginals are computed (about 20 ms
+each at 10k frames), besides the frame farthest from any detection."""
+
+
+def sampled_frames(problem: Problem) -> npt.NDArray[np.int64]:
+    """Frames whose pose sigmas sample the trajectory's uncertainty (sorted indices).
+
+    :data:`FRAME_SIGMA_SAMPLES` frames spread evenly, and the frame that is the most frames
+    away from one with a detection (the middle of the longest stretch placed by odometry or
+    the motion prior alone), where the uncertainty peaks.
+    """
+    n = problem.n_frames
+    picks = set(np.linspace(0, n - 1, min(n, FRAME_SIGMA_SAMPLES)).astype(np.int64).tolist())
+    seen = np.unique(problem.det_frame)
+    if 0 < seen.size < n:
+        frames = np.arange(n)
+        k = np.searchsorted(seen, frames)
+        left, right = seen[np.maximum(k - 1, 0)], seen[np.minimum(k, seen.size - 1)]
+        gap = np.minimum(np.abs(frames - left), np.abs(right - frames))
+        picks.add(int(np.argmax(gap)))
+    return np.array(sorted(picks), dtype=np.int64)
+
+
 def _marginal_sigmas(  # noqa: PLR0917 - a private step of solve
     problem: Problem,
     built: Built,
@@ -339,14 +370,18 @@ def _marginal_sigmas(  # noqa: PLR0917 - a private step of solve
     ordering: Any,  # noqa: ANN401
     T_map_landmark: F64,
     warnings: list[str],
-) -> tuple[F64, F64, F64]:
-    """1-sigma position (m, largest axis in map), orientation (rad) and size (m) per landmark.
+) -> tuple[F64, F64, F64, F64, F64]:
+    """1-sigma landmark position, orientation and size; position and orientation of frames.
 
-    One elimination at the solution with ``ordering``, whose root clique holds the landmarks;
-    a singular system is eliminated again by ``gtsam.Marginals`` to name the weak variable.
+    Per landmark: position (m, largest axis in map), orientation (rad) and size (m); then per
+    frame of :func:`sampled_frames`, position (m) and orientation (rad), largest axes. One
+    elimination at the solution with ``ordering``, whose root clique holds the landmarks; a
+    singular system is eliminated again by ``gtsam.Marginals`` to name the weak variable.
     """
     M = problem.n_landmarks
     pos_sig, rot_sig, size_sig = np.full(M, np.nan), np.full(M, np.nan), np.full(M, np.nan)
+    frames = sampled_frames(problem)
+    frame_pos, frame_rot = np.full(frames.size, np.nan), np.full(frames.size, np.nan)
     try:
         marginals = built.graph.linearize(result).eliminateMultifrontal(ordering)
     except RuntimeError as err:
@@ -364,6 +399,10 @@ def _marginal_sigmas(  # noqa: PLR0917 - a private step of solve
             rot_sig[j] = math.sqrt(max(0.0, float(np.max(np.linalg.eigvalsh(cov[:3, :3])))))
             if problem.size_known(j) is None:
                 size_sig[j] = math.sqrt(max(0.0, float(marginals.marginalCovariance(S(j))[0, 0])))
+        for k, i in enumerate(frames):
+            cov = marginals.marginalCovariance(X(int(i)))  # largest axes: frame-free
+            frame_rot[k] = math.sqrt(max(0.0, float(np.max(np.linalg.eigvalsh(cov[:3, :3])))))
+            frame_pos[k] = math.sqrt(max(0.0, float(np.max(np.linalg.eigvalsh(cov[3:, 3:])))))
     except RuntimeError as err:
         if not is_singular(err):
             raise
@@ -371,7 +410,7 @@ def _marginal_sigmas(  # noqa: PLR0917 - a private step of solve
             f"marginals (sigmas) could not be computed: the system is singular near"
             f" {singular_variable(problem, err)}; add views, odometry or a prior for it"
         )
-    return pos_sig, rot_sig, size_sig
+    return pos_sig, rot_sig, size_sig, frame_pos, frame_rot
 
 
 def solve(
@@ -400,9 +439,11 @@ def solve(
     M = problem.n_landmarks
     T_map_base, T_map_landmark, size = _values_of(problem, result, initial)
     warnings = [*problem.warnings, *initial.notes, *diagnosis.warnings]
-    sigmas = (np.full(M, np.nan),) * 3
+    sigmas: tuple[F64, ...] = (np.full(M, np.nan),) * 3 + (np.zeros(0),) * 2
+    frames = np.zeros(0, dtype=np.int64)
     if settings.marginals:
         sigmas = _marginal_sigmas(problem, built, result, ordering, T_map_landmark, warnings)
+        frames = sampled_frames(problem)
     cameras: tuple[CameraEstimate, ...] = ()
     if settings.graph.selfcal is not None:
         from qrgraph.graph.selfcal import solved_cameras  # noqa: PLC0415 - imports solve
@@ -459,6 +500,9 @@ def solve(
         warnings=tuple(warnings),
         timings_s=timings,
         cameras=cameras,
+        sigma_frames=frames,
+        frame_position_sigma_m=sigmas[3],
+        frame_orientation_sigma_rad=sigmas[4],
     )
 
 

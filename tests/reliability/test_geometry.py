@@ -268,6 +268,13 @@ def test_planar_flips_of_a_far_head_on_code_do_not_reach_the_solution(
         if "two planar-pose solutions (IPPE)" in w
     )
     assert int(weak.split()[0]) == len(truth.T_map_base)
+    # and that the trajectory is held weakly: 0.19-0.22 m (1 sigma, given the map) at every
+    # noise level; the frames are up to 0.04, 0.09 and 0.85 m off (the ambiguity is not linear)
+    summary = json.loads((out / "summary.json").read_text())
+    (held,) = (w for w in summary["warnings"] if "the trajectory is held weakly" in w)
+    sigma_m = max(summary["frame_sigmas"]["position_m"])
+    assert f"{sigma_m:.3f} m" in held
+    assert sigma_m > 0.1
 
 
 def test_image_detection_counts_reach_summary_json_and_resume_from_the_cache(
@@ -282,6 +289,9 @@ def test_image_detection_counts_reach_summary_json_and_resume_from_the_cache(
     assert detection["detections"] == summary["counts"]["detections"]
     assert set(detection["quad_rejections"]) <= set(QUAD_REASONS)
     assert summary["rejected_views"] == {"counts": {}, "examples": []}
+    # the codes hold every sampled frame within a centimetre, given the map: no warning
+    assert max(summary["frame_sigmas"]["position_m"]) < 0.015
+    assert not [w for w in summary["warnings"] if "held weakly" in w]
     assert len(list((tmp_path / ".qrgraph-cache").glob("*.report.json"))) == 1
     refine(demo, tmp_path, RefineOptions(force=True))  # a second run reads the cache
     again = json.loads((tmp_path / "summary.json").read_text())
