@@ -101,6 +101,51 @@ def test_refine_intrinsics_recovers_fx_and_the_ate(fx_session: Path, tmp_path: P
     assert reference.solution.cameras == ()
 
 
+@pytest.fixture(scope="module")
+def rendered_fx_session(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """18 s of the demo, fx and fy published 2 % too large, odometry 10x quieter: the session
+    of ``scripts/calib_accuracy.py``, for the detector's own corners."""
+    out = tmp_path_factory.mktemp("fx2-rendered")
+    scenario = get_scenario("demo", duration_s=18.0, distortion_D=K3_FREE_D)
+    scenario = replace(
+        scenario,
+        odometry=scenario.odometry.quieter(10),
+        calibration_error=CalibrationError(fx_scale=1.02, fy_scale=1.02),
+    )
+    simulate(scenario, out, seed=3, force=True)
+    return out
+
+
+def test_from_the_images_a_wrong_focal_length_leaves_no_trace(
+    rendered_fx_session: Path, tmp_path: Path
+) -> None:
+    """Corners from the detector, default options: fx comes back within 0.3 %, and the run
+    from the wrong CameraInfo places the frames as well as the same run given the true one
+    (0.97-1.02 of its ATE over seeds 1-5, measured 2026-12-20). Estimating the intrinsics at
+    all costs 10-26 % against the true calibration held fixed (seed 3: 10 %): the principal
+    point's own uncertainty, 0.7 px even over 120 s (docs/accuracy.md)."""
+    session = rendered_fx_session
+    truth = load_truth(session).cameras[0].calibration
+    options = RefineOptions(map_path=session / "truth" / "landmarks.json", write_mcap=False)
+    refined = replace(options, selfcal=SelfCalSettings())
+
+    def ate_of(name: str, options: RefineOptions, *, true_calibration: bool) -> float:
+        calibrations = {"": truth} if true_calibration else None
+        inputs = SessionInputs(recording_path=session / "session.mcap", calibrations=calibrations)
+        result = refine(inputs, tmp_path / name, options)
+        if name == "wrong, refined":
+            (entry,) = result.summary["calibration"]
+            assert abs(entry["intrinsics"]["fx"]["estimated"] - truth.fx) <= 0.003 * truth.fx
+        return ate_m(session, tmp_path / name)
+
+    wrong = ate_of("wrong, refined", refined, true_calibration=False)
+    right = ate_of("true, refined", refined, true_calibration=True)
+    held = ate_of("true, held", options, true_calibration=True)
+    assert wrong <= 1.05 * right
+    assert wrong <= 1.3 * held
+    assert ate_of("wrong, held", options, true_calibration=False) > 5 * held  # it mattered
+
+
 def test_held_selfcal_path_equals_the_default_graph(fx_session: Path, tmp_path: Path) -> None:
     held = SelfCalSettings(intrinsics=False, extrinsics=False)
     default = run(fx_session, tmp_path / "default", RefineOptions())
