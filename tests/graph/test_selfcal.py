@@ -122,8 +122,8 @@ def test_from_the_images_a_wrong_focal_length_leaves_no_trace(
     """Corners from the detector, default options: fx comes back within 0.3 %, and the run
     from the wrong CameraInfo places the frames as well as the same run given the true one
     (0.97-1.02 of its ATE over seeds 1-5, measured 2026-12-20). Estimating the intrinsics at
-    all costs 10-26 % against the true calibration held fixed (seed 3: 10 %): the principal
-    point's own uncertainty, 0.7 px even over 120 s (docs/accuracy.md)."""
+    all costs 10-26 % against the true calibration held fixed (seed 3: 10 %): the uncertainty
+    of the principal point and the distortion (docs/accuracy.md)."""
     session = rendered_fx_session
     truth = load_truth(session).cameras[0].calibration
     options = RefineOptions(map_path=session / "truth" / "landmarks.json", write_mcap=False)
