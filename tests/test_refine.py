@@ -222,8 +222,8 @@ def test_outputs_are_complete_and_not_overwritten_without_force(
     assert summary["counts"]["frames"] == 297
     report = (tmp_path / "report.html").read_text()
     assert "297 frames placed" in report
-    assert "Pose uncertainty of 8 sampled frames" in report
-    assert len(summary["frame_sigmas"]["stamps_ns"]) == 8
+    assert "Pose uncertainty of 5 sampled frames" in report
+    assert len(summary["frame_sigmas"]["stamps_ns"]) == 5
     assert report_plots(report) == [
         "map",
         "residuals-over-time",

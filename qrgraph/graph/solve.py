@@ -339,8 +339,8 @@ def _solve_robustly(
     return result, built, initial, reasons, (iterations, e0, e1), ordering
 
 
-FRAME_SIGMA_SAMPLES: Final = 8
-"""Frames spread evenly over the session whose pose marginals are computed (about 20 ms
+FRAME_SIGMA_SAMPLES: Final = 5
+"""Frames spread evenly over the session whose pose marginals are computed (about 40 ms
 each at 10k frames), besides the frame farthest from any detection."""
 
 
