@@ -13,6 +13,7 @@ import pytest
 
 from qrgraph.errors import MapError, OutputError, RecordingError
 from qrgraph.geometry import quat_xyzw_to_matrix
+from qrgraph.graph.selfcal import SelfCalSettings
 from qrgraph.io.recording import open_recording
 from qrgraph.io.tum import read_tum
 from qrgraph.refine import RefineOptions, detect_session, refine
@@ -248,3 +249,24 @@ def test_outputs_are_complete_and_not_overwritten_without_force(
         refine(
             DATA / test / "session.mcap", tmp_path, RefineOptions(map_path=DATA / test / "map.json")
         )
+
+
+def test_fisheye_intrinsics_are_refined_on_a_real_session(tmp_path: Path) -> None:
+    """test_1's equidistant camera: --refine-intrinsics estimates fx, fy, cx, cy and k1..k4
+    (before 2026-12-20 it crashed reading GTSAM's Cal3Fisheye back, whose vector() holds no
+    distortion) and the positions still match TagSLAM's. The orientations differ by 0.86 deg
+    (median): cx moves 5.3 px (4.7 sigma, flagged), which turns the camera by 0.65 deg
+    against TagSLAM's solution with the published calibration."""
+    test = "test_1"
+    options = RefineOptions(map_path=DATA / test / "map.json", selfcal=SelfCalSettings())
+    result = refine(DATA / test / "session.mcap", tmp_path, options)
+    (entry,) = result.summary["calibration"]
+    intrinsics = entry["intrinsics"]
+    assert set(intrinsics) == {"fx", "fy", "cx", "cy", "k1", "k2", "k3", "k4"}
+    for row in intrinsics.values():
+        assert row["sigma"] > 0
+        assert abs(row["estimated"] - row["published"]) <= 6 * row["sigma"]
+    assert intrinsics["k2"]["estimated"] != intrinsics["k2"]["published"]
+    pos_m, angle_deg, _, _ = _compare(test, tmp_path)
+    assert pos_m <= 0.01
+    assert angle_deg <= 1.5

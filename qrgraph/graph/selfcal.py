@@ -236,10 +236,12 @@ def estimated_cameras(
         cam = problem.cameras[name]
         calibration = cam.calibration
         if settings.intrinsics:
-            at = (
-                result.atCal3DS2 if calibration_kind(calibration) == "ds2" else result.atCal3Fisheye
-            )
-            calibration = _calibration_of(calibration, np.asarray(at(C(c)).vector()))
+            if calibration_kind(calibration) == "ds2":
+                vector = np.asarray(result.atCal3DS2(C(c)).vector())  # fx fy s u0 v0 k1 k2 p1 p2
+            else:  # Cal3Fisheye's vector() stops at its K; its k1..k4 have accessors
+                cal = result.atCal3Fisheye(C(c))
+                vector = np.array([*cal.vector()[:5], cal.k1(), cal.k2(), cal.k3(), cal.k4()])
+            calibration = _calibration_of(calibration, vector)
         out[name] = replace(
             cam, calibration=calibration, T_base_cam=np.asarray(result.atPose3(E(c)).matrix())
         )
