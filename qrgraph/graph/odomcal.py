@@ -85,7 +85,7 @@ def _seen_motions(problem: Problem, T_map_base: F64) -> tuple[I64, I64, F64, F64
 
     ``(i, j, T_meas, sigmas, R_rel, t_rel)``: frame indices (N,), the measured motions
     (N, 4, 4) and their sigmas (N, 6), and the solution's relative rotations ``R_i^T R_j``
-    (N, 3, 3) and translations in frame i (N, 3). None with fewer than 10 such edges.
+    (N, 3, 3) and translations in frame i (N, 3). None with fewer than :data:`MIN_EDGES`.
     """
     seen = np.zeros(problem.n_frames, dtype=bool)
     seen[problem.det_frame] = True
@@ -105,7 +105,7 @@ def _seen_motions(problem: Problem, T_map_base: F64) -> tuple[I64, I64, F64, F64
 def estimate_odometry_calibration(problem: Problem, T_map_base: F64) -> OdometryCalibration | None:
     """Fit the odometry's systematic errors to the relative motions of ``T_map_base`` (F, 4, 4).
 
-    None when the problem has fewer than 10 odometry edges.
+    None with fewer than :data:`MIN_EDGES` odometry edges between frames that see a code.
     """
     motions = _seen_motions(problem, T_map_base)
     if motions is None:
@@ -186,7 +186,7 @@ class OdometryMisfit:
         return float(max(np.max(self.rotation), np.max(self.translation)))
 
     def to_json(self) -> dict[str, Any]:
-        """The summary's ``odometry_misfit`` entry (``rotation``/``translation``: x, y, z)."""
+        """The summary's ``odometry_misfit`` entry (each ``*_rms_sigmas`` list: x, y, z)."""
         return {
             "rotation_rms_sigmas": self.rotation.tolist(),
             "translation_rms_sigmas": self.translation.tolist(),
@@ -199,7 +199,7 @@ def odometry_misfit(problem: Problem, T_map_base: F64) -> OdometryMisfit | None:
     """The odometry's whitened residuals against ``T_map_base`` (F, 4, 4), robustly summed.
 
     Only edges between two frames that see a code count: there the codes, not the odometry,
-    place both ends. None with fewer than 10 such edges.
+    place both ends. None with fewer than :data:`MIN_EDGES` such edges.
     """
     motions = _seen_motions(problem, T_map_base)
     if motions is None:

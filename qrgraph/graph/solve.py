@@ -370,17 +370,17 @@ def _marginal_sigmas(  # noqa: PLR0917 - a private step of solve
     ordering: Any,  # noqa: ANN401
     T_map_landmark: F64,
     warnings: list[str],
+    frames: npt.NDArray[np.int64],
 ) -> tuple[F64, F64, F64, F64, F64]:
     """1-sigma landmark position, orientation and size; position and orientation of frames.
 
     Per landmark: position (m, largest axis in map), orientation (rad) and size (m); then per
-    frame of :func:`sampled_frames`, position (m) and orientation (rad), largest axes. One
+    frame of ``frames``, position (m) and orientation (rad), largest axes. One
     elimination at the solution with ``ordering``, whose root clique holds the landmarks; a
     singular system is eliminated again by ``gtsam.Marginals`` to name the weak variable.
     """
     M = problem.n_landmarks
     pos_sig, rot_sig, size_sig = np.full(M, np.nan), np.full(M, np.nan), np.full(M, np.nan)
-    frames = sampled_frames(problem)
     frame_pos, frame_rot = np.full(frames.size, np.nan), np.full(frames.size, np.nan)
     try:
         marginals = built.graph.linearize(result).eliminateMultifrontal(ordering)
@@ -442,8 +442,10 @@ def solve(
     sigmas: tuple[F64, ...] = (np.full(M, np.nan),) * 3 + (np.zeros(0),) * 2
     frames = np.zeros(0, dtype=np.int64)
     if settings.marginals:
-        sigmas = _marginal_sigmas(problem, built, result, ordering, T_map_landmark, warnings)
         frames = sampled_frames(problem)
+        sigmas = _marginal_sigmas(
+            problem, built, result, ordering, T_map_landmark, warnings, frames
+        )
     cameras: tuple[CameraEstimate, ...] = ()
     if settings.graph.selfcal is not None:
         from qrgraph.graph.selfcal import solved_cameras  # noqa: PLC0415 - imports solve
