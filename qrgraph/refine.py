@@ -668,7 +668,12 @@ def _motion_prior(options: RefineOptions, session: SessionData) -> MotionPrior |
 
 
 def _check_options(options: RefineOptions) -> None:
-    """Refuse option values the CLI's choices would have refused."""
+    """Refuse option values the CLI's choices would have refused, and impossible numbers."""
+    if options.sigma_px is not None and not (
+        math.isfinite(options.sigma_px) and options.sigma_px > 0
+    ):
+        msg = f"--sigma-px must be a positive number of pixels, found {options.sigma_px}"
+        raise GraphError(msg)
     if options.loss not in ("huber", "cauchy", "none"):
         msg = f"unknown loss {options.loss!r}; expected 'huber', 'cauchy' or 'none'"
         raise GraphError(msg)

@@ -93,3 +93,34 @@ def test_a_closed_pipe_stops_the_printout_quietly() -> None:
     assert proc.returncode == 141
     assert b"Traceback" not in proc.stderr
     assert b"BrokenPipeError" not in proc.stderr
+
+
+@pytest.mark.parametrize(
+    ("flags", "expected"),
+    [
+        (["--sigma-px", "0"], "--sigma-px must be a positive number of pixels, found 0.0"),
+        (
+            ["--estimate-time-offset", "--time-offset-range-ms", "0"],
+            "range_ms (--time-offset-range-ms) must be a positive number, found 0.0",
+        ),
+        (
+            ["--refine-extrinsics", "--focal-sigma-pct", "-1"],
+            "focal_sigma_rel (--focal-sigma-pct / 100) must be a positive number, found -0.01",
+        ),
+        (
+            ["--refine-extrinsics", "--extrinsic-sigmas", "0", "0.02"],
+            "(--extrinsic-sigmas DEG) must be a positive number, found 0.0",
+        ),
+    ],
+)
+def test_impossible_numbers_are_refused_before_any_work(
+    flags: list[str], expected: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # before 2026-12-20: a traceback from numpy (range 0), or a solve into NaN sigmas that
+    # failed only when summary.json was written (sigma 0)
+    demo = Path(__file__).parents[1] / "recordings" / "demo" / "session.mcap"
+    assert main(["refine", str(demo), "--out", str(tmp_path / "out"), *flags]) == 1
+    err = capsys.readouterr().err
+    assert expected in err
+    assert "Traceback" not in err
+    assert not (tmp_path / "out" / "summary.json").exists()

@@ -70,6 +70,29 @@ class SelfCalSettings:
     extrinsic_rotation_sigma_rad: float = math.radians(2.0)
     extrinsic_translation_sigma_m: float = 0.02
 
+    def __post_init__(self) -> None:
+        for name, flag, value in (
+            ("focal_sigma_rel", "--focal-sigma-pct / 100", self.focal_sigma_rel),
+            ("principal_sigma_px", "--principal-sigma-px", self.principal_sigma_px),
+            ("distortion_sigma", "--distortion-sigma", self.distortion_sigma),
+            (
+                "extrinsic_rotation_sigma_rad",
+                "--extrinsic-sigmas DEG",
+                self.extrinsic_rotation_sigma_rad,
+            ),
+            (
+                "extrinsic_translation_sigma_m",
+                "--extrinsic-sigmas M",
+                self.extrinsic_translation_sigma_m,
+            ),
+        ):
+            if not (math.isfinite(value) and value > 0):
+                msg = (
+                    f"self-calibration prior {name} ({flag}) must be a positive number,"
+                    f" found {value}"
+                )
+                raise GraphError(msg)
+
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class CameraEstimate:

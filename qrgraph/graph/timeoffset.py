@@ -29,6 +29,8 @@ from typing import TYPE_CHECKING, Final
 
 import numpy as np
 
+from qrgraph.errors import GraphError
+
 if TYPE_CHECKING:
     from collections.abc import Callable
 
@@ -47,6 +49,20 @@ class TimeOffsetSettings:
     grid_points: int = 9
     fit_half_width_ms: float = 50.0
     fit_points: int = 11
+
+    def __post_init__(self) -> None:
+        for name, value in (
+            ("range_ms", self.range_ms),
+            ("fit_half_width_ms", self.fit_half_width_ms),
+        ):
+            if not (math.isfinite(value) and value > 0):
+                flag = " (--time-offset-range-ms)" if name == "range_ms" else ""
+                msg = f"time offset search {name}{flag} must be a positive number, found {value}"
+                raise GraphError(msg)
+        for name, count in (("grid_points", self.grid_points), ("fit_points", self.fit_points)):
+            if count < 3:
+                msg = f"time offset search {name} must be 3 or more, found {count}"
+                raise GraphError(msg)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
