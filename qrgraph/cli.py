@@ -373,6 +373,18 @@ def _add_simulate(sub: Subparsers) -> None:
     simulate.set_defaults(handler=_cmd_simulate)
 
 
+def _positive_int(text: str) -> int:
+    """An argparse type: a whole number of 1 or more."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        msg = f"expected a whole number of 1 or more, found {text!r}"
+        raise argparse.ArgumentTypeError(msg)
+    return value
+
+
 def _add_detect(sub: Subparsers) -> None:
     detect = sub.add_parser(
         "detect",
@@ -413,7 +425,9 @@ def _add_detect(sub: Subparsers) -> None:
         help="AprilTag/ArUco dictionaries to detect too, e.g. tag36h11,aruco_4x4_50 "
         "(default none; all of them together cost a few ms per frame)",
     )
-    detect.add_argument("--workers", type=int, default=1, help="detection processes (default 1)")
+    detect.add_argument(
+        "--workers", type=_positive_int, default=1, help="detection processes (default 1)"
+    )
     detect.add_argument("--force", action="store_true", help="overwrite existing outputs")
     detect.add_argument(
         "--no-cache",

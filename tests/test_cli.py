@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
@@ -124,3 +125,25 @@ def test_impossible_numbers_are_refused_before_any_work(
     assert expected in err
     assert "Traceback" not in err
     assert not (tmp_path / "out" / "summary.json").exists()
+
+
+@pytest.mark.parametrize(
+    ("command", "flags", "expected"),
+    [
+        ("audit", ["--moved-min-m", "0"], "moved_min_m (--moved-min-m) must be a positive"),
+        ("detect", ["--workers", "0"], "--workers: expected a whole number of 1 or more"),
+    ],
+)
+def test_impossible_thresholds_and_counts_are_refused(
+    command: str,
+    flags: list[str],
+    expected: str,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    # before 2026-12-20 both ran: every label could be "moved", and 0 workers meant one
+    demo = Path(__file__).parents[1] / "recordings" / "demo" / "session.mcap"
+    with pytest.raises(SystemExit) if command == "detect" else contextlib.nullcontext():
+        assert main([command, str(demo), "--out", str(tmp_path / "out"), *flags]) == 1
+    assert expected in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

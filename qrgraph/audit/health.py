@@ -21,6 +21,7 @@ import numpy as np
 import numpy.typing as npt
 
 from qrgraph.audit.evaluate import evaluate_trajectories
+from qrgraph.errors import QrgraphError
 from qrgraph.geometry import (
     interpolate_T,
     invert_T,
@@ -76,6 +77,15 @@ class AuditSettings:
     worst_segments: int = 3
     max_bridge_s: float = 5.0
     odometry_jump_m_s: float = 3.0
+
+    def __post_init__(self) -> None:
+        flags = {"moved_min_m": "--moved-min-m", "high_residual_px": "--high-residual-px"}
+        for name in self.__dataclass_fields__:
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                flag = f" ({flags[name]})" if name in flags else ""
+                msg = f"audit threshold {name}{flag} must be a positive number, found {value}"
+                raise QrgraphError(msg)
 
 
 # --------------------------------------------------------------------------- online poses
