@@ -443,8 +443,9 @@ def audit(
     # set aside (a moved label's).
     problem = result.stated_problem or result.problem
     session, solution = result.session, result.solution
-    solve_settings = SolveSettings(
-        graph=GraphSettings(loss=refine_options.loss)  # type: ignore[arg-type]
+    solve_settings = SolveSettings(  # the leave-one-out solves need the landmarks' sigmas only
+        graph=GraphSettings(loss=refine_options.loss),  # type: ignore[arg-type]
+        frame_sigmas=False,
     )
     evidence, moved = landmark_evidence(problem, solution, solve_settings, options, landmark_map)
     health: list[LandmarkHealth] = [landmark_health(e, settings) for e in evidence]

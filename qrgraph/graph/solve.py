@@ -43,6 +43,8 @@ class SolveSettings:
     relative_error_tol: float = 1e-5
     remaining_error_tol: float = 0.0
     marginals: bool = True
+    frame_sigmas: bool = True
+    """With ``marginals``, also the pose sigmas of :func:`sampled_frames`."""
     reject_px: float = 5.0
     loose_corner_sigma_m: float | None = None
 
@@ -349,7 +351,7 @@ def sampled_frames(problem: Problem) -> npt.NDArray[np.int64]:
 
     :data:`FRAME_SIGMA_SAMPLES` frames spread evenly, and the frame that is the most frames
     away from one with a detection (the middle of the longest stretch placed by odometry or
-    the motion prior alone), where the uncertainty peaks.
+    the motion prior alone), where the uncertainty is likely large.
     """
     n = problem.n_frames
     picks = set(np.linspace(0, n - 1, min(n, FRAME_SIGMA_SAMPLES)).astype(np.int64).tolist())
@@ -442,7 +444,7 @@ def solve(
     sigmas: tuple[F64, ...] = (np.full(M, np.nan),) * 3 + (np.zeros(0),) * 2
     frames = np.zeros(0, dtype=np.int64)
     if settings.marginals:
-        frames = sampled_frames(problem)
+        frames = sampled_frames(problem) if settings.frame_sigmas else frames
         sigmas = _marginal_sigmas(
             problem, built, result, ordering, T_map_landmark, warnings, frames
         )

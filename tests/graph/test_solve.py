@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import replace
 
 import numpy as np
@@ -198,3 +199,46 @@ def test_planar_by_default_needs_2d_odometry_and_a_known_position() -> None:
     assert not make_problem(
         problem.detections, problem.cameras, odometry=tilted, priors=problem.priors, planar=None
     ).planar
+
+
+def test_frame_sigmas_sample_the_session_and_its_longest_stretch_without_codes() -> None:
+    full, truth = synthetic_session(120, seed=9)
+    # frames 60-99 see no code: odometry alone carries them, and their sigmas grow; the five
+    # evenly spread samples (0, 29, 59, 89, 119) miss the middle of that stretch
+    T = full.T_odom_base
+    assert T is not None
+    odometry = Trajectory(
+        frame_id="odom",
+        child_frame_id="base_link",
+        stamps_ns=full.frame_stamps_ns,
+        positions_xyz=T[:, :3, 3].copy(),
+        orientations_quat_xyzw=np.stack([matrix_to_quat_xyzw(R) for R in T[:, :3, :3]]),
+    )
+    kept = [d for d, f in zip(full.detections, full.det_frame, strict=True) if not 60 <= f < 100]
+    views = Counter(d.landmark_id for d in kept)
+    kept = [d for d in kept if views[d.landmark_id] >= 3]  # no landmark left seen once
+    seen = {d.landmark_id for d in kept}
+    problem = make_problem(
+        kept,
+        full.cameras,
+        odometry=odometry,
+        priors={lid: prior for lid, prior in full.priors.items() if lid in seen},
+        default_size_m=0.18,
+        camera_stamps_ns=full.frame_stamps_ns.tolist(),
+    )
+    assert problem.n_frames == full.n_frames
+    solution = solve(problem)
+    frames = solution.sigma_frames.tolist()
+    assert frames[0] == 0
+    assert frames[-1] == problem.n_frames - 1
+    assert 79 in frames or 80 in frames  # the middle of the stretch without codes
+    middle = frames.index(79 if 79 in frames else 80)
+    sigma = solution.frame_position_sigma_m
+    assert np.all(np.isfinite(sigma))
+    seeing = [k for k, f in enumerate(frames) if not 60 <= f < 100]
+    assert sigma[middle] > 1.5 * float(np.median(sigma[seeing]))
+    error = np.linalg.norm(solution.T_map_base[:, :3, 3] - truth.T_map_base[:, :3, 3], axis=1)
+    assert error[frames[middle]] < 3 * sigma[middle]
+    held = solve(problem, SolveSettings(frame_sigmas=False))
+    assert held.sigma_frames.size == 0
+    assert held.frame_position_sigma_m.size == 0
