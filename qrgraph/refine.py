@@ -802,6 +802,16 @@ def _with_frame_sigmas(problem: Any, solution: Any) -> Any:  # noqa: ANN401
     k = int(np.nanargmax(position))
     frame = int(solution.sigma_frames[k])
     degrees = math.degrees(float(solution.frame_orientation_sigma_rad[k]))
+    given_px = float(np.median([d.sigma_px for d in problem.detections]))
+    fit_px = np.asarray(solution.reprojection_rms_px, dtype=np.float64)
+    fit = float(np.nanmedian(fit_px)) if np.isfinite(fit_px).any() else math.nan
+    hint = ""
+    if fit < 0.5 * given_px:  # the corners' assumed noise is far wider than their fit
+        hint = (
+            f" The corners reproject within {fit:.2f} px (median over the landmarks) against"
+            f" the {given_px:.2f} px they are given: if that is their noise, give it with"
+            " --sigma-px, and these sigmas shrink by up to that ratio."
+        )
     note = (
         f"the trajectory is held weakly: of {position.size} frames sampled, the frame at stamp"
         f" {int(problem.frame_stamps_ns[frame])} has a 1-sigma position uncertainty of"
@@ -809,7 +819,8 @@ def _with_frame_sigmas(problem: Any, solution: Any) -> Any:  # noqa: ANN401
         f" {float(np.nanmedian(position)):.3f} m; linearized, the map's uncertainty included),"
         " so errors that large or larger are possible: the codes it and its neighbours see"
         " (far, seen head-on, or none nearby), the map and the odometry do not fix it better."
-        " Add codes nearer or seen at an angle, odometry, or known landmark positions"
+        " Add codes nearer or seen at an angle, odometry, or known landmark positions."
+        f"{hint}"
     )
     return replace(solution, warnings=(*solution.warnings, note))
 

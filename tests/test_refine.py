@@ -225,6 +225,11 @@ def test_outputs_are_complete_and_not_overwritten_without_force(
     assert "297 frames placed" in report
     assert "Pose uncertainty of 5 sampled frames" in report
     assert len(summary["frame_sigmas"]["stamps_ns"]) == 5
+    # one 0.16 m tag 3.4 m away under the 1 px recorded detections are given: held weakly,
+    # but its corners fit within 0.1 px, which the warning says (with --sigma-px 0.1, 10 mm)
+    (weak,) = (w for w in summary["warnings"] if "the trajectory is held weakly" in w)
+    assert "against the 1.00 px they are given" in weak
+    assert "--sigma-px" in weak
     assert report_plots(report) == [
         "map",
         "residuals-over-time",
