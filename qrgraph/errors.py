@@ -7,6 +7,8 @@ A missing input file raises the builtin :class:`FileNotFoundError`.
 
 from __future__ import annotations
 
+import math
+
 
 class QrgraphError(Exception):
     """Root of all errors that qrgraph reports to the user."""
@@ -38,3 +40,12 @@ class SimulationError(QrgraphError):
 
 class GraphError(QrgraphError):
     """The factor graph is under-constrained, disconnected or otherwise unsolvable."""
+
+
+def require_positive(
+    what: str, value: float, error: type[QrgraphError] = QrgraphError, *, unit: str = ""
+) -> None:
+    """Raise ``error`` unless ``value`` is a finite number above zero; ``what`` names it."""
+    if not (math.isfinite(value) and value > 0):
+        msg = f"{what} must be a positive number{unit}, found {value}"
+        raise error(msg)

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
 
-from qrgraph.errors import GraphError, MapError, OutputError, RecordingError
+from qrgraph.errors import GraphError, MapError, OutputError, RecordingError, require_positive
 from qrgraph.geometry import (
     BASE_FRAME,
     MAP_FRAME,
@@ -669,11 +669,8 @@ def _motion_prior(options: RefineOptions, session: SessionData) -> MotionPrior |
 
 def _check_options(options: RefineOptions) -> None:
     """Refuse option values the CLI's choices would have refused, and impossible numbers."""
-    if options.sigma_px is not None and not (
-        math.isfinite(options.sigma_px) and options.sigma_px > 0
-    ):
-        msg = f"--sigma-px must be a positive number of pixels, found {options.sigma_px}"
-        raise GraphError(msg)
+    if options.sigma_px is not None:
+        require_positive("--sigma-px", options.sigma_px, GraphError, unit=" of pixels")
     if options.loss not in ("huber", "cauchy", "none"):
         msg = f"unknown loss {options.loss!r}; expected 'huber', 'cauchy' or 'none'"
         raise GraphError(msg)
@@ -949,9 +946,7 @@ def _odometry_noise(options: RefineOptions) -> Any:  # noqa: ANN401
         ("rotation_floor_rad", options.odom_sigma_rad),
     ):
         if value is not None:
-            if not (math.isfinite(value) and value > 0):
-                msg = f"odometry sigma {name} must be a positive number, found {value}"
-                raise GraphError(msg)
+            require_positive(f"odometry sigma {name}", value, GraphError)
             noise = replace(noise, **{name: value})
     return noise
 

@@ -21,7 +21,7 @@ import numpy as np
 import numpy.typing as npt
 
 from qrgraph.audit.evaluate import evaluate_trajectories
-from qrgraph.errors import QrgraphError
+from qrgraph.errors import require_positive
 from qrgraph.geometry import (
     interpolate_T,
     invert_T,
@@ -81,11 +81,8 @@ class AuditSettings:
     def __post_init__(self) -> None:
         flags = {"moved_min_m": "--moved-min-m", "high_residual_px": "--high-residual-px"}
         for name in self.__dataclass_fields__:
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                flag = f" ({flags[name]})" if name in flags else ""
-                msg = f"audit threshold {name}{flag} must be a positive number, found {value}"
-                raise QrgraphError(msg)
+            flag = f" ({flags[name]})" if name in flags else ""
+            require_positive(f"audit threshold {name}{flag}", getattr(self, name))
 
 
 # --------------------------------------------------------------------------- online poses

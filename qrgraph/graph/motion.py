@@ -28,14 +28,13 @@ reported as such.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
 
-from qrgraph.errors import GraphError
+from qrgraph.errors import GraphError, require_positive
 from qrgraph.geometry import interpolate_T
 
 if TYPE_CHECKING:
@@ -72,9 +71,7 @@ class MotionPrior:
             ("angular_accel_psd_rad2_s3", self.angular_accel_psd_rad2_s3),
             ("max_gap_s", self.max_gap_s),
         ):
-            if not (math.isfinite(value) and value > 0):
-                msg = f"motion prior {name} must be a positive number, found {value}"
-                raise GraphError(msg)
+            require_positive(f"motion prior {name}", value, GraphError)
 
     def psd_diag(self) -> F64:
         """The diagonal (6,) of ``Q`` in GTSAM's Pose3 tangent order: rotation, translation."""

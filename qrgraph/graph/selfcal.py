@@ -28,7 +28,7 @@ import gtsam_unstable
 import numpy as np
 import numpy.typing as npt
 
-from qrgraph.errors import GraphError
+from qrgraph.errors import GraphError, require_positive
 from qrgraph.graph.build import P, X, _robust, gtsam_calibration, pose3
 from qrgraph.graph.camera import calibration_kind, ideal_pixels
 from qrgraph.graph.solve import is_singular, singular_variable
@@ -86,12 +86,7 @@ class SelfCalSettings:
                 self.extrinsic_translation_sigma_m,
             ),
         ):
-            if not (math.isfinite(value) and value > 0):
-                msg = (
-                    f"self-calibration prior {name} ({flag}) must be a positive number,"
-                    f" found {value}"
-                )
-                raise GraphError(msg)
+            require_positive(f"self-calibration prior {name} ({flag})", value, GraphError)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Final
 
 import numpy as np
 
-from qrgraph.errors import GraphError
+from qrgraph.errors import GraphError, require_positive
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -55,10 +55,8 @@ class TimeOffsetSettings:
             ("range_ms", self.range_ms),
             ("fit_half_width_ms", self.fit_half_width_ms),
         ):
-            if not (math.isfinite(value) and value > 0):
-                flag = " (--time-offset-range-ms)" if name == "range_ms" else ""
-                msg = f"time offset search {name}{flag} must be a positive number, found {value}"
-                raise GraphError(msg)
+            flag = " (--time-offset-range-ms)" if name == "range_ms" else ""
+            require_positive(f"time offset search {name}{flag}", value, GraphError)
         for name, count in (("grid_points", self.grid_points), ("fit_points", self.fit_points)):
             if count < 3:
                 msg = f"time offset search {name} must be 3 or more, found {count}"
