@@ -71,7 +71,7 @@ def _calibrations(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _cmd_inspect(args: argparse.Namespace) -> int:
-    from qrgraph.io.atomic import atomic_write_text  # noqa: PLC0415
+    from qrgraph.io.atomic import atomic_write_text, make_output_dir  # noqa: PLC0415
     from qrgraph.io.session import format_inspect, inspect_recording  # noqa: PLC0415
 
     report = inspect_recording(
@@ -89,7 +89,7 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
         if args.json.exists() and not args.force:
             msg = f"{args.json} exists; pass --force to overwrite it"
             raise OutputError(msg)
-        args.json.parent.mkdir(parents=True, exist_ok=True)
+        make_output_dir(args.json.parent)
         atomic_write_text(args.json, json.dumps(report.to_json(), indent=2) + "\n")
         print(f"wrote {args.json}")
     return 0

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from qrgraph.errors import OutputError, PayloadError, RecordingError
+from qrgraph.io.atomic import make_output_dir
 
 if TYPE_CHECKING:
     from collections.abc import Iterable, Mapping, Sequence
@@ -74,7 +75,7 @@ def check_outputs(out_dir: Path, names: Sequence[str], *, force: bool) -> None:
     if existing and not force:
         msg = f"{out_dir} already holds {existing}; pass --force to overwrite them"
         raise OutputError(msg)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    make_output_dir(out_dir)
 
 
 def payload_facts(detections: Iterable[Detection]) -> tuple[dict[str, PayloadFacts], list[str]]:

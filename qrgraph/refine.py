@@ -308,9 +308,17 @@ def _check_map_seen(
     """Raise :class:`MapError` when the map lists landmarks and the session sees none of them.
 
     That is the map of another site, or ids written another way than the detections read
-    them; solving on would ignore the map without a word.
+    them; solving on would ignore the map without a word. So would a map that holds nothing.
     """
-    if landmark_map is None or not landmark_map.landmarks:
+    if landmark_map is None:
+        return
+    if not landmark_map.landmarks:
+        if landmark_map.default_size_m is None and not landmark_map.ignore_ids:
+            msg = (
+                f"{map_path}: holds no landmarks, no default_size_m and no ignore_ids, so it"
+                " would change nothing; give the map of this site, or leave out --map"
+            )
+            raise MapError(msg)
         return
     listed = sorted({lm.landmark_id for lm in landmark_map.landmarks})
     if set(listed) & set(seen_ids):

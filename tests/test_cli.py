@@ -147,3 +147,33 @@ def test_impossible_thresholds_and_counts_are_refused(
         assert main([command, str(demo), "--out", str(tmp_path / "out"), *flags]) == 1
     assert expected in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    ("command", "out"),
+    [
+        ("refine", "a_file"),
+        ("baseline", "a_file/out"),
+        ("detect", "a_file/detections.jsonl"),
+        ("inspect", None),
+        ("simulate", "a_file/sim"),
+    ],
+)
+def test_an_output_folder_that_is_a_file_is_refused_before_any_work(
+    command: str, out: str | None, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # before 2026-12-20: a FileExistsError or NotADirectoryError traceback, for detect and
+    # calibrate only after the whole run
+    a_file = tmp_path / "a_file"
+    a_file.write_text("not a folder\n")
+    demo = Path(__file__).parents[1] / "recordings" / "demo" / "session.mcap"
+    args = {
+        "inspect": ["inspect", str(demo), "--json", str(a_file / "inspect.json")],
+        "simulate": ["simulate", "--duration-s", "1", "--out", str(tmp_path / str(out))],
+    }.get(command, [command, str(demo), "--out", str(tmp_path / str(out))])
+    assert main(args) == 1
+    err = capsys.readouterr().err
+    assert f"output folder {a_file}" in err
+    assert "is a file" in err
+    assert "Traceback" not in err
+    assert a_file.read_text() == "not a folder\n"

@@ -205,6 +205,16 @@ def test_a_map_none_of_whose_landmarks_is_seen_is_an_error(tmp_path: Path) -> No
     assert "the detections read [" in str(e.value)
 
 
+@pytest.mark.parametrize("document", [{}, {"frame": "map", "landmarks": []}])
+def test_a_map_that_holds_nothing_is_an_error(document: dict, tmp_path: Path) -> None:
+    # before 2026-12-20 it was accepted without a word, as if --map had been left out
+    empty = tmp_path / "empty.json"
+    empty.write_text(json.dumps(document))
+    with pytest.raises(MapError, match=r"empty.json: holds no landmarks, no default_size_m"):
+        refine(DATA / "test_16" / "session.mcap", tmp_path / "out", RefineOptions(map_path=empty))
+    assert not (tmp_path / "out" / "summary.json").exists()
+
+
 def test_outputs_are_complete_and_not_overwritten_without_force(
     tmp_path: Path, report_plots: Callable[[str], list[str]]
 ) -> None:

@@ -19,7 +19,7 @@ import numpy.typing as npt
 
 from qrgraph.detect.board import BoardSpec, BoardView, ChessboardMethod, find_board
 from qrgraph.errors import CalibrationError, OutputError
-from qrgraph.io.atomic import atomic_output, atomic_write_text
+from qrgraph.io.atomic import atomic_output, atomic_write_text, make_output_dir
 from qrgraph.io.camera_info import write_camera_info_yaml
 from qrgraph.types import CameraCalibration
 
@@ -277,6 +277,7 @@ def run_calibrate(
         raise OutputError(msg)
     if not source.exists():
         raise FileNotFoundError(source)
+    make_output_dir(out.parent)
     if source.is_dir() and not (source / "metadata.yaml").exists() and not any(
         source.glob("*.mcap")
     ):
@@ -287,7 +288,6 @@ def run_calibrate(
         images, board, model=model, fix_aspect_ratio=fix_aspect_ratio, method=method,
         frame_id=out.stem,
     )
-    out.parent.mkdir(parents=True, exist_ok=True)
     write_camera_info_yaml(out, result.calibration, out.stem)
     atomic_write_text(report_path, json.dumps(result.to_json(), indent=2) + "\n")
     _coverage_picture(picture_path, result)

@@ -1472,7 +1472,7 @@ def run_detect(
     """
     from tqdm import tqdm  # noqa: PLC0415
 
-    from qrgraph.io.atomic import atomic_write_text  # noqa: PLC0415
+    from qrgraph.io.atomic import atomic_write_text, make_output_dir  # noqa: PLC0415
     from qrgraph.io.recording import open_recording  # noqa: PLC0415
     from qrgraph.io.session import discover, require_image_sizes  # noqa: PLC0415
 
@@ -1489,6 +1489,7 @@ def run_detect(
     if not paths:
         msg = "nothing to detect in: give one recording, or image files and folders"
         raise QrgraphError(msg)
+    make_output_dir(jsonl_path.parent)
     cache_dir = jsonl_path.parent / CACHE_DIR_NAME if cache else None
     disable = None if progress is None else not progress
     if len(paths) == 1 and is_recording(paths[0]):
@@ -1528,7 +1529,6 @@ def run_detect(
                 workers=workers,
                 on_frame=lambda: bar.update(1),
             )
-    jsonl_path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(jsonl_path, run.jsonl)
     atomic_write_text(summary_path, json.dumps(run.report.to_json(), indent=2) + "\n")
     return run.report

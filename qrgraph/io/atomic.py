@@ -15,6 +15,8 @@ import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from qrgraph.errors import OutputError
+
 if TYPE_CHECKING:
     from collections.abc import Iterator
 
@@ -45,6 +47,28 @@ def atomic_output(path: Path) -> Iterator[Path]:
         raise
     if os.name == "posix":
         _fsync_path(path.parent)
+
+
+def make_output_dir(path: Path) -> None:
+    """Create the output folder ``path`` and its parents, or raise an OutputError saying why.
+
+    Called before any work, so that a ``--out`` that names a file, or a folder that cannot be
+    written, fails at once rather than after the run.
+    """
+    path = Path(path)
+    for folder in (path, *path.parents):
+        if folder.exists() and not folder.is_dir():
+            where = "" if folder == path else f" in {path}"
+            msg = f"output folder {folder}{where} is a file; give a folder path"
+            raise OutputError(msg)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        msg = f"cannot create output folder {path}: {err.strerror} ({err.filename})"
+        raise OutputError(msg) from err
+    if not os.access(path, os.W_OK | os.X_OK):
+        msg = f"cannot write in output folder {path}: permission denied"
+        raise OutputError(msg)
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:

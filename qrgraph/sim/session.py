@@ -39,7 +39,7 @@ from qrgraph.geometry import (
     invert_T,
     matrix_to_quat_xyzw,
 )
-from qrgraph.io.atomic import atomic_write_text
+from qrgraph.io.atomic import atomic_write_text, make_output_dir
 from qrgraph.io.mapfile import write_map
 from qrgraph.io.tum import write_tum
 from qrgraph.io.writer import RecordingWriter
@@ -203,7 +203,7 @@ def simulate(scenario: Scenario, out_dir: Path, *, seed: int, force: bool = Fals
     out_dir = Path(out_dir)
     _check_outputs(out_dir, force=force)
     truth_dir = out_dir / TRUTH_DIR
-    truth_dir.mkdir(parents=True, exist_ok=True)
+    make_output_dir(truth_dir)
     streams = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(8)]
     world = _build_world(scenario, streams)
     recording_path = out_dir / RECORDING_NAME
