@@ -308,17 +308,9 @@ def _check_map_seen(
     """Raise :class:`MapError` when the map lists landmarks and the session sees none of them.
 
     That is the map of another site, or ids written another way than the detections read
-    them; solving on would ignore the map without a word. So would a map that holds nothing.
+    them; solving on would ignore the map without a word.
     """
-    if landmark_map is None:
-        return
-    if not landmark_map.landmarks:
-        if landmark_map.default_size_m is None and not landmark_map.ignore_ids:
-            msg = (
-                f"{map_path}: holds no landmarks, no default_size_m and no ignore_ids, so it"
-                " would change nothing; give the map of this site, or leave out --map"
-            )
-            raise MapError(msg)
+    if landmark_map is None or not landmark_map.landmarks:
         return
     listed = sorted({lm.landmark_id for lm in landmark_map.landmarks})
     if set(listed) & set(seen_ids):
@@ -534,14 +526,16 @@ def refine(
     ``inputs`` is the recording with the CLI's topic and calibration overrides, or just its
     path. ``detection_source`` replaces the detection front end (tests feed truth corners).
     """
-    from qrgraph.io.mapfile import load_map  # noqa: PLC0415
+    from qrgraph.io.mapfile import load_map, require_content  # noqa: PLC0415
 
     options = options or RefineOptions()
     if not isinstance(inputs, SessionInputs):
         inputs = SessionInputs(recording_path=inputs)
     t = time.perf_counter()
-    check_outputs(out_dir, OUTPUTS, force=options.force)
     landmark_map = load_map(options.map_path) if options.map_path is not None else None
+    if landmark_map is not None:
+        require_content(landmark_map, options.map_path)
+    check_outputs(out_dir, OUTPUTS, force=options.force)
     recording, layout, tf = open_session(inputs)
     opened_s = time.perf_counter() - t
     detections = None if detection_source is None else list(detection_source(recording, layout))
@@ -767,7 +761,58 @@ def _solve_passes(
         problem = calibrated_problem(problem, odometry_calibration)
         solution = solve(problem, settings, _initial_of(solution))
         timings["odometry_pass_s"] = time.perf_counter() - t
+    solution = _holding_consistent_intrinsics(problem, solution, settings, timings)
     return problem, _with_conflicts(solution, conflicts), stated_problem, odometry_calibration
+
+
+def _holding_consistent_intrinsics(
+    problem: Any,  # noqa: ANN401
+    solution: Any,  # noqa: ANN401
+    settings: Any,  # noqa: ANN401
+    timings: dict[str, float],
+) -> Any:  # noqa: ANN401
+    """``solution`` solved again with the intrinsics that the session confirms held.
+
+    Estimating a parameter the published calibration already has right costs accuracy: on
+    the 18 s calibration session (fx, fy published 2 % too large, the rest right) the
+    principal point and distortion, free, put the ATE at 1.10-1.26 times that of the true
+    calibration held, and held at 0.97-1.12 (docs/accuracy.md). So each group of
+    :data:`~qrgraph.graph.selfcal.GROUPS` whose published values lie within the estimate's
+    1-sigma region (:func:`~qrgraph.graph.selfcal.consistent_groups`) is held at them; the
+    others are estimated again. The new solution's cameras keep the free estimate
+    (``CameraEstimate.free``) for the report.
+    """
+    from qrgraph.graph.selfcal import GROUPS, consistent_groups  # noqa: PLC0415
+    from qrgraph.graph.solve import solve  # noqa: PLC0415
+
+    selfcal = settings.graph.selfcal
+    if selfcal is None or not selfcal.intrinsics or not selfcal.hold_consistent:
+        return solution
+    held = consistent_groups(solution.cameras)
+    if not held:
+        return solution
+    t = time.perf_counter()
+    holding = replace(settings, graph=replace(settings.graph, selfcal=replace(selfcal, held=held)))
+    free = {e.camera: e for e in solution.cameras}
+    solution = solve(problem, holding, _initial_of(solution))
+    cameras = tuple(replace(e, free=free[e.camera]) for e in solution.cameras)
+    notes = []
+    for e in cameras:
+        if e.held:
+            rest = [g for g in GROUPS if g not in e.held]
+            notes.append(
+                f"camera {e.camera!r}: the published {_and(e.held)}"
+                f" {'lie' if len(e.held) > 1 else 'lies'} within 1 sigma of the session's"
+                f" estimate; {'they are' if len(e.held) > 1 else 'it is'} held at the published"
+                " values"
+                + (f"; the {_and(rest)} estimated" if rest else "")
+            )
+    timings["intrinsics_pass_s"] = time.perf_counter() - t
+    return replace(solution, cameras=cameras, warnings=(*solution.warnings, *notes))
+
+
+def _and(names: Sequence[str]) -> str:
+    return ", ".join(names[:-1]) + f" and {names[-1]}" if len(names) > 1 else names[0]
 
 
 def _with_weak_frames(problem: Any, solution: Any) -> Any:  # noqa: ANN401

@@ -269,19 +269,24 @@ def test_outputs_are_complete_and_not_overwritten_without_force(
 def test_fisheye_intrinsics_are_refined_on_a_real_session(tmp_path: Path) -> None:
     """test_1's equidistant camera: --refine-intrinsics estimates fx, fy, cx, cy and k1..k4
     (before 2026-12-20 it crashed reading GTSAM's Cal3Fisheye back, whose vector() holds no
-    distortion) and the positions still match TagSLAM's. The orientations differ by 0.86 deg
-    (median): cx moves 5.3 px (4.7 sigma, flagged), which turns the camera by 0.65 deg
-    against TagSLAM's solution with the published calibration."""
+    distortion), then holds the focal length, which the estimate confirms, and the positions
+    still match TagSLAM's (7.4 mm median; 8.5 mm with everything free). cx moves 5.5 px
+    (5.1 sigma, flagged), so the orientations differ from TagSLAM's, solved with the
+    published calibration, by 0.81 deg (median; 0.86 deg with everything free)."""
     test = "test_1"
     options = RefineOptions(map_path=DATA / test / "map.json", selfcal=SelfCalSettings())
     result = refine(DATA / test / "session.mcap", tmp_path, options)
     (entry,) = result.summary["calibration"]
     intrinsics = entry["intrinsics"]
     assert set(intrinsics) == {"fx", "fy", "cx", "cy", "k1", "k2", "k3", "k4"}
+    assert {name for name, row in intrinsics.items() if row["held"]} == {"fx", "fy"}
     for row in intrinsics.values():
         assert row["sigma"] > 0
         assert abs(row["estimated"] - row["published"]) <= 6 * row["sigma"]
+    assert [f.split(" off")[0] for f in entry["flags"]] == ["published cx"]
     assert intrinsics["k2"]["estimated"] != intrinsics["k2"]["published"]
+    warning = "'cam0': the published focal length lies within 1 sigma"
+    assert any(warning in w for w in result.summary["warnings"])
     pos_m, angle_deg, _, _ = _compare(test, tmp_path)
     assert pos_m <= 0.01
     assert angle_deg <= 1.5

@@ -406,7 +406,7 @@ def audit(
     from qrgraph.graph.build import GraphSettings  # noqa: PLC0415
     from qrgraph.graph.solve import SolveSettings  # noqa: PLC0415
     from qrgraph.io.atomic import atomic_write_text  # noqa: PLC0415
-    from qrgraph.io.mapfile import load_map  # noqa: PLC0415
+    from qrgraph.io.mapfile import load_map, require_content  # noqa: PLC0415
     from qrgraph.io.timing import check_timing  # noqa: PLC0415
     from qrgraph.refine import (  # noqa: PLC0415
         OUTPUTS,
@@ -422,6 +422,9 @@ def audit(
     settings = options.settings
     if not isinstance(inputs, SessionInputs):
         inputs = SessionInputs(recording_path=inputs)
+    landmark_map = load_map(refine_options.map_path) if refine_options.map_path else None
+    if landmark_map is not None:
+        require_content(landmark_map, refine_options.map_path)
     check_outputs(
         out_dir, tuple(dict.fromkeys((*AUDIT_OUTPUTS, *OUTPUTS))), force=refine_options.force
     )
@@ -429,7 +432,6 @@ def audit(
     refine_options = replace(refine_options, write_report=False)
     recording, layout, tf = open_session(inputs)
     detections = None if detection_source is None else list(detection_source(recording, layout))
-    landmark_map = load_map(refine_options.map_path) if refine_options.map_path else None
     result = refine_opened(
         recording,
         layout,

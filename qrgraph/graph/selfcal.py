@@ -34,6 +34,8 @@ from qrgraph.graph.camera import calibration_kind, ideal_pixels
 from qrgraph.graph.solve import is_singular, singular_variable
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
+
     from qrgraph.graph.build import Built, GraphSettings
     from qrgraph.graph.observations import Problem
     from qrgraph.types import CameraCalibration, Detection
@@ -46,6 +48,12 @@ FLAG_SIGMAS: Final = 3.0
 """A published value further than this many sigmas from the estimate is flagged."""
 PARAMETERS: Final = ("fx", "fy", "skew", "cx", "cy")
 """Names of the first five entries of a GTSAM calibration vector; distortion follows."""
+HOLD_CHI2: Final = {2: 2.296, 4: 4.719}
+"""Chi-square quantiles, by degrees of freedom, of 1 sigma's two-sided probability 0.6827:
+a group of intrinsics whose published values lie within the estimate's 1-sigma region."""
+GROUPS: Final = {"focal length": (0, 1), "principal point": (3, 4), "distortion": (5, 6, 7, 8)}
+"""Intrinsics that change together (a refocus, a bumped sensor, another lens), as indexes
+into a GTSAM calibration vector: held or estimated as one."""
 
 
 def C(c: int) -> int:
@@ -60,7 +68,13 @@ def E(c: int) -> int:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class SelfCalSettings:
-    """What to estimate, and the prior sigmas on the published values."""
+    """What to estimate, and the prior sigmas on the published values.
+
+    ``hold_consistent``: refine, after estimating every intrinsic, holds at the published
+    values each group of :data:`GROUPS` that the estimate confirms
+    (:func:`consistent_groups`) and solves once more; ``held`` lists those (camera, group)
+    pairs.
+    """
 
     intrinsics: bool = True
     extrinsics: bool = False
@@ -69,6 +83,8 @@ class SelfCalSettings:
     distortion_sigma: float = 0.1
     extrinsic_rotation_sigma_rad: float = math.radians(2.0)
     extrinsic_translation_sigma_m: float = 0.02
+    hold_consistent: bool = True
+    held: frozenset[tuple[str, str]] = frozenset()
 
     def __post_init__(self) -> None:
         for name, flag, value in (
@@ -108,6 +124,12 @@ class CameraEstimate:
     T_base_cam_published: F64
     T_base_cam_estimated: F64
     extrinsic_sigmas: F64 | None
+    intrinsic_covariance: F64 | None = None
+    """The marginal covariance (9, 9) whose diagonal ``intrinsic_sigmas`` is."""
+    held: tuple[str, ...] = ()
+    """Groups of :data:`GROUPS` held at the published values in this solve."""
+    free: CameraEstimate | None = None
+    """The estimate with every intrinsic free, that the held groups were tested on."""
 
 
 def camera_names(problem: Problem) -> list[str]:
@@ -143,11 +165,44 @@ _FIXED_CAL: Final = {
 _PRIORS: Final = {"ds2": gtsam.PriorFactorCal3DS2, "fisheye": gtsam.PriorFactorCal3Fisheye}
 
 
-def _calibration_sigmas(calibration: CameraCalibration, settings: SelfCalSettings) -> F64:
+def _calibration_sigmas(
+    calibration: CameraCalibration, settings: SelfCalSettings, camera: str
+) -> F64:
     rel = settings.focal_sigma_rel
     pp = settings.principal_sigma_px
     head = [rel * calibration.fx, rel * calibration.fy, _HELD, pp, pp]
-    return np.array([*head, *([settings.distortion_sigma] * 4)])
+    sigmas = np.array([*head, *([settings.distortion_sigma] * 4)])
+    for group, index in GROUPS.items():
+        if (camera, group) in settings.held:
+            sigmas[list(index)] = _HELD
+    return sigmas
+
+
+def consistent_groups(estimates: Sequence[CameraEstimate]) -> frozenset[tuple[str, str]]:
+    """The (camera, group) pairs of :data:`GROUPS` whose published values the session confirms.
+
+    A group qualifies when its published values lie within the 1-sigma region of the
+    estimate: their Mahalanobis distance under the group's marginal covariance within
+    :data:`HOLD_CHI2`, so that holding them costs no more than the estimate's own noise. A
+    3-sigma test held a principal point 8 px off (1.6 and 2.2 sigma) and doubled the
+    estimate's ATE excess over the true calibration's (tests/graph/test_selfcal.py). Cameras
+    without a covariance (the marginals failed) hold nothing.
+    """
+    out = set()
+    for estimate in estimates:
+        covariance = estimate.intrinsic_covariance
+        if not estimate.intrinsics_refined or covariance is None:
+            continue
+        off = _vector(estimate.published) - _vector(estimate.estimated)
+        for group, index in GROUPS.items():
+            block = covariance[np.ix_(index, index)]
+            try:
+                distance = float(off[list(index)] @ np.linalg.solve(block, off[list(index)]))
+            except np.linalg.LinAlgError:
+                continue
+            if distance <= HOLD_CHI2[len(index)]:
+                out.add((estimate.camera, group))
+    return frozenset(out)
 
 
 def _add_camera_variables(
@@ -170,7 +225,7 @@ def _add_camera_variables(
             kind = calibration_kind(cam.calibration)
             cal = gtsam_calibration(cam.calibration)
             values.insert(C(c), cal)
-            sigmas = _calibration_sigmas(cam.calibration, selfcal)
+            sigmas = _calibration_sigmas(cam.calibration, selfcal, name)
             graph.add(_PRIORS[kind](C(c), cal, gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
 
 
@@ -290,10 +345,11 @@ def solved_cameras(
             )
     out = []
     for c, name in enumerate(camera_names(problem)):
-        intrinsic = extrinsic = None
+        intrinsic = extrinsic = covariance = None
         if marginals is not None:
             if settings.intrinsics:
-                intrinsic = np.sqrt(np.clip(np.diag(marginals.marginalCovariance(C(c))), 0, None))
+                covariance = np.asarray(marginals.marginalCovariance(C(c)))
+                intrinsic = np.sqrt(np.clip(np.diag(covariance), 0, None))
             if settings.extrinsics:
                 extrinsic = np.sqrt(np.clip(np.diag(marginals.marginalCovariance(E(c))), 0, None))
         out.append(
@@ -307,6 +363,8 @@ def solved_cameras(
                 T_base_cam_published=problem.cameras[name].T_base_cam,
                 T_base_cam_estimated=cameras[name].T_base_cam,
                 extrinsic_sigmas=extrinsic,
+                intrinsic_covariance=covariance,
+                held=tuple(g for g in GROUPS if (name, g) in settings.held),
             )
         )
     return tuple(out)
@@ -329,13 +387,22 @@ def calibration_document(estimate: CameraEstimate) -> dict[str, Any]:
     """The ``calibration`` entry of summary.json and audit.json for one camera.
 
     ``intrinsics`` lists, per parameter, the published and estimated values, the 1-sigma
-    marginal and ``off_sigmas`` = |published - estimated| / sigma; ``flags`` names the
-    parameters whose published value is off by more than :data:`FLAG_SIGMAS` sigmas.
+    marginal, ``off_sigmas`` = |published - estimated| / sigma and ``held``; ``flags`` names
+    the parameters whose published value is off by more than :data:`FLAG_SIGMAS` sigmas. A
+    held parameter's estimate and sigma are those of the solve with every intrinsic free
+    (``estimate.free``), which found it consistent; the solution uses the published value.
     """
     names = (*PARAMETERS, *_distortion_names(estimate.published))
     published, estimated = _vector(estimate.published), _vector(estimate.estimated)
     sigmas = estimate.intrinsic_sigmas
-    rows: dict[str, dict[str, float | None]] = {}
+    held = {n for g in estimate.held for n in GROUPS[g]}
+    if estimate.free is not None and held:
+        free = _vector(estimate.free.estimated)
+        estimated[list(held)] = free[list(held)]
+        if sigmas is not None and estimate.free.intrinsic_sigmas is not None:
+            sigmas = sigmas.copy()
+            sigmas[list(held)] = estimate.free.intrinsic_sigmas[list(held)]
+    rows: dict[str, dict[str, float | bool | None]] = {}
     flags: list[str] = []
     for n, name in enumerate(names):
         if name == "skew":
@@ -351,6 +418,7 @@ def calibration_document(estimate: CameraEstimate) -> dict[str, Any]:
             "estimated": float(estimated[n]),
             "sigma": sigma,
             "off_sigmas": off,
+            "held": n in held,
         }
     entry: dict[str, Any] = {
         "camera": estimate.camera,

@@ -102,6 +102,23 @@ def load_map(path: Path) -> LandmarkMap:
     return _parse_document(document, str(path))
 
 
+def require_content(landmark_map: LandmarkMap, path: Path | None) -> None:
+    """Raise :class:`~qrgraph.errors.MapError` when a ``--map`` would change nothing.
+
+    ``{}`` is a valid document (an empty map), but given as a run's map it is a mistake, such
+    as the wrong file, that the run would otherwise ignore without a word.
+    """
+    if landmark_map.landmarks or landmark_map.default_size_m is not None:
+        return
+    if landmark_map.ignore_ids:
+        return
+    msg = (
+        f"{path}: holds no landmarks, no default_size_m and no ignore_ids, so it would change"
+        " nothing; give the map of this site, or leave out --map"
+    )
+    raise MapError(msg)
+
+
 def write_map(path: Path, landmark_map: LandmarkMap) -> None:
     """Write ``landmark_map`` to ``path`` as JSON, atomically; unknown (None) fields are omitted.
 

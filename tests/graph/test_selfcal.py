@@ -119,11 +119,11 @@ def rendered_fx_session(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_from_the_images_a_wrong_focal_length_leaves_no_trace(
     rendered_fx_session: Path, tmp_path: Path
 ) -> None:
-    """Corners from the detector, default options: fx comes back within 0.3 %, and the run
-    from the wrong CameraInfo places the frames as well as the same run given the true one
-    (0.97-1.02 of its ATE over seeds 1-5, measured 2026-12-20). Estimating the intrinsics at
-    all costs 10-26 % against the true calibration held fixed (seed 3: 10 %): the uncertainty
-    of the principal point and the distortion (docs/accuracy.md)."""
+    """Corners from the detector, default options: fx comes back within 0.3 %, and the ATE
+    within 20 % of the true calibration held fixed (0.97-1.12 over seeds 1-5, measured
+    2026-12-20; seed 3: 0.99). That needs the principal point and the distortion, which the
+    session finds consistent with the published values, held at them: estimated as well,
+    they cost 10-26 % (docs/accuracy.md). Given the true CameraInfo, everything is held."""
     session = rendered_fx_session
     truth = load_truth(session).cameras[0].calibration
     options = RefineOptions(map_path=session / "truth" / "landmarks.json", write_mcap=False)
@@ -133,17 +133,53 @@ def test_from_the_images_a_wrong_focal_length_leaves_no_trace(
         calibrations = {"": truth} if true_calibration else None
         inputs = SessionInputs(recording_path=session / "session.mcap", calibrations=calibrations)
         result = refine(inputs, tmp_path / name, options)
-        if name == "wrong, refined":
+        if result.solution.cameras:
             (entry,) = result.summary["calibration"]
+            held = {n for n, row in entry["intrinsics"].items() if row["held"]}
+            fx_held = "fx" in held
+            assert fx_held == true_calibration
+            assert held >= {"cx", "cy", "k1", "k2", "p1", "p2"}
             assert abs(entry["intrinsics"]["fx"]["estimated"] - truth.fx) <= 0.003 * truth.fx
         return ate_m(session, tmp_path / name)
 
     wrong = ate_of("wrong, refined", refined, true_calibration=False)
     right = ate_of("true, refined", refined, true_calibration=True)
     held = ate_of("true, held", options, true_calibration=True)
-    assert wrong <= 1.05 * right
-    assert wrong <= 1.3 * held
+    assert wrong <= 1.2 * held
+    assert right == pytest.approx(held, rel=0.02)
     assert ate_of("wrong, held", options, true_calibration=False) > 5 * held  # it mattered
+
+
+def test_what_the_session_contradicts_is_estimated_and_the_rest_held(
+    tmp_path_factory: pytest.TempPathFactory, tmp_path: Path
+) -> None:
+    """A principal point published 8 px and -6 px off, 1.6 and 2.2 sigma by itself (2.6 px
+    and 2.3 px with the 0.5 px corner noise of this 15 s session): it is estimated, while the
+    focal length and the distortion, published right, are held (one more solve). Against
+    everything free the ATE goes from 8.7 to 7.0 mm (true calibration 6.1 mm; with a 3-sigma
+    test the principal point was held too, 14.8 mm; measured 2026-12-20)."""
+    out = tmp_path_factory.mktemp("pp")
+    scenario = get_scenario("demo", duration_s=15.0, distortion_D=K3_FREE_D)
+    error = CalibrationError(cx_px=8.0, cy_px=-6.0)
+    simulate(replace(scenario, calibration_error=error), out, seed=3, force=True)
+    truth = load_truth(out).cameras[0].calibration
+    result = run(out, tmp_path / "held", RefineOptions(selfcal=SelfCalSettings()))
+    (entry,) = result.summary["calibration"]
+    rows = entry["intrinsics"]
+    assert {n for n, row in rows.items() if row["held"]} == {"fx", "fy", "k1", "k2", "p1", "p2"}
+    for name, true in (("cx", truth.cx), ("cy", truth.cy)):
+        assert abs(rows[name]["estimated"] - true) <= 3 * rows[name]["sigma"]
+    (estimate,) = result.solution.cameras
+    assert estimate.held == ("focal length", "distortion")
+    assert estimate.free is not None
+    assert estimate.estimated.fx == pytest.approx(estimate.published.fx, abs=1e-3)
+    assert "intrinsics_pass_s" in result.summary["timings_s"]
+    free = run(
+        out, tmp_path / "free", RefineOptions(selfcal=SelfCalSettings(hold_consistent=False))
+    )
+    assert free.solution.cameras[0].held == ()
+    assert "intrinsics_pass_s" not in free.summary["timings_s"]
+    assert ate_m(out, tmp_path / "held") <= 1.05 * ate_m(out, tmp_path / "free")
 
 
 def test_held_selfcal_path_equals_the_default_graph(fx_session: Path, tmp_path: Path) -> None:
