@@ -18,7 +18,7 @@ import numpy as np
 import numpy.typing as npt
 
 from qrgraph.detect.board import BoardSpec, BoardView, ChessboardMethod, find_board
-from qrgraph.errors import CalibrationError, OutputError
+from qrgraph.errors import CalibrationError, OutputError, RecordingError
 from qrgraph.io.atomic import atomic_output, atomic_write_text, make_output_dir
 from qrgraph.io.camera_info import write_camera_info_yaml
 from qrgraph.types import CameraCalibration
@@ -127,7 +127,7 @@ def _reprojection_sq(
 
 
 def calibrate_views(
-    images: Iterable[tuple[str, npt.NDArray[np.uint8]]],
+    images: Iterable[tuple[str, npt.NDArray[np.uint8] | str]],
     board: BoardSpec,
     *,
     model: str = "plumb_bob",
@@ -135,7 +135,10 @@ def calibrate_views(
     method: ChessboardMethod = "classic",
     frame_id: str = "camera",
 ) -> CalibrationResult:
-    """Calibrate from named grey images of ``board`` (``method``: see ``find_board``)."""
+    """Calibrate from named grey images of ``board`` (``method``: see ``find_board``).
+
+    An image given as a string (why it could not be read) is rejected with that reason.
+    """
     if model not in ("plumb_bob", "rational_polynomial", "equidistant"):
         msg = f"model {model!r} is not plumb_bob, rational_polynomial or equidistant"
         raise CalibrationError(msg)
@@ -144,6 +147,9 @@ def calibrate_views(
     rejected: list[tuple[str, str]] = []
     size: tuple[int, int] | None = None
     for name, gray in images:
+        if isinstance(gray, str):
+            rejected.append((name, gray))
+            continue
         this_size = (int(gray.shape[1]), int(gray.shape[0]))
         size = size or this_size
         if this_size != size:
@@ -187,8 +193,8 @@ def calibrate_views(
     )
 
 
-def images_in_folder(folder: Path) -> Iterator[tuple[str, npt.NDArray[np.uint8]]]:
-    """Grey images of a folder, by file name; unreadable files raise CalibrationError."""
+def images_in_folder(folder: Path) -> Iterator[tuple[str, npt.NDArray[np.uint8] | str]]:
+    """Grey images of a folder, by file name; for a file OpenCV cannot read, the reason."""
     paths = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
     if not paths:
         msg = f"{folder}: no images ({', '.join(IMAGE_SUFFIXES)})"
@@ -196,15 +202,18 @@ def images_in_folder(folder: Path) -> Iterator[tuple[str, npt.NDArray[np.uint8]]
     for path in paths:
         gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
         if gray is None:
-            msg = f"{path}: OpenCV cannot read this image"
-            raise CalibrationError(msg)
+            yield path.name, "OpenCV cannot read this image (corrupt, or not an image)"
+            continue
         yield path.name, np.asarray(gray, np.uint8)
 
 
 def images_in_recording(
     path: Path, image_topic: str | None, *, max_frames: int = 2000
-) -> Iterator[tuple[str, npt.NDArray[np.uint8]]]:
-    """Grey images of one camera topic of a recording, named by stamp (ns)."""
+) -> Iterator[tuple[str, npt.NDArray[np.uint8] | str]]:
+    """Grey images of one camera topic of a recording, named by stamp (ns).
+
+    For a message that cannot be decoded, the reason instead of the image.
+    """
     from qrgraph.io.recording import open_recording  # noqa: PLC0415
     from qrgraph.io.ros import decode_image  # noqa: PLC0415
     from qrgraph.io.session import discover  # noqa: PLC0415
@@ -219,9 +228,12 @@ def images_in_recording(
     step = max(1, info.message_count // max_frames)
     for index, message in enumerate(recording.messages([topics[0]])):
         if index % step == 0:
-            yield str(message.log_time_ns), decode_image(
-                message.message, message.msg_type, message.topic
-            )
+            try:
+                gray = decode_image(message.message, message.msg_type, message.topic)
+            except RecordingError as err:
+                yield str(message.log_time_ns), str(err)
+                continue
+            yield str(message.log_time_ns), gray
 
 
 def _coverage_picture(path: Path, result: CalibrationResult) -> None:

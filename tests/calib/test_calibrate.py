@@ -69,9 +69,12 @@ def test_views_without_a_board_are_rejected_with_reasons(tmp_path: Path) -> None
         shutil.copy(CHESSBOARD / name, tmp_path / name)
     cv2.imwrite(str(tmp_path / "blank.png"), np.full((480, 640), 128, np.uint8))
     cv2.imwrite(str(tmp_path / "small.png"), np.full((240, 320), 128, np.uint8))
+    # no image at all: before 2026-12-20 it stopped the calibration with an error
+    (tmp_path / "broken.jpg").write_bytes(b"\xff\xd8 a JPEG's first two bytes, then text")
     res = calibrate_views(images_in_folder(tmp_path), parse_board(BOARD))
     assert dict(res.rejected) == {
         "blank.png": "no 9x6 chessboard found",
+        "broken.jpg": "OpenCV cannot read this image (corrupt, or not an image)",
         "small.png": "image is 320x240, others are 640x480",
     }
     assert len(res.per_view_rms_px) == 4
