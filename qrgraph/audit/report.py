@@ -314,7 +314,8 @@ def _calibration_section(document: dict[str, Any]) -> str:
     rows = "".join(
         f"<tr><td>{html.escape(entry['camera'])}</td><td>{name}</td>"
         f"<td>{_fmt(row['published'], 4)}</td><td>{_fmt(row['estimated'], 4)}</td>"
-        f"<td>{_fmt(row['sigma'], 4)}</td><td>{_fmt(row['off_sigmas'], 1)}</td></tr>"
+        f"<td>{_fmt(row['sigma'], 4)}</td><td>{_fmt(row['off_sigmas'], 1)}</td>"
+        f"<td>{'published' if row['held'] else 'estimate'}</td></tr>"
         for entry in document.get("calibration", [])
         for name, row in entry["intrinsics"].items()
     )
@@ -327,7 +328,8 @@ def _calibration_section(document: dict[str, Any]) -> str:
         return ""
     table = (
         '<table id="calibration"><tr><th>camera</th><th>parameter</th><th>published</th>'
-        f"<th>estimated</th><th>sigma</th><th>off (sigma)</th></tr>{rows}</table>"
+        f"<th>estimated</th><th>sigma</th><th>off (sigma)</th><th>solution uses</th></tr>"
+        f"{rows}</table>"
     )
     return f'<h2>Calibration</h2>{table if rows else ""}<ul id="time-offset">{offsets}</ul>'
 

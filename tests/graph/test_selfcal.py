@@ -280,4 +280,7 @@ def test_audit_reports_the_calibration_change(fx_session: Path, tmp_path: Path) 
     html = (tmp_path / "report.html").read_text()
     assert 'id="calibration"' in html
     assert f"{entry['intrinsics']['fx']['estimated']:.4f}" in html
+    held = [name for name, row in entry["intrinsics"].items() if row["held"]]
+    assert "<th>solution uses</th>" in html
+    assert html.count("<td>published</td>") == len(held)
     assert result.document["time_offset"] == []
