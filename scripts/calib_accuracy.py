@@ -12,13 +12,14 @@ published-CameraInfo error or image delay, then runs
 ``qrgraph refine --refine-intrinsics --estimate-time-offset --map truth/landmarks.json``
 (the real detector, unless ``--truth-corners`` feeds the truth corners plus 0.5 px noise)
 and prints a markdown table of true and estimated fx, cx, cy, k1 and offset with 1-sigma,
-the ATE without the estimation, on time (the intrinsics estimated, the images re-stamped by
-the true delay) and with the estimation, and the seconds taken.
+the ATE without the estimation, on time (the intrinsics estimated, the same images and
+odometry rendered without the delay) and with the estimation, and the seconds taken.
 
 ``--ratios`` runs the issue's two ATE checks on the real detector, seed by seed (``--seeds``,
 ``--duration``): fx and fy published 2 % too large, self-calibrated against the true
-calibration; images 30 ms late, the offset estimated against the images re-stamped by the
-true delay. It prints the errors and the ATE ratios (the checks ask for at most 1.2).
+calibration; images 30 ms late, the offset estimated against the same session rendered
+without the delay (the simulator draws the same images and odometry). It prints the errors
+and the ATE ratios (the checks ask for at most 1.2).
 
 ``--speed`` times build and LM on the synthetic sessions of ``bench.py solve`` (2-3 codes
 per frame, odometry) with the default corner factors, with the self-calibration factors
@@ -40,7 +41,7 @@ from qrgraph.graph.selfcal import SelfCalSettings
 from qrgraph.graph.timeoffset import TimeOffsetSettings
 from qrgraph.io.tum import read_tum
 from qrgraph.pipeline import SessionInputs
-from qrgraph.refine import RefineOptions, detect_session, refine
+from qrgraph.refine import RefineOptions, refine
 from qrgraph.sim.scenarios import CalibrationError, Scenario, get_scenario
 from qrgraph.sim.session import simulate
 from qrgraph.sim.truth import load_truth
@@ -78,24 +79,18 @@ def _run(
     options: RefineOptions,
     *,
     truth_corners: bool = False,
-    shift_ns: int = 0,
     true_calibration: bool = False,
 ) -> dict:
-    """Refine ``session``; ``shift_ns`` re-stamps the detections (the on-time reference).
+    """Refine ``session``.
 
     ``true_calibration`` detects and solves with the simulator's calibration instead of the
     published CameraInfo.
     """
     source = None
-    if truth_corners or shift_ns:
+    if truth_corners:
 
-        def source(recording, layout):  # noqa: ANN001, ANN202
-            dets = (
-                load_truth(session).detections(sigma_px=0.5, seed=0)
-                if truth_corners
-                else detect_session(recording, layout, out)[0]
-            )
-            return [replace(d, stamp_ns=d.stamp_ns - shift_ns) for d in dets]
+        def source(recording, layout):  # noqa: ANN001, ANN202, ARG001
+            return load_truth(session).detections(sigma_px=0.5, seed=0)
 
     calibrations = {"": load_truth(session).cameras[0].calibration} if true_calibration else None
     started = time.perf_counter()
@@ -156,17 +151,18 @@ def _ratios(seeds: list[int], duration_s: float) -> None:
         for seed in seeds:
             scenario = calibration_scenario(duration_s=duration_s)
             fx_session, late_session = Path(tmp) / f"fx{seed}", Path(tmp) / f"late{seed}"
+            on_time_session = Path(tmp) / f"on_time{seed}"
             error = CalibrationError(fx_scale=1.02, fy_scale=1.02)
             simulate(replace(scenario, calibration_error=error), fx_session, seed=seed)
             simulate(replace(scenario, image_delay_ns=delay_ns), late_session, seed=seed)
+            # the same images and odometry, stamped on time: "the run without the offset"
+            simulate(scenario, on_time_session, seed=seed)
             true_fx = load_truth(fx_session).cameras[0].calibration.fx
             true = _run(fx_session, fx_session / "true", RefineOptions(), true_calibration=True)
             self_cal = RefineOptions(selfcal=SelfCalSettings())
             est = _run(fx_session, fx_session / "est", self_cal)
             fx = est["summary"]["calibration"][0]["intrinsics"]["fx"]
-            on_time = _run(
-                late_session, late_session / "on_time", RefineOptions(), shift_ns=delay_ns
-            )
+            on_time = _run(on_time_session, on_time_session / "out", RefineOptions())
             offset_options = RefineOptions(time_offset=TimeOffsetSettings())
             late = _run(late_session, late_session / "est", offset_options)
             (offset,) = late["summary"]["time_offset"]
@@ -203,7 +199,7 @@ def main() -> None:
             _speed(frames)
         return
     estimate = RefineOptions(selfcal=SelfCalSettings(), time_offset=TimeOffsetSettings())
-    held = replace(estimate, time_offset=None)  # the images re-stamped by the true delay
+    no_offset = replace(estimate, time_offset=None)
     print(
         "| session | fx true / est (px) | cx | cy | k1 | offset true / est (ms) |"
         " ATE plain / on time / estimated (mm) | refine s plain / estimated |"
@@ -218,12 +214,16 @@ def main() -> None:
                 image_delay_ns=delay_ns,
             )
             simulate(scenario, session, seed=args.seed)
+            on_time_session = session
+            if delay_ns:  # the same images and odometry, stamped on time
+                on_time_session = Path(tmp) / f"s{n}-on-time"
+                simulate(replace(scenario, image_delay_ns=0), on_time_session, seed=args.seed)
             truth = load_truth(session).cameras[0].calibration
             corners = args.truth_corners
             plain = _run(session, session / "plain", RefineOptions(), truth_corners=corners)
             est = _run(session, session / "est", estimate, truth_corners=corners)
             on_time = _run(
-                session, session / "on_time", held, truth_corners=corners, shift_ns=delay_ns
+                on_time_session, on_time_session / "on_time", no_offset, truth_corners=corners
             )
             (cal,) = est["summary"]["calibration"]
             (offset,) = est["summary"]["time_offset"]

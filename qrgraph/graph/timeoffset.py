@@ -6,7 +6,9 @@ camera's detections (``stamp - offset``), re-interpolates odometry at those time
 graph and returns its total error; :func:`search_offset` evaluates that cost on a coarse
 grid, then at evenly spaced offsets around the grid's best, and fits a parabola to those: its
 vertex is the offset and its curvature the sigma (the cost is a negative log-likelihood,
-``sigma^2 = 1 / cost''``).
+``sigma^2 = 1 / cost''``). A second parabola over +-3 of those sigmas around the vertex
+follows the minimum where the cost is not a parabola that far out (steeper on the late side
+of a long session's minimum, which put one wide fit's vertex 1.4-2.7 ms early).
 
 The fit, not a local minimizer, because the cost is ripply at the odometry's period, most
 likely as odometry is interpolated linearly between its messages: as the trial offset moves
@@ -35,29 +37,40 @@ if TYPE_CHECKING:
     from collections.abc import Callable
 
 NS_PER_MS: Final = 1_000_000
+REFITS: Final = 3
+"""Most second-stage fits; another follows only while the vertex lands on its window's edge."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class TimeOffsetSettings:
-    """The search: a grid over ``range_ms`` either side of zero, then a parabola.
+    """The search: a grid over ``range_ms`` either side of zero, then two parabolas.
 
-    The parabola is fitted to ``fit_points`` offsets (and the grid's) within
-    ``fit_half_width_ms`` of the grid's best, clipped to the range.
+    The first parabola is fitted to ``fit_points`` offsets (and the grid's) within
+    ``fit_half_width_ms`` of the grid's best, clipped to the range. The second is fitted to
+    ``refit_points`` more within ``refit_sigmas`` of the first one's sigma around its vertex
+    (and the samples already there), when that window is the narrower.
     """
 
     range_ms: float = 100.0
     grid_points: int = 9
     fit_half_width_ms: float = 50.0
     fit_points: int = 11
+    refit_sigmas: float = 3.0
+    refit_points: int = 7
 
     def __post_init__(self) -> None:
         for name, value in (
             ("range_ms", self.range_ms),
             ("fit_half_width_ms", self.fit_half_width_ms),
+            ("refit_sigmas", self.refit_sigmas),
         ):
             flag = " (--time-offset-range-ms)" if name == "range_ms" else ""
             require_positive(f"time offset search {name}{flag}", value, GraphError)
-        for name, count in (("grid_points", self.grid_points), ("fit_points", self.fit_points)):
+        for name, count in (
+            ("grid_points", self.grid_points),
+            ("fit_points", self.fit_points),
+            ("refit_points", self.refit_points),
+        ):
             if count < 3:
                 msg = f"time offset search {name} must be 3 or more, found {count}"
                 raise GraphError(msg)
@@ -109,16 +122,17 @@ def search_offset(
     best = grid[min(range(n), key=lambda k: f(grid[k]))]
     half = settings.fit_half_width_ms * NS_PER_MS
     lo, hi = max(-limit, best - half), min(limit, best + half)
-    m = max(3, settings.fit_points)
-    for k in range(m):
-        f(lo + k * (hi - lo) / (m - 1))
-    x, y = np.array([(o, c) for o, c in order if lo <= o <= hi], dtype=np.float64).T
-    curvature, slope, _ = np.polyfit((x - best) / NS_PER_MS, y, 2)  # per ms^2, per ms
-    if curvature > 0:
-        offset = float(np.clip(best - 0.5 * slope / curvature * NS_PER_MS, lo, hi))
-        sigma = NS_PER_MS / math.sqrt(2.0 * curvature)
-    else:  # no minimum in the window: the best sample, unknown sigma
-        offset, sigma = float(x[np.argmin(y)]), math.inf
+    offset, sigma = _fit(f, order, lo, hi, points=max(3, settings.fit_points), centre=best)
+    for _ in range(REFITS):
+        refit = settings.refit_sigmas * sigma
+        if not math.isfinite(sigma) or refit >= half:
+            break
+        lo, hi = max(-limit, offset - refit), min(limit, offset + refit)
+        offset, sigma = _fit(
+            f, order, lo, hi, points=settings.refit_points, centre=offset, fallback=(offset, sigma)
+        )
+        if lo < offset < hi or abs(offset) >= limit:  # inside its window, or at the range's end
+            break
     return TimeOffset(
         camera=camera,
         offset_ns=round(offset),
@@ -126,3 +140,30 @@ def search_offset(
         samples=tuple(order),
         at_range_limit=abs(offset) >= limit - step / 2,
     )
+
+
+def _fit(
+    f: Callable[[float], float],
+    order: list[tuple[int, float]],
+    lo: float,
+    hi: float,
+    *,
+    points: int,
+    centre: float,
+    fallback: tuple[float, float] | None = None,
+) -> tuple[float, float]:
+    """Evaluate ``points`` offsets over [lo, hi] and fit a parabola to every sample there.
+
+    Returns its vertex (clipped to the window) and sigma. Without a minimum in the window,
+    ``fallback``, or else the best sample with an unknown (infinite) sigma.
+    """
+    for k in range(points):
+        f(lo + k * (hi - lo) / (points - 1))
+    x, y = np.array([(o, c) for o, c in order if lo <= o <= hi], dtype=np.float64).T
+    curvature, slope, _ = np.polyfit((x - centre) / NS_PER_MS, y, 2)  # per ms^2, per ms
+    if curvature > 0:
+        vertex = float(np.clip(centre - 0.5 * slope / curvature * NS_PER_MS, lo, hi))
+        return vertex, NS_PER_MS / math.sqrt(2.0 * curvature)
+    if fallback is not None:
+        return fallback
+    return float(x[np.argmin(y)]), math.inf
