@@ -71,7 +71,7 @@ def _calibrations(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _cmd_inspect(args: argparse.Namespace) -> int:
-    from qrgraph.io.atomic import atomic_write_text, make_output_dir  # noqa: PLC0415
+    from qrgraph.io.atomic import atomic_write_text, prepare_output_file  # noqa: PLC0415
     from qrgraph.io.session import format_inspect, inspect_recording  # noqa: PLC0415
 
     report = inspect_recording(
@@ -89,7 +89,7 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
         if args.json.exists() and not args.force:
             msg = f"{args.json} exists; pass --force to overwrite it"
             raise OutputError(msg)
-        make_output_dir(args.json.parent)
+        prepare_output_file(args.json)
         atomic_write_text(args.json, json.dumps(report.to_json(), indent=2) + "\n")
         print(f"wrote {args.json}")
     return 0
@@ -196,7 +196,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         format_evaluation,
         write_evaluation_plot,
     )
+    from qrgraph.io.atomic import prepare_output_file  # noqa: PLC0415
 
+    if args.plot is not None:
+        prepare_output_file(args.plot)
     result = evaluate_files(
         args.estimate,
         args.reference,

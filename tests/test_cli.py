@@ -177,3 +177,16 @@ def test_an_output_folder_that_is_a_file_is_refused_before_any_work(
     assert "is a file" in err
     assert "Traceback" not in err
     assert a_file.read_text() == "not a folder\n"
+
+
+def test_an_evaluate_plot_path_that_is_a_folder_is_refused_and_new_folders_are_made(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # before 2026-12-20: IsADirectoryError, or a FileNotFoundError naming a temporary file
+    truth = Path(__file__).parents[1] / "recordings" / "demo" / "truth" / "trajectory.tum"
+    args = ["evaluate", str(truth), "--reference", str(truth), "--plot"]
+    (tmp_path / "plot.png").mkdir()
+    assert main([*args, str(tmp_path / "plot.png")]) == 1
+    assert f"output file {tmp_path / 'plot.png'} is a folder" in capsys.readouterr().err
+    assert main([*args, str(tmp_path / "new" / "plot.png")]) == 0
+    assert (tmp_path / "new" / "plot.png").read_bytes().startswith(b"\x89PNG")

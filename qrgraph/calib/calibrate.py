@@ -19,7 +19,7 @@ import numpy.typing as npt
 
 from qrgraph.detect.board import BoardSpec, BoardView, ChessboardMethod, find_board
 from qrgraph.errors import CalibrationError, OutputError, RecordingError
-from qrgraph.io.atomic import atomic_output, atomic_write_text, make_output_dir
+from qrgraph.io.atomic import atomic_output, atomic_write_text, prepare_output_file
 from qrgraph.io.camera_info import write_camera_info_yaml
 from qrgraph.types import CameraCalibration
 
@@ -289,7 +289,7 @@ def run_calibrate(
         raise OutputError(msg)
     if not source.exists():
         raise FileNotFoundError(source)
-    make_output_dir(out.parent)
+    prepare_output_file(out)
     if source.is_dir() and not (source / "metadata.yaml").exists() and not any(
         source.glob("*.mcap")
     ):

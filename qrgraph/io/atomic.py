@@ -71,6 +71,19 @@ def make_output_dir(path: Path) -> None:
         raise OutputError(msg)
 
 
+def prepare_output_file(path: Path) -> None:
+    """Check that an output file can be written at ``path``, creating its folder.
+
+    Raises :class:`~qrgraph.errors.OutputError` when ``path`` is a folder, or its folder
+    cannot be made (see :func:`make_output_dir`).
+    """
+    path = Path(path)
+    if path.is_dir():
+        msg = f"output file {path} is a folder; give a file name"
+        raise OutputError(msg)
+    make_output_dir(path.parent)
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically (see :func:`atomic_output`)."""
     with atomic_output(path) as tmp:
