@@ -190,3 +190,17 @@ def test_an_evaluate_plot_path_that_is_a_folder_is_refused_and_new_folders_are_m
     assert f"output file {tmp_path / 'plot.png'} is a folder" in capsys.readouterr().err
     assert main([*args, str(tmp_path / "new" / "plot.png")]) == 0
     assert (tmp_path / "new" / "plot.png").read_bytes().startswith(b"\x89PNG")
+
+
+@pytest.mark.parametrize("command", ["refine", "baseline", "audit"])
+def test_a_map_that_holds_nothing_is_refused_before_any_work(
+    command: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # before 2026-12-20 '{}' (the wrong file, say) ran as if --map had been left out
+    empty = tmp_path / "empty.json"
+    empty.write_text("{}\n")
+    demo = Path(__file__).parents[1] / "recordings" / "demo" / "session.mcap"
+    out = tmp_path / "out"
+    assert main([command, str(demo), "--map", str(empty), "--out", str(out)]) == 1
+    assert f"{empty}: holds no landmarks, no default_size_m" in capsys.readouterr().err
+    assert not out.exists()
