@@ -81,9 +81,10 @@ def test_published_calibration_is_what_the_simulator_says(fx_session: Path, tmp_
 
 def test_refine_intrinsics_recovers_fx_and_the_ate(fx_session: Path, tmp_path: Path) -> None:
     truth = load_truth(fx_session).cameras[0].calibration
-    # Without the level-plane default: with it, every run is better (true calibration 5.8 mm,
-    # self-calibrated 8.6 mm, measured 2026-12-14), but this 15 s session leaves fx 0.3 %
-    # uncertain, which costs the self-calibrated run more than 20 % against the true one.
+    # Without the level-plane default: with it, every run is better, but this 15 s session
+    # leaves fx 0.3 % uncertain, which costs more against the better true-calibration run:
+    # ratios 1.19, 1.12, 1.11 on seeds 3, 1, 2 (1.42, 1.35, 1.35 before the principal point
+    # and distortion were held; without the plane 1.02, 1.05, 1.03; measured 2026-12-20).
     options = RefineOptions(planar=False)
     reference = run(fx_session, tmp_path / "true", options, true_calibration=True)
     run(fx_session, tmp_path / "wrong", options)
