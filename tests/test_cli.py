@@ -76,6 +76,17 @@ def test_unknown_scenario_is_one_line_and_exit_1(
     assert not (tmp_path / "o").exists()
 
 
+def test_a_negative_seed_is_one_line_and_exit_1(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # before 2026-12-20: numpy's ValueError from its SeedSequence, as a traceback
+    assert main(["simulate", "--seed", "-1", "--out", str(tmp_path / "o")]) == 1
+    assert "the seed (--seed) must be a whole number of 0 or more, found -1" in (
+        capsys.readouterr().err
+    )
+    assert not (tmp_path / "o").exists()
+
+
 def test_a_closed_pipe_stops_the_printout_quietly() -> None:
     """``qrgraph inspect REC | head -1`` once head has gone: exit 141, no traceback."""
     read_end, write_end = os.pipe()

@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING, Final
 import numpy as np
 from tqdm import tqdm
 
-from qrgraph.errors import OutputError
+from qrgraph.errors import OutputError, SimulationError
 from qrgraph.geometry import (
     BASE_FRAME,
     MAP_FRAME,
@@ -200,6 +200,9 @@ def simulate(scenario: Scenario, out_dir: Path, *, seed: int, force: bool = Fals
     Raises :class:`~qrgraph.errors.OutputError` if outputs exist and ``force`` is False.
     """
     started = time.perf_counter()
+    if seed < 0:  # numpy's SeedSequence takes none
+        msg = f"the seed (--seed) must be a whole number of 0 or more, found {seed}"
+        raise SimulationError(msg)
     out_dir = Path(out_dir)
     _check_outputs(out_dir, force=force)
     truth_dir = out_dir / TRUTH_DIR
