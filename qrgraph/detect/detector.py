@@ -1489,7 +1489,6 @@ def run_detect(
     if not paths:
         msg = "nothing to detect in: give one recording, or image files and folders"
         raise QrgraphError(msg)
-    make_output_dir(jsonl_path.parent)
     cache_dir = jsonl_path.parent / CACHE_DIR_NAME if cache else None
     disable = None if progress is None else not progress
     if len(paths) == 1 and is_recording(paths[0]):
@@ -1502,6 +1501,7 @@ def run_detect(
             calibrations=calibrations,
         )
         require_image_sizes(recording, layout)
+        make_output_dir(jsonl_path.parent)
         topics = [c.image_topic or c.detection_topic for c in layout.cameras]
         total = sum(recording.topics[t].message_count for t in topics if t is not None)
         with tqdm(total=total, unit="frame", desc="detect", disable=disable) as bar:
@@ -1519,6 +1519,7 @@ def run_detect(
             raise QrgraphError(msg)
         images = find_images(paths)
         calibration = _one_calibration(calibrations)
+        make_output_dir(jsonl_path.parent)
         with tqdm(total=len(images), unit="image", desc="detect", disable=disable) as bar:
             run = _images_cached(
                 ", ".join(str(p) for p in paths),
