@@ -108,9 +108,7 @@ def require_content(landmark_map: LandmarkMap, path: Path | None) -> None:
     ``{}`` is a valid document (an empty map), but given as a run's map it is a mistake, such
     as the wrong file, that the run would otherwise ignore without a word.
     """
-    if landmark_map.landmarks or landmark_map.default_size_m is not None:
-        return
-    if landmark_map.ignore_ids:
+    if landmark_map.landmarks or landmark_map.default_size_m is not None or landmark_map.ignore_ids:
         return
     msg = (
         f"{path}: holds no landmarks, no default_size_m and no ignore_ids, so it would change"
