@@ -144,13 +144,11 @@ def run_baseline_recording(
     from qrgraph.baseline.paper import BaselineCamera, run_baseline  # noqa: PLC0415
     from qrgraph.detect.detector import DetectTally, detect_recording  # noqa: PLC0415
     from qrgraph.io.atomic import atomic_write_text  # noqa: PLC0415
-    from qrgraph.io.mapfile import load_map, require_content  # noqa: PLC0415
+    from qrgraph.io.mapfile import load_run_map  # noqa: PLC0415
     from qrgraph.io.session import require_calibrations  # noqa: PLC0415
     from qrgraph.io.tum import write_tum  # noqa: PLC0415
 
-    landmark_map = load_map(map_path) if map_path is not None else None
-    if landmark_map is not None:
-        require_content(landmark_map, map_path)
+    landmark_map = load_run_map(map_path)
     check_outputs(out_dir, BASELINE_OUTPUTS, force=force)
     started = time.perf_counter()
     recording, layout, tf = open_session(inputs)

@@ -526,15 +526,13 @@ def refine(
     ``inputs`` is the recording with the CLI's topic and calibration overrides, or just its
     path. ``detection_source`` replaces the detection front end (tests feed truth corners).
     """
-    from qrgraph.io.mapfile import load_map, require_content  # noqa: PLC0415
+    from qrgraph.io.mapfile import load_run_map  # noqa: PLC0415
 
     options = options or RefineOptions()
     if not isinstance(inputs, SessionInputs):
         inputs = SessionInputs(recording_path=inputs)
     t = time.perf_counter()
-    landmark_map = load_map(options.map_path) if options.map_path is not None else None
-    if landmark_map is not None:
-        require_content(landmark_map, options.map_path)
+    landmark_map = load_run_map(options.map_path)
     check_outputs(out_dir, OUTPUTS, force=options.force)
     recording, layout, tf = open_session(inputs)
     opened_s = time.perf_counter() - t

@@ -13,6 +13,8 @@ import pytest
 from qrgraph import __version__
 from qrgraph.cli import main
 
+DEMO = Path(__file__).parents[1] / "recordings" / "demo"
+
 
 def test_help_lists_the_commands() -> None:
     out = subprocess.run(
@@ -91,7 +93,7 @@ def test_a_closed_pipe_stops_the_printout_quietly() -> None:
     """``qrgraph inspect REC | head -1`` once head has gone: exit 141, no traceback."""
     read_end, write_end = os.pipe()
     os.close(read_end)  # the reader is gone before the first line
-    demo = Path(__file__).parents[1] / "recordings" / "demo" / "session.mcap"
+    demo = DEMO / "session.mcap"
     try:
         proc = subprocess.run(
             [sys.executable, "-m", "qrgraph.cli", "inspect", str(demo)],
@@ -130,7 +132,7 @@ def test_impossible_numbers_are_refused_before_any_work(
 ) -> None:
     # before 2026-12-20: a traceback from numpy (range 0), or a solve into NaN sigmas that
     # failed only when summary.json was written (sigma 0)
-    demo = Path(__file__).parents[1] / "recordings" / "demo" / "session.mcap"
+    demo = DEMO / "session.mcap"
     assert main(["refine", str(demo), "--out", str(tmp_path / "out"), *flags]) == 1
     err = capsys.readouterr().err
     assert expected in err
@@ -153,7 +155,7 @@ def test_impossible_thresholds_and_counts_are_refused(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     # before 2026-12-20 both ran: every label could be "moved", and 0 workers meant one
-    demo = Path(__file__).parents[1] / "recordings" / "demo" / "session.mcap"
+    demo = DEMO / "session.mcap"
     with pytest.raises(SystemExit) if command == "detect" else contextlib.nullcontext():
         assert main([command, str(demo), "--out", str(tmp_path / "out"), *flags]) == 1
     assert expected in capsys.readouterr().err
@@ -177,7 +179,7 @@ def test_an_output_folder_that_is_a_file_is_refused_before_any_work(
     # calibrate only after the whole run
     a_file = tmp_path / "a_file"
     a_file.write_text("not a folder\n")
-    demo = Path(__file__).parents[1] / "recordings" / "demo" / "session.mcap"
+    demo = DEMO / "session.mcap"
     args = {
         "inspect": ["inspect", str(demo), "--json", str(a_file / "inspect.json")],
         "simulate": ["simulate", "--duration-s", "1", "--out", str(tmp_path / str(out))],
@@ -194,7 +196,7 @@ def test_an_evaluate_plot_path_that_is_a_folder_is_refused_and_new_folders_are_m
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     # before 2026-12-20: IsADirectoryError, or a FileNotFoundError naming a temporary file
-    truth = Path(__file__).parents[1] / "recordings" / "demo" / "truth" / "trajectory.tum"
+    truth = DEMO / "truth" / "trajectory.tum"
     args = ["evaluate", str(truth), "--reference", str(truth), "--plot"]
     (tmp_path / "plot.png").mkdir()
     assert main([*args, str(tmp_path / "plot.png")]) == 1
@@ -210,7 +212,7 @@ def test_a_map_that_holds_nothing_is_refused_before_any_work(
     # before 2026-12-20 '{}' (the wrong file, say) ran as if --map had been left out
     empty = tmp_path / "empty.json"
     empty.write_text("{}\n")
-    demo = Path(__file__).parents[1] / "recordings" / "demo" / "session.mcap"
+    demo = DEMO / "session.mcap"
     out = tmp_path / "out"
     assert main([command, str(demo), "--map", str(empty), "--out", str(out)]) == 1
     assert f"{empty}: holds no landmarks, no default_size_m" in capsys.readouterr().err

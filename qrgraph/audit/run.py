@@ -406,7 +406,7 @@ def audit(
     from qrgraph.graph.build import GraphSettings  # noqa: PLC0415
     from qrgraph.graph.solve import SolveSettings  # noqa: PLC0415
     from qrgraph.io.atomic import atomic_write_text  # noqa: PLC0415
-    from qrgraph.io.mapfile import load_map, require_content  # noqa: PLC0415
+    from qrgraph.io.mapfile import load_run_map  # noqa: PLC0415
     from qrgraph.io.timing import check_timing  # noqa: PLC0415
     from qrgraph.refine import (  # noqa: PLC0415
         OUTPUTS,
@@ -422,9 +422,7 @@ def audit(
     settings = options.settings
     if not isinstance(inputs, SessionInputs):
         inputs = SessionInputs(recording_path=inputs)
-    landmark_map = load_map(refine_options.map_path) if refine_options.map_path else None
-    if landmark_map is not None:
-        require_content(landmark_map, refine_options.map_path)
+    landmark_map = load_run_map(refine_options.map_path)
     check_outputs(
         out_dir, tuple(dict.fromkeys((*AUDIT_OUTPUTS, *OUTPUTS))), force=refine_options.force
     )

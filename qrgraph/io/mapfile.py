@@ -102,14 +102,19 @@ def load_map(path: Path) -> LandmarkMap:
     return _parse_document(document, str(path))
 
 
-def require_content(landmark_map: LandmarkMap, path: Path | None) -> None:
-    """Raise :class:`~qrgraph.errors.MapError` when a ``--map`` would change nothing.
+def load_run_map(path: Path | None) -> LandmarkMap | None:
+    """The map given to a run as ``--map``: None without one (see :func:`load_map`).
 
     ``{}`` is a valid document (an empty map), but given as a run's map it is a mistake, such
-    as the wrong file, that the run would otherwise ignore without a word.
+    as the wrong file, that the run would otherwise ignore without a word: a map with no
+    landmarks, no ``default_size_m`` and no ``ignore_ids`` raises
+    :class:`~qrgraph.errors.MapError`.
     """
+    if path is None:
+        return None
+    landmark_map = load_map(path)
     if landmark_map.landmarks or landmark_map.default_size_m is not None or landmark_map.ignore_ids:
-        return
+        return landmark_map
     msg = (
         f"{path}: holds no landmarks, no default_size_m and no ignore_ids, so it would change"
         " nothing; give the map of this site, or leave out --map"
