@@ -15,7 +15,7 @@ import math
 import sys
 from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Final
 
 from qrgraph import __version__
 from qrgraph.errors import GraphError, OutputError, QrgraphError
@@ -111,9 +111,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         for key, value in (("duration_s", args.duration_s), ("camera_rate_hz", args.rate_hz))
         if value is not None
     }
+    calibration_error = _calibration_error(args)  # checks every flag of SIMULATED_ERRORS
     scenario = replace(
         get_scenario(args.scenario, **overrides),
-        calibration_error=_calibration_error(args),
+        calibration_error=calibration_error,
         image_delay_ns=round(args.image_delay_ms * 1e6),
     )
     result = simulate(scenario, args.out, seed=args.seed, force=args.force)
@@ -121,10 +122,27 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+SIMULATED_ERRORS: Final = (
+    ("--info-fx-error-pct", "%%", "published fx too large by this much"),
+    ("--info-fy-error-pct", "%%", "published fy too large by this much"),
+    ("--info-cx-error-px", "px", "published cx shifted by this much"),
+    ("--info-cy-error-px", "px", "published cy shifted by this much"),
+    ("--info-k1-error", "", "added to the published k1"),
+    ("--image-delay-ms", "ms", "image stamps this much after the true capture time"),
+)
+"""``simulate``'s flags for what a recording gets wrong: flag, unit (help text), meaning."""
+
+
 def _calibration_error(args: argparse.Namespace) -> Any:  # noqa: ANN401
     """The simulator's CameraInfo error of ``simulate``'s flags, or None when it has none."""
+    from qrgraph.errors import SimulationError  # noqa: PLC0415
     from qrgraph.sim.scenarios import CalibrationError  # noqa: PLC0415
 
+    for flag, _, _ in SIMULATED_ERRORS:
+        value = getattr(args, flag[2:].replace("-", "_"))
+        if not math.isfinite(value) or (flag.endswith("error-pct") and value <= -100):
+            msg = f"{flag} must be a finite number{' above -100' * flag.endswith('pct')}"
+            raise SimulationError(f"{msg}, found {value}")
     error = CalibrationError(
         fx_scale=1.0 + args.info_fx_error_pct / 100,
         fy_scale=1.0 + args.info_fy_error_pct / 100,
@@ -364,14 +382,7 @@ def _add_simulate(sub: Subparsers) -> None:
     errors = simulate.add_argument_group(
         "sensor errors", "what the recording gets wrong (the truth is in DIR/truth/rig.json)"
     )
-    for flag, unit, what in (
-        ("--info-fx-error-pct", "%%", "published fx too large by this much"),
-        ("--info-fy-error-pct", "%%", "published fy too large by this much"),
-        ("--info-cx-error-px", "px", "published cx shifted by this much"),
-        ("--info-cy-error-px", "px", "published cy shifted by this much"),
-        ("--info-k1-error", "", "added to the published k1"),
-        ("--image-delay-ms", "ms", "image stamps this much after the true capture time"),
-    ):
+    for flag, unit, what in SIMULATED_ERRORS:
         errors.add_argument(flag, type=float, default=0.0, help=f"{what} ({unit or 'unitless'})")
     simulate.set_defaults(handler=_cmd_simulate)
 
@@ -776,8 +787,12 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.handler(args))
-    except (QrgraphError, FileNotFoundError) as err:
-        print(f"qrgraph {args.command}: error: {err}", file=sys.stderr)
+    except (QrgraphError, FileNotFoundError, IsADirectoryError, PermissionError) as err:
+        # an input that is missing, a folder or unreadable names itself: "FILE: Is a directory"
+        said = str(err)
+        if isinstance(err, OSError) and err.filename:
+            said = f"{err.filename}: {err.strerror}"
+        print(f"qrgraph {args.command}: error: {said}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         return _interrupted(args.command)

@@ -2,7 +2,8 @@
 
 Every error the user can cause derives from :class:`QrgraphError`. ``qrgraph.cli.main``
 turns one into a single line and exit code 1; anything else keeps its traceback.
-A missing input file raises the builtin :class:`FileNotFoundError`.
+A missing input file raises the builtin :class:`FileNotFoundError` (a folder or an unreadable
+file, :class:`IsADirectoryError` or :class:`PermissionError`); ``main`` reports those too.
 """
 
 from __future__ import annotations

@@ -217,3 +217,57 @@ def test_a_map_that_holds_nothing_is_refused_before_any_work(
     assert main([command, str(demo), "--map", str(empty), "--out", str(out)]) == 1
     assert f"{empty}: holds no landmarks, no default_size_m" in capsys.readouterr().err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("command", ["refine", "baseline", "audit"])
+def test_a_map_in_another_frame_is_refused_before_any_work(
+    command: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # before 2026-12-20 (second session) its poses were taken as poses in 'map' unsaid
+    odom = tmp_path / "odom.json"
+    odom.write_text('{"frame": "odom", "landmarks": [{"id": "1", "size_m": 0.15}]}\n')
+    out = tmp_path / "out"
+    assert main([command, str(DEMO / "session.mcap"), "--map", str(odom), "--out", str(out)]) == 1
+    assert f"{odom}: frame is 'odom', but a run takes the map's poses" in capsys.readouterr().err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("given", ["--map", "--camera-info", "estimate", "reference"])
+def test_an_input_file_that_is_a_folder_is_one_line_naming_it(
+    given: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # before 2026-12-20 (second session): an IsADirectoryError traceback
+    folder = tmp_path / ("input.tum" if given in {"estimate", "reference"} else "input.yaml")
+    folder.mkdir()
+    truth = str(DEMO / "truth" / "trajectory.tum")
+    args = {
+        "estimate": ["evaluate", str(folder), "--reference", truth],
+        "reference": ["evaluate", truth, "--reference", str(folder)],
+    }.get(given, ["refine", str(DEMO / "session.mcap"), "--out", str(tmp_path / "o"), given])
+    assert main(args if given in {"estimate", "reference"} else [*args, str(folder)]) == 1
+    err = capsys.readouterr().err
+    assert err.endswith(f"error: {folder}: Is a directory\n")
+    assert err.count("\n") == 1
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "expected"),
+    [
+        ("--image-delay-ms", "nan", "--image-delay-ms must be a finite number, found nan"),
+        ("--info-k1-error", "inf", "--info-k1-error must be a finite number, found inf"),
+        (
+            "--info-fx-error-pct",
+            "-100",
+            "--info-fx-error-pct must be a finite number above -100, found -100.0",
+        ),
+    ],
+)
+def test_impossible_simulated_errors_are_refused(
+    flag: str, value: str, expected: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # before 2026-12-20 (second session): a traceback for nan and -100, and a CameraInfo
+    # with k1 = inf written for inf
+    out = tmp_path / "o"
+    assert main(["simulate", "--duration-s", "1", "--out", str(out), flag, value]) == 1
+    assert expected in capsys.readouterr().err
+    assert not out.exists()

@@ -1474,7 +1474,11 @@ def run_detect(
 
     from qrgraph.io.atomic import atomic_write_text, make_output_dir  # noqa: PLC0415
     from qrgraph.io.recording import open_recording  # noqa: PLC0415
-    from qrgraph.io.session import discover, require_image_sizes  # noqa: PLC0415
+    from qrgraph.io.session import (  # noqa: PLC0415
+        discover,
+        require_image_sizes,
+        require_observations,
+    )
 
     settings = DetectSettings(decoder=decoder, tags=tuple(tags))
     jsonl_path, summary_path = detect_outputs(out)
@@ -1500,6 +1504,7 @@ def run_detect(
             detection_topics=detection_topics,
             calibrations=calibrations,
         )
+        require_observations(layout, recording)
         require_image_sizes(recording, layout)
         make_output_dir(jsonl_path.parent)
         topics = [c.image_topic or c.detection_topic for c in layout.cameras]
@@ -1530,9 +1535,17 @@ def run_detect(
                 workers=workers,
                 on_frame=lambda: bar.update(1),
             )
+    report = run.report
+    skipped = sum(report.frames_skipped.values())
+    if report.frames == 0 and skipped:
+        msg = (
+            f"no frame of {report.recording} could be read: all {skipped} were skipped"
+            f" ({dict(report.frames_skipped)}), e.g. {report.skipped_examples[0]}"
+        )
+        raise RecordingError(msg)
     atomic_write_text(jsonl_path, run.jsonl)
-    atomic_write_text(summary_path, json.dumps(run.report.to_json(), indent=2) + "\n")
-    return run.report
+    atomic_write_text(summary_path, json.dumps(report.to_json(), indent=2) + "\n")
+    return report
 
 
 def _one_calibration(

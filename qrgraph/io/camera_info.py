@@ -44,7 +44,10 @@ def _matrix(doc: dict[str, Any], key: str, shape: tuple[int, int], path: Path) -
 def load_camera_info_yaml(path: Path, *, frame_id: str = "") -> CameraCalibration:
     """Calibration from a ROS camera_info YAML; ``frame_id`` defaults to its camera_name."""
     try:
-        doc = yaml.safe_load(path.read_text(encoding="utf-8"))
+        doc = yaml.safe_load(path.read_bytes().decode("utf-8-sig"))
+    except UnicodeDecodeError as err:
+        msg = f"{path}: a camera_info YAML must be UTF-8 text ({err})"
+        raise CalibrationError(msg) from err
     except yaml.YAMLError as err:
         msg = f"{path}: not valid YAML ({err})"
         raise CalibrationError(msg) from err
@@ -69,6 +72,10 @@ def load_camera_info_yaml(path: Path, *, frame_id: str = "") -> CameraCalibratio
         raise CalibrationError(msg)
     D_full = np.zeros(_COEFFICIENTS[model])
     D_full[: min(D.size, D_full.size)] = D[: D_full.size]
+    for key in ("image_width", "image_height"):
+        if isinstance(doc[key], bool) or not isinstance(doc[key], int):
+            msg = f"{path}: {key} must be a whole number of pixels, found {doc[key]!r}"
+            raise CalibrationError(msg)
     try:
         width, height = int(doc["image_width"]), int(doc["image_height"])
         return CameraCalibration(

@@ -25,6 +25,7 @@ import numpy as np
 import yaml
 
 from qrgraph.errors import MapError, OutputError
+from qrgraph.geometry import MAP_FRAME
 from qrgraph.io.atomic import atomic_write_text
 from qrgraph.types import LandmarkMap, MapLandmark
 
@@ -108,11 +109,20 @@ def load_run_map(path: Path | None) -> LandmarkMap | None:
     ``{}`` is a valid document (an empty map), but given as a run's map it is a mistake, such
     as the wrong file, that the run would otherwise ignore without a word: a map with no
     landmarks, no ``default_size_m`` and no ``ignore_ids`` raises
-    :class:`~qrgraph.errors.MapError`.
+    :class:`~qrgraph.errors.MapError`. So does a map in a frame other than ``map``: a run
+    takes its poses as ``T_map_landmark``, and every output is in ``map``.
     """
     if path is None:
         return None
     landmark_map = load_map(path)
+    if landmark_map.frame_id != MAP_FRAME:
+        msg = (
+            f"{path}: frame is {landmark_map.frame_id!r}, but a run takes the map's poses as"
+            f" poses in {MAP_FRAME!r} (T_map_landmark) and writes every output in"
+            f' {MAP_FRAME!r}; give the poses in {MAP_FRAME!r} and set "frame": "{MAP_FRAME}"'
+            " (or leave frame out)"
+        )
+        raise MapError(msg)
     if landmark_map.landmarks or landmark_map.default_size_m is not None or landmark_map.ignore_ids:
         return landmark_map
     msg = (
@@ -184,7 +194,7 @@ def _parse_document(document: object, where: str) -> LandmarkMap:
     _check_keys(document, TOP_LEVEL_KEYS, where)
     frame = document.get("frame")
     if frame is None:
-        frame = "map"
+        frame = MAP_FRAME
     elif not isinstance(frame, str) or not frame.strip():
         msg = f"{where}: frame must be a non-empty string, found {_describe(frame)}"
         raise MapError(msg)

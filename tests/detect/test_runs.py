@@ -22,7 +22,7 @@ from qrgraph.detect.detector import (
 )
 from qrgraph.detect.images import find_images
 from qrgraph.detect.records import read_detection_rows, read_detections_jsonl
-from qrgraph.errors import OutputError, QrgraphError
+from qrgraph.errors import OutputError, QrgraphError, RecordingError
 from qrgraph.io.recording import open_recording
 from qrgraph.io.session import discover
 from qrgraph.io.writer import RecordingWriter
@@ -116,6 +116,19 @@ def test_bad_inputs_are_errors(tmp_path):
     assert not (tmp_path / "o").exists()
     with pytest.raises(QrgraphError, match=r"unknown tag dictionaries \['tag99'\]"):
         run_detect(PHOTOS / "qrcode-6", tmp_path / "o", tags=["tag99"], progress=False)
+
+
+def test_a_run_that_reads_nothing_is_an_error(tmp_path):
+    # before 2026-12-20 (second session) both exited 0 with empty detections
+    fake = tmp_path / "fake.png"
+    fake.write_bytes(b"\x89PNG not really")
+    with pytest.raises(RecordingError, match=r"no frame of .*fake.png could be read: all 1 were"):
+        run_detect(fake, tmp_path / "o", progress=False)
+    assert not (tmp_path / "o" / "detections.jsonl").exists()
+    talker = PHOTOS.parent / "rosbag2" / "rosbag2_py" / "test" / "resources" / "mcap" / "talker"
+    with pytest.raises(RecordingError, match=r"talker has no topic of images .* '/topic "):
+        run_detect(talker, tmp_path / "bag", progress=False)
+    assert not (tmp_path / "bag").exists()
 
 
 def _session(path: Path) -> None:

@@ -75,6 +75,8 @@ def test_round_trip(tmp_path: Path, model: str, D: list[float]) -> None:
         (lambda d: d["camera_matrix"].update(data=[1, 2]), "camera_matrix must hold 3x3"),
         (lambda d: d["camera_matrix"].update(data=["a"] * 9), "camera_matrix.data must be"),
         (lambda d: d.update(image_width=0), "image size 0x480"),
+        (lambda d: d.update(image_height="480px"),
+         "image_height must be a whole number of pixels, found '480px'"),
         (lambda d: d["distortion_coefficients"].update(data=[0.1] * 8),
          "plumb_bob takes 5 coefficients, found 8"),
     ],
@@ -92,4 +94,12 @@ def test_not_a_mapping(tmp_path: Path) -> None:
     path = tmp_path / "list.yaml"
     path.write_text("- 1\n- 2\n")
     with pytest.raises(CalibrationError, match="expected a camera_info mapping, found list"):
+        load_camera_info_yaml(path)
+
+
+def test_a_binary_file_is_named(tmp_path: Path) -> None:
+    # before 2026-12-20 (second session): a UnicodeDecodeError traceback
+    path = tmp_path / "image.yaml"
+    path.write_bytes(b"\x89PNG\r\n\x1a\n")
+    with pytest.raises(CalibrationError, match=r"image\.yaml: a camera_info YAML must be UTF-8"):
         load_camera_info_yaml(path)
