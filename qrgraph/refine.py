@@ -564,7 +564,7 @@ def refine_opened(
     from qrgraph.graph.build import GraphSettings  # noqa: PLC0415
     from qrgraph.graph.solve import SolveSettings  # noqa: PLC0415
 
-    _check_options(options)
+    _check_run(options, layout)
     recording_path = recording.path
     timings = dict(timings or {})
     t = time.perf_counter()
@@ -667,8 +667,14 @@ def _motion_prior(options: RefineOptions, session: SessionData) -> MotionPrior |
     return None
 
 
-def _check_options(options: RefineOptions) -> None:
-    """Refuse option values the CLI's choices would have refused, and impossible numbers."""
+def _check_run(options: RefineOptions, layout: Any) -> None:  # noqa: ANN401
+    """Refuse bad options and a session with no calibrated camera, before any detection.
+
+    Bad options: values the CLI's choices would have refused, and impossible numbers.
+    """
+    from qrgraph.io.session import require_calibrations  # noqa: PLC0415
+
+    require_calibrations(layout, one=True)
     if options.sigma_px is not None:
         require_positive("--sigma-px", options.sigma_px, GraphError, unit=" of pixels")
     if options.loss not in ("huber", "cauchy", "none"):

@@ -303,16 +303,19 @@ def _online(
     refined: Trajectory,
     odometry: Trajectory | None,
     settings: AuditSettings,
-) -> tuple[list[OnlineComparison], list[str]]:
-    """Every online pose topic of ``layout`` against the refined trajectory."""
+) -> tuple[list[OnlineComparison], list[str], dict[str, str]]:
+    """Every online pose topic of ``layout`` against the refined trajectory.
+
+    Returns the comparisons, notes, and why each topic that could not be read was not.
+    """
     from qrgraph.io.ros import read_pose_stream  # noqa: PLC0415
 
-    online, notes = [], []
+    online, notes, unreadable = [], [], {}
     for topic in layout.online_topics:
         try:
             stream = read_pose_stream(recording, topic, child_frame_id=layout.base_frame)
         except QrgraphError as err:
-            notes.append(f"{topic}: {err}")
+            unreadable[topic] = str(err)
             continue
         if stream.frame_id != MAP_FRAME:
             notes.append(
@@ -320,7 +323,7 @@ def _online(
                 " it were"
             )
         online.append(compare_online(topic, stream, refined, odometry=odometry, settings=settings))
-    return online, notes
+    return online, notes, unreadable
 
 
 def _calibration(residuals: CornerResiduals, cameras: list[str]) -> dict[str, Any]:
@@ -370,6 +373,10 @@ def _verdict(document: dict[str, Any]) -> dict[str, Any]:
                 f"online localization {entry['topic']}: position RMSE {rmse:.3f} m over"
                 f" {HEALTHY_ONLINE_RMSE_M} m"
             )
+    reasons.extend(
+        f"online localization {topic}: not audited, unreadable ({why})"
+        for topic, why in document["online_unreadable"].items()
+    )
     data = document["data_problems"]
     if data["damage"]["items"]:
         reasons.append(f"recording damaged: {data['damage_summary']}")
@@ -450,7 +457,9 @@ def audit(
     evidence, moved = landmark_evidence(problem, solution, solve_settings, options, landmark_map)
     health: list[LandmarkHealth] = [landmark_health(e, settings) for e in evidence]
     refined = refined_trajectory(solution)
-    online, online_notes = _online(recording, layout, refined, session.odometry, settings)
+    online, online_notes, online_unreadable = _online(
+        recording, layout, refined, session.odometry, settings
+    )
     residuals = solution_residuals(problem, solution)
     calibration = _calibration(residuals, sorted(problem.cameras))
     positions_at = {
@@ -473,6 +482,7 @@ def audit(
         "moved_labels": moved,
         "online": [o.to_json() for o in online],
         "online_notes": online_notes,
+        "online_unreadable": online_unreadable,
         "landmarks": [h.to_json() for h in health],
         "coverage": coverage,
         "data_problems": {

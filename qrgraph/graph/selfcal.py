@@ -31,12 +31,11 @@ import numpy.typing as npt
 from qrgraph.errors import GraphError, require_positive
 from qrgraph.graph.build import P, X, _robust, gtsam_calibration, pose3
 from qrgraph.graph.camera import calibration_kind, ideal_pixels
-from qrgraph.graph.solve import is_singular, singular_variable
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
 
-    from qrgraph.graph.build import Built, GraphSettings
+    from qrgraph.graph.build import GraphSettings
     from qrgraph.graph.observations import Problem
     from qrgraph.types import CameraCalibration, Detection
 
@@ -323,26 +322,16 @@ def estimated_cameras(
 
 def solved_cameras(
     problem: Problem,
-    built: Built,
     result: Any,  # noqa: ANN401
     settings: SelfCalSettings,
-    *,
-    with_sigmas: bool,
-    warnings: list[str],
+    marginals: Any,  # noqa: ANN401
 ) -> tuple[CameraEstimate, ...]:
-    """Published against estimated calibration of every camera, with marginal sigmas."""
+    """Published against estimated calibration of every camera.
+
+    With the sigmas and covariance of its ``marginals`` (the solution's Bayes tree, or
+    ``gtsam.Marginals``); None leaves them out.
+    """
     cameras = estimated_cameras(problem, result, settings)
-    marginals = None
-    if with_sigmas:
-        try:
-            marginals = gtsam.Marginals(built.graph, result)
-        except RuntimeError as err:
-            if not is_singular(err):
-                raise
-            warnings.append(
-                "calibration sigmas could not be computed: the system is singular near"
-                f" {singular_variable(problem, err)}"
-            )
     out = []
     for c, name in enumerate(camera_names(problem)):
         intrinsic = extrinsic = covariance = None

@@ -17,6 +17,7 @@ from qrgraph.geometry import landmark_corners, project_points
 from qrgraph.graph.build import Built, GraphSettings, L, S, X, build_graph
 from qrgraph.graph.init import Initial, initialize, require_initialized
 from qrgraph.graph.observability import diagnose
+from qrgraph.graph.selfcal import estimated_cameras, solved_cameras
 
 if TYPE_CHECKING:
     from qrgraph.graph.observations import Problem
@@ -244,8 +245,6 @@ def _calibrated(problem: Problem, result: Any, settings: SolveSettings) -> Probl
     selfcal = settings.graph.selfcal
     if selfcal is None:
         return problem
-    from qrgraph.graph.selfcal import estimated_cameras  # noqa: PLC0415 - imports solve
-
     return replace(problem, cameras=estimated_cameras(problem, result, selfcal))
 
 
@@ -365,6 +364,22 @@ def sampled_frames(problem: Problem) -> npt.NDArray[np.int64]:
     return np.array(sorted(picks), dtype=np.int64)
 
 
+def _root_last(ordering: Any, frames: npt.NDArray[np.int64]) -> Any:  # noqa: ANN401
+    """``ordering`` with the base poses of ``frames`` and the cameras' variables moved last.
+
+    Last but before the landmarks, which :func:`elimination_ordering` put last: so all of them
+    are in the root clique, whose marginals need no Bayes-tree shortcut (at 10k frames a
+    frame's took 30-130 ms, from the root 2 ms).
+    """
+    keys = [ordering.at(n) for n in range(ordering.size())]
+    frame_keys = [X(int(i)) for i in frames]
+    moved = {*frame_keys, *(k for k in keys if chr(gtsam.Symbol(k).chr()) in "ce")}
+    landmarks = {k for k in keys if chr(gtsam.Symbol(k).chr()) in "ls"}
+    rest = [k for k in keys if k not in moved and k not in landmarks]
+    cameras = [k for k in keys if k in moved and k not in frame_keys]
+    return gtsam.Ordering([*rest, *frame_keys, *cameras, *(k for k in keys if k in landmarks)])
+
+
 def _marginal_sigmas(  # noqa: PLR0917 - a private step of solve
     problem: Problem,
     built: Built,
@@ -373,19 +388,22 @@ def _marginal_sigmas(  # noqa: PLR0917 - a private step of solve
     T_map_landmark: F64,
     warnings: list[str],
     frames: npt.NDArray[np.int64],
-) -> tuple[F64, F64, F64, F64, F64]:
+) -> tuple[tuple[F64, F64, F64, F64, F64], Any]:
     """1-sigma landmark position, orientation and size; position and orientation of frames.
 
     Per landmark: position (m, largest axis in map), orientation (rad) and size (m); then per
     frame of ``frames``, position (m) and orientation (rad), largest axes. One
-    elimination at the solution with ``ordering``, whose root clique holds the landmarks; a
-    singular system is eliminated again by ``gtsam.Marginals`` to name the weak variable.
+    elimination at the solution with ``ordering``, whose root clique holds the landmarks,
+    ``frames`` and the cameras' variables (:func:`_root_last`); a singular system is
+    eliminated again by ``gtsam.Marginals`` to name the weak variable. Also returns what
+    gives the marginals (None when the system is singular), for the cameras'.
     """
     M = problem.n_landmarks
     pos_sig, rot_sig, size_sig = np.full(M, np.nan), np.full(M, np.nan), np.full(M, np.nan)
     frame_pos, frame_rot = np.full(frames.size, np.nan), np.full(frames.size, np.nan)
     try:
-        marginals = built.graph.linearize(result).eliminateMultifrontal(ordering)
+        linear = built.graph.linearize(result)
+        marginals = linear.eliminateMultifrontal(_root_last(ordering, frames))
     except RuntimeError as err:
         if not is_singular(err):
             raise
@@ -412,7 +430,8 @@ def _marginal_sigmas(  # noqa: PLR0917 - a private step of solve
             f"marginals (sigmas) could not be computed: the system is singular near"
             f" {singular_variable(problem, err)}; add views, odometry or a prior for it"
         )
-    return pos_sig, rot_sig, size_sig, frame_pos, frame_rot
+        marginals = None
+    return (pos_sig, rot_sig, size_sig, frame_pos, frame_rot), marginals
 
 
 def solve(
@@ -443,23 +462,15 @@ def solve(
     warnings = [*problem.warnings, *initial.notes, *diagnosis.warnings]
     sigmas: tuple[F64, ...] = (np.full(M, np.nan),) * 3 + (np.zeros(0),) * 2
     frames = np.zeros(0, dtype=np.int64)
+    marginals = None
     if settings.marginals:
         frames = sampled_frames(problem) if settings.frame_sigmas else frames
-        sigmas = _marginal_sigmas(
+        sigmas, marginals = _marginal_sigmas(
             problem, built, result, ordering, T_map_landmark, warnings, frames
         )
     cameras: tuple[CameraEstimate, ...] = ()
     if settings.graph.selfcal is not None:
-        from qrgraph.graph.selfcal import solved_cameras  # noqa: PLC0415 - imports solve
-
-        cameras = solved_cameras(
-            problem,
-            built,
-            result,
-            settings.graph.selfcal,
-            with_sigmas=settings.marginals,
-            warnings=warnings,
-        )
+        cameras = solved_cameras(problem, result, settings.graph.selfcal, marginals)
     timings["marginals_s"] = time.perf_counter() - t3
 
     rms = reprojection_rms(

@@ -94,7 +94,8 @@ class PoseSample(NamedTuple):
     """One pose message: ``child_frame_id`` in ``frame_id`` at ``stamp_ns``.
 
     ``position_xyz`` (3,) metres; ``orientation_xyzw`` (4,) unit quaternion; ``covariance``
-    (6, 6) in ROS order (x, y, z, rx, ry, rz), or None when the type has none.
+    (6, 6) in ROS order (x, y, z, rx, ry, rz), or None when the type has none (all NaN when
+    the message's covariance holds a value that is not finite).
     """
 
     stamp_ns: int
@@ -150,6 +151,17 @@ def _floats(msg: object, path: str, topic: str, size: int | None = None) -> F64:
         msg_text = f"{topic}: field {path!r} holds non-finite values: {values.tolist()}"
         raise RecordingError(msg_text)
     return values
+
+
+def _floats_or_nan(msg: object, path: str, topic: str, size: int) -> F64:
+    """``size`` NaNs if the field holds a value that is not finite, else :func:`_floats`."""
+    try:
+        values = np.asarray(list(_get(msg, path, topic)), dtype=np.float64)
+    except (TypeError, ValueError):
+        values = np.zeros(0)
+    if values.shape == (size,) and not np.all(np.isfinite(values)):
+        return np.full(size, np.nan)
+    return _floats(msg, path, topic, size)
 
 
 # --------------------------------------------------------------------------- CameraInfo
@@ -400,7 +412,10 @@ def pose_sample(msg: object, msg_type: str, topic: str) -> PoseSample:
         child = frame_name(str(_get(msg, "child_frame_id", topic)))
     if msg_type != POSE_STAMPED:
         pose_path = "pose.pose"
-        covariance = _floats(msg, "pose.covariance", topic, 36).reshape(6, 6)
+        try:
+            covariance = _floats(msg, "pose.covariance", topic, 36).reshape(6, 6)
+        except RecordingError:
+            covariance = _floats_or_nan(msg, "pose.covariance", topic, 36).reshape(6, 6)
     return PoseSample(
         stamp_ns=stamp_ns_of(header, topic),
         frame_id=frame_name(str(_get(header, "frame_id", topic))),
@@ -516,7 +531,22 @@ def _pose_samples(recording: Recording, topic: str, msg_type: str) -> list[PoseS
         fast = [odometry_from_cdr(m.data) for m in recording.raw_messages([topic])]
         if all(sample is not None for sample in fast):
             return [sample for sample in fast if sample is not None]
-    return [pose_sample(m.message, m.msg_type, topic) for m in recording.messages([topic])]
+    samples: list[PoseSample] = []
+    damaged: list[str] = []
+    for m in recording.messages([topic]):
+        try:
+            samples.append(pose_sample(m.message, m.msg_type, topic))
+        except RecordingError as err:
+            damaged.append(str(err))
+    if damaged and not samples:
+        text = f"{topic}: none of its {len(damaged)} messages is readable (the first: {damaged[0]})"
+        raise RecordingError(text)
+    if damaged:
+        recording.warnings.append(
+            f"{topic}: {len(damaged)} of {len(damaged) + len(samples)} messages skipped,"
+            f" unreadable (the first: {damaged[0]})"
+        )
+    return samples
 
 
 def _one_frame(samples: list[PoseSample], attribute: str, topic: str) -> str:
@@ -573,6 +603,13 @@ def read_pose_stream(
     if ordered[0].covariance is not None:
         stacked = np.stack([s.covariance for s in ordered if s.covariance is not None])
         covariances = stacked if np.any(stacked) else None
+        unknown = int(np.count_nonzero(np.isnan(stacked[:, 0, 0])))
+        if unknown:
+            covariances = None
+            recording.warnings.append(
+                f"{topic}: {unknown} of {len(ordered)} messages give a covariance that is not"
+                " finite; the covariances are not used"
+            )
     if child_frame_id is None:
         child_frame_id = _one_frame(ordered, "child_frame_id", topic)
     return Trajectory(

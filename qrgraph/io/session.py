@@ -67,6 +67,8 @@ CORNER_MARGIN_PX: Final = 2.0
 """How far (px) a recorded corner may lie outside the image before ``inspect`` warns."""
 _NOT_LOCALIZATION: Final = ("goal",)
 """Pose topics named like this (``/goal_pose``) are commands, not pose estimates."""
+NO_CALIBRATION: Final = "; the camera has no calibration"
+"""Ends the warning about a CameraInfo that gives no calibration (after what is wrong)."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -188,7 +190,7 @@ class _Discovery:
         try:
             return calibration_from_camera_info(first.message, info_topic, rectified=rectified)
         except RecordingError as err:
-            self.warnings.append(f"{err}; the camera has no calibration")
+            self.warnings.append(f"{err}{NO_CALIBRATION}")
             return None
 
     def camera(self, name: str, topics: list[str], info_topic: str | None) -> Camera:
@@ -361,17 +363,24 @@ def require_observations(layout: SessionLayout, recording: Recording) -> None:
     raise RecordingError(msg)
 
 
-def require_calibrations(layout: SessionLayout) -> None:
-    """Raise :class:`RecordingError` naming the cameras that have no calibration.
+def require_calibrations(layout: SessionLayout, *, one: bool = False) -> None:
+    """Raise :class:`RecordingError` naming the cameras that have no calibration, and why.
 
     A camera is calibrated by its CameraInfo topic or by ``--camera-info FILE`` (a ROS
-    camera_info YAML, see :func:`discover`'s ``calibrations``).
+    camera_info YAML, see :func:`discover`'s ``calibrations``). With ``one``, raise only when
+    no camera has a calibration (refine leaves the others out, with a warning).
     """
     lacking = [c for c in layout.cameras if c.calibration is None]
-    if not lacking:
+    if not lacking or (one and len(lacking) < len(layout.cameras)):
         return
     described = [
-        f"{c.name!r} ({c.image_topic or c.detection_topic}; CameraInfo {c.info_topic or 'none'})"
+        f"{c.name!r} ({c.image_topic or c.detection_topic}; CameraInfo {c.info_topic or 'none'}"
+        + "".join(
+            f": {w.removeprefix(f'{c.info_topic}: ').removesuffix(NO_CALIBRATION)}"
+            for w in layout.warnings
+            if c.info_topic and w.startswith(f"{c.info_topic}: ")
+        )
+        + ")"
         for c in lacking
     ]
     msg = (

@@ -12,6 +12,9 @@ from typing import Any
 import cv2
 import numpy as np
 import pytest
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+from mcap_ros2.writer import Writer
 
 from qrgraph.audit.health import (
     AuditSettings,
@@ -353,6 +356,39 @@ def test_online_poses_on_another_clock_are_a_finding_not_a_healthy_verdict(
     assert any(
         r.startswith("online localization /amcl_pose: none of its") and "not audited" in r
         for r in document["verdict"]["reasons"]
+    )
+
+
+def _with_nan_online_poses(source: Path, out: Path) -> None:
+    """A copy of ``source`` whose ``/amcl_pose`` orientations are NaN (mcap_ros2 re-encodes)."""
+    with source.open("rb") as stream, out.open("wb") as copy:
+        writer = Writer(copy)
+        schemas: dict[int, Any] = {}
+        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+        for schema, channel, message, decoded in reader.iter_decoded_messages():
+            if schema.id not in schemas:
+                schemas[schema.id] = writer.register_msgdef(schema.name, schema.data.decode())
+            if channel.topic == "/amcl_pose":
+                decoded.pose.pose.orientation.w = math.nan
+            writer.write_message(
+                channel.topic, schemas[schema.id], decoded, log_time=message.log_time
+            )
+        writer.finish()
+
+
+def test_unreadable_online_poses_are_a_finding_not_a_healthy_verdict(tmp_path: Path) -> None:
+    # before 2026-12-20 (second session) the verdict was "healthy", with a note
+    scenario = get_scenario("demo", duration_s=3, width_px=640, height_px=360, supersampling=1)
+    simulate(scenario, tmp_path / "sim", seed=1)
+    _with_nan_online_poses(tmp_path / "sim" / "session.mcap", tmp_path / "nan.mcap")
+    out = tmp_path / "out"
+    assert main(["audit", str(tmp_path / "nan.mcap"), "--out", str(out), "--no-mcap"]) == 0
+    document = json.loads((out / "audit.json").read_text())
+    assert document["online"] == []
+    assert document["verdict"]["healthy"] is False
+    (reason,) = [r for r in document["verdict"]["reasons"] if "/amcl_pose" in r]
+    assert reason.startswith(
+        "online localization /amcl_pose: not audited, unreadable (/amcl_pose: none of its"
     )
 
 

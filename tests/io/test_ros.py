@@ -514,6 +514,39 @@ def test_pose_stream_out_of_log_order_is_sorted_and_reported(tmp_path: Path) -> 
     ]
 
 
+def test_damaged_pose_messages_are_skipped_and_counted(tmp_path: Path) -> None:
+    # before 2026-12-20 (second session) one NaN odometry message, or a NaN covariance,
+    # stopped the whole run
+    path = tmp_path / "odom.mcap"
+    cov = np.diag([0.01, 0.01, 1e3, 1e3, 1e3, 0.02])
+    with RecordingWriter(path) as w:
+        for stamp in range(1, 6):
+            T = make_T(np.eye(3), [float(stamp), 0.0, 0.0] if stamp != 3 else [np.nan] * 3)
+            w.write_odometry("/odom", stamp, "odom", "base_link", T, pose_covariance=cov)
+            w.write_pose("/pose", stamp, "map", np.eye(4), covariance=cov * np.nan)
+            w.write_pose("/bad", stamp, "map", np.full((4, 4), np.nan))
+    recording = open_recording(path)
+    odometry = read_pose_stream(recording, "/odom")
+    assert odometry.stamps_ns.tolist() == [1, 2, 4, 5]
+    assert odometry.covariances is not None
+    assert odometry.covariances.shape == (4, 6, 6)
+    assert recording.warnings == [
+        (
+            "/odom: 1 of 5 messages skipped, unreadable (the first: /odom: field"
+            " 'pose.pose.position' is not finite: [nan, nan, nan])"
+        )
+    ]
+    pose = read_pose_stream(recording, "/pose")
+    assert pose.stamps_ns.tolist() == [1, 2, 3, 4, 5]
+    assert pose.covariances is None
+    assert recording.warnings[-1] == (
+        "/pose: 5 of 5 messages give a covariance that is not finite; the covariances are not"
+        " used"
+    )
+    with pytest.raises(RecordingError, match=r"^/bad: none of its 5 messages is readable"):
+        read_pose_stream(recording, "/bad")
+
+
 def test_pose_stream_errors(tmp_path: Path) -> None:
     path = tmp_path / "odom.mcap"
     with RecordingWriter(path) as w:

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pytest
 
+from qrgraph.cli import main
 from qrgraph.errors import RecordingError
 from qrgraph.io.recording import Recording, open_recording
 from qrgraph.io.ros import COMPRESSED_IMAGE, IMAGE, decode_image
@@ -117,6 +118,29 @@ def test_no_camera_info_and_no_camera_info_file_names_the_camera(tmp_path: Path)
     ):
         require_calibrations(discover(recording))
     require_calibrations(discover(recording, calibrations={"cam0": _cal()}))
+
+
+def test_an_uncalibrated_camera_info_is_named_before_any_detection(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # before 2026-12-20 (second session) refine detected every frame, then said "no usable
+    # detections" without the reason
+    def write(w: RecordingWriter) -> None:
+        w.write_tf(1, [("base_link", "cam0", np.eye(4))], static=True)
+        w.write_compressed_image("/cam0/image_raw/compressed", 1, "cam0", GREY)
+        zeros = {"k": [0.0] * 9, "p": [0.0] * 12, "d": [], "distortion_model": ""}
+        info = {"header": header_msg(1, "cam0"), "height": 8, "width": 10, **zeros}
+        w.write("/cam0/camera_info", "sensor_msgs/msg/CameraInfo", info, 1)
+
+    recording = _record(tmp_path, write)
+    out = tmp_path / "out"
+    assert main(["refine", str(recording.path), "--out", str(out)]) == 1
+    assert (
+        "cameras without a calibration: 'cam0' (/cam0/image_raw/compressed; CameraInfo"
+        " /cam0/camera_info: the camera is uncalibrated: its CameraInfo k is all zeros;"
+        " calibrate it or give a calibration file (--camera-info FILE)); give each"
+    ) in capsys.readouterr().err
+    assert not (out / "detections.jsonl").exists()
 
 
 def test_a_camera_frame_missing_in_tf_names_frame_base_and_frames(tmp_path: Path) -> None:
