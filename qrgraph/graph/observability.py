@@ -103,9 +103,46 @@ def diagnose(problem: Problem, rejected: tuple[int, ...] = ()) -> Diagnosis:
             " landmarks in the map file"
         )
         raise GraphError(msg)
+    _require_scale_per_group(problem, comps, positioned)
     return Diagnosis(
         components=len(comps),
         seen_once=seen_once,
         anchor_needed=anchor_needed,
         warnings=tuple(warnings),
     )
+
+
+def _require_scale_per_group(
+    problem: Problem, comps: list[list[int]], positioned: set[int]
+) -> None:
+    """Raise :class:`GraphError` for a group whose scale nothing fixes.
+
+    A group (frames and landmarks linked by detections, odometry or the motion prior) needs a
+    landmark of known size, an odometry edge or two landmark positions: otherwise the
+    distance from its frames to its codes trades against the codes' unknown sizes. Without
+    odometry a group of codes that no frame sees beside a code of known size is such a group.
+    """
+    n_f = problem.n_frames
+    odometry_frames = {edge.i for edge in problem.odometry}
+    for comp in comps:
+        lms = [n - n_f for n in comp if n >= n_f]
+        frames = [n for n in comp if n < n_f]
+        if (
+            not lms
+            or any(problem.size_known(j) is not None for j in lms)
+            or odometry_frames.intersection(frames)
+            or len(positioned.intersection(lms)) >= 2
+        ):
+            continue
+        ids = [problem.landmark_ids[j] for j in lms]
+        known = len(positioned.intersection(lms))
+        msg = (
+            f"scale cannot be observed for landmarks {ids} and the {len(frames)} frames that see"
+            f" them (first stamp {int(problem.frame_stamps_ns[min(frames)])}): no frame sees"
+            " them beside a landmark of known size, no odometry links those frames to the"
+            f" rest, and {known} of their positions {'is' if known == 1 else 'are'} known, so"
+            " their sizes trade against the frames' distance to them; add the size of one of"
+            f" {ids} (payload 'size' or map 'size_m'), odometry (or --motion-prior on, to tie"
+            " consecutive frames), or the positions of two of them in the map file"
+        )
+        raise GraphError(msg)

@@ -260,10 +260,13 @@ def test_without_odometry_the_prior_carries_the_frames_between_views(demo: Sessi
     only = frames_by_motion_only(on)
     assert only.size == on.n_frames - off.n_frames > 0
     assert motion_counts(on)["motion_prior_edges"] == on.n_frames - 1
-    errors_off, _ = _errors_m(off)
+    # Without the prior the frames that see only codes '3' and 'LM-4' (sizes unknown) hold
+    # no scale; solved anyway (before 2026-12-20, second session) the frames were 0.68 m RMS
+    # off, some flipped.
+    with pytest.raises(GraphError, match=r"scale cannot be observed for landmarks \['3', 'LM-4'\]"):
+        _errors_m(off)
     errors_on, seen = _errors_m(on)
-    # Measured: 51 mm RMS on the frames that see codes (single-code views alone: 0.68 m, some
-    # of them flipped), 50 mm RMS and 106 mm at most on the 15 frames without a view.
+    # Measured: 51 mm RMS on the frames that see codes, 50 mm RMS and 106 mm at most on the 15
+    # frames without a view.
     assert _rms(errors_on[seen]) <= 0.08
-    assert _rms(errors_on[seen]) <= _rms(errors_off)
     assert float(np.max(errors_on[only])) <= 0.2

@@ -28,6 +28,31 @@ def test_disconnected_session_names_the_floating_group() -> None:
         solve(broken)
 
 
+def test_a_group_without_scale_is_named_even_when_its_position_is_known() -> None:
+    # before 2026-12-20 (second session) such a group was solved at its initial scale
+    problem, _ = synthetic_session(40, seed=1, odometry=False)
+    far = [
+        replace(d, stamp_ns=d.stamp_ns + 10**12, landmark_id=f"far-{d.landmark_id}")
+        for d in problem.detections[:12]
+    ]
+    placed = LandmarkPrior(
+        landmark_id=far[0].landmark_id,
+        source="map",
+        position_m=np.zeros(3),
+        position_sigmas_m=np.full(3, 0.01),
+    )
+    priors = {**problem.priors, placed.landmark_id: placed}
+    split = make_problem([*problem.detections, *far], problem.cameras, priors=priors)
+    with pytest.raises(
+        GraphError,
+        match=r"scale cannot be observed for landmarks \['far-.*'\] and the \d+ frames that"
+        r" see them .* 1 of their positions is known",
+    ):
+        diagnose(split)
+    sized = {**priors, placed.landmark_id: replace(placed, size_m=0.18)}
+    diagnose(make_problem([*problem.detections, *far], problem.cameras, priors=sized))
+
+
 def test_unobservable_scale_says_what_to_add() -> None:
     problem, _ = synthetic_session(40, seed=2, odometry=False, known_pose_ids=())
     no_sizes = replace(problem, priors={})
