@@ -40,6 +40,7 @@ import numpy.typing as npt
 
 from qrgraph.geometry import invert_T, landmark_corners
 from qrgraph.graph.camera import calibration_kind, ideal_pixels
+from qrgraph.graph.init import datum
 from qrgraph.graph.motion import motion_pairs
 
 if TYPE_CHECKING:
@@ -303,6 +304,14 @@ def _add_priors(
         j = problem.landmark_ids.index(initial.anchor)
         noise = gtsam.noiseModel.Isotropic.Sigma(6, _TIGHT)
         graph.add(gtsam.PriorFactorPose3(L(j), pose3(initial.T_map_landmark[j]), noise))
+    held = datum(problem)
+    if held is not None:  # the map axes that no landmark states
+        sig = np.full(3, big)
+        sig[list(held[1])] = _TIGHT
+        at = np.zeros(3)
+        at[sig == big] = initial.T_map_base[held[0]][:3, 3][sig == big]
+        noise = gtsam.noiseModel.Diagonal.Sigmas(sig)
+        graph.add(gtsam.PoseTranslationPrior3D(X(held[0]), _point3(at), noise))
 
 
 def G() -> int:

@@ -54,6 +54,25 @@ class Initial:
     notes: tuple[str, ...] = field(default_factory=tuple)
 
 
+def datum(problem: Problem) -> tuple[int, tuple[int, ...]] | None:
+    """The frame whose base position holds the map axes that no landmark states, and those.
+
+    When landmarks state positions, but none states some axis (0 x, 1 y, 2 z), as with the
+    founding paper's payloads (no height), nothing else fixes the map along it: the base at
+    the first frame that sees a code is held at 0 along those axes. None when every axis is
+    stated, or none is (a local frame, anchored on a landmark).
+    """
+    stated = np.zeros(3, dtype=bool)
+    for prior in problem.priors.values():
+        if prior.T_map_landmark is not None:
+            return None
+        if prior.position_m is not None and prior.position_sigmas_m is not None:
+            stated |= np.isfinite(prior.position_sigmas_m)
+    if stated.all() or not stated.any() or not len(problem.det_frame):
+        return None
+    return int(np.min(problem.det_frame)), tuple(int(a) for a in np.flatnonzero(~stated))
+
+
 def ippe_hypotheses(xy: F64, size_m: float) -> tuple[F64, F64]:
     """Both IPPE_SQUARE poses ``T_cam_landmark`` (2, 4, 4) and their RMS errors (2,).
 
@@ -490,6 +509,12 @@ def initialize(
     _grow(st)
     for _ in range(sweeps):
         _sweep(st, seeds)
+    if anchor is not None:
+        anchor = _align_to_priors(st, anchor, notes)
+        if anchor is None and _reseed_at_positions(st):
+            if problem.T_odom_base is not None:
+                _init_chunks(st, chunk_frames)
+            _grow(st)
     ambiguous = int(np.count_nonzero(st.active & _ambiguous(st.hyp_err_px)))
     return Initial(
         T_map_base=fill_uninitialized(problem, st.T_map_base),
@@ -501,6 +526,113 @@ def initialize(
         ambiguous=ambiguous,
         notes=tuple(notes),
     )
+
+
+def _align_to_priors(st: _State, anchor: str, notes: list[str]) -> str | None:
+    """Move a solution grown from ``anchor`` (identity pose) into the frame of the priors.
+
+    Without a landmark of known pose the growth starts in a local frame, but the map may
+    still state positions (some axes) and orientations, as the founding paper's payloads do
+    (x, y and a wall part, no height). The local frame is turned by :func:`_stated_rotation`
+    and each map axis shifted by the mean offset of the positions that state it; along an
+    axis no position states, the :func:`datum` frame is put at 0. Returns the anchor, kept
+    when no position is stated (a local frame, turned to the stated orientations).
+    """
+    problem = st.p
+    rotations, local, mapped, stated = [], [], [], []
+    for j, lid in enumerate(problem.landmark_ids):
+        prior = problem.priors.get(lid)
+        if prior is None or not st.lm_ok(j):
+            continue
+        if prior.R_map_landmark is not None:
+            rotations.append(prior.R_map_landmark @ st.T_map_landmark[j][:3, :3].T)
+        if prior.position_m is not None and prior.position_sigmas_m is not None:
+            local.append(st.T_map_landmark[j][:3, 3])
+            mapped.append(prior.position_m)
+            stated.append(np.isfinite(prior.position_sigmas_m))
+    R = _stated_rotation(rotations, np.array(local), np.array(mapped), np.array(stated))
+    if R is None:
+        return anchor
+    mask = np.array(stated, dtype=bool).reshape(-1, 3)
+    offsets = np.array(mapped).reshape(-1, 3) - np.array(local).reshape(-1, 3) @ R.T
+    t = np.array([np.mean(offsets[mask[:, a], a]) if mask[:, a].any() else 0.0 for a in range(3)])
+    T = make_T(R, t)
+    posed = np.isfinite(st.T_map_base[:, 0, 0])
+    st.T_map_base[posed] = T @ st.T_map_base[posed]
+    placed = np.isfinite(st.T_map_landmark[:, 0, 0])
+    st.T_map_landmark[placed] = T @ st.T_map_landmark[placed]
+    if not local:
+        notes.append(
+            "no landmark position is known, but orientations are: the local frame is turned"
+            " to the stated orientations"
+        )
+        return anchor
+    held = datum(problem)
+    if held is not None and st.frame_ok(held[0]):
+        frame, axes = held[0], list(held[1])
+        shift = st.T_map_base[frame, :3, 3][axes].copy()
+        st.T_map_base[:, :3, 3][:, axes] -= shift
+        st.T_map_landmark[:, :3, 3][:, axes] -= shift
+    return None
+
+
+def _stated_rotation(
+    rotations: list[F64], local: F64, mapped: F64, stated: F64
+) -> F64 | None:
+    """``R_map_local`` from the stated orientations, else from stated positions; None if none.
+
+    The chordal mean of ``R_map · R_local^T`` over the stated orientations; without any, the
+    Kabsch fit of three or more full positions (``local`` against ``mapped``, (N, 3)) that do
+    not lie on one line. Raises :class:`GraphError` when positions are stated but fix no
+    rotation.
+    """
+    full = np.flatnonzero(stated.reshape(-1, 3).all(axis=1)) if len(stated) else np.zeros(0, int)
+    if rotations:
+        M = np.sum(rotations, axis=0)
+    elif full.size >= 3 and _spread_m(local[full]) > 0.02:
+        a, b = local[full], mapped[full]
+        M = (b - b.mean(axis=0)).T @ (a - a.mean(axis=0))
+    elif len(local):
+        msg = (
+            "the landmark positions known do not fix the map's orientation: no landmark states"
+            f" its orientation and {full.size} state a full position (x, y and z), fewer than"
+            " three off one line; add an orientation (map orientation_xyzw, payload yaw or"
+            " part) for one landmark, or the positions of three landmarks"
+        )
+        raise GraphError(msg)
+    else:
+        return None
+    U, _, Vt = np.linalg.svd(M)
+    R: F64 = U @ np.diag([1.0, 1.0, float(np.linalg.det(U @ Vt))]) @ Vt
+    return R
+
+
+def _reseed_at_positions(st: _State) -> bool:
+    """Keep only the landmarks whose full position is stated, moved there; clear the rest.
+
+    Grown from one anchor, the local frame drifts with the distance from it (no odometry:
+    0.8 m median on the synthetic ring); grown again from every stated position, it does not.
+    Returns whether any landmark was kept (the caller grows again).
+    """
+    problem = st.p
+    keep = np.zeros(problem.n_landmarks, dtype=bool)
+    for j, lid in enumerate(problem.landmark_ids):
+        prior = problem.priors.get(lid)
+        sig = None if prior is None else prior.position_sigmas_m
+        if st.lm_ok(j) and prior is not None and prior.position_m is not None and sig is not None:
+            keep[j] = bool(np.all(np.isfinite(sig)))
+            if keep[j]:
+                st.T_map_landmark[j][:3, 3] = prior.position_m
+    if keep.any():
+        st.T_map_landmark[~keep] = np.nan
+        st.T_map_base[:] = np.nan
+    return bool(keep.any())
+
+
+def _spread_m(points: F64) -> float:
+    """RMS distance (m) of ``points`` (N, 3) from the line through them that fits best."""
+    s = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
+    return float(np.sqrt(np.sum(s[1:] ** 2) / len(points)))
 
 
 def _known_views(st: _State, i: int) -> int:

@@ -15,7 +15,7 @@ import numpy.typing as npt
 from qrgraph.errors import GraphError
 from qrgraph.geometry import landmark_corners, project_points
 from qrgraph.graph.build import Built, GraphSettings, L, S, X, build_graph
-from qrgraph.graph.init import Initial, initialize, require_initialized
+from qrgraph.graph.init import Initial, datum, initialize, require_initialized
 from qrgraph.graph.observability import diagnose
 from qrgraph.graph.selfcal import estimated_cameras, solved_cameras
 
@@ -485,7 +485,14 @@ def solve(
     if initial.anchor is not None:
         warnings.append(
             f"no landmark position is known: the solution is in a local frame anchored on"
-            f" landmark {initial.anchor!r} (its pose is the identity)"
+            f" landmark {initial.anchor!r} (its position is the origin)"
+        )
+    held = datum(problem)
+    if held is not None:
+        names = ", ".join("xyz"[a] for a in held[1])
+        warnings.append(
+            f"no landmark states its {names} position: the map's {names} is that of the base"
+            f" at frame {held[0]} (stamp {int(problem.frame_stamps_ns[held[0]])}), held at 0"
         )
     if iterations >= settings.max_iterations:
         warnings.append(f"the solver stopped at its iteration limit ({iterations})")

@@ -7,6 +7,7 @@ the detection front end; odometry, tf, calibration and payloads come from the re
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import replace
 from pathlib import Path
 
@@ -16,6 +17,7 @@ import pytest
 from qrgraph.io.tum import read_tum
 from qrgraph.refine import RefineOptions, refine
 from qrgraph.sim.scenarios import get_scenario
+from qrgraph.sim.scene import make_landmark
 from qrgraph.sim.session import simulate
 from qrgraph.sim.truth import load_truth
 
@@ -162,3 +164,42 @@ def test_a_label_printed_25_cm_off_is_flagged_and_does_not_drag(tmp_path: Path) 
     j = result.solution.landmark_ids.index("1")
     placed = result.solution.T_map_landmark[j][:3, 3]
     assert np.linalg.norm(placed - truth_lm["1"]["position_m"]) <= 0.01  # where it really is
+
+
+def test_payloads_in_the_papers_format_alone_place_the_session_in_the_map(
+    tmp_path: Path,
+) -> None:
+    # Every label as the founding paper prints it: x and y in centimetres, a wall part and
+    # a size, no height, so no label states a full pose. Before 2026-12-20 (second session)
+    # the solution stayed in a local frame anchored on one label, against the labels' map
+    # positions: 200 iterations and 5 m ATE on the demo with truth corners.
+    scenario = get_scenario("demo", duration_s=12.0, width_px=640, height_px=360, supersampling=1)
+    simulate(scenario, tmp_path / "sim", seed=1, force=True)
+    paper = {
+        lm.landmark_id: make_landmark(
+            int(lm.landmark_id.removeprefix("LM-")),
+            "paper",
+            mount="wall",
+            position_m=lm.T_map_landmark[:3, 3],
+            yaw_deg=math.degrees(lm.yaw_rad),
+            size_m=lm.size_m,
+        )
+        for lm in scenario.landmarks
+    }
+    dets = [
+        replace(d, payload=label.payload.encode(), landmark_id=label.landmark_id)
+        for d in load_truth(tmp_path / "sim").detections(sigma_px=0.5, seed=0)
+        for label in [paper[d.landmark_id]]
+    ]
+    result = refine(
+        tmp_path / "sim" / "session.mcap",
+        tmp_path / "out",
+        RefineOptions(write_mcap=False),
+        detection_source=lambda _rec, _layout: dets,
+    )
+    assert result.solution.anchor is None
+    assert _ate_m(tmp_path / "sim", tmp_path / "out") <= 0.01
+    assert any(
+        w.startswith("no landmark states its z position: the map's z is that of the base at")
+        for w in result.solution.warnings
+    )
