@@ -595,7 +595,8 @@ def _stated_rotation(
     elif len(local):
         msg = (
             "the landmark positions known do not fix the map's orientation: no landmark states"
-            f" its orientation and {full.size} state a full position (x, y and z), fewer than"
+            f" its orientation and {full.size} {'states' if full.size == 1 else 'state'} a full"
+            " position (x, y and z), fewer than"
             " three off one line; add an orientation (map orientation_xyzw, payload yaw or"
             " part) for one landmark, or the positions of three landmarks"
         )

@@ -53,6 +53,32 @@ def test_a_group_without_scale_is_named_even_when_its_position_is_known() -> Non
     diagnose(make_problem([*problem.detections, *far], problem.cameras, priors=sized))
 
 
+@pytest.mark.parametrize("known", [1, 36])
+def test_positions_alone_fix_the_map_from_three_landmarks(known: int) -> None:
+    # before 2026-12-20 (second session) a map of positions without orientations left the
+    # solution in a local frame anchored on one landmark against them (3.3 m ATE here)
+    problem, truth = synthetic_session(200, seed=1, known_pose_ids=())
+    placed = {
+        lid: LandmarkPrior(
+            landmark_id=lid,
+            source="map",
+            size_m=problem.priors[lid].size_m if lid in problem.priors else None,
+            position_m=truth.T_map_landmark[j][:3, 3],
+            position_sigmas_m=np.full(3, 0.003),
+        )
+        for j, lid in enumerate(problem.landmark_ids[:known])
+    }
+    positions = replace(problem, priors={**problem.priors, **placed})
+    if known < 3:
+        with pytest.raises(GraphError, match=r"do not fix the map's orientation: .* 1 states a"):
+            solve(positions)
+        return
+    solution = solve(positions)
+    assert solution.anchor is None
+    errors = np.linalg.norm(solution.T_map_base[:, :3, 3] - truth.T_map_base[:, :3, 3], axis=1)
+    assert float(np.sqrt(np.mean(errors**2))) <= 0.01  # measured 3.5 mm
+
+
 def test_unobservable_scale_says_what_to_add() -> None:
     problem, _ = synthetic_session(40, seed=2, odometry=False, known_pose_ids=())
     no_sizes = replace(problem, priors={})
