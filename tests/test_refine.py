@@ -71,6 +71,25 @@ def test_tagslam_sessions_match_the_reference(test: str, tmp_path: Path) -> None
     assert lm_m <= 0.01
 
 
+def test_a_map_orientation_without_a_position_turns_the_local_frame(tmp_path: Path) -> None:
+    # before 2026-12-20 (second session) it was dropped without a word: the local frame was
+    # 90 degrees off TagSLAM's orientation
+    document = json.loads((DATA / "test_16" / "map.json").read_text())
+    for key in ("position_m", "position_sigma_m"):
+        del document["landmarks"][0][key]
+    rotated = tmp_path / "orientation_only.json"
+    rotated.write_text(json.dumps(document))
+    options = RefineOptions(map_path=rotated, write_mcap=False, write_report=False)
+    solution = refine(DATA / "test_16" / "session.mcap", tmp_path / "out", options).solution
+    assert solution.anchor is not None
+    assert "the local frame is turned to the stated orientations" in " ".join(solution.warnings)
+    ref = read_tum(DATA / "test_16" / "reference" / "tagslam_trajectory.tum")
+    R_ref = quat_xyzw_to_matrix(ref.orientations_quat_xyzw[0])
+    R_est = solution.T_map_base[0][:3, :3]
+    angle = np.degrees(np.arccos(np.clip((np.trace(R_ref.T @ R_est) - 1) / 2, -1, 1)))
+    assert angle < 0.5  # measured 0.16 deg (median over the frames)
+
+
 def test_tagslam_22_with_odometry_matches_the_reference(tmp_path: Path) -> None:
     """test_22's odometry (T265) is synced one message per frame, with stamps that do not
     match the detections'. With the test's own TagSLAM configuration (approximate sync, so

@@ -274,6 +274,13 @@ def _map_prior(lm: MapLandmark, old: LandmarkPrior | None, warnings: list[str]) 
             position_sigmas_m=np.full(3, pos),
         )
     base = old or LandmarkPrior(landmark_id=lm.landmark_id, source="map")
+    if lm.orientation_xyzw is not None:  # an orientation without a position
+        return replace(
+            base,
+            size_m=size,
+            R_map_landmark=quat_xyzw_to_matrix(lm.orientation_xyzw),
+            rotation_sigma_rad=lm.orientation_sigma_rad or EXACT_SIGMA_RAD,
+        )
     return replace(base, size_m=size)
 
 
