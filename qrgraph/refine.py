@@ -169,11 +169,15 @@ def read_session(
     from qrgraph.io.ros import read_pose_stream  # noqa: PLC0415
 
     warnings: list[str] = []
+    skipped = (detection_counts or {}).get("frames_skipped") or {}
+    if skipped:
+        listed = "; ".join(f"{reason}: {n}" for reason, n in sorted(skipped.items()))
+        warnings.append(f"{sum(skipped.values())} camera frames skipped, unreadable ({listed})")
     dets = tuple(detections)
     cameras: dict[str, CameraModel] = {}
     for camera in layout.cameras:
         if camera.calibration is None:
-            warnings.append(f"camera {camera.name!r} has no CameraInfo; its detections are unused")
+            warnings.append(f"camera {camera.name!r} has no calibration; its detections are unused")
             continue
         if not tf.connected(base_frame, camera.frame_id):
             msg = (

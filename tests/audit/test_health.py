@@ -7,14 +7,11 @@ import json
 import math
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
 import pytest
-from mcap.reader import make_reader
-from mcap_ros2.decoder import DecoderFactory
-from mcap_ros2.writer import Writer
 
 from qrgraph.audit.health import (
     AuditSettings,
@@ -41,6 +38,9 @@ from qrgraph.sim.scenarios import get_scenario
 from qrgraph.sim.scene import shift_payload
 from qrgraph.sim.session import simulate
 from qrgraph.types import CameraCalibration, Trajectory
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
 
 S = 1_000_000_000
 
@@ -359,28 +359,18 @@ def test_online_poses_on_another_clock_are_a_finding_not_a_healthy_verdict(
     )
 
 
-def _with_nan_online_poses(source: Path, out: Path) -> None:
-    """A copy of ``source`` whose ``/amcl_pose`` orientations are NaN (mcap_ros2 re-encodes)."""
-    with source.open("rb") as stream, out.open("wb") as copy:
-        writer = Writer(copy)
-        schemas: dict[int, Any] = {}
-        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
-        for schema, channel, message, decoded in reader.iter_decoded_messages():
-            if schema.id not in schemas:
-                schemas[schema.id] = writer.register_msgdef(schema.name, schema.data.decode())
-            if channel.topic == "/amcl_pose":
-                decoded.pose.pose.orientation.w = math.nan
-            writer.write_message(
-                channel.topic, schemas[schema.id], decoded, log_time=message.log_time
-            )
-        writer.finish()
-
-
-def test_unreadable_online_poses_are_a_finding_not_a_healthy_verdict(tmp_path: Path) -> None:
+def test_unreadable_online_poses_are_a_finding_not_a_healthy_verdict(
+    tmp_path: Path, rewrite_recording: Callable[..., None]
+) -> None:
     # before 2026-12-20 (second session) the verdict was "healthy", with a note
     scenario = get_scenario("demo", duration_s=3, width_px=640, height_px=360, supersampling=1)
     simulate(scenario, tmp_path / "sim", seed=1)
-    _with_nan_online_poses(tmp_path / "sim" / "session.mcap", tmp_path / "nan.mcap")
+
+    def nan_orientation(topic: str, message: Any) -> None:
+        if topic == "/amcl_pose":
+            message.pose.pose.orientation.w = math.nan
+
+    rewrite_recording(tmp_path / "sim" / "session.mcap", tmp_path / "nan.mcap", nan_orientation)
     out = tmp_path / "out"
     assert main(["audit", str(tmp_path / "nan.mcap"), "--out", str(out), "--no-mcap"]) == 0
     document = json.loads((out / "audit.json").read_text())

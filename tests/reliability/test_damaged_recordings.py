@@ -26,6 +26,7 @@ from mcap.writer import Writer
 from qrgraph.errors import RecordingError
 from qrgraph.io.recording import Recording, open_recording
 from qrgraph.io.writer import RecordingWriter
+from qrgraph.refine import RefineOptions, refine
 
 ROOT = Path(__file__).parents[2]
 DATA = ROOT / "tests" / "data"
@@ -625,3 +626,23 @@ def test_flipped_bytes_lose_nothing_silently(
     if remaining:  # what is lost is reported
         assert recording.damage.damaged
         assert recording.warnings
+
+
+def test_refine_reports_the_frames_it_cannot_read(tmp_path: Path, rewrite_recording: Any) -> None:
+    # before 2026-12-20 (second session) refine skipped and counted them in summary.json's
+    # "detection", but said nothing
+    kept = {"images": 0}
+
+    def every_tenth_cut(topic: str, message: Any) -> None:
+        if topic == "/camera/image_raw/compressed":
+            kept["images"] += 1
+            if kept["images"] % 10 == 0:
+                message.data = bytes(message.data[:200])
+
+    damaged = tmp_path / "damaged.mcap"
+    rewrite_recording(DEMO, damaged, every_tenth_cut)
+    options = RefineOptions(write_mcap=False, write_report=False)
+    result = refine(damaged, tmp_path / "out", options)
+    (warning,) = [w for w in result.summary["warnings"] if "skipped, unreadable" in w]
+    assert warning.startswith("9 camera frames skipped, unreadable (")
+    assert result.summary["detection"]["frames"] == 81
