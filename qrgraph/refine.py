@@ -25,6 +25,7 @@ from qrgraph.geometry import (
     matrix_to_quat_xyzw,
     quat_xyzw_to_matrix,
 )
+from qrgraph.graph.observability import SPLIT_WARNING, split_landmarks
 from qrgraph.graph.observations import PriorSettings
 from qrgraph.pipeline import SessionInputs, check_outputs, open_session, payload_facts
 from qrgraph.types import Detection, LandmarkMap, Trajectory
@@ -303,7 +304,8 @@ def _check_fit(problem: Any, solution: Any, map_path: Path | None) -> None:  # n
         " payloads' positions and units (the map is in metres, in the session's map frame),"
         " the camera calibration and the odometry"
     )
-    raise GraphError(msg)
+    split = [w for w in solution.warnings if SPLIT_WARNING in w]
+    raise GraphError(". ".join([msg, *split]))
 
 
 def _check_map_seen(
@@ -608,6 +610,7 @@ def refine_opened(
 
     problem, rejected_payloads = problem_of(session)
     _check_map_seen(landmark_map, problem.landmark_ids, options.map_path)
+    problem = replace(problem, warnings=(*problem.warnings, *split_landmarks(problem)))
     settings = SolveSettings(
         graph=GraphSettings(loss=options.loss, selfcal=options.selfcal)  # type: ignore[arg-type]
     )

@@ -576,9 +576,7 @@ def _align_to_priors(st: _State, anchor: str, notes: list[str]) -> str | None:
     return None
 
 
-def _stated_rotation(
-    rotations: list[F64], local: F64, mapped: F64, stated: F64
-) -> F64 | None:
+def _stated_rotation(rotations: list[F64], local: F64, mapped: F64, stated: F64) -> F64 | None:
     """``R_map_local`` from the stated orientations, else from stated positions; None if none.
 
     The chordal mean of ``R_map · R_local^T`` over the stated orientations; without any, the

@@ -7,9 +7,10 @@ cannot be solved, and returns findings (warnings) for weak but solvable parts.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Final
 
 import numpy as np
+import numpy.typing as npt
 
 from qrgraph.errors import GraphError
 from qrgraph.graph.motion import motion_pairs
@@ -146,3 +147,83 @@ def _require_scale_per_group(
             " consecutive frames), or the positions of two of them in the map file"
         )
         raise GraphError(msg)
+
+
+SPLIT_MIN_M: Final = 0.5
+"""Two places closer than this (m), by the odometry, are one label."""
+SPLIT_DRIFT: Final = 0.1
+"""Odometry drift allowed between two views of one label, per metre driven between them."""
+SPLIT_WARNING: Final = "is seen in two places"
+"""What the warning of :func:`split_landmarks` says of such a landmark."""
+
+
+def split_landmarks(problem: Problem) -> list[str]:
+    """Warnings for landmarks whose views the odometry puts in two places: one id, two labels.
+
+    Each view is placed in the odometry frame by its code's centre, from the corners through
+    the pinhole model (distortion ignored: what matters is metres, not millimetres) at the
+    range its size gives. A landmark's views split in two groups (the two views farthest
+    apart seed them) whose centres lie more than :data:`SPLIT_MIN_M` plus
+    :data:`SPLIT_DRIFT` times the distance driven between the groups apart, and farther
+    than five times either group's spread, were seen in two places. Its two labels then pull
+    the solution apart, as two printings of one id do.
+    """
+    if problem.T_odom_base is None or not problem.detections:
+        return []
+    steps = np.linalg.norm(np.diff(problem.T_odom_base[:, :3, 3], axis=0), axis=1)
+    driven = np.concatenate([[0.0], np.cumsum(np.nan_to_num(steps))])
+    centres = _view_centres_odom(problem)
+    warnings = []
+    for j, lid in enumerate(problem.landmark_ids):
+        views = np.flatnonzero((problem.det_landmark == j) & np.isfinite(centres[:, 0]))
+        if views.size < 4:
+            continue
+        p = centres[views]
+        a = p[np.argmax(np.linalg.norm(p - np.median(p, axis=0), axis=1))]
+        b = p[np.argmax(np.linalg.norm(p - a, axis=1))]
+        near_a = np.linalg.norm(p - a, axis=1) <= np.linalg.norm(p - b, axis=1)
+        if min(near_a.sum(), (~near_a).sum()) < 2:
+            continue
+        ca, cb = p[near_a].mean(axis=0), p[~near_a].mean(axis=0)
+        apart = float(np.linalg.norm(ca - cb))
+        spread = max(
+            float(np.median(np.linalg.norm(p[near_a] - ca, axis=1))),
+            float(np.median(np.linalg.norm(p[~near_a] - cb, axis=1))),
+        )
+        frames_a, frames_b = problem.det_frame[views[near_a]], problem.det_frame[views[~near_a]]
+        between = float(np.min(np.abs(driven[frames_a][:, None] - driven[frames_b][None, :])))
+        if apart <= max(SPLIT_MIN_M + SPLIT_DRIFT * between, 5.0 * spread):
+            continue
+        stamps = problem.frame_stamps_ns
+        warnings.append(
+            f"landmark {lid!r} {SPLIT_WARNING} {apart:.1f} m apart by the odometry:"
+            f" {near_a.sum()} views (stamps {int(stamps[frames_a.min()])} to"
+            f" {int(stamps[frames_a.max()])}) and {(~near_a).sum()} views (stamps"
+            f" {int(stamps[frames_b.min()])} to {int(stamps[frames_b.max()])}), with"
+            f" {between:.1f} m driven between them: two labels printed with one id? Give one"
+            f" of them another id, or list {lid!r} in the map's ignore_ids"
+        )
+    return warnings
+
+
+def _view_centres_odom(problem: Problem) -> npt.NDArray[np.float64]:
+    """Each detection's code centre (D, 3) in the odometry frame, at a guessed size if unknown."""
+    assert problem.T_odom_base is not None
+    known = [problem.size_known(j) for j in range(problem.n_landmarks)]
+    guess = problem.default_size_m or float(np.median([s for s in known if s] or [0.2]))
+    sizes = np.array([guess if s is None else s for s in known])
+    out = np.full((len(problem.detections), 3), np.nan)
+    by_camera: dict[str, list[int]] = {}
+    for k, det in enumerate(problem.detections):
+        by_camera.setdefault(det.camera, []).append(k)
+    for name, ks in by_camera.items():
+        cam = problem.cameras[name]
+        K = cam.calibration.K
+        corners = np.stack([problem.detections[k].corners_px for k in ks])  # (n, 4, 2)
+        xy = (corners - K[:2, 2]) / np.diag(K)[:2]
+        edge = np.mean(np.linalg.norm(xy - np.roll(xy, 1, axis=1), axis=2), axis=1)
+        scale = sizes[problem.det_landmark[ks]] / np.maximum(edge, 1e-9)
+        p_cam = np.concatenate([xy.mean(axis=1), np.ones((len(ks), 1))], axis=1) * scale[:, None]
+        T = problem.T_odom_base[problem.det_frame[ks]] @ cam.T_base_cam
+        out[ks] = np.einsum("nab,nb->na", T[:, :3, :3], p_cam) + T[:, :3, 3]
+    return out

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import replace
 
 import gtsam
@@ -9,7 +10,7 @@ import numpy as np
 import pytest
 
 from qrgraph.errors import GraphError
-from qrgraph.graph.observability import diagnose
+from qrgraph.graph.observability import diagnose, split_landmarks
 from qrgraph.graph.observations import LandmarkPrior, make_problem
 from qrgraph.graph.solve import SolveSettings, is_singular, singular_variable, solve
 from qrgraph.graph.synthetic import synthetic_session
@@ -77,6 +78,23 @@ def test_positions_alone_fix_the_map_from_three_landmarks(known: int) -> None:
     assert solution.anchor is None
     errors = np.linalg.norm(solution.T_map_base[:, :3, 3] - truth.T_map_base[:, :3, 3], axis=1)
     assert float(np.sqrt(np.mean(errors**2))) <= 0.01  # measured 3.5 mm
+
+
+def test_two_labels_with_one_id_are_named_and_one_label_is_not() -> None:
+    # Label '18', across the ring from label '0', reprinted with id '0'.
+    problem, _ = synthetic_session(400, seed=1)
+    assert split_landmarks(problem) == []
+    j0, j18 = problem.landmark_ids.index("0"), problem.landmark_ids.index("18")
+    twice = replace(
+        problem, det_landmark=np.where(problem.det_landmark == j18, j0, problem.det_landmark)
+    )
+    (warning,) = split_landmarks(twice)
+    assert re.match(
+        r"landmark '0' is seen in two places (5\.[0-9]|6\.[0-9]) m apart by the odometry: \d+ views"
+        r" \(stamps \d+ to \d+\) and \d+ views .* m driven between them: two labels printed with"
+        r" one id\? Give one of them another id, or list '0' in the map's ignore_ids$",
+        warning,
+    )
 
 
 def test_unobservable_scale_says_what_to_add() -> None:
