@@ -20,8 +20,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pytest
 
+from qrgraph.errors import GraphError
 from qrgraph.graph.synthetic import synthetic_session
 from qrgraph.io.writer import RecordingWriter, header_msg
+from qrgraph.refine import RefineOptions, refine
+from qrgraph.sim.truth import load_truth
 from qrgraph.types import CameraCalibration
 
 if TYPE_CHECKING:
@@ -158,3 +161,21 @@ def test_a_map_in_other_units_is_refused_not_solved_into_nonsense(
         out,
     )
     assert qrgraph("refine", recording, "--out", out, "--map", map_path).returncode == 0
+
+
+def test_two_labels_printed_with_one_id_are_named_in_the_error(tmp_path: Path) -> None:
+    # The demo with label '5' reprinted as '1' (5 m away on another wall): before 2026-12-20
+    # (second session) the run ended in the misfit error alone
+    demo = ROOT / "recordings" / "demo"
+    dets = load_truth(demo).detections(sigma_px=0.5, seed=0)
+    one = next(d.payload for d in dets if d.landmark_id == "1")
+    twice = [replace(d, landmark_id="1", payload=one) if d.landmark_id == "5" else d for d in dets]
+    with pytest.raises(GraphError, match=r"does not fit the measurements: ") as err:
+        refine(
+            demo / "session.mcap",
+            tmp_path / "out",
+            RefineOptions(write_mcap=False),
+            detection_source=lambda _rec, _layout: twice,
+        )
+    said = str(err.value)
+    assert re.search(r"landmark '1' is seen in two places 5\.\d m apart by the odometry", said)
