@@ -33,6 +33,7 @@ from qrgraph.audit.health import (
 )
 from qrgraph.errors import GraphError, OutputError, QrgraphError
 from qrgraph.geometry import MAP_FRAME
+from qrgraph.graph.observability import SPLIT_WARNING
 from qrgraph.pipeline import SessionInputs, check_outputs, open_session
 
 if TYPE_CHECKING:
@@ -377,6 +378,7 @@ def _verdict(document: dict[str, Any]) -> dict[str, Any]:
         f"online localization {topic}: not audited, unreadable ({why})"
         for topic, why in document["online_unreadable"].items()
     )
+    reasons.extend(document["labels_in_two_places"])
     data = document["data_problems"]
     if data["damage"]["items"]:
         reasons.append(f"recording damaged: {data['damage_summary']}")
@@ -502,6 +504,7 @@ def audit(
         },
         "residuals": _residual_stats(residuals),
         "refine": {"counts": summary["counts"], "solver": summary["solver"]},
+        "labels_in_two_places": [w for w in solution.warnings if SPLIT_WARNING in w],
         "calibration": summary.get("calibration", []),
         "time_offset": summary.get("time_offset", []),
     }

@@ -37,6 +37,7 @@ from qrgraph.refine import RefineOptions
 from qrgraph.sim.scenarios import get_scenario
 from qrgraph.sim.scene import shift_payload
 from qrgraph.sim.session import simulate
+from qrgraph.sim.truth import load_truth
 from qrgraph.types import CameraCalibration, Trajectory
 
 if TYPE_CHECKING:
@@ -390,4 +391,22 @@ def test_odometry_more_noisy_than_its_model_is_a_finding(tmp_path: Path) -> None
     assert document["data_problems"]["odometry_misfit"]["flagged"] is True
     (reason,) = [r for r in document["verdict"]["reasons"] if r.startswith("odometry:")]
     assert "noise model is too confident" in reason
+    assert document["verdict"]["healthy"] is False
+
+
+def test_two_labels_with_one_id_are_a_finding(tmp_path: Path) -> None:
+    # Label '8' reprinted as '3' (4.4 m away on another wall): before 2026-12-20 (second
+    # session) nothing said so
+    demo = Path(__file__).parents[2] / "recordings" / "demo"
+    dets = load_truth(demo).detections(sigma_px=0.5, seed=0)
+    three = next(d.payload for d in dets if d.landmark_id == "3")
+    twice = [
+        replace(d, landmark_id="3", payload=three) if d.landmark_id == "8" else d for d in dets
+    ]
+    document = audit(
+        demo / "session.mcap", tmp_path, detection_source=lambda _rec, _layout: twice
+    ).document
+    (finding,) = document["labels_in_two_places"]
+    assert finding.startswith("landmark '3' is seen in two places 4.")
+    assert finding in document["verdict"]["reasons"]
     assert document["verdict"]["healthy"] is False
