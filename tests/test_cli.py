@@ -206,29 +206,26 @@ def test_an_evaluate_plot_path_that_is_a_folder_is_refused_and_new_folders_are_m
 
 
 @pytest.mark.parametrize("command", ["refine", "baseline", "audit"])
-def test_a_map_that_holds_nothing_is_refused_before_any_work(
-    command: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+@pytest.mark.parametrize(
+    ("document", "expected"),
+    [
+        # before 2026-12-20 '{}' (the wrong file, say) ran as if --map had been left out
+        ("{}", "holds no landmarks, no default_size_m"),
+        # before 2026-12-20 (second session) its poses were taken as poses in 'map' unsaid
+        (
+            '{"frame": "odom", "landmarks": [{"id": "1", "size_m": 0.15}]}',
+            "frame is 'odom', but a run takes the map's poses",
+        ),
+    ],
+)
+def test_a_map_that_would_mislead_is_refused_before_any_work(
+    command: str, document: str, expected: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    # before 2026-12-20 '{}' (the wrong file, say) ran as if --map had been left out
-    empty = tmp_path / "empty.json"
-    empty.write_text("{}\n")
-    demo = DEMO / "session.mcap"
+    given = tmp_path / "map.json"
+    given.write_text(document + "\n")
     out = tmp_path / "out"
-    assert main([command, str(demo), "--map", str(empty), "--out", str(out)]) == 1
-    assert f"{empty}: holds no landmarks, no default_size_m" in capsys.readouterr().err
-    assert not out.exists()
-
-
-@pytest.mark.parametrize("command", ["refine", "baseline", "audit"])
-def test_a_map_in_another_frame_is_refused_before_any_work(
-    command: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    # before 2026-12-20 (second session) its poses were taken as poses in 'map' unsaid
-    odom = tmp_path / "odom.json"
-    odom.write_text('{"frame": "odom", "landmarks": [{"id": "1", "size_m": 0.15}]}\n')
-    out = tmp_path / "out"
-    assert main([command, str(DEMO / "session.mcap"), "--map", str(odom), "--out", str(out)]) == 1
-    assert f"{odom}: frame is 'odom', but a run takes the map's poses" in capsys.readouterr().err
+    assert main([command, str(DEMO / "session.mcap"), "--map", str(given), "--out", str(out)]) == 1
+    assert f"{given}: {expected}" in capsys.readouterr().err
     assert not out.exists()
 
 
@@ -240,11 +237,12 @@ def test_an_input_file_that_is_a_folder_is_one_line_naming_it(
     folder = tmp_path / ("input.tum" if given in {"estimate", "reference"} else "input.yaml")
     folder.mkdir()
     truth = str(DEMO / "truth" / "trajectory.tum")
+    refine = ["refine", str(DEMO / "session.mcap"), "--out", str(tmp_path / "o")]
     args = {
         "estimate": ["evaluate", str(folder), "--reference", truth],
         "reference": ["evaluate", truth, "--reference", str(folder)],
-    }.get(given, ["refine", str(DEMO / "session.mcap"), "--out", str(tmp_path / "o"), given])
-    assert main(args if given in {"estimate", "reference"} else [*args, str(folder)]) == 1
+    }.get(given, [*refine, given, str(folder)])
+    assert main(args) == 1
     err = capsys.readouterr().err
     assert err.endswith(f"error: {folder}: Is a directory\n")
     assert err.count("\n") == 1

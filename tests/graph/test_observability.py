@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import replace
+from typing import TYPE_CHECKING
 
 import gtsam
 import numpy as np
@@ -15,13 +16,22 @@ from qrgraph.graph.observations import LandmarkPrior, make_problem
 from qrgraph.graph.solve import SolveSettings, is_singular, singular_variable, solve
 from qrgraph.graph.synthetic import synthetic_session
 
+if TYPE_CHECKING:
+    from qrgraph.graph.observations import Problem
+    from qrgraph.types import Detection
 
-def test_disconnected_session_names_the_floating_group() -> None:
-    problem, _ = synthetic_session(40, seed=1, odometry=False)
-    far = [
+
+def _far_copies(problem: Problem) -> list[Detection]:
+    """The first 12 detections again, 1000 s later, of landmarks named ``far-...``."""
+    return [
         replace(d, stamp_ns=d.stamp_ns + 10**12, landmark_id=f"far-{d.landmark_id}")
         for d in problem.detections[:12]
     ]
+
+
+def test_disconnected_session_names_the_floating_group() -> None:
+    problem, _ = synthetic_session(40, seed=1, odometry=False)
+    far = _far_copies(problem)
     broken = make_problem(
         [*problem.detections, *far], problem.cameras, priors=problem.priors, default_size_m=0.18
     )
@@ -32,10 +42,7 @@ def test_disconnected_session_names_the_floating_group() -> None:
 def test_a_group_without_scale_is_named_even_when_its_position_is_known() -> None:
     # before 2026-12-20 (second session) such a group was solved at its initial scale
     problem, _ = synthetic_session(40, seed=1, odometry=False)
-    far = [
-        replace(d, stamp_ns=d.stamp_ns + 10**12, landmark_id=f"far-{d.landmark_id}")
-        for d in problem.detections[:12]
-    ]
+    far = _far_copies(problem)
     placed = LandmarkPrior(
         landmark_id=far[0].landmark_id,
         source="map",
