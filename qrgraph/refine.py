@@ -310,17 +310,25 @@ def _check_fit(problem: Any, solution: Any, map_path: Path | None) -> None:  # n
 
 def _check_map_seen(
     landmark_map: LandmarkMap | None, seen_ids: Sequence[str], map_path: Path | None
-) -> None:
+) -> list[str]:
     """Raise :class:`MapError` when the map lists landmarks and the session sees none of them.
 
     That is the map of another site, or ids written another way than the detections read
-    them; solving on would ignore the map without a word.
+    them; solving on would ignore the map without a word. Returns a warning naming the
+    listed landmarks the session does not see, when some are seen (a mistyped id?).
     """
     if landmark_map is None or not landmark_map.landmarks:
-        return
+        return []
     listed = sorted({lm.landmark_id for lm in landmark_map.landmarks})
-    if set(listed) & set(seen_ids):
-        return
+    unseen = sorted(set(listed) - set(seen_ids))
+    if len(unseen) < len(listed):
+        warning = (
+            f"{map_path}: {len(unseen)} of its {len(listed)} landmarks"
+            f" {'is' if len(unseen) == 1 else 'are'} not seen in the session:"
+            f" {unseen[:10]}{' ...' if len(unseen) > 10 else ''} (mistyped ids, or parts of"
+            " the site not visited?)"
+        )
+        return [warning] if unseen else []
     msg = (
         f"{map_path}: none of its {len(listed)} landmarks is seen in the session: it lists ids"
         f" {listed[:10]}{' ...' if len(listed) > 10 else ''}, the detections read"
@@ -609,8 +617,8 @@ def refine_opened(
         )
 
     problem, rejected_payloads = problem_of(session)
-    _check_map_seen(landmark_map, problem.landmark_ids, options.map_path)
-    problem = replace(problem, warnings=(*problem.warnings, *split_landmarks(problem)))
+    unseen = _check_map_seen(landmark_map, problem.landmark_ids, options.map_path)
+    problem = replace(problem, warnings=(*problem.warnings, *unseen, *split_landmarks(problem)))
     settings = SolveSettings(
         graph=GraphSettings(loss=options.loss, selfcal=options.selfcal)  # type: ignore[arg-type]
     )

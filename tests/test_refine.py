@@ -224,6 +224,19 @@ def test_a_map_none_of_whose_landmarks_is_seen_is_an_error(tmp_path: Path) -> No
     assert "the detections read [" in str(e.value)
 
 
+def test_map_landmarks_the_session_does_not_see_are_named(tmp_path: Path) -> None:
+    # before 2026-12-20 (second session) a mistyped id among seen ones went unsaid
+    document = json.loads((DATA / "test_16" / "map.json").read_text())
+    document["landmarks"].append({"id": "2b", "size_m": 0.16})
+    typo = tmp_path / "typo.json"
+    typo.write_text(json.dumps(document))
+    options = RefineOptions(map_path=typo, write_mcap=False, write_report=False)
+    result = refine(DATA / "test_16" / "session.mcap", tmp_path / "out", options)
+    assert f"{typo}: 1 of its 2 landmarks is not seen in the session: ['2b']" in " ".join(
+        result.solution.warnings
+    )
+
+
 @pytest.mark.parametrize("document", [{}, {"frame": "map", "landmarks": []}])
 def test_a_map_that_holds_nothing_is_an_error(document: dict, tmp_path: Path) -> None:
     # before 2026-12-20 it was accepted without a word, as if --map had been left out

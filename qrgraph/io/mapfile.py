@@ -219,6 +219,12 @@ def _parse_document(document: object, where: str) -> LandmarkMap:
                 f" {landmark.landmark_id!r}; each landmark may appear once"
             )
             raise MapError(msg)
+        if landmark.landmark_id in ignore_ids:
+            msg = (
+                f"{where}: landmarks[{index}] (id {landmark.landmark_id!r}) is also in"
+                " ignore_ids; a landmark is either used or ignored"
+            )
+            raise MapError(msg)
         landmarks.append(landmark)
     return LandmarkMap(
         frame_id=frame,

@@ -206,6 +206,10 @@ def test_landmark_errors_name_file_entry_and_id(
             r"ignore_ids\[1\] must be a string or an integer, found True",
         ),
         ({"ignore_ids": [""]}, r"ignore_ids\[0\] must be non-empty"),
+        (
+            {"ignore_ids": [7], "landmarks": [{"id": "7"}]},
+            r"landmarks\[0\] \(id '7'\) is also in ignore_ids; a landmark is either used or",
+        ),
         ({"landmarks": {"id": 1}}, "landmarks must be a list of objects"),
         ({"landmarks": [7]}, r"landmarks\[0\]: must be an object with an 'id', found 7"),
         ({"landmarks": [{"size_m": 1}]}, r"landmarks\[0\]: missing required key 'id'; keys found"),
@@ -401,7 +405,7 @@ landmark_maps = st.builds(
     default_size_m=st.none() | st.floats(*SIZE_RANGE_M),
     ignore_ids=st.frozensets(ids, max_size=3),
     landmarks=st.lists(landmarks, max_size=4, unique_by=lambda lm: lm.landmark_id).map(tuple),
-)
+).filter(lambda m: not m.ignore_ids & {lm.landmark_id for lm in m.landmarks})
 
 
 @FUZZ
