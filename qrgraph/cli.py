@@ -140,9 +140,10 @@ def _calibration_error(args: argparse.Namespace) -> Any:  # noqa: ANN401
 
     for flag, _, _ in SIMULATED_ERRORS:
         value = getattr(args, flag[2:].replace("-", "_"))
-        if not math.isfinite(value) or (flag.endswith("error-pct") and value <= -100):
-            msg = f"{flag} must be a finite number{' above -100' * flag.endswith('pct')}"
-            raise SimulationError(f"{msg}, found {value}")
+        bound = " above -100" if flag.endswith("error-pct") else ""
+        if not math.isfinite(value) or (bound and value <= -100):
+            msg = f"{flag} must be a finite number{bound}, found {value}"
+            raise SimulationError(msg)
     error = CalibrationError(
         fx_scale=1.0 + args.info_fx_error_pct / 100,
         fy_scale=1.0 + args.info_fy_error_pct / 100,

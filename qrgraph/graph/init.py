@@ -594,9 +594,9 @@ def _stated_rotation(rotations: list[F64], local: F64, mapped: F64, stated: F64)
         msg = (
             "the landmark positions known do not fix the map's orientation: no landmark states"
             f" its orientation and {full.size} {'states' if full.size == 1 else 'state'} a full"
-            " position (x, y and z), fewer than"
-            " three off one line; add an orientation (map orientation_xyzw, payload yaw or"
-            " part) for one landmark, or the positions of three landmarks"
+            " position (x, y and z), fewer than three off one line; add an orientation (map"
+            " orientation_xyzw, payload yaw or part) for one landmark, or the positions of"
+            " three landmarks"
         )
         raise GraphError(msg)
     else:

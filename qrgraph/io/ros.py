@@ -412,10 +412,7 @@ def pose_sample(msg: object, msg_type: str, topic: str) -> PoseSample:
         child = frame_name(str(_get(msg, "child_frame_id", topic)))
     if msg_type != POSE_STAMPED:
         pose_path = "pose.pose"
-        try:
-            covariance = _floats(msg, "pose.covariance", topic, 36).reshape(6, 6)
-        except RecordingError:
-            covariance = _floats_or_nan(msg, "pose.covariance", topic, 36).reshape(6, 6)
+        covariance = _floats_or_nan(msg, "pose.covariance", topic, 36).reshape(6, 6)
     return PoseSample(
         stamp_ns=stamp_ns_of(header, topic),
         frame_id=frame_name(str(_get(header, "frame_id", topic))),
