@@ -145,7 +145,7 @@ def run_baseline_recording(
     from qrgraph.detect.detector import DetectTally, detect_recording  # noqa: PLC0415
     from qrgraph.io.atomic import atomic_write_text  # noqa: PLC0415
     from qrgraph.io.mapfile import load_run_map  # noqa: PLC0415
-    from qrgraph.io.session import require_calibrations  # noqa: PLC0415
+    from qrgraph.io.session import require_calibrations, require_camera_frames  # noqa: PLC0415
     from qrgraph.io.tum import write_tum  # noqa: PLC0415
 
     landmark_map = load_run_map(map_path)
@@ -153,6 +153,7 @@ def run_baseline_recording(
     started = time.perf_counter()
     recording, layout, tf = open_session(inputs)
     require_calibrations(layout)
+    require_camera_frames(layout, tf)
     cameras = {
         camera.name: BaselineCamera(
             calibration=camera.calibration,

@@ -168,6 +168,7 @@ def read_session(
     """
     from qrgraph.graph.observations import CameraModel  # noqa: PLC0415
     from qrgraph.io.ros import read_pose_stream  # noqa: PLC0415
+    from qrgraph.io.session import require_camera_frames  # noqa: PLC0415
 
     warnings: list[str] = []
     skipped = (detection_counts or {}).get("frames_skipped") or {}
@@ -180,13 +181,7 @@ def read_session(
         if camera.calibration is None:
             warnings.append(f"camera {camera.name!r} has no calibration; its detections are unused")
             continue
-        if not tf.connected(base_frame, camera.frame_id):
-            msg = (
-                f"tf has no chain from {base_frame!r} to camera frame {camera.frame_id!r} of"
-                f" camera {camera.name!r} in {recording.path}; frames present:"
-                f" {sorted(tf.frames())}"
-            )
-            raise RecordingError(msg)
+        require_camera_frames(replace(layout, cameras=(camera,), base_frame=base_frame), tf)
         stamp = (
             None if tf.is_static(base_frame, camera.frame_id) else _first_stamp(dets, camera.name)
         )

@@ -160,6 +160,25 @@ def test_a_camera_frame_missing_in_tf_names_frame_base_and_frames(tmp_path: Path
         require_camera_frames(layout, tf)
 
 
+@pytest.mark.parametrize("command", ["refine", "baseline"])
+def test_the_commands_name_a_camera_frame_missing_in_tf(
+    command: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # before 2026-12-20 (second session): "tf has no chain from 'base_link' to camera frame
+    # ''" from refine, "frame '' is not in tf" from baseline, for images without a frame_id
+    def write(w: RecordingWriter) -> None:
+        w.write_tf(1, [("base_link", "imu", np.eye(4))], static=True)
+        w.write_camera_info("/cam0/camera_info", 1, _cal(""))
+        w.write_compressed_image("/cam0/image_raw/compressed", 1, "", GREY)
+
+    recording = _record(tmp_path, write)
+    assert main([command, str(recording.path), "--out", str(tmp_path / "out")]) == 1
+    assert (
+        "camera 'cam0' has no frame_id in its messages; the camera mounting T_base_link_cam is"
+        " needed (base frame 'base_link'); tf frames present: ['base_link', 'imu']"
+    ) in capsys.readouterr().err
+
+
 def test_a_camera_frame_not_linked_to_the_base_is_refused(tmp_path: Path) -> None:
     def write(w: RecordingWriter) -> None:
         w.write_tf(1, [("base_link", "imu", np.eye(4)), ("rig", "cam0", np.eye(4))], static=True)
