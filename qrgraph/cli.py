@@ -187,6 +187,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         args.out,
         model=args.model,
         fix_aspect_ratio=args.fix_aspect_ratio,
+        fix_k3=args.fix_k3,
         method=args.corners,
         image_topic=args.image_topic,
         force=args.force,
@@ -480,6 +481,11 @@ def _add_calibrate(sub: Subparsers) -> None:
         help="chessboard corner finder: OpenCV's classic one with cornerSubPix, or the SB one",
     )
     calibrate.add_argument("--fix-aspect-ratio", action="store_true", help="hold fx = fy")
+    calibrate.add_argument(
+        "--fix-k3",
+        action="store_true",
+        help="hold plumb_bob's k3 = 0: the model that refine --refine-intrinsics can refine",
+    )
     calibrate.add_argument("--image-topic", metavar="TOPIC", help="camera topic of a recording")
     calibrate.add_argument("--force", action="store_true", help="overwrite existing outputs")
     calibrate.set_defaults(handler=_cmd_calibrate)

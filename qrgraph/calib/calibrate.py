@@ -85,7 +85,12 @@ def _covered_cells(points_px: Iterable[F64], width: int, height: int) -> npt.NDA
 
 
 def _fit(
-    views: list[BoardView], size: tuple[int, int], model: str, *, fix_aspect_ratio: bool
+    views: list[BoardView],
+    size: tuple[int, int],
+    model: str,
+    *,
+    fix_aspect_ratio: bool,
+    fix_k3: bool = False,
 ) -> tuple[F64, F64, Sequence[F64], Sequence[F64]]:
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
     obj = [v.points_board.astype(np.float32) for v in views]
@@ -103,6 +108,7 @@ def _fit(
         )
     else:
         flags = cv2.CALIB_FIX_ASPECT_RATIO if fix_aspect_ratio else 0
+        flags |= cv2.CALIB_FIX_K3 if fix_k3 else 0
         if model == "rational_polynomial":
             flags |= cv2.CALIB_RATIONAL_MODEL
         _, K, D, rvecs, tvecs = cv2.calibrateCamera(
@@ -132,15 +138,20 @@ def calibrate_views(
     *,
     model: str = "plumb_bob",
     fix_aspect_ratio: bool = False,
+    fix_k3: bool = False,
     method: ChessboardMethod = "classic",
     frame_id: str = "camera",
 ) -> CalibrationResult:
     """Calibrate from named grey images of ``board`` (``method``: see ``find_board``).
 
     An image given as a string (why it could not be read) is rejected with that reason.
+    ``fix_k3`` holds plumb_bob's k3 at 0, the model ``refine --refine-intrinsics`` refines.
     """
     if model not in ("plumb_bob", "rational_polynomial", "equidistant"):
         msg = f"model {model!r} is not plumb_bob, rational_polynomial or equidistant"
+        raise CalibrationError(msg)
+    if fix_k3 and model != "plumb_bob":
+        msg = f"--fix-k3 holds plumb_bob's k3 at 0; model {model!r} has no such k3 to hold"
         raise CalibrationError(msg)
     names: list[str] = []
     views: list[BoardView] = []
@@ -166,7 +177,9 @@ def calibrate_views(
         reasons = "; ".join(f"{n}: {r}" for n, r in rejected[:5]) or "no images"
         msg = f"the board was found in {len(views)} views, need {MIN_VIEWS} ({reasons})"
         raise CalibrationError(msg)
-    K, D, rvecs, tvecs = _fit(views, size, model, fix_aspect_ratio=fix_aspect_ratio)
+    K, D, rvecs, tvecs = _fit(
+        views, size, model, fix_aspect_ratio=fix_aspect_ratio, fix_k3=fix_k3
+    )
     squared = [
         _reprojection_sq(view, K, D, model, rvec=rvec, tvec=tvec)
         for view, rvec, tvec in zip(views, rvecs, tvecs, strict=True)
@@ -276,6 +289,7 @@ def run_calibrate(
     *,
     model: str = "plumb_bob",
     fix_aspect_ratio: bool = False,
+    fix_k3: bool = False,
     method: ChessboardMethod = "classic",
     image_topic: str | None = None,
     force: bool = False,
@@ -297,7 +311,12 @@ def run_calibrate(
     else:
         images = images_in_recording(source, image_topic)
     result = calibrate_views(
-        images, board, model=model, fix_aspect_ratio=fix_aspect_ratio, method=method,
+        images,
+        board,
+        model=model,
+        fix_aspect_ratio=fix_aspect_ratio,
+        fix_k3=fix_k3,
+        method=method,
         frame_id=out.stem,
     )
     write_camera_info_yaml(out, result.calibration, out.stem)

@@ -148,6 +148,7 @@ def require_supported(problem: Problem, settings: SelfCalSettings) -> None:
                 f" {cal.distortion_model!r} with D={np.round(cal.D, 6).tolist()}, which GTSAM's"
                 " calibrations cannot represent (supported: plumb_bob with k3 = 0, equidistant);"
                 " refine without --refine-intrinsics, or calibrate it with qrgraph calibrate"
+                " --fix-k3 (plumb_bob with k3 = 0)"
             )
             raise GraphError(msg)
 

@@ -13,6 +13,7 @@ import pytest
 from qrgraph.calib.calibrate import calibrate_views, images_in_folder, run_calibrate
 from qrgraph.detect.board import find_board, parse_board
 from qrgraph.errors import CalibrationError, OutputError
+from qrgraph.graph.camera import calibration_kind
 from qrgraph.io.camera_info import load_camera_info_yaml
 
 CHESSBOARD = Path(__file__).parents[1] / "data" / "calibration" / "opencv_chessboard"
@@ -53,6 +54,23 @@ def test_per_view_errors_match_opencvs(result, reference) -> None:
     worst = max(result.per_view_rms_px, key=lambda item: item[1])
     assert worst[0] == "left02.jpg"  # OpenCV's worst view too (1.18 px)
     assert 0.5 < result.coverage <= 1.0
+
+
+def test_k3_held_at_zero_is_a_calibration_refine_can_refine(result) -> None:
+    # before 2026-12-20 (second session) calibrate always fitted k3, and
+    # refine --refine-intrinsics refused what it wrote, pointing back at calibrate
+    assert result.calibration.D[4] != 0
+    assert calibration_kind(result.calibration) == "ideal"  # not refinable
+    held = calibrate_views(
+        images_in_folder(CHESSBOARD), parse_board(BOARD), fix_aspect_ratio=True, fix_k3=True
+    )
+    assert held.calibration.D[4] == 0
+    assert calibration_kind(held.calibration) == "ds2"
+    assert held.rms_px < result.rms_px + 0.05
+    with pytest.raises(CalibrationError, match=r"--fix-k3 holds plumb_bob's k3 at 0; model"):
+        calibrate_views(
+            images_in_folder(CHESSBOARD), parse_board(BOARD), model="equidistant", fix_k3=True
+        )
 
 
 @pytest.mark.parametrize("model", ["rational_polynomial", "equidistant"])
