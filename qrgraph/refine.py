@@ -176,12 +176,13 @@ def read_session(
         listed = "; ".join(f"{reason}: {n}" for reason, n in sorted(skipped.items()))
         warnings.append(f"{sum(skipped.values())} camera frames skipped, unreadable ({listed})")
     dets = tuple(detections)
+    calibrated = tuple(camera for camera in layout.cameras if camera.calibration is not None)
+    require_camera_frames(replace(layout, cameras=calibrated, base_frame=base_frame), tf)
     cameras: dict[str, CameraModel] = {}
     for camera in layout.cameras:
         if camera.calibration is None:
             warnings.append(f"camera {camera.name!r} has no calibration; its detections are unused")
             continue
-        require_camera_frames(replace(layout, cameras=(camera,), base_frame=base_frame), tf)
         stamp = (
             None if tf.is_static(base_frame, camera.frame_id) else _first_stamp(dets, camera.name)
         )
@@ -316,6 +317,8 @@ def _check_map_seen(
         return []
     listed = sorted({lm.landmark_id for lm in landmark_map.landmarks})
     unseen = sorted(set(listed) - set(seen_ids))
+    if not unseen:
+        return []
     if len(unseen) < len(listed):
         warning = (
             f"{map_path}: {len(unseen)} of its {len(listed)} landmarks"
@@ -323,7 +326,7 @@ def _check_map_seen(
             f" {unseen[:10]}{' ...' if len(unseen) > 10 else ''} (mistyped ids, or parts of"
             " the site not visited?)"
         )
-        return [warning] if unseen else []
+        return [warning]
     msg = (
         f"{map_path}: none of its {len(listed)} landmarks is seen in the session: it lists ids"
         f" {listed[:10]}{' ...' if len(listed) > 10 else ''}, the detections read"

@@ -173,9 +173,12 @@ def split_landmarks(problem: Problem) -> list[str]:
     steps = np.linalg.norm(np.diff(problem.T_odom_base[:, :3, 3], axis=0), axis=1)
     driven = np.concatenate([[0.0], np.cumsum(np.nan_to_num(steps))])
     centres = _view_centres_odom(problem)
+    placed = np.flatnonzero(np.isfinite(centres[:, 0]))
+    placed = placed[np.argsort(problem.det_landmark[placed], kind="stable")]
+    starts = np.searchsorted(problem.det_landmark[placed], np.arange(problem.n_landmarks + 1))
     warnings = []
     for j, lid in enumerate(problem.landmark_ids):
-        views = np.flatnonzero((problem.det_landmark == j) & np.isfinite(centres[:, 0]))
+        views = placed[starts[j] : starts[j + 1]]
         if views.size < 4:
             continue
         p = centres[views]

@@ -373,11 +373,12 @@ def _root_last(ordering: Any, frames: npt.NDArray[np.int64]) -> Any:  # noqa: AN
     """
     keys = [ordering.at(n) for n in range(ordering.size())]
     frame_keys = [X(int(i)) for i in frames]
-    moved = {*frame_keys, *(k for k in keys if chr(gtsam.Symbol(k).chr()) in "ce")}
-    landmarks = {k for k in keys if chr(gtsam.Symbol(k).chr()) in "ls"}
-    rest = [k for k in keys if k not in moved and k not in landmarks]
-    cameras = [k for k in keys if k in moved and k not in frame_keys]
-    return gtsam.Ordering([*rest, *frame_keys, *cameras, *(k for k in keys if k in landmarks)])
+    kinds = [chr(key >> 56) for key in keys]  # gtsam.symbol(c, n) is ord(c) << 56 | n
+    cameras = [key for key, kind in zip(keys, kinds, strict=True) if kind in "ce"]
+    landmarks = [key for key, kind in zip(keys, kinds, strict=True) if kind in "ls"]
+    last = {*frame_keys, *cameras, *landmarks}
+    rest = [key for key in keys if key not in last]
+    return gtsam.Ordering([*rest, *frame_keys, *cameras, *landmarks])
 
 
 def _marginal_sigmas(  # noqa: PLR0917 - a private step of solve

@@ -138,7 +138,14 @@ def header_of(msg: object, topic: str) -> tuple[int, str]:
     return stamp_ns_of(header, topic), frame_name(str(_get(header, "frame_id", topic)))
 
 
-def _floats(msg: object, path: str, topic: str, size: int | None = None) -> F64:
+def _floats(
+    msg: object, path: str, topic: str, size: int | None = None, *, unknown_as_nan: bool = False
+) -> F64:
+    """The numbers of field ``path``, ``size`` of them when given.
+
+    A value that is not finite raises, or with ``unknown_as_nan`` makes every value NaN (a
+    covariance that was not measured).
+    """
     try:
         values = np.asarray(list(_get(msg, path, topic)), dtype=np.float64)
     except (TypeError, ValueError) as err:
@@ -148,20 +155,11 @@ def _floats(msg: object, path: str, topic: str, size: int | None = None) -> F64:
         msg_text = f"{topic}: field {path!r} has {values.size} values, expected {size}"
         raise RecordingError(msg_text)
     if not np.all(np.isfinite(values)):
+        if unknown_as_nan:
+            return np.full(values.shape, np.nan)
         msg_text = f"{topic}: field {path!r} holds non-finite values: {values.tolist()}"
         raise RecordingError(msg_text)
     return values
-
-
-def _floats_or_nan(msg: object, path: str, topic: str, size: int) -> F64:
-    """``size`` NaNs if the field holds a value that is not finite, else :func:`_floats`."""
-    try:
-        values = np.asarray(list(_get(msg, path, topic)), dtype=np.float64)
-    except (TypeError, ValueError):
-        values = np.zeros(0)
-    if values.shape == (size,) and not np.all(np.isfinite(values)):
-        return np.full(size, np.nan)
-    return _floats(msg, path, topic, size)
 
 
 # --------------------------------------------------------------------------- CameraInfo
@@ -412,7 +410,7 @@ def pose_sample(msg: object, msg_type: str, topic: str) -> PoseSample:
         child = frame_name(str(_get(msg, "child_frame_id", topic)))
     if msg_type != POSE_STAMPED:
         pose_path = "pose.pose"
-        covariance = _floats_or_nan(msg, "pose.covariance", topic, 36).reshape(6, 6)
+        covariance = _floats(msg, "pose.covariance", topic, 36, unknown_as_nan=True).reshape(6, 6)
     return PoseSample(
         stamp_ns=stamp_ns_of(header, topic),
         frame_id=frame_name(str(_get(header, "frame_id", topic))),
