@@ -155,8 +155,8 @@ def _calibration_error(args: argparse.Namespace) -> Any:  # noqa: ANN401
 
 
 def _cmd_detect(args: argparse.Namespace) -> int:
-    from qrgraph.detect.detector import detect_outputs, run_detect  # noqa: PLC0415
-    from qrgraph.detect.tags import parse_tags  # noqa: PLC0415
+    from qrgraph.detection.detector import detect_outputs, run_detect  # noqa: PLC0415
+    from qrgraph.detection.tags import parse_tags  # noqa: PLC0415
 
     report = run_detect(
         args.inputs,
@@ -179,7 +179,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     from qrgraph.calib.calibrate import run_calibrate  # noqa: PLC0415
-    from qrgraph.detect.board import parse_board  # noqa: PLC0415
+    from qrgraph.detection.board import parse_board  # noqa: PLC0415
 
     result, written = run_calibrate(
         args.source,
@@ -211,7 +211,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from qrgraph.audit.evaluate_files import (  # noqa: PLC0415
+    from qrgraph.evaluation.evaluate_files import (  # noqa: PLC0415
         evaluate_files,
         format_evaluation,
         write_evaluation_plot,
@@ -300,8 +300,8 @@ def _self_calibration(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _cmd_audit(args: argparse.Namespace) -> int:
-    from qrgraph.audit.health import AuditSettings  # noqa: PLC0415
-    from qrgraph.audit.run import AuditOptions, audit  # noqa: PLC0415
+    from qrgraph.evaluation.health import AuditSettings  # noqa: PLC0415
+    from qrgraph.evaluation.run import AuditOptions, audit  # noqa: PLC0415
 
     options = AuditOptions(
         refine=_refine_options(args),

@@ -20,7 +20,7 @@ if TYPE_CHECKING:
     from pathlib import Path
 
     from qrgraph.baseline.paper import BaselineStats, PnpMethod
-    from qrgraph.detect.decoders import DecoderName
+    from qrgraph.detection.decoders import DecoderName
     from qrgraph.io.recording import Recording
     from qrgraph.io.session import SessionLayout
     from qrgraph.io.tf import TfTree
@@ -80,7 +80,7 @@ def check_outputs(out_dir: Path, names: Sequence[str], *, force: bool) -> None:
 
 def payload_facts(detections: Iterable[Detection]) -> tuple[dict[str, PayloadFacts], list[str]]:
     """Facts of each landmark's first parsable payload, and the refused payloads with reasons."""
-    from qrgraph.detect.payload import parse_payload  # noqa: PLC0415
+    from qrgraph.detection.payload import parse_payload  # noqa: PLC0415
 
     facts: dict[str, PayloadFacts] = {}
     refused: list[str] = []
@@ -142,7 +142,7 @@ def run_baseline_recording(
 ) -> BaselineReport:
     """The founding paper's method over a recording; writes ``trajectory.tum`` and a summary."""
     from qrgraph.baseline.paper import BaselineCamera, run_baseline  # noqa: PLC0415
-    from qrgraph.detect.detector import DetectTally, detect_recording  # noqa: PLC0415
+    from qrgraph.detection.detector import DetectTally, detect_recording  # noqa: PLC0415
     from qrgraph.io.atomic import atomic_write_text  # noqa: PLC0415
     from qrgraph.io.mapfile import load_run_map  # noqa: PLC0415
     from qrgraph.io.session import require_calibrations, require_camera_frames  # noqa: PLC0415

@@ -35,7 +35,7 @@ if TYPE_CHECKING:
 
     import numpy.typing as npt
 
-    from qrgraph.audit.health import CornerResiduals
+    from qrgraph.evaluation.health import CornerResiduals
     from qrgraph.graph.motion import MotionPrior
     from qrgraph.graph.observations import Problem
     from qrgraph.graph.selfcal import SelfCalSettings
@@ -124,8 +124,8 @@ def detect_session(
     Images go through the detection cache in ``out_dir`` (:func:`detect_cached`), so that an
     interrupted run resumes where it stopped; recorded detections are only converted.
     """
-    from qrgraph.detect.cache import CACHE_DIR_NAME  # noqa: PLC0415
-    from qrgraph.detect.detector import DetectSettings, detect_cached  # noqa: PLC0415
+    from qrgraph.detection.cache import CACHE_DIR_NAME  # noqa: PLC0415
+    from qrgraph.detection.detector import DetectSettings, detect_cached  # noqa: PLC0415
 
     images = any(camera.image_topic is not None for camera in layout.cameras)
     cache_dir = out_dir / CACHE_DIR_NAME if images else None
@@ -378,10 +378,10 @@ def screen_views(
 ) -> tuple[tuple[Detection, ...], dict[str, int], tuple[str, ...]]:
     """Detections whose view is usable; counts of the others by reason, and examples.
 
-    Every detection passes :func:`qrgraph.detect.detector.check_views` in its camera's image
+    Every detection passes :func:`qrgraph.detection.detector.check_views` in its camera's image
     before it reaches the graph, whatever its source (recorded, a file, the detector).
     """
-    from qrgraph.detect.detector import check_views  # noqa: PLC0415
+    from qrgraph.detection.detector import check_views  # noqa: PLC0415
 
     found: list[tuple[str, str] | None] = [None] * len(detections)
     by_camera: dict[str, list[int]] = {}
@@ -1195,7 +1195,7 @@ def refined_trajectory(solution: Any) -> Trajectory:  # noqa: ANN401
 
 def solution_residuals(problem: Any, solution: Any) -> CornerResiduals:  # noqa: ANN401
     """Corner residuals of every detection of ``problem`` at ``solution`` (outliers included)."""
-    from qrgraph.audit.health import corner_residuals  # noqa: PLC0415
+    from qrgraph.evaluation.health import corner_residuals  # noqa: PLC0415
 
     index = {lid: j for j, lid in enumerate(solution.landmark_ids)}
     T_base_cam = np.array(
@@ -1262,7 +1262,7 @@ def write_outputs(
             )
         written.append(path)
     if write_report:
-        from qrgraph.audit.report import refine_report  # noqa: PLC0415
+        from qrgraph.evaluation.report import refine_report  # noqa: PLC0415
 
         html = refine_report(
             problem, solution, summary, document["landmarks"], solution_residuals(problem, solution)

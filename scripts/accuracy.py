@@ -47,7 +47,7 @@ def _rmse(errors: np.ndarray) -> float:
 
 def _errors(estimate: object, truth: object) -> tuple[np.ndarray, np.ndarray]:
     """Stamps and position errors (m) of the estimate's poses associated with the truth."""
-    from qrgraph.audit.evaluate import evaluate_trajectories  # noqa: PLC0415
+    from qrgraph.evaluation.evaluate import evaluate_trajectories  # noqa: PLC0415
 
     result = evaluate_trajectories(estimate, truth)  # type: ignore[arg-type]
     return np.asarray(result.association.stamps_ns), np.asarray(result.ate_errors_m)
@@ -101,7 +101,7 @@ def _case(session: Path, work: Path) -> dict[str, object]:
 
 
 def _audit_case(session: Path, out: Path) -> dict[str, object]:
-    from qrgraph.audit.run import AuditOptions, audit  # noqa: PLC0415
+    from qrgraph.evaluation.run import AuditOptions, audit  # noqa: PLC0415
     from qrgraph.io.recording import open_recording  # noqa: PLC0415
     from qrgraph.io.ros import read_pose_stream  # noqa: PLC0415
     from qrgraph.io.tum import read_tum  # noqa: PLC0415

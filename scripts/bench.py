@@ -269,7 +269,7 @@ def _run_detect_timed(path: Path, decoder: str, workers: int) -> tuple[float, fl
 
     The CPU times are those of this process and of its worker processes.
     """
-    from qrgraph.detect.detector import run_detect  # noqa: PLC0415
+    from qrgraph.detection.detector import run_detect  # noqa: PLC0415
 
     def cpu(who: int) -> float:
         usage = resource.getrusage(who)
@@ -286,8 +286,8 @@ def _run_detect_timed(path: Path, decoder: str, workers: int) -> tuple[float, fl
 
 
 def _case_detect(path: Path, decoder: str, long_path: Path) -> dict[str, float]:
-    from qrgraph.detect.decoders import decode  # noqa: PLC0415
-    from qrgraph.detect.detector import detect_frame  # noqa: PLC0415
+    from qrgraph.detection.decoders import decode  # noqa: PLC0415
+    from qrgraph.detection.detector import detect_frame  # noqa: PLC0415
     from qrgraph.io.recording import open_recording  # noqa: PLC0415
     from qrgraph.io.ros import decode_image  # noqa: PLC0415
     from qrgraph.io.session import discover  # noqa: PLC0415
@@ -360,8 +360,8 @@ def _match(truth, found):  # noqa: ANN001, ANN202
 def _bench_decoders(frames: int) -> None:
     import cv2  # noqa: PLC0415
 
-    from qrgraph.detect.decoders import decode  # noqa: PLC0415
-    from qrgraph.detect.payload import parse_payload  # noqa: PLC0415
+    from qrgraph.detection.decoders import decode  # noqa: PLC0415
+    from qrgraph.detection.payload import parse_payload  # noqa: PLC0415
 
     print(f"decoders: {frames} rendered 1280x720 JPEG frames with 2-4 codes per set; "
           "decode only (no ordering or refinement)")
@@ -396,8 +396,8 @@ def _bench_decoders(frames: int) -> None:
 def _bench_accuracy(frames: int, seed_offset: int = 0) -> None:
     import cv2  # noqa: PLC0415
 
-    from qrgraph.detect.detector import detect_frame  # noqa: PLC0415
-    from qrgraph.detect.payload import parse_payload  # noqa: PLC0415
+    from qrgraph.detection.detector import detect_frame  # noqa: PLC0415
+    from qrgraph.detection.payload import parse_payload  # noqa: PLC0415
 
     rows = []
     why: dict[str, int] = {}
@@ -450,8 +450,8 @@ def _bench_stages(size: str) -> None:
     """
     import cv2  # noqa: PLC0415
 
-    from qrgraph.detect import corners, detector  # noqa: PLC0415
-    from qrgraph.detect.decoders import decode  # noqa: PLC0415
+    from qrgraph.detection import corners, detector  # noqa: PLC0415
+    from qrgraph.detection.decoders import decode  # noqa: PLC0415
 
     cal, rendered = _render_frames(size, 20, seed=1)
     jpegs = [np.frombuffer(jpeg, np.uint8) for jpeg, _ in rendered]
@@ -514,8 +514,8 @@ def _print_bin(label: str, sel: list) -> None:
 def _bench_photos() -> None:
     import cv2  # noqa: PLC0415
 
-    from qrgraph.detect.decoders import decode  # noqa: PLC0415
-    from qrgraph.detect.detector import detect_frame  # noqa: PLC0415
+    from qrgraph.detection.decoders import decode  # noqa: PLC0415
+    from qrgraph.detection.detector import detect_frame  # noqa: PLC0415
 
     photos = Path(__file__).parents[1] / "tests" / "data" / "qr_photos"
     print("photos: images whose expected payload was decoded exactly / images "

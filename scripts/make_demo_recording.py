@@ -21,7 +21,7 @@ import numpy as np
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
-from qrgraph.detect.decoders import decode_zbar
+from qrgraph.detection.decoders import decode_zbar
 from qrgraph.errors import QrgraphError
 from qrgraph.sim.scenarios import get_scenario
 from qrgraph.sim.session import DECODABLE_PX_PER_MODULE, simulate

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from qrgraph.audit.evaluate import evaluate_trajectories
+from qrgraph.evaluation.evaluate import evaluate_trajectories
 from qrgraph.cli import main
 from qrgraph.errors import OutputError, RecordingError
 from qrgraph.io.tum import read_tum

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from qrgraph.detect.board import BoardSpec, BoardView, ChessboardMethod, find_board
+from qrgraph.detection.board import BoardSpec, BoardView, ChessboardMethod, find_board
 from qrgraph.errors import CalibrationError, OutputError, RecordingError
 from qrgraph.io.atomic import atomic_output, atomic_write_text, prepare_output_file
 from qrgraph.io.camera_info import write_camera_info_yaml

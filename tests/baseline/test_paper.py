@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from qrgraph.baseline.paper import BaselineCamera, run_baseline, solve_code
-from qrgraph.detect.payload import parse_payload
+from qrgraph.detection.payload import parse_payload
 from qrgraph.geometry import (
     invert_T,
     landmark_corners,

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from qrgraph.calib.calibrate import calibrate_views, images_in_folder, run_calibrate
-from qrgraph.detect.board import find_board, parse_board
+from qrgraph.detection.board import find_board, parse_board
 from qrgraph.errors import CalibrationError, OutputError
 from qrgraph.graph.camera import calibration_kind
 from qrgraph.io.camera_info import load_camera_info_yaml

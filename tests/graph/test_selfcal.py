@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pytest
 
-from qrgraph.audit.run import AuditOptions, audit
+from qrgraph.evaluation.run import AuditOptions, audit
 from qrgraph.errors import GraphError
 from qrgraph.geometry import invert_T, rot_z
 from qrgraph.graph.build import GraphSettings

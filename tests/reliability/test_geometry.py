@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pytest
 
-from qrgraph.detect.detector import CUT_BY_BORDER, QUAD_REASONS, TOO_OBLIQUE, TOO_SMALL
+from qrgraph.detection.detector import CUT_BY_BORDER, QUAD_REASONS, TOO_OBLIQUE, TOO_SMALL
 from qrgraph.geometry import (
     invert_T,
     landmark_corners,

@@ -20,8 +20,8 @@ from typing import TYPE_CHECKING
 import pytest
 
 from qrgraph.cli import EXIT_INTERRUPTED, main
-from qrgraph.detect.detector import detect_outputs
-from qrgraph.detect.records import read_detection_rows
+from qrgraph.detection.detector import detect_outputs
+from qrgraph.detection.records import read_detection_rows
 from qrgraph.graph.synthetic import synthetic_session
 from qrgraph.io.recording import open_recording
 from qrgraph.io.tum import read_tum

@@ -14,8 +14,8 @@ from typing import TYPE_CHECKING
 
 import pytest
 
-from qrgraph.detect.cache import journal_path
-from qrgraph.detect.detector import DetectRun, DetectSettings, detect_cached
+from qrgraph.detection.cache import journal_path
+from qrgraph.detection.detector import DetectRun, DetectSettings, detect_cached
 from qrgraph.io.recording import open_recording
 from qrgraph.io.session import discover
 

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from qrgraph.detect.decoders import decode_zbar
+from qrgraph.detection.decoders import decode_zbar
 from qrgraph.errors import SimulationError
 from qrgraph.geometry import invert_T, landmark_corners, make_T, project_points, rot_x, rot_y, rot_z
 from qrgraph.sim.render import (

@@ -15,8 +15,8 @@ import pytest
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
-from qrgraph.detect.decoders import decode_zbar
-from qrgraph.detect.payload import parse_payload
+from qrgraph.detection.decoders import decode_zbar
+from qrgraph.detection.payload import parse_payload
 from qrgraph.errors import OutputError, SimulationError
 from qrgraph.geometry import (
     T_from_xyz_quat_xyzw,

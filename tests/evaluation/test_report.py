@@ -10,14 +10,14 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pytest
 
-from qrgraph.audit.health import (
+from qrgraph.evaluation.health import (
     AuditSettings,
     CornerResiduals,
     LandmarkEvidence,
     compare_online,
     landmark_health,
 )
-from qrgraph.audit.report import write_report
+from qrgraph.evaluation.report import write_report
 from qrgraph.types import Trajectory
 
 if TYPE_CHECKING:

@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 import pytest
 
-from qrgraph.audit.health import (
+from qrgraph.evaluation.health import (
     AuditSettings,
     CornerResiduals,
     LandmarkEvidence,
@@ -26,7 +26,7 @@ from qrgraph.audit.health import (
     refined_at,
     view_spread_deg,
 )
-from qrgraph.audit.run import AuditOptions, audit
+from qrgraph.evaluation.run import AuditOptions, audit
 from qrgraph.cli import main
 from qrgraph.errors import OutputError, SimulationError
 from qrgraph.geometry import landmark_corners, make_T, matrix_to_quat_xyzw, rot_z

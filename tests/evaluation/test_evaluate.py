@@ -14,7 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from qrgraph.audit.evaluate import (
+from qrgraph.evaluation.evaluate import (
     ErrorStats,
     SimilarityTransform,
     associate,
@@ -23,7 +23,7 @@ from qrgraph.audit.evaluate import (
     rpe_pairs,
     umeyama_alignment,
 )
-from qrgraph.audit.evaluate_files import evaluate_files, format_evaluation
+from qrgraph.evaluation.evaluate_files import evaluate_files, format_evaluation
 from qrgraph.cli import main
 from qrgraph.errors import MapError, QrgraphError, RecordingError
 from qrgraph.geometry import matrix_to_quat_xyzw, quat_xyzw_to_matrix, rot_x, rot_z

@@ -1,6 +1,6 @@
 """``qrgraph evaluate`` on files: read, dispatch on the file type, and format the text table.
 
-The math lives in :mod:`qrgraph.audit.evaluate`, which never reads files; this module is the
+The math lives in :mod:`qrgraph.evaluation.evaluate`, which never reads files; this module is the
 file-level front end. ``.tum`` and ``.txt`` files are TUM trajectories, ``.json``, ``.yaml``
 and ``.yml`` files are landmark maps.
 """
@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Final, Literal
 
-from qrgraph.audit.evaluate import (
+from qrgraph.evaluation.evaluate import (
     MAP_ALIGN_MODES,
     AlignMode,
     ErrorStats,
@@ -139,7 +139,7 @@ def write_evaluation_plot(path: Path, result: EvaluationResult) -> None:
     Trajectories: the top view (estimate aligned) and the position and heading errors over
     time; maps: the position and size error per landmark.
     """
-    from qrgraph.audit.report import map_comparison_png, trajectory_evaluation_png  # noqa: PLC0415
+    from qrgraph.evaluation.report import map_comparison_png, trajectory_evaluation_png  # noqa: PLC0415
 
     if path.suffix.lower() != ".png":
         msg = f"--plot {path}: expected a .png file name, found suffix {path.suffix!r}"

@@ -5,7 +5,7 @@ An entry is keyed by a hash of everything that decides the detections:
 - the inputs: every file of the recording (or every image), by resolved path, size and
   modification time (nanoseconds);
 - the cameras read (names, topics, calibrations) and the settings (decoder, tag dictionaries);
-- the code: the qrgraph version, a hash of the sources of :mod:`qrgraph.detect` and of the
+- the code: the qrgraph version, a hash of the sources of :mod:`qrgraph.detection` and of the
   image decoding in :mod:`qrgraph.io.ros`, and the versions of OpenCV, zxing-cpp and pyzbar.
 
 An entry is two files in the cache folder: ``<key>.jsonl`` (a detections file) and
@@ -35,8 +35,8 @@ from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any, Final, NamedTuple
 
 from qrgraph import __version__
-from qrgraph.detect.errors import DetectionsFileError
-from qrgraph.detect.records import (
+from qrgraph.detection.errors import DetectionsFileError
+from qrgraph.detection.records import (
     DetectionRow,
     detection_row,
     detection_rows,

@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any, Final, NamedTuple
 import numpy as np
 import numpy.typing as npt
 
-from qrgraph.audit.evaluate import evaluate_trajectories
+from qrgraph.evaluation.evaluate import evaluate_trajectories
 from qrgraph.errors import require_positive
 from qrgraph.geometry import (
     interpolate_T,
@@ -248,7 +248,7 @@ def compare_online(
 ) -> OnlineComparison:
     """Errors of ``online`` (map -> base) against the refined trajectory, at online stamps.
 
-    Uses :func:`~qrgraph.audit.evaluate.evaluate_trajectories` (no alignment) on the online
+    Uses :func:`~qrgraph.evaluation.evaluate.evaluate_trajectories` (no alignment) on the online
     poses and the refined poses sampled at their stamps by :func:`refined_at`.
     """
     settings = settings or AuditSettings()

@@ -17,8 +17,8 @@ from typing import TYPE_CHECKING, Any, Final, Literal, NamedTuple
 
 import numpy as np
 
-from qrgraph.detect.errors import DetectionsFileError
-from qrgraph.detect.payload import parse_payload
+from qrgraph.detection.errors import DetectionsFileError
+from qrgraph.detection.payload import parse_payload
 from qrgraph.errors import PayloadError
 from qrgraph.types import Detection
 
@@ -98,7 +98,7 @@ def _payload_facts(payload: bytes) -> tuple[tuple[tuple[str, Any], ...], str | N
 def detection_json(det: Detection, quality: Quality | None = None) -> dict[str, Any]:
     """The JSON object of one detection (one line of ``detections.jsonl``).
 
-    The payload is parsed again (:func:`~qrgraph.detect.payload.parse_payload`) for its
+    The payload is parsed again (:func:`~qrgraph.detection.payload.parse_payload`) for its
     fields; a rejected payload has them null and its reason in ``payload_error``.
     """
     quality = Quality(decoder=det.source) if quality is None else quality
@@ -256,7 +256,7 @@ def read_detection_rows(path: Path) -> list[DetectionRow]:
 def read_detections_jsonl(path: Path) -> list[Detection]:
     """The detections of a ``detections.jsonl`` file, in file order, as the detector made them.
 
-    Raises :class:`~qrgraph.detect.errors.DetectionsFileError` naming the line of the first
+    Raises :class:`~qrgraph.detection.errors.DetectionsFileError` naming the line of the first
     malformed one, and :class:`FileNotFoundError` if the file is missing.
     """
     return [row.detection for row in read_detection_rows(path)]

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from qrgraph.detect.payload import (
+from qrgraph.detection.payload import (
     JSON_KEYS,
     MAX_ABS_COORDINATE_M,
     MAX_ID_CHARS,

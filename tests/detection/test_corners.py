@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from qrgraph.detect import corners
-from qrgraph.detect.corners import (
+from qrgraph.detection import corners
+from qrgraph.detection.corners import (
     finder_only,
     interior_angles_deg,
     is_convex,
@@ -19,8 +19,8 @@ from qrgraph.detect.corners import (
     resampled,
     signed_area2,
 )
-from qrgraph.detect.decoders import decode_opencv, decode_zbar, decode_zxing
-from qrgraph.detect.detector import MIRRORED, detect_frame
+from qrgraph.detection.decoders import decode_opencv, decode_zbar, decode_zxing
+from qrgraph.detection.detector import MIRRORED, detect_frame
 from qrgraph.types import CameraCalibration
 
 from .conftest import Code, code_pose, render_frame

@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from qrgraph.detect.detector import detect_frame
-from qrgraph.detect.tags import (
+from qrgraph.detection.detector import detect_frame
+from qrgraph.detection.tags import (
     TAG_DICTIONARIES,
     TAG_SIGMA_PX,
     detect_tags,

@@ -1,9 +1,9 @@
 """The detection front end: images to :class:`~qrgraph.types.Detection` records, with reasons.
 
 :func:`detect_frame` turns one grey image into detections and rejections. Each decoded code
-is put into the TL, TR, BR, BL order from its finder patterns (:mod:`qrgraph.detect.corners`),
+is put into the TL, TR, BR, BL order from its finder patterns (:mod:`qrgraph.detection.corners`),
 checked, refined to sub-pixel corners by fitting its border edges, and its payload parsed
-(:func:`qrgraph.detect.payload.parse_payload`). Nothing in a frame raises: a code that fails a
+(:func:`qrgraph.detection.payload.parse_payload`). Nothing in a frame raises: a code that fails a
 check becomes a :class:`Rejection` whose ``reason`` is one of :data:`QUAD_REASONS` or a
 payload rejection reason.
 
@@ -12,12 +12,12 @@ recorded AprilTag detection topics are converted as they are, and a :class:`Dete
 counts frames, skipped frames with their reasons, codes, rejections and payload conflicts
 (one id carried by different payloads). :func:`detect_images` does the same for image files
 (``stamp_ns`` is the image's index, ``source`` its path). AprilTag and ArUco markers are
-detected too when ``tags`` names their dictionaries (:mod:`qrgraph.detect.tags`).
+detected too when ``tags`` names their dictionaries (:mod:`qrgraph.detection.tags`).
 
 :func:`run_detect` (``qrgraph detect``) writes ``detections.jsonl``
-(:mod:`qrgraph.detect.records`, one JSON object per detection) and its summary beside it.
+(:mod:`qrgraph.detection.records`, one JSON object per detection) and its summary beside it.
 :func:`detect_cached` and :func:`cached_detections` keep each run in a cache
-(:mod:`qrgraph.detect.cache`), so that a re-run with the same inputs and settings reads it
+(:mod:`qrgraph.detection.cache`), so that a re-run with the same inputs and settings reads it
 instead of detecting again.
 
 Quality: ``sigma_px`` is the standard deviation of each corner coordinate. For refined
@@ -44,7 +44,7 @@ import numpy as np
 import numpy.typing as npt
 
 from qrgraph import __version__
-from qrgraph.detect.cache import (
+from qrgraph.detection.cache import (
     CACHE_DIR_NAME,
     Journal,
     cache_key,
@@ -54,7 +54,7 @@ from qrgraph.detect.cache import (
     load_entry,
     store_entry,
 )
-from qrgraph.detect.corners import (
+from qrgraph.detection.corners import (
     MIN_GRID_SCORE,
     MIN_PX_PER_MODULE,
     OrderedQuad,
@@ -67,7 +67,7 @@ from qrgraph.detect.corners import (
     resampled,
     side_lengths_px,
 )
-from qrgraph.detect.decoders import (
+from qrgraph.detection.decoders import (
     DECODERS,
     DecoderName,
     RawCode,
@@ -75,16 +75,16 @@ from qrgraph.detect.decoders import (
     disagreements,
     merge_codes,
 )
-from qrgraph.detect.images import find_images, is_recording, read_gray
-from qrgraph.detect.payload import parse_payload
-from qrgraph.detect.records import (
+from qrgraph.detection.images import find_images, is_recording, read_gray
+from qrgraph.detection.payload import parse_payload
+from qrgraph.detection.records import (
     DetectionRow,
     Quality,
     detection_line,
     payload_bytes,
     payload_text,
 )
-from qrgraph.detect.tags import TAG_DICTIONARIES, detect_tags, tag_warnings
+from qrgraph.detection.tags import TAG_DICTIONARIES, detect_tags, tag_warnings
 from qrgraph.errors import OutputError, PayloadError, QrgraphError, RecordingError
 from qrgraph.io.ros import RecordedFrame, detections_from_apriltag, recorded_frames
 from qrgraph.types import Detection
@@ -162,7 +162,7 @@ class Rejection(NamedTuple):
     """A decoded code that did not become a detection, and why.
 
     ``kind`` is ``"quad"`` (``reason`` in :data:`QUAD_REASONS`) or ``"payload"`` (``reason``
-    one of :data:`qrgraph.detect.payload.REJECTION_REASONS`); ``detail`` says more.
+    one of :data:`qrgraph.detection.payload.REJECTION_REASONS`); ``detail`` says more.
     """
 
     kind: str
@@ -494,7 +494,7 @@ def detect_frame(
 
     ``gray`` is (H, W) uint8. ``calibration``, when it matches the image size, lets the edge
     fits undistort. ``tags`` names AprilTag / ArUco dictionaries of
-    :data:`qrgraph.detect.tags.TAG_DICTIONARIES` to search as well (none by default). Never
+    :data:`qrgraph.detection.tags.TAG_DICTIONARIES` to search as well (none by default). Never
     raises for bad data: every code that is not a detection is a :class:`Rejection`.
     """
     gray = np.ascontiguousarray(gray, dtype=np.uint8)
@@ -1345,7 +1345,7 @@ def detect_cached(
 ) -> DetectRun:
     """:func:`detect_recording_rows` over a whole recording, through the cache in ``cache_dir``.
 
-    The cache key (:mod:`qrgraph.detect.cache`) covers the recording's files (path, size,
+    The cache key (:mod:`qrgraph.detection.cache`) covers the recording's files (path, size,
     modification time), the cameras of ``layout`` (topics, calibrations), ``settings`` and
     the detection code; a hit returns the stored rows and report (``report.cached``).
     ``cache_dir`` None detects without the cache.
@@ -1461,7 +1461,7 @@ def run_detect(
     """Detect every code of a recording, or of image files, into ``out``; ``qrgraph detect``.
 
     ``inputs`` is one recording (an ``.mcap`` file or a rosbag2 folder) or image files and
-    folders (:func:`qrgraph.detect.images.find_images`). ``out`` is a ``.jsonl`` path or a
+    folders (:func:`qrgraph.detection.images.find_images`). ``out`` is a ``.jsonl`` path or a
     folder (:func:`detect_outputs`); the detections file and its summary
     (:meth:`DetectReport.to_json`) are written atomically. Raises
     :class:`~qrgraph.errors.OutputError` if they exist and ``force`` is False.

@@ -9,14 +9,14 @@ import cv2
 import numpy as np
 import pytest
 
-from qrgraph.detect.detector import (
+from qrgraph.detection.detector import (
     CUT_BY_BORDER,
     check_views,
     detect_frame,
     detect_recording,
     run_detect,
 )
-from qrgraph.detect.records import read_detections_jsonl
+from qrgraph.detection.records import read_detections_jsonl
 from qrgraph.errors import OutputError, QrgraphError
 from qrgraph.io.recording import open_recording
 from qrgraph.io.ros import detections_from_apriltag
@@ -289,7 +289,7 @@ def test_real_photos_auto_beats_each_single_decoder_and_is_never_wrong():
     for path in photos:
         gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
         want = path.with_suffix(".txt").read_bytes()
-        from qrgraph.detect.decoders import decode  # noqa: PLC0415
+        from qrgraph.detection.decoders import decode  # noqa: PLC0415
 
         for decoder in hits:
             payloads = [c.payload for c in decode(gray, decoder)]  # type: ignore[arg-type]

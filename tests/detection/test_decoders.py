@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from qrgraph.detect.decoders import (
+from qrgraph.detection.decoders import (
     decode,
     decode_opencv,
     decode_passes,
@@ -17,7 +17,7 @@ from qrgraph.detect.decoders import (
     decode_zxing,
     zbar_problem,
 )
-from qrgraph.detect.detector import detect_frame
+from qrgraph.detection.detector import detect_frame
 from qrgraph.geometry import make_T, rot_z
 
 from .conftest import FACING, Code, code_pose, render_frame

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from qrgraph.detect.errors import DetectionsFileError
-from qrgraph.detect.records import (
+from qrgraph.detection.errors import DetectionsFileError
+from qrgraph.detection.records import (
     DetectionRow,
     Quality,
     detection_json,

@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING, Any, Final, NamedTuple
 
 import numpy as np
 
-from qrgraph.audit.health import (
+from qrgraph.evaluation.health import (
     AuditSettings,
     LandmarkEvidence,
     LandmarkHealth,
@@ -40,7 +40,7 @@ if TYPE_CHECKING:
     from collections.abc import Iterable
     from pathlib import Path
 
-    from qrgraph.audit.health import CornerResiduals, OnlineComparison
+    from qrgraph.evaluation.health import CornerResiduals, OnlineComparison
     from qrgraph.refine import DetectionSource, RefineOptions, RefineResult
     from qrgraph.types import LandmarkMap, Trajectory
 
@@ -411,7 +411,7 @@ def audit(
     detection_source: DetectionSource | None = None,
 ) -> AuditResult:
     """Refine ``inputs`` into ``out_dir`` and write ``audit.json`` and ``report.html`` there."""
-    from qrgraph.audit.report import write_report  # noqa: PLC0415
+    from qrgraph.evaluation.report import write_report  # noqa: PLC0415
     from qrgraph.graph.build import GraphSettings  # noqa: PLC0415
     from qrgraph.graph.solve import SolveSettings  # noqa: PLC0415
     from qrgraph.io.atomic import atomic_write_text  # noqa: PLC0415

@@ -22,8 +22,8 @@ if TYPE_CHECKING:
 
     from matplotlib.figure import Figure
 
-    from qrgraph.audit.evaluate import MapComparison, TrajectoryEvaluation
-    from qrgraph.audit.health import CornerResiduals, OnlineComparison
+    from qrgraph.evaluation.evaluate import MapComparison, TrajectoryEvaluation
+    from qrgraph.evaluation.health import CornerResiduals, OnlineComparison
     from qrgraph.types import Trajectory
 
 F64 = npt.NDArray[np.float64]

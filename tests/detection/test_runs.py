@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from qrgraph.cli import main
-from qrgraph.detect.cache import CACHE_DIR_NAME
-from qrgraph.detect.detector import (
+from qrgraph.detection.cache import CACHE_DIR_NAME
+from qrgraph.detection.detector import (
     IMAGE_CAMERA,
     DetectSettings,
     cached_detections,
@@ -20,8 +20,8 @@ from qrgraph.detect.detector import (
     detect_recording,
     run_detect,
 )
-from qrgraph.detect.images import find_images
-from qrgraph.detect.records import read_detection_rows, read_detections_jsonl
+from qrgraph.detection.images import find_images
+from qrgraph.detection.records import read_detection_rows, read_detections_jsonl
 from qrgraph.errors import OutputError, QrgraphError, RecordingError
 from qrgraph.io.recording import open_recording
 from qrgraph.io.session import discover
