@@ -10,15 +10,14 @@ interrupted command leaves none half-written.
 from __future__ import annotations
 
 import argparse
-import json
-import math
+import importlib
 import sys
-from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Final
+from typing import TYPE_CHECKING
 
 from qrgraph import __version__
-from qrgraph.errors import GraphError, OutputError, QrgraphError
+from qrgraph.commands.simulate import SIMULATED_ERRORS
+from qrgraph.errors import QrgraphError
 
 EXIT_INTERRUPTED = 130
 """Exit code of an interrupted command (128 + SIGINT, as shells report it)."""
@@ -26,8 +25,6 @@ EXIT_BROKEN_PIPE = 141
 """Exit code when the reader of the printout closed the pipe (128 + SIGPIPE)."""
 
 if TYPE_CHECKING:
-    from qrgraph.pipeline import SessionInputs
-
     Subparsers = argparse._SubParsersAction[argparse.ArgumentParser]  # noqa: SLF001
 
 
@@ -57,302 +54,6 @@ def _add_topic_overrides(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _calibrations(args: argparse.Namespace) -> dict[str, Any]:
-    """``--camera-info [CAMERA=]FILE`` values, loaded, keyed by camera name ('' = the only one)."""
-    from qrgraph.io.camera_info import load_camera_info_yaml  # noqa: PLC0415
-
-    out: dict[str, Any] = {}
-    for value in args.camera_info or ():
-        name, sep, file = value.partition("=")
-        if not sep or "/" in name:
-            name, file = "", value
-        out[name] = load_camera_info_yaml(Path(file))
-    return out
-
-
-def _cmd_inspect(args: argparse.Namespace) -> int:
-    from qrgraph.io.atomic import atomic_write_text, prepare_output_file  # noqa: PLC0415
-    from qrgraph.io.session import format_inspect, inspect_recording  # noqa: PLC0415
-
-    report = inspect_recording(
-        args.recording,
-        image_topics=args.image_topic,
-        info_topics=args.camera_info_topic,
-        detection_topics=args.detection_topic,
-        odom_topic=args.odom_topic,
-        online_topics=args.online_topic,
-        base_frame=args.base_frame,
-        calibrations=_calibrations(args),
-    )
-    print(format_inspect(report))
-    if args.json is not None:
-        if args.json.exists() and not args.force:
-            msg = f"{args.json} exists; pass --force to overwrite it"
-            raise OutputError(msg)
-        prepare_output_file(args.json)
-        atomic_write_text(args.json, json.dumps(report.to_json(), indent=2) + "\n")
-        print(f"wrote {args.json}")
-    return 0
-
-
-def _cmd_simulate(args: argparse.Namespace) -> int:
-    from qrgraph.sim.scenarios import SCENARIOS, get_scenario  # noqa: PLC0415
-    from qrgraph.sim.session import simulate  # noqa: PLC0415
-
-    if args.list:
-        for name in sorted(SCENARIOS):
-            print(name)
-        return 0
-    if args.out is None:
-        msg = "simulate needs --out DIR (or --list)"
-        raise QrgraphError(msg)
-    overrides = {
-        key: value
-        for key, value in (("duration_s", args.duration_s), ("camera_rate_hz", args.rate_hz))
-        if value is not None
-    }
-    calibration_error = _calibration_error(args)  # checks every flag of SIMULATED_ERRORS
-    scenario = replace(
-        get_scenario(args.scenario, **overrides),
-        calibration_error=calibration_error,
-        image_delay_ns=round(args.image_delay_ms * 1e6),
-    )
-    result = simulate(scenario, args.out, seed=args.seed, force=args.force)
-    print(result.summary())
-    return 0
-
-
-SIMULATED_ERRORS: Final = (
-    ("--info-fx-error-pct", "%%", "published fx too large by this much"),
-    ("--info-fy-error-pct", "%%", "published fy too large by this much"),
-    ("--info-cx-error-px", "px", "published cx shifted by this much"),
-    ("--info-cy-error-px", "px", "published cy shifted by this much"),
-    ("--info-k1-error", "", "added to the published k1"),
-    ("--image-delay-ms", "ms", "image stamps this much after the true capture time"),
-)
-"""``simulate``'s flags for what a recording gets wrong: flag, unit (help text), meaning."""
-
-
-def _calibration_error(args: argparse.Namespace) -> Any:  # noqa: ANN401
-    """The simulator's CameraInfo error of ``simulate``'s flags, or None when it has none."""
-    from qrgraph.errors import SimulationError  # noqa: PLC0415
-    from qrgraph.sim.scenarios import CalibrationError  # noqa: PLC0415
-
-    for flag, _, _ in SIMULATED_ERRORS:
-        value = getattr(args, flag[2:].replace("-", "_"))
-        bound = " above -100" if flag.endswith("error-pct") else ""
-        if not math.isfinite(value) or (bound and value <= -100):
-            msg = f"{flag} must be a finite number{bound}, found {value}"
-            raise SimulationError(msg)
-    error = CalibrationError(
-        fx_scale=1.0 + args.info_fx_error_pct / 100,
-        fy_scale=1.0 + args.info_fy_error_pct / 100,
-        cx_px=args.info_cx_error_px,
-        cy_px=args.info_cy_error_px,
-        k1=args.info_k1_error,
-    )
-    return None if error == CalibrationError() else error
-
-
-def _cmd_detect(args: argparse.Namespace) -> int:
-    from qrgraph.detection.detector import detect_outputs, run_detect  # noqa: PLC0415
-    from qrgraph.detection.tags import parse_tags  # noqa: PLC0415
-
-    report = run_detect(
-        args.inputs,
-        args.out,
-        decoder=args.decoder,
-        tags=parse_tags(args.tags),
-        image_topics=args.image_topic,
-        info_topics=args.camera_info_topic,
-        detection_topics=args.detection_topic,
-        calibrations=_calibrations(args),
-        force=args.force,
-        workers=args.workers,
-        cache=not args.no_cache,
-    )
-    print(report.summary())
-    jsonl, summary = detect_outputs(args.out)
-    print(f"wrote {jsonl} and {summary}")
-    return 0
-
-
-def _cmd_calibrate(args: argparse.Namespace) -> int:
-    from qrgraph.calib.calibrate import run_calibrate  # noqa: PLC0415
-    from qrgraph.detection.board import parse_board  # noqa: PLC0415
-
-    result, written = run_calibrate(
-        args.source,
-        parse_board(args.board),
-        args.out,
-        model=args.model,
-        fix_aspect_ratio=args.fix_aspect_ratio,
-        fix_k3=args.fix_k3,
-        method=args.corners,
-        image_topic=args.image_topic,
-        force=args.force,
-    )
-    cal = result.calibration
-    print(
-        f"{cal.distortion_model} {cal.width_px}x{cal.height_px}: fx {cal.fx:.2f} fy {cal.fy:.2f}"
-        f" cx {cal.cx:.2f} cy {cal.cy:.2f} D {[round(float(v), 5) for v in cal.D]}"
-    )
-    print(
-        f"RMS {result.rms_px:.3f} px over {len(result.per_view_rms_px)} views,"
-        f" image coverage {result.coverage:.0%}"
-    )
-    for name, rms in result.per_view_rms_px:
-        print(f"  {name}: {rms:.3f} px")
-    for name, reason in result.rejected:
-        print(f"  rejected {name}: {reason}")
-    for path in written:
-        print(f"wrote {path}")
-    return 0
-
-
-def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from qrgraph.evaluation.evaluate_files import (  # noqa: PLC0415
-        evaluate_files,
-        format_evaluation,
-        write_evaluation_plot,
-    )
-    from qrgraph.io.atomic import prepare_output_file  # noqa: PLC0415
-
-    if args.plot is not None:
-        prepare_output_file(args.plot)
-    result = evaluate_files(
-        args.estimate,
-        args.reference,
-        align=args.align,
-        max_diff_s=args.max_diff_s,
-        rpe_delta=args.rpe_delta,
-        rpe_unit=args.rpe_unit,
-        align_origin=args.align_origin,
-    )
-    if args.json:
-        print(json.dumps(result.to_json(), indent=2, allow_nan=False))
-    else:
-        print(format_evaluation(result), end="")
-    if args.plot is not None:
-        write_evaluation_plot(args.plot, result)
-        if not args.json:
-            print(f"wrote {args.plot}")
-    return 0
-
-
-def _session_inputs(args: argparse.Namespace) -> SessionInputs:
-    from qrgraph.pipeline import SessionInputs  # noqa: PLC0415
-
-    return SessionInputs(
-        recording_path=args.recording,
-        image_topics=args.image_topic,
-        info_topics=args.camera_info_topic,
-        detection_topics=args.detection_topic,
-        odom_topic=args.odom_topic,
-        online_topics=args.online_topic,
-        base_frame=args.base_frame,
-        calibrations=_calibrations(args),
-    )
-
-
-def _cmd_refine(args: argparse.Namespace) -> int:
-    from qrgraph.refine import refine  # noqa: PLC0415
-
-    options = replace(_refine_options(args), write_report=not args.no_report)
-    result = refine(_session_inputs(args), args.out, options)
-    summary = result.summary
-    print(
-        f"refined {summary['counts']['frames']} frames and {summary['counts']['landmarks']}"
-        f" landmarks in {summary['frame']}: {summary['solver']['iterations']} iterations"
-    )
-    for warning in summary["warnings"]:
-        print(f"warning: {warning}")
-    for path in result.written:
-        print(f"wrote {path}")
-    return 0
-
-
-def _self_calibration(args: argparse.Namespace) -> dict[str, Any]:
-    """``RefineOptions`` fields of the self-calibration flags.
-
-    ``--refine-intrinsics``, ``--refine-extrinsics`` and ``--estimate-time-offset``, with
-    their prior sigmas and search range.
-    """
-    from qrgraph.graph.selfcal import SelfCalSettings  # noqa: PLC0415
-    from qrgraph.graph.timeoffset import TimeOffsetSettings  # noqa: PLC0415
-
-    selfcal = None
-    if args.refine_intrinsics or args.refine_extrinsics:
-        rot_deg, trans_m = args.extrinsic_sigmas
-        selfcal = SelfCalSettings(
-            intrinsics=args.refine_intrinsics,
-            extrinsics=args.refine_extrinsics,
-            focal_sigma_rel=args.focal_sigma_pct / 100,
-            principal_sigma_px=args.principal_sigma_px,
-            distortion_sigma=args.distortion_sigma,
-            extrinsic_rotation_sigma_rad=math.radians(rot_deg),
-            extrinsic_translation_sigma_m=trans_m,
-        )
-    offset = None
-    if args.estimate_time_offset:
-        offset = TimeOffsetSettings(range_ms=args.time_offset_range_ms)
-    return {"selfcal": selfcal, "time_offset": offset}
-
-
-def _cmd_audit(args: argparse.Namespace) -> int:
-    from qrgraph.evaluation.health import AuditSettings  # noqa: PLC0415
-    from qrgraph.evaluation.run import AuditOptions, audit  # noqa: PLC0415
-
-    options = AuditOptions(
-        refine=_refine_options(args),
-        settings=AuditSettings(
-            moved_min_m=args.moved_min_m, high_residual_px=args.high_residual_px
-        ),
-    )
-    result = audit(_session_inputs(args), args.out, options)
-    document = result.document
-    verdict = document["verdict"]
-    findings = len(verdict["reasons"])
-    print("healthy" if verdict["healthy"] else f"needs attention: {findings} findings")
-    for reason in verdict["reasons"]:
-        print(f"  {reason}")
-    for entry in document["online"]:
-        rmse, top, heading = (
-            "n/a" if entry[k] is None else f"{entry[k]:.3f}"
-            for k in ("position_rmse_m", "position_max_m", "heading_rmse_deg")
-        )
-        print(
-            f"online {entry['topic']}: position RMSE {rmse} m, max {top} m,"
-            f" heading RMSE {heading} deg"
-        )
-    for path in result.written:
-        print(f"wrote {path}")
-    return 0
-
-
-def _cmd_baseline(args: argparse.Namespace) -> int:
-    from qrgraph.pipeline import run_baseline_recording  # noqa: PLC0415
-
-    report = run_baseline_recording(
-        _session_inputs(args),
-        args.out,
-        map_path=args.map,
-        pnp=args.pnp,
-        decoder=args.decoder,
-        force=args.force,
-    )
-    stats = report.stats
-    print(
-        f"baseline (Li, Yu and Sheng 2023): {report.poses} poses from {stats.frames} frames"
-        f" with codes, {stats.codes_used} codes used, skipped {stats.skipped or 'none'}"
-    )
-    for warning in report.warnings:
-        print(f"warning: {warning}")
-    for path in report.outputs:
-        print(f"wrote {path}")
-    return 0
-
-
 def _add_inspect(sub: Subparsers) -> None:
     inspect = sub.add_parser(
         "inspect",
@@ -364,7 +65,7 @@ def _add_inspect(sub: Subparsers) -> None:
     inspect.add_argument("--json", type=Path, metavar="FILE", help="also write the report here")
     inspect.add_argument("--force", action="store_true", help="overwrite an existing --json FILE")
     _add_topic_overrides(inspect)
-    inspect.set_defaults(handler=_cmd_inspect)
+    inspect.set_defaults(command_module="inspect")
 
 
 def _add_simulate(sub: Subparsers) -> None:
@@ -386,7 +87,7 @@ def _add_simulate(sub: Subparsers) -> None:
     )
     for flag, unit, what in SIMULATED_ERRORS:
         errors.add_argument(flag, type=float, default=0.0, help=f"{what} ({unit or 'unitless'})")
-    simulate.set_defaults(handler=_cmd_simulate)
+    simulate.set_defaults(command_module="simulate")
 
 
 def _positive_int(text: str) -> int:
@@ -451,7 +152,7 @@ def _add_detect(sub: Subparsers) -> None:
         help="detect again, neither reading nor writing the cache",
     )
     _add_topic_overrides(detect)
-    detect.set_defaults(handler=_cmd_detect)
+    detect.set_defaults(command_module="detect")
 
 
 def _add_calibrate(sub: Subparsers) -> None:
@@ -488,7 +189,7 @@ def _add_calibrate(sub: Subparsers) -> None:
     )
     calibrate.add_argument("--image-topic", metavar="TOPIC", help="camera topic of a recording")
     calibrate.add_argument("--force", action="store_true", help="overwrite existing outputs")
-    calibrate.set_defaults(handler=_cmd_calibrate)
+    calibrate.set_defaults(command_module="calibrate")
 
 
 def _add_evaluate(sub: Subparsers) -> None:
@@ -529,6 +230,12 @@ def _add_evaluate(sub: Subparsers) -> None:
         default="frames",
         help="unit of --rpe-delta: associated poses or metres of reference path",
     )
+    evaluate.add_argument(
+        "--allow-partial",
+        action="store_true",
+        help="evaluate even when fewer than half of the reference's stamps associate (refused"
+        " otherwise)",
+    )
     evaluate.add_argument("--json", action="store_true", help="print JSON instead of a table")
     evaluate.add_argument(
         "--plot",
@@ -537,7 +244,7 @@ def _add_evaluate(sub: Subparsers) -> None:
         help="also write a picture: trajectories from above and the error over time, or the"
         " error per landmark",
     )
-    evaluate.set_defaults(handler=_cmd_evaluate)
+    evaluate.set_defaults(command_module="evaluate")
 
 
 def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
@@ -545,6 +252,18 @@ def _add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recording", type=Path, help="an .mcap file or a rosbag2 folder")
     parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
     parser.add_argument("--force", action="store_true", help="overwrite existing outputs")
+    _add_console_arguments(parser)
+
+
+def _add_console_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--verbose`` and ``--quiet``: how much of what the run found is printed."""
+    loudness = parser.add_mutually_exclusive_group()
+    loudness.add_argument(
+        "-v", "--verbose", action="store_true", help="also print information, not only warnings"
+    )
+    loudness.add_argument(
+        "-q", "--quiet", action="store_true", help="print neither warnings nor results"
+    )
 
 
 def _add_solve_arguments(parser: argparse.ArgumentParser) -> None:
@@ -575,10 +294,12 @@ def _add_solve_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--odom-association",
-        choices=("interpolate", "paired"),
-        default="interpolate",
-        help="odometry at each frame's stamp (interpolate, the default), or message k for "
-        "camera frame k (paired: odometry synced upstream whose own stamps are wrong)",
+        choices=("auto", "interpolate", "paired"),
+        default="auto",
+        help="odometry at each frame's stamp (interpolate), or message k for camera frame k "
+        "(paired: odometry synced upstream whose own stamps are wrong); auto, the default: "
+        "paired when there is one message per frame, their intervals follow the frames' and "
+        "paired fits as well, else interpolate (summary.json odometry_association)",
     )
     motion = parser.add_argument_group(
         "motion prior",
@@ -650,44 +371,6 @@ def _add_solve_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _refine_options(args: argparse.Namespace) -> Any:  # noqa: ANN401
-    """The RefineOptions of the shared run and solve arguments."""
-    from qrgraph.refine import RefineOptions  # noqa: PLC0415
-
-    return RefineOptions(
-        map_path=args.map,
-        planar=args.planar,
-        loss=args.loss,
-        sigma_px=args.sigma_px,
-        odom_sigma_m=args.odom_sigma_m,
-        odom_sigma_rad=args.odom_sigma_rad,
-        odom_association=args.odom_association,
-        force=args.force,
-        write_mcap=not args.no_mcap,
-        motion_prior=_motion_prior(args),
-        motion_prior_mode=args.motion_prior,
-        **_self_calibration(args),
-    )
-
-
-def _motion_prior(args: argparse.Namespace) -> Any:  # noqa: ANN401
-    """The MotionPrior of the noise options, or None for the defaults."""
-    from qrgraph.graph.motion import MotionPrior  # noqa: PLC0415
-
-    noise = {
-        field: value
-        for field, value in (
-            ("accel_psd_m2_s3", args.motion_accel_psd),
-            ("angular_accel_psd_rad2_s3", args.motion_angular_accel_psd),
-        )
-        if value is not None
-    }
-    if noise and args.motion_prior == "off":
-        msg = "--motion-accel-psd and --motion-angular-accel-psd contradict --motion-prior off"
-        raise GraphError(msg)
-    return MotionPrior(**noise) if noise else None
-
-
 def _add_refine(sub: Subparsers) -> None:
     refine = sub.add_parser(
         "refine",
@@ -701,7 +384,7 @@ def _add_refine(sub: Subparsers) -> None:
     _add_solve_arguments(refine)
     _add_topic_overrides(refine)
     refine.add_argument("--no-report", action="store_true", help="do not write report.html")
-    refine.set_defaults(handler=_cmd_refine)
+    refine.set_defaults(command_module="refine")
 
 
 def _add_audit(sub: Subparsers) -> None:
@@ -731,7 +414,7 @@ def _add_audit(sub: Subparsers) -> None:
         help="flag a landmark whose RMS reprojection error exceeds this (default 2 px)",
     )
     _add_topic_overrides(audit)
-    audit.set_defaults(handler=_cmd_audit)
+    audit.set_defaults(command_module="audit")
 
 
 def _add_baseline(sub: Subparsers) -> None:
@@ -758,7 +441,7 @@ def _add_baseline(sub: Subparsers) -> None:
         help="QR decoder; auto is refine's, so that the two differ only in estimation",
     )
     _add_topic_overrides(baseline)
-    baseline.set_defaults(handler=_cmd_baseline)
+    baseline.set_defaults(command_module="baseline")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -793,7 +476,8 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``qrgraph`` console script."""
     args = build_parser().parse_args(argv)
     try:
-        return int(args.handler(args))
+        module = importlib.import_module(f"qrgraph.commands.{args.command_module}")
+        return int(module.run(args))
     except (QrgraphError, FileNotFoundError, IsADirectoryError, PermissionError) as err:
         # an input that is missing, a folder or unreadable names itself: "FILE: Is a directory"
         said = str(err)

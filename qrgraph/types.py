@@ -8,12 +8,15 @@ is integer nanoseconds; lengths are metres; image coordinates are pixels.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import numpy.typing as npt
 
 from qrgraph.geometry import DISTORTION_MODELS, interpolate_poses
+
+if TYPE_CHECKING:
+    from collections.abc import Iterable
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
@@ -261,3 +264,72 @@ class LandmarkMap:
     def by_id(self) -> dict[str, MapLandmark]:
         """Landmarks keyed by id."""
         return {lm.landmark_id: lm for lm in self.landmarks}
+
+
+Severity = Literal["info", "warning", "error"]
+SEVERITIES: tuple[Severity, ...] = ("info", "warning", "error")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Finding:
+    """Something a stage found that the user should know: information, a warning or a flag.
+
+    ``kind`` is a stable name that code and tests branch on (``odometry_misfit``,
+    ``landmark_in_two_places``, ...); ``message`` is the sentence shown to a person and never
+    parsed. ``subject`` names what the finding is about (a landmark id, a topic, a camera, a
+    file; empty for the session as a whole), and ``data`` holds its numbers as plain JSON
+    values.
+    """
+
+    kind: str
+    severity: Severity
+    message: str
+    subject: str = ""
+    data: dict[str, object] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.severity not in SEVERITIES:
+            msg = f"finding {self.kind!r}: severity {self.severity!r} is not one of {SEVERITIES}"
+            raise ValueError(msg)
+
+    def __str__(self) -> str:
+        return self.message
+
+    @classmethod
+    def from_json(cls, obj: dict[str, Any]) -> Finding:
+        """A finding read back from :meth:`to_json`'s document."""
+        return cls(
+            kind=str(obj["kind"]),
+            severity=obj["severity"],
+            message=str(obj["message"]),
+            subject=str(obj.get("subject", "")),
+            data=dict(obj.get("data", {})),
+        )
+
+    def to_json(self) -> dict[str, object]:
+        """The finding as plain JSON types."""
+        out: dict[str, object] = {
+            "kind": self.kind,
+            "severity": self.severity,
+            "message": self.message,
+        }
+        if self.subject:
+            out["subject"] = self.subject
+        if self.data:
+            out["data"] = self.data
+        return out
+
+
+def info(kind: str, message: str, subject: str = "", **data: object) -> Finding:
+    """An information :class:`Finding`: what the run chose or did, not a problem."""
+    return Finding(kind=kind, severity="info", message=message, subject=subject, data=data)
+
+
+def warning(kind: str, message: str, subject: str = "", **data: object) -> Finding:
+    """A warning :class:`Finding`: the result stands, but something needs a look."""
+    return Finding(kind=kind, severity="warning", message=message, subject=subject, data=data)
+
+
+def of_kind(findings: Iterable[Finding], kind: str) -> list[Finding]:
+    """The findings of one ``kind``."""
+    return [f for f in findings if f.kind == kind]

@@ -54,13 +54,17 @@ def _errors(estimate: object, truth: object) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _case(session: Path, work: Path) -> dict[str, object]:
+    from qrgraph.api.baseline import baseline  # noqa: PLC0415
+    from qrgraph.api.records import OutputOptions  # noqa: PLC0415
+    from qrgraph.api.refine import refine  # noqa: PLC0415
+    from qrgraph.api.session import SessionInputs  # noqa: PLC0415
+    from qrgraph.detection.cache import CACHE_DIR_NAME  # noqa: PLC0415
     from qrgraph.io.tum import read_tum  # noqa: PLC0415
-    from qrgraph.pipeline import SessionInputs, run_baseline_recording  # noqa: PLC0415
-    from qrgraph.refine import RefineOptions, refine  # noqa: PLC0415
 
     inputs = SessionInputs(recording_path=session / "session.mcap")
-    result = refine(inputs, work / "refine", RefineOptions(force=True, write_mcap=False))
-    run_baseline_recording(inputs, work / "baseline", force=True)
+    result = refine(inputs, cache_dir=work / "refine" / CACHE_DIR_NAME)
+    result.write(work / "refine", OutputOptions(force=True, mcap=False))
+    baseline(inputs).write(work / "baseline", force=True)
     truth = read_tum(session / "truth" / "trajectory.tum")
     r_t, r_e = _errors(read_tum(work / "refine" / "trajectory.tum"), truth)
     b_t, b_e = _errors(read_tum(work / "baseline" / "trajectory.tum"), truth)
@@ -73,7 +77,7 @@ def _case(session: Path, work: Path) -> dict[str, object]:
         lm["id"]: lm
         for lm in json.loads((session / "truth" / "landmarks.json").read_text())["landmarks"]
     }
-    stated = result.stated_problem or problem
+    stated = result.estimate.stated_problem or problem
     position_err, size_err = [], []
     for j, lid in enumerate(result.solution.landmark_ids):
         prior = stated.priors.get(lid)
@@ -101,14 +105,16 @@ def _case(session: Path, work: Path) -> dict[str, object]:
 
 
 def _audit_case(session: Path, out: Path) -> dict[str, object]:
-    from qrgraph.evaluation.run import AuditOptions, audit  # noqa: PLC0415
+    from qrgraph.api.audit import audit  # noqa: PLC0415
+    from qrgraph.api.records import OutputOptions  # noqa: PLC0415
+    from qrgraph.detection.cache import CACHE_DIR_NAME  # noqa: PLC0415
     from qrgraph.io.recording import open_recording  # noqa: PLC0415
     from qrgraph.io.ros import read_pose_stream  # noqa: PLC0415
     from qrgraph.io.tum import read_tum  # noqa: PLC0415
-    from qrgraph.refine import RefineOptions  # noqa: PLC0415
 
-    options = AuditOptions(refine=RefineOptions(force=True, write_mcap=False))
-    document = audit(session / "session.mcap", out, options).document
+    result = audit(session / "session.mcap", cache_dir=out / CACHE_DIR_NAME)
+    result.write(out, OutputOptions(force=True, mcap=False))
+    document = result.document
     (online,) = document["online"]
     amcl = read_pose_stream(open_recording(session / "session.mcap"), online["topic"])
     _, true_errors = _errors(amcl, read_tum(session / "truth" / "trajectory.tum"))
@@ -155,17 +161,20 @@ _TAGSLAM_RUNS: tuple[tuple[str, str, dict[str, object]], ...] = (
 
 
 def _tagslam_table(work: Path) -> None:
-    from qrgraph.refine import RefineOptions, refine  # noqa: PLC0415
+    from qrgraph.api.records import OutputOptions, RefineOptions  # noqa: PLC0415
+    from qrgraph.api.refine import refine  # noqa: PLC0415
 
-    sys.path.insert(0, str(TAGSLAM.parents[1]))
+    sys.path[:0] = [str(TAGSLAM.parents[1]), str(TAGSLAM.parents[2])]  # tests/ and its parent
     from test_refine import _compare  # noqa: PLC0415 - the comparison the tests assert on
 
     print("| test | odometry | frames | matched | trajectory | rotation | landmarks |")
     print("|---|---|---|---|---|---|---|")
     for test, label, extra in _TAGSLAM_RUNS:
         out = work / test
-        options = RefineOptions(map_path=TAGSLAM / test / "map.json", force=True, **extra)  # type: ignore[arg-type]
-        result = refine(TAGSLAM / test / "session.mcap", out, options)
+        options = RefineOptions(**extra)  # type: ignore[arg-type]
+        session, landmark_map = TAGSLAM / test / "session.mcap", TAGSLAM / test / "map.json"
+        result = refine(session, map=landmark_map, options=options)
+        result.write(out, OutputOptions(force=True))
         position_m, angle_deg, landmark_m, matched = _compare(test, out)
         print(
             f"| {test} | {label or '-'} | {result.problem.n_frames} | {matched} |"

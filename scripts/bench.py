@@ -48,6 +48,11 @@ from pathlib import Path
 
 import numpy as np
 
+# The synthetic sessions are a test fixture (tests/synthetic.py), not library code: the
+# repository root goes on the path so that ``tests.synthetic`` imports (``python
+# scripts/bench.py`` puts only scripts/ on it; each case's subprocess runs this file again).
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
 
 def _peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
@@ -269,7 +274,7 @@ def _run_detect_timed(path: Path, decoder: str, workers: int) -> tuple[float, fl
 
     The CPU times are those of this process and of its worker processes.
     """
-    from qrgraph.detection.detector import run_detect  # noqa: PLC0415
+    from qrgraph.commands.detect import run_detect  # noqa: PLC0415
 
     def cpu(who: int) -> float:
         usage = resource.getrusage(who)
@@ -287,7 +292,7 @@ def _run_detect_timed(path: Path, decoder: str, workers: int) -> tuple[float, fl
 
 def _case_detect(path: Path, decoder: str, long_path: Path) -> dict[str, float]:
     from qrgraph.detection.decoders import decode  # noqa: PLC0415
-    from qrgraph.detection.detector import detect_frame  # noqa: PLC0415
+    from qrgraph.detection.frame import detect_frame  # noqa: PLC0415
     from qrgraph.io.recording import open_recording  # noqa: PLC0415
     from qrgraph.io.ros import decode_image  # noqa: PLC0415
     from qrgraph.io.session import discover  # noqa: PLC0415
@@ -396,7 +401,7 @@ def _bench_decoders(frames: int) -> None:
 def _bench_accuracy(frames: int, seed_offset: int = 0) -> None:
     import cv2  # noqa: PLC0415
 
-    from qrgraph.detection.detector import detect_frame  # noqa: PLC0415
+    from qrgraph.detection.frame import detect_frame  # noqa: PLC0415
     from qrgraph.detection.payload import parse_payload  # noqa: PLC0415
 
     rows = []
@@ -450,16 +455,16 @@ def _bench_stages(size: str) -> None:
     """
     import cv2  # noqa: PLC0415
 
-    from qrgraph.detection import corners, detector  # noqa: PLC0415
+    from qrgraph.detection import corners, frame  # noqa: PLC0415
     from qrgraph.detection.decoders import decode  # noqa: PLC0415
 
     cal, rendered = _render_frames(size, 20, seed=1)
     jpegs = [np.frombuffer(jpeg, np.uint8) for jpeg, _ in rendered]
     images = [cv2.imdecode(j, cv2.IMREAD_GRAYSCALE) for j in jpegs]
-    codes = [(im, c) for im in images for c in detector._decoded(im, "auto")[0]]  # noqa: SLF001
+    codes = [(im, c) for im in images for c in frame._decoded(im, "auto")[0]]  # noqa: SLF001
     for image in images:  # load the compiled kernels
-        detector.detect_frame(image, stamp_ns=0, camera="c", calibration=cal)
-    quads = [(im, detector._ordered(im, c)) for im, c in codes]  # noqa: SLF001
+        frame.detect_frame(image, stamp_ns=0, camera="c", calibration=cal)
+    quads = [(im, frame._ordered(im, c)) for im, c in codes]  # noqa: SLF001
     ordered = [(im, q) for im, q in quads if isinstance(q, corners.OrderedQuad)]
     first = [(im, q, corners.refine_corners(im, corners.finder_only(q), cal, search_modules=1.0))
              for im, q in ordered]
@@ -480,12 +485,12 @@ def _bench_stages(size: str) -> None:
          lambda: [cv2.imdecode(j, cv2.IMREAD_GRAYSCALE) for j in jpegs], n),
         ("zxing-cpp (auto), per frame", lambda: [decode(im, "auto") for im in images], n),
         ("detect_frame, per frame",
-         lambda: [detector.detect_frame(im, stamp_ns=0, camera="c", calibration=cal)
+         lambda: [frame.detect_frame(im, stamp_ns=0, camera="c", calibration=cal)
                   for im in images], n),
         ("order + two passes + checks, per code",
-         lambda: [detector._measure(im, c, cal) for im, c in codes], k),  # noqa: SLF001
+         lambda: [frame._measure(im, c, cal) for im, c in codes], k),  # noqa: SLF001
         ("  outline checks and ordering",
-         lambda: [detector._ordered(im, c) for im, c in codes], k),  # noqa: SLF001
+         lambda: [frame._ordered(im, c) for im, c in codes], k),  # noqa: SLF001
         ("  first pass", lambda: [corners.refine_corners(
             im, corners.finder_only(q), cal, search_modules=1.0) for im, q in ordered],
          len(ordered)),
@@ -515,7 +520,7 @@ def _bench_photos() -> None:
     import cv2  # noqa: PLC0415
 
     from qrgraph.detection.decoders import decode  # noqa: PLC0415
-    from qrgraph.detection.detector import detect_frame  # noqa: PLC0415
+    from qrgraph.detection.frame import detect_frame  # noqa: PLC0415
 
     photos = Path(__file__).parents[1] / "tests" / "data" / "qr_photos"
     print("photos: images whose expected payload was decoded exactly / images "
@@ -555,7 +560,7 @@ def _case_solve(frames: int, landmarks: int) -> dict[str, float]:
     from qrgraph.graph.build import build_graph  # noqa: PLC0415
     from qrgraph.graph.init import Initial  # noqa: PLC0415
     from qrgraph.graph.solve import solve  # noqa: PLC0415
-    from qrgraph.graph.synthetic import synthetic_session  # noqa: PLC0415
+    from tests.synthetic import synthetic_session  # noqa: PLC0415
 
     start = time.perf_counter()
     known = tuple(range(0, landmarks, landmarks // 4))
@@ -606,7 +611,7 @@ def _case_motion(session: str, prior: str) -> dict[str, float]:
         from dataclasses import replace  # noqa: PLC0415
 
         from qrgraph.graph.solve import solve  # noqa: PLC0415
-        from qrgraph.graph.synthetic import synthetic_session  # noqa: PLC0415
+        from tests.synthetic import synthetic_session  # noqa: PLC0415
 
         problem, truth = synthetic_session(
             int(session[5:]), seed=0, n_landmarks=20, known_pose_ids=(0, 5, 10, 15), odometry=False
@@ -618,17 +623,16 @@ def _case_motion(session: str, prior: str) -> dict[str, float]:
         errors = solution.T_map_base[:, :3, 3] - truth.T_map_base[:, :3, 3]
         extra = {"ate_m": float(np.sqrt(np.mean(np.sum(errors**2, axis=1))))}
     else:
-        from qrgraph.refine import RefineOptions, refine  # noqa: PLC0415
+        from qrgraph.api.records import RefineOptions  # noqa: PLC0415
+        from qrgraph.api.refine import refine  # noqa: PLC0415
 
-        with tempfile.TemporaryDirectory() as tmp:
-            options = RefineOptions(
-                map_path=TAGSLAM / session / "map.json",
-                write_mcap=False,
-                motion_prior=motion,
-                motion_prior_mode="off" if motion is None else "on",
-            )
-            result = refine(TAGSLAM / session / "session.mcap", Path(tmp), options)
-        t, iterations = result.summary["timings_s"], result.summary["solver"]["iterations"]
+        options = RefineOptions(
+            motion_prior=motion, motion_prior_mode="off" if motion is None else "on"
+        )
+        result = refine(
+            TAGSLAM / session / "session.mcap", map=TAGSLAM / session / "map.json", options=options
+        )
+        t, iterations = result.summary.timings_s, result.summary.iterations
         total = t["graph_s"]
         extra = {"frames": result.problem.n_frames}
     return {
@@ -721,10 +725,10 @@ def _write_long_session(out: Path, frames: int, rate_hz: float) -> tuple[Path, P
     Returns the recording, the map (4 fixed landmark poses, every size) and the detections.
     """
     from qrgraph.geometry import matrix_to_quat_xyzw  # noqa: PLC0415
-    from qrgraph.graph.synthetic import synthetic_session  # noqa: PLC0415
     from qrgraph.io.mapfile import write_map  # noqa: PLC0415
     from qrgraph.io.writer import RecordingWriter  # noqa: PLC0415
     from qrgraph.types import LandmarkMap, MapLandmark  # noqa: PLC0415
+    from tests.synthetic import synthetic_session  # noqa: PLC0415
 
     landmarks = 20
     known = tuple(range(0, landmarks, landmarks // 4))

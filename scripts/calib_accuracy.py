@@ -37,14 +37,19 @@ from pathlib import Path
 
 import numpy as np
 
+from qrgraph.api.records import RefineOptions
+from qrgraph.api.refine import refine
+from qrgraph.api.session import SessionInputs
 from qrgraph.graph.selfcal import SelfCalSettings
 from qrgraph.graph.timeoffset import TimeOffsetSettings
-from qrgraph.io.tum import read_tum
-from qrgraph.pipeline import SessionInputs
-from qrgraph.refine import RefineOptions, refine
 from qrgraph.sim.scenarios import CalibrationError, Scenario, get_scenario
 from qrgraph.sim.session import simulate
 from qrgraph.sim.truth import load_truth
+
+# The synthetic sessions are a test fixture (tests/synthetic.py), not library code: the
+# repository root goes on the path so that ``tests.synthetic`` imports (``python
+# scripts/calib_accuracy.py`` puts only scripts/ on it).
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 CASES = (
     ("fx, fy +2 %", CalibrationError(fx_scale=1.02, fy_scale=1.02), 0),
@@ -68,20 +73,14 @@ def calibration_scenario(*, default_odometry: bool = False, duration_s: float = 
     return replace(scenario, odometry=scenario.odometry.quieter(10))
 
 
-def _ate_m(session: Path, out: Path) -> float:
-    errors = load_truth(session).position_errors_m(read_tum(out / "trajectory.tum"))
-    return float(np.sqrt(np.mean(errors**2)))
-
-
 def _run(
     session: Path,
-    out: Path,
     options: RefineOptions,
     *,
     truth_corners: bool = False,
     true_calibration: bool = False,
 ) -> dict:
-    """Refine ``session``.
+    """Refine ``session`` (in memory): its summary, ATE against the truth and time.
 
     ``true_calibration`` detects and solves with the simulator's calibration instead of the
     published CameraInfo.
@@ -96,14 +95,16 @@ def _run(
     started = time.perf_counter()
     result = refine(
         SessionInputs(recording_path=session / "session.mcap", calibrations=calibrations),
-        out,
-        replace(options, map_path=session / "truth" / "landmarks.json", write_mcap=False),
-        detection_source=source,
+        map=session / "truth" / "landmarks.json",
+        options=options,
+        detections=source,
     )
+    seconds = time.perf_counter() - started
+    errors = load_truth(session).position_errors_m(result.trajectory.to_trajectory())
     return {
-        "summary": result.summary,
-        "ate_mm": 1000 * _ate_m(session, out),
-        "seconds": time.perf_counter() - started,
+        "summary": result.summary.to_json(),
+        "ate_mm": 1000 * float(np.sqrt(np.mean(errors**2))),
+        "seconds": seconds,
     }
 
 
@@ -117,7 +118,7 @@ def _speed(frames: int) -> None:
     from qrgraph.graph.build import GraphSettings, build_graph  # noqa: PLC0415
     from qrgraph.graph.init import initialize  # noqa: PLC0415
     from qrgraph.graph.solve import SolveSettings, optimize  # noqa: PLC0415
-    from qrgraph.graph.synthetic import synthetic_session  # noqa: PLC0415
+    from tests.synthetic import synthetic_session  # noqa: PLC0415
 
     problem, _ = synthetic_session(frames, seed=0, n_landmarks=20, known_pose_ids=(0, 5, 10, 15))
     initial = initialize(problem)
@@ -158,13 +159,13 @@ def _ratios(seeds: list[int], duration_s: float) -> None:
             # the same images and odometry, stamped on time: "the run without the offset"
             simulate(scenario, on_time_session, seed=seed)
             true_fx = load_truth(fx_session).cameras[0].calibration.fx
-            true = _run(fx_session, fx_session / "true", RefineOptions(), true_calibration=True)
+            true = _run(fx_session, RefineOptions(), true_calibration=True)
             self_cal = RefineOptions(selfcal=SelfCalSettings())
-            est = _run(fx_session, fx_session / "est", self_cal)
+            est = _run(fx_session, self_cal)
             fx = est["summary"]["calibration"][0]["intrinsics"]["fx"]
-            on_time = _run(on_time_session, on_time_session / "out", RefineOptions())
+            on_time = _run(on_time_session, RefineOptions())
             offset_options = RefineOptions(time_offset=TimeOffsetSettings())
-            late = _run(late_session, late_session / "est", offset_options)
+            late = _run(late_session, offset_options)
             (offset,) = late["summary"]["time_offset"]
             print(
                 f"| {seed} | {100 * (fx['estimated'] - true_fx) / true_fx:+.3f} %"
@@ -220,11 +221,9 @@ def main() -> None:
                 simulate(replace(scenario, image_delay_ns=0), on_time_session, seed=args.seed)
             truth = load_truth(session).cameras[0].calibration
             corners = args.truth_corners
-            plain = _run(session, session / "plain", RefineOptions(), truth_corners=corners)
-            est = _run(session, session / "est", estimate, truth_corners=corners)
-            on_time = _run(
-                on_time_session, on_time_session / "on_time", no_offset, truth_corners=corners
-            )
+            plain = _run(session, RefineOptions(), truth_corners=corners)
+            est = _run(session, estimate, truth_corners=corners)
+            on_time = _run(on_time_session, no_offset, truth_corners=corners)
             (cal,) = est["summary"]["calibration"]
             (offset,) = est["summary"]["time_offset"]
             p = cal["intrinsics"]

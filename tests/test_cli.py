@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import subprocess
 import sys
@@ -14,6 +15,7 @@ from qrgraph import __version__
 from qrgraph.cli import main
 
 DEMO = Path(__file__).parents[1] / "recordings" / "demo"
+TAGSLAM_16 = Path(__file__).parent / "data" / "tagslam" / "test_16"
 
 
 def test_help_lists_the_commands() -> None:
@@ -89,6 +91,7 @@ def test_a_negative_seed_is_one_line_and_exit_1(
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.slow
 def test_a_closed_pipe_stops_the_printout_quietly() -> None:
     """``qrgraph inspect REC | head -1`` once head has gone: exit 141, no traceback."""
     read_end, write_end = os.pipe()
@@ -107,6 +110,30 @@ def test_a_closed_pipe_stops_the_printout_quietly() -> None:
     assert proc.returncode == 141
     assert b"Traceback" not in proc.stderr
     assert b"BrokenPipeError" not in proc.stderr
+
+
+@pytest.mark.slow
+def test_refine_prints_counts_and_warnings_then_the_files_summary_json_last(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "out"
+    given = TAGSLAM_16 / "map.json"
+    args = ["refine", str(TAGSLAM_16 / "session.mcap"), "--map", str(given), "--out", str(out)]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    lines = printed.splitlines()
+    assert lines[0].startswith("refined 297 frames and 5 landmarks in map: ")
+    assert lines[1] == f"map {given}: 1 landmarks listed, 1 seen"
+    findings = json.loads((out / "summary.json").read_text())["findings"]
+    warned = [f"warning: {f['message']}" for f in findings if f["severity"] == "warning"]
+    assert warned  # the trajectory is held weakly
+    assert [line for line in lines if line.startswith("warning: ")] == warned
+    # information (the map's default size, frames seen ambiguously) is in summary.json only
+    informed = [f["message"] for f in findings if f["severity"] == "info"]
+    assert informed
+    assert not [m for m in informed if m in printed]
+    names = ("trajectory.tum", "landmarks.json", "refined.mcap", "report.html", "summary.json")
+    assert lines[-len(names) :] == [f"wrote {out / name}" for name in names]
 
 
 @pytest.mark.parametrize(

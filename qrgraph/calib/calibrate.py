@@ -229,10 +229,10 @@ def images_in_recording(
     """
     from qrgraph.io.recording import open_recording  # noqa: PLC0415
     from qrgraph.io.ros import decode_image  # noqa: PLC0415
-    from qrgraph.io.session import discover  # noqa: PLC0415
+    from qrgraph.io.session import TopicChoice, discover  # noqa: PLC0415
 
     recording = open_recording(path)
-    layout = discover(recording, image_topics=[image_topic] if image_topic else None)
+    layout = discover(recording, TopicChoice(image_topics=[image_topic] if image_topic else None))
     topics = [c.image_topic for c in layout.cameras if c.image_topic]
     if len(topics) != 1:
         msg = f"{path}: name one camera with --image-topic; image topics present: {topics}"

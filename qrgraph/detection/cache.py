@@ -22,6 +22,11 @@ run that is interrupted or killed resumes after its last checkpoint instead of d
 frames again. On reading, every line is validated; whatever follows the last valid checkpoint
 (rows without a checkpoint, a line cut off by the interruption) is dropped and counted in
 bytes. The journal is deleted once the complete entry is stored.
+
+:func:`detect_cached` and :func:`detect_images_cached` run a detection of a recording or of
+image files (:mod:`qrgraph.detection.stream`) through this cache: a hit returns the stored
+run, a miss detects (resuming from the journal) and stores it. :func:`cached_detections` is
+the solver's entry point.
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ import hashlib
 import json
 import os
 import time
+from dataclasses import replace
 from importlib import metadata
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any, Final, NamedTuple
@@ -38,14 +44,30 @@ from qrgraph import __version__
 from qrgraph.detection.errors import DetectionsFileError
 from qrgraph.detection.records import (
     DetectionRow,
+    detection_line,
     detection_row,
     detection_rows,
 )
+from qrgraph.detection.report import DetectReport, DetectTally
+from qrgraph.detection.stream import (
+    IMAGE_CAMERA,
+    DetectSettings,
+    detect_images,
+    detect_recording_rows,
+)
+from qrgraph.detection.tags import tag_warnings
+from qrgraph.errors import QrgraphError
+from qrgraph.types import info
 
 if TYPE_CHECKING:
-    from collections.abc import Callable, Iterable, Mapping, Sequence
+    from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 
-    from qrgraph.types import Camera, CameraCalibration
+    from qrgraph.io.recording import Recording
+    from qrgraph.io.session import SessionLayout
+    from qrgraph.types import Camera, CameraCalibration, Detection
+
+    RowSource = Callable[["DetectTally", int, Callable[[int], None] | None], Iterable[DetectionRow]]
+    """``(tally, start, checkpoint) -> rows``: a detection run from its ``start``-th input on."""
 
 CACHE_DIR_NAME: Final = ".qrgraph-cache"
 CACHE_FORMAT: Final = 1
@@ -285,3 +307,200 @@ class Journal:
             self._stream = None
         if remove:
             self.path.unlink(missing_ok=True)
+
+
+# --------------------------------------------------------------------------- cached runs
+
+
+class DetectRun(NamedTuple):
+    """The rows of a detection run, its report and the text of its detections file."""
+
+    rows: list[DetectionRow]
+    report: DetectReport
+    jsonl: str
+
+
+def _resumable(
+    journal: Journal | None, tally: DetectTally, rows_of: RowSource
+) -> tuple[list[DetectionRow], str, DetectTally]:
+    """The rows, detections file text and counts of a run, resumed from ``journal``.
+
+    Each row is written into its line once, as it comes; the journal's checkpoints and the
+    detections file take those lines.
+    """
+    resumed = None if journal is None else journal.resume()
+    rows: list[DetectionRow] = []
+    lines: list[str] = []
+    start = 0
+    if resumed is not None:
+        try:
+            tally = DetectTally.from_state(resumed.state)
+        except (KeyError, TypeError, ValueError, QrgraphError):
+            resumed = None
+            assert journal is not None
+            journal.close(remove=True)
+            journal.resume()
+    if resumed is not None:
+        rows, lines, start = resumed.rows, resumed.lines, resumed.done
+        note = (
+            f"resumed an interrupted run after {start} frames ({len(rows)} detections) from"
+            f" the cache's journal"
+        )
+        if resumed.dropped_bytes:
+            note += f"; dropped {resumed.dropped_bytes} bytes written after its last checkpoint"
+        tally.findings.append(info("detection_resumed", note, frames=start))
+
+    def checkpoint(done: int) -> None:
+        assert journal is not None
+        journal.checkpoint(start + done, lines, tally.state)
+
+    try:
+        for row in rows_of(tally, start, None if journal is None else checkpoint):
+            rows.append(row)
+            lines.append(detection_line(row))
+    finally:
+        if journal is not None:
+            journal.close(remove=False)
+    return rows, "".join(lines), tally
+
+
+def _through_cache(
+    material: Mapping[str, Any],
+    cache_dir: Path | None,
+    detect: Callable[[Journal | None], DetectRun],
+) -> DetectRun:
+    started = time.perf_counter()
+    key = cache_key(material) if cache_dir is not None else ""
+    if cache_dir is not None:
+        entry = load_entry(cache_dir, key)
+        if entry is not None:
+            try:
+                report = DetectReport.from_json(entry.report)
+            except (KeyError, TypeError, ValueError, QrgraphError):
+                pass
+            else:
+                elapsed = time.perf_counter() - started
+                cached = replace(report, cached=True, elapsed_s=elapsed)
+                return DetectRun(entry.rows, cached, entry.jsonl)
+    journal = None if cache_dir is None else Journal(cache_dir, key)
+    run = detect(journal)
+    if cache_dir is not None and journal is not None:
+        store_entry(cache_dir, key, run.jsonl, run.report.to_json())
+        journal.close(remove=True)
+    return run
+
+
+def detect_cached(
+    recording: Recording,
+    layout: SessionLayout,
+    settings: DetectSettings,
+    cache_dir: Path | None,
+    *,
+    workers: int = 1,
+    on_frame: Callable[[], None] | None = None,
+) -> DetectRun:
+    """:func:`~qrgraph.detection.stream.detect_recording_rows` over a whole recording, cached.
+
+    The cache in ``cache_dir`` is keyed (see the module docstring) by the recording's files
+    (path, size, modification time), the cameras of ``layout`` (topics, calibrations),
+    ``settings`` and the detection code; a hit returns the stored rows and report
+    (``report.cached``). ``cache_dir`` None detects without the cache.
+    """
+    material = {
+        "inputs": files_fingerprint(recording.files),
+        "cameras": cameras_json(layout.cameras),
+        "settings": settings.to_json(),
+    }
+
+    def rows_of(
+        tally: DetectTally, start: int, checkpoint: Callable[[int], None] | None
+    ) -> Iterator[DetectionRow]:
+        return detect_recording_rows(
+            recording,
+            layout,
+            decoder=settings.decoder,
+            tally=tally,
+            on_frame=on_frame,
+            workers=workers,
+            tags=settings.tags,
+            start=start,
+            checkpoint=checkpoint,
+        )
+
+    def detect(journal: Journal | None) -> DetectRun:
+        started = time.perf_counter()
+        tally = DetectTally(
+            findings=[*recording.findings, *layout.findings, *tag_warnings(settings.tags)]
+        )
+        rows, jsonl, tally = _resumable(journal, tally, rows_of)
+        elapsed = time.perf_counter() - started
+        report = tally.report(str(recording.path), settings.decoder, elapsed, tags=settings.tags)
+        return DetectRun(rows, report, jsonl)
+
+    return _through_cache(material, cache_dir, detect)
+
+
+def cached_detections(
+    recording: Recording,
+    layout: SessionLayout,
+    settings: DetectSettings | None = None,
+    cache_dir: Path | None = None,
+    *,
+    workers: int = 1,
+) -> list[Detection]:
+    """The detections of a recording, from the cache in ``cache_dir`` when it has them.
+
+    The solver's entry point: the same detections as
+    :func:`~qrgraph.detection.stream.detect_recording`, detected once
+    per recording, cameras and settings (see :func:`detect_cached`).
+    """
+    settings = DetectSettings() if settings is None else settings
+    run = detect_cached(recording, layout, settings, cache_dir, workers=workers)
+    return [row.detection for row in run.rows]
+
+
+def detect_images_cached(
+    label: str,
+    paths: Sequence[Path],
+    calibration: CameraCalibration | None,
+    settings: DetectSettings,
+    cache_dir: Path | None,
+    *,
+    workers: int = 1,
+    on_frame: Callable[[], None] | None = None,
+) -> DetectRun:
+    """:func:`~qrgraph.detection.stream.detect_images` over image files, cached.
+
+    As :func:`detect_cached`, with ``label`` naming the inputs in the report. The key covers
+    the files (path, size, modification time), ``calibration``, ``settings``
+    and the detection code. ``cache_dir`` None detects without the cache.
+    """
+    material = {
+        "inputs": files_fingerprint(paths),
+        "cameras": [{"name": IMAGE_CAMERA, "calibration": calibration_json(calibration)}],
+        "settings": settings.to_json(),
+    }
+
+    def rows_of(
+        tally: DetectTally, start: int, checkpoint: Callable[[int], None] | None
+    ) -> Iterator[DetectionRow]:
+        return detect_images(
+            paths,
+            settings=settings,
+            calibration=calibration,
+            tally=tally,
+            on_frame=on_frame,
+            workers=workers,
+            start=start,
+            checkpoint=checkpoint,
+        )
+
+    def detect(journal: Journal | None) -> DetectRun:
+        started = time.perf_counter()
+        tally = DetectTally(findings=tag_warnings(settings.tags))
+        rows, jsonl, tally = _resumable(journal, tally, rows_of)
+        elapsed = time.perf_counter() - started
+        report = tally.report(label, settings.decoder, elapsed, tags=settings.tags)
+        return DetectRun(rows, report, jsonl)
+
+    return _through_cache(material, cache_dir, detect)

@@ -45,7 +45,9 @@ from qrgraph.errors import PayloadError
 from qrgraph.types import Mount, PayloadFacts
 
 if TYPE_CHECKING:
-    from collections.abc import Mapping
+    from collections.abc import Iterable, Mapping
+
+    from qrgraph.types import Detection
 
 JSON_KEYS: Final = ("id", "x", "y", "z", "yaw", "size", "mount", "unit")
 """Keys read from a JSON payload; any other key is ignored."""
@@ -400,3 +402,21 @@ def _wrap_deg_to_rad(angle_deg: float) -> float:
         wrapped -= 360.0
     angle_rad = math.radians(wrapped)
     return math.pi if angle_rad <= -math.pi or angle_rad > math.pi else angle_rad
+
+
+def payload_facts(detections: Iterable[Detection]) -> tuple[dict[str, PayloadFacts], list[str]]:
+    """Facts of each landmark's first parsable payload, and the refused payloads with reasons."""
+    facts: dict[str, PayloadFacts] = {}
+    refused: list[str] = []
+    tried: set[bytes] = set()
+    for det in detections:
+        if det.payload is None or det.payload in tried:
+            continue
+        tried.add(det.payload)
+        try:
+            parsed = parse_payload(det.payload)
+        except PayloadError as err:
+            refused.append(f"payload of {det.landmark_id!r}: {err}")
+            continue
+        facts.setdefault(det.landmark_id, parsed)
+    return facts, refused

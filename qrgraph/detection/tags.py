@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 
 from qrgraph.errors import QrgraphError
-from qrgraph.types import Detection
+from qrgraph.types import Detection, Finding, warning
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
@@ -87,15 +87,19 @@ def parse_tags(text: str) -> tuple[str, ...]:
     return tuple(dict.fromkeys(names))
 
 
-def tag_warnings(names: Sequence[str]) -> list[str]:
-    """Warnings about a selection of dictionaries: two of one family share their ids."""
+def tag_warnings(names: Sequence[str]) -> list[Finding]:
+    """Findings about a selection of dictionaries: two of one family share their ids."""
     out = []
     for family in ("apriltag", "aruco"):
         chosen = [n for n in names if tag_family(n) == family]
         if len(chosen) > 1:
             out.append(
-                f"tag dictionaries {chosen} all give family {family!r}: a marker id of one is"
-                " the same landmark as that id of the others"
+                warning(
+                    "tag_dictionaries_share_ids",
+                    f"tag dictionaries {chosen} all give family {family!r}: a marker id of one"
+                    " is the same landmark as that id of the others",
+                    family,
+                )
             )
     return out
 

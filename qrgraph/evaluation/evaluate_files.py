@@ -8,9 +8,10 @@ and ``.yml`` files are landmark maps.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any, Final, Literal
 
+from qrgraph.errors import QrgraphError, RecordingError
 from qrgraph.evaluation.evaluate import (
     MAP_ALIGN_MODES,
     AlignMode,
@@ -21,7 +22,6 @@ from qrgraph.evaluation.evaluate import (
     compare_maps,
     evaluate_trajectories,
 )
-from qrgraph.errors import QrgraphError
 from qrgraph.io.atomic import atomic_write_bytes
 from qrgraph.io.mapfile import load_map
 from qrgraph.io.tum import read_tum
@@ -88,10 +88,15 @@ def evaluate_files(
     rpe_delta: float = 1,
     rpe_unit: RpeUnit = "frames",
     align_origin: bool = False,
+    allow_partial: bool = False,
 ) -> EvaluationResult:
     """Compare the trajectory or landmark map in ``estimate`` with the one in ``reference``.
 
-    Trajectory options (``max_diff_s``, ``rpe_*``, ``align_origin``) are ignored for maps,
+    A trajectory comparison over fewer than :data:`MIN_ASSOCIATED_FRACTION` of the
+    reference's stamps raises :class:`~qrgraph.errors.RecordingError` (its figures would
+    describe a part of the reference as if it were all of it), unless ``allow_partial``,
+    which notes the share instead. Trajectory options (``max_diff_s``, ``rpe_*``,
+    ``align_origin``, ``allow_partial``) are ignored for maps,
     which take ``align`` ``"none"`` or ``"se3"``. Raises :class:`~qrgraph.errors.QrgraphError`
     (or a subclass) naming both files when their kinds differ, and for unreadable files or
     impossible comparisons; a missing file raises :class:`FileNotFoundError`.
@@ -130,7 +135,36 @@ def evaluate_files(
         rpe_delta=rpe_delta,
         rpe_unit=rpe_unit,
     )
+    evaluation = check_coverage(evaluation, estimate, reference, allow_partial=allow_partial)
     return EvaluationResult(estimate_path=estimate, reference_path=reference, trajectory=evaluation)
+
+
+MIN_ASSOCIATED_FRACTION: Final = 0.5
+"""Fewer of the reference's stamps associated than this share: refused unless partial."""
+
+
+def check_coverage(
+    evaluation: TrajectoryEvaluation, estimate: Path, reference: Path, *, allow_partial: bool
+) -> TrajectoryEvaluation:
+    """``evaluation``, refused or noted when it covers less than half of the reference."""
+    n_ref, n = evaluation.reference_pose_count, len(evaluation.association)
+    if n >= MIN_ASSOCIATED_FRACTION * n_ref:
+        return evaluation
+    found = (
+        f"only {n} of the {n_ref} stamps of the reference {reference} ({n / n_ref:.1%})"
+        f" associate with a pose of the estimate {estimate}"
+        f" ({evaluation.estimate_pose_count} poses) within"
+        f" {evaluation.association.max_diff_ns * 1e-9:g} s"
+    )
+    if allow_partial:
+        note = f"{found}: the figures describe that part of the reference only (--allow-partial)"
+        return replace(evaluation, notes=(*evaluation.notes, note))
+    msg = (
+        f"{found}, fewer than {MIN_ASSOCIATED_FRACTION:.0%}: the figures would describe a part"
+        " of the reference as if it were all of it. Check that both are of the same run and"
+        " clock (and --max-diff-s), or pass --allow-partial to evaluate over those stamps"
+    )
+    raise RecordingError(msg)
 
 
 def write_evaluation_plot(path: Path, result: EvaluationResult) -> None:

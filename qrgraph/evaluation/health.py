@@ -20,8 +20,8 @@ from typing import TYPE_CHECKING, Any, Final, NamedTuple
 import numpy as np
 import numpy.typing as npt
 
-from qrgraph.evaluation.evaluate import evaluate_trajectories
 from qrgraph.errors import require_positive
+from qrgraph.evaluation.evaluate import evaluate_trajectories
 from qrgraph.geometry import (
     interpolate_T,
     invert_T,
@@ -35,6 +35,8 @@ from qrgraph.types import Trajectory
 if TYPE_CHECKING:
     from collections.abc import Mapping, Sequence
 
+    from qrgraph.graph.observations import Problem
+    from qrgraph.graph.solve import Solution
     from qrgraph.types import CameraCalibration
 
 F64 = npt.NDArray[np.float64]
@@ -48,7 +50,7 @@ FLAGS: Final = (
     "never_seen",
     "few_views",
     "one_side",
-    "high_residual",
+    "high_reprojection",
     "not_checked",
 )
 """Landmark flags, in report order. ``not_checked``: the images alone could not place it."""
@@ -62,7 +64,7 @@ class AuditSettings:
     estimate by more than ``moved_nsigma`` combined sigmas **and** more than ``moved_min_m``.
     ``size_mismatch`` likewise with ``size_nsigma`` and ``size_min_fraction`` of the size.
     ``few_views`` below ``few_views`` detections, ``one_side`` when all views come from
-    within ``one_side_deg``; ``high_residual`` above ``high_residual_px`` RMS.
+    within ``one_side_deg``; ``high_reprojection`` above ``high_residual_px`` RMS.
     """
 
     moved_min_m: float = 0.10
@@ -478,7 +480,7 @@ def landmark_health(evidence: LandmarkEvidence, settings: AuditSettings) -> Land
             flags.append("size_mismatch")
     rms = e.reprojection_rms_px
     if rms is not None and math.isfinite(rms) and rms > settings.high_residual_px:
-        flags.append("high_residual")
+        flags.append("high_reprojection")
     return LandmarkHealth(
         landmark_id=e.landmark_id,
         flags=tuple(f for f in FLAGS if f in flags),
@@ -649,3 +651,18 @@ def odometry_jumps(odometry: Trajectory, *, max_speed_m_s: float) -> list[dict[s
         }
         for k in np.flatnonzero(speed > max_speed_m_s)
     ]
+
+
+def solution_residuals(problem: Problem, solution: Solution) -> CornerResiduals:
+    """Corner residuals of every detection of ``problem`` at ``solution`` (outliers included)."""
+    index = {lid: j for j, lid in enumerate(solution.landmark_ids)}
+    T_base_cam = np.array(
+        [problem.cameras[d.camera].T_base_cam for d in problem.detections], dtype=np.float64
+    ).reshape(-1, 4, 4)
+    return corner_residuals(
+        [(d.landmark_id, d.camera, d.corners_px) for d in problem.detections],
+        solution.T_map_base[problem.det_frame] @ T_base_cam,
+        {lid: solution.T_map_landmark[j] for lid, j in index.items()},
+        {lid: float(solution.size_m[j]) for lid, j in index.items()},
+        {name: cam.calibration for name, cam in problem.cameras.items()},
+    )

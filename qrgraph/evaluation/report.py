@@ -24,13 +24,15 @@ if TYPE_CHECKING:
 
     from qrgraph.evaluation.evaluate import MapComparison, TrajectoryEvaluation
     from qrgraph.evaluation.health import CornerResiduals, OnlineComparison
+    from qrgraph.graph.observations import Problem
+    from qrgraph.graph.solve import Solution
     from qrgraph.types import Trajectory
 
 F64 = npt.NDArray[np.float64]
 NS_PER_S: Final = 1_000_000_000
 MAX_MARKERS: Final = 2000
 """Frames drawn as markers in the residuals-over-time plot; a line beyond."""
-BAD_FLAGS: Final = ("moved", "size_mismatch", "high_residual")
+BAD_FLAGS: Final = ("moved", "size_mismatch", "high_reprojection", "payload_conflict")
 
 _CSS: Final = """
 body{font-family:system-ui,sans-serif;margin:2em;max-width:1200px;color:#222}
@@ -40,7 +42,7 @@ h1{margin-bottom:0.2em} .ok{background:#dff3df;border-left:6px solid #2a8a2a}
 table{border-collapse:collapse;margin:0.5em 0 1.5em} td,th{border:1px solid #ccc;padding:3px 8px}
 th{background:#f3f3f3} tr.flagged{background:#fff0f0} .flag{display:inline-block;
 padding:0 6px;margin:1px;border-radius:4px;background:#eee;font-size:0.9em}
-.flag-moved,.flag-size_mismatch,.flag-high_residual{background:#c22;color:#fff}
+.flag-moved,.flag-size_mismatch,.flag-high_reprojection,.flag-payload_conflict{background:#c22;color:#fff}
 .plots{display:flex;flex-wrap:wrap;gap:1em} figure{margin:0} img{max-width:580px;
 border:1px solid #ddd} figcaption{font-size:0.9em;color:#555}
 """
@@ -175,7 +177,7 @@ def plot_landmark_residuals(landmarks: Sequence[dict[str, Any]], threshold_px: f
     ax.set_xticks(range(len(values)), names, rotation=45 if len(names) > 10 else 0)
     if threshold_px is not None:
         ax.axhline(
-            threshold_px, color="#c22", ls="--", lw=1, label=f"high_residual {threshold_px} px"
+            threshold_px, color="#c22", ls="--", lw=1, label=f"high_reprojection {threshold_px} px"
         )
         ax.legend(fontsize=8)
     ax.set_ylabel("RMS reprojection error (px)")
@@ -258,7 +260,7 @@ def _online_rows(online: Sequence[dict[str, Any]]) -> str:
 def _data_items(document: dict[str, Any]) -> str:
     data = document["data_problems"]
     items = [f"Recording damage: {html.escape(data['damage_summary'])}"]
-    items.extend(html.escape(f) for f in data["timing"]["findings"])
+    items.extend(html.escape(f["message"]) for f in data["timing"]["findings"])
     skipped = data.get("detection", {}).get("frames_skipped") or {}
     items.append(f"Frames skipped by the detector: {html.escape(str(skipped or 'none'))}")
     items.append(
@@ -277,7 +279,11 @@ def _data_items(document: dict[str, Any]) -> str:
             f" {_fmt(calib.get('outer_median_px'), 2)} px"
             + (" — <b>calibration suspect</b>" if calib["suspect"] else "")
         )
-    items.extend(html.escape(f"warning: {w}") for w in data["warnings"])
+    items.extend(
+        html.escape(f"warning: {f['message']}")
+        for f in data["findings"]
+        if f["severity"] != "info"
+    )
     return "".join(f"<li>{i}</li>" for i in items)
 
 
@@ -339,7 +345,6 @@ def write_report(
     refined: Trajectory,
     online: Sequence[OnlineComparison],
     residuals: CornerResiduals,
-    solution: Any,  # noqa: ANN401, ARG001 - kept for future plots of the solution
 ) -> str:
     """The text of ``report.html`` for an audit ``document``."""
     landmarks = document["landmarks"]
@@ -486,8 +491,8 @@ def _refined_landmark_rows(landmarks: Sequence[dict[str, Any]]) -> str:
 
 
 def refine_report(
-    problem: Any,  # noqa: ANN401
-    solution: Any,  # noqa: ANN401
+    problem: Problem,
+    solution: Solution,
     summary: dict[str, Any],
     landmarks: Sequence[dict[str, Any]],
     residuals: CornerResiduals,
@@ -540,7 +545,11 @@ def refine_report(
             f"Pose uncertainty of {len(sigmas)} sampled frames (1 sigma, largest axis): median"
             f" {1000 * float(np.median(sigmas)):.1f} mm, largest {1000 * max(sigmas):.1f} mm"
         )
-    items.extend(html.escape(f"warning: {w}") for w in summary["warnings"])
+    items.extend(
+        html.escape(f"warning: {f['message']}")
+        for f in summary["findings"]
+        if f["severity"] != "info"
+    )
     listed = "".join(f"<li>{i}</li>" for i in items)
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8"><title>qrgraph refine</title>

@@ -32,7 +32,7 @@ slow):
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Final, Literal
+from typing import TYPE_CHECKING, Any, Final
 
 import gtsam
 import numpy as np
@@ -41,51 +41,21 @@ import numpy.typing as npt
 from qrgraph.geometry import invert_T, landmark_corners
 from qrgraph.graph.camera import calibration_kind, ideal_pixels
 from qrgraph.graph.init import datum
+from qrgraph.graph.keys import G, L, Loss, P, Q, S, V, X, gtsam_calibration, pose3, robust
 from qrgraph.graph.motion import motion_pairs
+from qrgraph.graph.selfcal import add_selfcal_factors
 
 if TYPE_CHECKING:
     from qrgraph.graph.init import Initial
     from qrgraph.graph.motion import MotionPrior
     from qrgraph.graph.observations import Problem
     from qrgraph.graph.selfcal import SelfCalSettings
-    from qrgraph.types import CameraCalibration
 
 F64 = npt.NDArray[np.float64]
 
-Loss = Literal["huber", "cauchy", "none"]
 _TIGHT: Final = 1e-4
 """Sigma (m) of the corner-geometry constraints: stiff, yet not so stiff that LM stalls."""
 UNIT_CORNERS: Final = landmark_corners(1.0)
-
-
-def X(i: int) -> int:
-    """Key of the base pose of frame ``i``."""
-    return int(gtsam.symbol("x", i))
-
-
-def L(j: int) -> int:
-    """Key of the pose of landmark ``j``."""
-    return int(gtsam.symbol("l", j))
-
-
-def P(j: int, k: int) -> int:
-    """Key of corner ``k`` of landmark ``j`` in map."""
-    return int(gtsam.symbol("p", 4 * j + k))
-
-
-def Q(j: int, k: int) -> int:
-    """Key of corner ``k`` of landmark ``j`` in the landmark frame."""
-    return int(gtsam.symbol("q", 4 * j + k))
-
-
-def S(j: int) -> int:
-    """Key of the size of landmark ``j``."""
-    return int(gtsam.symbol("s", j))
-
-
-def V(i: int) -> int:
-    """Key of the velocity (body-frame twist) of frame ``i``."""
-    return int(gtsam.symbol("v", i))
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -128,37 +98,11 @@ def _point3(p: npt.ArrayLike) -> F64:
     return np.asarray(p, dtype=np.float64).reshape(3)
 
 
-def pose3(T: F64) -> Any:  # noqa: ANN401 - gtsam has no stubs
-    """``gtsam.Pose3`` of a 4x4 matrix."""
-    return gtsam.Pose3(np.asarray(T, dtype=np.float64))
-
-
-def gtsam_calibration(calibration: CameraCalibration) -> Any:  # noqa: ANN401
-    """The GTSAM calibration object of a camera (see :func:`calibration_kind`)."""
-    K = calibration.K
-    d = np.zeros(8)
-    d[: min(8, calibration.D.size)] = calibration.D[:8]
-    kind = calibration_kind(calibration)
-    if kind == "fisheye":
-        return gtsam.Cal3Fisheye(K[0, 0], K[1, 1], K[0, 1], K[0, 2], K[1, 2], *d[:4])
-    if kind == "ds2":
-        return gtsam.Cal3DS2(K[0, 0], K[1, 1], K[0, 1], K[0, 2], K[1, 2], d[0], d[1], d[2], d[3])
-    return gtsam.Cal3_S2(K[0, 0], K[1, 1], K[0, 1], K[0, 2], K[1, 2])
-
-
 _FACTORS: Final = {
     "fisheye": gtsam.GenericProjectionFactorCal3Fisheye,
     "ds2": gtsam.GenericProjectionFactorCal3DS2,
     "ideal": gtsam.GenericProjectionFactorCal3_S2,
 }
-
-
-def _robust(base: Any, loss: Loss, k: float) -> Any:  # noqa: ANN401
-    if loss == "huber":
-        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(k), base)
-    if loss == "cauchy":
-        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(k), base)
-    return base
 
 
 def build_graph(
@@ -209,7 +153,6 @@ def build_graph(
     if settings.selfcal is None:
         _add_corner_factors(problem, graph, active, corner_factors, settings)
     else:
-        from qrgraph.graph.selfcal import add_selfcal_factors  # noqa: PLC0415 - imports build
 
         add_selfcal_factors(problem, graph, values, active, corner_factors, settings=settings)
     _add_priors(problem, initial, graph, settings)
@@ -259,13 +202,13 @@ def _add_corner_factors(
             ideal, R = ideal_pixels(problem.cameras[det.camera].calibration, det.corners_px)
             for k in range(4):
                 base = gtsam.noiseModel.Gaussian.SqrtInformation(R[k] / det.sigma_px)
-                noise = _robust(base, settings.loss, settings.loss_k)
+                noise = robust(base, settings.loss, settings.loss_k)
                 graph.add(factor(ideal[k], noise, x_key, p_key + k, cal, body_P_sensor))
             continue
         noise = noise_cache.get(det.sigma_px)
         if noise is None:
             base = gtsam.noiseModel.Isotropic.Sigma(2, det.sigma_px)
-            noise = _robust(base, settings.loss, settings.loss_k)
+            noise = robust(base, settings.loss, settings.loss_k)
             noise_cache[det.sigma_px] = noise
         uv = det.corners_px
         graph.add(factor(uv[0], noise, x_key, p_key, cal, body_P_sensor))
@@ -287,18 +230,18 @@ def _add_priors(
             continue
         loss: Loss = "cauchy" if prior.robust else "none"
         if prior.T_map_landmark is not None and prior.pose_sigmas is not None:
-            noise = _robust(
+            noise = robust(
                 gtsam.noiseModel.Diagonal.Sigmas(prior.pose_sigmas), loss, settings.prior_loss_k
             )
             graph.add(gtsam.PriorFactorPose3(L(j), pose3(prior.T_map_landmark), noise))
             continue
         if prior.position_m is not None and prior.position_sigmas_m is not None:
             sig = np.where(np.isfinite(prior.position_sigmas_m), prior.position_sigmas_m, big)
-            noise = _robust(gtsam.noiseModel.Diagonal.Sigmas(sig), loss, settings.prior_loss_k)
+            noise = robust(gtsam.noiseModel.Diagonal.Sigmas(sig), loss, settings.prior_loss_k)
             graph.add(gtsam.PoseTranslationPrior3D(L(j), _point3(prior.position_m), noise))
         if prior.R_map_landmark is not None and prior.rotation_sigma_rad is not None:
             base = gtsam.noiseModel.Isotropic.Sigma(3, prior.rotation_sigma_rad)
-            noise = _robust(base, loss, settings.prior_loss_k)
+            noise = robust(base, loss, settings.prior_loss_k)
             graph.add(gtsam.PoseRotationPrior3D(L(j), gtsam.Rot3(prior.R_map_landmark), noise))
     if initial.anchor is not None:
         j = problem.landmark_ids.index(initial.anchor)
@@ -314,9 +257,7 @@ def _add_priors(
         graph.add(gtsam.PoseTranslationPrior3D(X(held[0]), _point3(at), noise))
 
 
-def G() -> int:
-    """Key of the level plane the base moves in, with ``--planar`` (Pose3)."""
-    return int(gtsam.symbol("g", 0))
+
 
 
 def _add_planar(

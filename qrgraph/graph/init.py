@@ -23,6 +23,7 @@ from qrgraph.errors import GraphError
 from qrgraph.geometry import invert_T, landmark_corners, make_T
 from qrgraph.graph.camera import normalized_points
 from qrgraph.graph.motion import fill_uninitialized
+from qrgraph.types import Finding, info, warning
 
 if TYPE_CHECKING:
     from qrgraph.graph.observations import Problem
@@ -51,7 +52,7 @@ class Initial:
     reasons: tuple[str, ...] = ()
     anchor: str | None = None
     ambiguous: int = 0
-    notes: tuple[str, ...] = field(default_factory=tuple)
+    findings: tuple[Finding, ...] = field(default_factory=tuple)
 
 
 def datum(problem: Problem) -> tuple[int, tuple[int, ...]] | None:
@@ -414,9 +415,9 @@ class _State:
         return True
 
 
-def initial_sizes(problem: Problem) -> tuple[F64, list[str]]:
+def initial_sizes(problem: Problem) -> tuple[F64, list[Finding]]:
     """Known sizes, and guesses for unknown ones (map default, else median known, else 0.2 m)."""
-    notes: list[str] = []
+    notes: list[Finding] = []
     known = [problem.size_known(j) for j in range(problem.n_landmarks)]
     known_values = [s for s in known if s is not None]
     if problem.default_size_m is not None:
@@ -425,7 +426,13 @@ def initial_sizes(problem: Problem) -> tuple[F64, list[str]]:
         guess = float(np.median(known_values))
     else:
         guess = FALLBACK_SIZE_M
-        notes.append(f"no landmark size is known; unknown sizes start from {guess} m")
+        notes.append(
+            warning(
+                "no_size_known",
+                f"no landmark size is known; unknown sizes start from {guess} m",
+                guess_m=guess,
+            )
+        )
     return np.array([guess if s is None else s for s in known], dtype=np.float64), notes
 
 
@@ -444,6 +451,12 @@ def _known_pose(problem: Problem, j: int) -> F64 | None:
     ):
         return make_T(prior.R_map_landmark, prior.position_m)
     return None
+
+
+def non_square_views(problem: Problem, ippe_outlier_px: float = 8.0) -> tuple[int, ...]:
+    """The detections that :func:`initialize` rejects: corners not the image of a square."""
+    sizes, _ = initial_sizes(problem)
+    return tuple(_reject_non_squares(_State(problem, sizes), ippe_outlier_px)[0])
 
 
 def _reject_non_squares(st: _State, ippe_outlier_px: float) -> tuple[list[int], list[str]]:
@@ -524,11 +537,11 @@ def initialize(
         reasons=tuple(reasons),
         anchor=anchor,
         ambiguous=ambiguous,
-        notes=tuple(notes),
+        findings=tuple(notes),
     )
 
 
-def _align_to_priors(st: _State, anchor: str, notes: list[str]) -> str | None:
+def _align_to_priors(st: _State, anchor: str, notes: list[Finding]) -> str | None:
     """Move a solution grown from ``anchor`` (identity pose) into the frame of the priors.
 
     Without a landmark of known pose the growth starts in a local frame, but the map may
@@ -563,8 +576,11 @@ def _align_to_priors(st: _State, anchor: str, notes: list[str]) -> str | None:
     st.T_map_landmark[placed] = T @ st.T_map_landmark[placed]
     if not local:
         notes.append(
-            "no landmark position is known, but orientations are: the local frame is turned"
-            " to the stated orientations"
+            info(
+                "local_frame_turned",
+                "no landmark position is known, but orientations are: the local frame is"
+                " turned to the stated orientations",
+            )
         )
         return anchor
     held = datum(problem)
@@ -701,9 +717,7 @@ def _invert_many(T_a_b: F64) -> F64:
     return out
 
 
-def _chunk_candidates(
-    st: _State, dets: I64, T_odom_cam: F64, max_sources: int = 12
-) -> F64:
+def _chunk_candidates(st: _State, dets: I64, T_odom_cam: F64, max_sources: int = 12) -> F64:
     """Candidate ``T_map_odom`` (C, 4, 4) for one chunk.
 
     One per hypothesis of the least ambiguous views, and a rigid fit of the seen landmarks'

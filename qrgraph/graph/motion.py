@@ -36,6 +36,7 @@ import numpy.typing as npt
 
 from qrgraph.errors import GraphError, require_positive
 from qrgraph.geometry import interpolate_T
+from qrgraph.types import Finding, info, warning
 
 if TYPE_CHECKING:
     from collections.abc import Iterable
@@ -82,7 +83,7 @@ class MotionPrior:
         self,
         blank_ns: Iterable[int],
         anchors_ns: Iterable[int],
-        notes: list[str],
+        notes: list[Finding],
         tolerance_ns: int = 0,
     ) -> list[int]:
         """The stamps of ``blank_ns`` within ``max_gap_s`` of one of ``anchors_ns``, sorted.
@@ -104,13 +105,22 @@ class MotionPrior:
         alone = int(np.count_nonzero(near & (nearest > tolerance_ns)))
         if alone:
             notes.append(
-                f"{alone} camera frames have no detection and no odometry around them: the"
-                " motion prior places them, at constant velocity from their neighbours"
+                info(
+                    "frames_placed_by_motion_prior",
+                    f"{alone} camera frames have no detection and no odometry around them: the"
+                    " motion prior places them, at constant velocity from their neighbours",
+                    frames=alone,
+                )
             )
         if not near.all():
+            unreached = int(np.count_nonzero(~near))
             notes.append(
-                f"{int(np.count_nonzero(~near))} camera frames have no detection and no odometry"
-                f" within {self.max_gap_s} s (the motion prior's reach): they get no pose"
+                warning(
+                    "frames_without_pose",
+                    f"{unreached} camera frames have no detection and no odometry within"
+                    f" {self.max_gap_s} s (the motion prior's reach): they get no pose",
+                    frames=unreached,
+                )
             )
         return [int(t) for t in blank[near]]
 

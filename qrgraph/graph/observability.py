@@ -6,14 +6,16 @@ cannot be solved, and returns findings (warnings) for weak but solvable parts.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Final
 
 import numpy as np
 import numpy.typing as npt
 
 from qrgraph.errors import GraphError
+from qrgraph.graph.camera import normalized_points
 from qrgraph.graph.motion import motion_pairs
+from qrgraph.types import Finding, warning
 
 if TYPE_CHECKING:
     from qrgraph.graph.observations import Problem
@@ -30,7 +32,7 @@ class Diagnosis:
     components: int
     seen_once: tuple[str, ...]
     anchor_needed: bool
-    warnings: tuple[str, ...]
+    findings: tuple[Finding, ...]
 
 
 class _UnionFind:
@@ -49,28 +51,43 @@ class _UnionFind:
             self.parent[rb] = ra
 
 
-def diagnose(problem: Problem, rejected: tuple[int, ...] = ()) -> Diagnosis:
-    """Check that ``problem`` (minus ``rejected`` detections) can be solved, before solving."""
+def _components(problem: Problem, active: npt.NDArray[np.bool_]) -> list[list[int]]:
+    """The groups of nodes (frames ``0..F-1``, then landmarks ``F + j``), largest first.
+
+    Frames and landmarks are linked by the ``active`` detections, the odometry edges and the
+    motion prior's pairs.
+    """
     n_f, n_l = problem.n_frames, problem.n_landmarks
     uf = _UnionFind(n_f + n_l)
-    active = np.ones(len(problem.detections), dtype=bool)
-    active[list(rejected)] = False
     for d in np.flatnonzero(active):
         uf.union(int(problem.det_frame[d]), n_f + int(problem.det_landmark[d]))
     for edge in problem.odometry:
         uf.union(edge.i, edge.j)
     for i in motion_pairs(problem).tolist():
         uf.union(i, i + 1)
-    warnings: list[str] = []
     roots: dict[int, list[int]] = {}
     for node in range(n_f + n_l):
         roots.setdefault(uf.find(node), []).append(node)
-    positioned = {
+    return sorted(roots.values(), key=len, reverse=True)
+
+
+def _positioned(problem: Problem) -> set[int]:
+    """The landmarks whose position (a component of it, or the pose) a prior states."""
+    return {
         j
         for j, lid in enumerate(problem.landmark_ids)
         if (prior := problem.priors.get(lid)) is not None and prior.has_position
     }
-    comps = sorted(roots.values(), key=len, reverse=True)
+
+
+def diagnose(problem: Problem, rejected: tuple[int, ...] = ()) -> Diagnosis:
+    """Check that ``problem`` (minus ``rejected`` detections) can be solved, before solving."""
+    n_f, n_l = problem.n_frames, problem.n_landmarks
+    active = np.ones(len(problem.detections), dtype=bool)
+    active[list(rejected)] = False
+    findings: list[Finding] = []
+    positioned = _positioned(problem)
+    comps = _components(problem, active)
     absolute = [c for c in comps if any(n - n_f in positioned for n in c if n >= n_f)]
     anchor_needed = not absolute
     floating = [c for c in comps if c not in absolute] if absolute else comps[1:]
@@ -83,16 +100,20 @@ def diagnose(problem: Problem, rejected: tuple[int, ...] = ()) -> Diagnosis:
             f"the session is disconnected: {len(comps)} groups of frames and landmarks share no"
             f" detection or odometry; a group of {len(frames)} frames (first stamp {first}) and"
             f" landmarks {lms} has no known landmark position. Add odometry across the gap, a"
-            f" detection linking it to the rest, or a map entry with the position of one of"
-            f" {lms}"
+            f" detection linking it to the rest, or a map entry (--map) with the position of"
+            f" one of {lms}"
         )
         raise GraphError(msg)
     frames_of: list[set[int]] = [set() for _ in range(n_l)]
     for d in np.flatnonzero(active):
         frames_of[int(problem.det_landmark[d])].add(int(problem.det_frame[d]))
     seen_once = tuple(lid for j, lid in enumerate(problem.landmark_ids) if len(frames_of[j]) == 1)
-    warnings.extend(
-        f"landmark {lid!r} is seen from one frame only; its pose rests on that single view"
+    findings.extend(
+        warning(
+            "seen_once",
+            f"landmark {lid!r} is seen from one frame only; its pose rests on that single view",
+            lid,
+        )
         for lid in seen_once
     )
     known_size = [j for j in range(n_l) if problem.size_known(j) is not None]
@@ -109,7 +130,7 @@ def diagnose(problem: Problem, rejected: tuple[int, ...] = ()) -> Diagnosis:
         components=len(comps),
         seen_once=seen_once,
         anchor_needed=anchor_needed,
-        warnings=tuple(warnings),
+        findings=tuple(findings),
     )
 
 
@@ -153,20 +174,25 @@ SPLIT_MIN_M: Final = 0.5
 """Two places closer than this (m), by the odometry, are one label."""
 SPLIT_DRIFT: Final = 0.1
 """Odometry drift allowed between two views of one label, per metre driven between them."""
-SPLIT_WARNING: Final = "is seen in two places"
-"""What the warning of :func:`split_landmarks` says of such a landmark."""
+LANDMARK_IN_TWO_PLACES: Final = "landmark_in_two_places"
+"""The kind of the finding of :func:`split_landmarks`: one id printed on two labels."""
 
 
-def split_landmarks(problem: Problem) -> list[str]:
-    """Warnings for landmarks whose views the odometry puts in two places: one id, two labels.
+def split_landmarks(problem: Problem) -> list[Finding]:
+    """Findings for landmarks whose views the odometry puts in two places: one id, two labels.
 
-    Each view is placed in the odometry frame by its code's centre, from the corners through
-    the pinhole model (distortion ignored: what matters is metres, not millimetres) at the
-    range its size gives. A landmark's views split in two groups (the two views farthest
-    apart seed them) whose centres lie more than :data:`SPLIT_MIN_M` plus
-    :data:`SPLIT_DRIFT` times the distance driven between the groups apart, and farther
-    than five times either group's spread, were seen in two places. Its two labels then pull
-    the solution apart, as two printings of one id do.
+    Each view is placed in the odometry frame by its code's centre, from the corners
+    undistorted through the camera model (:func:`~qrgraph.graph.camera.normalized_points`;
+    through the pinhole alone, a fisheye's views of one code at the edge of the image fell
+    0.7 m from those at its centre) at the range its size gives. A landmark's views split in
+    two groups (the two views farthest apart seed them) whose centres lie more than
+    :data:`SPLIT_MIN_M` plus :data:`SPLIT_DRIFT` times the distance driven between the groups
+    apart, and farther than five times either group's spread, were seen in two places, if
+    at least :data:`SPLIT_MIN_M` was driven between the groups: groups seen from about one
+    place (test_22's T265: 9 views in a row among 52, 0.1 m driven between, 0.8 m apart as
+    the unsynchronized odometry placed them) are one label placed badly, and two labels seen
+    without moving are not told from it. Its two labels then pull the solution apart, as two
+    printings of one id do.
     """
     if problem.T_odom_base is None or not problem.detections:
         return []
@@ -176,7 +202,7 @@ def split_landmarks(problem: Problem) -> list[str]:
     placed = np.flatnonzero(np.isfinite(centres[:, 0]))
     placed = placed[np.argsort(problem.det_landmark[placed], kind="stable")]
     starts = np.searchsorted(problem.det_landmark[placed], np.arange(problem.n_landmarks + 1))
-    warnings = []
+    findings = []
     for j, lid in enumerate(problem.landmark_ids):
         views = placed[starts[j] : starts[j + 1]]
         if views.size < 4:
@@ -195,18 +221,25 @@ def split_landmarks(problem: Problem) -> list[str]:
         )
         frames_a, frames_b = problem.det_frame[views[near_a]], problem.det_frame[views[~near_a]]
         between = float(np.min(np.abs(driven[frames_a][:, None] - driven[frames_b][None, :])))
-        if apart <= max(SPLIT_MIN_M + SPLIT_DRIFT * between, 5.0 * spread):
+        if between < SPLIT_MIN_M or apart <= max(SPLIT_MIN_M + SPLIT_DRIFT * between, 5.0 * spread):
             continue
         stamps = problem.frame_stamps_ns
-        warnings.append(
-            f"landmark {lid!r} {SPLIT_WARNING} {apart:.1f} m apart by the odometry:"
-            f" {near_a.sum()} views (stamps {int(stamps[frames_a.min()])} to"
-            f" {int(stamps[frames_a.max()])}) and {(~near_a).sum()} views (stamps"
-            f" {int(stamps[frames_b.min()])} to {int(stamps[frames_b.max()])}), with"
-            f" {between:.1f} m driven between them: two labels printed with one id? Give one"
-            f" of them another id, or list {lid!r} in the map's ignore_ids"
+        findings.append(
+            warning(
+                LANDMARK_IN_TWO_PLACES,
+                f"landmark {lid!r} is seen in two places {apart:.1f} m apart by the odometry:"
+                f" {near_a.sum()} views (stamps {int(stamps[frames_a.min()])} to"
+                f" {int(stamps[frames_a.max()])}) and {(~near_a).sum()} views (stamps"
+                f" {int(stamps[frames_b.min()])} to {int(stamps[frames_b.max()])}), with"
+                f" {between:.1f} m driven between them: two labels printed with one id? Give"
+                f" one of them another id, or list {lid!r} in the map's ignore_ids",
+                lid,
+                apart_m=apart,
+                driven_between_m=between,
+                views=[int(near_a.sum()), int((~near_a).sum())],
+            )
         )
-    return warnings
+    return findings
 
 
 def _view_centres_odom(problem: Problem) -> npt.NDArray[np.float64]:
@@ -221,12 +254,142 @@ def _view_centres_odom(problem: Problem) -> npt.NDArray[np.float64]:
         by_camera.setdefault(det.camera, []).append(k)
     for name, ks in by_camera.items():
         cam = problem.cameras[name]
-        K = cam.calibration.K
         corners = np.stack([problem.detections[k].corners_px for k in ks])  # (n, 4, 2)
-        xy = (corners - K[:2, 2]) / np.diag(K)[:2]
+        xy = normalized_points(cam.calibration, corners.reshape(-1, 2)).reshape(-1, 4, 2)
         edge = np.mean(np.linalg.norm(xy - np.roll(xy, 1, axis=1), axis=2), axis=1)
         scale = sizes[problem.det_landmark[ks]] / np.maximum(edge, 1e-9)
         p_cam = np.concatenate([xy.mean(axis=1), np.ones((len(ks), 1))], axis=1) * scale[:, None]
         T = problem.T_odom_base[problem.det_frame[ks]] @ cam.T_base_cam
         out[ks] = np.einsum("nab,nb->na", T[:, :3, :3], p_cam) + T[:, :3, 3]
     return out
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class UnanchoredGroup:
+    """Frames and landmarks linked to each other but to no landmark of known position.
+
+    ``landmarks`` are their ids; ``detections`` counts their views; the stamps are the first
+    and last of the group's frames (None for a group of landmarks alone).
+    """
+
+    frames: int
+    landmarks: tuple[str, ...]
+    detections: int
+    first_stamp_ns: int | None
+    last_stamp_ns: int | None
+
+    def to_json(self) -> dict[str, object]:
+        """An entry of summary.json's ``unanchored_groups``."""
+        return {
+            "frames": self.frames,
+            "landmarks": list(self.landmarks),
+            "detections": self.detections,
+            "first_stamp_ns": self.first_stamp_ns,
+            "last_stamp_ns": self.last_stamp_ns,
+        }
+
+
+UNANCHORED_GROUPS: Final = "unanchored_groups"
+"""The kind of the finding of :func:`without_unanchored`: groups left out of the map frame."""
+_LISTED_GROUPS: Final = 5
+
+
+def without_unanchored(problem: Problem) -> Problem:
+    """``problem`` without the groups that no landmark of known position anchors.
+
+    A group is frames and landmarks linked by detections (but those initialization rejects
+    as not the image of a square), odometry or the motion prior (:func:`diagnose`'s). When
+    some group holds a landmark whose position a prior states, a group that holds none has no
+    place in the map frame: it is left out (its frames get no pose, its landmarks none) rather
+    than the whole session refused, and the warnings and ``Problem.unanchored`` name and
+    count the groups. With no anchored group at all, the problem is returned as it is (it is
+    solved in a landmark's local frame, or refused by :func:`diagnose` when it falls apart).
+    """
+    from qrgraph.graph.init import non_square_views  # noqa: PLC0415
+
+    n_f = problem.n_frames
+    active = np.ones(len(problem.detections), dtype=bool)
+    active[list(non_square_views(problem))] = False  # initialization rejects them
+    comps = _components(problem, active)
+    positioned = _positioned(problem)
+    anchored = [any(n - n_f in positioned for n in c if n >= n_f) for c in comps]
+    if len(comps) < 2 or not any(anchored) or all(anchored):
+        return problem
+    keep_frame = np.zeros(n_f, dtype=bool)
+    keep_landmark = np.zeros(problem.n_landmarks, dtype=bool)
+    groups = []
+    for comp, kept in zip(comps, anchored, strict=True):
+        frames = np.array(sorted(n for n in comp if n < n_f), dtype=np.int64)
+        lms = np.array(sorted(n - n_f for n in comp if n >= n_f), dtype=np.int64)
+        if kept:
+            keep_frame[frames] = True
+            keep_landmark[lms] = True
+            continue
+        stamps = problem.frame_stamps_ns[frames]
+        groups.append(
+            UnanchoredGroup(
+                frames=int(frames.size),
+                landmarks=tuple(problem.landmark_ids[j] for j in lms.tolist()),
+                detections=int(np.isin(problem.det_frame, frames).sum()),
+                first_stamp_ns=int(stamps[0]) if stamps.size else None,
+                last_stamp_ns=int(stamps[-1]) if stamps.size else None,
+            )
+        )
+    groups.sort(key=lambda g: (-g.detections, g.first_stamp_ns or 0))
+    return replace(
+        _subproblem(problem, keep_frame, keep_landmark),
+        findings=(*problem.findings, _unanchored_finding(groups, problem)),
+        unanchored=tuple(groups),
+    )
+
+
+def _unanchored_finding(groups: list[UnanchoredGroup], problem: Problem) -> Finding:
+    frames = sum(g.frames for g in groups)
+    listed = "; ".join(
+        f"{g.frames} frames (stamps {g.first_stamp_ns} to {g.last_stamp_ns}), landmarks"
+        f" {list(g.landmarks)}, {g.detections} detections"
+        for g in groups[:_LISTED_GROUPS]
+    )
+    more = f"; and {len(groups) - _LISTED_GROUPS} more" if len(groups) > _LISTED_GROUPS else ""
+    ids = sorted({lid for g in groups for lid in g.landmarks})
+    return warning(
+        UNANCHORED_GROUPS,
+        f"{len(groups)} groups of frames and landmarks ({frames} of {problem.n_frames} frames,"
+        f" {len(ids)} of {problem.n_landmarks} landmarks) share no detection or odometry with a"
+        " landmark of known position: no landmark of known position anchors them in the map"
+        f" frame, so they are left out (no pose, no landmark estimate): {listed}{more}. To"
+        " place them, give one of their landmarks a position in the map (--map), or record"
+        " odometry across the gaps (--odom-topic)",
+        groups=len(groups),
+        frames=frames,
+        landmarks=ids,
+    )
+
+
+def _subproblem(
+    problem: Problem, keep_frame: npt.NDArray[np.bool_], keep_landmark: npt.NDArray[np.bool_]
+) -> Problem:
+    """``problem`` restricted to the kept frames and landmarks, and the detections between them.
+
+    Odometry edges are kept where both their frames are; they were between frames of one group.
+    """
+    new_frame = np.cumsum(keep_frame) - 1
+    new_landmark = np.cumsum(keep_landmark) - 1
+    dets = np.flatnonzero(keep_frame[problem.det_frame] & keep_landmark[problem.det_landmark])
+    edges = tuple(
+        e._replace(i=int(new_frame[e.i]), j=int(new_frame[e.j]))
+        for e in problem.odometry
+        if keep_frame[e.i] and keep_frame[e.j]
+    )
+    return replace(
+        problem,
+        frame_stamps_ns=problem.frame_stamps_ns[keep_frame],
+        landmark_ids=tuple(
+            lid for lid, k in zip(problem.landmark_ids, keep_landmark, strict=True) if k
+        ),
+        detections=tuple(problem.detections[d] for d in dets.tolist()),
+        det_frame=new_frame[problem.det_frame[dets]].astype(np.int64),
+        det_landmark=new_landmark[problem.det_landmark[dets]].astype(np.int64),
+        odometry=edges,
+        T_odom_base=None if problem.T_odom_base is None else problem.T_odom_base[keep_frame],
+    )

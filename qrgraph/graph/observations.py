@@ -23,11 +23,13 @@ from qrgraph.geometry import (
     quat_xyzw_to_matrix,
     quats_xyzw_to_matrices,
 )
+from qrgraph.types import Finding, info, warning
 
 if TYPE_CHECKING:
     from collections.abc import Iterable, Mapping
 
     from qrgraph.graph.motion import MotionPrior
+    from qrgraph.graph.observability import UnanchoredGroup
     from qrgraph.types import (
         CameraCalibration,
         Detection,
@@ -149,6 +151,8 @@ class Problem:
     - ``priors``: by landmark id; ``default_size_m`` initializes unknown sizes.
     - ``motion_prior``: the constant-velocity prior between frames no odometry links
       (:mod:`qrgraph.graph.motion`), or None.
+    - ``unanchored``: the groups of frames and landmarks left out as nothing anchors them
+      (:func:`~qrgraph.graph.observability.without_unanchored`).
     """
 
     frame_stamps_ns: I64
@@ -162,8 +166,9 @@ class Problem:
     priors: Mapping[str, LandmarkPrior] = field(default_factory=dict)
     default_size_m: float | None = None
     planar: bool = False
-    warnings: tuple[str, ...] = ()
+    findings: tuple[Finding, ...] = ()
     motion_prior: MotionPrior | None = None
+    unanchored: tuple[UnanchoredGroup, ...] = ()
 
     def __post_init__(self) -> None:
         d = len(self.detections)
@@ -241,7 +246,9 @@ def _payload_prior(landmark_id: str, facts: PayloadFacts, settings: PriorSetting
     )
 
 
-def _map_prior(lm: MapLandmark, old: LandmarkPrior | None, warnings: list[str]) -> LandmarkPrior:
+def _map_prior(
+    lm: MapLandmark, old: LandmarkPrior | None, findings: list[Finding]
+) -> LandmarkPrior:
     """The prior of a map entry; it overrides the payload's (``old``) where it says more."""
     size = lm.size_m
     if (
@@ -250,8 +257,15 @@ def _map_prior(lm: MapLandmark, old: LandmarkPrior | None, warnings: list[str]) 
         and size is not None
         and abs(old.size_m - size) > 1e-3
     ):
-        warnings.append(
-            f"landmark {lm.landmark_id!r}: map size {size} m overrides payload size {old.size_m} m"
+        findings.append(
+            warning(
+                "map_size_overrides_payload",
+                f"landmark {lm.landmark_id!r}: map size {size} m overrides payload size"
+                f" {old.size_m} m",
+                lm.landmark_id,
+                map_size_m=size,
+                payload_size_m=old.size_m,
+            )
         )
     if size is None and old is not None:
         size = old.size_m
@@ -288,24 +302,29 @@ def landmark_priors(
     landmark_map: LandmarkMap | None,
     payload_facts: Mapping[str, PayloadFacts],
     settings: PriorSettings | None = None,
-) -> tuple[dict[str, LandmarkPrior], list[str]]:
-    """Priors by landmark id from the map (which wins) and payload facts, and warnings.
+) -> tuple[dict[str, LandmarkPrior], list[Finding]]:
+    """Priors by landmark id from the map (which wins) and payload facts, and findings.
 
     A map entry with a pose and no sigma is fixed (exact); with sigmas it is a prior. A payload
     gives a position prior on the axes it states and an orientation prior when it states a
     yaw (with its mount, ``wall`` when none is given).
     """
     settings = settings or PriorSettings()
-    warnings: list[str] = []
+    findings: list[Finding] = []
     priors = {lid: _payload_prior(lid, facts, settings) for lid, facts in payload_facts.items()}
     if landmark_map is not None:
         for lm in landmark_map.landmarks:
-            priors[lm.landmark_id] = _map_prior(lm, priors.get(lm.landmark_id), warnings)
+            priors[lm.landmark_id] = _map_prior(lm, priors.get(lm.landmark_id), findings)
         if landmark_map.default_size_m is not None:
-            warnings.append(
-                f"unlisted landmarks take the map's default size {landmark_map.default_size_m} m"
+            findings.append(
+                info(
+                    "map_default_size",
+                    "unlisted landmarks take the map's default size"
+                    f" {landmark_map.default_size_m} m",
+                    size_m=landmark_map.default_size_m,
+                )
             )
-    return priors, warnings
+    return priors, findings
 
 
 def group_frames(stamps_ns: Iterable[int], tolerance_ns: int) -> tuple[I64, dict[int, int]]:
@@ -330,7 +349,9 @@ _MIN_SIGMA: Final = 1e-4
 """Sigma floor (m, rad) of a step whose reported covariance did not grow."""
 
 
-def reported_variances(odometry: Trajectory, stamps_ns: I64, notes: list[str]) -> F64 | None:
+def reported_variances(
+    odometry: Trajectory, stamps_ns: I64, notes: list[Finding]
+) -> F64 | None:
     """Variances (F, 3) of x, y and yaw that the odometry reports at ``stamps_ns``, if sane.
 
     Dead reckoning's pose covariance grows along the session, and what it grows by over a
@@ -350,13 +371,25 @@ def reported_variances(odometry: Trajectory, stamps_ns: I64, notes: list[str]) -
     elif np.any(ros[-1] <= ros[0]):
         why = "its x, y or yaw variance does not grow along the session"
     if why:
-        notes.append(f"odometry covariance not used ({why}); the configured noise per step is used")
+        notes.append(
+            info(
+                "odometry_noise_model",
+                f"odometry covariance not used ({why}); the configured noise per step is used",
+                model="configured",
+            )
+        )
         return None
     t = odometry.stamps_ns.astype(np.float64)
     out = np.column_stack(
         [np.interp(stamps_ns.astype(np.float64), t, ros[:, k], np.nan, np.nan) for k in range(3)]
     )
-    notes.append("odometry noise per step: the growth of the messages' covariance (x, y, yaw)")
+    notes.append(
+        info(
+            "odometry_noise_model",
+            "odometry noise per step: the growth of the messages' covariance (x, y, yaw)",
+            model="covariance_growth",
+        )
+    )
     return out
 
 
@@ -396,7 +429,7 @@ def make_problem(
     frame_tolerance_ns: int = 1_000_000,
     camera_stamps_ns: Iterable[int] = (),
     planar: bool | None = False,
-    warnings: Iterable[str] = (),
+    findings: Iterable[Finding] = (),
     motion_prior: MotionPrior | None = None,
 ) -> Problem:
     """Collect detections, cameras, odometry (``T_odom_base``) and priors into a Problem.
@@ -404,7 +437,7 @@ def make_problem(
     Every detection stamp gets a frame. ``camera_stamps_ns`` are the stamps of all camera
     frames read, detections or not: those without detections get a frame too when the
     odometry covers them (nothing else would constrain them; the others are counted in the
-    warnings); with ``motion_prior``, also those it reaches (:meth:`MotionPrior.reached`).
+    findings); with ``motion_prior``, also those it reaches (:meth:`MotionPrior.reached`).
     Detections of ignored ids are dropped; a landmark seen in one detection only is kept and
     reported (it constrains nothing but itself). ``planar`` None holds the base poses level
     when the odometry is planar and a landmark position fixes the map frame
@@ -415,7 +448,7 @@ def make_problem(
     if not dets:
         msg = "no detections to solve from (after dropping ignored ids)"
         raise GraphError(msg)
-    notes = list(warnings)
+    notes = list(findings)
     blank = set(camera_stamps_ns) - {d.stamp_ns for d in dets}
     extra = _odometry_covered(blank, odometry, notes if motion_prior is None else [])
     if motion_prior is not None:
@@ -430,8 +463,14 @@ def make_problem(
         key = (frame_of[det.stamp_ns], det.camera, det.landmark_id)
         if key in seen:
             notes.append(
-                f"landmark {det.landmark_id!r} detected twice by {det.camera!r} at stamp"
-                f" {det.stamp_ns}; the repeat was dropped"
+                warning(
+                    "repeated_detection",
+                    f"landmark {det.landmark_id!r} detected twice by {det.camera!r} at stamp"
+                    f" {det.stamp_ns}; the repeat was dropped",
+                    det.landmark_id,
+                    camera=det.camera,
+                    stamp_ns=det.stamp_ns,
+                )
             )
             continue
         seen.add(key)
@@ -452,8 +491,12 @@ def make_problem(
         if uncovered:
             tied = "; the motion prior ties them to their neighbours" if motion_prior else ""
             notes.append(
-                f"{uncovered} of {len(frame_stamps)} frames lie outside the odometry's time span"
-                f"{tied}"
+                warning(
+                    "frames_outside_odometry",
+                    f"{uncovered} of {len(frame_stamps)} frames lie outside the odometry's time"
+                    f" span{tied}",
+                    frames=uncovered,
+                )
             )
     if planar is None:
         planar = planar_by_default(odometry, priors or {}, notes)
@@ -469,7 +512,7 @@ def make_problem(
         priors=dict(priors or {}),
         default_size_m=default_size_m,
         planar=planar,
-        warnings=tuple(notes),
+        findings=tuple(notes),
         motion_prior=motion_prior,
     )
 
@@ -495,7 +538,7 @@ def is_planar(odometry: Trajectory) -> bool:
 
 
 def planar_by_default(
-    odometry: Trajectory | None, priors: Mapping[str, LandmarkPrior], notes: list[str]
+    odometry: Trajectory | None, priors: Mapping[str, LandmarkPrior], notes: list[Finding]
 ) -> bool:
     """Whether to hold the base poses level when the user said neither ``--planar`` nor not.
 
@@ -510,14 +553,26 @@ def planar_by_default(
         f" and pitch constant over its {len(odometry)} poses"
     )
     if not any(p.fixes_pose or p.has_position for p in priors.values()):
-        notes.append(f"{what}, but no landmark position fixes the map frame: poses not held level")
+        notes.append(
+            info(
+                "planar",
+                f"{what}, but no landmark position fixes the map frame: poses not held level",
+                held=False,
+            )
+        )
         return False
-    notes.append(f"{what}; base poses are held near one level plane (--no-planar: not)")
+    notes.append(
+        info(
+            "planar",
+            f"{what}; base poses are held near one level plane (--no-planar: not)",
+            held=True,
+        )
+    )
     return True
 
 
 def _odometry_covered(
-    stamps_ns: set[int], odometry: Trajectory | None, notes: list[str]
+    stamps_ns: set[int], odometry: Trajectory | None, notes: list[Finding]
 ) -> list[int]:
     """The camera stamps without detections that odometry covers; the rest are counted."""
     if not stamps_ns:
@@ -528,8 +583,12 @@ def _odometry_covered(
         covered = sorted(t for t in stamps_ns if first <= t <= last)
     if len(covered) < len(stamps_ns):
         notes.append(
-            f"{len(stamps_ns) - len(covered)} camera frames have no detection and no odometry"
-            " around them: nothing constrains them, so they get no pose"
+            warning(
+                "frames_without_pose",
+                f"{len(stamps_ns) - len(covered)} camera frames have no detection and no"
+                " odometry around them: nothing constrains them, so they get no pose",
+                frames=len(stamps_ns) - len(covered),
+            )
         )
     return covered
 

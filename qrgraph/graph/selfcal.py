@@ -29,8 +29,8 @@ import numpy as np
 import numpy.typing as npt
 
 from qrgraph.errors import GraphError, require_positive
-from qrgraph.graph.build import P, X, _robust, gtsam_calibration, pose3
 from qrgraph.graph.camera import calibration_kind, ideal_pixels
+from qrgraph.graph.keys import C, E, P, X, gtsam_calibration, pose3, robust
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
@@ -53,16 +53,6 @@ a group of intrinsics whose published values lie within the estimate's 1-sigma r
 GROUPS: Final = {"focal length": (0, 1), "principal point": (3, 4), "distortion": (5, 6, 7, 8)}
 """Intrinsics that change together (a refocus, a bumped sensor, another lens), as indexes
 into a GTSAM calibration vector: held or estimated as one."""
-
-
-def C(c: int) -> int:
-    """Key of the calibration of camera ``c`` (sorted camera names)."""
-    return int(gtsam.symbol("c", c))
-
-
-def E(c: int) -> int:
-    """Key of ``T_base_cam`` of camera ``c`` (sorted camera names)."""
-    return int(gtsam.symbol("e", c))
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -244,11 +234,11 @@ def _corner_measurements(
     if calibration_kind(calibration) == "ideal":
         ideal, R = ideal_pixels(calibration, det.corners_px)
         bases = [gtsam.noiseModel.Gaussian.SqrtInformation(R[k] / det.sigma_px) for k in range(4)]
-        return ideal, [_robust(b, settings.loss, settings.loss_k) for b in bases]
+        return ideal, [robust(b, settings.loss, settings.loss_k) for b in bases]
     noise = cache.get(det.sigma_px)
     if noise is None:
         base = gtsam.noiseModel.Isotropic.Sigma(2, det.sigma_px)
-        noise = cache[det.sigma_px] = _robust(base, settings.loss, settings.loss_k)
+        noise = cache[det.sigma_px] = robust(base, settings.loss, settings.loss_k)
     return det.corners_px, [noise] * 4
 
 

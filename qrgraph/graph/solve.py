@@ -14,10 +14,12 @@ import numpy.typing as npt
 
 from qrgraph.errors import GraphError
 from qrgraph.geometry import landmark_corners, project_points
-from qrgraph.graph.build import Built, GraphSettings, L, S, X, build_graph
+from qrgraph.graph.build import Built, GraphSettings, build_graph
 from qrgraph.graph.init import Initial, datum, initialize, require_initialized
+from qrgraph.graph.keys import L, S, X
 from qrgraph.graph.observability import diagnose
 from qrgraph.graph.selfcal import estimated_cameras, solved_cameras
+from qrgraph.types import Finding, warning
 
 if TYPE_CHECKING:
     from qrgraph.graph.observations import Problem
@@ -82,7 +84,7 @@ class Solution:
     initial_error: float
     final_error: float
     rejected: tuple[str, ...]
-    warnings: tuple[str, ...]
+    findings: tuple[Finding, ...]
     timings_s: dict[str, float]
     cameras: tuple[CameraEstimate, ...] = ()
     sigma_frames: npt.NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
@@ -387,7 +389,7 @@ def _marginal_sigmas(  # noqa: PLR0917 - a private step of solve
     result: Any,  # noqa: ANN401 - gtsam has no stubs
     ordering: Any,  # noqa: ANN401
     T_map_landmark: F64,
-    warnings: list[str],
+    warnings: list[Finding],
     frames: npt.NDArray[np.int64],
 ) -> tuple[tuple[F64, F64, F64, F64, F64], Any]:
     """1-sigma landmark position, orientation and size; position and orientation of frames.
@@ -427,9 +429,14 @@ def _marginal_sigmas(  # noqa: PLR0917 - a private step of solve
     except RuntimeError as err:
         if not is_singular(err):
             raise
+        weak = singular_variable(problem, err)
         warnings.append(
-            f"marginals (sigmas) could not be computed: the system is singular near"
-            f" {singular_variable(problem, err)}; add views, odometry or a prior for it"
+            warning(
+                "marginals_singular",
+                f"marginals (sigmas) could not be computed: the system is singular near"
+                f" {weak}; add views, odometry or a prior for it",
+                weak,
+            )
         )
         marginals = None
     return (pos_sig, rot_sig, size_sig, frame_pos, frame_rot), marginals
@@ -460,7 +467,7 @@ def solve(
 
     M = problem.n_landmarks
     T_map_base, T_map_landmark, size = _values_of(problem, result, initial)
-    warnings = [*problem.warnings, *initial.notes, *diagnosis.warnings]
+    warnings = [*problem.findings, *initial.findings, *diagnosis.findings]
     sigmas: tuple[F64, ...] = (np.full(M, np.nan),) * 3 + (np.zeros(0),) * 2
     frames = np.zeros(0, dtype=np.int64)
     marginals = None
@@ -485,20 +492,40 @@ def solve(
     flags = _flags(problem, T_map_landmark, lm_rms, diagnosis.seen_once, initial.anchor)
     if initial.anchor is not None:
         warnings.append(
-            f"no landmark position is known: the solution is in a local frame anchored on"
-            f" landmark {initial.anchor!r} (its position is the origin)"
+            warning(
+                "local_frame",
+                f"no landmark position is known: the solution is in a local frame anchored on"
+                f" landmark {initial.anchor!r} (its position is the origin)",
+                initial.anchor,
+            )
         )
     held = datum(problem)
     if held is not None:
         names = ", ".join("xyz"[a] for a in held[1])
         warnings.append(
-            f"no landmark states its {names} position: the map's {names} is that of the base"
-            f" at frame {held[0]} (stamp {int(problem.frame_stamps_ns[held[0]])}), held at 0"
+            warning(
+                "map_axis_from_base",
+                f"no landmark states its {names} position: the map's {names} is that of the"
+                f" base at frame {held[0]} (stamp {int(problem.frame_stamps_ns[held[0]])}),"
+                " held at 0",
+                axes=names,
+                frame=held[0],
+            )
         )
     if iterations >= settings.max_iterations:
-        warnings.append(f"the solver stopped at its iteration limit ({iterations})")
+        warnings.append(
+            warning(
+                "iteration_limit",
+                f"the solver stopped at its iteration limit ({iterations})",
+                iterations=iterations,
+            )
+        )
     warnings.extend(
-        f"landmark {lid!r}: its payload position disagrees with its views"
+        warning(
+            "payload_conflict",
+            f"landmark {lid!r}: its payload position disagrees with its views",
+            lid,
+        )
         for j, lid in enumerate(problem.landmark_ids)
         if "payload_conflict" in flags[j]
     )
@@ -520,7 +547,7 @@ def solve(
         initial_error=e0,
         final_error=e1,
         rejected=tuple(rejected),
-        warnings=tuple(warnings),
+        findings=tuple(warnings),
         timings_s=timings,
         cameras=cameras,
         sigma_frames=frames,

@@ -26,12 +26,13 @@ variable, and a Python factor per frame is far too slow.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Final
 
 import numpy as np
 
 from qrgraph.errors import GraphError, require_positive
+from qrgraph.types import Finding, warning
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -88,6 +89,8 @@ class TimeOffset:
     sigma_ns: float
     samples: tuple[tuple[int, float], ...]
     at_range_limit: bool
+    range_ms: float | None = None
+    """The half width of the range searched (widened: :func:`widened_search`)."""
 
     def to_json(self) -> dict[str, object]:
         """The ``time_offset`` entry of summary.json and audit.json."""
@@ -98,7 +101,62 @@ class TimeOffset:
             "meaning": "image stamp minus true capture time (odometry clock); positive = late",
             "evaluations": len(self.samples),
             "at_range_limit": self.at_range_limit,
+            "range_ms": self.range_ms,
         }
+
+
+WIDENINGS: Final = 3
+"""A search ending on its range's edge is repeated over twice the range, at most this often."""
+
+
+def widened_search(
+    settings: TimeOffsetSettings, found: tuple[TimeOffset, ...], given: TimeOffsetSettings
+) -> TimeOffsetSettings | None:
+    """The next, wider search when an offset of ``found`` lies on its range's edge.
+
+    None when none does. Each widening doubles ``range_ms`` (and the first parabola's half
+    width with it), up to :data:`WIDENINGS` times the ``given`` search's. An offset still on
+    the edge then is not taken (it would shift every stamp by a bound, not an estimate):
+    raises :class:`~qrgraph.errors.GraphError` naming the camera, the ranges and what to do.
+    """
+    edge = [o for o in found if o.at_range_limit]
+    if not edge:
+        return None
+    if settings.range_ms < given.range_ms * 2**WIDENINGS:
+        return replace(
+            settings,
+            range_ms=2 * settings.range_ms,
+            fit_half_width_ms=2 * settings.fit_half_width_ms,
+        )
+    cameras = ", ".join(f"{o.camera!r} at {o.offset_ns / NS_PER_MS:+.1f} ms" for o in edge)
+    msg = (
+        f"--estimate-time-offset: the offset search of camera {cameras} ended on the edge of its"
+        f" range, +-{settings.range_ms:g} ms (widened from the +-{given.range_ms:g} ms given):"
+        " the image stamps and the odometry's are further apart than that, or do not differ by"
+        " one constant delay, and shifting the stamps by the bound would be a guess. Check the"
+        " stamps (odometry synchronized one message per camera frame: --odom-association"
+        " paired), search wider (--time-offset-range-ms), or solve without"
+        " --estimate-time-offset"
+    )
+    raise GraphError(msg)
+
+
+def widening_findings(found: tuple[TimeOffset, ...], given: TimeOffsetSettings) -> list[Finding]:
+    """Warnings naming the cameras whose offset was found only in a widened range."""
+    return [
+        warning(
+            "time_offset_widened",
+            f"camera {o.camera!r}: the time offset search over +-{given.range_ms:g} ms ended on"
+            f" its edge; widened to +-{o.range_ms:g} ms, it found"
+            f" {o.offset_ns / NS_PER_MS:+.1f} ms, a large delay: check the image stamps, or"
+            " give --time-offset-range-ms",
+            o.camera,
+            offset_ms=o.offset_ns / NS_PER_MS,
+            range_ms=o.range_ms,
+        )
+        for o in found
+        if o.range_ms is not None and o.range_ms > given.range_ms
+    ]
 
 
 def search_offset(
@@ -139,6 +197,7 @@ def search_offset(
         sigma_ns=sigma,
         samples=tuple(order),
         at_range_limit=abs(offset) >= limit - step / 2,
+        range_ms=settings.range_ms,
     )
 
 

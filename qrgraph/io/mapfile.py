@@ -103,21 +103,22 @@ def load_map(path: Path) -> LandmarkMap:
     return _parse_document(document, str(path))
 
 
-def load_run_map(path: Path | None) -> LandmarkMap | None:
-    """The map given to a run as ``--map``: None without one (see :func:`load_map`).
+def load_run_map(source: Path | LandmarkMap | None) -> LandmarkMap | None:
+    """The map given to a run (``--map``, or a map in memory): None without one.
 
-    ``{}`` is a valid document (an empty map), but given as a run's map it is a mistake, such
-    as the wrong file, that the run would otherwise ignore without a word: a map with no
-    landmarks, no ``default_size_m`` and no ``ignore_ids`` raises
-    :class:`~qrgraph.errors.MapError`. So does a map in a frame other than ``map``: a run
-    takes its poses as ``T_map_landmark``, and every output is in ``map``.
+    A path is read with :func:`load_map`. ``{}`` is a valid document (an empty map), but given
+    as a run's map it is a mistake, such as the wrong file, that the run would otherwise
+    ignore without a word: a map with no landmarks, no ``default_size_m`` and no
+    ``ignore_ids`` raises :class:`~qrgraph.errors.MapError`. So does a map in a frame other
+    than ``map``: a run takes its poses as ``T_map_landmark``, and every output is in ``map``.
     """
-    if path is None:
+    if source is None:
         return None
-    landmark_map = load_map(path)
+    landmark_map = source if isinstance(source, LandmarkMap) else load_map(source)
+    name = map_name(source)
     if landmark_map.frame_id != MAP_FRAME:
         msg = (
-            f"{path}: frame is {landmark_map.frame_id!r}, but a run takes the map's poses as"
+            f"{name}: frame is {landmark_map.frame_id!r}, but a run takes the map's poses as"
             f" poses in {MAP_FRAME!r} (T_map_landmark) and writes every output in"
             f' {MAP_FRAME!r}; give the poses in {MAP_FRAME!r} and set "frame": "{MAP_FRAME}"'
             " (or leave frame out)"
@@ -126,10 +127,17 @@ def load_run_map(path: Path | None) -> LandmarkMap | None:
     if landmark_map.landmarks or landmark_map.default_size_m is not None or landmark_map.ignore_ids:
         return landmark_map
     msg = (
-        f"{path}: holds no landmarks, no default_size_m and no ignore_ids, so it would change"
+        f"{name}: holds no landmarks, no default_size_m and no ignore_ids, so it would change"
         " nothing; give the map of this site, or leave out --map"
     )
     raise MapError(msg)
+
+
+def map_name(source: Path | LandmarkMap | None) -> str | None:
+    """How messages name a run's map: its path, or 'the map given' for one in memory."""
+    if source is None:
+        return None
+    return "the map given" if isinstance(source, LandmarkMap) else str(source)
 
 
 def write_map(path: Path, landmark_map: LandmarkMap) -> None:

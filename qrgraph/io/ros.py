@@ -17,7 +17,7 @@ import numpy.typing as npt
 
 from qrgraph.errors import RecordingError
 from qrgraph.geometry import T_from_xyz_quat_xyzw
-from qrgraph.types import CameraCalibration, Detection, Trajectory
+from qrgraph.types import CameraCalibration, Detection, Trajectory, info, warning
 
 if TYPE_CHECKING:
     from collections.abc import Iterator
@@ -537,9 +537,15 @@ def _pose_samples(recording: Recording, topic: str, msg_type: str) -> list[PoseS
         text = f"{topic}: none of its {len(damaged)} messages is readable (the first: {damaged[0]})"
         raise RecordingError(text)
     if damaged:
-        recording.warnings.append(
-            f"{topic}: {len(damaged)} of {len(damaged) + len(samples)} messages skipped,"
-            f" unreadable (the first: {damaged[0]})"
+        recording.findings.append(
+            warning(
+                "pose_messages_skipped",
+                f"{topic}: {len(damaged)} of {len(damaged) + len(samples)} messages skipped,"
+                f" unreadable (the first: {damaged[0]})",
+                topic,
+                skipped=len(damaged),
+                messages=len(damaged) + len(samples),
+            )
         )
     return samples
 
@@ -562,20 +568,22 @@ def read_pose_stream(
 ) -> Trajectory:
     """The :class:`Trajectory` of a pose topic, ordered by header stamp.
 
-    Messages with a stamp already seen are dropped; the number dropped (and of messages out
-    of stamp order) is added to ``recording.warnings``. ``child_frame_id`` names the child
-    frame for types without one (``PoseStamped``, ``PoseWithCovarianceStamped``), or
-    overrides the odometry's. Covariances are kept when the type has them and any is nonzero.
+    Messages with a stamp already seen are dropped; the number dropped (a
+    ``pose_stamps_repeated`` warning) and of messages out of stamp order (a
+    ``pose_messages_unordered`` information) are added to ``recording.findings``.
+    ``child_frame_id`` names the child frame for types without one (``PoseStamped``,
+    ``PoseWithCovarianceStamped``), or overrides the odometry's. Covariances are kept when the
+    type has them and any is nonzero.
     """
-    info = recording.topics.get(topic)
-    if info is None or info.msg_type not in POSE_TYPES:
+    topic_info = recording.topics.get(topic)
+    if topic_info is None or topic_info.msg_type not in POSE_TYPES:
         present = recording.topics_of_type(*POSE_TYPES)
-        found = "missing" if info is None else f"of type {info.msg_type!r}"
+        found = "missing" if topic_info is None else f"of type {topic_info.msg_type!r}"
         text = (
             f"pose topic {topic!r} is {found} in {recording.path}; pose topics present: {present}"
         )
         raise RecordingError(text)
-    samples = _pose_samples(recording, topic, info.msg_type)
+    samples = _pose_samples(recording, topic, topic_info.msg_type)
     if not samples:
         text = f"pose topic {topic!r} in {recording.path} has no messages"
         raise RecordingError(text)
@@ -587,12 +595,22 @@ def read_pose_stream(
     ordered = [samples[i] for i in order[keep]]
     dropped = len(samples) - len(ordered)
     if unordered:
-        recording.warnings.append(
-            f"{topic}: {unordered} messages were out of header-stamp order; they were sorted"
+        recording.findings.append(
+            info(
+                "pose_messages_unordered",
+                f"{topic}: {unordered} messages were out of header-stamp order; they were sorted",
+                topic,
+                messages=unordered,
+            )
         )
     if dropped:
-        recording.warnings.append(
-            f"{topic}: {dropped} messages repeat an earlier header stamp and were dropped"
+        recording.findings.append(
+            warning(
+                "pose_stamps_repeated",
+                f"{topic}: {dropped} messages repeat an earlier header stamp and were dropped",
+                topic,
+                dropped=dropped,
+            )
         )
     covariances = None
     if ordered[0].covariance is not None:
@@ -601,9 +619,15 @@ def read_pose_stream(
         unknown = int(np.count_nonzero(np.isnan(stacked[:, 0, 0])))
         if unknown:
             covariances = None
-            recording.warnings.append(
-                f"{topic}: {unknown} of {len(ordered)} messages give a covariance that is not"
-                " finite; the covariances are not used"
+            recording.findings.append(
+                info(
+                    "pose_covariance_not_finite",
+                    f"{topic}: {unknown} of {len(ordered)} messages give a covariance that is not"
+                    " finite; the covariances are not used",
+                    topic,
+                    messages=unknown,
+                    of=len(ordered),
+                )
             )
     if child_frame_id is None:
         child_frame_id = _one_frame(ordered, "child_frame_id", topic)

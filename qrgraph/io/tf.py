@@ -19,11 +19,13 @@ import numpy.typing as npt
 from qrgraph.errors import RecordingError
 from qrgraph.geometry import T_from_xyz_quat_xyzw, interpolate_T, invert_T, matrix_to_quat_xyzw
 from qrgraph.io.ros import TF_MESSAGE, StampedTransform, frame_name, transforms_from_tf
+from qrgraph.types import warning
 
 if TYPE_CHECKING:
     from collections.abc import Iterable
 
     from qrgraph.io.recording import Recording
+    from qrgraph.types import Finding
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
@@ -91,8 +93,9 @@ def _dynamic_edge(parent: str, child: str, samples: list[StampedTransform]) -> D
 class TfTree:
     """Frames linked by static transforms and sampled dynamic transforms.
 
-    Build it with :meth:`from_recording` or :meth:`from_transforms`. ``warnings`` lists
-    what was inconsistent (a frame with two parents, an edge both static and dynamic).
+    Build it with :meth:`from_recording` or :meth:`from_transforms`. ``findings`` lists
+    what was inconsistent, as warnings: a frame with two parents (``tf_frame_two_parents``),
+    an edge both static and dynamic (``tf_edge_static_and_dynamic``).
     """
 
     def __init__(
@@ -101,20 +104,25 @@ class TfTree:
         dynamic: dict[tuple[str, str], DynamicEdge],
         *,
         tolerance_ns: int = DEFAULT_TOLERANCE_NS,
-        warnings: list[str] | None = None,
+        findings: Iterable[Finding] = (),
     ) -> None:
         self.static = static
         self.dynamic = dynamic
         self.tolerance_ns = tolerance_ns
-        self.warnings = list(warnings or [])
+        self.findings: list[Finding] = list(findings)
         self._neighbours: dict[str, set[str]] = {}
         parents: dict[str, str] = {}
         for parent, child in [*static, *dynamic]:
             self._neighbours.setdefault(parent, set()).add(child)
             self._neighbours.setdefault(child, set()).add(parent)
             if parents.setdefault(child, parent) != parent:
-                self.warnings.append(
-                    f"tf frame {child!r} has two parents, {parents[child]!r} and {parent!r}"
+                self.findings.append(
+                    warning(
+                        "tf_frame_two_parents",
+                        f"tf frame {child!r} has two parents, {parents[child]!r} and {parent!r}",
+                        child,
+                        parents=[parents[child], parent],
+                    )
                 )
 
     @classmethod
@@ -132,15 +140,21 @@ class TfTree:
         samples: dict[tuple[str, str], list[StampedTransform]] = {}
         for t in dynamic:
             samples.setdefault((t.parent_frame, t.child_frame), []).append(t)
-        warnings = []
+        findings = []
         for key in sorted(set(static_edges) & set(samples)):
-            warnings.append(
-                f"tf edge {key[0]!r} -> {key[1]!r} is both static and dynamic; the dynamic"
-                " samples are used"
+            findings.append(
+                warning(
+                    "tf_edge_static_and_dynamic",
+                    f"tf edge {key[0]!r} -> {key[1]!r} is both static and dynamic; the dynamic"
+                    " samples are used",
+                    key[1],
+                    parent=key[0],
+                    child=key[1],
+                )
             )
             del static_edges[key]
         dynamic_edges = {key: _dynamic_edge(*key, s) for key, s in samples.items()}
-        return cls(static_edges, dynamic_edges, tolerance_ns=tolerance_ns, warnings=warnings)
+        return cls(static_edges, dynamic_edges, tolerance_ns=tolerance_ns, findings=findings)
 
     @classmethod
     def from_recording(

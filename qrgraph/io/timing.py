@@ -15,8 +15,11 @@ straight from its CDR bytes (no image is decoded, no message is deserialised), a
 - the offset of log time from header stamp per topic: median and spread (5th to 95th
   percentile).
 
-Nothing is raised for weak timing: each problem is a finding with its reason, in
-:attr:`TimingReport.findings`.
+Nothing is raised for weak timing: each problem is a warning :class:`~qrgraph.types.Finding`
+with its reason, in :attr:`TimingReport.findings`, about the topic it was found on (its
+kinds: ``unreadable_headers``, ``stamp_gaps``, ``clock_jumps``, ``stamps_backwards``,
+``stamps_repeated``, ``log_time_offset``, ``log_time_spread``, and for a camera topic against
+the odometry ``odometry_starts_late``, ``odometry_ends_early``, ``frames_in_odometry_gaps``).
 """
 
 from __future__ import annotations
@@ -28,10 +31,12 @@ import numpy as np
 import numpy.typing as npt
 
 from qrgraph.io.ros import header_stamp_ns
+from qrgraph.types import warning
 
 if TYPE_CHECKING:
     from qrgraph.io.recording import Recording
     from qrgraph.io.session import SessionLayout
+    from qrgraph.types import Finding
 
 I64 = npt.NDArray[np.int64]
 
@@ -157,7 +162,7 @@ class TimingReport:
 
     topics: tuple[TopicTiming, ...]
     coverage: tuple[OdometryCoverage, ...]
-    findings: tuple[str, ...]
+    findings: tuple[Finding, ...]
     gap_factor: float
     jump_ns: int
 
@@ -180,7 +185,7 @@ class TimingReport:
             "jump_ns": self.jump_ns,
             "topics": [t.to_json() for t in self.topics],
             "coverage": [c.to_json() for c in self.coverage],
-            "findings": list(self.findings),
+            "findings": [f.to_json() for f in self.findings],
         }
 
 
@@ -244,19 +249,33 @@ def _topic_timing(
     )
 
 
-def _topic_findings(t: TopicTiming, gap_factor: float) -> list[str]:
-    out: list[str] = []
+def _topic_findings(t: TopicTiming, gap_factor: float) -> list[Finding]:
+    out: list[Finding] = []
     name = f"{t.role} {t.topic}"
+
+    def found(kind: str, message: str, **data: object) -> None:
+        out.append(warning(kind, message, t.topic, role=t.role, **data))
+
     if t.unreadable:
-        out.append(f"{name}: {t.unreadable} of {t.message_count} messages have no readable header")
+        found(
+            "unreadable_headers",
+            f"{name}: {t.unreadable} of {t.message_count} messages have no readable header",
+            unreadable=t.unreadable,
+            messages=t.message_count,
+        )
     if t.gaps and t.median_period_ns is not None:
         listed = "; ".join(
             f"{_seconds(g.length_ns)} from {g.start_ns} ns" for g in t.gaps[:_LISTED]
         )
         more = f"; and {len(t.gaps) - _LISTED} more" if len(t.gaps) > _LISTED else ""
-        out.append(
+        found(
+            "stamp_gaps",
             f"{name}: {len(t.gaps)} gaps longer than {gap_factor:g} x its median period"
-            f" {_seconds(t.median_period_ns)}: {listed}{more}"
+            f" {_seconds(t.median_period_ns)}: {listed}{more}",
+            gaps=len(t.gaps),
+            longest_ns=max(g.length_ns for g in t.gaps),
+            median_period_ns=t.median_period_ns,
+            gap_factor=gap_factor,
         )
     if t.clock_jumps:
         listed = "; ".join(
@@ -266,25 +285,38 @@ def _topic_findings(t: TopicTiming, gap_factor: float) -> list[str]:
             for j in t.clock_jumps[:_LISTED]
         )
         more = f"; and {len(t.clock_jumps) - _LISTED} more" if len(t.clock_jumps) > _LISTED else ""
-        out.append(f"{name}: {len(t.clock_jumps)} clock jumps: {listed}{more}")
+        found(
+            "clock_jumps",
+            f"{name}: {len(t.clock_jumps)} clock jumps: {listed}{more}",
+            jumps=len(t.clock_jumps),
+            largest_ns=max((j.step_ns - j.log_step_ns for j in t.clock_jumps), key=abs),
+        )
     if t.backward_steps:
-        out.append(
+        found(
+            "stamps_backwards",
             f"{name}: header stamps go backwards {t.backward_steps} times in log order"
-            " (non-monotonic)"
+            " (non-monotonic)",
+            steps=t.backward_steps,
         )
     if t.duplicate_stamps:
-        out.append(
-            f"{name}: {t.duplicate_stamps} messages repeat the header stamp of the message before"
+        found(
+            "stamps_repeated",
+            f"{name}: {t.duplicate_stamps} messages repeat the header stamp of the message before",
+            messages=t.duplicate_stamps,
         )
     if t.log_offset_median_ns is not None and abs(t.log_offset_median_ns) > OFFSET_FINDING_NS:
-        out.append(
+        found(
+            "log_time_offset",
             f"{name}: log time is {_seconds(t.log_offset_median_ns)} after the header stamps"
-            " (median); the stamps may come from another clock"
+            " (median); the stamps may come from another clock",
+            median_ns=t.log_offset_median_ns,
         )
     if t.log_offset_spread_ns is not None and t.log_offset_spread_ns > SPREAD_FINDING_NS:
-        out.append(
-            f"{name}: log time minus header stamp spreads over {_seconds(t.log_offset_spread_ns)}"
-            " (5th to 95th percentile)"
+        found(
+            "log_time_spread",
+            f"{name}: log time minus header stamp spreads over"
+            f" {_seconds(t.log_offset_spread_ns)} (5th to 95th percentile)",
+            spread_ns=t.log_offset_spread_ns,
         )
     return out
 
@@ -312,26 +344,49 @@ def _coverage(camera_topic: str, frames: I64, odom: TopicTiming) -> OdometryCove
     )
 
 
-def _coverage_findings(c: OdometryCoverage) -> list[str]:
+def _coverage_findings(c: OdometryCoverage) -> list[Finding]:
     out = []
     if c.before_range_ns is not None:
         first, last = c.before_range_ns
         out.append(
-            f"odometry {c.odom_topic} starts {_seconds(c.odom_start_ns - first)} after the first"
-            f" frame of {c.camera_topic}: {c.before} of {c.frame_count} frames"
-            f" ({_stamps_text(first, last)}) are before it"
+            warning(
+                "odometry_starts_late",
+                f"odometry {c.odom_topic} starts {_seconds(c.odom_start_ns - first)} after the"
+                f" first frame of {c.camera_topic}: {c.before} of {c.frame_count} frames"
+                f" ({_stamps_text(first, last)}) are before it",
+                c.camera_topic,
+                odom_topic=c.odom_topic,
+                frames=c.before,
+                of=c.frame_count,
+                late_ns=c.odom_start_ns - first,
+            )
         )
     if c.after_range_ns is not None:
         first, last = c.after_range_ns
         out.append(
-            f"odometry {c.odom_topic} ends {_seconds(last - c.odom_end_ns)} before the last"
-            f" frame of {c.camera_topic}: {c.after} of {c.frame_count} frames"
-            f" ({_stamps_text(first, last)}) are after it"
+            warning(
+                "odometry_ends_early",
+                f"odometry {c.odom_topic} ends {_seconds(last - c.odom_end_ns)} before the last"
+                f" frame of {c.camera_topic}: {c.after} of {c.frame_count} frames"
+                f" ({_stamps_text(first, last)}) are after it",
+                c.camera_topic,
+                odom_topic=c.odom_topic,
+                frames=c.after,
+                of=c.frame_count,
+                early_ns=last - c.odom_end_ns,
+            )
         )
     if c.in_gaps:
         out.append(
-            f"{c.in_gaps} of {c.frame_count} frames of {c.camera_topic} fall in gaps of"
-            f" odometry {c.odom_topic}"
+            warning(
+                "frames_in_odometry_gaps",
+                f"{c.in_gaps} of {c.frame_count} frames of {c.camera_topic} fall in gaps of"
+                f" odometry {c.odom_topic}",
+                c.camera_topic,
+                odom_topic=c.odom_topic,
+                frames=c.in_gaps,
+                of=c.frame_count,
+            )
         )
     return out
 
@@ -430,5 +485,5 @@ def format_timing(report: TimingReport) -> list[str]:
     )
     if report.findings:
         lines.append("time findings:")
-        lines.extend(f"  - {f}" for f in report.findings)
+        lines.extend(f"  - {f.message}" for f in report.findings)
     return lines

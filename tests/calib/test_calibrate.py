@@ -104,6 +104,7 @@ def test_too_few_views_is_an_error(tmp_path: Path) -> None:
         calibrate_views(images_in_folder(tmp_path), parse_board(BOARD))
 
 
+@pytest.mark.slow
 def test_wrong_board_size_finds_nothing() -> None:
     with pytest.raises(CalibrationError, match=r"found in 0 views.*no 10x7 chessboard found"):
         calibrate_views(images_in_folder(CHESSBOARD), parse_board("chessboard:10x7:0.025"))

@@ -20,7 +20,7 @@ from qrgraph.detection.corners import (
     signed_area2,
 )
 from qrgraph.detection.decoders import decode_opencv, decode_zbar, decode_zxing
-from qrgraph.detection.detector import MIRRORED, detect_frame
+from qrgraph.detection.frame import MIRRORED, detect_frame
 from qrgraph.types import CameraCalibration
 
 from .conftest import Code, code_pose, render_frame

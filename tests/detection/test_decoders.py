@@ -17,7 +17,7 @@ from qrgraph.detection.decoders import (
     decode_zxing,
     zbar_problem,
 )
-from qrgraph.detection.detector import detect_frame
+from qrgraph.detection.frame import detect_frame
 from qrgraph.geometry import make_T, rot_z
 
 from .conftest import FACING, Code, code_pose, render_frame
@@ -129,6 +129,7 @@ def _payload(landmark_id: int, x: float, y: float) -> str:
     return f'{{"id":{landmark_id},"x":{x},"y":{y},"z":0.8,"yaw":90,"size":0.15}}'
 
 
+@pytest.mark.slow
 def test_an_oblique_code_among_others_is_read_around_its_unread_finder_patterns() -> None:
     """zxing-cpp reads an oblique code alone but not beside three others (their finder
     patterns make squarer triplets than its own); the pass around the unread symbols reads

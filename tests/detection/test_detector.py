@@ -9,14 +9,10 @@ import cv2
 import numpy as np
 import pytest
 
-from qrgraph.detection.detector import (
-    CUT_BY_BORDER,
-    check_views,
-    detect_frame,
-    detect_recording,
-    run_detect,
-)
+from qrgraph.commands.detect import run_detect
+from qrgraph.detection.frame import CUT_BY_BORDER, check_views, detect_frame
 from qrgraph.detection.records import read_detections_jsonl
+from qrgraph.detection.stream import detect_recording
 from qrgraph.errors import OutputError, QrgraphError
 from qrgraph.io.recording import open_recording
 from qrgraph.io.ros import detections_from_apriltag
@@ -253,6 +249,7 @@ def test_recording_streams_detections_and_counts_everything(tmp_path):
     }
 
 
+@pytest.mark.slow
 def test_two_workers_give_the_same_output(tmp_path):
     path = tmp_path / "session.mcap"
     _write_session(path)
@@ -283,6 +280,7 @@ def test_session_without_images_yields_the_recorded_detections():
         assert np.array_equal(det.corners_px, key[(det.stamp_ns, det.camera, det.landmark_id)])
 
 
+@pytest.mark.slow
 def test_real_photos_auto_beats_each_single_decoder_and_is_never_wrong():
     photos = sorted((DATA / "qr_photos").glob("qrcode-*/*.png"))
     hits = {"auto": 0, "zbar": 0, "opencv": 0}

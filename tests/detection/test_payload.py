@@ -409,6 +409,7 @@ json_values = st.recursive(
 )
 
 
+@pytest.mark.slow
 @FUZZ
 @given(
     st.dictionaries(st.sampled_from(JSON_KEYS) | st.text(max_size=4), json_values, max_size=9),
@@ -492,6 +493,7 @@ paper_values = st.sampled_from(
 ) | st.text(max_size=6)
 
 
+@pytest.mark.slow
 @FUZZ
 @given(
     st.lists(

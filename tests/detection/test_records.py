@@ -51,6 +51,7 @@ def _same(a: Detection, b: Detection) -> bool:
     )
 
 
+@pytest.mark.slow
 @settings(max_examples=150, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(found=st.lists(detections, max_size=5))
 def test_every_detection_field_reads_back_exactly(tmp_path, found):

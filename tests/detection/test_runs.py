@@ -10,18 +10,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from qrgraph.api.detect import detect_outputs
 from qrgraph.cli import main
-from qrgraph.detection.cache import CACHE_DIR_NAME
-from qrgraph.detection.detector import (
-    IMAGE_CAMERA,
-    DetectSettings,
-    cached_detections,
-    detect_outputs,
-    detect_recording,
-    run_detect,
-)
+from qrgraph.commands.detect import run_detect
+from qrgraph.detection.cache import CACHE_DIR_NAME, cached_detections
 from qrgraph.detection.images import find_images
 from qrgraph.detection.records import read_detection_rows, read_detections_jsonl
+from qrgraph.detection.stream import IMAGE_CAMERA, DetectSettings, detect_recording
 from qrgraph.errors import OutputError, QrgraphError, RecordingError
 from qrgraph.io.recording import open_recording
 from qrgraph.io.session import discover
@@ -65,12 +60,7 @@ def test_a_folder_of_photos_gives_their_payloads(tmp_path):
         assert det.payload == Path(det.source).with_suffix(".txt").read_bytes()
         assert row.quality.decoder == "zxing"
     assert report.recording == str(folder)
-    assert report.warnings == (
-        (
-            "no calibration given: corners are measured in the distorted images (not"
-            " undistorted); give one with --camera-info FILE"
-        ),
-    )
+    assert [f.kind for f in report.findings] == ["images_without_calibration"]
     summary = json.loads((tmp_path / "d.summary.json").read_text())
     assert summary["detections"] == 15
     assert summary["cached"] is False
@@ -82,8 +72,9 @@ def test_image_files_in_the_order_given_and_a_calibration_of_another_size(tmp_pa
     report = run_detect(files, tmp_path, calibrations={"": calibration}, progress=False)
     found = read_detections_jsonl(tmp_path / "detections.jsonl")
     assert [(d.stamp_ns, Path(d.source).name) for d in found] == [(0, "10.png"), (1, "2.png")]
-    (warning,) = report.warnings
-    assert warning.startswith("the calibration is 1280x720 but 2 images are not")
+    (warning,) = report.findings
+    assert (warning.kind, warning.data["images"]) == ("images_of_another_size", 2)
+    assert warning.message.startswith("the calibration is 1280x720 but 2 images are not")
 
 
 def test_unreadable_image_is_a_skipped_frame(tmp_path):

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from qrgraph.detection.detector import detect_frame
+from qrgraph.detection.frame import detect_frame
 from qrgraph.detection.tags import (
     TAG_DICTIONARIES,
     TAG_SIGMA_PX,
@@ -162,4 +162,5 @@ def test_tag_names():
 def test_two_dictionaries_of_one_family_are_warned_about():
     assert tag_warnings(["tag36h11", "aruco_4x4_50"]) == []
     (warning,) = tag_warnings(["aruco_4x4_50", "tag36h11", "aruco_6x6_250"])
-    assert warning.startswith("tag dictionaries ['aruco_4x4_50', 'aruco_6x6_250'] all give family")
+    assert (warning.kind, warning.subject) == ("tag_dictionaries_share_ids", "aruco")
+    assert "['aruco_4x4_50', 'aruco_6x6_250']" in warning.message

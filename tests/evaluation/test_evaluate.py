@@ -14,6 +14,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from qrgraph.cli import main
+from qrgraph.errors import MapError, QrgraphError, RecordingError
 from qrgraph.evaluation.evaluate import (
     ErrorStats,
     SimilarityTransform,
@@ -24,8 +26,6 @@ from qrgraph.evaluation.evaluate import (
     umeyama_alignment,
 )
 from qrgraph.evaluation.evaluate_files import evaluate_files, format_evaluation
-from qrgraph.cli import main
-from qrgraph.errors import MapError, QrgraphError, RecordingError
 from qrgraph.geometry import matrix_to_quat_xyzw, quat_xyzw_to_matrix, rot_x, rot_z
 from qrgraph.io.mapfile import load_map, write_map
 from qrgraph.io.tum import read_tum, write_tum
@@ -551,6 +551,7 @@ def test_map_errors_are_pinned() -> None:
         compare_maps(other, load_map(estimate))
 
 
+@pytest.mark.slow
 def test_plots_of_a_trajectory_and_a_map_through_the_cli(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -586,3 +587,49 @@ def test_plots_of_a_trajectory_and_a_map_through_the_cli(
     )
     assert "expected a .png file name" in capsys.readouterr().err
     assert not (tmp_path / "x.jpg").exists()
+
+
+def test_an_estimate_covering_under_half_of_the_reference_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # An estimate of the first 40 % of test_1's reference: its ATE would describe that part as
+    # if it were the whole run; before 2026-12-22 it was printed without a word.
+    reference = DATA / "test_1" / "reference" / "tagslam_trajectory.tum"
+    traj = read_tum(reference)
+    n = len(traj)
+    keep = int(0.4 * n)
+    part = tmp_path / "part.tum"
+    write_tum(
+        part,
+        dataclasses.replace(
+            traj,
+            stamps_ns=traj.stamps_ns[:keep],
+            positions_xyz=traj.positions_xyz[:keep],
+            orientations_quat_xyzw=traj.orientations_quat_xyzw[:keep],
+        ),
+    )
+    with pytest.raises(RecordingError, match=rf"only {keep} of the {n} stamps of the reference"):
+        evaluate_files(part, reference)
+    assert main(["evaluate", str(part), "--reference", str(reference)]) == 1
+    err = capsys.readouterr().err
+    assert f"only {keep} of the {n} stamps" in err
+    assert "--allow-partial" in err
+    partial = evaluate_files(part, reference, allow_partial=True).trajectory
+    assert partial is not None
+    assert len(partial.association) == keep
+    assert any("--allow-partial" in note for note in partial.notes)
+    args = ["evaluate", str(part), "--reference", str(reference), "--allow-partial"]
+    assert main(args) == 0
+    assert f"note: only {keep} of the {n} stamps" in capsys.readouterr().out
+    # half of the reference is enough
+    half = int(np.ceil(0.5 * n))
+    write_tum(
+        part,
+        dataclasses.replace(
+            traj,
+            stamps_ns=traj.stamps_ns[:half],
+            positions_xyz=traj.positions_xyz[:half],
+            orientations_quat_xyzw=traj.orientations_quat_xyzw[:half],
+        ),
+    )
+    assert evaluate_files(part, reference).trajectory is not None

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -13,6 +14,10 @@ import cv2
 import numpy as np
 import pytest
 
+from qrgraph.api.audit import AuditOptions, audit
+from qrgraph.api.records import RefineOptions
+from qrgraph.cli import main
+from qrgraph.errors import SimulationError
 from qrgraph.evaluation.health import (
     AuditSettings,
     CornerResiduals,
@@ -26,14 +31,10 @@ from qrgraph.evaluation.health import (
     refined_at,
     view_spread_deg,
 )
-from qrgraph.evaluation.run import AuditOptions, audit
-from qrgraph.cli import main
-from qrgraph.errors import OutputError, SimulationError
 from qrgraph.geometry import landmark_corners, make_T, matrix_to_quat_xyzw, rot_z
 from qrgraph.io.recording import open_recording
 from qrgraph.io.ros import read_pose_stream
 from qrgraph.io.tum import read_tum
-from qrgraph.refine import RefineOptions
 from qrgraph.sim.scenarios import get_scenario
 from qrgraph.sim.scene import shift_payload
 from qrgraph.sim.session import simulate
@@ -155,7 +156,8 @@ def test_size_views_and_residual_flags() -> None:
     assert landmark_health(evidence(observations=2), SETTINGS).flags == ("few_views",)
     one_side = evidence(view_dirs_landmark=np.array([[0.0, 0.0, 1.0], [0.02, 0.0, 1.0]]))
     assert landmark_health(one_side, SETTINGS).flags == ("one_side",)
-    assert landmark_health(evidence(reprojection_rms_px=4.0), SETTINGS).flags == ("high_residual",)
+    high = evidence(reprojection_rms_px=4.0)
+    assert landmark_health(high, SETTINGS).flags == ("high_reprojection",)
     never = evidence(observations=0, free_position_m=None, free_size_m=None)
     assert landmark_health(never, SETTINGS).flags == ("never_seen",)
     unchecked = evidence(free_position_m=None)
@@ -299,6 +301,7 @@ def audited(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, A
     return root, json.loads((out / "audit.json").read_text())
 
 
+@pytest.mark.slow
 def test_audit_online_rmse_matches_the_true_error(audited: tuple[Path, dict[str, Any]]) -> None:
     root, document = audited
     (entry,) = document["online"]
@@ -314,6 +317,7 @@ def test_audit_online_rmse_matches_the_true_error(audited: tuple[Path, dict[str,
     assert abs(entry["position_rmse_m"] - true_rmse) <= max(0.15 * true_rmse, 0.005)
 
 
+@pytest.mark.slow
 def test_audit_flags_the_moved_label_and_only_it(audited: tuple[Path, dict[str, Any]]) -> None:
     _, document = audited
     moved = {lm["id"] for lm in document["landmarks"] if "moved" in lm["flags"]}
@@ -333,13 +337,19 @@ def test_audit_flags_the_moved_label_and_only_it(audited: tuple[Path, dict[str, 
     assert not [r for r in document["verdict"]["reasons"] if r.startswith("odometry:")]
 
 
-def test_audit_refuses_to_overwrite(audited: tuple[Path, dict[str, Any]]) -> None:
+@pytest.mark.slow
+def test_audit_refuses_to_overwrite(
+    audited: tuple[Path, dict[str, Any]], capsys: pytest.CaptureFixture[str]
+) -> None:
     root, _ = audited
     out = root / "out"
-    with pytest.raises(OutputError, match=r"already holds .*pass --force"):
-        audit(root / "sim" / "session.mcap", out)
+    before = (out / "audit.json").read_bytes()
+    assert main(["audit", str(root / "sim" / "session.mcap"), "--out", str(out)]) != 0
+    assert re.search(r"already holds .*pass --force", capsys.readouterr().err)
+    assert (out / "audit.json").read_bytes() == before
 
 
+@pytest.mark.slow
 def test_online_poses_on_another_clock_are_a_finding_not_a_healthy_verdict(
     tmp_path: Path,
 ) -> None:
@@ -360,6 +370,7 @@ def test_online_poses_on_another_clock_are_a_finding_not_a_healthy_verdict(
     )
 
 
+@pytest.mark.slow
 def test_unreadable_online_poses_are_a_finding_not_a_healthy_verdict(
     tmp_path: Path, rewrite_recording: Callable[..., None]
 ) -> None:
@@ -383,18 +394,24 @@ def test_unreadable_online_poses_are_a_finding_not_a_healthy_verdict(
     )
 
 
-def test_odometry_more_noisy_than_its_model_is_a_finding(tmp_path: Path) -> None:
-    # TagSLAM's test_22: a T265 under the wheel-odometry default noise, 10 times too confident
+def test_odometry_more_noisy_than_its_model_is_a_finding() -> None:
+    # TagSLAM's test_22: a T265 given the wheel-odometry noise by flag, 10 times too confident
+    # (by default its noise is estimated from the session instead)
     data = Path(__file__).parents[1] / "data" / "tagslam" / "test_22"
-    options = AuditOptions(refine=RefineOptions(map_path=data / "map.json"))
-    document = audit(data / "session.mcap", tmp_path, options).document
+    given = RefineOptions(odom_sigma_m=0.002, odom_sigma_rad=0.002)
+    options = AuditOptions(refine=given)
+    document = audit(data / "session.mcap", map=data / "map.json", options=options).document
     assert document["data_problems"]["odometry_misfit"]["flagged"] is True
     (reason,) = [r for r in document["verdict"]["reasons"] if r.startswith("odometry:")]
     assert "noise model is too confident" in reason
     assert document["verdict"]["healthy"] is False
+    findings = document["data_problems"]["findings"]
+    assert "warnings" not in document["data_problems"]
+    assert [f["kind"] for f in findings].count("odometry_misfit") == 1
 
 
-def test_two_labels_with_one_id_are_a_finding(tmp_path: Path) -> None:
+@pytest.mark.slow
+def test_two_labels_with_one_id_are_a_finding() -> None:
     # Label '8' reprinted as '3' (4.4 m away on another wall): before 2026-12-20 (second
     # session) nothing said so
     demo = Path(__file__).parents[2] / "recordings" / "demo"
@@ -403,9 +420,7 @@ def test_two_labels_with_one_id_are_a_finding(tmp_path: Path) -> None:
     twice = [
         replace(d, landmark_id="3", payload=three) if d.landmark_id == "8" else d for d in dets
     ]
-    document = audit(
-        demo / "session.mcap", tmp_path, detection_source=lambda _rec, _layout: twice
-    ).document
+    document = audit(demo / "session.mcap", detections=lambda _rec, _layout: twice).document
     (finding,) = document["labels_in_two_places"]
     assert finding.startswith("landmark '3' is seen in two places 4.")
     assert finding in document["verdict"]["reasons"]

@@ -98,7 +98,10 @@ def make_report() -> str:
                 "edges": 57,
                 "flagged": True,
             },
-            "warnings": [],
+            "findings": [
+                {"kind": "seen_once", "severity": "warning", "message": "landmark 5 seen once"},
+                {"kind": "planar", "severity": "info", "message": "held level"},
+            ],
         },
         "verdict": {"healthy": False, "reasons": ["landmark 7: moved"]},
     }
@@ -109,7 +112,7 @@ def make_report() -> str:
         residual_px=rng.normal(0, 0.3, (2, 4, 2)),
         radius_norm=np.full((2, 4), 0.5),
     )
-    return write_report(document, refined, [comparison], residuals, None)
+    return write_report(document, refined, [comparison], residuals)
 
 
 def test_report_is_self_contained_and_its_plots_decode(
@@ -125,6 +128,8 @@ def test_report_is_self_contained_and_its_plots_decode(
     assert 'data-landmark="7"' in text
     assert '<span class="flag flag-moved">moved</span>' in text
     assert "Needs attention" in text
+    assert "<li>warning: landmark 5 seen once</li>" in text  # warnings listed, information not
+    assert "held level" not in text
 
 
 def _chromium(args: list[str], profile: Path) -> subprocess.CompletedProcess[str]:
@@ -150,6 +155,7 @@ def _chromium(args: list[str], profile: Path) -> subprocess.CompletedProcess[str
     )
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="chromium is not installed")
 def test_report_renders_in_headless_chromium(tmp_path: Path) -> None:
     page = tmp_path / "report.html"
@@ -184,6 +190,7 @@ def test_report_renders_in_headless_chromium(tmp_path: Path) -> None:
     assert not console, console
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="chromium is not installed")
 def test_the_console_check_sees_script_errors(tmp_path: Path) -> None:
     page = tmp_path / "broken.html"

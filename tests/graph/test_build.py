@@ -7,9 +7,10 @@ import numpy as np
 from gtsam.utils.numerical_derivative import numericalDerivative21, numericalDerivative22
 
 from qrgraph.geometry import landmark_corners
-from qrgraph.graph.build import UNIT_CORNERS, L, P, Q, S, X, build_graph
+from qrgraph.graph.build import UNIT_CORNERS, build_graph
 from qrgraph.graph.init import Initial
-from qrgraph.graph.synthetic import synthetic_session
+from qrgraph.graph.keys import L, P, Q, S, X
+from tests.synthetic import synthetic_session
 
 
 def test_reference_frame_factor_ties_map_corners_to_the_landmark_pose() -> None:

@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 
 from qrgraph.geometry import distort_normalized, project_points
-from qrgraph.graph.build import gtsam_calibration
 from qrgraph.graph.camera import (
     calibration_kind,
     distortion_jacobian,
     ideal_pixels,
     normalized_points,
 )
+from qrgraph.graph.keys import gtsam_calibration
 from qrgraph.types import CameraCalibration
 
 K = np.array([[610.0, 0.0, 322.5], [0.0, 605.0, 241.7], [0.0, 0.0, 1.0]])

@@ -9,7 +9,7 @@ import numpy as np
 from qrgraph.geometry import invert_T, landmark_corners, make_T, rot_x, rot_y, rot_z
 from qrgraph.graph.init import fit_square, initialize, ippe_hypotheses, triangulate
 from qrgraph.graph.observations import OdometryNoise, odometry_edges
-from qrgraph.graph.synthetic import synthetic_session
+from tests.synthetic import synthetic_session
 
 
 def _angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:

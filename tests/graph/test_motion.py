@@ -15,9 +15,17 @@ import gtsam
 import numpy as np
 import pytest
 
+from qrgraph.api.session import (
+    SessionInputs,
+    camera_stamps,
+    make_session_problem,
+    open_session,
+    read_session,
+)
 from qrgraph.errors import GraphError
-from qrgraph.graph.build import V, X, build_graph
+from qrgraph.graph.build import build_graph
 from qrgraph.graph.init import Initial
+from qrgraph.graph.keys import V, X
 from qrgraph.graph.motion import (
     MotionPrior,
     fill_uninitialized,
@@ -28,15 +36,14 @@ from qrgraph.graph.motion import (
 from qrgraph.graph.observability import diagnose
 from qrgraph.graph.observations import make_problem
 from qrgraph.graph.solve import solve
-from qrgraph.graph.synthetic import synthetic_session
 from qrgraph.io.tum import read_tum
-from qrgraph.pipeline import SessionInputs, open_session
-from qrgraph.refine import camera_stamps, make_session_problem, read_session
 from qrgraph.sim.truth import load_truth
+from qrgraph.types import of_kind
+from tests.synthetic import synthetic_session
 
 if TYPE_CHECKING:
+    from qrgraph.api.session import SessionData
     from qrgraph.graph.observations import Problem
-    from qrgraph.refine import SessionData
     from qrgraph.types import Trajectory
 
 DEMO = Path(__file__).parents[2] / "recordings" / "demo"
@@ -164,14 +171,11 @@ def test_the_prior_reaches_a_second_from_a_view_and_bridges_no_longer_gap() -> N
     assert linked.n_frames == problem.n_frames + far_frames + 3  # the rig shares frame 10
     assert set(blank[:3]) <= set(linked.frame_stamps_ns.tolist())
     assert blank[3] not in set(linked.frame_stamps_ns.tolist())
-    assert (
-        "3 camera frames have no detection and no odometry around them: the motion prior places"
-        " them, at constant velocity from their neighbours"
-    ) in linked.warnings
-    assert (
-        "1 camera frames have no detection and no odometry within 1.0 s (the motion prior's"
-        " reach): they get no pose"
-    ) in linked.warnings
+    (placed,) = of_kind(linked.findings, "frames_placed_by_motion_prior")
+    assert (placed.severity, placed.data["frames"]) == ("info", 3)
+    (beyond,) = of_kind(linked.findings, "frames_without_pose")
+    assert (beyond.severity, beyond.data["frames"]) == ("warning", 1)
+    assert "within 1.0 s (the motion prior's reach)" in beyond.message
     assert motion_counts(linked)["motion_prior_edges"] == linked.n_frames - 2  # not the hour
     with pytest.raises(GraphError, match="the session is disconnected: 2 groups"):
         diagnose(linked)
@@ -230,18 +234,15 @@ def test_frames_outside_the_odometry_span_get_poses_from_the_motion_prior(
 
     off, _ = make_session_problem(session, None)
     assert off.n_frames == frames.size - len(outside)
-    assert (
-        f"{len(outside)} camera frames have no detection and no odometry around them: nothing"
-        " constrains them, so they get no pose"
-    ) in off.warnings
+    (unposed,) = of_kind(off.findings, "frames_without_pose")
+    assert unposed.data["frames"] == len(outside)
     errors_off, seen_off = _errors_m(off)
 
     on, _ = make_session_problem(session, None, motion_prior=MotionPrior())
     assert on.n_frames == frames.size
-    assert (
-        f"{len(outside)} camera frames have no detection and no odometry around them: the motion"
-        " prior places them, at constant velocity from their neighbours"
-    ) in on.warnings
+    (placed,) = of_kind(on.findings, "frames_placed_by_motion_prior")
+    assert placed.data["frames"] == len(outside)
+    assert not of_kind(on.findings, "frames_without_pose")
     only = frames_by_motion_only(on)
     assert on.frame_stamps_ns[only].tolist() == outside
     assert motion_counts(on)["frames_by_motion_prior"] == len(outside)

@@ -11,10 +11,17 @@ import numpy as np
 import pytest
 
 from qrgraph.errors import GraphError
-from qrgraph.graph.observability import diagnose, split_landmarks
+from qrgraph.graph.observability import (
+    LANDMARK_IN_TWO_PLACES,
+    UNANCHORED_GROUPS,
+    diagnose,
+    split_landmarks,
+    without_unanchored,
+)
 from qrgraph.graph.observations import LandmarkPrior, make_problem
 from qrgraph.graph.solve import SolveSettings, is_singular, singular_variable, solve
-from qrgraph.graph.synthetic import synthetic_session
+from qrgraph.types import of_kind
+from tests.synthetic import synthetic_session
 
 if TYPE_CHECKING:
     from qrgraph.graph.observations import Problem
@@ -39,6 +46,46 @@ def test_disconnected_session_names_the_floating_group() -> None:
         solve(broken)
 
 
+def test_groups_nothing_anchors_are_left_out_named_and_the_rest_solved() -> None:
+    problem, _ = synthetic_session(40, seed=1, odometry=False)
+    early = [  # 1000 s before the session: the kept frames' indices move
+        replace(d, stamp_ns=d.stamp_ns - 10**12, landmark_id=f"far-{d.landmark_id}")
+        for d in problem.detections[:12]
+    ]
+    broken = make_problem(
+        [*early, *problem.detections],
+        problem.cameras,
+        priors=problem.priors,
+        default_size_m=0.18,
+        findings=problem.findings,
+    )
+    kept = without_unanchored(broken)
+    (group,) = kept.unanchored
+    far_frames = sorted({d.stamp_ns for d in early})
+    assert group.frames == len(far_frames)
+    assert group.detections == len(early)
+    assert set(group.landmarks) == {d.landmark_id for d in early}
+    assert (group.first_stamp_ns, group.last_stamp_ns) == (far_frames[0], far_frames[-1])
+    assert kept.n_frames == problem.n_frames
+    assert kept.landmark_ids == problem.landmark_ids
+    np.testing.assert_array_equal(kept.frame_stamps_ns, problem.frame_stamps_ns)
+    np.testing.assert_array_equal(kept.det_frame, problem.det_frame)
+    np.testing.assert_array_equal(kept.det_landmark, problem.det_landmark)
+    (found,) = of_kind(kept.findings, UNANCHORED_GROUPS)
+    assert (found.severity, found.data["groups"], found.data["frames"]) == (
+        "warning",
+        1,
+        len(far_frames),
+    )
+    assert "--map" in found.message
+    settings = SolveSettings(marginals=False)
+    ours, alone = solve(kept, settings), solve(problem, settings)
+    np.testing.assert_allclose(ours.T_map_base, alone.T_map_base, atol=1e-9)
+    # nothing anchored at all: left to diagnose (a local frame, or refused)
+    unplaced = replace(broken, priors={})
+    assert without_unanchored(unplaced) is unplaced
+
+
 def test_a_group_without_scale_is_named_even_when_its_position_is_known() -> None:
     # before 2026-12-20 (second session) such a group was solved at its initial scale
     problem, _ = synthetic_session(40, seed=1, odometry=False)
@@ -61,6 +108,7 @@ def test_a_group_without_scale_is_named_even_when_its_position_is_known() -> Non
     diagnose(make_problem([*problem.detections, *far], problem.cameras, priors=sized))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("known", [1, 36])
 def test_positions_alone_fix_the_map_from_three_landmarks(known: int) -> None:
     # before 2026-12-20 (second session) a map of positions without orientations left the
@@ -96,11 +144,12 @@ def test_two_labels_with_one_id_are_named_and_one_label_is_not() -> None:
         problem, det_landmark=np.where(problem.det_landmark == j18, j0, problem.det_landmark)
     )
     (warning,) = split_landmarks(twice)
+    assert (warning.kind, warning.subject) == (LANDMARK_IN_TWO_PLACES, "0")
     assert re.match(
         r"landmark '0' is seen in two places (5\.[0-9]|6\.[0-9]) m apart by the odometry: \d+ views"
         r" \(stamps \d+ to \d+\) and \d+ views .* m driven between them: two labels printed with"
         r" one id\? Give one of them another id, or list '0' in the map's ignore_ids$",
-        warning,
+        warning.message,
     )
 
 
@@ -115,6 +164,7 @@ def test_unobservable_scale_says_what_to_add() -> None:
         diagnose(no_sizes)
 
 
+@pytest.mark.slow
 def test_no_known_position_anchors_on_a_named_landmark() -> None:
     problem, truth = synthetic_session(120, seed=3, known_pose_ids=())
     solution = solve(problem, SolveSettings(marginals=False))
@@ -122,7 +172,9 @@ def test_no_known_position_anchors_on_a_named_landmark() -> None:
     j = solution.landmark_ids.index(solution.anchor)
     np.testing.assert_allclose(solution.T_map_landmark[j], np.eye(4), atol=1e-3)
     assert "anchor" in solution.flags[j]
-    assert any(f"anchored on landmark {solution.anchor!r}" in w for w in solution.warnings)
+    (local,) = of_kind(solution.findings, "local_frame")
+    assert local.subject == solution.anchor
+    assert f"anchored on landmark {solution.anchor!r}" in local.message
     # Relative geometry is still right: distances between landmarks match the truth.
     ids = [int(lid) for lid in solution.landmark_ids]
     d_est = np.linalg.norm(
@@ -153,9 +205,10 @@ def test_landmark_seen_once_is_reported_and_flagged() -> None:
     solution = solve(p2, SolveSettings(marginals=False))
     j = solution.landmark_ids.index("lonely")
     assert "seen_once" in solution.flags[j]
-    assert any("'lonely' is seen from one frame only" in w for w in solution.warnings)
+    assert [f.subject for f in of_kind(solution.findings, "seen_once")] == ["lonely"]
 
 
+@pytest.mark.slow
 def test_payload_position_25_cm_off_is_flagged_and_does_not_drag() -> None:
     problem, truth = synthetic_session(300, seed=5)
     lid = "4"  # an unknown-pose landmark
@@ -174,7 +227,7 @@ def test_payload_position_25_cm_off_is_flagged_and_does_not_drag() -> None:
     j = solution.landmark_ids.index(lid)
     assert "payload_conflict" in solution.flags[j]
     assert np.linalg.norm(solution.T_map_landmark[j][:3, 3] - T[:3, 3]) < 0.01
-    assert any(f"landmark {lid!r}: its payload position disagrees" in w for w in solution.warnings)
+    assert [f.subject for f in of_kind(solution.findings, "payload_conflict")] == [lid]
 
 
 def test_detections_of_unknown_cameras_are_rejected() -> None:
@@ -190,11 +243,8 @@ def test_singular_system_is_translated_into_the_landmark() -> None:
     dets = [*problem.detections[:5], once, *problem.detections[6:]]
     p2 = make_problem(dets, problem.cameras, priors=problem.priors)
     solution = solve(p2)
-    assert any(
-        "marginals (sigmas) could not be computed: the system is singular near landmark"
-        " 'lonely'" in w
-        for w in solution.warnings
-    )
+    (singular,) = of_kind(solution.findings, "marginals_singular")
+    assert singular.subject == "landmark 'lonely'"
     j = solution.landmark_ids.index("lonely")
     assert "seen_once" in solution.flags[j]
 

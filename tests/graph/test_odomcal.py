@@ -11,7 +11,7 @@ import pytest
 from qrgraph.geometry import invert_T, rot_z, yaw_of
 from qrgraph.graph.observations import Problem
 from qrgraph.graph.odomcal import calibrated_problem, estimate_odometry_calibration
-from qrgraph.graph.synthetic import SyntheticTruth, synthetic_session
+from tests.synthetic import SyntheticTruth, synthetic_session
 
 SCALE, YAW_SCALE, YAW_RATE_BIAS = 0.02, -0.05, math.radians(1.0)
 

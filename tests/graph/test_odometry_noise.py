@@ -11,7 +11,7 @@ from qrgraph.graph.observations import (
     odometry_edges,
     reported_variances,
 )
-from qrgraph.types import Trajectory
+from qrgraph.types import Finding, Trajectory
 
 N = 50
 STAMPS = np.arange(N, dtype=np.int64) * 20_000_000  # 50 Hz
@@ -38,10 +38,12 @@ def test_growing_covariance_sets_each_steps_x_y_and_yaw_sigma() -> None:
     step_var_xy, step_var_yaw = 4e-6, 1e-6  # 2 mm and 1 mrad per 20 ms step
     odometry = _odometry(step_var_xy * np.arange(N), step_var_yaw * np.arange(N))
     frames = STAMPS[::5]  # a camera at 10 Hz: 5 odometry steps per frame
-    notes: list[str] = []
+    notes: list[Finding] = []
     variances = reported_variances(odometry, frames, notes)
     assert variances is not None
-    assert notes == ["odometry noise per step: the growth of the messages' covariance (x, y, yaw)"]
+    (note,) = notes
+    assert (note.kind, note.severity) == ("odometry_noise_model", "info")
+    assert note.data["model"] == "covariance_growth"
     noise = OdometryNoise()
     edges = odometry_edges(odometry.poses_at(frames), noise, variances)
     configured = odometry_edges(odometry.poses_at(frames), noise)
@@ -61,9 +63,10 @@ def test_growing_covariance_sets_each_steps_x_y_and_yaw_sigma() -> None:
     ],
 )
 def test_covariance_that_is_not_dead_reckoning_is_not_used(var_xy: np.ndarray, why: str) -> None:
-    notes: list[str] = []
+    notes: list[Finding] = []
     odometry = _odometry(var_xy, 1e-6 * np.arange(N))
     assert reported_variances(odometry, STAMPS, notes) is None
     (note,) = notes
-    assert why in note
-    assert "the configured noise per step is used" in note
+    assert (note.kind, note.severity) == ("odometry_noise_model", "info")
+    assert note.data["model"] == "configured"
+    assert why in note.message  # the reason the covariance is not used

@@ -15,7 +15,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pytest
 
-from qrgraph.evaluation.run import AuditOptions, audit
+from qrgraph.api.audit import AuditOptions, audit
+from qrgraph.api.records import OutputOptions, RefineOptions
+from qrgraph.api.refine import refine
+from qrgraph.api.session import SessionInputs, make_session_problem
 from qrgraph.errors import GraphError
 from qrgraph.geometry import invert_T, rot_z
 from qrgraph.graph.build import GraphSettings
@@ -24,9 +27,6 @@ from qrgraph.graph.selfcal import SelfCalSettings, calibration_document
 from qrgraph.graph.solve import SolveSettings, solve
 from qrgraph.graph.timeoffset import TimeOffsetSettings
 from qrgraph.io.mapfile import load_map
-from qrgraph.io.tum import read_tum
-from qrgraph.pipeline import SessionInputs
-from qrgraph.refine import RefineOptions, estimate_time_offsets, make_session_problem, refine
 from qrgraph.sim.scenarios import CalibrationError, get_scenario
 from qrgraph.sim.session import simulate
 from qrgraph.sim.truth import load_truth
@@ -34,7 +34,9 @@ from qrgraph.sim.truth import load_truth
 if TYPE_CHECKING:
     from pathlib import Path
 
-    from qrgraph.refine import RefineResult
+    from qrgraph.api.refine import RefineResult
+
+pytestmark = pytest.mark.slow  # every test renders a session or uses one rendered here
 
 K3_FREE_D = (-0.11, 0.045, 0.0006, -0.0004, 0.0)
 
@@ -48,57 +50,56 @@ def fx_session(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def run(
-    session: Path, out: Path, options: RefineOptions, *, true_calibration: bool = False
-) -> RefineResult:
+def run(session: Path, options: RefineOptions, *, true_calibration: bool = False) -> RefineResult:
     truth = load_truth(session)
     dets = truth.detections(sigma_px=0.5, seed=0)
     calibrations = {"": truth.cameras[0].calibration} if true_calibration else None
     return refine(
         SessionInputs(recording_path=session / "session.mcap", calibrations=calibrations),
-        out,
-        replace(options, map_path=session / "truth" / "landmarks.json", write_mcap=False),
-        detection_source=lambda _rec, _layout: dets,
+        map=session / "truth" / "landmarks.json",
+        options=options,
+        detections=lambda _rec, _layout: dets,
     )
 
 
-def ate_m(session: Path, out: Path) -> float:
+def ate_m(session: Path, result: RefineResult) -> float:
     """RMS position error against the truth interpolated at the estimate's stamps."""
-    errors = load_truth(session).position_errors_m(read_tum(out / "trajectory.tum"))
+    errors = load_truth(session).position_errors_m(result.trajectory.to_trajectory())
     return float(np.sqrt(np.mean(errors**2)))
 
 
-def test_published_calibration_is_what_the_simulator_says(fx_session: Path, tmp_path: Path) -> None:
+def test_published_calibration_is_what_the_simulator_says(fx_session: Path) -> None:
     truth = load_truth(fx_session).cameras[0].calibration
-    result = run(fx_session, tmp_path, RefineOptions())
+    result = run(fx_session, RefineOptions())
     published = result.problem.cameras["camera"].calibration
     assert published.fx == pytest.approx(1.02 * truth.fx)
     assert published.fy == pytest.approx(1.02 * truth.fy)
     assert published.cx == pytest.approx(truth.cx)
-    assert "calibration" not in result.summary
+    assert result.summary.calibration == ()
+    assert "calibration" not in result.summary.to_json()
     assert result.solution.cameras == ()
 
 
-def test_refine_intrinsics_recovers_fx_and_the_ate(fx_session: Path, tmp_path: Path) -> None:
+def test_refine_intrinsics_recovers_fx_and_the_ate(fx_session: Path) -> None:
     truth = load_truth(fx_session).cameras[0].calibration
     # Without the level-plane default: with it, every run is better, but this 15 s session
     # leaves fx 0.3 % uncertain, which costs more against the better true-calibration run:
     # ratios 1.19, 1.12, 1.11 on seeds 3, 1, 2 (1.42, 1.35, 1.35 before the principal point
     # and distortion were held; without the plane 1.02, 1.05, 1.03; measured 2026-12-20).
     options = RefineOptions(planar=False)
-    reference = run(fx_session, tmp_path / "true", options, true_calibration=True)
-    run(fx_session, tmp_path / "wrong", options)
-    fixed = run(fx_session, tmp_path / "self", replace(options, selfcal=SelfCalSettings()))
-    (entry,) = fixed.summary["calibration"]
+    reference = run(fx_session, options, true_calibration=True)
+    wrong = run(fx_session, options)
+    fixed = run(fx_session, replace(options, selfcal=SelfCalSettings()))
+    (entry,) = fixed.summary.calibration
     fx, fy = entry["intrinsics"]["fx"], entry["intrinsics"]["fy"]
     assert abs(fx["estimated"] - truth.fx) <= 0.003 * truth.fx
     assert abs(fy["estimated"] - truth.fy) <= 0.003 * truth.fy
     assert fx["published"] == pytest.approx(1.02 * truth.fx)
     assert fx["sigma"] > 0
     assert any(flag.startswith("published fx off by") for flag in entry["flags"])
-    ate_true = ate_m(fx_session, tmp_path / "true")
-    assert ate_m(fx_session, tmp_path / "self") <= 1.2 * ate_true
-    assert ate_m(fx_session, tmp_path / "wrong") > 1.2 * ate_true  # the error mattered
+    ate_true = ate_m(fx_session, reference)
+    assert ate_m(fx_session, fixed) <= 1.2 * ate_true
+    assert ate_m(fx_session, wrong) > 1.2 * ate_true  # the error mattered
     assert reference.solution.cameras == ()
 
 
@@ -117,9 +118,7 @@ def rendered_fx_session(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def test_from_the_images_a_wrong_focal_length_leaves_no_trace(
-    rendered_fx_session: Path, tmp_path: Path
-) -> None:
+def test_from_the_images_a_wrong_focal_length_leaves_no_trace(rendered_fx_session: Path) -> None:
     """Corners from the detector, default options: fx comes back within 0.3 %, and the ATE
     within 20 % of the true calibration held fixed (0.97-1.12 over seeds 1-5, measured
     2026-12-20; seed 3: 0.99). That needs the principal point and the distortion, which the
@@ -127,32 +126,32 @@ def test_from_the_images_a_wrong_focal_length_leaves_no_trace(
     they cost 10-26 % (docs/accuracy.md). Given the true CameraInfo, everything is held."""
     session = rendered_fx_session
     truth = load_truth(session).cameras[0].calibration
-    options = RefineOptions(map_path=session / "truth" / "landmarks.json", write_mcap=False)
+    options = RefineOptions()
     refined = replace(options, selfcal=SelfCalSettings())
 
-    def ate_of(name: str, options: RefineOptions, *, true_calibration: bool) -> float:
+    def ate_of(options: RefineOptions, *, true_calibration: bool) -> float:
         calibrations = {"": truth} if true_calibration else None
         inputs = SessionInputs(recording_path=session / "session.mcap", calibrations=calibrations)
-        result = refine(inputs, tmp_path / name, options)
+        result = refine(inputs, map=session / "truth" / "landmarks.json", options=options)
         if result.solution.cameras:
-            (entry,) = result.summary["calibration"]
+            (entry,) = result.summary.calibration
             held = {n for n, row in entry["intrinsics"].items() if row["held"]}
             fx_held = "fx" in held
             assert fx_held == true_calibration
             assert held >= {"cx", "cy", "k1", "k2", "p1", "p2"}
             assert abs(entry["intrinsics"]["fx"]["estimated"] - truth.fx) <= 0.003 * truth.fx
-        return ate_m(session, tmp_path / name)
+        return ate_m(session, result)
 
-    wrong = ate_of("wrong, refined", refined, true_calibration=False)
-    right = ate_of("true, refined", refined, true_calibration=True)
-    held = ate_of("true, held", options, true_calibration=True)
+    wrong = ate_of(refined, true_calibration=False)
+    right = ate_of(refined, true_calibration=True)
+    held = ate_of(options, true_calibration=True)
     assert wrong <= 1.2 * held
     assert right == pytest.approx(held, rel=0.02)
-    assert ate_of("wrong, held", options, true_calibration=False) > 5 * held  # it mattered
+    assert ate_of(options, true_calibration=False) > 5 * held  # it mattered
 
 
 def test_what_the_session_contradicts_is_estimated_and_the_rest_held(
-    tmp_path_factory: pytest.TempPathFactory, tmp_path: Path
+    tmp_path_factory: pytest.TempPathFactory,
 ) -> None:
     """A principal point published 8 px and -6 px off, 1.6 and 2.2 sigma by itself (2.6 px
     and 2.3 px with the 0.5 px corner noise of this 15 s session): it is estimated, while the
@@ -164,8 +163,8 @@ def test_what_the_session_contradicts_is_estimated_and_the_rest_held(
     error = CalibrationError(cx_px=8.0, cy_px=-6.0)
     simulate(replace(scenario, calibration_error=error), out, seed=3, force=True)
     truth = load_truth(out).cameras[0].calibration
-    result = run(out, tmp_path / "held", RefineOptions(selfcal=SelfCalSettings()))
-    (entry,) = result.summary["calibration"]
+    result = run(out, RefineOptions(selfcal=SelfCalSettings()))
+    (entry,) = result.summary.calibration
     rows = entry["intrinsics"]
     assert {n for n, row in rows.items() if row["held"]} == {"fx", "fy", "k1", "k2", "p1", "p2"}
     for name, true in (("cx", truth.cx), ("cy", truth.cy)):
@@ -174,30 +173,28 @@ def test_what_the_session_contradicts_is_estimated_and_the_rest_held(
     assert estimate.held == ("focal length", "distortion")
     assert estimate.free is not None
     assert estimate.estimated.fx == pytest.approx(estimate.published.fx, abs=1e-3)
-    assert "intrinsics_pass_s" in result.summary["timings_s"]
-    free = run(
-        out, tmp_path / "free", RefineOptions(selfcal=SelfCalSettings(hold_consistent=False))
-    )
+    assert "intrinsics_pass_s" in result.summary.timings_s
+    free = run(out, RefineOptions(selfcal=SelfCalSettings(hold_consistent=False)))
     assert free.solution.cameras[0].held == ()
-    assert "intrinsics_pass_s" not in free.summary["timings_s"]
-    assert ate_m(out, tmp_path / "held") <= 1.05 * ate_m(out, tmp_path / "free")
+    assert "intrinsics_pass_s" not in free.summary.timings_s
+    assert ate_m(out, result) <= 1.05 * ate_m(out, free)
 
 
-def test_held_selfcal_path_equals_the_default_graph(fx_session: Path, tmp_path: Path) -> None:
+def test_held_selfcal_path_equals_the_default_graph(fx_session: Path) -> None:
     held = SelfCalSettings(intrinsics=False, extrinsics=False)
-    default = run(fx_session, tmp_path / "default", RefineOptions())
-    same = run(fx_session, tmp_path / "held", RefineOptions(selfcal=held))
+    default = run(fx_session, RefineOptions())
+    same = run(fx_session, RefineOptions(selfcal=held))
     np.testing.assert_allclose(
         same.solution.T_map_base[:, :3, 3], default.solution.T_map_base[:, :3, 3], atol=1e-5
     )
-    (entry,) = same.summary["calibration"]
+    (entry,) = same.summary.calibration
     assert entry["intrinsics_estimated"] is False
     assert entry["flags"] == []
 
 
-def test_refine_extrinsics_moves_a_wrong_mount_back(fx_session: Path, tmp_path: Path) -> None:
+def test_refine_extrinsics_moves_a_wrong_mount_back(fx_session: Path) -> None:
     truth = load_truth(fx_session).cameras[0]
-    session = run(fx_session, tmp_path, RefineOptions(), true_calibration=True).session
+    session = run(fx_session, RefineOptions(), true_calibration=True).session
     T_wrong = truth.T_base_cam.copy()
     T_wrong[:3, :3] = rot_z(math.radians(2.0)) @ T_wrong[:3, :3]
     T_wrong[1, 3] += 0.03
@@ -227,7 +224,7 @@ def rotation_deg(R: np.ndarray) -> float:
     return math.degrees(math.acos(min(1.0, (float(np.trace(R)) - 1.0) / 2.0)))
 
 
-def test_intrinsics_of_a_model_gtsam_lacks_are_refused(fx_session: Path, tmp_path: Path) -> None:
+def test_intrinsics_of_a_model_gtsam_lacks_are_refused(fx_session: Path) -> None:
     truth = load_truth(fx_session)
     with_k3 = replace(truth.cameras[0].calibration, D=np.array([-0.11, 0.045, 0.0, 0.0, -0.008]))
     dets = truth.detections(sigma_px=0.5)
@@ -236,44 +233,37 @@ def test_intrinsics_of_a_model_gtsam_lacks_are_refused(fx_session: Path, tmp_pat
     ):
         refine(
             SessionInputs(recording_path=fx_session / "session.mcap", calibrations={"": with_k3}),
-            tmp_path,
-            RefineOptions(selfcal=SelfCalSettings(), write_mcap=False),
-            detection_source=lambda _rec, _layout: dets,
+            options=RefineOptions(selfcal=SelfCalSettings()),
+            detections=lambda _rec, _layout: dets,
         )
     held = SelfCalSettings(intrinsics=False, extrinsics=True)  # extrinsics work with any model
     result = refine(
         SessionInputs(recording_path=fx_session / "session.mcap", calibrations={"": with_k3}),
-        tmp_path,
-        RefineOptions(selfcal=held, write_mcap=False, force=True),
-        detection_source=lambda _rec, _layout: dets,
+        options=RefineOptions(selfcal=held),
+        detections=lambda _rec, _layout: dets,
     )
-    assert result.summary["calibration"][0]["extrinsics"]["sigmas_rad_m"] is not None
+    assert result.summary.calibration[0]["extrinsics"]["sigmas_rad_m"] is not None
 
 
-def test_time_offset_needs_odometry(fx_session: Path, tmp_path: Path) -> None:
-    session = run(fx_session, tmp_path, RefineOptions()).session
+def test_time_offset_needs_odometry(fx_session: Path) -> None:
+    dets = load_truth(fx_session).detections(sigma_px=0.5, seed=0)
     with pytest.raises(GraphError, match="--estimate-time-offset needs odometry"):
-        estimate_time_offsets(
-            replace(session, odometry=None),
-            lambda _s: None,
-            SolveSettings(graph=GraphSettings()),
-            TimeOffsetSettings(),
+        refine(
+            SessionInputs(recording_path=fx_session / "session.mcap", odom_topic=""),
+            options=RefineOptions(time_offset=TimeOffsetSettings()),
+            detections=lambda _rec, _layout: dets,
         )
 
 
 def test_audit_reports_the_calibration_change(fx_session: Path, tmp_path: Path) -> None:
     dets = load_truth(fx_session).detections(sigma_px=0.5, seed=0)
-    options = RefineOptions(
-        map_path=fx_session / "truth" / "landmarks.json",
-        selfcal=SelfCalSettings(),
-        write_mcap=False,
-    )
     result = audit(
         fx_session / "session.mcap",
-        tmp_path,
-        AuditOptions(refine=options),
-        detection_source=lambda _rec, _layout: dets,
+        map=fx_session / "truth" / "landmarks.json",
+        options=AuditOptions(refine=RefineOptions(selfcal=SelfCalSettings())),
+        detections=lambda _rec, _layout: dets,
     )
+    result.write(tmp_path, OutputOptions(mcap=False))
     document = json.loads((tmp_path / "audit.json").read_text())
     (entry,) = document["calibration"]
     assert entry["intrinsics"]["fx"]["off_sigmas"] > 3

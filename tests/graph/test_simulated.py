@@ -10,25 +10,31 @@ import json
 import math
 from dataclasses import replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
 
+from qrgraph.api.refine import refine
 from qrgraph.io.tum import read_tum
-from qrgraph.refine import RefineOptions, refine
 from qrgraph.sim.scenarios import get_scenario
 from qrgraph.sim.scene import make_landmark
 from qrgraph.sim.session import simulate
 from qrgraph.sim.truth import load_truth
+from qrgraph.types import of_kind
+
+if TYPE_CHECKING:
+    from qrgraph.api.records import RefinedTrajectory
+
+pytestmark = pytest.mark.slow  # every test renders a session or uses one rendered here
 
 
-def _ate_m(session: Path, out: Path) -> float:
-    """RMS position error (m) of ``out/trajectory.tum`` against the truth (no alignment)."""
+def _ate_m(session: Path, est: RefinedTrajectory) -> float:
+    """RMS position error (m) of a refined trajectory against the truth (no alignment)."""
     truth = read_tum(session / "truth" / "trajectory.tum")
-    est = read_tum(out / "trajectory.tum")
     index = {int(s): n for n, s in enumerate(truth.stamps_ns)}
     rows = [index[int(s)] for s in est.stamps_ns]
-    errors = np.linalg.norm(truth.positions_xyz[rows] - est.positions_xyz, axis=1)
+    errors = np.linalg.norm(truth.positions_xyz[rows] - est.T_map_base[:, :3, 3], axis=1)
     return float(np.sqrt(np.mean(errors**2)))
 
 
@@ -39,21 +45,16 @@ def demo_session(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def test_demo_session_recovers_truth_without_alignment(demo_session: Path, tmp_path: Path) -> None:
+def test_demo_session_recovers_truth_without_alignment(demo_session: Path) -> None:
     dets = load_truth(demo_session).detections(sigma_px=0.5, seed=0)
-    result = refine(
-        demo_session / "session.mcap",
-        tmp_path,
-        RefineOptions(),
-        detection_source=lambda _rec, _layout: dets,
-    )
+    result = refine(demo_session / "session.mcap", detections=lambda _rec, _layout: dets)
     # no alignment: the map frame is fixed by the payloads' positions
-    assert _ate_m(demo_session, tmp_path) <= 0.01
+    assert _ate_m(demo_session, result.trajectory) <= 0.01
     truth_lm = {
         lm["id"]: lm
         for lm in json.loads((demo_session / "truth" / "landmarks.json").read_text())["landmarks"]
     }
-    est_lm = json.loads((tmp_path / "landmarks.json").read_text())["landmarks"]
+    est_lm = [lm.to_json() for lm in result.landmarks]
     assert {lm["id"] for lm in est_lm} == set(truth_lm)
     pos_err = [
         np.linalg.norm(np.subtract(lm["position_m"], truth_lm[lm["id"]]["position_m"]))
@@ -67,13 +68,17 @@ def test_demo_session_recovers_truth_without_alignment(demo_session: Path, tmp_p
                 abs(lm["size_m"] - truth_lm[lm["id"]]["size_m"])
                 <= 0.01 * truth_lm[lm["id"]]["size_m"]
             )
-    assert result.summary["counts"]["odometry_edges"] > 0
-    assert result.summary["anchor_landmark"] is None
+    assert result.summary.counts["odometry_edges"] > 0
+    assert result.summary.anchor_landmark is None
     # 2D wheel odometry and payload positions: the base is held level by default
-    assert result.summary["planar"] is True
-    assert any("odometry (odom -> base_link) is planar" in w for w in result.summary["warnings"])
+    assert result.summary.planar is True
+    (planar,) = of_kind(result.findings, "planar")
+    assert planar.severity == "info"
+    assert planar.data["held"] is True
+    assert "odometry (odom -> base_link) is planar" in planar.message
     # the simulated wheels read 1.5 % long (OdometryModel.scale_error)
-    fit = result.summary["odometry_calibration"]
+    fit = result.summary.odometry_calibration
+    assert fit is not None
     assert "scale" in fit["applied"]
     assert abs(fit["scale_error"] - 0.015) <= 3 * fit["scale_error_sigma"]
 
@@ -89,22 +94,17 @@ def rig_session(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPat
     return out
 
 
-def test_rig_and_floor_sessions_recover_truth(rig_session: Path, tmp_path: Path) -> None:
+def test_rig_and_floor_sessions_recover_truth(rig_session: Path) -> None:
     """ATE within 1 cm; each landmark and unknown size within 1 cm / 1 %, or within three of
     its own sigmas where its views cannot do better (an unknown-size code seen from one side)."""
     dets = load_truth(rig_session).detections(sigma_px=0.5, seed=0)
-    result = refine(
-        rig_session / "session.mcap",
-        tmp_path,
-        RefineOptions(write_mcap=False),
-        detection_source=lambda _rec, _layout: dets,
-    )
-    assert _ate_m(rig_session, tmp_path) <= 0.01
+    result = refine(rig_session / "session.mcap", detections=lambda _rec, _layout: dets)
+    assert _ate_m(rig_session, result.trajectory) <= 0.01
     truth_lm = {
         lm["id"]: lm
         for lm in json.loads((rig_session / "truth" / "landmarks.json").read_text())["landmarks"]
     }
-    for lm in json.loads((tmp_path / "landmarks.json").read_text())["landmarks"]:
+    for lm in (lm.to_json() for lm in result.landmarks):
         true = truth_lm[lm["id"]]
         err_m = float(np.linalg.norm(np.subtract(lm["position_m"], true["position_m"])))
         assert err_m <= max(0.01, 3 * lm["position_sigma_m"]), lm["id"]
@@ -130,33 +130,23 @@ def test_a_label_printed_25_cm_off_is_flagged_and_does_not_drag(tmp_path: Path) 
     )
     simulate(scenario, session, seed=1, force=True)
     dets = load_truth(session).detections(sigma_px=0.5, seed=0)
-    result = refine(
-        session / "session.mcap",
-        tmp_path / "out",
-        RefineOptions(write_mcap=False),
-        detection_source=lambda _rec, _layout: dets,
-    )
+    result = refine(session / "session.mcap", detections=lambda _rec, _layout: dets)
     flagged = {
         lid
         for lid, flags in zip(result.solution.landmark_ids, result.solution.flags, strict=True)
         if "payload_conflict" in flags
     }
     assert flagged == {"1"}
-    assert any(
-        "landmark '1': its payload position disagrees" in w for w in result.solution.warnings
-    )
+    (set_aside,) = of_kind(result.solution.findings, "payload_set_aside")
+    assert set_aside.subject == "1"
     # The wrong payload costs its information and drags nothing: the trajectory is as good as
     # when label 1 states no position at all (16.1 mm for both, measured 2026-12-14).
     silent = [
         replace(d, payload=b'{"id":1,"size":0.3}') if d.landmark_id == "1" else d for d in dets
     ]
-    refine(
-        session / "session.mcap",
-        tmp_path / "silent",
-        RefineOptions(write_mcap=False),
-        detection_source=lambda _rec, _layout: silent,
-    )
-    assert _ate_m(session, tmp_path / "out") <= 1.1 * _ate_m(session, tmp_path / "silent")
+    silent_result = refine(session / "session.mcap", detections=lambda _rec, _layout: silent)
+    ate_m = _ate_m(session, result.trajectory)
+    assert ate_m <= 1.1 * _ate_m(session, silent_result.trajectory)
     truth_lm = {
         lm["id"]: lm
         for lm in json.loads((session / "truth" / "landmarks.json").read_text())["landmarks"]
@@ -191,15 +181,8 @@ def test_payloads_in_the_papers_format_alone_place_the_session_in_the_map(
         for d in load_truth(tmp_path / "sim").detections(sigma_px=0.5, seed=0)
         for label in [paper[d.landmark_id]]
     ]
-    result = refine(
-        tmp_path / "sim" / "session.mcap",
-        tmp_path / "out",
-        RefineOptions(write_mcap=False),
-        detection_source=lambda _rec, _layout: dets,
-    )
+    result = refine(tmp_path / "sim" / "session.mcap", detections=lambda _rec, _layout: dets)
     assert result.solution.anchor is None
-    assert _ate_m(tmp_path / "sim", tmp_path / "out") <= 0.01
-    assert any(
-        w.startswith("no landmark states its z position: the map's z is that of the base at")
-        for w in result.solution.warnings
-    )
+    assert _ate_m(tmp_path / "sim", result.trajectory) <= 0.01
+    (held,) = of_kind(result.solution.findings, "map_axis_from_base")
+    assert held.data["axes"] == "z"  # no label states its height

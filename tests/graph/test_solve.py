@@ -12,8 +12,8 @@ from qrgraph.geometry import invert_T, make_T, matrix_to_quat_xyzw, rot_x, rot_z
 from qrgraph.graph.init import Initial
 from qrgraph.graph.observations import Problem, is_planar, make_problem
 from qrgraph.graph.solve import SolveSettings, converged, solve
-from qrgraph.graph.synthetic import synthetic_calibration, synthetic_session
-from qrgraph.types import Trajectory
+from qrgraph.types import Trajectory, of_kind
+from tests.synthetic import synthetic_calibration, synthetic_session
 
 
 def _errors(problem, truth, solution):  # type: ignore[no-untyped-def]
@@ -55,6 +55,7 @@ def _perturbed(problem, truth, seed: int) -> Initial:  # type: ignore[no-untyped
     )
 
 
+@pytest.mark.slow
 def test_truth_is_recovered_from_perturbed_initial_values() -> None:
     problem, truth = synthetic_session(400, seed=11, sigma_px=0.5)
     solution = solve(problem, SolveSettings(), initial=_perturbed(problem, truth, seed=12))
@@ -73,6 +74,7 @@ def test_truth_is_recovered_from_perturbed_initial_values() -> None:
     assert np.all(solution.size_sigma_m[estimated] > 0)
 
 
+@pytest.mark.slow
 def test_truth_is_recovered_from_initialize() -> None:
     problem, truth = synthetic_session(300, seed=5, sigma_px=0.5)
     solution = solve(problem)
@@ -83,6 +85,7 @@ def test_truth_is_recovered_from_initialize() -> None:
     assert solution.rejected == ()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("model", "D"),
     [
@@ -100,6 +103,7 @@ def test_every_distortion_model_recovers_truth(model: str, D: tuple[float, ...])
     assert np.max(lm) < 0.01
 
 
+@pytest.mark.slow
 def test_without_odometry_known_sizes_carry_the_scale() -> None:
     """Without odometry each frame rests on its own 3-4 codes at 2 m: ~2 cm per frame.
 
@@ -114,6 +118,7 @@ def test_without_odometry_known_sizes_carry_the_scale() -> None:
     assert np.max(size[solution.size_estimated]) < 0.01
 
 
+@pytest.mark.slow
 def test_gross_outliers_are_dropped_and_reported() -> None:
     problem, truth = synthetic_session(200, seed=8)
     dets = list(problem.detections)
@@ -140,6 +145,7 @@ def test_T_base_cam_is_applied_once() -> None:
     assert np.max(np.abs((invert_T(solution.T_map_base[0]) @ truth.T_map_base[0])[:3, 3])) < 0.01
 
 
+@pytest.mark.slow
 def test_planar_holds_height_roll_and_pitch() -> None:
     problem, truth = synthetic_session(150, seed=13)
     solution = solve(replace(problem, planar=True), SolveSettings(marginals=False))
@@ -185,7 +191,9 @@ def test_planar_by_default_needs_2d_odometry_and_a_known_position() -> None:
         problem.detections, problem.cameras, odometry=_odometry_of(problem), planar=None
     )
     assert not flat.planar  # no priors: the map frame is a landmark's, not level
-    assert any("no landmark position fixes the map frame" in w for w in flat.warnings)
+    (planar,) = of_kind(flat.findings, "planar")
+    assert planar.data["held"] is False
+    assert "no landmark position fixes the map frame" in planar.message
     known = make_problem(
         problem.detections,
         problem.cameras,

@@ -16,9 +16,16 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pytest
 
-from qrgraph.graph.timeoffset import NS_PER_MS, TimeOffsetSettings, search_offset
-from qrgraph.io.tum import read_tum
-from qrgraph.refine import RefineOptions, refine
+from qrgraph.api.records import RefineOptions
+from qrgraph.api.refine import refine
+from qrgraph.errors import GraphError
+from qrgraph.graph.timeoffset import (
+    NS_PER_MS,
+    TimeOffsetSettings,
+    search_offset,
+    widened_search,
+    widening_findings,
+)
 from qrgraph.sim.scenarios import get_scenario
 from qrgraph.sim.session import simulate
 from qrgraph.sim.truth import load_truth
@@ -26,7 +33,7 @@ from qrgraph.sim.truth import load_truth
 if TYPE_CHECKING:
     from pathlib import Path
 
-    from qrgraph.refine import RefineResult
+    from qrgraph.api.refine import RefineResult
 
 DELAY_NS = 30_000_000
 
@@ -51,32 +58,31 @@ def on_time_session(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return _render(tmp_path_factory.mktemp("on-time"), 0)
 
 
-def run(session: Path, out: Path, options: RefineOptions) -> RefineResult:
+def run(session: Path, options: RefineOptions) -> RefineResult:
     dets = load_truth(session).detections(sigma_px=0.5, seed=0)
     return refine(
         session / "session.mcap",
-        out,
-        replace(options, map_path=session / "truth" / "landmarks.json", write_mcap=False),
-        detection_source=lambda _rec, _layout: dets,
+        map=session / "truth" / "landmarks.json",
+        options=options,
+        detections=lambda _rec, _layout: dets,
     )
 
 
-def ate_m(session: Path, out: Path) -> float:
+def ate_m(session: Path, result: RefineResult) -> float:
     """RMS position error against the truth interpolated at the estimate's stamps."""
-    errors = load_truth(session).position_errors_m(read_tum(out / "trajectory.tum"))
+    errors = load_truth(session).position_errors_m(result.trajectory.to_trajectory())
     return float(np.sqrt(np.mean(errors**2)))
 
 
-def test_offset_of_late_images_is_recovered(
-    late_session: Path, on_time_session: Path, tmp_path: Path
-) -> None:
+@pytest.mark.slow
+def test_offset_of_late_images_is_recovered(late_session: Path, on_time_session: Path) -> None:
     # Before 2026-12-20 the reference re-stamped the late session's detections, which left
     # out the 15 frames without a code: 75 frames against the 90 of the other runs.
-    on_time = run(on_time_session, tmp_path / "on_time", RefineOptions())
-    late = run(late_session, tmp_path / "late", RefineOptions())
+    on_time = run(on_time_session, RefineOptions())
+    late = run(late_session, RefineOptions())
     options = RefineOptions(time_offset=TimeOffsetSettings())
-    fixed = run(late_session, tmp_path / "fixed", options)
-    (entry,) = fixed.summary["time_offset"]
+    fixed = run(late_session, options)
+    (entry,) = fixed.summary.time_offset
     assert entry["camera"] == "camera"
     assert abs(entry["offset_ms"] - DELAY_NS / 1e6) <= 3.0
     assert 0 < entry["sigma_ms"] < 10
@@ -85,11 +91,12 @@ def test_offset_of_late_images_is_recovered(
     stamps = {int(t) for t in late.solution.frame_stamps_ns}
     offset_ns = round(entry["offset_ms"] * 1e6)
     assert {int(t) + offset_ns for t in fixed.solution.frame_stamps_ns} <= stamps
-    assert on_time.summary["counts"]["frames"] == fixed.summary["counts"]["frames"]
-    reference = ate_m(on_time_session, tmp_path / "on_time")
-    assert ate_m(late_session, tmp_path / "fixed") <= 1.2 * reference
-    assert ate_m(late_session, tmp_path / "late") > 1.2 * reference  # the delay mattered
-    assert "time_offset" not in on_time.summary
+    assert on_time.summary.counts["frames"] == fixed.summary.counts["frames"]
+    reference = ate_m(on_time_session, on_time)
+    assert ate_m(late_session, fixed) <= 1.2 * reference
+    assert ate_m(late_session, late) > 1.2 * reference  # the delay mattered
+    assert on_time.summary.time_offset == ()
+    assert "time_offset" not in on_time.summary.to_json()
 
 
 @pytest.mark.parametrize("steepness", [0.002, 0.004])
@@ -110,3 +117,38 @@ def test_a_cost_steeper_on_the_late_side_does_not_pull_the_offset_early(steepnes
     assert abs(found.offset_ns / NS_PER_MS - truth_ms) < 0.1
     assert found.sigma_ns / NS_PER_MS == pytest.approx(1.58, abs=0.02)
     assert len(found.samples) <= 17 + 2 * 7
+
+
+def _widening(truth_ms: float, given: TimeOffsetSettings) -> tuple[object, ...]:
+    """The offsets of :func:`search_offset` repeated as refine repeats it (widened_search)."""
+
+    def cost(offset_ns: int) -> float:
+        return 0.2 * (offset_ns / NS_PER_MS - truth_ms) ** 2
+
+    search: TimeOffsetSettings | None = given
+    while search is not None:
+        found = (search_offset("cam0", cost, search),)
+        search = widened_search(search, found, given)
+    return found
+
+
+def test_an_offset_beyond_the_range_is_searched_wider_and_refused_beyond_the_cap() -> None:
+    given = TimeOffsetSettings()
+    edge = search_offset("cam0", lambda o: 0.2 * (o / NS_PER_MS - 250.0) ** 2, given)
+    assert edge.at_range_limit
+    (found,) = _widening(250.0, given)
+    assert isinstance(found, type(edge))
+    assert not found.at_range_limit
+    assert found.range_ms == 400.0
+    assert abs(found.offset_ns / NS_PER_MS - 250.0) < 0.5
+    (note,) = widening_findings((found,), given)
+    assert (note.kind, note.subject, note.data["range_ms"]) == ("time_offset_widened", "cam0", 400)
+    centred = search_offset("cam0", lambda o: (o / NS_PER_MS) ** 2, given)
+    assert widening_findings((centred,), given) == []
+    with pytest.raises(
+        GraphError,
+        match=r"camera 'cam0' at \+800\.0 ms ended on the edge of its range, \+-800 ms"
+        r" \(widened from the \+-100 ms given\).*--odom-association paired.*"
+        r"--time-offset-range-ms",
+    ):
+        _widening(5000.0, given)

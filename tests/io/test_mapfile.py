@@ -365,6 +365,7 @@ def mutated_documents(draw: st.DrawFn) -> object:
     return document
 
 
+@pytest.mark.slow
 @FUZZ
 @given(json_values | near_documents | mutated_documents(), st.sampled_from(["m.json", "m.yaml"]))
 def test_fuzz_load_map(fuzz_dir: Path, document: object, name: str) -> None:
@@ -373,6 +374,7 @@ def test_fuzz_load_map(fuzz_dir: Path, document: object, name: str) -> None:
     load_or_reject(path)
 
 
+@pytest.mark.slow
 @FUZZ
 @given(st.binary(max_size=200))
 def test_fuzz_load_map_bytes(fuzz_dir: Path, data: bytes) -> None:
@@ -408,6 +410,7 @@ landmark_maps = st.builds(
 ).filter(lambda m: not m.ignore_ids & {lm.landmark_id for lm in m.landmarks})
 
 
+@pytest.mark.slow
 @FUZZ
 @given(landmark_maps)
 def test_fuzz_write_load_round_trip(fuzz_dir: Path, landmark_map: LandmarkMap) -> None:

@@ -16,9 +16,11 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType, IndexType, Writer
 
 from qrgraph.errors import RecordingError
-from qrgraph.io import recording as recording_module
-from qrgraph.io.recording import open_recording, ros_type_name
+from qrgraph.io import mcap_scan, storage_mcap
+from qrgraph.io.recording import open_recording
+from qrgraph.io.storage import ros_type_name
 from qrgraph.io.writer import RecordingWriter
+from qrgraph.types import of_kind
 
 DATA = Path(__file__).parents[1] / "data"
 ROSBAG2 = DATA / "rosbag2"
@@ -63,7 +65,7 @@ def test_counts_match_the_metadata(folder: Path) -> None:
         if topic is not None:
             assert topic.msg_type == meta["type"]
     assert recording.files == tuple(folder / p for p in info["relative_file_paths"])
-    assert not any("says" in w for w in recording.warnings)
+    assert not of_kind(recording.findings, "bag_metadata_mismatch")
     if folder.name == "wbag":  # its metadata gives the last file's start and duration
         assert (recording.start_ns, recording.end_ns) == (1000, 2998)
     else:
@@ -103,7 +105,7 @@ def test_talker_with_version_4_metadata_yields_all_20_messages() -> None:
     assert all(text.startswith("Hello, world!") for text in hello)
     assert recording.topics["/parameter_events"].message_count == 0
     assert recording.topics["/parameter_events"].first_ns is None
-    assert recording.warnings == []
+    assert recording.findings == []
 
 
 def test_split_bag_yields_every_message_of_its_five_files_in_log_time_order() -> None:
@@ -144,8 +146,10 @@ def test_service_event_topics_are_skipped_with_a_warning() -> None:
     recording = open_recording(TESTS_MCAP / "bag_with_topics_and_service_events")
     messages = list(recording.messages())
     assert [m.topic for m in messages] == ["/test_topic1", "/test_topic2"]
-    assert len(recording.warnings) == 2
-    assert "messages on '/test_service1/_service_event' are skipped" in recording.warnings[0]
+    assert [(f.kind, f.severity, f.subject) for f in recording.findings] == [
+        ("undecodable_topic", "warning", "/test_service1/_service_event"),
+        ("undecodable_topic", "warning", "/test_service2/_service_event"),
+    ]
     with pytest.raises(RecordingError, match=r"cannot decode topic '/test_service2/_service_ev"):
         list(recording.messages(["/test_service2/_service_event"]))
     assert len(list(recording.raw_messages(["/test_service2/_service_event"]))) == 4
@@ -198,7 +202,9 @@ def test_metadata_that_disagrees_with_the_files_is_reported(tmp_path: Path) -> N
     meta = tmp_path / "talker" / "metadata.yaml"
     meta.write_text(meta.read_text().replace("message_count: 20", "message_count: 21"))
     recording = open_recording(tmp_path / "talker")
-    assert recording.warnings == [f"{meta} says 21 messages; the files hold 20"]
+    (finding,) = recording.findings
+    assert (finding.kind, finding.subject) == ("bag_metadata_mismatch", str(meta))
+    assert finding.data == {"stated": 21, "found": 20}
 
 
 def test_unknown_topic_lists_the_topics_present() -> None:
@@ -228,12 +234,18 @@ def test_truncated_session_keeps_the_complete_messages_before_the_cut(tmp_path: 
     assert 0 < len(got) < len(original)
     assert got == original[: len(got)]
     assert recording.message_count == len(got)
-    assert recording.warnings == [
-        (
-            f"{cut}: truncated at byte {len(data) // 2} (no footer): the chunk at byte 44 is"
-            f" incomplete ({len(got)} messages read from it); kept {len(got)} complete messages"
-        )
-    ]
+    (finding,) = recording.findings
+    assert (finding.kind, finding.severity, finding.subject) == (
+        "truncated_file",
+        "warning",
+        str(cut),
+    )
+    assert finding.data == {
+        "damage": "truncated",
+        "offset": 44,  # the chunk cut off
+        "bytes_unreadable": len(data) // 2 - 44,
+    }
+    assert f"({len(got)} messages read from it); kept {len(got)} complete" in finding.message
     # The decoded messages are whole.
     decoded = list(recording.messages(["/cam0/camera_info"]))
     assert all(m.message.width == 1280 for m in decoded)
@@ -249,11 +261,15 @@ def test_truncated_anywhere_yields_a_prefix_and_a_warning(tmp_path: Path, fracti
     recording = open_recording(cut)
     got = _payloads(cut)
     assert got == original[: len(got)]
-    assert len(recording.warnings) == 1
-    assert recording.warnings[0].startswith(f"{cut}: truncated at byte {size}")
+    (finding,) = recording.findings
+    assert (finding.kind, finding.subject) == ("truncated_file", str(cut))
+    offset, unreadable = finding.data["offset"], finding.data["bytes_unreadable"]
+    assert isinstance(offset, int)
+    assert isinstance(unreadable, int)
+    assert offset + unreadable == size  # from the record cut off to the end of the file
     if fraction > 0.95:  # only the summary section is lost
         assert len(got) == len(original)
-        assert "all 595 messages are complete" in recording.warnings[0]
+        assert finding.data["messages_lost"] == 0
 
 
 def test_file_cut_between_records_is_reported(tmp_path: Path) -> None:
@@ -266,12 +282,9 @@ def test_file_cut_between_records_is_reported(tmp_path: Path) -> None:
     cut.write_bytes(data[:data_end])
     recording = open_recording(cut)
     assert [m.log_time_ns for m in recording.messages()] == [10, 20, 30]
-    assert recording.warnings == [
-        (
-            f"{cut}: truncated at byte {data_end} (no footer): the file ends after the record"
-            f" before byte {data_end}; kept 3 complete messages"
-        )
-    ]
+    (finding,) = recording.findings
+    assert (finding.kind, finding.subject) == ("truncated_file", str(cut))
+    assert finding.data == {"damage": "truncated", "offset": data_end, "bytes_unreadable": 0}
 
 
 # --------------------------------------------------------------------------- MCAP layouts
@@ -336,12 +349,12 @@ def _jittered(n: int, seed: int) -> list[tuple[str, int]]:
 def test_every_layout_yields_all_messages_in_log_time_order(
     tmp_path: Path, variant: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(recording_module, "_LOOSE_SEGMENT_MESSAGES", 16)
+    monkeypatch.setattr(mcap_scan, "_LOOSE_SEGMENT_MESSAGES", 16)
     written = _jittered(300, seed=1)
     path = tmp_path / "v.mcap"
     _write_variant(path, written, **VARIANTS[variant])
     recording = open_recording(path)
-    assert recording.warnings == []
+    assert recording.findings == []
     got = [(m.topic, m.log_time_ns) for m in recording.messages()]
     assert [t for _, t in got] == sorted(t for _, t in written)
     assert sorted(got) == sorted(written)
@@ -407,10 +420,11 @@ def test_messages_without_schema_or_cdr_are_skipped_and_counted(tmp_path: Path) 
     assert [m.topic for m in recording.messages()] == ["/ros"] * 3
     assert recording.topics["/json"].msg_type == "Thing"
     assert recording.topics["/bare"].msg_type == ""
-    assert recording.warnings == [
-        f"{path}: 3 messages on '/json' are skipped: message encoding is 'json', expected 'cdr'",
-        f"{path}: 3 messages on '/bare' are skipped: the channel has no schema",
+    assert [(f.kind, f.subject, f.data) for f in recording.findings] == [
+        ("undecodable_topic", "/json", {"file": str(path), "messages": 3}),
+        ("undecodable_topic", "/bare", {"file": str(path), "messages": 3}),
     ]
+    assert recording.findings[0].message.endswith("message encoding is 'json', expected 'cdr'")
     with pytest.raises(RecordingError, match=r"cannot decode topic '/bare': the channel has no"):
         list(recording.messages(["/bare"]))
     assert len(list(recording.raw_messages())) == 9
@@ -446,13 +460,13 @@ def test_reading_is_lazy(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Non
     path = tmp_path / "many.mcap"
     _write_variant(path, [("/a", t) for t in range(0, 2000, 10)], chunk_size=100)
     loaded: list[int] = []
-    original = recording_module._segment_messages
+    original = storage_mcap._segment_messages
 
     def counting(stream: Any, path: Path, segment: Any) -> Any:
         loaded.append(segment.offset)
         return original(stream, path, segment)
 
-    monkeypatch.setattr(recording_module, "_segment_messages", counting)
+    monkeypatch.setattr(storage_mcap, "_segment_messages", counting)
     recording = open_recording(path)
     messages = recording.messages()
     first = next(messages)
@@ -463,6 +477,7 @@ def test_reading_is_lazy(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Non
     assert len(loaded) == 2
 
 
+@pytest.mark.slow
 @settings(max_examples=200, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(
     variant=st.sampled_from(list(VARIANTS)),

@@ -41,7 +41,7 @@ from qrgraph.io.ros import (
     transforms_from_tf,
 )
 from qrgraph.io.writer import RecordingWriter, header_msg
-from qrgraph.types import CameraCalibration, Detection
+from qrgraph.types import CameraCalibration, Detection, info, warning
 
 TAGSLAM = Path(__file__).parents[1] / "data" / "tagslam"
 K = np.array([[500.0, 0.0, 320.0], [0.0, 505.0, 240.0], [0.0, 0.0, 1.0]])
@@ -471,7 +471,7 @@ def test_pose_streams_round_trip_to_1e_9(tmp_path: Path) -> None:
     assert read_pose_stream(recording, "/pose", child_frame_id="base_link").child_frame_id == (
         "base_link"
     )
-    assert recording.warnings == []
+    assert recording.findings == []
 
 
 def test_pose_stream_sorts_by_header_stamp_and_drops_repeated_stamps(tmp_path: Path) -> None:
@@ -487,8 +487,13 @@ def test_pose_stream_sorts_by_header_stamp_and_drops_repeated_stamps(tmp_path: P
     # The first message logged with a stamp is kept.
     assert trajectory.positions_xyz[:, 1].tolist() == [1.0, 2.0, 0.0, 4.0]
     assert trajectory.covariances is None  # all-zero covariances mean unknown
-    assert recording.warnings == [
-        "/odom: 2 messages repeat an earlier header stamp and were dropped",
+    assert recording.findings == [
+        warning(
+            "pose_stamps_repeated",
+            "/odom: 2 messages repeat an earlier header stamp and were dropped",
+            "/odom",
+            dropped=2,
+        ),
     ]
 
 
@@ -509,8 +514,13 @@ def test_pose_stream_out_of_log_order_is_sorted_and_reported(tmp_path: Path) -> 
     assert trajectory.stamps_ns.tolist() == [100, 200, 300]
     assert trajectory.positions_xyz[:, 0].tolist() == [100.0, 200.0, 300.0]
     np.testing.assert_array_equal(trajectory.orientations_quat_xyzw[0], [0, 0, 0, 1])
-    assert recording.warnings == [
-        "/pose: 1 messages were out of header-stamp order; they were sorted"
+    assert recording.findings == [
+        info(
+            "pose_messages_unordered",
+            "/pose: 1 messages were out of header-stamp order; they were sorted",
+            "/pose",
+            messages=1,
+        )
     ]
 
 
@@ -530,19 +540,24 @@ def test_damaged_pose_messages_are_skipped_and_counted(tmp_path: Path) -> None:
     assert odometry.stamps_ns.tolist() == [1, 2, 4, 5]
     assert odometry.covariances is not None
     assert odometry.covariances.shape == (4, 6, 6)
-    assert recording.warnings == [
-        (
-            "/odom: 1 of 5 messages skipped, unreadable (the first: /odom: field"
-            " 'pose.pose.position' is not finite: [nan, nan, nan])"
-        )
-    ]
+    (skipped,) = recording.findings
+    assert (skipped.kind, skipped.severity, skipped.subject) == (
+        "pose_messages_skipped",
+        "warning",
+        "/odom",
+    )
+    assert skipped.data == {"skipped": 1, "messages": 5}
+    assert "field 'pose.pose.position' is not finite" in skipped.message  # the first reason
     pose = read_pose_stream(recording, "/pose")
     assert pose.stamps_ns.tolist() == [1, 2, 3, 4, 5]
     assert pose.covariances is None
-    assert recording.warnings[-1] == (
-        "/pose: 5 of 5 messages give a covariance that is not finite; the covariances are not"
-        " used"
+    unused = recording.findings[-1]
+    assert (unused.kind, unused.severity, unused.subject) == (
+        "pose_covariance_not_finite",
+        "info",
+        "/pose",
     )
+    assert unused.data == {"messages": 5, "of": 5}
     with pytest.raises(RecordingError, match=r"^/bad: none of its 5 messages is readable"):
         read_pose_stream(recording, "/bad")
 
@@ -686,6 +701,7 @@ def test_odometry_cdr_fast_path_equals_the_generic_decoder() -> None:
         assert np.array_equal(a.covariance, b.covariance)
 
 
+@pytest.mark.slow
 @settings(max_examples=300, deadline=None)
 @given(cut=st.integers(0, 500), flip=st.integers(0, 500), value=st.integers(0, 255))
 def test_damaged_odometry_cdr_gives_a_sample_or_none(cut: int, flip: int, value: int) -> None:
@@ -731,6 +747,7 @@ def test_apriltag_cdr_fast_path_equals_the_generic_decoder(test: str) -> None:
     assert all(_same_detections(f.detections, b) for f, b in zip(frames, slow, strict=True))
 
 
+@pytest.mark.slow
 @settings(max_examples=300, deadline=None)
 @given(cut=st.integers(0, 300), flip=st.integers(0, 300), value=st.integers(0, 255))
 def test_damaged_apriltag_cdr_gives_detections_or_none(cut: int, flip: int, value: int) -> None:

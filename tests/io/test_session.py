@@ -12,16 +12,11 @@ import pytest
 from qrgraph.errors import RecordingError
 from qrgraph.geometry import make_T
 from qrgraph.io import ros
+from qrgraph.io.inspect import format_inspect, inspect_recording
 from qrgraph.io.recording import Recording, open_recording
-from qrgraph.io.session import (
-    discover,
-    format_inspect,
-    inspect_recording,
-    require_image_sizes,
-    topic_namespace,
-)
+from qrgraph.io.session import TopicChoice, discover, require_image_sizes, topic_namespace
 from qrgraph.io.writer import RecordingWriter, header_msg
-from qrgraph.types import CameraCalibration, Detection
+from qrgraph.types import CameraCalibration, Detection, Finding, of_kind
 
 TAGSLAM = Path(__file__).parents[1] / "data" / "tagslam"
 GREY = np.full((480, 640), 128, np.uint8)
@@ -33,6 +28,11 @@ def _cal(frame_id: str, model: str = "plumb_bob", width: int = 640, height: int 
     return CameraCalibration(
         frame_id=frame_id, width_px=width, height_px=height, K=K, distortion_model=model, D=D
     )
+
+
+def _kinds(findings: tuple[Finding, ...]) -> list[tuple[str, str, str]]:
+    """``(kind, severity, subject)`` of each finding."""
+    return [(f.kind, f.severity, f.subject) for f in findings]
 
 
 def _record(tmp_path: Path, write: Any, name: str = "r.mcap") -> Recording:
@@ -68,7 +68,7 @@ def test_tagslam_sessions_are_discovered(test: str, model: str, size: tuple[int,
     assert (camera.calibration.width_px, camera.calibration.height_px) == size
     assert camera.calibration.D.shape == ((4,) if model == "equidistant" else (5,))
     assert layout.online_topics == ()
-    assert layout.warnings == ()
+    assert layout.findings == ()
     if test == "test_22":
         assert layout.odom_topic == "/odom"
         assert layout.tf_frames == ("base_link", "cam0", "camera_pose_frame")
@@ -90,13 +90,14 @@ def test_tagslam_test_22_inspect_reports_odometry_and_the_swapped_size() -> None
     assert camera.detection_count == 105
     assert camera.distinct_ids == ("2", "3")
     assert camera.corners_outside == 0
-    assert report.warnings == (
-        (
-            "camera 'cam0': the principal point (421.1, 400.5) is near the centre of a 848x800"
-            " image, not of the CameraInfo image size 800x848 (width x height) of"
-            " '/cam0/camera_info'; width and height look swapped"
-        ),
-    )
+    (swapped,) = report.findings
+    assert _kinds(report.findings) == [("image_size_swapped", "warning", "cam0")]
+    assert swapped.data == {
+        "cx": pytest.approx(421.1, abs=0.05),
+        "cy": pytest.approx(400.5, abs=0.05),
+        "width_px": 800,
+        "height_px": 848,
+    }
     text = format_inspect(report)
     assert "odometry: /odom (camera_odom_frame -> camera_pose_frame; child linked to the base" in (
         text
@@ -113,7 +114,7 @@ def test_tagslam_inspect_reports_the_camera(test: str) -> None:
     assert camera.t_base_camera is not None
     assert camera.detection_count is not None
     assert camera.detection_count > 700
-    assert report.warnings == ()
+    assert report.findings == ()
     assert report.odometry is None
     text = format_inspect(report)
     assert "frame: cam0 (static, base_link->cam0 translation [" in text
@@ -159,13 +160,15 @@ def test_cameras_pair_with_camera_info_by_namespace(tmp_path: Path) -> None:
     assert cam1.calibration is not None
     # A rectified image is calibrated by P: no distortion.
     assert cam1.calibration.distortion_model == "plumb_bob"
-    assert layout.warnings == (
-        (
-            "camera namespace '/cam0' has 2 image topics; using '/cam0/image_raw', not"
-            " ['/cam0/image_raw/compressed'] (choose with --image-topic)"
-        ),
-        "tf has no frame 'base_link'; frames present: []",
-    )
+    assert _kinds(layout.findings) == [
+        ("image_topic_chosen", "info", "/cam0"),
+        ("base_frame_not_in_tf", "warning", "base_link"),
+    ]
+    assert layout.findings[0].data == {
+        "chosen": "/cam0/image_raw",
+        "others": ["/cam0/image_raw/compressed"],
+    }
+    assert layout.findings[1].data == {"frames": []}
 
 
 def test_cameras_pair_by_frame_id_when_namespaces_differ(tmp_path: Path) -> None:
@@ -183,13 +186,17 @@ def test_cameras_pair_by_frame_id_when_namespaces_differ(tmp_path: Path) -> None
         "rear_camera": ("/calibration/rear", "rear_optical"),
         "side_camera": (None, "side_optical"),
     }
-    assert layout.warnings[:-1] == (
-        (
-            "camera 'side_camera' (/side_camera/image) has no CameraInfo topic (CameraInfo topics"
-            " present: ['/calibration/front', '/calibration/rear']); give its calibration with"
-            " --camera-info FILE"
-        ),
+    (lacking, _no_base) = layout.findings
+    assert (lacking.kind, lacking.severity, lacking.subject) == (
+        "camera_without_camera_info",
+        "warning",
+        "side_camera",
     )
+    assert lacking.data == {
+        "topics": ["/side_camera/image"],
+        "camera_info_topics": ["/calibration/front", "/calibration/rear"],
+    }
+    assert lacking.message.endswith("give its calibration with --camera-info FILE")
 
 
 def test_uncalibrated_and_unused_camera_info_are_reported(tmp_path: Path) -> None:
@@ -215,14 +222,11 @@ def test_uncalibrated_and_unused_camera_info_are_reported(tmp_path: Path) -> Non
     (camera,) = layout.cameras
     assert camera.info_topic == "/cam0/camera_info"
     assert camera.calibration is None
-    assert layout.warnings[:-1] == (
-        "CameraInfo topic '/spare/camera_info' pairs with no image or detection topic (unused)",
-        (
-            "/cam0/camera_info: the camera is uncalibrated: its CameraInfo k is all zeros;"
-            " calibrate it or give a calibration file (--camera-info FILE); the camera has no"
-            " calibration"
-        ),
-    )
+    assert _kinds(layout.findings)[:-1] == [
+        ("camera_info_unpaired", "info", "/spare/camera_info"),
+        ("camera_info_unusable", "warning", "/cam0/camera_info"),
+    ]
+    assert "its CameraInfo k is all zeros" in layout.findings[1].message  # what is wrong
 
 
 def test_camera_names_stay_unique(tmp_path: Path) -> None:
@@ -258,28 +262,26 @@ def test_defaults_pick_odometry_and_online_poses_with_reasons(tmp_path: Path) ->
     layout = discover(_mixed(tmp_path))
     assert layout.odom_topic == "/wheel/odom"
     assert layout.online_topics == ("/amcl_pose",)
-    assert layout.warnings == (
-        "CameraInfo topic '/other/info' pairs with no image or detection topic (unused)",
-        (
-            "several odometry topics ['/visual/odom', '/wheel/odom']; using '/wheel/odom', which"
-            " has the most messages (choose with --odom-topic)"
-        ),
-        "pose topic '/goal_pose' looks like a command; not used",
-    )
+    assert _kinds(layout.findings) == [
+        ("camera_info_unpaired", "info", "/other/info"),
+        ("odometry_topic_chosen", "info", "/wheel/odom"),
+        ("pose_topic_ignored", "info", "/goal_pose"),
+    ]
+    assert layout.findings[1].data == {"candidates": ["/visual/odom", "/wheel/odom"]}
     (camera,) = layout.cameras
     assert (camera.image_topic, camera.detection_topic) == ("/cam0/image", "/cam0/tags")
 
 
 def test_overrides_replace_the_defaults(tmp_path: Path) -> None:
     recording = _mixed(tmp_path)
-    layout = discover(
-        recording,
+    choice = TopicChoice(
         image_topics=[],
         detection_topics=["/cam0/tags"],
         info_topics={"/cam0/tags": "/other/info"},
         odom_topic="/visual/odom",
         online_topics=["/goal_pose"],
     )
+    layout = discover(recording, choice)
     (camera,) = layout.cameras
     assert (camera.image_topic, camera.detection_topic, camera.info_topic) == (
         None,
@@ -288,7 +290,7 @@ def test_overrides_replace_the_defaults(tmp_path: Path) -> None:
     )
     assert layout.odom_topic == "/visual/odom"
     assert layout.online_topics == ("/goal_pose",)
-    assert discover(recording, odom_topic="").odom_topic is None
+    assert discover(recording, TopicChoice(odom_topic="")).odom_topic is None
 
 
 @pytest.mark.parametrize(
@@ -333,7 +335,7 @@ def test_override_topics_that_do_not_exist_are_refused(
     tmp_path: Path, overrides: dict[str, Any], match: str
 ) -> None:
     with pytest.raises(RecordingError, match=match):
-        discover(_mixed(tmp_path), **overrides)
+        discover(_mixed(tmp_path), TopicChoice(**overrides))
 
 
 def test_odom_is_preferred_among_several(tmp_path: Path) -> None:
@@ -342,13 +344,11 @@ def test_odom_is_preferred_among_several(tmp_path: Path) -> None:
         for i in range(4):
             w.write_odometry("/odometry/filtered", 2 + i, "odom", "base_link", np.eye(4))
 
-    layout = discover(_record(tmp_path, write))
+    recording = _record(tmp_path, write)
+    layout = discover(recording)
     assert layout.odom_topic == "/odom"
-    assert not any("odometry" in w for w in layout.warnings)
-    assert layout.warnings[0].endswith(
-        "r.mcap has no image (sensor_msgs/msg/CompressedImage, sensor_msgs/msg/Image) or"
-        " detection (apriltag_msgs/msg/AprilTagDetectionArray) topic"
-    )
+    assert not of_kind(layout.findings, "odometry_topic_chosen")
+    assert _kinds(layout.findings)[0] == ("no_camera_topics", "warning", str(recording.path))
 
 
 # --------------------------------------------------------------------------- inspect
@@ -406,18 +406,18 @@ def test_inspect_streams_without_decoding_images(
     assert report.odometry is not None
     assert report.odometry.child_is_base
     assert report.duration_ns == 1_000_000_000
-    assert report.warnings == (
-        (
-            "camera 'cam1' (/cam1/image_raw/compressed) has no CameraInfo topic (CameraInfo topics"
-            " present: ['/cam0/camera_info']); give its calibration with --camera-info FILE"
-        ),
-        (
-            "camera 'cam0': 1 of 11 detections have corners outside the CameraInfo image size"
-            " 100x80 (width x height) of '/cam0/camera_info'; corners span u 10.0 to 170.0, v 10.0"
-            " to 50.0"
-        ),
-        "topic '/chatter' (std_msgs/msg/Header) is not used",
-    )
+    assert _kinds(report.findings) == [
+        ("camera_without_camera_info", "warning", "cam1"),
+        ("corners_outside_image", "warning", "cam0"),
+        ("unused_topic", "info", "/chatter"),
+    ]
+    assert report.findings[1].data == {
+        "detections_outside": 1,
+        "detections": 11,
+        "corner_span_uv": [10.0, 170.0, 10.0, 50.0],
+        "width_px": 100,
+        "height_px": 80,
+    }
 
 
 def test_format_inspect_says_what_will_be_used_for_what(tmp_path: Path) -> None:
@@ -443,8 +443,9 @@ def test_format_inspect_says_what_will_be_used_for_what(tmp_path: Path) -> None:
         "  calibration of 'cam1': none (--camera-info)",
         "  odometry between poses: /odom (odom -> base_link)",
         "  online poses to compare with: /amcl_pose",
-        "warnings:",
+        "notes:",
         "  - topic '/chatter' (std_msgs/msg/Header) is not used",
+        "warnings:",
     ]
     lines = text.splitlines()
     for line in expected:
@@ -453,7 +454,7 @@ def test_format_inspect_says_what_will_be_used_for_what(tmp_path: Path) -> None:
 
 def test_inspect_takes_the_overrides_and_reports_json(tmp_path: Path) -> None:
     path = _inspected_recording(tmp_path)
-    report = inspect_recording(path, image_topics=[], odom_topic="", online_topics=[])
+    report = inspect_recording(path, TopicChoice(image_topics=[], odom_topic="", online_topics=[]))
     data = json.loads(json.dumps(report.to_json()))
     assert [c["name"] for c in data["cameras"]] == ["cam0"]
     assert data["cameras"][0]["calibration"]["width_px"] == 100
@@ -461,6 +462,16 @@ def test_inspect_takes_the_overrides_and_reports_json(tmp_path: Path) -> None:
     assert data["cameras"][0]["distinct_ids"] == ["0", "1", "2"]
     assert data["odometry"] is None
     assert data["online_topics"] == []
+    assert "warnings" not in data
+    unused = [f for f in data["findings"] if f["kind"] == "unused_topic"]
+    assert [f["subject"] for f in unused] == [
+        "/amcl_pose",
+        "/cam1/image_raw/compressed",
+        "/chatter",
+        "/odom",
+    ]
+    assert unused[0]["severity"] == "info"
+    assert isinstance(unused[0]["message"], str)
     odom = next(t for t in data["topics"] if t["name"] == "/odom")
     assert odom == {
         "name": "/odom",
@@ -469,7 +480,7 @@ def test_inspect_takes_the_overrides_and_reports_json(tmp_path: Path) -> None:
         "rate_hz": pytest.approx(10.0),
     }
     with pytest.raises(RecordingError, match=r"^image topic '/cam9' is not in "):
-        inspect_recording(path, image_topics=["/cam9"])
+        inspect_recording(path, TopicChoice(image_topics=["/cam9"]))
 
 
 def test_one_camera_info_serves_topics_of_the_same_frame(tmp_path: Path) -> None:
@@ -483,7 +494,7 @@ def test_one_camera_info_serves_topics_of_the_same_frame(tmp_path: Path) -> None
         ("apriltag", "/cam0/camera_info"),
         ("cam0", "/cam0/camera_info"),
     ]
-    assert layout.warnings == ("tf has no frame 'base_link'; frames present: []",)
+    assert _kinds(layout.findings) == [("base_frame_not_in_tf", "warning", "base_link")]
 
 
 def test_given_calibration_replaces_the_recorded_one() -> None:
@@ -494,14 +505,16 @@ def test_given_calibration_replaces_the_recorded_one() -> None:
         frame_id="from_file", width_px=1280, height_px=1024, K=recorded.K * [[1.02], [1.02], [1]],
         distortion_model="plumb_bob", D=np.zeros(5),
     )
-    layout = discover(recording, calibrations={"": given})
+    layout = discover(recording, TopicChoice(calibrations={"": given}))
     camera = layout.cameras[0]
     assert camera.calibration is not None
     assert camera.calibration.frame_id == camera.frame_id == "cam0"
     assert camera.calibration.fx == pytest.approx(1.02 * recorded.fx)
-    assert any("the given calibration replaces '/cam0/camera_info'" in w for w in layout.warnings)
+    (replaced,) = of_kind(layout.findings, "calibration_replaced")
+    assert (replaced.severity, replaced.subject) == ("info", "cam0")
+    assert replaced.data == {"camera_info_topic": "/cam0/camera_info"}
     with pytest.raises(RecordingError, match=r"names cameras \['cam7'\] that are not in"):
-        discover(recording, calibrations={"cam7": given})
+        discover(recording, TopicChoice(calibrations={"cam7": given}))
 
 
 def test_images_of_another_size_than_their_calibration_are_refused(tmp_path: Path) -> None:
@@ -518,4 +531,4 @@ def test_images_of_another_size_than_their_calibration_are_refused(tmp_path: Pat
         r" resolution with --camera-info",
     ):
         require_image_sizes(recording, layout)
-    require_image_sizes(recording, discover(recording, calibrations={"": _cal("x")}))
+    require_image_sizes(recording, discover(recording, TopicChoice(calibrations={"": _cal("x")})))

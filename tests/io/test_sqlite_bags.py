@@ -20,12 +20,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from mcap.reader import make_reader
 
+from qrgraph.api.records import OutputOptions
 from qrgraph.cli import main
 from qrgraph.errors import RecordingError
 from qrgraph.io.msgdefs import known_types
 from qrgraph.io.recording import Recording, open_recording
 from qrgraph.io.tum import read_tum
-from qrgraph.refine import RefineOptions, refine
+from tests.helpers import refine_into
 
 ROOT = Path(__file__).parents[2]
 ROSBAG2 = ROOT / "tests" / "data" / "rosbag2"
@@ -164,7 +165,7 @@ def test_cdr_test_matches_its_mcap_twin_byte_for_byte() -> None:
     arrays = next(m.message for m in ours.messages(["/array_topic"]))
     assert arrays.bool_values == [True, False, True]
     assert ours.files == (CDR_TEST / "cdr_test_0.db3",)
-    assert ours.warnings == []
+    assert ours.findings == []
     assert not ours.damage.damaged
 
 
@@ -180,7 +181,7 @@ def test_talker_matches_its_mcap_twin() -> None:
     hello = [m.message.data for m in ours.messages(["/topic"])]
     assert hello == [m.message.data for m in twin.messages(["/topic"])]
     assert hello == [f"Hello, world! {i}" for i in range(10)]
-    assert ours.warnings == []
+    assert ours.findings == []
 
 
 def test_a_bare_db3_file_a_folder_without_metadata_and_the_metadata_itself_open(
@@ -204,16 +205,13 @@ def test_an_empty_definition_for_an_unknown_type_makes_its_topic_undecodable(
     db.close()
     recording = open_recording(path)
     assert [m.topic for m in recording.messages()] == []
-    assert recording.warnings == [
-        (
-            f"{path}: 10 messages on '/rosout' are skipped: the file holds no message definition of"
-            " 'rcl_interfaces/msg/Log' and qrgraph knows none"
-        ),
-        (
-            f"{path}: 10 messages on '/topic' are skipped: the file holds no message definition of"
-            " 'std_msgs/msg/String' and qrgraph knows none"
-        ),
+    assert [(f.kind, f.subject, f.data) for f in recording.findings] == [
+        ("undecodable_topic", "/rosout", {"file": str(path), "messages": 10}),
+        ("undecodable_topic", "/topic", {"file": str(path), "messages": 10}),
     ]
+    assert recording.findings[1].message.endswith(
+        "the file holds no message definition of 'std_msgs/msg/String' and qrgraph knows none"
+    )
     with pytest.raises(RecordingError, match=r"cannot decode topic '/topic': the file holds no"):
         list(recording.messages(["/topic"]))
     assert _rows(recording) == _rows(open_recording(TALKER))
@@ -230,7 +228,14 @@ def test_a_message_that_does_not_decode_is_skipped_by_its_id(tmp_path: Path) -> 
     assert len(list(recording.messages(["/topic"]))) == 9
     assert recording.damage.messages_skipped == 1
     assert recording.damage.items[0].message_id == bad
-    assert recording.warnings[0].endswith(f"; skipped (in message id {bad})")
+    (finding,) = recording.findings
+    assert (finding.kind, finding.severity, finding.subject) == (
+        "undecodable_message",
+        "warning",
+        "/topic",
+    )
+    assert finding.data["message_id"] == bad
+    assert finding.data["file"] == str(path)
     with pytest.raises(RecordingError, match=r"cannot decode the std_msgs/msg/String message on"):
         list(open_recording(path, strict=True).messages(["/topic"]))
 
@@ -242,7 +247,7 @@ def test_a_humble_bag_decodes_every_topic_like_the_mcap(humble: Path) -> None:
     ours, mcap = open_recording(humble), open_recording(DEMO)
     assert [p.name for p in ours.files] == ["bag_0.db3", "bag_1.db3"]
     assert ours.topics == mcap.topics
-    assert ours.warnings == []
+    assert ours.findings == []
     assert _rows(ours) == _rows(mcap)
     for topic in mcap.topics:
         assert [(m.log_time_ns, repr(m.message)) for m in ours.messages([topic])] == [
@@ -252,11 +257,12 @@ def test_a_humble_bag_decodes_every_topic_like_the_mcap(humble: Path) -> None:
     assert _rows(ours, **window) == _rows(mcap, **window)
 
 
+@pytest.mark.slow
 def test_refine_on_a_humble_bag_writes_the_mcaps_trajectory(humble: Path, tmp_path: Path) -> None:
     before = _state(humble)
-    options = RefineOptions(write_mcap=False, write_report=False)
-    refine(humble, tmp_path / "db3", options)
-    refine(DEMO, tmp_path / "mcap", options)
+    outputs = OutputOptions(force=True, mcap=False, report=False)
+    refine_into(humble, tmp_path / "db3", outputs=outputs)
+    refine_into(DEMO, tmp_path / "mcap", outputs=outputs)
     ours, theirs = (
         read_tum(tmp_path / "db3" / "trajectory.tum"),
         read_tum(tmp_path / "mcap" / "trajectory.tum"),
@@ -306,7 +312,7 @@ def test_empty_definitions_of_known_types_fall_back_to_qrgraphs(
     db.close()
     recording = open_recording(path)
     assert sum(1 for _ in recording.messages()) == len(demo_rows)
-    assert recording.warnings == []
+    assert recording.findings == []
 
 
 def test_a_foxy_layout_without_schema_table_or_qos_reads(
@@ -321,7 +327,7 @@ def test_a_foxy_layout_without_schema_table_or_qos_reads(
     recording = open_recording(path)
     assert _rows(recording) == demo_rows
     assert sum(1 for _ in recording.messages()) == len(demo_rows)
-    assert recording.warnings == []
+    assert recording.findings == []
 
 
 def test_metadata_that_disagrees_and_file_compression_are_reported(
@@ -332,7 +338,9 @@ def test_metadata_that_disagrees_and_file_compression_are_reported(
     meta = folder / "metadata.yaml"
     total = open_recording(humble).message_count
     meta.write_text(meta.read_text().replace(f"message_count: {total}", "message_count: 7"))
-    assert open_recording(folder).warnings == [f"{meta} says 7 messages; the files hold {total}"]
+    (mismatch,) = open_recording(folder).findings
+    assert (mismatch.kind, mismatch.subject) == ("bag_metadata_mismatch", str(meta))
+    assert mismatch.data == {"stated": 7, "found": total}
     meta.write_text(meta.read_text().replace("compression_mode: ''", "compression_mode: FILE"))
     with pytest.raises(RecordingError, match=r"the bag uses rosbag2 file compression"):
         open_recording(folder)
@@ -372,13 +380,14 @@ def test_a_wal_file_is_not_read_and_is_named_in_a_warning(tmp_path: Path) -> Non
     wal = crashed / "cdr_test_0.db3-wal"
     recording = open_recording(crashed)
     assert _rows(recording) == _rows(open_recording(CDR_TEST))  # the 7 checkpointed messages
-    assert recording.warnings == [
-        (
-            f"{wal} ({wal.stat().st_size} bytes) holds writes not checkpointed into cdr_test_0.db3;"
-            " they are not read (the bag is opened read-only and immutable). To read them, copy"
-            " both files and run `sqlite3 COPY.db3 'PRAGMA wal_checkpoint'` on the copy"
-        )
-    ]
+    (finding,) = recording.findings
+    assert (finding.kind, finding.severity, finding.subject) == (
+        "unread_wal_file",
+        "warning",
+        str(wal),
+    )
+    assert finding.data == {"bytes": wal.stat().st_size}
+    assert "run `sqlite3 COPY.db3 'PRAGMA wal_checkpoint'` on the copy" in finding.message
     assert _state(crashed) == before  # no -shm, no journal, nothing checkpointed
 
 
@@ -455,12 +464,16 @@ def test_overwritten_bytes_skip_the_message_they_hit(
     assert item.message_id is not None
     lost = _file_order(single)[item.message_id - 1]
     assert rows == [row for row in demo_rows if row != lost]
-    assert recording.warnings == [
-        (
-            f"{path}: the data of message id {item.message_id} on {lost[0]!r} cannot be read"
-            " (database disk image is malformed); skipped"
-        )
-    ]
+    (finding,) = recording.findings
+    assert (finding.kind, finding.subject) == ("damaged_record", str(path))
+    assert finding.data == {
+        "damage": "record_skipped",
+        "offset": 0,
+        "bytes_unreadable": 0,
+        "messages_lost": 1,
+        "message_id": item.message_id,
+    }
+    assert f"message id {item.message_id} on {lost[0]!r} cannot be read" in finding.message
     assert len(list(recording.messages())) == len(rows)  # reported once
     assert len(recording.damage.items) == 1
     with pytest.raises(
@@ -499,11 +512,9 @@ def test_a_split_file_that_is_no_bag_is_left_out(tmp_path: Path, humble: Path) -
     recording = open_recording(folder)
     assert _rows(recording) == first
     assert recording.damage.files_unreadable == 1
-    text = (
-        f"{folder / 'bag_1.db3'} is not an SQLite database: it starts with b'not a database a',"
-        " expected b'SQLite format 3\\x00'; the split file was left out"
-    )
-    assert recording.warnings[0] == text
+    left_out = recording.findings[0]  # then the metadata's counts, which included it
+    assert (left_out.kind, left_out.subject) == ("unreadable_split_file", str(folder / "bag_1.db3"))
+    assert left_out.message.startswith(f"{folder / 'bag_1.db3'} is not an SQLite database")
     with pytest.raises(RecordingError, match=r"bag_1\.db3 is not an SQLite database"):
         open_recording(folder / "bag_1.db3")
     other = tmp_path / "other.db3"
@@ -529,15 +540,9 @@ def test_rows_of_an_unknown_topic_or_without_an_integer_time_are_counted(tmp_pat
     recording = open_recording(path)
     assert [t.message_count for t in recording.topics.values()] == [0, 0, 9]
     assert recording.damage.counts()["messages_lost"] == 11
-    assert sorted(recording.warnings) == [
-        (
-            f"{path}: 1 messages on '/topic' have a timestamp that is not an integer; they were"
-            " skipped"
-        ),
-        (
-            f"{path}: 10 messages refer to topic id 9, which is not in its topics table; they were"
-            " skipped"
-        ),
+    assert sorted((f.kind, f.subject, f.data["messages_lost"]) for f in recording.findings) == [
+        ("damaged_record", str(path), 1),  # the row whose timestamp is not an integer
+        ("undefined_channel_messages", str(path), 10),  # the rows of topic id 9
     ]
     texts = [m.message.data for m in recording.messages()]
     assert texts == [f"Hello, world! {i}" for i in range(9)]

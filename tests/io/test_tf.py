@@ -138,9 +138,9 @@ def test_inconsistencies_are_reported() -> None:
         static=[_edge("a", "c", np.eye(4)), _edge("b", "c", np.eye(4)), _edge("x", "y", np.eye(4))],
         dynamic=[_edge("x", "y", np.eye(4), 5), _edge("x", "y", np.eye(4), 5)],
     )
-    assert tree.warnings == [
-        "tf edge 'x' -> 'y' is both static and dynamic; the dynamic samples are used",
-        "tf frame 'c' has two parents, 'a' and 'b'",
+    assert [(f.kind, f.severity, f.subject, f.data) for f in tree.findings] == [
+        ("tf_edge_static_and_dynamic", "warning", "y", {"parent": "x", "child": "y"}),
+        ("tf_frame_two_parents", "warning", "c", {"parents": ["a", "b"]}),
     ]
     assert tree.dynamic["x", "y"].stamps_ns.tolist() == [5]  # the repeated stamp dropped
 

@@ -222,6 +222,7 @@ finite = st.floats(allow_nan=False, allow_infinity=False)
 int64 = st.integers(-(2**63), 2**63 - 1)
 
 
+@pytest.mark.slow
 @FUZZ
 @given(
     st.lists(int64, max_size=20, unique=True).map(sorted),

@@ -1,6 +1,6 @@
 """Every test of the reliability suite proves that its input files are never modified.
 
-The ``tag_session`` fixture writes synthetic sessions (:mod:`qrgraph.graph.synthetic`) as
+The ``tag_session`` fixture writes synthetic sessions (:mod:`tests.synthetic`) as
 recordings of AprilTag detections with odometry, for the end-to-end tests.
 """
 
@@ -22,8 +22,8 @@ if TYPE_CHECKING:
     from collections.abc import Callable, Iterator, Sequence
 
     from qrgraph.graph.observations import Problem
-    from qrgraph.graph.synthetic import SyntheticTruth
     from qrgraph.types import Detection
+    from tests.synthetic import SyntheticTruth
 
 ROOT = Path(__file__).parents[2]
 INPUTS = sorted(

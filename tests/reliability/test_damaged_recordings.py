@@ -1,10 +1,10 @@
 """Damaged recordings made from good ones: cut, flipped and dropped bytes.
 
 Each test damages a copy, opens and reads it, and asserts what was recovered (count, first and
-last message), the warning (file and byte offset) and the damage counters. The expected
-messages come from the undamaged file, read by the ``mcap`` library itself. Every input file
-is hashed before and after (the damaged copies here, the test data in ``conftest.py``), to
-prove that reading never modifies it.
+last message), the warning finding (its kind, file and byte offset) and the damage counters.
+The expected messages come from the undamaged file, read by the ``mcap`` library itself. Every
+input file is hashed before and after (the damaged copies here, the test data in
+``conftest.py``), to prove that reading never modifies it.
 """
 
 from __future__ import annotations
@@ -23,10 +23,11 @@ from hypothesis import strategies as st
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
+from qrgraph.api.refine import refine
 from qrgraph.errors import RecordingError
 from qrgraph.io.recording import Recording, open_recording
 from qrgraph.io.writer import RecordingWriter
-from qrgraph.refine import RefineOptions, refine
+from qrgraph.types import of_kind
 
 ROOT = Path(__file__).parents[2]
 DATA = ROOT / "tests" / "data"
@@ -51,6 +52,12 @@ def _read(path: Path, **options: Any) -> tuple[Recording, list[Row]]:
     assert decoded <= len(rows)
     assert _digest(files) == before
     return recording, rows
+
+
+def _found(recording: Recording) -> list[tuple[str, str, object]]:
+    """``(kind, subject, byte offset)`` of each finding of a recording, all warnings."""
+    assert all(f.severity == "warning" for f in recording.findings)
+    return [(f.kind, f.subject, f.data.get("offset")) for f in recording.findings]
 
 
 def _file_order(path: Path) -> list[Row]:
@@ -134,10 +141,9 @@ def test_truncated_demo_keeps_every_complete_message_before_the_cut(
     first_chunk = _chunk_rows(DEMO)[0]
     if cut_at >= 3_451_064:
         assert len(rows) >= len(first_chunk)  # the whole first chunk is kept
-    assert len(recording.warnings) == 1
-    warning = recording.warnings[0]
-    assert warning.startswith(f"{path}: truncated at byte {cut_at} (no footer): {what}")
-    assert warning.endswith(f"; kept {len(rows)} complete messages")
+    (finding,) = recording.findings
+    assert (finding.kind, finding.subject) == ("truncated_file", str(path))
+    assert what in finding.message
     damage = recording.damage
     assert damage.files_truncated == 1
     assert damage.chunks_skipped == 0
@@ -145,6 +151,11 @@ def test_truncated_demo_keeps_every_complete_message_before_the_cut(
     assert (item.file, item.kind) == (path, "truncated")
     assert damage.bytes_unreadable == cut_at - item.offset
     assert (damage.bytes_unreadable > 0) == (where != "between records")
+    assert finding.data == {
+        "damage": "truncated",
+        "offset": item.offset,
+        "bytes_unreadable": item.bytes_unreadable,
+    }
 
 
 def test_truncated_mid_chunk_recovers_the_readable_part_of_the_chunk(tmp_path: Path) -> None:
@@ -156,7 +167,9 @@ def test_truncated_mid_chunk_recovers_the_readable_part_of_the_chunk(tmp_path: P
     # 150 kB of the second chunk's 301 kB of zstd data give complete messages too.
     from_second = len(rows) - (len(truth) - len(second))
     assert 0 < from_second < len(second)
-    assert f"({from_second} messages read from it)" in recording.warnings[0]
+    (finding,) = recording.findings
+    assert (finding.kind, finding.data["offset"]) == ("truncated_file", 3_451_064)
+    assert f"({from_second} messages read from it)" in finding.message
     assert rows[-1] == truth[len(rows) - 1]
 
 
@@ -186,17 +199,19 @@ def test_wrong_chunk_crc_skips_and_counts_the_chunk(tmp_path: Path) -> None:
     assert damage.bytes_unreadable == bad.chunk_length
     (item,) = damage.items
     assert (item.file, item.offset, item.kind) == (path, bad.chunk_start_offset, "chunk_skipped")
-    (warning,) = recording.warnings
-    assert warning.startswith(
-        f"{path}: cannot read the records at byte {bad.chunk_start_offset}: chunk CRC is 0x"
-    )
-    assert warning.endswith(
-        f"its header says 0x12345678; {bad.chunk_length} bytes skipped (3 messages lost)"
-    )
+    (finding,) = recording.findings
+    assert (finding.kind, finding.subject) == ("damaged_chunk", str(path))
+    assert finding.data == {
+        "damage": "chunk_skipped",
+        "offset": bad.chunk_start_offset,
+        "bytes_unreadable": bad.chunk_length,
+        "messages_lost": 3,
+    }
+    assert "chunk CRC is 0x" in finding.message  # why
     # Reading again neither re-reads nor re-counts the bad chunk.
     assert len(list(recording.raw_messages())) == 27
     assert recording.damage.chunks_skipped == 1
-    assert len(recording.warnings) == 1
+    assert len(recording.findings) == 1
     with pytest.raises(RecordingError, match=r"crc\.mcap: cannot read the records at byte \d+: ch"):
         list(open_recording(path, strict=True).raw_messages())
 
@@ -218,13 +233,12 @@ def test_wrong_chunk_crc_without_a_summary_is_skipped_by_the_scan(tmp_path: Path
     damage = recording.damage
     assert (damage.chunks_skipped, damage.files_truncated) == (1, 1)
     assert damage.bytes_unreadable == bad.chunk_length
-    assert recording.warnings[0] == (
-        f"{path}: corrupt chunk at byte {bad.chunk_start_offset} ({bad.chunk_length} bytes)"
-        f" skipped: chunk CRC is {good_crc:#010x}, its header says 0x00000001"
-    )
-    assert recording.warnings[1] == (
-        f"{path}: truncated at byte {end} (no footer): the file ends after the record before"
-        f" byte {end}; kept 27 complete messages"
+    assert _found(recording) == [
+        ("damaged_chunk", str(path), bad.chunk_start_offset),
+        ("truncated_file", str(path), end),
+    ]
+    assert recording.findings[0].message.endswith(
+        f"chunk CRC is {good_crc:#010x}, its header says 0x00000001"
     )
 
 
@@ -243,9 +257,14 @@ def test_corrupt_compressed_data_in_the_demo_skips_its_second_chunk(tmp_path: Pa
     assert damage.chunks_skipped == 1
     assert damage.messages_lost == len(second_rows)
     assert damage.bytes_unreadable == 301_275
-    (warning,) = recording.warnings
-    assert warning.startswith(f"{path}: cannot read the records at byte 3451064: ")
-    assert warning.endswith(f"; 301275 bytes skipped ({damage.messages_lost} messages lost)")
+    (finding,) = recording.findings
+    assert (finding.kind, finding.subject) == ("damaged_chunk", str(path))
+    assert finding.data == {
+        "damage": "chunk_skipped",
+        "offset": 3_451_064,
+        "bytes_unreadable": 301_275,
+        "messages_lost": damage.messages_lost,
+    }
 
 
 def _rename_compression(data: bytearray, old: bytes, new: bytes, *, first_only: bool) -> None:
@@ -288,11 +307,8 @@ def test_a_damaged_compression_name_after_good_chunks_is_damage(tmp_path: Path) 
     recording, rows = _read(path)
     assert rows == [r for r in truth if r not in _chunk_rows(source)[5]]
     assert recording.damage.chunks_skipped == 1
-    (warning,) = recording.warnings
-    assert warning.startswith(
-        f"{path}: cannot read the records at byte {chunks[5].chunk_start_offset}: chunk"
-        " compression 'zstc' is a damaged name;"
-    )
+    assert _found(recording) == [("damaged_chunk", str(path), chunks[5].chunk_start_offset)]
+    assert "chunk compression 'zstc' is a damaged name" in recording.findings[0].message
 
 
 def test_a_damaged_magic_or_first_compression_name_is_damage_too(tmp_path: Path) -> None:
@@ -310,15 +326,13 @@ def test_a_damaged_magic_or_first_compression_name_is_damage_too(tmp_path: Path)
     damage = recording.damage
     assert (damage.records_skipped, damage.chunks_skipped, damage.messages_skipped) == (1, 1, 29)
     assert damage.messages_lost == 29
-    assert recording.warnings[0] == (
-        f"{path}: its magic is damaged (b'\\x89NCAP0\\r\\n', expected b'\\x89MCAP0\\r\\n');"
-        " read as MCAP"
-    )
-    assert "its summary section at byte" in recording.warnings[1]
-    assert recording.warnings[2] == (
-        f"{path}: corrupt chunk at byte 70 ({first.chunk_length} bytes) skipped: chunk"
-        " compression 'zsxd' is a damaged name"
-    )
+    assert _found(recording)[:3] == [
+        ("damaged_record", str(path), 0),  # the magic
+        ("damaged_summary", str(path), recording.findings[1].data["offset"]),
+        ("damaged_chunk", str(path), 70),
+    ]
+    assert "its magic is damaged" in recording.findings[0].message
+    assert "chunk compression 'zsxd' is a damaged name" in recording.findings[2].message
     assert len(truth) == 30
 
 
@@ -380,11 +394,16 @@ def test_an_undecodable_message_is_skipped_and_counted(tmp_path: Path) -> None:
     assert texts == [f"m{i}" for i in range(10) if i != 3]
     assert recording.damage.messages_skipped == 1
     assert recording.damage.messages_lost == 1
-    (warning,) = recording.warnings
-    assert warning.startswith(
-        f"{path}: cannot decode the std_msgs/msg/String message on '/b' logged at 300 ns:"
-    )
-    assert warning.endswith(f"; skipped (in the records at byte {offsets[0]})")
+    (finding,) = recording.findings
+    assert (finding.kind, finding.subject) == ("undecodable_message", "/b")
+    assert finding.data == {
+        "damage": "message_skipped",
+        "offset": offsets[0],  # the run of loose records it is in
+        "bytes_unreadable": recording.damage.bytes_unreadable,
+        "file": str(path),
+        "messages_lost": 1,
+    }
+    assert "std_msgs/msg/String message on '/b' logged at 300 ns" in finding.message
     with pytest.raises(RecordingError, match=r"message on '/b' logged at 300 ns"):
         list(open_recording(path, strict=True).messages())
 
@@ -401,11 +420,11 @@ def test_many_undecodable_messages_are_counted_but_warned_about_once(tmp_path: P
         f"17 more messages on '/b' cannot be decoded (the first in the records at byte"
         f" {offsets[0]})"
     )
-    assert len(recording.warnings) == 4
-    assert recording.warnings[-1] == (
-        f"{path}: more messages on '/b' cannot be decoded; they are skipped and counted in the"
-        " damage report"
-    )
+    assert [f.kind for f in recording.findings] == [
+        *["undecodable_message"] * 3,
+        "more_undecodable_messages",
+    ]
+    assert recording.findings[-1].subject == "/b"
 
 
 def test_a_message_of_an_undefined_channel_is_skipped_and_counted(tmp_path: Path) -> None:
@@ -418,12 +437,8 @@ def test_a_message_of_an_undefined_channel_is_skipped_and_counted(tmp_path: Path
     assert [r[1] for r in rows] == [100 * i for i in range(10) if i != 4]
     damage = recording.damage
     assert (damage.messages_skipped, damage.messages_lost) == (1, 1)
-    assert recording.warnings == [
-        (
-            f"{path}: 1 messages from byte {offsets[4]} refer to channel 7, which is not"
-            " defined; they were skipped"
-        )
-    ]
+    assert _found(recording) == [("undefined_channel_messages", str(path), offsets[4])]
+    assert recording.findings[0].data["messages_lost"] == 1
 
 
 def test_a_dropped_channel_record_loses_only_its_messages(tmp_path: Path) -> None:
@@ -441,10 +456,8 @@ def test_a_dropped_channel_record_loses_only_its_messages(tmp_path: Path) -> Non
     assert (recording.damage.messages_lost, recording.damage.messages_skipped) == (5, 5)
     assert recording.damage.summaries_unusable == 1  # its offsets no longer fit
     first_b = offsets[1] - (offsets[0] - second_channel)
-    assert recording.warnings[-1] == (
-        f"{path}: 5 messages from byte {first_b} refer to channel 2, which is not defined;"
-        " they were skipped"
-    )
+    assert _found(recording)[-1] == ("undefined_channel_messages", str(path), first_b)
+    assert recording.findings[-1].data["messages_lost"] == 5
 
 
 def test_a_dropped_chunk_is_found_by_the_scan(tmp_path: Path) -> None:
@@ -459,7 +472,7 @@ def test_a_dropped_chunk_is_found_by_the_scan(tmp_path: Path) -> None:
     assert rows == [r for r in truth if r not in _chunk_rows(source)[3]]
     assert recording.damage.summaries_unusable == 1
     assert recording.damage.chunks_skipped == 0  # a chunk removed whole leaves no trace
-    assert "the file was scanned" in recording.warnings[0]
+    assert recording.findings[0].kind == "damaged_summary"
 
 
 def test_a_flipped_summary_byte_is_caught_by_its_crc(tmp_path: Path) -> None:
@@ -473,9 +486,8 @@ def test_a_flipped_summary_byte_is_caught_by_its_crc(tmp_path: Path) -> None:
     damage = recording.damage
     assert damage.summaries_unusable == 1
     assert (damage.messages_lost, damage.bytes_unreadable, damage.chunks_skipped) == (0, 0, 0)
-    (warning,) = recording.warnings
-    assert warning.startswith(f"{path}: its summary section at byte {summary_start} has CRC 0x")
-    assert warning.endswith("; the file was scanned")
+    assert _found(recording) == [("damaged_summary", str(path), summary_start)]
+    assert recording.findings[0].message.endswith("; the file was scanned")
 
 
 def test_a_damaged_chunk_length_loses_the_framing_of_what_follows(tmp_path: Path) -> None:
@@ -493,10 +505,8 @@ def test_a_damaged_chunk_length_loses_the_framing_of_what_follows(tmp_path: Path
     damage = recording.damage
     assert damage.records_skipped == 1
     assert damage.bytes_unreadable == len(data) - bad.chunk_start_offset
-    assert recording.warnings[-1].startswith(
-        f"{path}: the record at byte {bad.chunk_start_offset} (opcode 0x06) claims"
-        f" {1 << 40} bytes, past the end of the file at byte {len(data)}"
-    )
+    assert _found(recording)[-1] == ("framing_lost", str(path), bad.chunk_start_offset)
+    assert recording.findings[-1].data["bytes_unreadable"] == len(data) - bad.chunk_start_offset
 
 
 # --------------------------------------------------------------------------- rosbag2 folders
@@ -528,15 +538,13 @@ def test_a_missing_split_file_is_left_out_and_named(tmp_path: Path) -> None:
     ]
     assert recording.damage.files_missing == 1
     assert recording.damage.items[0].file == folder / "wbag_2.mcap"
-    assert recording.warnings[0] == (
-        f"{folder / 'metadata.yaml'} lists 'wbag_2.mcap', which is not in {folder}; reading the"
-        " other 4 files (files present: ['metadata.yaml', 'wbag_0.mcap', 'wbag_1.mcap',"
-        " 'wbag_3.mcap', 'wbag_4.mcap'])"
+    missing, total = recording.findings[:2]
+    assert (missing.kind, missing.subject) == ("missing_split_file", str(folder / "wbag_2.mcap"))
+    assert missing.message.startswith(  # names the metadata, the file and the folder
+        f"{folder / 'metadata.yaml'} lists 'wbag_2.mcap', which is not in {folder}"
     )
-    assert (
-        recording.warnings[1]
-        == f"{folder / 'metadata.yaml'} says 6074 messages; the files hold 4834"
-    )
+    assert (total.kind, total.subject) == ("bag_metadata_mismatch", str(folder / "metadata.yaml"))
+    assert total.data == {"stated": 6074, "found": 4834}
 
 
 def test_damaged_split_files_lose_only_their_damage(tmp_path: Path) -> None:
@@ -561,20 +569,13 @@ def test_damaged_split_files_lose_only_their_damage(tmp_path: Path) -> None:
         "chunks_skipped": 1,
         "messages_lost": 1108,
     }
-    assert recording.warnings[0] == (
-        f"{folder / 'wbag_1.mcap'} is not an MCAP file: it starts with b'not an m', expected"
-        " b'\\x89MCAP0\\r\\n'; the split file was left out"
-    )
-    assert any(
-        w.startswith(
-            f"{cut}: truncated at byte 5000 (no footer): the chunk at byte 45 is incomplete (0"
-            " messages read from it)"
-        )
-        for w in recording.warnings
-    )
-    assert any(
-        w.startswith(f"{flipped}: cannot read the records at byte 45:") for w in recording.warnings
-    )
+    found = _found(recording)
+    assert found[0] == ("unreadable_split_file", str(folder / "wbag_1.mcap"), 0)
+    assert recording.findings[0].message.startswith(f"{folder / 'wbag_1.mcap'} is not an MCAP file")
+    assert ("truncated_file", str(cut), 45) in found
+    assert ("damaged_chunk", str(flipped), 45) in found
+    (truncated,) = of_kind(recording.findings, "truncated_file")
+    assert truncated.data["bytes_unreadable"] == 5000 - 45
 
 
 def test_a_bag_with_every_file_gone_is_an_error(tmp_path: Path) -> None:
@@ -600,6 +601,7 @@ def _fuzz_source(tmp_path_factory: pytest.TempPathFactory) -> tuple[bytes, list[
     return _FUZZ_SOURCE["tiny"]
 
 
+@pytest.mark.slow
 @settings(max_examples=300, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(
     flips=st.lists(st.tuples(st.floats(0, 1), st.integers(1, 255)), min_size=1, max_size=3),
@@ -625,9 +627,10 @@ def test_flipped_bytes_lose_nothing_silently(
     assert [r[1] for r in rows] == sorted(r[1] for r in rows)
     if remaining:  # what is lost is reported
         assert recording.damage.damaged
-        assert recording.warnings
+        assert recording.findings
 
 
+@pytest.mark.slow
 def test_refine_reports_the_frames_it_cannot_read(tmp_path: Path, rewrite_recording: Any) -> None:
     # before 2026-12-20 (second session) refine skipped and counted them in summary.json's
     # "detection", but said nothing
@@ -641,8 +644,9 @@ def test_refine_reports_the_frames_it_cannot_read(tmp_path: Path, rewrite_record
 
     damaged = tmp_path / "damaged.mcap"
     rewrite_recording(DEMO, damaged, every_tenth_cut)
-    options = RefineOptions(write_mcap=False, write_report=False)
-    result = refine(damaged, tmp_path / "out", options)
-    (warning,) = [w for w in result.summary["warnings"] if "skipped, unreadable" in w]
-    assert warning.startswith("9 camera frames skipped, unreadable (")
-    assert result.summary["detection"]["frames"] == 81
+    result = refine(damaged)
+    (warning,) = of_kind(result.findings, "frames_unreadable")
+    assert warning.severity == "warning"
+    assert warning.message.startswith("9 camera frames skipped, unreadable (")
+    assert result.summary.detection is not None
+    assert result.summary.detection["frames"] == 81

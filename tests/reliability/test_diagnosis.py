@@ -20,12 +20,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pytest
 
+from qrgraph.api.refine import refine
 from qrgraph.errors import GraphError
-from qrgraph.graph.synthetic import synthetic_session
 from qrgraph.io.writer import RecordingWriter, header_msg
-from qrgraph.refine import RefineOptions, refine
 from qrgraph.sim.truth import load_truth
 from qrgraph.types import CameraCalibration
+from tests.synthetic import synthetic_session
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -60,7 +60,8 @@ def _refuses(result: subprocess.CompletedProcess[str], pattern: str, out: Path) 
     return lines[0]
 
 
-def test_a_disconnected_session_names_the_floating_group_and_what_links_it(
+@pytest.mark.slow
+def test_a_group_nothing_anchors_is_left_out_named_and_the_rest_solved(
     tmp_path: Path, tag_session: Callable[..., tuple[Path, Path]]
 ) -> None:
     problem, truth = synthetic_session(60, seed=1, odometry=False)
@@ -71,15 +72,20 @@ def test_a_disconnected_session_names_the_floating_group_and_what_links_it(
     ]
     recording, map_path = tag_session(tmp_path, problem, truth, [*problem.detections, *far])
     out = tmp_path / "out"
-    line = _refuses(
-        qrgraph("refine", recording, "--out", out, "--map", map_path),
-        r"the session is disconnected: 2 groups of frames and landmarks share no detection or"
-        r" odometry; a group of \d+ frames \(first stamp \d+\) and landmarks \['1\d\d'",
-        out,
-    )
-    assert "Add odometry across the gap, a detection linking it to the rest, or a map entry" in line
+    result = qrgraph("refine", recording, "--out", out, "--map", map_path)
+    assert result.returncode == 0, result.stderr
+    assert "no landmark of known position anchors them" in result.stdout
+    summary = json.loads((out / "summary.json").read_text())
+    (group,) = summary["unanchored_groups"]
+    assert group["frames"] == len({d.stamp_ns for d in far})
+    assert group["detections"] == len(far)
+    assert sorted(group["landmarks"]) == sorted({d.landmark_id for d in far})
+    assert summary["counts"]["landmarks"] == problem.n_landmarks
+    (found,) = [f for f in summary["findings"] if f["kind"] == "unanchored_groups"]
+    assert (found["severity"], found["data"]["groups"]) == ("warning", 1)
 
 
+@pytest.mark.slow
 def test_unobservable_scale_asks_for_a_size_odometry_or_two_positions(
     tmp_path: Path, tag_session: Callable[..., tuple[Path, Path]]
 ) -> None:
@@ -94,6 +100,7 @@ def test_unobservable_scale_asks_for_a_size_odometry_or_two_positions(
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["no detections", "no calibration"])
 def test_a_session_with_nothing_to_solve_is_one_line(
     case: str, tmp_path: Path, tag_session: Callable[..., tuple[Path, Path]]
@@ -114,6 +121,7 @@ def test_a_session_with_nothing_to_solve_is_one_line(
 IMAGE_TYPE = "sensor_msgs/msg/CompressedImage"
 
 
+@pytest.mark.slow
 def test_a_session_whose_every_frame_is_skipped_says_why(tmp_path: Path) -> None:
     K = np.array([[400.0, 0.0, 319.5], [0.0, 400.0, 239.5], [0.0, 0.0, 1.0]])
     cal = CameraCalibration(
@@ -138,6 +146,7 @@ def test_a_session_whose_every_frame_is_skipped_says_why(tmp_path: Path) -> None
     )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("unit", "scale"), [("mm", 1000.0), ("ft", 1 / 0.3048)])
 def test_a_map_in_other_units_is_refused_not_solved_into_nonsense(
     unit: str, scale: float, tmp_path: Path, tag_session: Callable[..., tuple[Path, Path]]
@@ -163,7 +172,7 @@ def test_a_map_in_other_units_is_refused_not_solved_into_nonsense(
     assert qrgraph("refine", recording, "--out", out, "--map", map_path).returncode == 0
 
 
-def test_two_labels_printed_with_one_id_are_named_in_the_error(tmp_path: Path) -> None:
+def test_two_labels_printed_with_one_id_are_named_in_the_error() -> None:
     # The demo with label '5' reprinted as '1' (5 m away on another wall): before 2026-12-20
     # (second session) the run ended in the misfit error alone
     demo = ROOT / "recordings" / "demo"
@@ -171,11 +180,6 @@ def test_two_labels_printed_with_one_id_are_named_in_the_error(tmp_path: Path) -
     one = next(d.payload for d in dets if d.landmark_id == "1")
     twice = [replace(d, landmark_id="1", payload=one) if d.landmark_id == "5" else d for d in dets]
     with pytest.raises(GraphError, match=r"does not fit the measurements: ") as err:
-        refine(
-            demo / "session.mcap",
-            tmp_path / "out",
-            RefineOptions(write_mcap=False),
-            detection_source=lambda _rec, _layout: twice,
-        )
+        refine(demo / "session.mcap", detections=lambda _rec, _layout: twice)
     said = str(err.value)
     assert re.search(r"landmark '1' is seen in two places 5\.\d m apart by the odometry", said)

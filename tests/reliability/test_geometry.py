@@ -1,6 +1,6 @@
 """Geometry: degenerate views never reach the graph, and planar flips never reach the solution.
 
-Sessions are synthetic (:mod:`qrgraph.graph.synthetic`: exact projections of known poses
+Sessions are synthetic (:mod:`tests.synthetic`: exact projections of known poses
 with pixel noise), written as recordings of AprilTag detections with odometry and refined
 end to end, so that every detection goes through the same gate as the detector's.
 """
@@ -16,7 +16,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pytest
 
-from qrgraph.detection.detector import CUT_BY_BORDER, QUAD_REASONS, TOO_OBLIQUE, TOO_SMALL
+from qrgraph.api.refine import refine
+from qrgraph.detection.frame import CUT_BY_BORDER, QUAD_REASONS, TOO_OBLIQUE, TOO_SMALL
 from qrgraph.geometry import (
     invert_T,
     landmark_corners,
@@ -30,15 +31,15 @@ from qrgraph.geometry import (
 from qrgraph.graph.camera import normalized_points
 from qrgraph.graph.init import ippe_hypotheses
 from qrgraph.graph.observations import CameraModel, LandmarkPrior, make_problem
-from qrgraph.graph.synthetic import (
+from qrgraph.io.tum import read_tum
+from qrgraph.types import Detection, Trajectory, of_kind
+from tests.helpers import refine_into
+from tests.synthetic import (
     START_NS,
     SyntheticTruth,
     synthetic_calibration,
     synthetic_session,
 )
-from qrgraph.io.tum import read_tum
-from qrgraph.refine import RefineOptions, refine
-from qrgraph.types import Detection, Trajectory
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -83,6 +84,7 @@ def _position_error_m(out: Path, truth: F64) -> F64:
     return np.linalg.norm(estimate.positions_xyz - truth[:, :3, 3], axis=1)
 
 
+@pytest.mark.slow
 def test_degenerate_views_are_rejected_before_the_graph_and_counted(
     tmp_path: Path, tag_session: Callable[..., tuple[Path, Path]]
 ) -> None:
@@ -124,7 +126,7 @@ def test_degenerate_views_are_rejected_before_the_graph_and_counted(
     assert min(expected.values()) >= 5, expected
     recording, map_path = tag_session(tmp_path, problem, truth, [*problem.detections, *extra])
     out = tmp_path / "out"
-    refine(recording, out, RefineOptions(map_path=map_path))
+    refine_into(recording, out, map=map_path)
 
     summary = json.loads((out / "summary.json").read_text())
     assert summary["rejected_views"]["counts"] == expected
@@ -237,6 +239,7 @@ def flip_statistics(problem: Problem, truth: SyntheticTruth) -> tuple[float, flo
     return wrong / len(problem.detections), float(np.median(flip_deg)), float(np.median(flip_m))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sigma_px", [0.5, 1.0, 2.0])
 def test_planar_flips_of_a_far_head_on_code_do_not_reach_the_solution(
     sigma_px: float, tmp_path: Path, tag_session: Callable[..., tuple[Path, Path]]
@@ -246,7 +249,7 @@ def test_planar_flips_of_a_far_head_on_code_do_not_reach_the_solution(
     assert flipped > 0.2, f"the session must provoke flips; first hypothesis wrong {flipped:.0%}"
     recording, map_path = tag_session(tmp_path, problem, truth, detections)
     out = tmp_path / "out"
-    refine(recording, out, RefineOptions(map_path=map_path))
+    refine_into(recording, out, map=map_path)
     estimate = read_tum(out / "trajectory.tum")
     assert len(estimate) == len(truth.T_map_base)
     angles = [
@@ -262,26 +265,27 @@ def test_planar_flips_of_a_far_head_on_code_do_not_reach_the_solution(
     steps = np.abs(np.diff(angles))
     assert float(np.max(steps)) < 0.2
     # and the run says that every frame rests on flip-prone views only (120 of 120)
-    (weak,) = (
-        w
-        for w in json.loads((out / "summary.json").read_text())["warnings"]
-        if "two planar-pose solutions (IPPE)" in w
-    )
-    assert int(weak.split()[0]) == len(truth.T_map_base)
+    summary = json.loads((out / "summary.json").read_text())
+    (weak,) = (f for f in summary["findings"] if f["kind"] == "frames_seen_ambiguously")
+    assert weak["severity"] == "info"
+    assert weak["data"]["frames"] == len(truth.T_map_base)
+    assert "two planar-pose solutions (IPPE)" in weak["message"]
     # and that the trajectory is held weakly: 0.19-0.22 m (1 sigma, given the map) at every
     # noise level; the frames are up to 0.04, 0.09 and 0.85 m off (the ambiguity is not linear)
-    summary = json.loads((out / "summary.json").read_text())
-    (held,) = (w for w in summary["warnings"] if "the trajectory is held weakly" in w)
+    (held,) = (f for f in summary["findings"] if f["kind"] == "trajectory_held_weakly")
+    assert held["severity"] == "warning"
     sigma_m = max(summary["frame_sigmas"]["position_m"])
-    assert f"{sigma_m:.3f} m" in held
+    assert held["data"]["position_sigma_m"] == pytest.approx(sigma_m)
+    assert f"{sigma_m:.3f} m" in held["message"]
     assert sigma_m > 0.1
 
 
+@pytest.mark.slow
 def test_image_detection_counts_reach_summary_json_and_resume_from_the_cache(
     tmp_path: Path,
 ) -> None:
     demo = Path(__file__).parents[2] / "recordings" / "demo" / "session.mcap"
-    refine(demo, tmp_path)
+    refine_into(demo, tmp_path)
     summary = json.loads((tmp_path / "summary.json").read_text())
     detection = summary["detection"]
     assert detection["frames"] == 90
@@ -291,9 +295,9 @@ def test_image_detection_counts_reach_summary_json_and_resume_from_the_cache(
     assert summary["rejected_views"] == {"counts": {}, "examples": []}
     # the codes hold every sampled frame within a centimetre, given the map: no warning
     assert max(summary["frame_sigmas"]["position_m"]) < 0.015
-    assert not [w for w in summary["warnings"] if "held weakly" in w]
+    assert not [f for f in summary["findings"] if f["kind"] == "trajectory_held_weakly"]
     assert len(list((tmp_path / ".qrgraph-cache").glob("*.report.json"))) == 1
-    refine(demo, tmp_path, RefineOptions(force=True))  # a second run reads the cache
+    refine_into(demo, tmp_path)  # a second run reads the cache
     again = json.loads((tmp_path / "summary.json").read_text())
     assert again["detection"]["cached"] is True
     assert again["counts"] == summary["counts"]
@@ -314,12 +318,13 @@ def test_a_camera_mount_that_tf_moves_is_warned_about(
         return make_T(rot_z(pan), np.zeros(3)) @ T_base_cam
 
     recording, map_path = tag_session(tmp_path, problem, truth, problem.detections, mount=mount)
-    result = refine(recording, tmp_path / "out", RefineOptions(map_path=map_path))
-    warned = [w for w in result.summary["warnings"] if "its mount (tf 'base_link' ->" in w]
+    result = refine(recording, map=map_path)
+    warned = of_kind(result.findings, "moving_camera_mount")
     if turn_deg == 0.0:
         assert warned == []
         return
     (warning,) = warned
-    assert "moves by up to" in warning
-    assert "3.00 deg" in warning
-    assert "pan-tilt head, is not modelled" in warning
+    assert (warning.severity, warning.subject) == ("warning", "cam0")
+    assert warning.data["turned_deg"] == pytest.approx(3.0, abs=0.005)
+    assert "its mount (tf 'base_link' ->" in warning.message
+    assert "3.00 deg" in warning.message

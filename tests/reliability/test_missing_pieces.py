@@ -18,6 +18,7 @@ from qrgraph.errors import RecordingError
 from qrgraph.io.recording import Recording, open_recording
 from qrgraph.io.ros import COMPRESSED_IMAGE, IMAGE, decode_image
 from qrgraph.io.session import (
+    TopicChoice,
     discover,
     require_calibrations,
     require_camera_frames,
@@ -117,7 +118,7 @@ def test_no_camera_info_and_no_camera_info_file_names_the_camera(tmp_path: Path)
         r" CAMERA=FILE when there are several cameras\)$",
     ):
         require_calibrations(discover(recording))
-    require_calibrations(discover(recording, calibrations={"cam0": _cal()}))
+    require_calibrations(discover(recording, TopicChoice(calibrations={"cam0": _cal()})))
 
 
 def test_an_uncalibrated_camera_info_is_named_before_any_detection(
@@ -191,8 +192,9 @@ def test_a_camera_frame_not_linked_to_the_base_is_refused(tmp_path: Path) -> Non
         match=r"^camera 'cam0' is in frame 'cam0', which tf does not link to 'base_link';",
     ):
         require_camera_frames(discover(recording, tf=tf), tf)
+    footprint = discover(recording, TopicChoice(base_frame="base_footprint"), tf=tf)
     with pytest.raises(RecordingError, match=r"but tf has no base frame 'base_footprint'"):
-        require_camera_frames(discover(recording, tf=tf, base_frame="base_footprint"), tf)
+        require_camera_frames(footprint, tf)
 
 
 # --------------------------------------------------------------------------- images

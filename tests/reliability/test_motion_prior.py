@@ -1,6 +1,6 @@
 """Odometry that starts late and ends early: the frames outside it and ``--motion-prior``.
 
-The session is the synthetic ring (:mod:`qrgraph.graph.synthetic`, 10 Hz, 0.5 m/s on a 1 m
+The session is the synthetic ring (:mod:`tests.synthetic`, 10 Hz, 0.5 m/s on a 1 m
 circle with a heading wobble) recorded as AprilTag detections, with odometry only over its
 middle and no code in view over its first and last 0.8 s, run through the command line.
 """
@@ -14,14 +14,14 @@ import numpy as np
 import pytest
 
 from qrgraph.cli import main
-from qrgraph.graph.synthetic import synthetic_session
 from qrgraph.io.tum import read_tum
+from tests.synthetic import synthetic_session
 
 if TYPE_CHECKING:
     from collections.abc import Callable
     from pathlib import Path
 
-    from qrgraph.graph.synthetic import SyntheticTruth
+    from tests.synthetic import SyntheticTruth
 
 FRAMES, BLANK, ODOM_FROM, ODOM_TO = 120, 8, 20, 99
 
@@ -46,6 +46,13 @@ def _refine(recording: Path, map_path: Path, out: Path, *extra: str) -> dict[str
     return summary
 
 
+def _finding(summary: dict[str, object], kind: str) -> dict[str, object]:
+    """The one finding of ``kind`` in ``summary.json``."""
+    (found,) = (f for f in summary["findings"] if f["kind"] == kind)  # type: ignore[attr-defined, index]
+    return found  # type: ignore[no-any-return]
+
+
+@pytest.mark.slow
 def test_frames_outside_the_odometry_are_placed_by_the_motion_prior_and_counted(
     tmp_path: Path,
     tag_session: Callable[..., tuple[Path, Path]],
@@ -57,11 +64,9 @@ def test_frames_outside_the_odometry_are_placed_by_the_motion_prior_and_counted(
 
     off = _refine(recording, map_path, tmp_path / "off", "--motion-prior", "off")
     assert off["counts"] == {**off["counts"], "frames": FRAMES - blank, "motion_prior_edges": 0}  # type: ignore[dict-item]
-    unposed = (
-        f"{blank} camera frames have no detection and no odometry around them: nothing"
-        " constrains them, so they get no pose"
-    )
-    assert unposed in off["warnings"]  # type: ignore[operator]
+    unposed = _finding(off, "frames_without_pose")
+    assert (unposed["severity"], unposed["data"]) == ("warning", {"frames": blank})
+    assert f"warning: {unposed['message']}" in capsys.readouterr().out
     assert len(read_tum(tmp_path / "off" / "trajectory.tum")) == FRAMES - blank
     capsys.readouterr()
 
@@ -71,16 +76,14 @@ def test_frames_outside_the_odometry_are_placed_by_the_motion_prior_and_counted(
     assert counts["frames_by_motion_prior"] == blank  # type: ignore[index]
     # every pair outside the odometry, and the odometry's first and last step
     assert counts["motion_prior_edges"] == outside + 2  # type: ignore[index]
-    placed = (
-        f"{blank} camera frames have no detection and no odometry around them: the motion prior"
-        " places them, at constant velocity from their neighbours"
-    )
-    assert placed in on["warnings"]  # type: ignore[operator]
-    assert (
-        f"{outside} of {FRAMES} frames lie outside the odometry's time span; the motion prior"
-        " ties them to their neighbours"
-    ) in on["warnings"]  # type: ignore[operator]
-    assert f"warning: {placed}" in capsys.readouterr().out
+    placed = _finding(on, "frames_placed_by_motion_prior")
+    assert (placed["severity"], placed["data"]) == ("info", {"frames": blank})
+    tied = _finding(on, "frames_outside_odometry")
+    assert (tied["severity"], tied["data"]) == ("warning", {"frames": outside})
+    assert "the motion prior ties them to their neighbours" in tied["message"]  # type: ignore[operator]
+    printed = capsys.readouterr().out
+    assert f"warning: {tied['message']}" in printed
+    assert placed["message"] not in printed  # information: shown with --verbose only
     estimate = read_tum(tmp_path / "on" / "trajectory.tum")
     np.testing.assert_array_equal(estimate.stamps_ns, stamps)
     errors = np.linalg.norm(estimate.positions_xyz - truth.T_map_base[:, :3, 3], axis=1)

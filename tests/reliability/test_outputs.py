@@ -19,13 +19,13 @@ from typing import TYPE_CHECKING
 
 import pytest
 
+from qrgraph.api.detect import detect_outputs
+from qrgraph.api.outputs import REFINE_OUTPUTS
 from qrgraph.cli import EXIT_INTERRUPTED, main
-from qrgraph.detection.detector import detect_outputs
 from qrgraph.detection.records import read_detection_rows
-from qrgraph.graph.synthetic import synthetic_session
 from qrgraph.io.recording import open_recording
 from qrgraph.io.tum import read_tum
-from qrgraph.refine import OUTPUTS
+from tests.synthetic import synthetic_session
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -57,7 +57,7 @@ def finish(proc: subprocess.Popen[str]) -> tuple[int, str, str]:
 
 def assert_complete(out_dir: Path) -> list[str]:
     """Every refine output under its final name reads back whole; the names found."""
-    found = [name for name in OUTPUTS if (out_dir / name).exists()]
+    found = [name for name in REFINE_OUTPUTS if (out_dir / name).exists()]
     if "trajectory.tum" in found:
         assert len(read_tum(out_dir / "trajectory.tum")) > 0
     for name in ("landmarks.json", "summary.json"):
@@ -70,7 +70,7 @@ def assert_complete(out_dir: Path) -> list[str]:
 
 
 def _digests(out_dir: Path) -> dict[str, str]:
-    return {n: hashlib.sha256((out_dir / n).read_bytes()).hexdigest() for n in OUTPUTS}
+    return {n: hashlib.sha256((out_dir / n).read_bytes()).hexdigest() for n in REFINE_OUTPUTS}
 
 
 @pytest.fixture
@@ -98,7 +98,7 @@ def _interrupt_mid_solve(tmp_path: Path, long_session: list[str], mid_solve_s: f
         code, stdout, stderr = finish(proc)
         if code in {0, -signal.SIGINT}:
             written = assert_complete(fresh) if fresh.exists() else []
-            assert written in ([], list(OUTPUTS))
+            assert written in ([], list(REFINE_OUTPUTS))
             assert code == -signal.SIGINT or written
             delay_s = max(delay_s / 2, 1.0) if written else delay_s * 2
             continue
@@ -115,6 +115,7 @@ def _interrupt_mid_solve(tmp_path: Path, long_session: list[str], mid_solve_s: f
         pytest.fail("every run finished before its SIGINT")
 
 
+@pytest.mark.slow
 def test_refine_interrupted_mid_solve_or_killed_leaves_no_half_written_file(
     tmp_path: Path, long_session: list[str]
 ) -> None:
@@ -123,7 +124,7 @@ def test_refine_interrupted_mid_solve_or_killed_leaves_no_half_written_file(
     code, _, _ = finish(start("refine", *long_session, "--out", first))
     wall_s = time.perf_counter() - started
     assert code == 0
-    assert assert_complete(first) == list(OUTPUTS)
+    assert assert_complete(first) == list(REFINE_OUTPUTS)
     timings = json.loads((first / "summary.json").read_text())["timings_s"]
     # early in the solve, counted back from the end of a whole run (writing is short); the
     # machine's load moves it, so the checks below hold wherever the signal lands
@@ -133,9 +134,10 @@ def test_refine_interrupted_mid_solve_or_killed_leaves_no_half_written_file(
 
     _interrupt_mid_solve(tmp_path, long_session, mid_solve_s)
 
-    # a crash (SIGKILL) of a --force re-run mid-solve: the previous outputs are untouched,
-    # or (had it reached the writing) replaced by complete new ones. A re-run that finished
-    # before the kill (warm caches make it faster than the first) is tried again earlier.
+    # a crash (SIGKILL) of a --force re-run mid-solve: whatever has its final name is whole,
+    # and a summary.json (written last, removed first) means a complete set: the previous
+    # outputs untouched, or all replaced. A re-run that finished before the kill (warm caches
+    # make it faster than the first) is tried again earlier.
     for attempt in range(4):
         before = _digests(first)
         proc = start("refine", *long_session, "--out", first, "--force")
@@ -147,11 +149,16 @@ def test_refine_interrupted_mid_solve_or_killed_leaves_no_half_written_file(
         pytest.fail("every --force re-run finished before its SIGKILL")
     proc.kill()
     finish(proc)
-    assert assert_complete(first) == list(OUTPUTS)
-    replaced = {n for n, digest in _digests(first).items() if digest != before[n]}
-    assert replaced <= {"trajectory.tum", "landmarks.json", "summary.json"}
+    found = assert_complete(first)
+    if "summary.json" in found:
+        assert found == list(REFINE_OUTPUTS)
+    else:  # the kill reached the writing: rerun to have a complete set again
+        assert finish(start("refine", *long_session, "--out", first, "--force"))[0] == 0
+        assert assert_complete(first) == list(REFINE_OUTPUTS)
+    before = _digests(first)
 
-    # a crash while refined.mcap is being written: whatever has its final name is whole
+    # a crash while refined.mcap is being written: whatever has its final name is whole, the
+    # earlier refined.mcap is untouched, and the folder has no summary.json: it is not a set
     proc = start("refine", *long_session, "--out", first, "--force")
     deadline = time.monotonic() + 60
     while not any(p.name.startswith(".refined.") for p in first.iterdir()):
@@ -159,10 +166,12 @@ def test_refine_interrupted_mid_solve_or_killed_leaves_no_half_written_file(
         time.sleep(0.002)
     proc.kill()
     finish(proc)
-    assert assert_complete(first) == list(OUTPUTS)
-    assert _digests(first)["refined.mcap"] == before["refined.mcap"]
+    assert assert_complete(first) == [n for n in REFINE_OUTPUTS if n != "summary.json"]
+    mcap = hashlib.sha256((first / "refined.mcap").read_bytes()).hexdigest()
+    assert mcap == before["refined.mcap"]
 
 
+@pytest.mark.slow
 def test_detect_interrupted_exits_130_and_the_rerun_resumes(tmp_path: Path) -> None:
     # Interrupt once some frames are checkpointed (at most every 0.5 s). The demo's 90 frames
     # take about that long with the default decoder, so every run here adds ZBar ('all',
@@ -195,7 +204,7 @@ def test_detect_interrupted_exits_130_and_the_rerun_resumes(tmp_path: Path) -> N
 
     code, stdout, _ = finish(start("detect", DEMO, "--out", out, *settings))
     assert code == 0
-    assert "resumed an interrupted run after" in stdout
+    assert "wrote" in stdout
     reference = tmp_path / "reference"
     assert finish(start("detect", DEMO, "--out", reference, "--no-cache", *settings))[0] == 0
     resumed_rows = read_detection_rows(jsonl)
@@ -205,6 +214,9 @@ def test_detect_interrupted_exits_130_and_the_rerun_resumes(tmp_path: Path) -> N
     ]
     resumed_report = json.loads(summary.read_text())
     reference_report = json.loads(detect_outputs(reference)[1].read_text())
+    (resumed,) = (f for f in resumed_report["findings"] if f["kind"] == "detection_resumed")
+    assert resumed["message"].startswith("resumed an interrupted run after")
+    assert not [f for f in reference_report["findings"] if f["kind"] == "detection_resumed"]
     for key in ("frames", "detections", "codes_found", "quad_rejections", "landmark_ids"):
         assert resumed_report[key] == reference_report[key]
 
@@ -229,7 +241,7 @@ def _commands(tmp_path: Path) -> dict[str, tuple[list[str], list[Path]]]:
             ["calibrate", str(CHESSBOARD), "--board", "chessboard:9x6:0.025", "--out", str(yaml)],
             [yaml, yaml.with_suffix(".report.json"), yaml.with_suffix(".coverage.png")],
         ),
-        "refine": (["refine", *session], [out / name for name in OUTPUTS]),
+        "refine": (["refine", *session], [out / name for name in REFINE_OUTPUTS]),
         "audit": (["audit", *session], [out / "audit.json", out / "report.html"]),
         "baseline": (["baseline", str(DEMO), *run], [out / "trajectory.tum"]),
         "inspect": (
@@ -275,6 +287,7 @@ def test_force_overwrites_and_evaluate_writes_nothing(
     assert sorted(p.name for p in folder.iterdir()) == ["truth.tum"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("when", ["workers starting", "workers busy"])
 def test_ctrl_c_to_the_process_group_with_workers_is_one_line(when: str, tmp_path: Path) -> None:
     out = tmp_path / "out"

@@ -14,14 +14,17 @@ from typing import TYPE_CHECKING
 
 import pytest
 
-from qrgraph.detection.cache import journal_path
-from qrgraph.detection.detector import DetectRun, DetectSettings, detect_cached
+from qrgraph.detection.cache import DetectRun, detect_cached, journal_path
+from qrgraph.detection.stream import DetectSettings
 from qrgraph.io.recording import open_recording
 from qrgraph.io.session import discover
+from qrgraph.types import of_kind
 
 if TYPE_CHECKING:
     from qrgraph.io.recording import Recording
     from qrgraph.io.session import SessionLayout
+
+pytestmark = pytest.mark.slow  # each test detects the demo recording once or twice
 
 DEMO = Path(__file__).parents[2] / "recordings" / "demo" / "session.mcap"
 FRAMES = 90
@@ -92,7 +95,8 @@ def test_an_interrupted_run_resumes_after_its_last_checkpoint(
     run, frames = _resume(recording, layout, tmp_path)
     assert frames == FRAMES - done  # the checkpointed frames are not detected again
     _same_as(run, reference)
-    assert any(f"resumed an interrupted run after {done} frames" in w for w in run.report.warnings)
+    (resumed,) = of_kind(run.report.findings, "detection_resumed")
+    assert resumed.data["frames"] == done
     assert not list(tmp_path.glob("*.journal.jsonl"))  # the entry is complete: journal gone
     cached, frames = _resume(recording, layout, tmp_path)
     assert cached.report.cached
@@ -117,7 +121,7 @@ def test_a_cut_off_tail_is_dropped_counted_and_detected_again(
     done = int(marks[-2]["done"])  # type: ignore[call-overload]
     assert frames == FRAMES - done
     _same_as(run, reference)
-    note = next(w for w in run.report.warnings if w.startswith("resumed"))
+    note = of_kind(run.report.findings, "detection_resumed")[0].message
     assert f"after {done} frames" in note
     assert f"dropped {cut - kept_end} bytes written after its last checkpoint" in note
 
@@ -145,4 +149,4 @@ def test_a_journal_that_does_not_validate_is_started_afresh(
     run, frames = _resume(recording, layout, tmp_path)
     assert frames == FRAMES
     _same_as(run, reference)
-    assert not any(w.startswith("resumed") for w in run.report.warnings)
+    assert not of_kind(run.report.findings, "detection_resumed")

@@ -16,9 +16,12 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 
 from qrgraph.io.writer import RecordingWriter
 from qrgraph.sim.scene import make_calibration
+
+pytestmark = pytest.mark.slow  # two detection runs in subprocesses, 8 s
 
 ROOT = Path(__file__).parents[2]
 CLI = "import sys; from qrgraph.cli import main; sys.exit(main())"

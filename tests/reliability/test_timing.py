@@ -16,11 +16,12 @@ from hypothesis import strategies as st
 from mcap.reader import make_reader
 from mcap_ros2.writer import Writer
 
+from qrgraph.io.inspect import format_inspect, inspect_recording
 from qrgraph.io.msgdefs import msgdef
 from qrgraph.io.recording import Recording, open_recording
 from qrgraph.io.ros import COMPRESSED_IMAGE, header_stamp_ns
-from qrgraph.io.session import discover, format_inspect, inspect_recording
-from qrgraph.io.timing import check_timing
+from qrgraph.io.session import discover
+from qrgraph.io.timing import TimingReport, check_timing
 from qrgraph.io.writer import RecordingWriter, header_msg
 
 ROOT = Path(__file__).parents[2]
@@ -51,6 +52,12 @@ def _session(
             message = {"header": header_msg(stamp, "cam0"), "format": "png", "data": PNG}
             w.write(IMAGES, COMPRESSED_IMAGE, message, log_time)
     return open_recording(path)
+
+
+def _found(report: TimingReport) -> list[tuple[str, str]]:
+    """``(kind, subject)`` of each finding, which are all warnings."""
+    assert all(f.severity == "warning" for f in report.findings)
+    return [(f.kind, f.subject) for f in report.findings]
 
 
 def _every(start_ms: int, end_ms: int, period_ms: int) -> list[int]:
@@ -93,20 +100,16 @@ def test_tagslam_22_detections_against_its_odometry() -> None:
     (coverage,) = report.coverage
     assert coverage.before_range_ns == (1609357294418400841, 1609357294418400841)
     assert coverage.after_range_ns == (1609357329731743097, 1609357329731743097)
-    assert report.findings == (
-        (
-            "detections /cam0/tags: 1 gaps longer than 5 x its median period 0.233 s: 1.240 s"
-            " from 1609357296255149099 ns"
-        ),
-        (
-            "odometry /odom starts 0.006 s after the first frame of /cam0/tags: 1 of 115 frames"
-            " (1609357294418400841 ns) are before it"
-        ),
-        (
-            "odometry /odom ends 0.039 s before the last frame of /cam0/tags: 1 of 115 frames"
-            " (1609357329731743097 ns) are after it"
-        ),
-    )
+    assert _found(report) == [
+        ("stamp_gaps", "/cam0/tags"),
+        ("odometry_starts_late", "/cam0/tags"),
+        ("odometry_ends_early", "/cam0/tags"),
+    ]
+    gaps, late, early = report.findings
+    assert gaps.data["gaps"] == 1
+    assert gaps.data["longest_ns"] == 1239894092
+    assert (late.data["odom_topic"], late.data["frames"], late.data["of"]) == ("/odom", 1, 115)
+    assert (early.data["frames"], early.data["of"]) == (1, 115)
 
 
 def test_late_and_early_odometry_counts_the_frames_outside_it(tmp_path: Path) -> None:
@@ -116,15 +119,14 @@ def test_late_and_early_odometry_counts_the_frames_outside_it(tmp_path: Path) ->
     assert (c.frame_count, c.before, c.after, c.in_gaps) == (100, 20, 19, 0)
     assert c.before_range_ns == (T0, T0 + 1_900 * MS)
     assert c.after_range_ns == (T0 + 8_100 * MS, T0 + 9_900 * MS)
-    assert report.findings == (
-        (
-            f"odometry /odom starts 2.000 s after the first frame of {IMAGES}: 20 of 100 frames"
-            f" ({T0} to {T0 + 1_900 * MS} ns) are before it"
-        ),
-        (
-            f"odometry /odom ends 1.900 s before the last frame of {IMAGES}: 19 of 100 frames"
-            f" ({T0 + 8_100 * MS} to {T0 + 9_900 * MS} ns) are after it"
-        ),
+    late, early = report.findings
+    assert (late.kind, late.subject) == ("odometry_starts_late", IMAGES)
+    assert late.data == {"odom_topic": "/odom", "frames": 20, "of": 100, "late_ns": 2_000 * MS}
+    assert (early.kind, early.subject) == ("odometry_ends_early", IMAGES)
+    assert early.data == {"odom_topic": "/odom", "frames": 19, "of": 100, "early_ns": 1_900 * MS}
+    assert late.message == (  # what the user reads: the frames before it, and when
+        f"odometry /odom starts 2.000 s after the first frame of {IMAGES}: 20 of 100 frames"
+        f" ({T0} to {T0 + 1_900 * MS} ns) are before it"
     )
 
 
@@ -137,17 +139,21 @@ def test_gaps_in_images_and_odometry_and_the_frames_in_them(tmp_path: Path) -> N
     assert report.topic("/odom").gaps == ((T0 + 3_980 * MS, T0 + 6_000 * MS, 2_020 * MS),)
     (c,) = report.coverage
     assert c.in_gaps == 10  # frames at 5.0 .. 5.9 s
-    assert report.findings == (
-        (
-            f"images {IMAGES}: 1 gaps longer than 5 x its median period 0.100 s: 2.100 s from"
-            f" {T0 + 2_900 * MS} ns"
-        ),
-        (
-            "odometry /odom: 1 gaps longer than 5 x its median period 0.020 s: 2.020 s from"
-            f" {T0 + 3_980 * MS} ns"
-        ),
-        f"10 of 60 frames of {IMAGES} fall in gaps of odometry /odom",
-    )
+    assert _found(report) == [
+        ("stamp_gaps", IMAGES),
+        ("stamp_gaps", "/odom"),
+        ("frames_in_odometry_gaps", IMAGES),
+    ]
+    image_gaps, odom_gaps, in_gaps = report.findings
+    assert image_gaps.data == {
+        "role": "images",
+        "gaps": 1,
+        "longest_ns": 2_100 * MS,
+        "median_period_ns": 100 * MS,
+        "gap_factor": 5.0,
+    }
+    assert (odom_gaps.data["role"], odom_gaps.data["longest_ns"]) == ("odometry", 2_020 * MS)
+    assert in_gaps.data == {"odom_topic": "/odom", "frames": 10, "of": 60}
     # A looser factor sees no gap in the images.
     assert check_timing(recording, discover(recording), gap_factor=25).topic(IMAGES).gaps == ()
 
@@ -164,15 +170,13 @@ def test_clock_jumps_repeats_and_backward_steps_of_image_stamps(tmp_path: Path) 
     (jump,) = t.clock_jumps
     assert jump == (T0 + 1_500 * MS, stamps[14], stamps[15], 5_100 * MS, 100 * MS)
     report = check_timing(recording, discover(recording))
-    assert (
+    found = {f.kind: f for f in report.findings if f.subject == IMAGES}
+    assert found["clock_jumps"].data == {"role": "images", "jumps": 1, "largest_ns": 5_000 * MS}
+    assert found["stamps_backwards"].data == {"role": "images", "steps": 1}
+    assert found["stamps_repeated"].data == {"role": "images", "messages": 1}
+    assert found["clock_jumps"].message == (  # the stamps, and when
         f"images {IMAGES}: 1 clock jumps: header stamp {stamps[14]} -> {stamps[15]} ns (+5.100 s)"
         f" while log time moved 0.100 s, at log time {T0 + 1_500 * MS} ns"
-    ) in report.findings
-    assert f"images {IMAGES}: header stamps go backwards 1 times in log order (non-monotonic)" in (
-        report.findings
-    )
-    assert f"images {IMAGES}: 1 messages repeat the header stamp of the message before" in (
-        report.findings
     )
 
 
@@ -203,12 +207,8 @@ def test_a_constant_clock_offset_is_reported(tmp_path: Path) -> None:
     t = report.topic(IMAGES)
     assert (t.log_offset_median_ns, t.log_offset_spread_ns) == (2_500 * MS, 0)
     assert t.clock_jumps == ()
-    assert report.findings == (
-        (
-            f"images {IMAGES}: log time is 2.500 s after the header stamps (median); the stamps may"
-            " come from another clock"
-        ),
-    )
+    assert _found(report) == [("log_time_offset", IMAGES)]
+    assert report.findings[0].data == {"role": "images", "median_ns": 2_500 * MS}
 
 
 @settings(max_examples=100)
@@ -260,3 +260,11 @@ def test_inspect_shows_the_timing_and_the_damage(tmp_path: Path) -> None:
     assert data_json["damage"]["chunks_skipped"] == 1
     assert data_json["damage"]["items"][0]["offset"] == 3_451_064
     assert data_json["timing"]["topics"][0]["role"] == "images"
+    assert "warnings" not in data_json
+    (chunk,) = [f for f in data_json["findings"] if f["kind"] == "damaged_chunk"]
+    assert (chunk["severity"], chunk["subject"]) == ("warning", str(path))
+    assert chunk["data"]["offset"] == 3_451_064
+    assert "warnings:" in text
+    assert f"  - {chunk['message']}" in text
+    for finding in data_json["timing"]["findings"]:
+        assert set(finding) >= {"kind", "severity", "message", "subject", "data"}

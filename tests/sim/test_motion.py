@@ -77,6 +77,7 @@ def test_motion_rejects_stamps_outside_and_bad_paths(loop_motion):
         simulate_motion(PathSpec(waypoints_xy=LOOP), start_stamp_ns=0, duration_s=0.0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(SCENARIOS))
 def test_scenario_paths_respect_the_limits(name):
     scenario = get_scenario(name, duration_s=40.0)
@@ -178,6 +179,7 @@ def test_localization_errors_are_centimetres_with_rare_jumps(loop_motion):
     assert error.max() > 0.3
 
 
+@pytest.mark.slow
 @settings(max_examples=40, deadline=None)
 @given(
     speed=st.floats(0.3, 1.0),

@@ -69,6 +69,7 @@ def _pose(angles, t) -> np.ndarray:
     return make_T(rot_x(ax) @ rot_y(ay) @ rot_z(az) @ FACING, t)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("model", list(LENSES))
 def test_rays_round_trip_through_geometry(rays_by_model, model):
     rays = rays_by_model[model]
@@ -116,6 +117,7 @@ CHECKER_POSES = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("model", list(LENSES))
 @pytest.mark.parametrize(("angles", "t"), CHECKER_POSES)
 def test_checkerboard_centre_lands_on_projected_origin(rays_by_model, model, angles, t):
@@ -166,6 +168,7 @@ def test_frontal_checkerboard_is_the_exact_box_filter(supersampling):
     assert np.abs(radiance - ideal)[window].max() < 1e-4
 
 
+@pytest.mark.slow
 def test_supersampled_labels_converge():
     """S = 3 is within a few grey levels of an S = 6 reference on an oblique, rotated view."""
     cal = _calibration("plumb_bob", 160, 120)
@@ -241,6 +244,7 @@ PAYLOADS = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("payload", PAYLOADS)
 def test_close_frontal_code_decodes_with_zbar(payload):
     image, view = _render_close_frontal(payload, 0.16, seed=5)
@@ -256,6 +260,7 @@ def test_close_frontal_code_decodes_with_zbar(payload):
     assert distances.min(axis=1).max() < 1.5
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("roll_deg", [0, 90, 180, 270])
 def test_rendered_corners_keep_their_order_under_roll(roll_deg):
     """OpenCV's detector returns TL, TR, BR, BL; the rendered code must agree in order, so
@@ -301,6 +306,7 @@ def test_label_view_rejects_back_side_and_behind():
     assert label_view(cal, make_T(FACING, (0, 0, -1.0)), 0.15, 21, r_limit=2.0) is None
 
 
+@pytest.mark.slow
 def test_label_straddling_the_camera_plane_renders_only_in_front(rays_by_model):
     """A label reaching behind the camera takes the coarse bounding-box path."""
     rays = rays_by_model["plumb_bob"]

@@ -6,6 +6,7 @@ import json
 from typing import TYPE_CHECKING
 
 import numpy as np
+import pytest
 
 from qrgraph.cli import main
 from qrgraph.io.recording import open_recording
@@ -15,6 +16,8 @@ from qrgraph.sim.truth import load_truth
 
 if TYPE_CHECKING:
     from pathlib import Path
+
+pytestmark = pytest.mark.slow  # both tests render a session
 
 
 def test_simulate_flags_publish_a_wrong_camera_info_and_late_stamps(tmp_path: Path) -> None:

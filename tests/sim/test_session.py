@@ -80,6 +80,7 @@ def _messages(path: Path) -> dict[str, list[_Msg]]:
     return by_topic
 
 
+@pytest.mark.slow
 def test_recording_looks_like_a_robot(tiny_demo):
     out, result = tiny_demo
     assert result.recording_path == out / "session.mcap"
@@ -124,6 +125,7 @@ def test_recording_looks_like_a_robot(tiny_demo):
     assert in_file_order == sorted(in_file_order)
 
 
+@pytest.mark.slow
 def test_qrgraph_discovers_the_simulated_topics(tiny_stereo):
     out, _ = tiny_stereo
     layout = discover(open_recording(out / "session.mcap"))
@@ -184,6 +186,7 @@ def _corner_errors(out: Path) -> tuple[float, int]:
     return worst, count
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fixture", ["tiny_demo", "tiny_stereo"])
 def test_corner_truth_is_self_consistent(request, fixture):
     """The acceptance check: true corners through true poses and calibration, projected by
@@ -194,6 +197,7 @@ def test_corner_truth_is_self_consistent(request, fixture):
     assert worst < 0.05
 
 
+@pytest.mark.slow
 def test_stereo_truth_covers_both_cameras(tiny_stereo):
     out, result = tiny_stereo
     rows = list(csv.DictReader((out / "truth" / "corners.csv").read_text().splitlines()))
@@ -207,6 +211,7 @@ def test_stereo_truth_covers_both_cameras(tiny_stereo):
     ]
 
 
+@pytest.mark.slow
 def test_same_seed_gives_identical_files(tmp_path, tiny_demo):
     out, _ = tiny_demo
     again = tmp_path / "again"
@@ -328,6 +333,7 @@ def test_demo_mixes_every_payload_format():
     assert all(yaw_of(lm.T_map_landmark[:3, :3]) is not None for lm in demo.landmarks)
 
 
+@pytest.mark.slow
 def test_zbar_decodes_the_demo(tmp_path):
     """Over a whole demo loop (one frame a second), ZBar decodes >= 80% of the codes seen
     whole at >= 3 px per module, and never returns a payload that is not printed."""

@@ -1,10 +1,9 @@
-"""``qrgraph audit``: refine a recording, then audit the deployment it shows.
+"""The deployment audit's checks: each label against the images alone, the online poses.
 
-The chain: open the recording and detect once; :func:`qrgraph.refine.refine` on those
-detections (writing its usual outputs); rebuild the same graph problem and re-solve it
-without each landmark's payload/map prior (leave-one-out), so that the images' own view of
-the landmark can be compared with what its label says; compare the online pose streams; and
-write ``audit.json`` and ``report.html`` atomically.
+Each landmark's graph problem is re-solved without its payload/map prior (leave-one-out),
+so that the images' own view of the landmark can be compared with what its label says
+(:func:`landmark_evidence`); the online pose streams are compared with the refined
+trajectory (:func:`online_comparisons`); :func:`verdict` sums the audit document up.
 
 Why leave-one-out: refine's priors pull every landmark toward its printed position (with a
 robust loss), so the refined landmark of a moved label sits between the two; the
@@ -13,68 +12,40 @@ leave-one-out estimate is placed by the other landmarks and odometry alone.
 
 from __future__ import annotations
 
-import json
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from typing import TYPE_CHECKING, Any, Final, NamedTuple
 
 import numpy as np
+import numpy.typing as npt
 
+from qrgraph.errors import GraphError, QrgraphError
 from qrgraph.evaluation.health import (
     AuditSettings,
     LandmarkEvidence,
-    LandmarkHealth,
     calibration_suspicion,
     compare_online,
-    coverage_gaps,
-    landmark_health,
     moved_test,
-    odometry_jumps,
 )
-from qrgraph.errors import GraphError, OutputError, QrgraphError
 from qrgraph.geometry import MAP_FRAME
-from qrgraph.graph.observability import SPLIT_WARNING
-from qrgraph.pipeline import SessionInputs, check_outputs, open_session
 
 if TYPE_CHECKING:
     from collections.abc import Iterable
-    from pathlib import Path
 
     from qrgraph.evaluation.health import CornerResiduals, OnlineComparison
-    from qrgraph.refine import DetectionSource, RefineOptions, RefineResult
+    from qrgraph.graph.observations import LandmarkPrior, Problem
+    from qrgraph.graph.solve import Solution, SolveSettings
+    from qrgraph.io.recording import Recording
+    from qrgraph.io.session import SessionLayout
     from qrgraph.types import LandmarkMap, Trajectory
 
-AUDIT_OUTPUTS: Final = ("audit.json", "report.html")
+F64 = npt.NDArray[np.float64]
+
 HEALTHY_ONLINE_RMSE_M: Final = 0.10
 """Online RMSE above which the verdict asks for attention."""
 
 
-@dataclass(frozen=True, slots=True, kw_only=True)
-class AuditOptions:
-    """Options of :func:`audit`: refine's, the thresholds, and the leave-one-out budget.
-
-    Landmarks are re-solved without their prior when there are at most ``leave_one_out_max``
-    of them; beyond that only those whose refined position is off their prior by more than
-    half of ``settings.moved_min_m`` (or flagged by the solver) are.
-    """
-
-    refine: RefineOptions | None = None
-    settings: AuditSettings = field(default_factory=AuditSettings)
-    leave_one_out_max: int = 60
-
-
-@dataclass(frozen=True, slots=True, kw_only=True)
-class AuditResult:
-    """The refine result, the audit document and every file written."""
-
-    refine: RefineResult
-    document: dict[str, Any]
-    written: tuple[Path, ...]
-    residuals: CornerResiduals
-    online: tuple[OnlineComparison, ...]
-
-
-def _stated(prior: Any) -> tuple[Any, Any]:  # noqa: ANN401
+def _stated(prior: LandmarkPrior | None) -> tuple[F64 | None, F64 | None]:
     """Stated position (3,) and 1-sigma (3,) of a prior, or (None, None)."""
     if prior is None:
         return None, None
@@ -82,14 +53,18 @@ def _stated(prior: Any) -> tuple[Any, Any]:  # noqa: ANN401
         sig = prior.pose_sigmas
         s = np.full(3, 0.0 if sig is None else float(np.max(sig[3:])))
         return np.asarray(prior.T_map_landmark[:3, 3], dtype=np.float64), s
-    if prior.position_sigmas_m is not None and np.any(np.isfinite(prior.position_sigmas_m)):
+    if (
+        prior.position_m is not None
+        and prior.position_sigmas_m is not None
+        and np.any(np.isfinite(prior.position_sigmas_m))
+    ):
         axes = np.isfinite(prior.position_sigmas_m)
         p = np.where(axes, prior.position_m, np.nan)
         return p, np.asarray(prior.position_sigmas_m, dtype=np.float64)
     return None, None
 
 
-def _without(problem: Any, ids: Iterable[str], *, drop: str) -> Any:  # noqa: ANN401
+def _without(problem: Problem, ids: Iterable[str], *, drop: str) -> Problem:
     """``problem`` without the position priors (or the sizes) of landmarks ``ids``."""
     from qrgraph.graph.observations import LandmarkPrior  # noqa: PLC0415
 
@@ -117,13 +92,13 @@ def _without(problem: Any, ids: Iterable[str], *, drop: str) -> Any:  # noqa: AN
 
 
 def _leave_one_out(
-    problem: Any,  # noqa: ANN401
+    problem: Problem,
     j: int,
-    settings: Any,  # noqa: ANN401
+    settings: SolveSettings,
     *,
     drop: str,
     moved: Iterable[str] = (),
-) -> tuple[Any, str | None]:
+) -> tuple[Solution | None, str | None]:
     """Re-solve without landmark ``j``'s position prior (``drop='position'``) or size.
 
     The position priors of the labels already found ``moved`` are left out too.
@@ -142,14 +117,14 @@ def _leave_one_out(
 
 
 class _Free(NamedTuple):
-    position_m: Any
+    position_m: F64
     sigma_m: float | None
 
 
 def _free_positions(
-    problem: Any,  # noqa: ANN401
+    problem: Problem,
     candidates: list[int],
-    solve_settings: Any,  # noqa: ANN401
+    solve_settings: SolveSettings,
     settings: AuditSettings,
     notes: dict[str, list[str]],
     *,
@@ -180,6 +155,8 @@ def _free_positions(
             free = _Free(loo.T_map_landmark[j][:3, 3].copy(), sig if math.isfinite(sig) else None)
             results[lid] = free
             stated, stated_sig = _stated(problem.priors[lid])
+            assert stated is not None  # candidates state a position
+            assert stated_sig is not None
             test = moved_test(stated, stated_sig, free.position_m, free.sigma_m)
             if test.exceeds(settings) and (worst is None or test.nsigma > worst[0]):
                 worst = (test.nsigma, lid)
@@ -192,7 +169,7 @@ def _free_positions(
     return found, moved
 
 
-def _view_dirs(problem: Any, solution: Any, j: int) -> Any:  # noqa: ANN401
+def _view_dirs(problem: Problem, solution: Solution, j: int) -> F64:
     """Unit vectors (V, 3), landmark frame, from landmark ``j`` to each camera that saw it."""
     T_l = solution.T_map_landmark[j]
     out = []
@@ -206,7 +183,7 @@ def _view_dirs(problem: Any, solution: Any, j: int) -> Any:  # noqa: ANN401
     return np.array(out).reshape(-1, 3)
 
 
-def _suspicious(problem: Any, solution: Any, j: int, settings: AuditSettings) -> bool:  # noqa: ANN401
+def _suspicious(problem: Problem, solution: Solution, j: int, settings: AuditSettings) -> bool:
     stated, _ = _stated(problem.priors.get(problem.landmark_ids[j]))
     if stated is None:
         return False
@@ -216,20 +193,27 @@ def _suspicious(problem: Any, solution: Any, j: int, settings: AuditSettings) ->
 
 
 def landmark_evidence(
-    problem: Any,  # noqa: ANN401
-    solution: Any,  # noqa: ANN401
-    solve_settings: Any,  # noqa: ANN401
-    options: AuditOptions,
+    problem: Problem,
+    solution: Solution,
+    solve_settings: SolveSettings,
+    settings: AuditSettings,
     landmark_map: LandmarkMap | None,
+    *,
+    leave_one_out_max: int,
 ) -> tuple[list[LandmarkEvidence], list[str]]:
-    """:class:`LandmarkEvidence` of every landmark (leave-one-out re-solves), moved labels."""
+    """:class:`LandmarkEvidence` of every landmark (leave-one-out re-solves), moved labels.
+
+    Landmarks are re-solved without their prior when there are at most ``leave_one_out_max``
+    of them; beyond that only those whose refined position is off their prior by more than
+    half of ``settings.moved_min_m`` (or flagged by the solver) are.
+    """
     out: list[LandmarkEvidence] = []
-    every = problem.n_landmarks <= options.leave_one_out_max
+    every = problem.n_landmarks <= leave_one_out_max
     candidates = [
         j
         for j, lid in enumerate(problem.landmark_ids)
         if _stated(problem.priors.get(lid))[0] is not None
-        and (every or _suspicious(problem, solution, j, options.settings))
+        and (every or _suspicious(problem, solution, j, settings))
     ]
     all_notes: dict[str, list[str]] = {}
     suspects = [
@@ -238,7 +222,7 @@ def landmark_evidence(
         if "payload_conflict" in flags
     ]
     free, moved = _free_positions(
-        problem, candidates, solve_settings, options.settings, all_notes, suspects=suspects
+        problem, candidates, solve_settings, settings, all_notes, suspects=suspects
     )
     for j, lid in enumerate(problem.landmark_ids):
         prior = problem.priors.get(lid)
@@ -298,9 +282,9 @@ def landmark_evidence(
     return out, moved
 
 
-def _online(
-    recording: Any,  # noqa: ANN401
-    layout: Any,  # noqa: ANN401
+def online_comparisons(
+    recording: Recording,
+    layout: SessionLayout,
     refined: Trajectory,
     odometry: Trajectory | None,
     settings: AuditSettings,
@@ -327,7 +311,7 @@ def _online(
     return online, notes, unreadable
 
 
-def _calibration(residuals: CornerResiduals, cameras: list[str]) -> dict[str, Any]:
+def calibration_by_camera(residuals: CornerResiduals, cameras: list[str]) -> dict[str, Any]:
     """:func:`calibration_suspicion` of each camera's corner residuals."""
     out = {}
     names = np.array(residuals.cameras)
@@ -345,7 +329,8 @@ def _calibration(residuals: CornerResiduals, cameras: list[str]) -> dict[str, An
     return out
 
 
-def _residual_stats(residuals: CornerResiduals) -> dict[str, float | None]:
+def residual_stats(residuals: CornerResiduals) -> dict[str, float | None]:
+    """RMS and median of every corner residual (px), None when there is none."""
     mag = residuals.magnitude_px
     if not mag.size:
         return {"corner_rms_px": None, "corner_median_px": None}
@@ -355,10 +340,11 @@ def _residual_stats(residuals: CornerResiduals) -> dict[str, float | None]:
     }
 
 
-def _verdict(document: dict[str, Any]) -> dict[str, Any]:
+def verdict(document: dict[str, Any]) -> dict[str, Any]:
+    """``healthy``, and the ``reasons`` it is not, from the audit document's sections."""
     reasons: list[str] = []
     for lm in document["landmarks"]:
-        bad = [f for f in lm["flags"] if f in ("moved", "size_mismatch", "high_residual")]
+        bad = [f for f in lm["flags"] if f in ("moved", "size_mismatch", "high_reprojection")]
         if bad:
             reasons.append(f"landmark {lm['id']}: {', '.join(bad)}")
     for entry in document["online"]:
@@ -390,7 +376,7 @@ def _verdict(document: dict[str, Any]) -> dict[str, Any]:
         for entry in document["calibration"]
         for flag in entry["flags"]
     )
-    reasons.extend(data["timing"]["findings"])
+    reasons.extend(f["message"] for f in data["timing"]["findings"])
     reasons.extend(f"odometry jump at {j['stamp_ns']}" for j in data["odometry_jumps"])
     misfit = data["odometry_misfit"]
     if misfit and misfit["flagged"]:
@@ -401,123 +387,3 @@ def _verdict(document: dict[str, Any]) -> dict[str, Any]:
             " image stamps or the camera mount are off"
         )
     return {"healthy": not reasons, "reasons": reasons}
-
-
-def audit(
-    inputs: SessionInputs | Path,
-    out_dir: Path,
-    options: AuditOptions | None = None,
-    *,
-    detection_source: DetectionSource | None = None,
-) -> AuditResult:
-    """Refine ``inputs`` into ``out_dir`` and write ``audit.json`` and ``report.html`` there."""
-    from qrgraph.evaluation.report import write_report  # noqa: PLC0415
-    from qrgraph.graph.build import GraphSettings  # noqa: PLC0415
-    from qrgraph.graph.solve import SolveSettings  # noqa: PLC0415
-    from qrgraph.io.atomic import atomic_write_text  # noqa: PLC0415
-    from qrgraph.io.mapfile import load_run_map  # noqa: PLC0415
-    from qrgraph.io.timing import check_timing  # noqa: PLC0415
-    from qrgraph.refine import (  # noqa: PLC0415
-        OUTPUTS,
-        RefineOptions,
-        all_camera_stamps,
-        refine_opened,
-        refined_trajectory,
-        solution_residuals,
-    )
-
-    options = options or AuditOptions()
-    refine_options = options.refine or RefineOptions()
-    settings = options.settings
-    if not isinstance(inputs, SessionInputs):
-        inputs = SessionInputs(recording_path=inputs)
-    landmark_map = load_run_map(refine_options.map_path)
-    check_outputs(
-        out_dir, tuple(dict.fromkeys((*AUDIT_OUTPUTS, *OUTPUTS))), force=refine_options.force
-    )
-    # the audit's report.html, a superset, takes the place of refine's
-    refine_options = replace(refine_options, write_report=False)
-    recording, layout, tf = open_session(inputs)
-    detections = None if detection_source is None else list(detection_source(recording, layout))
-    result = refine_opened(
-        recording,
-        layout,
-        tf,
-        out_dir,
-        refine_options,
-        landmark_map=landmark_map,
-        detections=detections,
-    )
-    # Labels are checked against the payloads as stated, which refine's second pass may have
-    # set aside (a moved label's).
-    problem = result.stated_problem or result.problem
-    session, solution = result.session, result.solution
-    solve_settings = SolveSettings(  # the leave-one-out solves need the landmarks' sigmas only
-        graph=GraphSettings(loss=refine_options.loss),  # type: ignore[arg-type]
-        frame_sigmas=False,
-    )
-    evidence, moved = landmark_evidence(problem, solution, solve_settings, options, landmark_map)
-    health: list[LandmarkHealth] = [landmark_health(e, settings) for e in evidence]
-    refined = refined_trajectory(solution)
-    online, online_notes, online_unreadable = _online(
-        recording, layout, refined, session.odometry, settings
-    )
-    residuals = solution_residuals(problem, solution)
-    calibration = _calibration(residuals, sorted(problem.cameras))
-    positions_at = {
-        int(t): solution.T_map_base[i][:3, 3] for i, t in enumerate(solution.frame_stamps_ns)
-    }
-    seen = solution.frame_stamps_ns[np.unique(problem.det_frame)]  # frames with a code
-    coverage = coverage_gaps(
-        all_camera_stamps(session) or solution.frame_stamps_ns,
-        seen,
-        min_gap_s=settings.coverage_gap_s,
-        positions_at=positions_at,
-    )
-    timing = check_timing(recording, layout)
-    damage = recording.damage
-    summary = result.summary
-    document: dict[str, Any] = {
-        "recording": str(inputs.recording_path),
-        "frame": summary["frame"],
-        "settings": {k: getattr(settings, k) for k in settings.__dataclass_fields__},
-        "moved_labels": moved,
-        "online": [o.to_json() for o in online],
-        "online_notes": online_notes,
-        "online_unreadable": online_unreadable,
-        "landmarks": [h.to_json() for h in health],
-        "coverage": coverage,
-        "data_problems": {
-            "damage": damage.to_json(),
-            "damage_summary": damage.summary(),
-            "timing": timing.to_json(),
-            "detection": session.detection or {},
-            "rejected_payloads": summary["rejected_payloads"],
-            "rejected_detections": summary["rejected_detections"],
-            "odometry_jumps": []
-            if session.odometry is None
-            else odometry_jumps(session.odometry, max_speed_m_s=settings.odometry_jump_m_s),
-            "calibration": calibration,
-            "odometry_calibration": summary.get("odometry_calibration"),
-            "odometry_misfit": summary.get("odometry_misfit"),
-            "warnings": summary["warnings"],
-        },
-        "residuals": _residual_stats(residuals),
-        "refine": {"counts": summary["counts"], "solver": summary["solver"]},
-        "labels_in_two_places": [w for w in solution.warnings if SPLIT_WARNING in w],
-        "calibration": summary.get("calibration", []),
-        "time_offset": summary.get("time_offset", []),
-    }
-    document["verdict"] = _verdict(document)
-    try:
-        text = json.dumps(document, indent=1, allow_nan=False)
-    except ValueError as err:
-        msg = f"cannot write the audit to {out_dir}: {err}"
-        raise OutputError(msg) from err
-    html = write_report(document, refined, online, residuals, solution)
-    atomic_write_text(out_dir / "audit.json", text + "\n")
-    atomic_write_text(out_dir / "report.html", html)
-    written = (*result.written, out_dir / "audit.json", out_dir / "report.html")
-    return AuditResult(
-        refine=result, document=document, written=written, residuals=residuals, online=tuple(online)
-    )
