@@ -27,6 +27,7 @@ if TYPE_CHECKING:
     from qrgraph.api.records import (
         LandmarkEstimate,
         OutputOptions,
+        Provenance,
         RefinedTrajectory,
         RefineOptions,
         RefineSummary,
@@ -47,6 +48,7 @@ _EXPORTS = {
     "EvaluationResult": "qrgraph.evaluation.evaluate_files",
     "LandmarkEstimate": "qrgraph.api.records",
     "OutputOptions": "qrgraph.api.records",
+    "Provenance": "qrgraph.api.records",
     "RefinedTrajectory": "qrgraph.api.records",
     "RefineOptions": "qrgraph.api.records",
     "RefineSummary": "qrgraph.api.records",
@@ -70,6 +72,7 @@ __all__ = [
     "LandmarkMap",
     "MapLandmark",
     "OutputOptions",
+    "Provenance",
     "QrgraphError",
     "RefineOptions",
     "RefineResult",

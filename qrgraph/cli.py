@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from qrgraph import __version__
+from qrgraph.commands.common import plain, write_error_line
 from qrgraph.commands.simulate import SIMULATED_ERRORS
 from qrgraph.errors import QrgraphError
 
@@ -26,6 +27,25 @@ EXIT_BROKEN_PIPE = 141
 
 if TYPE_CHECKING:
     Subparsers = argparse._SubParsersAction[argparse.ArgumentParser]  # noqa: SLF001
+
+
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose help texts get the library's defaults when they are printed.
+
+    A help text names a default the library holds as a ``{key}`` field of
+    :func:`qrgraph.commands.defaults.help_defaults`, so that each default has one source; the
+    records holding them are imported only for ``--help`` (they import gtsam).
+    """
+
+    def format_help(self) -> str:
+        from qrgraph.commands.defaults import help_defaults  # noqa: PLC0415
+
+        values: dict[str, str] | None = None
+        for action in self._actions:
+            if action.help and "{" in action.help:
+                values = values or help_defaults()
+                action.help = action.help.format_map(values)
+        return super().format_help()
 
 
 def _add_topic_overrides(parser: argparse.ArgumentParser) -> None:
@@ -77,7 +97,7 @@ def _add_simulate(sub: Subparsers) -> None:
     )
     simulate.add_argument("--scenario", default="demo", help="scenario name (see --list)")
     simulate.add_argument("--out", type=Path, metavar="DIR", help="output folder")
-    simulate.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    simulate.add_argument("--seed", type=int, default=0, help="random seed (default %(default)s)")
     simulate.add_argument("--duration-s", type=float, help="override the scenario's duration")
     simulate.add_argument("--rate-hz", type=float, help="override the camera frame rate")
     simulate.add_argument("--force", action="store_true", help="overwrite existing outputs")
@@ -140,10 +160,13 @@ def _add_detect(sub: Subparsers) -> None:
         default="none",
         metavar="DICT[,DICT...]",
         help="AprilTag/ArUco dictionaries to detect too, e.g. tag36h11,aruco_4x4_50 "
-        "(default none; all of them together cost a few ms per frame)",
+        "(default %(default)s; all of them together cost a few ms per frame)",
     )
     detect.add_argument(
-        "--workers", type=_positive_int, default=1, help="detection processes (default 1)"
+        "--workers",
+        type=_positive_int,
+        default=1,
+        help="detection processes (default %(default)s)",
     )
     detect.add_argument("--force", action="store_true", help="overwrite existing outputs")
     detect.add_argument(
@@ -197,8 +220,13 @@ def _add_evaluate(sub: Subparsers) -> None:
         "evaluate",
         help="compare a trajectory or landmark map with a reference",
         description="Compare an estimate with a reference, with evo's definitions. TUM "
-        "trajectories (.tum, .txt) give ATE, RPE and heading error; landmark maps (.json, "
-        ".yaml) give position, orientation and size errors per landmark.",
+        "trajectories (.tum, .txt) give ATE and rotation error (evo_ape, translation part and "
+        "--pose_relation angle_deg), RPE in metres and degrees (evo_rpe with --all_pairs, "
+        "which pairs every pose with the one --rpe-delta later; evo's default steps by the "
+        "delta and uses fewer pairs; with --rpe-unit m also --pairs_from_reference) and "
+        "heading error (the yaw difference only; the rotation error holds roll and pitch "
+        "too); landmark maps (.json, .yaml) give position, orientation and size errors per "
+        "landmark.",
     )
     evaluate.add_argument("estimate", type=Path, help="estimated trajectory or landmark map")
     evaluate.add_argument(
@@ -207,8 +235,8 @@ def _add_evaluate(sub: Subparsers) -> None:
     evaluate.add_argument(
         "--align",
         choices=("none", "se3", "sim3"),
-        default="none",
-        help="Umeyama alignment of the estimate to the reference (maps: none or se3)",
+        help="Umeyama alignment of the estimate to the reference (maps: none or se3; default"
+        " {align})",
     )
     evaluate.add_argument(
         "--align-origin",
@@ -218,17 +246,14 @@ def _add_evaluate(sub: Subparsers) -> None:
     evaluate.add_argument(
         "--max-diff-s",
         type=float,
-        default=0.01,
-        help="largest time difference of associated poses (default 0.01 s)",
+        help="largest time difference of associated poses (default {max_diff_s} s)",
     )
-    evaluate.add_argument(
-        "--rpe-delta", type=float, default=1.0, help="RPE pose spacing (default 1)"
-    )
+    evaluate.add_argument("--rpe-delta", type=float, help="RPE pose spacing (default {rpe_delta})")
     evaluate.add_argument(
         "--rpe-unit",
         choices=("frames", "m"),
-        default="frames",
-        help="unit of --rpe-delta: associated poses or metres of reference path",
+        help="unit of --rpe-delta: associated poses or metres of reference path (default"
+        " {rpe_unit})",
     )
     evaluate.add_argument(
         "--allow-partial",
@@ -236,7 +261,16 @@ def _add_evaluate(sub: Subparsers) -> None:
         help="evaluate even when fewer than half of the reference's stamps associate (refused"
         " otherwise)",
     )
-    evaluate.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    evaluate.add_argument(
+        "--json",
+        action="store_true",
+        help="print JSON instead of a table: the statistics only (docs/formats.md)",
+    )
+    evaluate.add_argument(
+        "--json-arrays",
+        action="store_true",
+        help="print JSON with the per-pose errors and the RPE pairs too (implies --json)",
+    )
     evaluate.add_argument(
         "--plot",
         type=Path,
@@ -276,7 +310,7 @@ def _add_solve_arguments(parser: argparse.ArgumentParser) -> None:
         " planar, 2D, and a landmark position is known)",
     )
     parser.add_argument(
-        "--loss", choices=("huber", "cauchy", "none"), default="huber", help="robust loss"
+        "--loss", choices=("huber", "cauchy", "none"), help="robust loss (default {loss})"
     )
     parser.add_argument("--no-mcap", action="store_true", help="do not write refined.mcap")
     parser.add_argument("--sigma-px", type=float, help="override every corner's sigma (px)")
@@ -284,22 +318,29 @@ def _add_solve_arguments(parser: argparse.ArgumentParser) -> None:
         "--odom-sigma-m",
         type=float,
         metavar="M",
-        help="odometry noise per frame step, translation (default 0.002 m + 2%% of the step)",
+        help="odometry noise per frame step, translation. Default: the growth of the odometry"
+        " messages' covariance where it is sane, else {odom_translation_floor_m} m +"
+        " {odom_translation_pct} %% of the step; either is loosened where the codes show the"
+        " odometry noisier (summary.json odometry_noise). Given: this floor +"
+        " {odom_translation_pct} %% of the step, covariance unused, nothing loosened",
     )
     parser.add_argument(
         "--odom-sigma-rad",
         type=float,
         metavar="RAD",
-        help="odometry noise per frame step, rotation (default 0.002 rad + 2%% of the turn)",
+        help="odometry noise per frame step, rotation. Default: as for --odom-sigma-m, with"
+        " {odom_rotation_floor_rad} rad + {odom_rotation_pct} %% of the turn +"
+        " {odom_rotation_per_m_rad} rad per metre of the step. Given: this floor + the same"
+        " growth",
     )
     parser.add_argument(
         "--odom-association",
         choices=("auto", "interpolate", "paired"),
-        default="auto",
         help="odometry at each frame's stamp (interpolate), or message k for camera frame k "
-        "(paired: odometry synced upstream whose own stamps are wrong); auto, the default: "
-        "paired when there is one message per frame, their intervals follow the frames' and "
-        "paired fits as well, else interpolate (summary.json odometry_association)",
+        "(paired: odometry synced upstream whose own stamps are wrong); auto: paired when "
+        "there is one message per frame, their intervals follow the frames' and paired fits "
+        "as well, else interpolate (default {odom_association}; summary.json "
+        "odometry_association)",
     )
     motion = parser.add_argument_group(
         "motion prior",
@@ -310,22 +351,23 @@ def _add_solve_arguments(parser: argparse.ArgumentParser) -> None:
         nargs="?",
         choices=("auto", "on", "off"),
         const="on",
-        default="auto",
         help="tie frames no odometry links to their neighbours at constant velocity (frames "
-        "with neither detections nor odometry then get a pose too): on, off, or auto (the "
-        "default: on when the session has odometry, for the frames outside its span)",
+        "with neither detections nor odometry then get a pose too): on, off, or auto (on when "
+        "the session has odometry, for the frames outside its span); default "
+        "{motion_prior_mode}",
     )
     motion.add_argument(
         "--motion-accel-psd",
         type=float,
         metavar="M2_S3",
-        help="spectral density of the acceleration noise (m^2/s^3, default 0.5)",
+        help="spectral density of the acceleration noise (m^2/s^3, default {motion_accel_psd})",
     )
     motion.add_argument(
         "--motion-angular-accel-psd",
         type=float,
         metavar="RAD2_S3",
-        help="spectral density of the angular acceleration noise (rad^2/s^3, default 2.0)",
+        help="spectral density of the angular acceleration noise (rad^2/s^3, default"
+        " {motion_angular_accel_psd})",
     )
 
     calib = parser.add_argument_group(
@@ -347,27 +389,28 @@ def _add_solve_arguments(parser: argparse.ArgumentParser) -> None:
         help="estimate each camera's image-stamp delay against odometry",
     )
     calib.add_argument(
-        "--focal-sigma-pct", type=float, default=5.0, help="fx, fy prior sigma (%%, default 5)"
+        "--focal-sigma-pct", type=float, help="fx, fy prior sigma (%%, default {focal_sigma_pct})"
     )
     calib.add_argument(
-        "--principal-sigma-px", type=float, default=20.0, help="cx, cy prior sigma (default 20)"
+        "--principal-sigma-px",
+        type=float,
+        help="cx, cy prior sigma (px, default {principal_sigma_px})",
     )
     calib.add_argument(
-        "--distortion-sigma", type=float, default=0.1, help="distortion prior sigma (default 0.1)"
+        "--distortion-sigma", type=float, help="distortion prior sigma (default {distortion_sigma})"
     )
     calib.add_argument(
         "--extrinsic-sigmas",
         type=float,
         nargs=2,
-        default=(2.0, 0.02),
         metavar=("DEG", "M"),
-        help="T_base_cam prior sigmas: rotation deg, translation m (default 2 0.02)",
+        help="T_base_cam prior sigmas: rotation deg, translation m (default"
+        " {extrinsic_sigma_deg} {extrinsic_sigma_m})",
     )
     calib.add_argument(
         "--time-offset-range-ms",
         type=float,
-        default=100.0,
-        help="search the offset within +-this (ms, default 100)",
+        help="search the offset within +-this (ms, default {time_offset_range_ms})",
     )
 
 
@@ -402,16 +445,16 @@ def _add_audit(sub: Subparsers) -> None:
     audit.add_argument(
         "--moved-min-m",
         type=float,
-        default=0.10,
         metavar="M",
-        help="flag a label as moved beyond 3 sigma and this distance (default 0.10 m)",
+        help="flag a label as moved beyond {moved_nsigma} sigma and this distance (default"
+        " {moved_min_m} m)",
     )
     audit.add_argument(
         "--high-residual-px",
         type=float,
-        default=2.0,
         metavar="PX",
-        help="flag a landmark whose RMS reprojection error exceeds this (default 2 px)",
+        help="flag a landmark whose RMS reprojection error exceeds this (default"
+        " {high_residual_px} px)",
     )
     _add_topic_overrides(audit)
     audit.set_defaults(command_module="audit")
@@ -446,7 +489,7 @@ def _add_baseline(sub: Subparsers) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``qrgraph`` argument parser."""
-    parser = argparse.ArgumentParser(
+    parser: argparse.ArgumentParser = _Parser(
         prog="qrgraph",
         description="Offline batch estimation of robot trajectories and QR landmark maps "
         "from ROS 2 recordings.",
@@ -475,6 +518,8 @@ def _interrupted(command: str) -> int:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``qrgraph`` console script."""
     args = build_parser().parse_args(argv)
+    # what ran, for the outputs' provenance (summary.json, audit.json)
+    args.command_line = ("qrgraph", *(sys.argv[1:] if argv is None else argv))
     try:
         module = importlib.import_module(f"qrgraph.commands.{args.command_module}")
         return int(module.run(args))
@@ -483,7 +528,7 @@ def main(argv: list[str] | None = None) -> int:
         said = str(err)
         if isinstance(err, OSError) and err.filename:
             said = f"{err.filename}: {err.strerror}"
-        print(f"qrgraph {args.command}: error: {said}", file=sys.stderr)
+        print(f"qrgraph {args.command}: error: {plain(said)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         return _interrupted(args.command)
@@ -503,6 +548,13 @@ def main(argv: list[str] | None = None) -> int:
 
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return EXIT_BROKEN_PIPE
+    except OSError as err:
+        # a full disk, a read-only file system, a quota: the path and why, not a traceback
+        line = write_error_line(err)
+        if line is None:
+            raise
+        print(f"qrgraph {args.command}: error: {plain(line)}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -9,6 +9,21 @@ file, :class:`IsADirectoryError` or :class:`PermissionError`); ``main`` reports 
 from __future__ import annotations
 
 import math
+from typing import Final
+
+MESSAGE_TEXT_CHARS: Final = 80
+"""Longest text from an input (an id, a payload, a name) that a message quotes in full."""
+
+
+def shorten(text: str, limit: int = MESSAGE_TEXT_CHARS) -> str:
+    """``text`` cut to ``limit`` characters, the last an ellipsis, for messages.
+
+    Ids, payloads and names come from recordings and maps, so they may be of any length; a
+    message quotes at most the first ``limit`` characters of one.
+    """
+    if len(text) <= limit:
+        return text
+    return text[: limit - 1] + "…"
 
 
 class QrgraphError(Exception):

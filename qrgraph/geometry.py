@@ -23,6 +23,10 @@ BASE_FRAME: Final = "base_link"
 DISTORTION_MODELS: Final = ("plumb_bob", "rational_polynomial", "equidistant")
 """Distortion models understood by qrgraph, named as in ``sensor_msgs/CameraInfo``."""
 
+MAX_ABS_COORDINATE_M: Final = 10_000.0
+"""Largest accepted absolute value of a position coordinate read from input (m): a payload's
+or a map's landmark position, a tf translation. Beyond it the solver's numbers break down."""
+
 F64 = npt.NDArray[np.float64]
 
 

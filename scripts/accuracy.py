@@ -24,9 +24,12 @@ Prints a Markdown table.
 wall, runs ``qrgraph audit`` on it, and compares what it reports with the truth: the labels
 flagged ``moved``, and the online (``/amcl_pose``) position RMSE against the true one.
 
-``--tagslam`` refines the real TagSLAM sessions in tests/data/tagslam with their map and
-compares with TagSLAM's own solution (medians, stamps within 1 ms) with tests/test_refine.py's
-own comparison.
+``--tagslam [TEST ...]`` refines the real TagSLAM tests (all of ``../shared/data/tagslam``,
+else those in ``tests/data/tagslam``) with their map and default flags, and compares with
+TagSLAM's own solution over the frames both place (stamps within 1 ms, no alignment):
+position distance over all frames and over those that see a tag, landmark distance, and the
+corner reprojection of both solutions through the same detections and mounts (TagSLAM's
+with its solved extrinsics where that explains the corners better).
 """
 
 from __future__ import annotations
@@ -145,40 +148,137 @@ def _audit_table(seeds: list[int], work: Path) -> None:
         print(f"| demo seed {seed} | " + " | ".join(cells) + " |", flush=True)
 
 
-TAGSLAM = Path(__file__).parents[1] / "tests" / "data" / "tagslam"
-_TAGSLAM_RUNS: tuple[tuple[str, str, dict[str, object]], ...] = (
-    ("test_1", "", {}),
-    ("test_16", "", {}),
-    ("test_17", "", {}),
-    (
-        "test_22",
-        "paired, 0.02 m / 0.02 rad",
-        {"odom_sigma_m": 0.02, "odom_sigma_rad": 0.02, "odom_association": "paired"},
-    ),
-    ("test_22", "interpolated, 0.02 m / 0.02 rad", {"odom_sigma_m": 0.02, "odom_sigma_rad": 0.02}),
-    ("test_22", "default odometry noise", {}),
-)
+SHARED_TAGSLAM = Path(__file__).parents[2] / "shared" / "data" / "tagslam"
+"""Every TagSLAM test the team shares; ``tests/data/tagslam`` holds a few of them."""
+TESTS_TAGSLAM = Path(__file__).parents[1] / "tests" / "data" / "tagslam"
+MATCH_NS = 1_000_000
+"""A qrgraph frame and a TagSLAM pose are the same frame within 1 ms."""
 
 
-def _tagslam_table(work: Path) -> None:
-    from qrgraph.api.records import OutputOptions, RefineOptions  # noqa: PLC0415
+def _pose_of(doc: dict[str, object]) -> np.ndarray:
+    from qrgraph.geometry import make_T, quat_xyzw_to_matrix  # noqa: PLC0415
+
+    quat = np.asarray(doc["orientation_xyzw"], dtype=np.float64)
+    return make_T(quat_xyzw_to_matrix(quat), np.asarray(doc["position_m"], dtype=np.float64))
+
+
+def _reprojection_px(
+    problem: object,
+    dets: np.ndarray,
+    T_map_base: np.ndarray,
+    landmarks: dict[str, tuple[np.ndarray, float]],
+    T_base_cam: dict[str, np.ndarray],
+) -> np.ndarray:
+    """Corner reprojection errors (px) of detections ``dets`` of ``problem`` at a solution."""
+    from qrgraph.evaluation.health import corner_residuals  # noqa: PLC0415
+
+    chosen = [d for d in dets if problem.detections[d].landmark_id in landmarks]  # type: ignore[attr-defined]
+    if not chosen:
+        return np.zeros(0)
+    det = [problem.detections[d] for d in chosen]  # type: ignore[attr-defined]
+    frames = problem.det_frame[chosen]  # type: ignore[attr-defined]
+    residuals = corner_residuals(
+        [(d.landmark_id, d.camera, d.corners_px) for d in det],
+        np.stack([T_map_base[f] @ T_base_cam[d.camera] for f, d in zip(frames, det, strict=True)]),
+        {lid: T for lid, (T, _) in landmarks.items()},
+        {lid: size for lid, (_, size) in landmarks.items()},
+        {name: cam.calibration for name, cam in problem.cameras.items()},  # type: ignore[attr-defined]
+    )
+    return np.asarray(residuals.magnitude_px).ravel()
+
+
+def _tagslam_row(test_dir: Path) -> dict[str, object]:
+    """Refine one TagSLAM test with its map and default flags; score it against TagSLAM."""
+    import time  # noqa: PLC0415
+
     from qrgraph.api.refine import refine  # noqa: PLC0415
+    from qrgraph.io.tum import read_tum  # noqa: PLC0415
 
-    sys.path[:0] = [str(TAGSLAM.parents[1]), str(TAGSLAM.parents[2])]  # tests/ and its parent
-    from test_refine import _compare  # noqa: PLC0415 - the comparison the tests assert on
+    started = time.perf_counter()
+    result = refine(test_dir / "session.mcap", map=test_dir / "map.json")
+    elapsed = time.perf_counter() - started
+    problem, solution = result.problem, result.solution
+    reference = read_tum(test_dir / "reference" / "tagslam_trajectory.tum")
+    stamps = problem.frame_stamps_ns
+    k = np.clip(np.searchsorted(reference.stamps_ns, stamps), 1, max(len(reference) - 1, 1))
+    nearer = np.abs(reference.stamps_ns[k - 1] - stamps) < np.abs(reference.stamps_ns[k] - stamps)
+    k = np.where(nearer, k - 1, k)
+    matched = np.abs(reference.stamps_ns[k] - stamps) < MATCH_NS
+    T_ref = np.tile(np.eye(4), (len(stamps), 1, 1))
+    T_ref[matched] = reference.poses_at(reference.stamps_ns[k[matched]])
+    seen = np.zeros(problem.n_frames, dtype=bool)
+    seen[problem.det_frame] = True
+    error_m = np.linalg.norm(solution.T_map_base[:, :3, 3] - T_ref[:, :3, 3], axis=1)
+    ours = {
+        lid: (solution.T_map_landmark[j], float(solution.size_m[j]))
+        for j, lid in enumerate(solution.landmark_ids)
+    }
+    theirs_doc = json.loads((test_dir / "reference" / "tagslam_landmarks.json").read_text())
+    theirs = {
+        str(lm["id"]): (_pose_of(lm), float(lm["size_m"])) for lm in theirs_doc["landmarks"]
+    }
+    shared = sorted(set(ours) & set(theirs))
+    landmark_m = np.array([np.linalg.norm(ours[i][0][:3, 3] - theirs[i][0][:3, 3]) for i in shared])
+    mounts = {name: cam.T_base_cam for name, cam in problem.cameras.items()}
+    dets = np.flatnonzero((seen & matched)[problem.det_frame])
+    ours_px = _reprojection_px(problem, dets, solution.T_map_base, ours, mounts)
+    theirs_px = _reprojection_px(problem, dets, T_ref, theirs, mounts)
+    solved_path = test_dir / "reference" / "tagslam_extrinsics.json"
+    if solved_path.exists():  # TagSLAM solved the mounts too: its best explanation uses them
+        solved = {c["camera"]: _pose_of(c) for c in json.loads(solved_path.read_text())["cameras"]}
+        with_solved = _reprojection_px(
+            problem, dets, T_ref, theirs, {n: solved.get(n, T) for n, T in mounts.items()}
+        )
+        if with_solved.size and np.median(with_solved) < np.median(theirs_px):
+            theirs_px = with_solved
+    flagged = sorted(
+        lid
+        for lid, flags in zip(solution.landmark_ids, solution.flags, strict=True)
+        if set(flags) - {"seen_once"}
+    )
+    return {
+        "test": test_dir.name,
+        "placed": f"{int(matched.sum())} of {len(reference)}",
+        "all": error_m[matched],
+        "seen": error_m[matched & seen],
+        "landmarks": landmark_m,
+        "ours_px": ours_px,
+        "theirs_px": theirs_px,
+        "flagged": f"{len(flagged)} of {len(solution.landmark_ids)}",
+        "time_s": elapsed,
+    }
 
-    print("| test | odometry | frames | matched | trajectory | rotation | landmarks |")
-    print("|---|---|---|---|---|---|---|")
-    for test, label, extra in _TAGSLAM_RUNS:
-        out = work / test
-        options = RefineOptions(**extra)  # type: ignore[arg-type]
-        session, landmark_map = TAGSLAM / test / "session.mcap", TAGSLAM / test / "map.json"
-        result = refine(session, map=landmark_map, options=options)
-        result.write(out, OutputOptions(force=True))
-        position_m, angle_deg, landmark_m, matched = _compare(test, out)
+
+def _med_rms_mm(errors_m: object) -> str:
+    e = np.asarray(errors_m, dtype=np.float64)
+    return f"{1e3 * np.median(e):.1f} / {1e3 * _rmse(e):.1f}" if e.size else "-"
+
+
+def _med_p95_px(errors_px: object) -> str:
+    e = np.asarray(errors_px, dtype=np.float64)
+    return f"{np.median(e):.2f} / {np.percentile(e, 95):.2f}" if e.size else "-"
+
+
+def _tagslam_table(tests: list[str] | None) -> None:
+    """Every TagSLAM test with its map and default flags against TagSLAM's own solution."""
+    data = SHARED_TAGSLAM if SHARED_TAGSLAM.is_dir() else TESTS_TAGSLAM
+    names = tests or sorted(
+        (p.name for p in data.iterdir() if (p / "session.mcap").is_file()),
+        key=lambda n: int(n.split("_")[1]),
+    )
+    print(
+        "| test | frames matched | all frames: median / RMS | frames with a tag: median / RMS"
+        " | landmarks: median / RMS | qrgraph corners: median / p95 | TagSLAM corners:"
+        " median / p95 | flagged | s |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name in names:
+        row = _tagslam_row(data / name)
         print(
-            f"| {test} | {label or '-'} | {result.problem.n_frames} | {matched} |"
-            f" {1e3 * position_m:.1f} mm | {angle_deg:.2f}° | {1e3 * landmark_m:.1f} mm |",
+            f"| {row['test']} | {row['placed']} | {_med_rms_mm(row['all'])} mm"
+            f" | {_med_rms_mm(row['seen'])} mm | {_med_rms_mm(row['landmarks'])} mm"
+            f" | {_med_p95_px(row['ours_px'])} px | {_med_p95_px(row['theirs_px'])} px"
+            f" | {row['flagged']} | {row['time_s']:.0f} |",
             flush=True,
         )
 
@@ -193,10 +293,15 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "qrgraph-acc")
     parser.add_argument("--audit", action="store_true", help="the audit's checks instead")
-    parser.add_argument("--tagslam", action="store_true", help="the TagSLAM sessions instead")
+    parser.add_argument(
+        "--tagslam",
+        nargs="*",
+        metavar="TEST",
+        help="the TagSLAM tests instead (all of them without a name)",
+    )
     args = parser.parse_args()
-    if args.tagslam:
-        _tagslam_table(args.work / "tagslam")
+    if args.tagslam is not None:
+        _tagslam_table(args.tagslam)
         return
     if args.audit:
         _audit_table(args.seeds, args.work)

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
+import math
 import os
 import subprocess
 import sys
@@ -12,7 +14,17 @@ from pathlib import Path
 import pytest
 
 from qrgraph import __version__
-from qrgraph.cli import main
+from qrgraph.api import audit, refine
+from qrgraph.api.records import RefineOptions
+from qrgraph.cli import build_parser, main
+from qrgraph.commands.common import refine_options
+from qrgraph.errors import QrgraphError
+from qrgraph.evaluation.health import AuditSettings
+from qrgraph.graph import motion, observations
+from qrgraph.graph.motion import MotionPrior
+from qrgraph.graph.observations import OdometryNoise
+from qrgraph.graph.selfcal import SelfCalSettings
+from qrgraph.graph.timeoffset import TimeOffsetSettings
 
 DEMO = Path(__file__).parents[1] / "recordings" / "demo"
 TAGSLAM_16 = Path(__file__).parent / "data" / "tagslam" / "test_16"
@@ -296,3 +308,157 @@ def test_impossible_simulated_errors_are_refused(
     assert main(["simulate", "--duration-s", "1", "--out", str(out), flag, value]) == 1
     assert expected in capsys.readouterr().err
     assert not out.exists()
+
+
+def _help(command: str, capsys: pytest.CaptureFixture[str]) -> str:
+    """``qrgraph COMMAND --help`` with its lines joined, as one paragraph."""
+    with pytest.raises(SystemExit):
+        main([command, "--help"])
+    return " ".join(capsys.readouterr().out.split())
+
+
+def test_help_states_the_defaults_the_library_runs_with(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    noise, prior, selfcal = OdometryNoise(), MotionPrior(), SelfCalSettings()
+    refine_help = _help("refine", capsys)
+    for said in (
+        (
+            "Default: the growth of the odometry messages' covariance where it is sane, else"
+            f" {noise.translation_floor_m:g} m + {100 * noise.translation_fraction:g} % of"
+            " the step"
+        ),
+        (
+            f"{noise.rotation_floor_rad:g} rad + {100 * noise.rotation_fraction:g} % of the"
+            f" turn + {noise.rotation_per_m_rad:g} rad per metre of the step"
+        ),
+        "loosened where the codes show the odometry noisier",
+        f"(m^2/s^3, default {prior.accel_psd_m2_s3:g})",
+        f"(rad^2/s^3, default {prior.angular_accel_psd_rad2_s3:g})",
+        f"fx, fy prior sigma (%, default {100 * selfcal.focal_sigma_rel:g})",
+        f"cx, cy prior sigma (px, default {selfcal.principal_sigma_px:g})",
+        f"distortion prior sigma (default {selfcal.distortion_sigma:g})",
+        (
+            f"(default {math.degrees(selfcal.extrinsic_rotation_sigma_rad):g}"
+            f" {selfcal.extrinsic_translation_sigma_m:g})"
+        ),
+        f"(ms, default {TimeOffsetSettings().range_ms:g})",
+        "robust loss (default huber)",
+    ):
+        assert said in refine_help
+    thresholds = AuditSettings()
+    audit_help = _help("audit", capsys)
+    assert f"beyond {thresholds.moved_nsigma:g} sigma and this distance (default" in audit_help
+    assert f"(default {thresholds.moved_min_m:g} m)" in audit_help
+    assert f"exceeds this (default {thresholds.high_residual_px:g} px)" in audit_help
+    assert "(default 0.01 s)" in _help("evaluate", capsys)  # qrgraph.evaluate's max_diff_s
+
+
+def test_help_takes_its_numbers_from_the_records(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    wider = OdometryNoise(translation_floor_m=0.0037)
+    monkeypatch.setattr(observations, "OdometryNoise", lambda: wider)
+    looser = MotionPrior(accel_psd_m2_s3=0.25)
+    monkeypatch.setattr(motion, "MotionPrior", lambda: looser)
+    said = _help("refine", capsys)
+    assert "else 0.0037 m + 2 % of the step" in said
+    assert "(m^2/s^3, default 0.25)" in said
+
+
+def test_flags_left_out_leave_the_records_defaults() -> None:
+    flags = ["--refine-intrinsics", "--estimate-time-offset"]
+    args = build_parser().parse_args(["refine", "x.mcap", "--out", "o", *flags])
+    assert refine_options(args) == RefineOptions(
+        selfcal=SelfCalSettings(intrinsics=True, extrinsics=False),
+        time_offset=TimeOffsetSettings(),
+    )
+    args = build_parser().parse_args(["refine", "x.mcap", "--out", "o"])
+    assert refine_options(args) == RefineOptions()
+
+
+@pytest.mark.parametrize("command", ["refine", "audit"])
+def test_the_command_line_reaches_the_provenance(
+    command: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    seen: dict[str, object] = {}
+
+    def stop(*_: object, **kwargs: object) -> None:
+        seen.update(kwargs)
+        msg = "stopped"
+        raise QrgraphError(msg)
+
+    monkeypatch.setattr(refine, "refine", stop)
+    monkeypatch.setattr(audit, "audit", stop)
+    argv = [command, str(DEMO / "session.mcap"), "--out", str(tmp_path / "out"), "-q"]
+    assert main(argv) == 1
+    assert seen["command_line"] == ("qrgraph", *argv)
+
+
+@pytest.mark.parametrize("command", ["refine", "audit"])
+def test_a_run_that_fails_removes_the_out_folder_it_made(
+    command: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # before 2026-12-21 the failed run left an empty --out (and its parents) behind
+    unseen = tmp_path / "unseen.json"
+    unseen.write_text('{"landmarks": [{"id": "999", "size_m": 0.1}]}\n')
+    out = tmp_path / "new" / "out"
+    argv = [command, str(TAGSLAM_16 / "session.mcap"), "--map", str(unseen), "--out", str(out)]
+    assert main(argv) == 1
+    assert "none of its 1 landmarks is seen in the session" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["unseen.json"]
+
+
+def test_a_dangling_symlink_out_is_named(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # before 2026-12-21: "cannot create output folder OUT: File exists (OUT)"
+    out = tmp_path / "out"
+    out.symlink_to(tmp_path / "gone")
+    assert main(["detect", str(TAGSLAM_16 / "session.mcap"), "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert err == (
+        f"qrgraph detect: error: output folder {out} is a symbolic link to {tmp_path / 'gone'},"
+        " which does not exist; create that folder, or give another path\n"
+    )
+
+
+@pytest.mark.parametrize("code", [errno.ENOSPC, errno.EROFS, errno.EDQUOT])
+@pytest.mark.parametrize("cache", [False, True])
+def test_a_full_disk_or_read_only_file_system_is_one_line(
+    code: int,
+    cache: bool,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    # before 2026-12-21: an OSError traceback (errno 28, 30, 122), without the file's name
+    def fail(*_: object) -> None:
+        raise OSError(code, os.strerror(code))
+
+    monkeypatch.setattr(os, "fsync", fail)
+    out = tmp_path / "out"
+    argv = ["detect", str(TAGSLAM_16 / "session.mcap"), "--out", str(out)]
+    assert main(argv if cache else [*argv, "--no-cache"]) == 1
+    err = capsys.readouterr().err
+    name = errno.errorcode[code]
+    assert err.startswith(f"qrgraph detect: error: cannot write {out}")
+    assert err.endswith(f": {os.strerror(code)} ({name})\n")
+    assert err.count("\n") == 1
+    if not cache:
+        assert err.startswith(f"qrgraph detect: error: cannot write {out / 'detections.jsonl'}:")
+        assert not out.exists()  # nothing was written, so the folder made for it is gone
+
+
+def test_an_error_line_escapes_control_characters(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # before 2026-12-21 the error line printed names as they were: ESC[2J cleared the terminal
+    given = tmp_path / "map\x1b[2J.json"
+    given.write_text("{}\n")
+    argv = ["refine", str(TAGSLAM_16 / "session.mcap"), "--map", str(given), "--out", "o"]
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert "map\\x1b[2J.json: holds no landmarks" in err
+    assert "\x1b" not in err
+

@@ -19,6 +19,7 @@ from qrgraph.errors import MapError, OutputError, RecordingError
 from qrgraph.geometry import quat_xyzw_to_matrix
 from qrgraph.graph.selfcal import SelfCalSettings
 from qrgraph.io.recording import open_recording
+from qrgraph.io.tf import TfTree
 from qrgraph.io.tum import read_tum
 from qrgraph.types import of_kind
 from tests.helpers import refine_into
@@ -344,8 +345,13 @@ def test_outputs_are_complete_and_not_overwritten_without_force(
     assert fixed["position_sigma_m"] < 1e-3
     assert all(lm["observations"] > 0 and lm["reprojection_rms_px"] < 2.0 for lm in landmarks)
     recording = open_recording(tmp_path / "refined.mcap")
-    assert recording.topics["/qrgraph/pose"].msg_type == "geometry_msgs/msg/PoseStamped"
-    assert recording.topics["/tf"].msg_type == "tf2_msgs/msg/TFMessage"
+    pose_type = "geometry_msgs/msg/PoseWithCovarianceStamped"
+    assert recording.topics["/qrgraph/pose"].msg_type == pose_type
+    assert recording.topics["/qrgraph/path"].msg_type == "nav_msgs/msg/Path"
+    assert recording.topics["/tf_static"].msg_type == "tf2_msgs/msg/TFMessage"
+    tf = TfTree.from_recording(recording)  # no odometry: map -> base_link, as the TUM file
+    assert sorted(tf.dynamic) == [("map", "base_link")]
+    assert sorted(tf.static) == [("base_link", "cam0")]
     assert recording.topics["/qrgraph/landmarks"].msg_type == "visualization_msgs/msg/MarkerArray"
     assert sum(1 for _ in recording.messages(["/qrgraph/pose"])) == 297
     with pytest.raises(OutputError, match=r"already holds \['trajectory.tum'"):

@@ -30,6 +30,8 @@ from qrgraph.graph.observability import LANDMARK_IN_TWO_PLACES
 from qrgraph.types import of_kind
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
+
     from qrgraph.api.refine import DetectionSource, RefineResult
     from qrgraph.evaluation.health import CornerResiduals, OnlineComparison
     from qrgraph.types import LandmarkMap
@@ -95,8 +97,13 @@ def audit(
     options: AuditOptions | None = None,
     detections: DetectionSource | None = None,
     cache_dir: Path | None = None,
+    command_line: Sequence[str] | None = None,
 ) -> AuditResult:
-    """Refine ``recording`` and audit it; nothing is written until :meth:`AuditResult.write`."""
+    """Refine ``recording`` and audit it; nothing is written until :meth:`AuditResult.write`.
+
+    ``command_line`` is the CLI's argv for the provenance that ``summary.json`` and
+    ``audit.json`` share (None from the library).
+    """
     from qrgraph.evaluation.audit import (  # noqa: PLC0415
         calibration_by_camera,
         landmark_evidence,
@@ -133,6 +140,7 @@ def audit(
         map_name=map_name(source),
         detections=found,
         cache_dir=cache_dir,
+        command_line=command_line,
     )
     # Labels are checked against the payloads as stated, which refine's second pass may have
     # set aside (a moved label's).
@@ -201,4 +209,5 @@ def audit(
         "time_offset": list(summary.time_offset),
     }
     document["verdict"] = verdict(document)
+    document["provenance"] = None if summary.provenance is None else summary.provenance.to_json()
     return AuditResult(refine=result, document=document, residuals=residuals, online=tuple(online))

@@ -9,8 +9,11 @@ from __future__ import annotations
 import json
 from typing import TYPE_CHECKING, Any, Final
 
+import numpy as np
+import numpy.typing as npt
+
 from qrgraph.errors import OutputError
-from qrgraph.geometry import BASE_FRAME, MAP_FRAME
+from qrgraph.geometry import MAP_FRAME, invert_T
 from qrgraph.io.atomic import atomic_write_text, make_output_dir
 
 if TYPE_CHECKING:
@@ -19,6 +22,17 @@ if TYPE_CHECKING:
 
     from qrgraph.api.records import OutputOptions
     from qrgraph.api.refine import RefineResult
+    from qrgraph.graph.solve import Solution
+    from qrgraph.types import Trajectory
+
+F64 = npt.NDArray[np.float64]
+
+POSE_TOPIC: Final = "/qrgraph/pose"
+"""``geometry_msgs/msg/PoseWithCovarianceStamped``: ``base_link`` in ``map`` at every frame."""
+PATH_TOPIC: Final = "/qrgraph/path"
+"""``nav_msgs/msg/Path``: the whole refined trajectory, stamped at its last frame."""
+LANDMARKS_TOPIC: Final = "/qrgraph/landmarks"
+"""``visualization_msgs/msg/MarkerArray``: the refined landmarks."""
 
 REFINE_OUTPUTS: Final = (
     "trajectory.tum",
@@ -86,17 +100,86 @@ def _report(result: RefineResult, summary: dict[str, Any], landmarks: list[dict[
     return refine_report(problem, solution, summary, landmarks, residuals)
 
 
+def map_tf(
+    T_map_base: F64, stamps_ns: npt.NDArray[np.int64], odometry: Trajectory | None, base: str
+) -> tuple[str, str, F64]:
+    """The ``/tf`` edge refined.mcap publishes at each frame: ``(parent, child, T (N, 4, 4))``.
+
+    With odometry, ``map -> odom`` (the odometry's frame): ``T_map_odom = T_map_base @
+    T_odom_base^-1``, with ``T_odom_base`` at each frame's stamp, so that played beside the
+    recording, whose tf holds ``odom -> base_link``, every frame keeps one parent; NaN where
+    the odometry does not reach the frame. Without odometry (or with one whose frame is
+    unnamed), ``map -> base`` itself.
+    """
+    if odometry is None or not odometry.frame_id or len(odometry) == 0:
+        return MAP_FRAME, base, T_map_base
+    T_odom_base = odometry.poses_at(stamps_ns)
+    T_map_odom = np.full_like(T_map_base, np.nan)
+    known = np.all(np.isfinite(T_odom_base), axis=(1, 2))
+    for k in np.flatnonzero(known):
+        T_map_odom[k] = T_map_base[k] @ invert_T(T_odom_base[k])
+    return MAP_FRAME, odometry.frame_id, T_map_odom
+
+
+def pose_covariances(solution: Solution) -> F64:
+    """Covariances (N, 6, 6) of ``/qrgraph/pose``, ROS order x, y, z, rotation about x, y, z.
+
+    The solution's marginals are sampled at ``solution.sigma_frames``: those frames get
+    ``diag(p, p, p, r, r, r)`` squared, with ``p`` and ``r`` their 1-sigma position (m) and
+    orientation (rad) of the largest axis, a covariance that holds the true one. Every other
+    frame, and a sampled one whose sigma was not computed, gets all zeros: unknown.
+    """
+    n = solution.frame_stamps_ns.shape[0]
+    out = np.zeros((n, 6, 6))
+    for k, p, r in zip(
+        solution.sigma_frames.tolist(),
+        solution.frame_position_sigma_m.tolist(),
+        solution.frame_orientation_sigma_rad.tolist(),
+        strict=True,
+    ):
+        if np.isfinite(p) and np.isfinite(r):
+            out[k] = np.diag([p * p] * 3 + [r * r] * 3)
+    return out
+
+
+def camera_mounts(result: RefineResult) -> list[tuple[str, str, F64]]:
+    """``(base, camera frame, T_base_cam)`` of each camera, for ``/tf_static``.
+
+    The session's mounts (from the recording's tf), or the estimated one of a camera whose
+    extrinsics were refined (``--refine-extrinsics``).
+    """
+    refined = {
+        c.camera: c.T_base_cam_estimated for c in result.solution.cameras if c.extrinsics_refined
+    }
+    mounts: dict[str, F64] = {}
+    for name, camera in sorted(result.session.cameras.items()):
+        mounts.setdefault(camera.calibration.frame_id, refined.get(name, camera.T_base_cam))
+    return [(result.base_frame, frame, T) for frame, T in mounts.items()]
+
+
 def _write_mcap(result: RefineResult, path: Path) -> Path:
+    """``refined.mcap``: the pose, path, tf and landmarks of ``result`` (docs/formats.md)."""
     from qrgraph.io.writer import RecordingWriter  # noqa: PLC0415
 
     solution = result.solution
+    stamps = solution.frame_stamps_ns
+    parent, child, T_parent_child = map_tf(
+        solution.T_map_base, stamps, result.session.odometry, result.base_frame
+    )
+    covariances = pose_covariances(solution)
+    first = int(stamps[0])
     with RecordingWriter(path, force=True) as writer:
-        for stamp, T in zip(solution.frame_stamps_ns.tolist(), solution.T_map_base, strict=True):
-            writer.write_pose("/qrgraph/pose", stamp, MAP_FRAME, T)
-            writer.write_tf(stamp, [(MAP_FRAME, BASE_FRAME, T)])
+        writer.write_tf(first, camera_mounts(result), static=True)
+        for k, stamp in enumerate(stamps.tolist()):
+            writer.write_pose(
+                POSE_TOPIC, stamp, MAP_FRAME, solution.T_map_base[k], covariance=covariances[k]
+            )
+            if np.all(np.isfinite(T_parent_child[k])):
+                writer.write_tf(stamp, [(parent, child, T_parent_child[k])])
+        writer.write_path(PATH_TOPIC, result.trajectory.to_trajectory())
         writer.write_landmark_markers(
-            "/qrgraph/landmarks",
-            int(solution.frame_stamps_ns[0]),
+            LANDMARKS_TOPIC,
+            first,
             MAP_FRAME,
             [(lm.landmark_id, lm.T_map_landmark, lm.size_m) for lm in result.landmarks],
         )

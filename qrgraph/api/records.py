@@ -1,13 +1,16 @@
 """The records of the refine API: its options, and its results as typed values.
 
 :class:`RefineOptions` is what the estimator does, :class:`OutputOptions` what is written;
-:class:`RefineSummary` is ``summary.json``, made from the estimate once and never mutated.
+:class:`RefineSummary` is ``summary.json``, made from the estimate once and never mutated;
+:class:`Provenance` says what made it, from what.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field, replace
+from datetime import UTC, datetime
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -18,6 +21,9 @@ from qrgraph.geometry import BASE_FRAME, MAP_FRAME, matrix_to_quat_xyzw
 from qrgraph.types import Finding, Trajectory
 
 if TYPE_CHECKING:
+    from collections.abc import Iterable, Sequence
+    from pathlib import Path
+
     from qrgraph.api.session import SessionData
     from qrgraph.graph.association import AssociationChoice
     from qrgraph.graph.estimate import Estimate
@@ -26,6 +32,7 @@ if TYPE_CHECKING:
     from qrgraph.graph.selfcal import SelfCalSettings
     from qrgraph.graph.solve import Solution, SolveSettings
     from qrgraph.graph.timeoffset import TimeOffset, TimeOffsetSettings
+    from qrgraph.io.digest import HashedFile
     from qrgraph.io.session import SessionLayout
     from qrgraph.types import LandmarkMap
 
@@ -120,6 +127,15 @@ class RefineOptions:
 
         return PAYLOAD_CHECK_PRIORS
 
+    def to_json(self) -> dict[str, Any]:
+        """The options as plain JSON: every field, the settings records as dicts.
+
+        A settings record left at None (this qrgraph version's defaults) stays None.
+        """
+        document = plain_json(self)
+        assert isinstance(document, dict)
+        return document
+
     def solve_settings(self) -> SolveSettings:
         """The graph's settings: the loss and the self-calibration."""
         from qrgraph.graph.build import GraphSettings  # noqa: PLC0415
@@ -213,6 +229,79 @@ def finite(value: float) -> float | None:
     return float(value) if math.isfinite(value) else None
 
 
+def plain_json(value: object) -> Any:  # noqa: ANN401 - JSON: a dict, list, number, str or None
+    """``value`` as plain JSON types.
+
+    A dataclass becomes a dict of its fields, a set a sorted list, a tuple a list, a numpy
+    scalar a number and a float that is not finite None.
+    """
+    if isinstance(value, np.generic):
+        value = value.item()
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        value = {f.name: getattr(value, f.name) for f in dataclasses.fields(value)}
+    if isinstance(value, dict):
+        return {str(k): plain_json(v) for k, v in value.items()}
+    if isinstance(value, set | frozenset | tuple | list):
+        items = [plain_json(v) for v in value]
+        return sorted(items, key=repr) if isinstance(value, set | frozenset) else items
+    return finite(value) if isinstance(value, float) else value
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Provenance:
+    """What made a result, from what, and when: ``provenance`` in summary.json, audit.json.
+
+    ``command_line`` is the argv of ``qrgraph`` (None from the library); ``options`` the
+    :class:`RefineOptions` as plain JSON; ``input_files`` the SHA-256 of each file of the
+    recording at ``recording`` (:func:`~qrgraph.io.digest.hash_recording`); ``run_utc`` the
+    run's start, ISO 8601 in UTC.
+    """
+
+    qrgraph_version: str
+    command_line: tuple[str, ...] | None
+    options: dict[str, Any]
+    recording: str
+    input_files: tuple[HashedFile, ...]
+    run_utc: str
+
+    @classmethod
+    def of(
+        cls,
+        recording: Path,
+        files: Iterable[Path],
+        options: RefineOptions,
+        *,
+        command_line: Sequence[str] | None = None,
+        started: datetime | None = None,
+    ) -> Provenance:
+        """The provenance of a run on ``recording`` (its ``files``) with ``options``."""
+        from qrgraph import __version__  # noqa: PLC0415
+        from qrgraph.io.digest import hash_recording  # noqa: PLC0415
+
+        when = (started or datetime.now(UTC)).astimezone(UTC)
+        return cls(
+            qrgraph_version=__version__,
+            command_line=None if command_line is None else tuple(command_line),
+            options=options.to_json(),
+            recording=str(recording),
+            input_files=hash_recording(recording, files),
+            run_utc=when.isoformat(timespec="seconds").replace("+00:00", "Z"),
+        )
+
+    def to_json(self) -> dict[str, Any]:
+        """The provenance as plain JSON types."""
+        return {
+            "qrgraph_version": self.qrgraph_version,
+            "command_line": None if self.command_line is None else list(self.command_line),
+            "options": self.options,
+            "input": {
+                "recording": self.recording,
+                "files": [f._asdict() for f in self.input_files],
+            },
+            "run_utc": self.run_utc,
+        }
+
+
 def landmark_estimates(problem: Problem, solution: Solution) -> tuple[LandmarkEstimate, ...]:
     """The solution's landmarks as records, with each one's family from its detections."""
     families: dict[str, str] = {}
@@ -269,6 +358,8 @@ class RefineSummary:
     map: dict[str, Any] | None = None
     """The map given: ``source``, how many ``landmarks`` it lists and how many are ``seen``."""
     findings: tuple[Finding, ...] = field(default_factory=tuple)
+    provenance: Provenance | None = None
+    """What made the summary, from what, when; :func:`~qrgraph.api.refine.refine` sets it."""
 
     @classmethod
     def of(
@@ -283,6 +374,7 @@ class RefineSummary:
         landmark_map: LandmarkMap | None = None,
         map_name: str | None = None,
         association: AssociationChoice | None = None,
+        provenance: Provenance | None = None,
     ) -> RefineSummary:
         """The summary of an estimate of ``session``."""
         from qrgraph.graph.motion import motion_counts  # noqa: PLC0415
@@ -344,6 +436,7 @@ class RefineSummary:
             unanchored_groups=tuple(g.to_json() for g in problem.unanchored),
             map=map_entry,
             findings=solution.findings,
+            provenance=provenance,
         )
 
     @property
@@ -388,4 +481,5 @@ class RefineSummary:
         out["unanchored_groups"] = list(self.unanchored_groups)
         if self.map is not None:
             out["map"] = self.map
+        out["provenance"] = None if self.provenance is None else self.provenance.to_json()
         return out

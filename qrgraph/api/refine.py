@@ -10,7 +10,7 @@ map's priors, and estimate (:func:`qrgraph.graph.estimate.estimate`). Nothing is
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 from qrgraph.api.records import (
     LandmarkEstimate,
     OutputOptions,
+    Provenance,
     RefinedTrajectory,
     RefineOptions,
     RefineSummary,
@@ -37,6 +38,7 @@ from qrgraph.api.session import (
     why_none,
 )
 from qrgraph.errors import GraphError
+from qrgraph.geometry import BASE_FRAME
 from qrgraph.graph.timeoffset import widening_findings
 
 if TYPE_CHECKING:
@@ -55,11 +57,16 @@ DetectionSource = Callable[["Recording", "SessionLayout"], "Iterable[Detection]"
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class RefineResult:
-    """A refined session: the estimate, the session it solved, and its summary."""
+    """A refined session: the estimate, the session it solved, and its summary.
+
+    ``base_frame`` is the robot body frame the session's odometry and camera mounts
+    (``T_base_cam``) refer to (``--base-frame``).
+    """
 
     estimate: Estimate
     session: SessionData
     summary: RefineSummary
+    base_frame: str = BASE_FRAME
 
     @property
     def problem(self) -> Problem:
@@ -102,6 +109,7 @@ def refine(
     options: RefineOptions | None = None,
     detections: DetectionSource | None = None,
     cache_dir: Path | None = None,
+    command_line: Sequence[str] | None = None,
 ) -> RefineResult:
     """Refine a recording in memory: the trajectory, the landmark map and what was found.
 
@@ -109,6 +117,8 @@ def refine(
     CLI's topic and calibration overrides. ``map`` is a map file or a
     :class:`~qrgraph.types.LandmarkMap`. ``detections`` replaces the detection front end
     (tests feed truth corners); ``cache_dir`` keeps the detections there for a re-run.
+    ``command_line`` is the CLI's argv, for the summary's
+    :class:`~qrgraph.api.records.Provenance` (None from the library).
     """
     from qrgraph.io.mapfile import load_run_map, map_name  # noqa: PLC0415
 
@@ -131,6 +141,7 @@ def refine(
         detections=found,
         cache_dir=cache_dir,
         timings=timings,
+        command_line=command_line,
     )
 
 
@@ -145,13 +156,21 @@ def refine_opened(
     detections: Iterable[Detection] | None = None,
     cache_dir: Path | None = None,
     timings: dict[str, float] | None = None,
+    command_line: Sequence[str] | None = None,
 ) -> RefineResult:
-    """:func:`refine` on a recording already opened, with its map already loaded."""
+    """:func:`refine` on a recording already opened, with its map already loaded.
+
+    The run's :class:`~qrgraph.api.records.Provenance` is made here, once, before any work:
+    what ran (version, ``command_line``, ``options``), on which files (their SHA-256), when.
+    """
     from qrgraph.graph.estimate import estimate  # noqa: PLC0415
     from qrgraph.graph.observability import split_landmarks  # noqa: PLC0415
 
     options.check(layout)
     timings = dict(timings or {})
+    t = time.perf_counter()
+    provenance = Provenance.of(recording.path, recording.files, options, command_line=command_line)
+    timings["input_hash_s"] = time.perf_counter() - t
     t = time.perf_counter()
     detection_counts = stamps = None
     if detections is None:  # the front end: every camera frame gets a pose
@@ -226,8 +245,11 @@ def refine_opened(
         landmark_map=landmark_map,
         map_name=map_name,
         association=association,
+        provenance=provenance,
     )
-    return RefineResult(estimate=found, session=session, summary=summary)
+    return RefineResult(
+        estimate=found, session=session, summary=summary, base_frame=layout.base_frame
+    )
 
 
 def _detect(

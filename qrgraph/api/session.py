@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Final
 
 import numpy as np
 
-from qrgraph.errors import GraphError, MapError, RecordingError
+from qrgraph.errors import GraphError, MapError, RecordingError, shorten
 from qrgraph.geometry import make_T, matrix_to_quat_xyzw, quat_xyzw_to_matrix
 from qrgraph.io.session import TopicChoice
 from qrgraph.types import Finding, Trajectory, warning
@@ -276,7 +276,7 @@ def check_map_seen(
             "map_landmarks_unseen",
             f"{map_name}: {len(unseen)} of its {len(listed)} landmarks"
             f" {'is' if len(unseen) == 1 else 'are'} not seen in the session:"
-            f" {unseen[:10]}{' ...' if len(unseen) > 10 else ''} (mistyped ids, or parts of"
+            f" {_short_ids(unseen)}{' ...' if len(unseen) > 10 else ''} (mistyped ids, or parts of"
             " the site not visited?)",
             str(map_name),
             unseen=unseen,
@@ -285,12 +285,17 @@ def check_map_seen(
         return [found]
     msg = (
         f"{map_name}: none of its {len(listed)} landmarks is seen in the session: it lists ids"
-        f" {listed[:10]}{' ...' if len(listed) > 10 else ''}, the detections read"
-        f" {list(seen_ids[:10])}{' ...' if len(seen_ids) > 10 else ''}; give the map of this"
+        f" {_short_ids(listed)}{' ...' if len(listed) > 10 else ''}, the detections read"
+        f" {_short_ids(seen_ids)}{' ...' if len(seen_ids) > 10 else ''}; give the map of this"
         " site, or write its ids as the detections read them (a QR payload's id, an AprilTag's"
         " number)"
     )
     raise MapError(msg)
+
+
+def _short_ids(ids: Sequence[str]) -> list[str]:
+    """The first 10 of ``ids``, each shortened for a message."""
+    return [shorten(i) for i in ids[:10]]
 
 
 def check_odometry_overlap(session: SessionData, topic: str | None, recording_path: Path) -> None:

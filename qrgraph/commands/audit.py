@@ -4,14 +4,30 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from qrgraph.commands.common import output_options, refine_options, say, session_inputs
+from qrgraph.commands.common import given, output_options, refine_options, say, session_inputs
 
 if TYPE_CHECKING:
     import argparse
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run ``qrgraph audit`` with the parsed ``args``."""
+    """Run ``qrgraph audit`` with the parsed ``args``.
+
+    An output that is one of the inputs is refused first, even with ``--force``; an ``--out``
+    folder the run creates is removed again if the run fails before writing into it.
+    """
+    from qrgraph.api.audit import AUDIT_OUTPUTS  # noqa: PLC0415
+    from qrgraph.api.outputs import REFINE_OUTPUTS  # noqa: PLC0415
+    from qrgraph.commands.common import run_inputs  # noqa: PLC0415
+    from qrgraph.io.atomic import refuse_inputs_as_outputs, removed_if_unused  # noqa: PLC0415
+
+    names = (*AUDIT_OUTPUTS, *REFINE_OUTPUTS)
+    refuse_inputs_as_outputs(args.out, names, run_inputs(args, [args.recording]))
+    with removed_if_unused(args.out):
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     from qrgraph.api.audit import AUDIT_OUTPUTS, AuditOptions, audit  # noqa: PLC0415
     from qrgraph.api.outputs import REFINE_OUTPUTS, check_outputs  # noqa: PLC0415
     from qrgraph.commands.refine import report  # noqa: PLC0415
@@ -24,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
     options = AuditOptions(  # bad options are refused before the output folder is made
         refine=refine_options(args),
         settings=AuditSettings(
-            moved_min_m=args.moved_min_m, high_residual_px=args.high_residual_px
+            **given(moved_min_m=args.moved_min_m, high_residual_px=args.high_residual_px)
         ),
     )
     names = tuple(dict.fromkeys((*AUDIT_OUTPUTS, *REFINE_OUTPUTS)))
@@ -34,6 +50,7 @@ def run(args: argparse.Namespace) -> int:
         map=args.map,
         options=options,
         cache_dir=args.out / CACHE_DIR_NAME,
+        command_line=getattr(args, "command_line", None),
     )
     report(args, result.refine)
     document = result.document

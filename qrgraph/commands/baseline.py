@@ -11,7 +11,21 @@ if TYPE_CHECKING:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run ``qrgraph baseline`` with the parsed ``args``."""
+    """Run ``qrgraph baseline`` with the parsed ``args``.
+
+    An output that is one of the inputs is refused first, even with ``--force``; an ``--out``
+    folder the run creates is removed again if the run fails before writing into it.
+    """
+    from qrgraph.api.baseline import BASELINE_OUTPUTS  # noqa: PLC0415
+    from qrgraph.commands.common import run_inputs  # noqa: PLC0415
+    from qrgraph.io.atomic import refuse_inputs_as_outputs, removed_if_unused  # noqa: PLC0415
+
+    refuse_inputs_as_outputs(args.out, BASELINE_OUTPUTS, run_inputs(args, [args.recording]))
+    with removed_if_unused(args.out):
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     from qrgraph.api.baseline import BASELINE_OUTPUTS, baseline  # noqa: PLC0415
     from qrgraph.api.outputs import check_outputs  # noqa: PLC0415
     from qrgraph.io.mapfile import load_run_map  # noqa: PLC0415

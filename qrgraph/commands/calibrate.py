@@ -11,6 +11,7 @@ if TYPE_CHECKING:
 def run(args: argparse.Namespace) -> int:
     """Run ``qrgraph calibrate`` with the parsed ``args``."""
     from qrgraph.calib.calibrate import run_calibrate  # noqa: PLC0415
+    from qrgraph.commands.common import plain  # noqa: PLC0415
     from qrgraph.detection.board import parse_board  # noqa: PLC0415
 
     result, written = run_calibrate(
@@ -34,9 +35,9 @@ def run(args: argparse.Namespace) -> int:
         f" image coverage {result.coverage:.0%}"
     )
     for name, rms in result.per_view_rms_px:
-        print(f"  {name}: {rms:.3f} px")  # noqa: T201
+        print(plain(f"  {name}: {rms:.3f} px"))  # noqa: T201
     for name, reason in result.rejected:
-        print(f"  rejected {name}: {reason}")  # noqa: T201
+        print(plain(f"  rejected {name}: {reason}"))  # noqa: T201
     for path in written:
         print(f"wrote {path}")  # noqa: T201
     return 0

@@ -34,6 +34,19 @@ def plain(text: str) -> str:
     return _CONTROL.sub(lambda m: f"\\x{ord(m.group()):02x}", text)
 
 
+def write_error_line(err: OSError) -> str | None:
+    """One line for an error of the user's system while writing, such as a full disk.
+
+    The errnos of :data:`qrgraph.io.atomic.WRITE_ERRNOS`: the path (when the error names
+    one) and the errno's text; None for any other error, which keeps its traceback.
+    """
+    from qrgraph.io.atomic import WRITE_ERRNOS, write_error  # noqa: PLC0415
+
+    if err.errno not in WRITE_ERRNOS:
+        return None
+    return str(write_error(Path(err.filename) if err.filename else Path("an output"), err))
+
+
 def say(args: argparse.Namespace, text: str) -> None:
     """Print a line of the command's result, unless ``--quiet``."""
     if not getattr(args, "quiet", False):
@@ -56,13 +69,35 @@ def calibrations(args: argparse.Namespace) -> dict[str, CameraCalibration]:
     """``--camera-info [CAMERA=]FILE`` values, loaded, keyed by camera name ('' = the only one)."""
     from qrgraph.io.camera_info import load_camera_info_yaml  # noqa: PLC0415
 
-    out: dict[str, CameraCalibration] = {}
-    for value in args.camera_info or ():
+    return {name: load_camera_info_yaml(file) for name, file in _camera_info_files(args)}
+
+
+def _camera_info_files(args: argparse.Namespace) -> list[tuple[str, Path]]:
+    """``--camera-info [CAMERA=]FILE`` values as (camera name, file); '' is the only camera."""
+    out = []
+    for value in getattr(args, "camera_info", None) or ():
         name, sep, file = value.partition("=")
         if not sep or "/" in name:
             name, file = "", value
-        out[name] = load_camera_info_yaml(Path(file))
+        out.append((name, Path(file)))
     return out
+
+
+def run_inputs(
+    args: argparse.Namespace, recordings: Iterable[Path]
+) -> list[tuple[str, Path | None]]:
+    """What a run command reads, for :func:`qrgraph.io.atomic.refuse_inputs_as_outputs`.
+
+    Each of ``recordings`` (a rosbag2 folder for its ``metadata.yaml``), ``--map`` and the
+    ``--camera-info`` files, with the name messages give it.
+    """
+    inputs: list[tuple[str, Path | None]] = [
+        ("the recording", path.parent if path.name == "metadata.yaml" else path)
+        for path in map(Path, recordings)
+    ]
+    inputs.append(("the --map file", getattr(args, "map", None)))
+    inputs.extend(("the --camera-info file", file) for _, file in _camera_info_files(args))
+    return inputs
 
 
 def session_inputs(args: argparse.Namespace) -> SessionInputs:
@@ -92,19 +127,30 @@ def output_options(args: argparse.Namespace) -> OutputOptions:
     )
 
 
+def given(**values: Any) -> dict[str, Any]:  # noqa: ANN401
+    """The ``values`` that are not None: the flags given, so that a record's defaults hold.
+
+    The parser leaves flags whose default a record holds at None
+    (:mod:`qrgraph.commands.defaults`), and the record gets only what was given.
+    """
+    return {name: value for name, value in values.items() if value is not None}
+
+
 def refine_options(args: argparse.Namespace) -> RefineOptions:
     """The estimator's options of the solve arguments (refine and audit)."""
     from qrgraph.api.records import RefineOptions  # noqa: PLC0415
 
     return RefineOptions(
         planar=args.planar,
-        loss=args.loss,
         sigma_px=args.sigma_px,
         odom_sigma_m=args.odom_sigma_m,
         odom_sigma_rad=args.odom_sigma_rad,
-        odom_association=args.odom_association,
         motion_prior=_motion_prior(args),
-        motion_prior_mode=args.motion_prior,
+        **given(
+            loss=args.loss,
+            odom_association=args.odom_association,
+            motion_prior_mode=args.motion_prior,
+        ),
         **_self_calibration(args),
     )
 
@@ -120,19 +166,22 @@ def _self_calibration(args: argparse.Namespace) -> dict[str, Any]:
 
     selfcal = None
     if args.refine_intrinsics or args.refine_extrinsics:
-        rot_deg, trans_m = args.extrinsic_sigmas
+        rot_deg, trans_m = args.extrinsic_sigmas or (None, None)
+        focal_pct = args.focal_sigma_pct
         selfcal = SelfCalSettings(
             intrinsics=args.refine_intrinsics,
             extrinsics=args.refine_extrinsics,
-            focal_sigma_rel=args.focal_sigma_pct / 100,
-            principal_sigma_px=args.principal_sigma_px,
-            distortion_sigma=args.distortion_sigma,
-            extrinsic_rotation_sigma_rad=math.radians(rot_deg),
-            extrinsic_translation_sigma_m=trans_m,
+            **given(
+                focal_sigma_rel=None if focal_pct is None else focal_pct / 100,
+                principal_sigma_px=args.principal_sigma_px,
+                distortion_sigma=args.distortion_sigma,
+                extrinsic_rotation_sigma_rad=None if rot_deg is None else math.radians(rot_deg),
+                extrinsic_translation_sigma_m=trans_m,
+            ),
         )
     offset = None
     if args.estimate_time_offset:
-        offset = TimeOffsetSettings(range_ms=args.time_offset_range_ms)
+        offset = TimeOffsetSettings(**given(range_ms=args.time_offset_range_ms))
     return {"selfcal": selfcal, "time_offset": offset}
 
 

@@ -77,9 +77,27 @@ def run_detect(
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run ``qrgraph detect`` with the parsed ``args``."""
+    """Run ``qrgraph detect`` with the parsed ``args``.
+
+    An output that is one of the inputs is refused first, even with ``--force``; an ``--out``
+    folder the run creates is removed again if the run fails before writing into it.
+    """
     from qrgraph.api.detect import detect_outputs  # noqa: PLC0415
-    from qrgraph.commands.common import calibrations  # noqa: PLC0415
+    from qrgraph.commands.common import run_inputs  # noqa: PLC0415
+    from qrgraph.detection.images import is_recording  # noqa: PLC0415
+    from qrgraph.io.atomic import refuse_inputs_as_outputs, removed_if_unused  # noqa: PLC0415
+
+    jsonl, summary = detect_outputs(args.out)
+    inputs = run_inputs(args, [p for p in args.inputs if is_recording(p)])
+    inputs.extend(("the input", p) for p in args.inputs if p.is_file() and not is_recording(p))
+    refuse_inputs_as_outputs(jsonl.parent, (jsonl.name, summary.name), inputs)
+    with removed_if_unused(jsonl.parent):
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from qrgraph.api.detect import detect_outputs  # noqa: PLC0415
+    from qrgraph.commands.common import calibrations, plain  # noqa: PLC0415
     from qrgraph.detection.tags import parse_tags  # noqa: PLC0415
 
     report = run_detect(
@@ -95,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers,
         cache=not args.no_cache,
     )
-    print(report.summary())  # noqa: T201
+    print(plain(report.summary()))  # noqa: T201
     jsonl, summary = detect_outputs(args.out)
-    print(f"wrote {jsonl} and {summary}")  # noqa: T201
+    print(plain(f"wrote {jsonl} and {summary}"))  # noqa: T201
     return 0

@@ -12,6 +12,7 @@ from qrgraph.commands.common import (
     output_options,
     print_findings,
     refine_options,
+    run_inputs,
     say,
     session_inputs,
 )
@@ -23,7 +24,20 @@ if TYPE_CHECKING:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run ``qrgraph refine`` with the parsed ``args``."""
+    """Run ``qrgraph refine`` with the parsed ``args``.
+
+    An output that is one of the inputs is refused first, even with ``--force``; an ``--out``
+    folder the run creates is removed again if the run fails before writing into it.
+    """
+    from qrgraph.api.outputs import REFINE_OUTPUTS  # noqa: PLC0415
+    from qrgraph.io.atomic import refuse_inputs_as_outputs, removed_if_unused  # noqa: PLC0415
+
+    refuse_inputs_as_outputs(args.out, REFINE_OUTPUTS, run_inputs(args, [args.recording]))
+    with removed_if_unused(args.out):
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     from qrgraph.api.outputs import REFINE_OUTPUTS, check_outputs  # noqa: PLC0415
     from qrgraph.api.refine import refine  # noqa: PLC0415
     from qrgraph.detection.cache import CACHE_DIR_NAME  # noqa: PLC0415
@@ -38,6 +52,7 @@ def run(args: argparse.Namespace) -> int:
         map=args.map,
         options=options,
         cache_dir=args.out / CACHE_DIR_NAME,
+        command_line=getattr(args, "command_line", None),
     )
     report(args, result)
     for path in result.write(args.out, outputs):

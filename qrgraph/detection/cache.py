@@ -31,6 +31,7 @@ the solver's entry point.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -296,9 +297,15 @@ class Journal:
 
     def _write_line(self, obj: Mapping[str, Any]) -> None:
         assert self._stream is not None
-        self._stream.write(json.dumps(obj, separators=(",", ":")) + "\n")
-        self._stream.flush()
-        os.fsync(self._stream.fileno())
+        try:
+            self._stream.write(json.dumps(obj, separators=(",", ":")) + "\n")
+            self._stream.flush()
+            os.fsync(self._stream.fileno())
+        except OSError as err:  # a full disk, say: name the journal in the one-line error
+            with contextlib.suppress(OSError):  # its buffer cannot be written either
+                self._stream.close()
+            self._stream = None
+            raise OSError(err.errno, err.strerror, str(self.path)) from err
 
     def close(self, *, remove: bool) -> None:
         """Close the journal; ``remove`` deletes it (its entry is complete)."""

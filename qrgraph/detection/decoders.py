@@ -1,13 +1,11 @@
 """QR decoders behind one interface: zxing-cpp, ZBar (pyzbar) and OpenCV.
 
-zxing-cpp is the fastest and finds the most codes (see ``docs/accuracy.md``), so it is the
-default: ``auto`` runs it with its local-average binarizer (about 1.2 ms for a 1280x720
-frame) and, only when that pass located a symbol it could not read, again with a fixed
-threshold (about 0.7 ms), keeping every code either pass found. On rendered frames 7 of
-the 8 codes that only the second pass reads were in a frame where the first had such an
-unread symbol, and 13-37% of frames needed the second pass. The two passes also
-cross-check each other (the detector rejects a symbol they read differently), now only in
-those frames.
+zxing-cpp is the fastest and finds the most codes (see ``docs/accuracy.md``, "Decoders"), so
+it is the default: ``auto`` runs it with its local-average binarizer and, only when that pass
+located a symbol it could not read, again with a fixed threshold, keeping every code either
+pass found. The codes that only the second pass reads are nearly all in such frames, so the
+other frames are spared it. The two passes also cross-check each other (the detector rejects
+a symbol they read differently) in the frames where both run.
 
 In the same frames a third pass, :func:`decode_located`, reads again around every located
 but unread symbol that lies outside the codes found: zxing-cpp keeps only the 256 most
@@ -16,10 +14,9 @@ to triplets made of other codes' patterns, and most obliquely seen codes it miss
 once the codes found are painted out, the frame is cropped around the unread symbol and
 the crop is squashed along its longer axis so that the symbol looks square again (the
 unread symbol's outline gives that axis). ``all`` always runs the zxing-cpp passes and
-adds a ZBar pass (the founding paper's decoder, about 30 ms per frame) for the last few
-percent of small or oblique codes. ZBar needs the system library libzbar0; where it is
-missing, :func:`zbar_problem` says how to install it, ``zbar`` raises and ``all`` runs
-without it, with a warning.
+adds a ZBar pass (the founding paper's decoder, far slower) for the last few small or oblique
+codes. ZBar needs the system library libzbar0; where it is missing, :func:`zbar_problem` says
+how to install it, ``zbar`` raises and ``all`` runs without it, with a warning.
 
 Polygons are returned as the library gives them (for the third pass, mapped back to the
 frame's pixels); putting corners into the TL, TR, BR, BL order of ``docs/conventions.md``
@@ -354,7 +351,7 @@ def decode_passes(
     first, unread = _read_zxing(gray)
     if decoder == "auto" and not unread:
         # every symbol the first pass located was read; the second binarizer then rarely
-        # adds a code (docs/accuracy.md, "Decoders on rendered frames")
+        # adds a code (docs/accuracy.md, "Decoders")
         return [first]
     passes = [first, decode_zxing(gray, fixed_threshold=True)]
     passes.append(decode_located(gray, merge_codes(*passes), unread))

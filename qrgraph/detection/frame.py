@@ -67,9 +67,8 @@ MIN_BORDER_EDGE_ANGLE_DEG: Final = 15.0
 """A corner inside the image but within :data:`BORDER_MARGIN_PX` of its edge is kept when
 both symbol edges meeting at it cross that image edge at this angle or more. An edge that
 runs along the image edge has the light side of its transition cut off, and its fit moves
-inward by up to 0.5 px (at 5 degrees) while its scatter, so ``sigma_px``, stays small; on
-rendered views, edges at 10.7 degrees or more kept such corners within 0.11 px
-(``docs/accuracy.md``)."""
+inward while its scatter, so ``sigma_px``, stays small; steeper edges keep such corners
+accurate (``docs/accuracy.md``, "The detector")."""
 DECODER_OUTLINE_SLACK_PX: Final = 3.0
 """How far outside the image a decoder's (unrefined) outline corner may lie."""
 MIN_ANGLE_DEG: Final = 30.0
@@ -333,10 +332,10 @@ def _sigma_px(edge_rms_px: float, edge_points: Sequence[int], module_px: float) 
     A line fitted to N points of scatter r has its offset known to about r / sqrt(N) and
     its direction to about r sqrt(12 / N) / L; the corner sits at an end of the line, which
     roughly doubles the offset term. The floor covers what the scatter does not show: the
-    renderer-verified residual bias, and the blur and sampling of small modules, which make
-    the corner error grow about as ``module_px ** -2.5`` below 3.8 px per module (median
-    0.070, 0.037 and 0.020 px at 1.8-2.5, 2.5-3 and 3-4 px per module against 0.017 px from
-    3 to 9 on rendered views; docs/accuracy.md), while the scatter stays about the same.
+    edge fit's residual bias, and the blur and sampling of small modules, which make the corner
+    error grow about as ``module_px ** -2.5`` below :data:`SIGMA_FLOOR_MODULE_PX` px per module
+    while the scatter stays about the same (``docs/accuracy.md``, "Corner error on rendered
+    frames").
     """
     n = max(4, min(edge_points))
     growth = math.pow(max(1.0, SIGMA_FLOOR_MODULE_PX / module_px), SIGMA_FLOOR_EXPONENT)

@@ -41,7 +41,8 @@ import reprlib
 import unicodedata
 from typing import TYPE_CHECKING, Final
 
-from qrgraph.errors import PayloadError
+from qrgraph.errors import PayloadError, shorten
+from qrgraph.geometry import MAX_ABS_COORDINATE_M as _MAX_ABS_COORDINATE_M
 from qrgraph.types import Mount, PayloadFacts
 
 if TYPE_CHECKING:
@@ -58,8 +59,8 @@ MAX_ID_CHARS: Final = 128
 SIZE_RANGE_M: Final = (0.01, 5.0)
 """Accepted symbol sizes (m), inclusive."""
 
-MAX_ABS_COORDINATE_M: Final = 10_000.0
-"""Largest accepted absolute value of a payload coordinate (m)."""
+MAX_ABS_COORDINATE_M: Final = _MAX_ABS_COORDINATE_M
+"""Largest accepted absolute value of a payload coordinate (m); maps and tf share it."""
 
 _EMPTY: Final = "empty payload"
 _MALFORMED_JSON: Final = "truncated or malformed JSON"
@@ -290,7 +291,8 @@ def _parse_paper(text: str) -> PayloadFacts:
             raise PayloadError(msg)
         fields[norm_key] = value.strip()
     if "id" not in fields:
-        msg = f"{_MISSING_ID}: paper payload has no 'id' key; keys found: {sorted(fields)}"
+        found = shorten(str(sorted(fields)))
+        msg = f"{_MISSING_ID}: paper payload has no 'id' key; keys found: {found}"
         raise PayloadError(msg)
     landmark_id = _check_id(fields["id"], "paper field 'id'")
     x_text, y_text = fields.get("positionx"), fields.get("positiony")
@@ -416,7 +418,7 @@ def payload_facts(detections: Iterable[Detection]) -> tuple[dict[str, PayloadFac
         try:
             parsed = parse_payload(det.payload)
         except PayloadError as err:
-            refused.append(f"payload of {det.landmark_id!r}: {err}")
+            refused.append(f"payload of {shorten(det.landmark_id)!r}: {err}")
             continue
         facts.setdefault(det.landmark_id, parsed)
     return facts, refused

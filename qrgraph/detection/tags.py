@@ -13,17 +13,14 @@ frame is the AprilTag library's, as in recorded ``apriltag_msgs`` detections and
 the AprilTag library reads an OpenCV-drawn tag as turned by 180 degrees: its corners
 ``p[0..3]`` (BL, BR, TR, TL) are OpenCV's corners 2, 3, 0, 1. So for AprilTags
 ``corners_px = opencv[[2, 3, 0, 1]]`` (:data:`APRILTAG_FROM_OPENCV`), and an image detection
-of a tag has the same corners as a recorded detection of it. This was checked against the
-AprilTag 3 library (pupil-apriltags 1.0.4) on tag36h11, tag25h9 and tag16h5 at 6 rolls: the
-corners agree to 1.6 px (unrefined) where the other assignments differ by a whole tag edge.
-The tests prove the order on rotated and warped renders. The size ``s`` of a marker is its
-black border square.
+of a tag has the same corners as a recorded detection of it: the AprilTag 3 library's corners
+match this assignment, where the other assignments are off by a whole tag edge. The tests
+prove the order on rotated and warped renders. The size ``s`` of a marker is its black border
+square.
 
-Corners are refined with ``CORNER_REFINE_SUBPIX``. On supersampled warps of tag36h11 (8 to 24
-px per cell, any roll, strong perspective, noise 2 DN) its corner error was median 0.20 px,
-95th percentile 0.30 px, against 0.61 / 1.11 px unrefined, 0.71 / 0.85 px for
-``CORNER_REFINE_CONTOUR`` and 0.60 / 0.68 px for ``CORNER_REFINE_APRILTAG`` (which also took
-125 ms per 640x480 frame instead of 2 ms). Hence :data:`TAG_SIGMA_PX`.
+Corners are refined with ``CORNER_REFINE_SUBPIX``: on warped renders of tag36h11 it is more
+accurate than no refinement, ``CORNER_REFINE_CONTOUR`` and ``CORNER_REFINE_APRILTAG`` (which
+is also far slower), and :data:`TAG_SIGMA_PX` follows its corner error.
 """
 
 from __future__ import annotations

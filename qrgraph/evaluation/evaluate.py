@@ -11,13 +11,18 @@ Trajectories (an estimate against a reference, both in ``map``):
   ``S_ref_est`` maps ``p_ref = scale * R @ p_est + t`` and rotates orientations by ``R``.
 - **ATE**: per associated pose, ``|p_est - p_ref|`` after alignment (evo's APE, translation
   part).
+- **Rotation**: per associated pose, the angle of ``R_ref^T R_est`` after alignment, in degrees
+  (evo's APE with ``--pose_relation angle_deg``).
 - **RPE**: for a pose pair (i, j), ``E = (Q_i^-1 Q_j)^-1 (P_i^-1 P_j)`` with Q the reference and
-  P the aligned estimate; the error is ``|translation(E)|`` (evo's RPE, translation part). Pairs
-  are all (i, i + delta) for a frame delta; for a distance delta, for every i the j whose
-  reference path length from i is nearest to delta, within 10 % of delta (evo's ``--delta_unit m
-  --all_pairs --pairs_from_reference`` with its default ``rel_delta_tol``).
+  P the aligned estimate; the errors are ``|translation(E)|`` (evo's RPE, translation part) and
+  the angle of ``rotation(E)`` in degrees (evo's RPE with ``--pose_relation angle_deg``). Pairs
+  are all (i, i + delta) for a frame delta (evo's ``--all_pairs``; evo's default steps i by
+  delta, fewer pairs); for a distance delta, for every i the j whose reference path length from
+  i is nearest to delta, within 10 % of delta (evo's ``--delta_unit m --all_pairs
+  --pairs_from_reference`` with its default ``rel_delta_tol``).
 - **Heading**: per associated pose, the yaw of the estimate minus the yaw of the reference, after
-  alignment, wrapped to [-180, 180) degrees; its statistics are of the absolute value.
+  alignment, wrapped to [-180, 180) degrees; its statistics are of the absolute value. It is the
+  yaw difference only: roll and pitch errors are in the rotation angle.
 
 Landmark maps: per landmark id in both maps, the position error, the orientation error (the
 angle of ``R_ref^T R_est``) and the size error (estimate minus reference), optionally after an
@@ -182,10 +187,11 @@ class Association:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class RelativeError:
-    """RPE over ``delta`` ``unit`` (frames or metres of reference path), translation part.
+    """RPE over ``delta`` ``unit`` (frames or metres of reference path).
 
     ``pairs`` (K, 2) int64 index the associated poses (rows of the association); ``errors_m``
-    (K,) is the translation error of each pair, summarised in ``stats_m``.
+    (K,) is the translation error of each pair, summarised in ``stats_m``, and
+    ``rotation_errors_deg`` (K,) the angle of its rotation error, summarised in ``stats_deg``.
     """
 
     delta: float
@@ -193,16 +199,22 @@ class RelativeError:
     pairs: I64
     errors_m: F64
     stats_m: ErrorStats
+    rotation_errors_deg: F64
+    stats_deg: ErrorStats
 
-    def to_json(self) -> dict[str, Any]:
-        """The RPE as JSON-ready data."""
-        return {
+    def to_json(self, *, arrays: bool = False) -> dict[str, Any]:
+        """The RPE as JSON-ready data; the per-pair arrays only with ``arrays``."""
+        out: dict[str, Any] = {
             "delta": self.delta,
             "unit": self.unit,
             "stats_m": self.stats_m.to_json(),
-            "pairs": self.pairs.tolist(),
-            "errors_m": self.errors_m.tolist(),
+            "stats_deg": self.stats_deg.to_json(),
         }
+        if arrays:
+            out["pairs"] = self.pairs.tolist()
+            out["errors_m"] = self.errors_m.tolist()
+            out["rotation_errors_deg"] = self.rotation_errors_deg.tolist()
+        return out
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -212,7 +224,8 @@ class TrajectoryEvaluation:
     ``estimate_pose_count`` and ``reference_pose_count`` count the input poses; the per-pose
     arrays (M,) follow ``association``. ``S_ref_est`` is the fitted alignment (``alignment`` is
     ``"none"``, ``"se3"``, ``"sim3"`` or ``"origin"``). ``ate_errors_m`` are position errors
-    after alignment, ``heading_errors_deg`` signed yaw differences (estimate minus reference),
+    after alignment, ``rotation_errors_deg`` the angles of ``R_ref^T R_est`` (summarised in
+    ``rotation_deg``), ``heading_errors_deg`` signed yaw differences (estimate minus reference),
     with ``heading_deg`` summarising their absolute values. ``rpe`` is None when no pose pair
     fits the delta; ``notes`` then says why.
     """
@@ -225,14 +238,20 @@ class TrajectoryEvaluation:
     ate_errors_m: F64
     ate_m: ErrorStats
     rpe: RelativeError | None
+    rotation_errors_deg: F64
+    rotation_deg: ErrorStats
     heading_errors_deg: F64
     heading_deg: ErrorStats
     notes: tuple[str, ...] = ()
 
-    def to_json(self) -> dict[str, Any]:
-        """The evaluation as JSON-ready data (lists, numbers, strings)."""
+    def to_json(self, *, arrays: bool = False) -> dict[str, Any]:
+        """The evaluation as JSON-ready data: the statistics.
+
+        With ``arrays``, the per-pose and per-pair errors too (``poses``, the RPE's ``pairs``
+        and errors).
+        """
         a = self.association
-        return {
+        out: dict[str, Any] = {
             "estimate_pose_count": self.estimate_pose_count,
             "reference_pose_count": self.reference_pose_count,
             "associated_pose_count": len(a),
@@ -240,18 +259,22 @@ class TrajectoryEvaluation:
             "alignment": self.alignment,
             "S_ref_est": self.S_ref_est.to_json(),
             "ate_m": self.ate_m.to_json(),
-            "rpe": None if self.rpe is None else self.rpe.to_json(),
+            "rotation_deg": self.rotation_deg.to_json(),
+            "rpe": None if self.rpe is None else self.rpe.to_json(arrays=arrays),
             "heading_deg": self.heading_deg.to_json(),
-            "poses": {
+            "notes": list(self.notes),
+        }
+        if arrays:
+            out["poses"] = {
                 "stamps_ns": a.stamps_ns.tolist(),
                 "stamp_diffs_ns": a.stamp_diffs_ns.tolist(),
                 "index_estimate": a.indices_estimate.tolist(),
                 "index_reference": a.indices_reference.tolist(),
                 "ate_m": self.ate_errors_m.tolist(),
+                "rotation_error_deg": self.rotation_errors_deg.tolist(),
                 "heading_error_deg": self.heading_errors_deg.tolist(),
-            },
-            "notes": list(self.notes),
-        }
+            }
+        return out
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -463,6 +486,7 @@ def evaluate_trajectories(
     R_est = S_ref_est.apply_rotations(R_est)
 
     ate_errors = np.linalg.norm(p_est - p_ref, axis=1)
+    rotation_errors = rotation_angles_deg(np.einsum("nji,njk->nik", R_ref, R_est))
     heading_errors = np.degrees(_wrap_angle(yaws_of(R_est) - yaws_of(R_ref)))
     notes: list[str] = []
     rpe = _relative_error(
@@ -489,6 +513,8 @@ def evaluate_trajectories(
         ate_errors_m=ate_errors,
         ate_m=ErrorStats.of(ate_errors),
         rpe=rpe,
+        rotation_errors_deg=rotation_errors,
+        rotation_deg=ErrorStats.of(rotation_errors),
         heading_errors_deg=heading_errors,
         heading_deg=ErrorStats.of(np.abs(heading_errors)),
         notes=tuple(notes),
@@ -541,13 +567,33 @@ def _relative_error(
     t_est = np.einsum("nji,nj->ni", R_est[i], p_est[j] - p_est[i])
     t_ref = np.einsum("nji,nj->ni", R_ref[i], p_ref[j] - p_ref[i])
     errors = np.linalg.norm(t_est - t_ref, axis=1)
+    # rotation(E) = (R_Qi^T R_Qj)^T (R_Pi^T R_Pj)
+    R_Q = np.einsum("nji,njk->nik", R_ref[i], R_ref[j])
+    R_P = np.einsum("nji,njk->nik", R_est[i], R_est[j])
+    angles = rotation_angles_deg(np.einsum("nji,njk->nik", R_Q, R_P))
     return RelativeError(
         delta=float(frame_delta if unit == "frames" else delta),
         unit=unit,
         pairs=pairs,
         errors_m=errors,
         stats_m=ErrorStats.of(errors),
+        rotation_errors_deg=angles,
+        stats_deg=ErrorStats.of(angles),
     )
+
+
+def rotation_angles_deg(R: npt.ArrayLike) -> F64:
+    """The angles (N,) in degrees, in [0, 180], of rotations (N, 3, 3): ``|log(R)|``.
+
+    ``atan2(sin, cos)`` with ``2 sin = |R - R^T|`` (the axis part) and ``2 cos = trace - 1``,
+    which stays accurate near 0 degrees, where ``acos((trace - 1) / 2)`` does not.
+    """
+    m = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
+    skew = np.stack(
+        [m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1]], axis=1
+    )
+    cos2 = np.trace(m, axis1=1, axis2=2) - 1.0
+    return np.asarray(np.degrees(np.arctan2(np.linalg.norm(skew, axis=1), cos2)))
 
 
 def _check_options(*, align: str, align_origin: bool, max_diff_ns: int) -> None:

@@ -53,13 +53,18 @@ class EvaluationResult:
         """``"trajectory"`` or ``"map"``."""
         return "trajectory" if self.trajectory is not None else "map"
 
-    def to_json(self) -> dict[str, Any]:
-        """The result as JSON-ready data (lists, numbers, strings)."""
+    def to_json(self, *, arrays: bool = False) -> dict[str, Any]:
+        """The result as JSON-ready data (lists, numbers, strings).
+
+        A trajectory's statistics only, unless ``arrays`` (``--json-arrays``): then its
+        per-pose and per-pair errors too. A map comparison always lists its landmarks.
+        """
+        trajectory = self.trajectory
         return {
             "kind": self.kind,
             "estimate": str(self.estimate_path),
             "reference": str(self.reference_path),
-            "trajectory": None if self.trajectory is None else self.trajectory.to_json(),
+            "trajectory": None if trajectory is None else trajectory.to_json(arrays=arrays),
             "landmarks": None if self.landmarks is None else self.landmarks.to_json(),
         }
 
@@ -190,16 +195,16 @@ def write_evaluation_plot(path: Path, result: EvaluationResult) -> None:
 
 _KIND_TEXT: Final = {"trajectory": "trajectory (TUM)", "map": "landmark map"}
 
-_STAT_HEADER: Final = f"{'':<18}{'n':>6}" + "".join(
+_STAT_HEADER: Final = f"{'':<22}{'n':>6}" + "".join(
     f"{name:>10}" for name in ("rmse", "mean", "median", "std", "max")
 )
 
 
 def _stat_row(label: str, stats: ErrorStats | None, digits: int) -> str:
     if stats is None:
-        return f"{label:<18}{0:>6}" + f"{'-':>10}" * 5
+        return f"{label:<22}{0:>6}" + f"{'-':>10}" * 5
     values = (stats.rmse, stats.mean, stats.median, stats.std, stats.max)
-    return f"{label:<18}{stats.count:>6}" + "".join(f"{v:>10.{digits}f}" for v in values)
+    return f"{label:<22}{stats.count:>6}" + "".join(f"{v:>10.{digits}f}" for v in values)
 
 
 def _optional(value: float | None, digits: int) -> str:
@@ -219,9 +224,12 @@ def format_evaluation(result: EvaluationResult) -> str:
         lines.append(f"alignment: {traj.alignment} (scale {traj.S_ref_est.scale:.6f})")
         lines.append(_STAT_HEADER)
         lines.append(_stat_row("ATE (m)", traj.ate_m, 4))
+        lines.append(_stat_row("rotation (deg)", traj.rotation_deg, 3))
         if traj.rpe is not None:
             unit = "frames" if traj.rpe.unit == "frames" else "m"
-            lines.append(_stat_row(f"RPE {traj.rpe.delta:g} {unit} (m)", traj.rpe.stats_m, 4))
+            over = f"RPE {traj.rpe.delta:g} {unit}"
+            lines.append(_stat_row(f"{over} (m)", traj.rpe.stats_m, 4))
+            lines.append(_stat_row(f"{over} (deg)", traj.rpe.stats_deg, 3))
         lines.append(_stat_row("heading (deg)", traj.heading_deg, 3))
         lines.extend(f"note: {note}" for note in traj.notes)
     elif lms is not None:

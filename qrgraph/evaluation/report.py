@@ -11,7 +11,9 @@ from __future__ import annotations
 import base64
 import html
 import io
+import json
 import math
+import shlex
 from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
@@ -45,7 +47,17 @@ padding:0 6px;margin:1px;border-radius:4px;background:#eee;font-size:0.9em}
 .flag-moved,.flag-size_mismatch,.flag-high_reprojection,.flag-payload_conflict{background:#c22;color:#fff}
 .plots{display:flex;flex-wrap:wrap;gap:1em} figure{margin:0} img{max-width:580px;
 border:1px solid #ddd} figcaption{font-size:0.9em;color:#555}
+footer{margin-top:2em;font-size:0.9em;color:#555} pre{white-space:pre-wrap}
 """
+
+
+def _plain(text: object) -> str:
+    r"""``text`` as matplotlib shows it verbatim: every ``$`` escaped, so no math text.
+
+    Ids, topics and frame names come from recordings and maps; a ``$`` pair in one would
+    start matplotlib's math-text parser, which fails on what is not TeX (``$\foo{$``).
+    """
+    return str(text).replace("$", r"\$")
 
 
 def _png_bytes(fig: Figure) -> bytes:
@@ -102,7 +114,7 @@ def plot_map(
             lw=0.9,
             alpha=0.8,
             color="#e08a00",
-            label=f"online {o.topic}",
+            label=_plain(f"online {o.topic}"),
         )
     for gap in coverage.get("gaps", []):
         a, b = gap.get("from_position_m"), gap.get("to_position_m")
@@ -120,7 +132,7 @@ def plot_map(
         bad = any(f in BAD_FLAGS for f in lm["flags"])
         color = "#c22" if bad else ("#999" if lm["flags"] else "#2a8a2a")
         ax.plot(pos[0], pos[1], "s", color=color, ms=7)
-        ax.annotate(str(lm["id"]), (pos[0], pos[1]), textcoords="offset points", xytext=(4, 4))
+        ax.annotate(_plain(lm["id"]), (pos[0], pos[1]), textcoords="offset points", xytext=(4, 4))
         stated = lm.get("stated_position_m")
         if moved and stated and stated[0] is not None and stated[1] is not None:
             ax.annotate(
@@ -129,7 +141,8 @@ def plot_map(
                 xytext=(pos[0], pos[1]),
                 arrowprops={"arrowstyle": "->", "color": "#c22"},
             )
-            ax.plot(stated[0], stated[1], "x", color="#c22", ms=8, label=f"label {lm['id']} says")
+            label = _plain(f"label {lm['id']} says")
+            ax.plot(stated[0], stated[1], "x", color="#c22", ms=8, label=label)
     _top_view(ax, "Map: landmarks (red = flagged) and trajectories; dotted = no code in view")
     return _png(fig)
 
@@ -140,7 +153,7 @@ def plot_online_error(online: Sequence[OnlineComparison]) -> str:
     t0 = min((int(o.stamps_ns[0]) for o in online if o.stamps_ns.size), default=0)
     for o in online:
         t = (o.stamps_ns - t0) / NS_PER_S
-        ax.plot(t, o.errors_m, "-", lw=1.2, label=f"{o.topic} position")
+        ax.plot(t, o.errors_m, "-", lw=1.2, label=_plain(f"{o.topic} position"))
         for s in o.worst_segments:
             ax.axvspan(
                 (s.start_ns - t0) / NS_PER_S, (s.end_ns - t0) / NS_PER_S, color="#c22", alpha=0.1
@@ -170,7 +183,7 @@ def plot_landmark_residuals(landmarks: Sequence[dict[str, Any]], threshold_px: f
     """RMS reprojection error per landmark, flagged ones red (and the audit's threshold)."""
     fig, ax = _figure()
     seen = [lm for lm in landmarks if lm.get("reprojection_rms_px") is not None]
-    names = [str(lm["id"]) for lm in seen]
+    names = [_plain(lm["id"]) for lm in seen]
     values = [float(lm["reprojection_rms_px"]) for lm in seen]
     colors = ["#c22" if any(f in BAD_FLAGS for f in lm["flags"]) else "#1f5fbf" for lm in seen]
     ax.bar(range(len(values)), values, color=colors)
@@ -340,6 +353,33 @@ def _calibration_section(document: dict[str, Any]) -> str:
     return f'<h2>Calibration</h2>{table if rows else ""}<ul id="time-offset">{offsets}</ul>'
 
 
+def _provenance_section(provenance: dict[str, Any] | None) -> str:
+    """A closed ``<details>`` footer of the ``provenance`` of summary.json or audit.json.
+
+    The qrgraph version, the command line, the run's time, the input files' SHA-256 and the
+    options.
+    """
+    if not provenance:
+        return ""
+    command = provenance.get("command_line")
+    said = "(a library call: no command line)" if command is None else shlex.join(command)
+    given = provenance.get("input", {})
+    files = "".join(
+        f"<tr><td>{html.escape(str(f['name']))}</td><td>{_fmt(f['size_bytes'])}</td>"
+        f"<td><code>{html.escape(str(f['sha256']))}</code></td></tr>"
+        for f in given.get("files", [])
+    )
+    options = json.dumps(provenance.get("options"), indent=1, sort_keys=True)
+    version, when = provenance.get("qrgraph_version"), provenance.get("run_utc")
+    return f"""<footer><details id="provenance">
+<summary>Provenance: qrgraph {_fmt(version)}, run {_fmt(when)} (UTC)</summary>
+<ul><li>command line: <code>{html.escape(said)}</code></li>
+<li>recording: {_fmt(given.get("recording"))}</li></ul>
+<table id="input-files"><tr><th>input file</th><th>bytes</th><th>sha256</th></tr>{files}</table>
+<p>options:</p><pre id="options">{html.escape(options)}</pre>
+</details></footer>"""
+
+
 def write_report(
     document: dict[str, Any],
     refined: Trajectory,
@@ -396,6 +436,7 @@ longest {_fmt(cov.get("longest_gap_s"), 1)} s.</p>
 <th>from (m)</th><th>to (m)</th></tr>{gaps}</table>
 <h2>Data problems</h2><ul id="data-problems">{_data_items(document)}</ul>
 {_calibration_section(document)}
+{_provenance_section(document.get("provenance"))}
 </body></html>
 """
 
@@ -431,7 +472,7 @@ def plot_refined_map(
             text += f" ±{1e3 * sigma:.0f} mm"
         if lm["size_estimated"]:
             text += f", {1e3 * lm['size_m']:.0f} mm wide"
-        ax.annotate(text, (x, y), textcoords="offset points", xytext=(4, 4), fontsize=8)
+        ax.annotate(_plain(text), (x, y), textcoords="offset points", xytext=(4, 4), fontsize=8)
     _top_view(ax, "Trajectory and landmarks (green: position given; blue: estimated, ring 3 sigma)")
     return _png(fig)
 
@@ -563,6 +604,7 @@ def refine_report(
 <th>sigma (mm)</th><th>size (m)</th><th>views</th><th>RMS (px)</th><th>flags</th></tr>
 {_refined_landmark_rows(marked)}</table>
 {_calibration_section(summary)}
+{_provenance_section(summary.get("provenance"))}
 </body></html>
 """
 
@@ -599,7 +641,7 @@ def trajectory_evaluation_png(
 def map_comparison_png(comparison: MapComparison) -> bytes:
     """Position error per landmark, and the size error where both maps give a size."""
     fig, (positions, sizes) = _figure(2)
-    names = [e.landmark_id for e in comparison.landmarks]
+    names = [_plain(e.landmark_id) for e in comparison.landmarks]
     ticks = range(len(names))
     values = [
         np.nan if e.position_error_m is None else 1e3 * e.position_error_m

@@ -84,13 +84,16 @@ class Built:
     """A graph, its initial values and bookkeeping.
 
     ``corner_factors`` (D,) is the index in ``graph`` of each detection's first corner factor
-    (-1 for rejected detections); ``active`` (D,) marks the detections in the graph.
+    (-1 for rejected detections); ``active`` (D,) marks the detections in the graph;
+    ``prior_factors`` are the indices of the landmark priors, the anchor and the datum (the
+    factors that a rigid motion of the whole solution changes).
     """
 
     graph: Any
     values: Any
     corner_factors: npt.NDArray[np.int64]
     active: npt.NDArray[np.bool_]
+    prior_factors: tuple[int, ...] = ()
 
 
 def _point3(p: npt.ArrayLike) -> F64:
@@ -155,7 +158,9 @@ def build_graph(
     else:
 
         add_selfcal_factors(problem, graph, values, active, corner_factors, settings=settings)
+    first_prior = graph.size()
     _add_priors(problem, initial, graph, settings)
+    prior_factors = tuple(range(first_prior, graph.size()))
     for edge in problem.odometry:
         graph.add(
             gtsam.BetweenFactorPose3(
@@ -169,7 +174,13 @@ def build_graph(
         _add_planar(problem, initial, graph, values, settings)
     if problem.motion_prior is not None:
         _add_motion(problem, problem.motion_prior, initial, graph, values)
-    return Built(graph=graph, values=values, corner_factors=corner_factors, active=active)
+    return Built(
+        graph=graph,
+        values=values,
+        corner_factors=corner_factors,
+        active=active,
+        prior_factors=prior_factors,
+    )
 
 
 def _add_corner_factors(

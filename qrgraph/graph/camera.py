@@ -24,8 +24,8 @@ F64 = npt.NDArray[np.float64]
 CalibrationKind = Literal["ds2", "fisheye", "ideal"]
 _CRITERIA: Final = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 10, 1e-12)
 """OpenCV's fixed-point undistortion, only a start: :func:`_polish`'s Newton steps finish it
-(200 iterations instead gave the same precision 4.7x slower, and no better near the edge of
-strongly distorted lenses)."""
+(many more fixed-point iterations are slower and no better near the edge of strongly
+distorted lenses)."""
 
 
 def calibration_kind(calibration: CameraCalibration) -> CalibrationKind:

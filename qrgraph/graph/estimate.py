@@ -18,7 +18,8 @@ from typing import TYPE_CHECKING, Final
 import numpy as np
 
 from qrgraph.errors import GraphError
-from qrgraph.graph.init import Initial, frames_seen_only_ambiguously, initialize
+from qrgraph.graph.growth import frames_seen_only_ambiguously
+from qrgraph.graph.init import Initial, initialize
 from qrgraph.graph.observability import LANDMARK_IN_TWO_PLACES
 from qrgraph.graph.observations import LandmarkPrior, PriorSettings
 from qrgraph.graph.odomcal import (

@@ -56,9 +56,9 @@ class MotionPrior:
     ``t`` seconds the velocity wanders by ``sqrt(psd * t)`` (1 sigma), and a pose extrapolated
     at constant velocity by ``sqrt(psd * t^3 / 3)``: with the defaults, 0.7 m/s and 0.4 m after
     1 s (1.4 rad/s and 0.8 rad), 3.7 cm after a 0.2 s frame step. They are loose, so that the
-    frames that see codes follow their views: measured on a rendered robot session and
-    TagSLAM's handheld sessions, tighter values help the robot and hurt the handheld camera
-    (``docs/accuracy.md``, "Motion prior").
+    frames that see codes follow their views: tighter values help a robot and hurt a handheld
+    camera (``docs/accuracy.md``, "Refine on simulated sessions", its "Motion prior"
+    paragraph).
     """
 
     accel_psd_m2_s3: float = 0.5

@@ -183,16 +183,15 @@ def split_landmarks(problem: Problem) -> list[Finding]:
 
     Each view is placed in the odometry frame by its code's centre, from the corners
     undistorted through the camera model (:func:`~qrgraph.graph.camera.normalized_points`;
-    through the pinhole alone, a fisheye's views of one code at the edge of the image fell
-    0.7 m from those at its centre) at the range its size gives. A landmark's views split in
+    through the pinhole alone, a fisheye's views of one code at the edge of the image fall far
+    from those at its centre) at the range its size gives. A landmark's views split in
     two groups (the two views farthest apart seed them) whose centres lie more than
     :data:`SPLIT_MIN_M` plus :data:`SPLIT_DRIFT` times the distance driven between the groups
     apart, and farther than five times either group's spread, were seen in two places, if
     at least :data:`SPLIT_MIN_M` was driven between the groups: groups seen from about one
-    place (test_22's T265: 9 views in a row among 52, 0.1 m driven between, 0.8 m apart as
-    the unsynchronized odometry placed them) are one label placed badly, and two labels seen
-    without moving are not told from it. Its two labels then pull the solution apart, as two
-    printings of one id do.
+    place (such as a run of views that an unsynchronized odometry spreads apart, as in
+    TagSLAM's test_22) are one label placed badly, and two labels seen without moving are not
+    told from it. Its two labels then pull the solution apart, as two printings of one id do.
     """
     if problem.T_odom_base is None or not problem.detections:
         return []

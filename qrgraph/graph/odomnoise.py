@@ -2,10 +2,11 @@
 
 The default noise model is wheel odometry's (:class:`~qrgraph.graph.observations.OdometryNoise`).
 A visual-inertial odometry such as a T265 is noisier per step, and held to the wheel model it
-drags the frames between codes along its path (TagSLAM's test_22: 12.9 cm from TagSLAM's
-solution). :func:`with_session_noise` measures how far the odometry is from a solution where
-the codes place the frames, in its own sigmas, and where that is clearly more than its model
-allows, adds a per-step noise to every edge until it is about 1, solving again each time.
+drags the frames between codes along its path (TagSLAM's test_22; ``docs/accuracy.md``,
+"Refine on real sessions (TagSLAM)"). :func:`with_session_noise` measures how far the
+odometry is from a solution where the codes place the frames, in its own sigmas, and where
+that is clearly more than its model allows, adds a per-step noise to every edge until it is
+about 1, solving again each time.
 
 The residuals are taken between consecutive frames that both see a code, through the chain of
 odometry edges between them (:func:`span_residuals`): single steps where the codes are seen
@@ -16,7 +17,7 @@ robust RMS over the single steps and over the longer spans (:func:`misfit_of`).
 The added noise is a variance per step, the same for every step (``sigma^2 + q^2``): a
 camera's odometry errs by about as much each frame whatever the motion, and on test_22 this
 shape comes closer to TagSLAM's solution than scaling the wheel model's sigmas (which grow with
-the step): 13.3 mm RMS against 31.8 mm on test_22, by the same estimate.
+the step).
 """
 
 from __future__ import annotations
@@ -44,7 +45,8 @@ LOOSEN_FACTOR: Final = 1.5
 """A component whose residuals' robust RMS exceeds this many sigmas has noise added."""
 CONTRADICTION_FACTOR: Final = 20.0
 """A component this many sigmas off is a contradiction (two labels with one id, a wrong mount),
-not noise: it is left to the fit and misfit checks, which name it (test_22's T265: 3)."""
+not noise: it is left to the fit and misfit checks, which name it (test_22's T265 stays well
+below it)."""
 CONVERGED_FACTOR: Final = 1.2
 """The iterations stop once every loosened component is within this many sigmas."""
 MAX_ITERATIONS: Final = 3
@@ -123,8 +125,8 @@ def misfit_of(spans: Spans, added_variance: F64) -> F64:
 
     The edges' variances are increased by ``added_variance`` (2,) per step (rotation,
     translation). Each component is the larger of the robust RMS over the single steps and
-    over the longer spans (pooled over the three axes: per axis, test_22's one 55-step gap
-    alone set the translation's, 0.10 m per step); a kind with no span does not count.
+    over the longer spans (pooled over the three axes: per axis, one long gap alone can set
+    the translation's); a kind with no span does not count.
     """
     out = np.zeros(2)
     single = spans.steps == 1

@@ -174,9 +174,9 @@ def consistent_groups(estimates: Sequence[CameraEstimate]) -> frozenset[tuple[st
     A group qualifies when its published values lie within the 1-sigma region of the
     estimate: their Mahalanobis distance under the group's marginal covariance within
     :data:`HOLD_CHI2`, so that holding them costs no more than the estimate's own noise. A
-    3-sigma test held a principal point 8 px off (1.6 and 2.2 sigma): ATE 14.8 mm against
-    8.7 mm all free and 6.1 mm with the true calibration (tests/graph/test_selfcal.py).
-    Cameras without a covariance (the marginals failed) hold nothing.
+    3-sigma test holds errors the session corrects (``docs/accuracy.md``, "Designs measured
+    and not used"; tests/graph/test_selfcal.py). Cameras without a covariance (the marginals
+    failed) hold nothing.
     """
     out = set()
     for estimate in estimates:

@@ -14,12 +14,15 @@ import numpy.typing as npt
 
 from qrgraph.errors import GraphError
 from qrgraph.geometry import landmark_corners, project_points
-from qrgraph.graph.build import Built, GraphSettings, build_graph
+from qrgraph.graph.build import UNIT_CORNERS, Built, GraphSettings, build_graph
+from qrgraph.graph.gauge import fit_gauge, moved, prior_error
+from qrgraph.graph.growth import TIE_CHI2
 from qrgraph.graph.init import Initial, datum, initialize, require_initialized
-from qrgraph.graph.keys import L, S, X
+from qrgraph.graph.keys import L, P, S, X
 from qrgraph.graph.observability import diagnose
+from qrgraph.graph.repair import repair
 from qrgraph.graph.selfcal import estimated_cameras, solved_cameras
-from qrgraph.types import Finding, warning
+from qrgraph.types import Finding, info, warning
 
 if TYPE_CHECKING:
     from qrgraph.graph.observations import Problem
@@ -49,7 +52,11 @@ class SolveSettings:
     frame_sigmas: bool = True
     """With ``marginals``, also the pose sigmas of :func:`sampled_frames`."""
     reject_px: float = 5.0
-    loose_corner_sigma_m: float | None = None
+    loose_corner_sigma_m: float | None = 0.01
+    """Converge first with the corner geometry this soft (m), then tight; None: tight only.
+    On TagSLAM's test_10 (83 tags, priors at 0.5 m) tight-only LM stopped after 45
+    iterations 14.7 mm median off TagSLAM's trajectory, still crawling (6.8 mm after 435
+    iterations at a 1e-9 tolerance); with the continuation, 6.8 mm after 43."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -299,7 +306,128 @@ def _drop_detections(built: Built, bad: npt.NDArray[np.int64], values: Any) -> B
     active[bad] = False
     corner_factors = built.corner_factors.copy()
     corner_factors[bad] = -1
-    return Built(graph=built.graph, values=values, corner_factors=corner_factors, active=active)
+    return replace(built, values=values, corner_factors=corner_factors, active=active)
+
+
+GAUGE_MIN_GAIN: Final = 1e-9
+"""The prior error (as a fraction of the total) that moving the whole solution rigidly must
+gain for :func:`_in_gauge` to re-solve from there."""
+
+
+def _in_gauge(  # noqa: PLR0917 - a private step of _solve_robustly
+    problem: Problem,
+    built: Built,
+    result: Any,  # noqa: ANN401
+    settings: SolveSettings,
+    ordering: Any,  # noqa: ANN401
+    error: float,
+) -> tuple[Any, int, float]:
+    """``result`` moved rigidly to where the priors want it, and solved again from there.
+
+    LM barely moves along a rigid motion of the whole solution that only weak priors hold
+    (:mod:`qrgraph.graph.gauge`). Planar problems are left alone (their level plane is not
+    moved with the rest). Returns (result, iterations, error).
+    """
+    if problem.planar or not built.prior_factors:
+        return result, 0, error
+    G = fit_gauge(built.graph, result, built.prior_factors)
+    start = moved(result, G)
+    gain = prior_error(built.graph, result, built.prior_factors) - prior_error(
+        built.graph, start, built.prior_factors
+    )
+    if gain <= GAUGE_MIN_GAIN * error:
+        return result, 0, error
+    again, iterations, _, e1 = optimize(problem, replace(built, values=start), settings, ordering)
+    if e1 >= error:
+        return result, iterations, error
+    return again, iterations, e1
+
+
+def _limit_px(problem: Problem, settings: SolveSettings) -> F64:
+    """Reprojection RMS (D,) beyond which a view is an outlier (:func:`_outliers`)."""
+    sigma = np.array([det.sigma_px for det in problem.detections])
+    return np.asarray(settings.reject_px + 10.0 * sigma, dtype=np.float64)
+
+
+def _repaired(  # noqa: PLR0917 - a private step of _solve_robustly
+    problem: Problem,
+    initial: Initial,
+    built: Built,
+    result: Any,  # noqa: ANN401
+    settings: SolveSettings,
+    ordering: Any,  # noqa: ANN401
+    error: float,
+) -> tuple[Any, F64, int, float, Finding | None]:
+    """``result`` with its wrongly placed landmarks and frames placed again and re-solved.
+
+    Before views are dropped as outliers, the landmarks and frames with views the solution
+    does not explain are re-initialized from their views' planar poses
+    (:func:`~qrgraph.graph.repair.repair`); the new solution is kept when it explains more
+    views. Returns (result, reprojection RMS (D,), iterations, error, a finding saying so).
+    """
+    limit = _limit_px(problem, settings)
+    calibrated = _calibrated(problem, result, settings)
+    T_b, T_l, sz = _values_of(problem, result, initial)
+    rms = reprojection_rms(calibrated, T_b, T_l, sz, built.active)
+    new_b, new_l, landmarks, misfits, jumps = repair(calibrated, T_b, T_l, sz, built.active, limit)
+    frames = sorted({*misfits, *jumps})
+    if not frames and not landmarks:
+        return result, rms, 0, error, None
+    start = gtsam.Values(result)
+    for i in frames:
+        start.update(X(i), gtsam.Pose3(new_b[i]))
+    for j in landmarks:
+        start.update(L(j), gtsam.Pose3(new_l[j]))
+        for k in range(4):
+            start.update(P(j, k), new_l[j][:3, :3] @ (UNIT_CORNERS[k] * sz[j]) + new_l[j][:3, 3])
+    again, iterations, _, e1 = optimize(problem, replace(built, values=start), settings, ordering)
+    T_b, T_l, sz = _values_of(problem, again, initial)
+    rms_again = reprojection_rms(_calibrated(problem, again, settings), T_b, T_l, sz, built.active)
+    explained = int(np.count_nonzero(built.active & (rms <= limit)))
+    explained_again = int(np.count_nonzero(built.active & (rms_again <= limit)))
+    # Landmarks and frames moved for views they did not explain must explain more; frames
+    # moved out of a mirrored pose only explain as many, at about the same error.
+    if landmarks or misfits:
+        kept = explained_again > explained
+    else:
+        kept = explained_again >= explained and e1 <= error + TIE_CHI2 * len(jumps)
+    if not kept:
+        return result, rms, iterations, error, None
+    names = [problem.landmark_ids[j] for j in landmarks]
+    note = info(
+        "poses_repaired",
+        f"{len(landmarks)} landmarks {names} and {len(frames)} frames were left by the solve in"
+        f" a pose their views contradict, or far from their neighbours in time (a mirrored"
+        f" planar pose, or placed before the landmarks they see); re-initialized from their"
+        f" views, they explain {explained_again - explained} more views",
+        landmarks=names,
+        frames=len(frames),
+    )
+    return again, rms_again, iterations, e1, note
+
+
+def _scale_free(problem: Problem) -> bool:
+    """Whether a landmark of unknown size is seen from one frame only (its size is free).
+
+    Its size and distance are then one unobservable direction, along which the loose start
+    of :func:`_solve_robustly` lets LM shrink it to nothing (1.8e-6 m on a synthetic
+    session), where its marginals no longer show that it is unobservable.
+    """
+    pairs = np.unique(np.stack([problem.det_landmark, problem.det_frame], axis=1), axis=0)
+    frames_per_landmark = np.bincount(pairs[:, 0], minlength=problem.n_landmarks)
+    return any(
+        problem.size_known(j) is None and frames_per_landmark[j] <= 1
+        for j in range(problem.n_landmarks)
+    )
+
+
+def _connected(problem: Problem, rejected: tuple[int, ...]) -> bool:
+    """Whether ``problem`` without the detections ``rejected`` is still one solvable session."""
+    try:
+        diagnose(problem, rejected)
+    except GraphError:
+        return False
+    return True
 
 
 def _solve_robustly(
@@ -312,7 +440,7 @@ def _solve_robustly(
     iterations = 0
     e0 = math.nan
     ordering = elimination_ordering(problem, built, settings)
-    if settings.loose_corner_sigma_m is not None:
+    if settings.loose_corner_sigma_m is not None and not _scale_free(problem):
         # Continuation: converge with soft corner geometry first, where LM can take long
         # steps, then tighten it (a stiff ReferenceFrameFactor makes LM crawl from far away).
         loose = replace(settings.graph, corner_sigma_m=settings.loose_corner_sigma_m)
@@ -323,10 +451,22 @@ def _solve_robustly(
     result, more, e_first, e1 = optimize(problem, built, settings, ordering)
     e0 = e_first if math.isnan(e0) else e0
     iterations += more
+    result, more, e1 = _in_gauge(problem, built, result, settings, ordering, e1)
+    iterations += more
     reasons = list(initial.reasons)
-    T_b, T_l, sz = _values_of(problem, result, initial)
-    rms = reprojection_rms(_calibrated(problem, result, settings), T_b, T_l, sz, built.active)
+    unrepaired = result, e1
+    result, rms, more, e1, note = _repaired(problem, initial, built, result, settings, ordering, e1)
+    iterations += more
     bad = _outliers(problem, built, rms, settings)
+    if note and bad.size and not _connected(problem, (*initial.rejected, *bad.tolist())):
+        # the repaired solution's outliers would cut the session apart: keep the solve's own
+        result, e1 = unrepaired
+        note = None
+        T_b, T_l, sz = _values_of(problem, result, initial)
+        rms = reprojection_rms(_calibrated(problem, result, settings), T_b, T_l, sz, built.active)
+        bad = _outliers(problem, built, rms, settings)
+    if note:
+        initial = replace(initial, findings=(*initial.findings, note))
     if bad.size:
         reasons.extend(
             f"detection of {problem.detections[d].landmark_id!r} by"

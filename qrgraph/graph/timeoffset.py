@@ -8,19 +8,19 @@ grid, then at evenly spaced offsets around the grid's best, and fits a parabola 
 vertex is the offset and its curvature the sigma (the cost is a negative log-likelihood,
 ``sigma^2 = 1 / cost''``). A second parabola over +-3 of those sigmas around the vertex
 follows the minimum where the cost is not a parabola that far out (steeper on the late side
-of a long session's minimum, which put one wide fit's vertex 1.4-2.7 ms early).
+of a long session's minimum, which pulls a wide fit's vertex early).
 
 The fit, not a local minimizer, because the cost is ripply at the odometry's period, most
 likely as odometry is interpolated linearly between its messages: as the trial offset moves
 the frames across one message period, each edge takes a different share of the noise of the
-steps at its ends (all frames at once when the camera's rate divides the odometry's). On the
-18 s demo with its default wheel odometry those ripples (about one unit of error, 20 ms
-apart) gave local minima 16 ms from the broad one and a local curvature that put the sigma
-at half the scatter over seeds; a parabola over +-50 ms averages them (``docs/accuracy.md``).
+steps at its ends (all frames at once when the camera's rate divides the odometry's). Those
+ripples give local minima away from the broad one and a local curvature that understates the
+sigma; a parabola over ``fit_half_width_ms`` either side averages them (``docs/accuracy.md``,
+"Self-calibration" and "Designs measured and not used").
 
-A search was measured better than an offset variable in the graph (see
-``docs/accuracy.md``): GTSAM has no C++ factor whose odometry measurement depends on a time
-variable, and a Python factor per frame is far too slow.
+A search, not an offset variable in the graph (``docs/accuracy.md``, "Designs measured and
+not used"): GTSAM has no C++ factor whose odometry measurement depends on a time variable,
+and a Python factor per frame is far too slow.
 """
 
 from __future__ import annotations

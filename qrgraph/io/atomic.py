@@ -9,16 +9,31 @@ the final name untouched. The temporary file lives in the destination directory,
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import stat
 import tempfile
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Final
 
 from qrgraph.errors import OutputError
 
 if TYPE_CHECKING:
-    from collections.abc import Iterator
+    from collections.abc import Iterable, Iterator
+
+WRITE_ERRNOS: Final = frozenset(
+    {errno.ENOSPC, errno.EROFS, errno.EACCES, errno.EPERM, errno.EDQUOT, errno.EFBIG, errno.EIO}
+)
+"""The errors of writing a file that the user's system causes: a full disk or quota, a
+read-only file system, no permission, a file too large, an I/O error."""
+
+
+def write_error(path: Path, err: OSError) -> OutputError:
+    """The :class:`OutputError` of ``err``, raised while writing ``path``: the path and why."""
+    name = errno.errorcode.get(err.errno or 0, "")
+    reason = err.strerror or os.strerror(err.errno or 0)
+    msg = f"cannot write {path}: {reason}{f' ({name})' if name else ''}"
+    return OutputError(msg)
 
 
 @contextlib.contextmanager
@@ -29,12 +44,19 @@ def atomic_output(path: Path) -> Iterator[Path]:
     truncates) and close it before the block ends. On success its data is fsynced, it gets the
     mode of the file it replaces (or the default mode for new files, 0o666 less the umask),
     and it is renamed onto ``path``. If the block raises, the temporary file is deleted and
-    ``path`` is left as it was. A missing directory raises :class:`FileNotFoundError`.
+    ``path`` is left as it was. A missing directory raises :class:`FileNotFoundError`; a full
+    disk, a read-only file system and the other :data:`WRITE_ERRNOS` raise an
+    :class:`~qrgraph.errors.OutputError` naming ``path`` and the reason.
     """
     path = Path(path)
-    fd, tmp_name = tempfile.mkstemp(
-        prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent
-    )
+    try:
+        fd, tmp_name = tempfile.mkstemp(
+            prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent
+        )
+    except OSError as err:
+        if err.errno in WRITE_ERRNOS:
+            raise write_error(path, err) from err
+        raise
     os.close(fd)
     tmp = Path(tmp_name)
     try:
@@ -42,6 +64,11 @@ def atomic_output(path: Path) -> Iterator[Path]:
         _fsync_path(tmp)
         tmp.chmod(_mode_for(path))
         tmp.replace(path)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        if err.errno in WRITE_ERRNOS:
+            raise write_error(path, err) from err
+        raise
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
@@ -57,9 +84,15 @@ def make_output_dir(path: Path) -> None:
     """
     path = Path(path)
     for folder in (path, *path.parents):
+        where = "" if folder == path else f" in {path}"
         if folder.exists() and not folder.is_dir():
-            where = "" if folder == path else f" in {path}"
             msg = f"output folder {folder}{where} is a file; give a folder path"
+            raise OutputError(msg)
+        if folder.is_symlink() and not folder.exists():
+            msg = (
+                f"output folder {folder}{where} is a symbolic link to {folder.readlink()},"
+                " which does not exist; create that folder, or give another path"
+            )
             raise OutputError(msg)
     try:
         path.mkdir(parents=True, exist_ok=True)
@@ -69,6 +102,83 @@ def make_output_dir(path: Path) -> None:
     if not os.access(path, os.W_OK | os.X_OK):
         msg = f"cannot write in output folder {path}: permission denied"
         raise OutputError(msg)
+
+
+@contextlib.contextmanager
+def removed_if_unused(out_dir: Path) -> Iterator[None]:
+    """Remove the output folder ``out_dir`` if the block creates it and then fails.
+
+    A run that fails before writing anything leaves no empty ``--out`` behind. Only folders
+    that did not exist when the block started are removed (``out_dir`` and the parents made
+    for it), and only while empty of files: whatever the run did write, such as a detection
+    cache's journal that a re-run resumes from, is kept.
+    """
+    out_dir = Path(out_dir)
+    new = [f for f in (out_dir, *out_dir.parents) if not f.exists() and not f.is_symlink()]
+    try:
+        yield
+    except BaseException:
+        for folder in new:  # deepest first
+            _remove_empty_folders(folder)
+        raise
+
+
+def _remove_empty_folders(folder: Path) -> None:
+    """Remove ``folder`` and the folders below it that hold no file (symlinks are not entered)."""
+    if folder.is_symlink() or not folder.is_dir():
+        return
+    for below, _, _ in sorted(os.walk(folder), key=lambda entry: -len(entry[0])):
+        with contextlib.suppress(OSError):  # not empty: it holds something the run wrote
+            Path(below).rmdir()
+
+
+def refuse_inputs_as_outputs(
+    out_dir: Path, names: Iterable[str], inputs: Iterable[tuple[str, Path | None]]
+) -> None:
+    """Refuse outputs that are one of the run's inputs, even with ``--force``.
+
+    ``names`` are the files the run may write in ``out_dir``; ``inputs`` pairs each input
+    path with what it is for the message (``"the recording"``, ``"--map"``). An output that
+    is an input file (the same path once resolved, or the same file), or that lies inside an
+    input folder (a rosbag2 folder, ``out_dir`` itself included), raises
+    :class:`~qrgraph.errors.OutputError` naming both, before any work: ``--force`` is to
+    replace earlier outputs, never to overwrite what the run reads.
+    """
+    out_dir = Path(out_dir)
+    outputs = [out_dir / name for name in names]
+    for what, given in inputs:
+        if given is None:
+            continue
+        source = Path(given)
+        if source.is_dir():
+            inside = next((p for p in (*outputs, out_dir) if _within(p, source)), None)
+            if inside is not None:
+                msg = (
+                    f"output {inside} would be written inside {what} {source}, an input of"
+                    " this run; give an --out outside it (--force does not change that)"
+                )
+                raise OutputError(msg)
+            continue
+        same = next((p for p in outputs if _same_file(p, source)), None)
+        if same is not None:
+            msg = (
+                f"output {same} is {what} {source}, an input of this run; it is never"
+                " overwritten, even with --force: give another --out, or move the input"
+            )
+            raise OutputError(msg)
+
+
+def _within(path: Path, folder: Path) -> bool:
+    return path.resolve().is_relative_to(folder.resolve())
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    if a.resolve() == b.resolve():
+        return True
+    try:
+        return a.samefile(b)  # a hard link, or the same file under two names
+    except OSError:  # one of them does not exist
+        return False
 
 
 def prepare_output_file(path: Path) -> None:

@@ -9,12 +9,13 @@ the files hold.
 
 from __future__ import annotations
 
+import os
 import re
 from typing import TYPE_CHECKING, Any
 
 import yaml
 
-from qrgraph.errors import RecordingError
+from qrgraph.errors import RecordingError, shorten
 from qrgraph.io.storage import Damage
 from qrgraph.types import warning
 
@@ -34,6 +35,9 @@ def _read_metadata(path: Path) -> dict[str, Any]:
         document = yaml.safe_load(path.read_text(encoding="utf-8"))
     except (yaml.YAMLError, UnicodeDecodeError) as err:
         msg = f"{path}: not valid YAML: {err}"
+        raise RecordingError(msg) from err
+    except RecursionError as err:
+        msg = f"{path}: nested too deeply to read; expected a rosbag2 metadata.yaml"
         raise RecordingError(msg) from err
     info = document.get("rosbag2_bagfile_information") if isinstance(document, dict) else None
     if not isinstance(info, dict):
@@ -94,7 +98,7 @@ def _listed_files(
     folder: Path, relative: list[str], metadata_path: Path
 ) -> tuple[list[Path], list[Damage]]:
     """The listed files that exist, and the missing ones as damage (all missing raises)."""
-    resolved = {name: _resolve_bag_file(folder, name) for name in relative}
+    resolved = {name: _resolve_bag_file(folder, name, metadata_path) for name in relative}
     files = [path for path in resolved.values() if path is not None]
     missing = [name for name, path in resolved.items() if path is None]
     if not missing:
@@ -118,8 +122,23 @@ def _listed_files(
     ]
 
 
-def _resolve_bag_file(folder: Path, name: str) -> Path | None:
-    for candidate in (folder / name, folder.parent / name):
+def _resolve_bag_file(folder: Path, name: str, metadata_path: Path) -> Path | None:
+    """The listed file ``name`` in ``folder``, None if missing; one outside it is refused.
+
+    rosbag2 lists a file by its name, or (older versions) by the bag folder's name and its
+    name, so ``name`` is looked up in the folder and beside it; either way the file must be
+    inside the folder, so that a metadata.yaml cannot make qrgraph open any other file.
+    """
+    inside = os.path.normpath(folder.absolute()) + os.sep  # lexically: no climbing out with ..
+    candidates = [folder / name, folder.parent / name]
+    within = [c for c in candidates if os.path.normpath(c.absolute()).startswith(inside)]
+    if not within:
+        msg = (
+            f"{metadata_path}: relative_file_paths entry {shorten(name)!r} is outside the bag"
+            f" folder {folder}; expected the name of a file in it"
+        )
+        raise RecordingError(msg)
+    for candidate in within:
         if candidate.is_file():
             return candidate
     return None
@@ -146,11 +165,24 @@ def metadata_findings(
                 found=total,
             )
         )
-    for entry in info.get("topics_with_message_count") or []:
+    entries = info.get("topics_with_message_count") or []
+    if not isinstance(entries, list):
+        msg = (
+            f"{metadata_path}: topics_with_message_count must be a list, found"
+            f" {shorten(repr(entries))}"
+        )
+        raise RecordingError(msg)
+    for entry in entries:
         meta = entry.get("topic_metadata") if isinstance(entry, dict) else None
         if not isinstance(meta, dict):
             continue
         name, count = meta.get("name"), entry.get("message_count")
+        if not isinstance(name, str):
+            msg = (
+                f"{metadata_path}: topics_with_message_count[].topic_metadata.name must be a"
+                f" topic name (a string), found {shorten(repr(name))}"
+            )
+            raise RecordingError(msg)
         found = topics[name].message_count if name in topics else 0
         if isinstance(count, int) and count != found:
             findings.append(

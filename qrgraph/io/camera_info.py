@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import yaml
 
-from qrgraph.errors import CalibrationError
+from qrgraph.errors import CalibrationError, shorten
 from qrgraph.geometry import DISTORTION_MODELS
 from qrgraph.io.atomic import atomic_write_text
 from qrgraph.types import CameraCalibration
@@ -28,29 +28,40 @@ def _matrix(doc: dict[str, Any], key: str, shape: tuple[int, int], path: Path) -
     entry = doc.get(key)
     data = entry.get("data") if isinstance(entry, dict) else None
     if not isinstance(data, list):
-        msg = f"{path}: {key} must be a mapping with a 'data' list, found {entry!r}"
+        msg = f"{path}: {key} must be a mapping with a 'data' list, found {shorten(repr(entry))}"
         raise CalibrationError(msg)
     try:
         values = np.array([float(v) for v in data], dtype=np.float64)
     except (TypeError, ValueError) as err:
-        msg = f"{path}: {key}.data must be numbers, found {data!r}"
+        msg = f"{path}: {key}.data must be numbers, found {shorten(repr(data))}"
         raise CalibrationError(msg) from err
     if values.size != shape[0] * shape[1] or not np.isfinite(values).all():
-        msg = f"{path}: {key} must hold {shape[0]}x{shape[1]} finite numbers, found {data!r}"
+        msg = (
+            f"{path}: {key} must hold {shape[0]}x{shape[1]} finite numbers, found"
+            f" {shorten(repr(data))}"
+        )
         raise CalibrationError(msg)
     return values.reshape(shape)
 
 
-def load_camera_info_yaml(path: Path, *, frame_id: str = "") -> CameraCalibration:
-    """Calibration from a ROS camera_info YAML; ``frame_id`` defaults to its camera_name."""
+def _read_yaml(path: Path) -> object:
+    """The YAML document at ``path``, or a CalibrationError saying why it cannot be read."""
     try:
-        doc = yaml.safe_load(path.read_bytes().decode("utf-8-sig"))
+        return yaml.safe_load(path.read_bytes().decode("utf-8-sig"))
     except UnicodeDecodeError as err:
         msg = f"{path}: a camera_info YAML must be UTF-8 text ({err})"
         raise CalibrationError(msg) from err
     except yaml.YAMLError as err:
         msg = f"{path}: not valid YAML ({err})"
         raise CalibrationError(msg) from err
+    except RecursionError as err:
+        msg = f"{path}: nested too deeply to read; expected a ROS camera_info YAML mapping"
+        raise CalibrationError(msg) from err
+
+
+def load_camera_info_yaml(path: Path, *, frame_id: str = "") -> CameraCalibration:
+    """Calibration from a ROS camera_info YAML; ``frame_id`` defaults to its camera_name."""
+    doc = _read_yaml(path)
     if not isinstance(doc, dict):
         msg = f"{path}: expected a camera_info mapping, found {type(doc).__name__}"
         raise CalibrationError(msg)
@@ -61,7 +72,7 @@ def load_camera_info_yaml(path: Path, *, frame_id: str = "") -> CameraCalibratio
         raise CalibrationError(msg)
     model = str(doc.get("distortion_model", "plumb_bob"))
     if model not in DISTORTION_MODELS:
-        msg = f"{path}: distortion_model {model!r} is not one of {list(DISTORTION_MODELS)}"
+        msg = f"{path}: distortion_model {shorten(model)!r} is not one of {list(DISTORTION_MODELS)}"
         raise CalibrationError(msg)
     K = _matrix(doc, "camera_matrix", (3, 3), path)
     d_entry = doc.get("distortion_coefficients", {"data": []})
@@ -74,7 +85,7 @@ def load_camera_info_yaml(path: Path, *, frame_id: str = "") -> CameraCalibratio
     D_full[: min(D.size, D_full.size)] = D[: D_full.size]
     for key in ("image_width", "image_height"):
         if isinstance(doc[key], bool) or not isinstance(doc[key], int):
-            msg = f"{path}: {key} must be a whole number of pixels, found {doc[key]!r}"
+            msg = f"{path}: {key} must be a whole number of pixels, found {shorten(repr(doc[key]))}"
             raise CalibrationError(msg)
     try:
         width, height = int(doc["image_width"]), int(doc["image_height"])

@@ -24,8 +24,8 @@ from typing import TYPE_CHECKING, Final
 import numpy as np
 import yaml
 
-from qrgraph.errors import MapError, OutputError
-from qrgraph.geometry import MAP_FRAME
+from qrgraph.errors import MapError, OutputError, shorten
+from qrgraph.geometry import MAP_FRAME, MAX_ABS_COORDINATE_M
 from qrgraph.io.atomic import atomic_write_text
 from qrgraph.types import LandmarkMap, MapLandmark
 
@@ -62,6 +62,12 @@ its ``landmarks.json`` is valid ``--map`` input for the next run."""
 SIZE_RANGE_M: Final = (0.01, 5.0)
 """Accepted symbol sizes (m), inclusive."""
 
+MAX_MAP_BYTES: Final = 64 * 1024 * 1024
+"""Largest map file read (bytes); a site's map of 100k landmarks is about 20 MB of JSON."""
+
+MAX_MAP_LANDMARKS: Final = 100_000
+"""Most entries accepted in ``landmarks`` (and in ``ignore_ids``)."""
+
 _YAML_SUFFIXES: Final = frozenset({".yaml", ".yml"})
 
 _repr = reprlib.Repr()
@@ -77,8 +83,16 @@ def load_map(path: Path) -> LandmarkMap:
     """Read and validate the landmark map at ``path``.
 
     Raises :class:`~qrgraph.errors.MapError` naming the file, the entry and what was expected
-    versus found; a missing file raises :class:`FileNotFoundError`.
+    versus found; a missing file raises :class:`FileNotFoundError`. A file over
+    :data:`MAX_MAP_BYTES` is refused before it is read.
     """
+    size = path.stat().st_size
+    if size > MAX_MAP_BYTES:
+        msg = (
+            f"{path}: the map file is {size} bytes; at most {MAX_MAP_BYTES} bytes"
+            f" ({MAX_MAP_BYTES // 2**20} MiB) are read. Is it a landmark map?"
+        )
+        raise MapError(msg)
     data = path.read_bytes()
     try:
         text = data.decode("utf-8-sig")
@@ -118,8 +132,8 @@ def load_run_map(source: Path | LandmarkMap | None) -> LandmarkMap | None:
     name = map_name(source)
     if landmark_map.frame_id != MAP_FRAME:
         msg = (
-            f"{name}: frame is {landmark_map.frame_id!r}, but a run takes the map's poses as"
-            f" poses in {MAP_FRAME!r} (T_map_landmark) and writes every output in"
+            f"{name}: frame is {shorten(landmark_map.frame_id)!r}, but a run takes the map's"
+            f" poses as poses in {MAP_FRAME!r} (T_map_landmark) and writes every output in"
             f' {MAP_FRAME!r}; give the poses in {MAP_FRAME!r} and set "frame": "{MAP_FRAME}"'
             " (or leave frame out)"
         )
@@ -214,6 +228,7 @@ def _parse_document(document: object, where: str) -> LandmarkMap:
     if not isinstance(raw_landmarks, list):
         msg = f"{where}: landmarks must be a list of objects, found {_describe(raw_landmarks)}"
         raise MapError(msg)
+    _check_count(raw_landmarks, "landmarks", where)
     landmarks: list[MapLandmark] = []
     first_seen: dict[str, tuple[int, object]] = {}
     for index, raw in enumerate(raw_landmarks):
@@ -224,12 +239,12 @@ def _parse_document(document: object, where: str) -> LandmarkMap:
             msg = (
                 f"{where}: landmarks[{seen_index}] (id {_describe(seen_id)}) and"
                 f" landmarks[{index}] (id {_describe(raw_id)}) have the same id"
-                f" {landmark.landmark_id!r}; each landmark may appear once"
+                f" {shorten(landmark.landmark_id)!r}; each landmark may appear once"
             )
             raise MapError(msg)
         if landmark.landmark_id in ignore_ids:
             msg = (
-                f"{where}: landmarks[{index}] (id {landmark.landmark_id!r}) is also in"
+                f"{where}: landmarks[{index}] (id {shorten(landmark.landmark_id)!r}) is also in"
                 " ignore_ids; a landmark is either used or ignored"
             )
             raise MapError(msg)
@@ -251,7 +266,7 @@ def _parse_landmark(raw: object, index: int, where: str) -> MapLandmark:
         msg = f"{entry}: missing required key 'id'; keys found: {_describe(list(raw))}"
         raise MapError(msg)
     landmark_id = _parse_id(raw["id"], f"{entry}: id")
-    entry = f"{entry} (id {landmark_id!r})"
+    entry = f"{entry} (id {shorten(landmark_id)!r})"
     _check_keys(raw, LANDMARK_KEYS + OUTPUT_KEYS, entry)
     family = raw.get("family")
     if family is None:
@@ -260,6 +275,12 @@ def _parse_landmark(raw: object, index: int, where: str) -> MapLandmark:
         msg = f"{entry}: family must be a non-empty string, found {_describe(family)}"
         raise MapError(msg)
     position = _optional_vector(raw, "position_m", 3, entry)
+    if position is not None and not np.all(np.abs(position) <= MAX_ABS_COORDINATE_M):
+        msg = (
+            f"{entry}: position_m must be within {MAX_ABS_COORDINATE_M:g} m of the origin on"
+            f" each axis, found {_describe(raw['position_m'])}"
+        )
+        raise MapError(msg)
     orientation = _optional_vector(raw, "orientation_xyzw", 4, entry)
     if orientation is not None:
         orientation = _normalised_quaternion(orientation, entry)
@@ -277,7 +298,7 @@ def _parse_landmark(raw: object, index: int, where: str) -> MapLandmark:
 def _check_keys(mapping: Mapping[object, object], allowed: tuple[str, ...], where: str) -> None:
     for key in mapping:
         if key not in allowed:
-            msg = f"{where}: unknown key {key!r}; allowed keys: {list(allowed)}"
+            msg = f"{where}: unknown key {_describe(key)}; allowed keys: {list(allowed)}"
             raise MapError(msg)
 
 
@@ -288,7 +309,7 @@ def _parse_id(value: object, where: str) -> str:
     if isinstance(value, int):
         return str(value)
     if not value or value != value.strip():
-        msg = f"{where} must be non-empty without surrounding whitespace, found {value!r}"
+        msg = f"{where} must be non-empty without surrounding whitespace, found {shorten(value)!r}"
         raise MapError(msg)
     return value
 
@@ -299,7 +320,14 @@ def _ignore_ids(value: object, where: str) -> frozenset[str]:
     if not isinstance(value, list):
         msg = f"{where}: ignore_ids must be a list of ids, found {_describe(value)}"
         raise MapError(msg)
+    _check_count(value, "ignore_ids", where)
     return frozenset(_parse_id(item, f"{where}: ignore_ids[{i}]") for i, item in enumerate(value))
+
+
+def _check_count(items: list[object], key: str, where: str) -> None:
+    if len(items) > MAX_MAP_LANDMARKS:
+        msg = f"{where}: {key} has {len(items)} entries; at most {MAX_MAP_LANDMARKS} are accepted"
+        raise MapError(msg)
 
 
 def _number(value: object) -> float | None:

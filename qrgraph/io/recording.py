@@ -40,6 +40,7 @@ from qrgraph.io.storage import (
     TopicInfo,
     UnreadableFileError,
     damage_finding,
+    not_a_recording,
     ros_type_name,
 )
 from qrgraph.io.storage_mcap import index_mcap
@@ -367,9 +368,7 @@ def _open_file(path: Path) -> Storage:
     if head == SQLITE_MAGIC:
         return index_db3(path)
     if path.suffix == ".db3":
-        msg = (
-            f"{path} is not an SQLite database: it starts with {head!r}, expected {SQLITE_MAGIC!r}"
-        )
+        msg = not_a_recording(path, "an SQLite database", head, SQLITE_MAGIC)
         raise UnreadableFileError(msg)
     return index_mcap(path)
 

@@ -481,12 +481,12 @@ def _cdr_header(data: bytes) -> tuple[str, int, str, int] | None:
 def odometry_from_cdr(data: bytes) -> PoseSample | None:
     """The :class:`PoseSample` of a ``nav_msgs/msg/Odometry`` read straight from its CDR bytes.
 
-    A fast path (a topic reads 2-4 times faster than through the generic decoder, which
-    builds an object per field) for the fixed layout: header (stamp, frame_id),
-    child_frame_id, then ``pose.pose`` (7 float64) and ``pose.covariance`` (36 float64),
-    little- or big-endian XCDR1. None for anything unexpected (other
-    encapsulations, short data, strings that are not UTF-8, values that are not finite or a
-    zero quaternion), so that the generic decoder reads, and reports, that message instead.
+    A fast path (the generic decoder builds an object per field; ``docs/performance.md``,
+    "Reading recordings") for the fixed layout: header (stamp, frame_id), child_frame_id,
+    then ``pose.pose`` (7 float64) and ``pose.covariance`` (36 float64), little- or
+    big-endian XCDR1. None for anything unexpected (other encapsulations, short data,
+    strings that are not UTF-8, values that are not finite or a zero quaternion), so that
+    the generic decoder reads, and reports, that message instead.
     """
     header = _cdr_header(data)
     if header is None:
@@ -717,8 +717,8 @@ def _apriltag_entry(data: bytes, pos: int, order: str) -> tuple[str, int, F64, i
 def apriltag_detections_from_cdr(data: bytes, camera: str) -> list[Detection] | None:
     """:func:`detections_from_apriltag` read straight from a message's CDR bytes.
 
-    A fast path (a topic reads about 4 times faster than through the generic decoder) for
-    apriltag_msgs 2.x's fixed layout, little- or big-endian XCDR1: header, then per
+    A fast path, past the generic decoder (``docs/performance.md``, "Reading recordings"),
+    for apriltag_msgs 2.x's fixed layout, little- or big-endian XCDR1: header, then per
     detection family (string), id, hamming (int32), goodness, decision_margin (float32),
     centre and corners (float64 x, y) and homography (9 float64). The message must end where
     that layout ends. None for anything else (other encapsulations or layouts, strings that

@@ -84,6 +84,16 @@ class UnreadableFileError(RecordingError):
     """A file that is neither MCAP nor a rosbag2 sqlite3 database."""
 
 
+def not_a_recording(path: Path, what: str, head: bytes, magic: bytes) -> str:
+    """The message for a file that is not ``what``: empty, or without ``magic`` at its start.
+
+    It never quotes the file's own bytes: the file may be anything, even a secret one.
+    """
+    if not head:
+        return f"{path} is not {what}: it is empty"
+    return f"{path} is not {what}: it does not start with its magic bytes {magic!r}"
+
+
 class Damage(NamedTuple):
     """One damaged place in a recording.
 

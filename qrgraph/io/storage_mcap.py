@@ -38,6 +38,7 @@ from qrgraph.io.storage import (
     Item,
     UnreadableFileError,
     damage_finding,
+    not_a_recording,
 )
 from qrgraph.types import warning
 
@@ -119,8 +120,7 @@ def _read_magic(stream: IO[bytes], index: McapFile) -> None:
             bytes_unreadable=8,
         )
         return
-    msg = f"{path} is not an MCAP file: it starts with {magic!r}, expected {MCAP_MAGIC!r}"
-    raise UnreadableFileError(msg)
+    raise UnreadableFileError(not_a_recording(path, "an MCAP file", magic, MCAP_MAGIC))
 
 
 def _read_summary(stream: IO[bytes], index: McapFile) -> Summary | None:

@@ -16,8 +16,14 @@ from typing import TYPE_CHECKING, Final
 import numpy as np
 import numpy.typing as npt
 
-from qrgraph.errors import RecordingError
-from qrgraph.geometry import T_from_xyz_quat_xyzw, interpolate_T, invert_T, matrix_to_quat_xyzw
+from qrgraph.errors import RecordingError, shorten
+from qrgraph.geometry import (
+    MAX_ABS_COORDINATE_M,
+    T_from_xyz_quat_xyzw,
+    interpolate_T,
+    invert_T,
+    matrix_to_quat_xyzw,
+)
 from qrgraph.io.ros import TF_MESSAGE, StampedTransform, frame_name, transforms_from_tf
 from qrgraph.types import warning
 
@@ -90,12 +96,60 @@ def _dynamic_edge(parent: str, child: str, samples: list[StampedTransform]) -> D
     )
 
 
+_Skipped = dict[tuple[str, str, str], tuple[int, list[float], int]]
+"""Transforms left out, by (source, parent, child): their count, first translation and stamp."""
+
+
+def _in_range(
+    transforms: Iterable[StampedTransform], source: str, skipped: _Skipped
+) -> list[StampedTransform]:
+    """The transforms whose translation is within :data:`MAX_ABS_COORDINATE_M` on each axis.
+
+    The others (damaged, or not metres) would put inf and NaN into every lookup through
+    them; they are counted in ``skipped``.
+    """
+    kept = []
+    for t in transforms:
+        t_xyz = np.asarray(t.T_parent_child, dtype=np.float64)[:3, 3]
+        if np.all(np.abs(t_xyz) <= MAX_ABS_COORDINATE_M):
+            kept.append(t)
+            continue
+        key = (source, t.parent_frame, t.child_frame)
+        count, first_xyz, first_ns = skipped.get(key, (0, t_xyz.tolist(), t.stamp_ns))
+        skipped[key] = (count + 1, first_xyz, first_ns)
+    return kept
+
+
+def _skipped_findings(skipped: _Skipped) -> list[Finding]:
+    """One ``tf_transform_out_of_range`` warning per edge and source with skipped transforms."""
+    findings = []
+    for (source, parent, child), (count, t_xyz, stamp_ns) in skipped.items():
+        findings.append(
+            warning(
+                "tf_transform_out_of_range",
+                f"{shorten(source)}: skipped {count} transform(s) {shorten(parent)!r} ->"
+                f" {shorten(child)!r} whose translation is beyond {MAX_ABS_COORDINATE_M:g} m"
+                f" (the first, at stamp {stamp_ns} ns: {t_xyz}); expected metres within"
+                f" {MAX_ABS_COORDINATE_M:g} m on each axis",
+                child,
+                source=source,
+                parent=parent,
+                child=child,
+                skipped=count,
+                translation_m=t_xyz,
+            )
+        )
+    return findings
+
+
 class TfTree:
     """Frames linked by static transforms and sampled dynamic transforms.
 
     Build it with :meth:`from_recording` or :meth:`from_transforms`. ``findings`` lists
     what was inconsistent, as warnings: a frame with two parents (``tf_frame_two_parents``),
-    an edge both static and dynamic (``tf_edge_static_and_dynamic``).
+    an edge both static and dynamic (``tf_edge_static_and_dynamic``), transforms skipped for
+    a translation beyond :data:`~qrgraph.geometry.MAX_ABS_COORDINATE_M` on an axis
+    (``tf_transform_out_of_range``, with the topic and both frames).
     """
 
     def __init__(
@@ -133,14 +187,21 @@ class TfTree:
         *,
         tolerance_ns: int = DEFAULT_TOLERANCE_NS,
     ) -> TfTree:
-        """A tree from static transforms (the last one per edge wins) and dynamic samples."""
+        """A tree from static transforms (the last one per edge wins) and dynamic samples.
+
+        Transforms with a translation beyond :data:`~qrgraph.geometry.MAX_ABS_COORDINATE_M`
+        on an axis are left out and counted in a ``tf_transform_out_of_range`` finding.
+        """
+        skipped: _Skipped = {}
+        static = _in_range(static, "static transforms", skipped)
+        dynamic = _in_range(dynamic, "dynamic transforms", skipped)
         static_edges: dict[tuple[str, str], F64] = {}
         for t in static:
             static_edges[t.parent_frame, t.child_frame] = np.asarray(t.T_parent_child, float)
         samples: dict[tuple[str, str], list[StampedTransform]] = {}
         for t in dynamic:
             samples.setdefault((t.parent_frame, t.child_frame), []).append(t)
-        findings = []
+        findings = _skipped_findings(skipped)
         for key in sorted(set(static_edges) & set(samples)):
             findings.append(
                 warning(
@@ -160,15 +221,23 @@ class TfTree:
     def from_recording(
         cls, recording: Recording, *, tolerance_ns: int = DEFAULT_TOLERANCE_NS
     ) -> TfTree:
-        """The tree of every ``tf2_msgs/TFMessage`` topic; ``*tf_static`` topics are static."""
+        """The tree of every ``tf2_msgs/TFMessage`` topic; ``*tf_static`` topics are static.
+
+        A transform with a translation beyond :data:`~qrgraph.geometry.MAX_ABS_COORDINATE_M`
+        on an axis is skipped, and counted in a finding naming its topic and frames.
+        """
         topics = recording.topics_of_type(TF_MESSAGE)
         static: list[StampedTransform] = []
         dynamic: list[StampedTransform] = []
+        skipped: _Skipped = {}
         if topics:
             for m in recording.messages(topics):
                 is_static = m.topic.rstrip("/").endswith("tf_static")
-                (static if is_static else dynamic).extend(transforms_from_tf(m.message, m.topic))
-        return cls.from_transforms(static, dynamic, tolerance_ns=tolerance_ns)
+                kept = _in_range(transforms_from_tf(m.message, m.topic), m.topic, skipped)
+                (static if is_static else dynamic).extend(kept)
+        tree = cls.from_transforms(static, dynamic, tolerance_ns=tolerance_ns)
+        tree.findings[:0] = _skipped_findings(skipped)
+        return tree
 
     def frames(self) -> set[str]:
         """Every frame named by an edge."""

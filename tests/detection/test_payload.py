@@ -6,6 +6,7 @@ import json
 import math
 import re
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -17,9 +18,10 @@ from qrgraph.detection.payload import (
     REJECTION_REASONS,
     SIZE_RANGE_M,
     parse_payload,
+    payload_facts,
 )
 from qrgraph.errors import PayloadError
-from qrgraph.types import PayloadFacts
+from qrgraph.types import Detection, PayloadFacts
 
 FUZZ = settings(derandomize=True, max_examples=300, deadline=None)
 
@@ -532,3 +534,25 @@ def test_fuzz_valid_paper_is_read_back(
     assert facts.size_m == pytest.approx(size_cm / 100, rel=1e-12)
     assert facts.yaw_rad == pytest.approx([0.0, math.pi / 2, math.pi, -math.pi / 2][part - 1])
     assert facts.mount == "wall"
+
+
+def test_long_texts_are_shortened_in_rejections() -> None:
+    # before 2026-12-21 a rejected payload's id, or the keys of a paper payload, were quoted
+    # in full, however long
+    long_text = "k" * 100_000
+    with pytest.raises(PayloadError, match=r"^missing id: paper payload has no 'id' key") as e:
+        parse_payload(f"{{{long_text}: 1}}".encode())
+    assert len(str(e.value)) < 200
+    det = Detection(
+        stamp_ns=0,
+        camera="cam",
+        family="qr",
+        landmark_id="x" * 1_000_000,
+        corners_px=np.zeros((4, 2)),
+        payload=b'{"id": 1, "x": 1e15}',
+    )
+    _, refused = payload_facts([det])
+    (reason,) = refused
+    assert reason.startswith(f"payload of '{'x' * 79}…': coordinate out of range")
+    assert len(reason) < 250
+

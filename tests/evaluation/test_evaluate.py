@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 from pathlib import Path
 
 import cv2
@@ -25,7 +26,7 @@ from qrgraph.evaluation.evaluate import (
     rpe_pairs,
     umeyama_alignment,
 )
-from qrgraph.evaluation.evaluate_files import evaluate_files, format_evaluation
+from qrgraph.evaluation.evaluate_files import EvaluationResult, evaluate_files, format_evaluation
 from qrgraph.geometry import matrix_to_quat_xyzw, quat_xyzw_to_matrix, rot_x, rot_z
 from qrgraph.io.mapfile import load_map, write_map
 from qrgraph.io.tum import read_tum, write_tum
@@ -154,6 +155,84 @@ def test_hand_computed_heading_is_wrapped() -> None:
     assert result.heading_deg.max == pytest.approx(170)
     assert result.heading_deg.mean == pytest.approx(50)
     assert result.ate_m.max == 0.0
+
+
+def test_hand_computed_rotation_error_and_rotational_rpe() -> None:
+    # Reference: identity orientations. Estimate: yaw 0, 10, 30 degrees, then yaw 30 with a
+    # roll of 40 degrees. With Q = I, rotation(E) of a pair is R_i^T R_j:
+    #   delta 1: Rz(10) -> 10;  Rz(10)^T Rz(30) = Rz(20) -> 20;  Rz(30)^T Rz(30) Rx(40) -> 40
+    #   delta 2: Rz(30) -> 30;  Rz(10)^T Rz(30) Rx(40) = Rz(20) Rx(40), whose angle has
+    #   cos = (trace - 1) / 2 = (cos 20 + cos 20 cos 40 + cos 40 - 1) / 2
+    # The rotation error (APE angle) of each pose is its own angle: 0, 10, 30 and that of
+    # Rz(30) Rx(40); the heading error is the yaw only: 0, 10, 30, 30.
+    c20, c30, c40 = (math.cos(math.radians(a)) for a in (20, 30, 40))
+    rz30_rx40 = math.degrees(math.acos((c30 + c30 * c40 + c40 - 1) / 2))
+    rz20_rx40 = math.degrees(math.acos((c20 + c20 * c40 + c40 - 1) / 2))
+    rotations = [
+        rot_z(0.0),
+        rot_z(math.radians(10)),
+        rot_z(math.radians(30)),
+        rot_z(math.radians(30)) @ rot_x(math.radians(40)),
+    ]
+    est = make_trajectory(HAND_REF.stamps_ns.tolist(), HAND_REF.positions_xyz, rotations)
+    result = evaluate_trajectories(est, HAND_REF, rpe_delta=1)
+    np.testing.assert_allclose(result.rotation_errors_deg, [0, 10, 30, rz30_rx40], atol=1e-9)
+    np.testing.assert_allclose(result.heading_errors_deg, [0, 10, 30, 30], atol=1e-9)
+    assert result.rpe is not None
+    np.testing.assert_allclose(result.rpe.rotation_errors_deg, [10, 20, 40], atol=1e-9)
+    assert result.rpe.stats_deg.rmse == pytest.approx(math.sqrt((100 + 400 + 1600) / 3))
+    two = evaluate_trajectories(est, HAND_REF, rpe_delta=2).rpe
+    assert two is not None
+    np.testing.assert_allclose(two.rotation_errors_deg, [30, rz20_rx40], atol=1e-9)
+    table = format_evaluation(
+        EvaluationResult(estimate_path=Path("e"), reference_path=Path("r"), trajectory=result)
+    )
+    mean = (0 + 10 + 30 + rz30_rx40) / 4
+    assert re.search(rf"^rotation \(deg\) +4 +[0-9.]+ +{mean:.3f} ", table, re.MULTILINE)
+    assert re.search(r"^RPE 1 frames \(deg\) +3 +26\.458 ", table, re.MULTILINE)  # rmse
+
+
+def test_rotational_rpe_of_a_relative_motion_with_a_moving_reference() -> None:
+    # Reference turning 90 degrees per pose; the estimate's relative rotation from pose 0 to
+    # pose 1 is off by a roll of 5 degrees, in pose 0's frame: E = (Q0^-1 Q1)^-1 (P0^-1 P1)
+    # = Rz(90)^T Rz(90) Rx(5) = Rx(5), 5 degrees; the global pose error of pose 1 differs.
+    q = [rot_z(0.0), rot_z(math.pi / 2)]
+    p = [rot_z(0.3), rot_z(0.3) @ rot_z(math.pi / 2) @ rot_x(math.radians(5))]
+    reference = make_trajectory([0, S], [[0, 0, 0], [1, 0, 0]], q)
+    estimate = make_trajectory([0, S], [[0, 0, 0], [1, 0, 0]], p)
+    rpe = evaluate_trajectories(estimate, reference).rpe
+    assert rpe is not None
+    np.testing.assert_allclose(rpe.rotation_errors_deg, [5.0], atol=1e-9)
+
+
+def _evaluate_cli(capsys: pytest.CaptureFixture[str], *flags: str) -> str:
+    estimate = DATA / "test_1" / "reference" / "tagslam_trajectory.tum"
+    args = ["evaluate", str(estimate), "--reference", str(estimate), "--align", "se3", *flags]
+    assert main(args) == 0
+    return capsys.readouterr().out
+
+
+def test_json_is_the_statistics_unless_the_arrays_are_asked_for(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    # before: one line per value of every per-pose array (1,073 lines on a short session)
+    compact = _evaluate_cli(capsys, "--json")
+    document = json.loads(compact)["trajectory"]
+    assert len(compact.splitlines()) < 80
+    assert "poses" not in document
+    assert set(document["rpe"]) == {"delta", "unit", "stats_m", "stats_deg"}
+    assert document["rotation_deg"]["max"] < 1e-6
+    full = _evaluate_cli(capsys, "--json-arrays")
+    arrays = json.loads(full)["trajectory"]
+    n = arrays["associated_pose_count"]
+    assert n > 100
+    assert len(full.splitlines()) < 80 + 20  # an array is one line
+    for name in ("stamps_ns", "ate_m", "rotation_error_deg", "heading_error_deg"):
+        assert len(arrays["poses"][name]) == n
+    assert len(arrays["rpe"]["pairs"]) == len(arrays["rpe"]["rotation_errors_deg"]) == n - 1
+    assert {k: v for k, v in arrays.items() if k != "poses"} | {"rpe": None} == document | {
+        "rpe": None
+    }
 
 
 def test_distance_pairs_pick_the_nearest_path_length_within_tolerance() -> None:

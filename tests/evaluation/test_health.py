@@ -338,6 +338,21 @@ def test_audit_flags_the_moved_label_and_only_it(audited: tuple[Path, dict[str, 
 
 
 @pytest.mark.slow
+def test_audit_and_summary_share_one_provenance(audited: tuple[Path, dict[str, Any]]) -> None:
+    root, document = audited
+    out = root / "out"
+    summary = json.loads((out / "summary.json").read_text())
+    assert document["provenance"] == summary["provenance"]
+    argv = ["audit", str(root / "sim" / "session.mcap"), "--out", str(out), "--no-mcap"]
+    assert document["provenance"]["command_line"] == ["qrgraph", *argv]
+    (entry,) = document["provenance"]["input"]["files"]
+    assert entry["name"] == "session.mcap"
+    report = (out / "report.html").read_text()
+    assert '<details id="provenance">' in report
+    assert entry["sha256"] in report
+
+
+@pytest.mark.slow
 def test_audit_refuses_to_overwrite(
     audited: tuple[Path, dict[str, Any]], capsys: pytest.CaptureFixture[str]
 ) -> None:

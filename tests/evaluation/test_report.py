@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import html
 import shutil
 import subprocess
 from pathlib import Path
@@ -10,15 +11,19 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pytest
 
+from qrgraph.api.records import landmark_estimates
 from qrgraph.evaluation.health import (
     AuditSettings,
     CornerResiduals,
     LandmarkEvidence,
     compare_online,
     landmark_health,
+    solution_residuals,
 )
-from qrgraph.evaluation.report import write_report
+from qrgraph.evaluation.report import refine_report, write_report
+from qrgraph.graph.solve import solve
 from qrgraph.types import Trajectory
+from tests.synthetic import synthetic_session
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -38,14 +43,14 @@ def _trajectory(stamps_ns: np.ndarray, positions_xyz: np.ndarray) -> Trajectory:
     )
 
 
-def make_report() -> str:
-    """A report of a small synthetic session with landmark '7' moved by 20 cm."""
+def make_report(ids: tuple[str, str] = ("5", "7"), topic: str = "/amcl_pose") -> str:
+    """A report of a small synthetic session with landmark '7' (``ids[1]``) moved by 20 cm."""
     rng = np.random.default_rng(3)
     t = np.arange(50) * S // 5
     p = np.stack([np.linspace(0, 3, 50), np.sin(np.linspace(0, 3, 50)), np.zeros(50)], axis=1)
     refined = _trajectory(t, p)
     online = _trajectory(t + S // 50, p + rng.normal(0, 0.03, p.shape) * [1, 1, 0])
-    comparison = compare_online("/amcl_pose", online, refined)
+    comparison = compare_online(topic, online, refined)
     settings = AuditSettings()
     views = np.array([[0.0, 0.3, 1.0], [0.4, 0.0, 1.0]])
     evidence = [
@@ -64,7 +69,7 @@ def make_report() -> str:
             free_sigma_m=0.02,
             view_dirs_landmark=views,
         )
-        for lid, x, shift in (("5", 0.5, 0.01), ("7", 2.0, 0.2))
+        for lid, x, shift in ((ids[0], 0.5, 0.01), (ids[1], 2.0, 0.2))
     ]
     landmarks = [landmark_health(e, settings).to_json() for e in evidence]
     document = {
@@ -104,9 +109,19 @@ def make_report() -> str:
             ],
         },
         "verdict": {"healthy": False, "reasons": ["landmark 7: moved"]},
+        "provenance": {
+            "qrgraph_version": "0.1.0",
+            "command_line": ["qrgraph", "audit", "my session.mcap", "--out", "out"],
+            "options": {"loss": "huber", "selfcal": {"focal_sigma_rel": 0.05}},
+            "input": {
+                "recording": "my session.mcap",
+                "files": [{"name": "my session.mcap", "size_bytes": 1234, "sha256": "ab" * 32}],
+            },
+            "run_utc": "2026-01-02T03:04:05Z",
+        },
     }
     residuals = CornerResiduals(
-        landmark_ids=("5", "7"),
+        landmark_ids=ids,
         cameras=("camera", "camera"),
         measured_px=np.zeros((2, 4, 2)),
         residual_px=rng.normal(0, 0.3, (2, 4, 2)),
@@ -130,6 +145,58 @@ def test_report_is_self_contained_and_its_plots_decode(
     assert "Needs attention" in text
     assert "<li>warning: landmark 5 seen once</li>" in text  # warnings listed, information not
     assert "held level" not in text
+
+
+def test_report_shows_its_provenance_in_a_footer() -> None:
+    text = make_report()
+    footer = text[text.index("<footer>") : text.index("</footer>")]
+    assert text.index("</footer>") > text.index('<ul id="data-problems">')
+    assert "Provenance: qrgraph 0.1.0, run 2026-01-02T03:04:05Z (UTC)" in footer
+    assert "<code>qrgraph audit &#x27;my session.mcap&#x27; --out out</code>" in footer
+    assert f"<code>{'ab' * 32}</code>" in footer
+    assert "&quot;focal_sigma_rel&quot;: 0.05" in footer
+
+
+MATH_TEXT_IDS = ("$\\foo{$", "$x^$")
+"""Ids that matplotlib would parse as math text, and fail on."""
+
+
+def test_an_audit_report_shows_ids_and_topics_as_plain_text(
+    report_plots: Callable[[str], list[str]],
+) -> None:
+    # before 2026-12-21 a QR id such as $\foo{$ reached matplotlib's math-text parser through
+    # the plots' annotations: a ValueError traceback
+    text = make_report(ids=MATH_TEXT_IDS, topic="/$\\bar{$/pose")
+    assert report_plots(text) == ["map", "online-error", "landmark-residuals", "corner-histogram"]
+    assert f'data-landmark="{html.escape(MATH_TEXT_IDS[0])}"' in text
+
+
+def test_a_refine_report_shows_ids_as_plain_text(
+    report_plots: Callable[[str], list[str]],
+) -> None:
+    problem, _ = synthetic_session(30, seed=1, n_landmarks=12)
+    solution = solve(problem)
+    landmarks = [lm.to_json() for lm in landmark_estimates(problem, solution)]
+    for k, lm in enumerate(landmarks):
+        lm["id"] = f"{MATH_TEXT_IDS[k % 2]}{k}"
+    summary = {
+        "counts": {"frames": problem.n_frames, "landmarks": len(landmarks)}
+        | {"detections": len(problem.detections), "detections_used": len(problem.detections)},
+        "solver": {"iterations": solution.iterations, "initial_error": 1.0, "final_error": 0.5},
+        "planar": False,
+        "findings": [],
+        "recording": "$\\foo{$.mcap",
+        "frame": "map",
+    }
+    residuals = solution_residuals(problem, solution)
+    text = refine_report(problem, solution, summary, landmarks, residuals)
+    assert report_plots(text) == [
+        "map",
+        "residuals-over-time",
+        "landmark-residuals",
+        "corner-histogram",
+    ]
+    assert text.count("<tr data-landmark=") == len(landmarks)
 
 
 def _chromium(args: list[str], profile: Path) -> subprocess.CompletedProcess[str]:

@@ -7,7 +7,8 @@ from dataclasses import replace
 import numpy as np
 
 from qrgraph.geometry import invert_T, landmark_corners, make_T, rot_x, rot_y, rot_z
-from qrgraph.graph.init import fit_square, initialize, ippe_hypotheses, triangulate
+from qrgraph.graph.init import initialize
+from qrgraph.graph.ippe import fit_square, ippe_hypotheses, triangulate
 from qrgraph.graph.observations import OdometryNoise, odometry_edges
 from tests.synthetic import synthetic_session
 
@@ -78,7 +79,7 @@ def test_vectorized_ippe_square_matches_opencv() -> None:
     import cv2  # noqa: PLC0415
 
     from qrgraph.graph.camera import normalized_points  # noqa: PLC0415
-    from qrgraph.graph.init import ippe_square  # noqa: PLC0415
+    from qrgraph.graph.ippe import ippe_square  # noqa: PLC0415
 
     problem, _ = synthetic_session(150, seed=3, sigma_px=1.0)
     cal = problem.cameras["camera"].calibration

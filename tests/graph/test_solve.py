@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from qrgraph.geometry import invert_T, make_T, matrix_to_quat_xyzw, rot_x, rot_z, yaw_of
-from qrgraph.graph.init import Initial
+from qrgraph.graph.init import Initial, initialize
 from qrgraph.graph.observations import Problem, is_planar, make_problem
 from qrgraph.graph.solve import SolveSettings, converged, solve
 from qrgraph.types import Trajectory, of_kind
@@ -250,3 +250,24 @@ def test_frame_sigmas_sample_the_session_and_its_longest_stretch_without_codes()
     held = solve(problem, SolveSettings(frame_sigmas=False))
     assert held.sigma_frames.size == 0
     assert held.frame_position_sigma_m.size == 0
+
+
+def test_the_default_solve_ends_near_the_optimum_without_odometry() -> None:
+    # before 2026-12-22 (tight corner geometry only) LM stopped 3.0 mm from the optimum here,
+    # still crawling; on TagSLAM's test_10 14.7 mm median off TagSLAM's trajectory, 6.8 mm
+    # converged (435 iterations at a 1e-9 tolerance; 43 with the loose start)
+    problem, _ = synthetic_session(200, seed=21, sigma_px=0.5, odometry=False)
+    initial = initialize(problem)
+    reference = solve(
+        problem,
+        SolveSettings(
+            marginals=False,
+            loose_corner_sigma_m=None,
+            relative_error_tol=1e-12,
+            max_iterations=2000,
+        ),
+        initial,
+    )
+    solution = solve(problem, SolveSettings(marginals=False), initial)
+    err = np.linalg.norm(solution.T_map_base[:, :3, 3] - reference.T_map_base[:, :3, 3], axis=1)
+    assert np.max(err) < 0.001, np.max(err)

@@ -2,13 +2,22 @@
 
 from __future__ import annotations
 
+import errno
 import os
 import stat
 from typing import TYPE_CHECKING
 
 import pytest
 
-from qrgraph.io.atomic import atomic_output, atomic_write_bytes, atomic_write_text
+from qrgraph.errors import OutputError
+from qrgraph.io.atomic import (
+    atomic_output,
+    atomic_write_bytes,
+    atomic_write_text,
+    make_output_dir,
+    refuse_inputs_as_outputs,
+    removed_if_unused,
+)
 
 if TYPE_CHECKING:
     from pathlib import Path
@@ -101,3 +110,84 @@ def test_modes_follow_the_replaced_file_or_the_umask(tmp_path: Path) -> None:
     atomic_write_text(kept, "new")
     assert stat.S_IMODE(kept.stat().st_mode) == 0o640
     assert kept.read_text() == "new"
+
+
+def test_a_full_disk_is_an_output_error_naming_the_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # before 2026-12-21 a raw OSError (errno 28), without the file it was writing
+    def full(_fd: int) -> None:
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(os, "fsync", full)
+    target = tmp_path / "out.txt"
+    with pytest.raises(
+        OutputError, match=rf"^cannot write {target}: No space left on device \(ENOSPC\)$"
+    ):
+        atomic_write_text(target, "data")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_dangling_symlink_output_folder_is_named(tmp_path: Path) -> None:
+    # before 2026-12-21: "cannot create output folder ...: File exists"
+    link = tmp_path / "out"
+    link.symlink_to(tmp_path / "gone")
+    with pytest.raises(
+        OutputError,
+        match=rf"output folder {link} is a symbolic link to {tmp_path / 'gone'}, which does not"
+        " exist; create that folder, or give another path",
+    ):
+        make_output_dir(link)
+    with pytest.raises(OutputError, match=rf"output folder {link} in {link / 'sub'} is a symbolic"):
+        make_output_dir(link / "sub")
+
+
+def _make_then_fail(out: Path, written: str | None = None) -> None:
+    with removed_if_unused(out):
+        make_output_dir(out / ".qrgraph-cache")
+        if written is not None:
+            (out / written).write_text("{}\n")
+        raise BoomError
+
+
+def test_a_folder_made_for_a_failed_run_is_removed_unless_written_in(tmp_path: Path) -> None:
+    out = tmp_path / "new" / "out"
+    with pytest.raises(BoomError):
+        _make_then_fail(out)
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(BoomError):
+        _make_then_fail(out, ".qrgraph-cache/run.journal.jsonl")
+    assert (out / ".qrgraph-cache" / "run.journal.jsonl").exists()  # kept, to resume from
+    (tmp_path / "kept").mkdir()
+    with pytest.raises(BoomError), removed_if_unused(tmp_path / "kept"):
+        raise BoomError
+    assert (tmp_path / "kept").is_dir()  # it was there before
+
+
+def test_an_input_is_never_an_output(tmp_path: Path) -> None:
+    out = tmp_path / "X"
+    out.mkdir()
+    recording = out / "refined.mcap"
+    recording.write_bytes(b"input")
+    with pytest.raises(
+        OutputError,
+        match=rf"output {recording} is the recording {recording}, an input of this run; it is"
+        " never overwritten, even with --force",
+    ):
+        refuse_inputs_as_outputs(out, ["refined.mcap"], [("the recording", recording)])
+    other = tmp_path / "Y"
+    with pytest.raises(OutputError, match=r"output .*refined\.mcap is --map"):
+        refuse_inputs_as_outputs(other, ["refined.mcap"], [("--map", other / "." / "refined.mcap")])
+    hard = tmp_path / "hard.mcap"
+    os.link(recording, hard)
+    with pytest.raises(OutputError, match="is the recording"):
+        refuse_inputs_as_outputs(out, ["refined.mcap"], [("the recording", hard)])
+    bag = tmp_path / "bag"
+    bag.mkdir()
+    with pytest.raises(
+        OutputError,
+        match=rf"output {bag / 'o' / 'a.json'} would be written inside the recording {bag}, an"
+        " input of this run; give an --out outside it",
+    ):
+        refuse_inputs_as_outputs(bag / "o", ["a.json"], [("the recording", bag)])
+    refuse_inputs_as_outputs(out, ["trajectory.tum"], [("the recording", recording), ("m", None)])

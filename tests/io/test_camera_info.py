@@ -103,3 +103,24 @@ def test_a_binary_file_is_named(tmp_path: Path) -> None:
     path.write_bytes(b"\x89PNG\r\n\x1a\n")
     with pytest.raises(CalibrationError, match=r"image\.yaml: a camera_info YAML must be UTF-8"):
         load_camera_info_yaml(path)
+
+
+def test_a_file_nested_too_deeply_is_named(tmp_path: Path) -> None:
+    # before 2026-12-21: a RecursionError traceback
+    path = tmp_path / "deep.yaml"
+    path.write_text("[" * 5000 + "]" * 5000 + "\n")
+    with pytest.raises(
+        CalibrationError,
+        match=r"deep\.yaml: nested too deeply to read; expected a ROS camera_info YAML mapping",
+    ):
+        load_camera_info_yaml(path)
+
+
+def test_a_huge_matrix_is_quoted_shortened(tmp_path: Path) -> None:
+    doc = yaml.safe_load(ROS_EXAMPLE)
+    doc["camera_matrix"]["data"] = [1.0] * 100_000
+    path = tmp_path / "huge.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    with pytest.raises(CalibrationError, match=r"camera_matrix must hold 3x3 finite numbers") as e:
+        load_camera_info_yaml(path)
+    assert len(str(e.value)) < 300

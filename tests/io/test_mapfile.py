@@ -13,7 +13,17 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from qrgraph.errors import MapError, OutputError
-from qrgraph.io.mapfile import LANDMARK_KEYS, SIZE_RANGE_M, TOP_LEVEL_KEYS, load_map, write_map
+from qrgraph.geometry import MAX_ABS_COORDINATE_M
+from qrgraph.io.mapfile import (
+    LANDMARK_KEYS,
+    MAX_MAP_BYTES,
+    MAX_MAP_LANDMARKS,
+    SIZE_RANGE_M,
+    TOP_LEVEL_KEYS,
+    load_map,
+    load_run_map,
+    write_map,
+)
 from qrgraph.types import LandmarkMap, MapLandmark
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "tagslam"
@@ -164,6 +174,13 @@ LANDMARK_ERRORS: list[tuple[dict[str, object], str]] = [
     ),
     ({"position_m": [1, 2, 10**400]}, "position_m must be 3 finite numbers"),
     ({"position_m": "1 2 3"}, "position_m must be 3 finite numbers, found '1 2 3'"),
+    # before 2026-12-21 these loaded, and the solve ended in a LinAlgError or NaN outputs
+    (
+        {"position_m": [1, 2, 1e308]},
+        r"position_m must be within 10000 m of the origin on each axis, found \[1, 2, 1e\+308\]",
+    ),
+    ({"position_m": [1e15, 2, 3]}, "position_m must be within 10000 m of the origin on each axis"),
+    ({"position_m": [0, -10000.5, 0]}, "position_m must be within 10000 m of the origin"),
     ({"orientation_xyzw": [0, 0, 1]}, "orientation_xyzw must be 4 finite numbers"),
     ({"orientation_xyzw": [0, 0, 0, float("inf")]}, "orientation_xyzw must be 4 finite numbers"),
     ({"orientation_xyzw": [0, 0, 0, 0]}, r"orientation_xyzw must be a non-zero quaternion"),
@@ -251,6 +268,50 @@ def test_unreadable_files(tmp_path: Path, name: str, data: bytes, message: str) 
     path.write_bytes(data)
     with pytest.raises(MapError, match=message):
         load_map(path)
+
+
+def test_a_map_too_large_or_with_too_many_entries_is_refused_before_its_entries_are_read(
+    tmp_path: Path,
+) -> None:
+    # before 2026-12-21 a 250 MB map of 2.4 M landmarks took 3.8 GB and 3 minutes to refuse
+    huge = tmp_path / "huge.json"
+    with huge.open("wb") as stream:  # sparse: no disk space used
+        stream.truncate(MAX_MAP_BYTES + 1)
+    with pytest.raises(
+        MapError,
+        match=rf"huge\.json: the map file is {MAX_MAP_BYTES + 1} bytes; at most {MAX_MAP_BYTES}"
+        r" bytes \(64 MiB\) are read",
+    ):
+        load_map(huge)
+    many = write_json(
+        tmp_path / "many.json", {"landmarks": [{"id": i} for i in range(MAX_MAP_LANDMARKS + 1)]}
+    )
+    with pytest.raises(
+        MapError, match=r"many\.json: landmarks has 100001 entries; at most 100000 are accepted"
+    ):
+        load_map(many)
+    ignored = write_json(tmp_path / "ignored.json", {"ignore_ids": list(range(100_001))})
+    with pytest.raises(MapError, match=r"ignore_ids has 100001 entries; at most 100000"):
+        load_map(ignored)
+    assert len(load_map(write_json(tmp_path / "ok.json", {"ignore_ids": [1, 2]})).ignore_ids) == 2
+
+
+def test_a_long_id_is_shortened_in_messages(tmp_path: Path) -> None:
+    # before 2026-12-21 a 1 MB id was printed in full, in every message about its entry
+    long_id = "x" * 1_000_000
+    for document in (
+        {"landmarks": [{"id": long_id, "size_m": 50}]},
+        {"landmarks": [{"id": long_id + " "}]},
+        {"landmarks": [{"id": long_id}, {"id": long_id}]},
+        {"ignore_ids": [long_id], "landmarks": [{"id": long_id}]},
+        {"frame": long_id, "landmarks": [{"id": "1"}]},
+    ):
+        path = write_json(tmp_path / "long.json", document)
+        with pytest.raises(MapError) as raised:
+            load_run_map(path)
+        said = str(raised.value)
+        assert len(said) < 600, said[:600]
+        assert "x" * 79 + "…" in said
 
 
 # --- writing -------------------------------------------------------------------------------
@@ -384,6 +445,7 @@ def test_fuzz_load_map_bytes(fuzz_dir: Path, data: bytes) -> None:
 
 
 finite = st.floats(allow_nan=False, allow_infinity=False)
+coordinate = st.floats(-MAX_ABS_COORDINATE_M, MAX_ABS_COORDINATE_M)
 ids = st.integers(-(10**6), 10**6).map(str) | st.text(min_size=1, max_size=6).filter(
     lambda s: s == s.strip() and s != ""
 )
@@ -392,7 +454,7 @@ landmarks = st.builds(
     landmark_id=ids,
     family=st.sampled_from(["qr", "apriltag", "tag36h11"]),
     size_m=st.none() | st.floats(*SIZE_RANGE_M),
-    position_m=st.none() | st.tuples(finite, finite, finite).map(np.array),
+    position_m=st.none() | st.tuples(coordinate, coordinate, coordinate).map(np.array),
     orientation_xyzw=st.none()
     | st.tuples(finite, finite, finite, finite)
     .filter(any)

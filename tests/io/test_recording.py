@@ -174,8 +174,79 @@ def test_empty_folder_and_non_mcap_file_are_refused(tmp_path: Path) -> None:
         open_recording(tmp_path)
     text = tmp_path / "notes.mcap"
     text.write_bytes(b"hello, this is not an MCAP file")
-    with pytest.raises(RecordingError, match=r"notes\.mcap is not an MCAP file: it starts with"):
+    with pytest.raises(RecordingError, match=r"notes\.mcap is not an MCAP file: it does not start"):
         open_recording(text)
+
+
+@pytest.mark.parametrize("suffix", [".mcap", ".db3"])
+def test_a_file_that_is_not_a_recording_is_refused_without_quoting_its_bytes(
+    suffix: str, tmp_path: Path
+) -> None:
+    # before 2026-12-21 the message quoted the file's first bytes ("it starts with b'...'"),
+    # and said "starts with b''" of an empty file
+    what = "an MCAP file" if suffix == ".mcap" else "an SQLite database"
+    empty = tmp_path / f"empty{suffix}"
+    empty.write_bytes(b"")
+    with pytest.raises(RecordingError, match=rf"empty\{suffix} is not {what}: it is empty$"):
+        open_recording(empty)
+    secret = tmp_path / f"secret{suffix}"
+    secret.write_bytes(b"hunter2:$6$TOPSECRET")
+    with pytest.raises(RecordingError) as raised:
+        open_recording(secret)
+    assert f"is not {what}: it does not start with its magic bytes" in str(raised.value)
+    assert "hunter2" not in str(raised.value)
+
+
+@pytest.mark.parametrize("entry", ["ABSOLUTE", "../secret.mcap", "../../secret.mcap", "sub/../.."])
+def test_metadata_cannot_make_qrgraph_open_a_file_outside_the_bag(
+    entry: str, tmp_path: Path
+) -> None:
+    # before 2026-12-21 `relative_file_paths: [/etc/shadow]` or `../..` opened that file, and
+    # the error quoted its first bytes
+    secret = tmp_path / "secret.mcap"
+    secret.write_bytes(b"hunter2:$6$TOPSECRET")
+    bag = tmp_path / "a" / "talker"
+    shutil.copytree(PY_MCAP / "talker", bag)
+    entry = str(secret) if entry == "ABSOLUTE" else entry
+    meta = bag / "metadata.yaml"
+    listed = f"  - talker.mcap\n  - {entry}\n"
+    meta.write_text(meta.read_text().replace("  - talker.mcap\n", listed))
+    with pytest.raises(RecordingError) as raised:
+        open_recording(bag)
+    said = str(raised.value)
+    assert said.startswith(f"{meta}: relative_file_paths entry {entry!r} is outside the bag folder")
+    assert "hunter2" not in said
+
+
+def test_the_bag_folder_name_in_a_listed_path_is_still_read(tmp_path: Path) -> None:
+    # older rosbag2 lists files as FOLDER/FILE; that stays inside the folder
+    bag = tmp_path / "talker"
+    shutil.copytree(PY_MCAP / "talker", bag)
+    meta = bag / "metadata.yaml"
+    meta.write_text(meta.read_text().replace("  - talker.mcap\n", "  - talker/talker.mcap\n"))
+    assert sum(t.message_count for t in open_recording(bag).topics.values()) == 20
+
+
+def test_metadata_nested_too_deeply_or_with_a_list_for_a_topic_name_is_one_error(
+    tmp_path: Path,
+) -> None:
+    # before 2026-12-21: a RecursionError, and a TypeError (unhashable list), tracebacks both
+    bag = tmp_path / "talker"
+    shutil.copytree(PY_MCAP / "talker", bag)
+    meta = bag / "metadata.yaml"
+    text = meta.read_text()
+    meta.write_text("[" * 5000 + "]" * 5000 + "\n")
+    with pytest.raises(
+        RecordingError, match=r"metadata\.yaml: nested too deeply to read; expected a rosbag2"
+    ):
+        open_recording(bag)
+    meta.write_text(text.replace("      name: /topic\n", "      name: [/topic, /other]\n"))
+    with pytest.raises(
+        RecordingError,
+        match=r"metadata\.yaml: topics_with_message_count\[\]\.topic_metadata\.name must be a"
+        r" topic name \(a string\), found \['/topic', '/other'\]",
+    ):
+        open_recording(bag)
 
 
 def test_metadata_listing_a_missing_file_is_refused(tmp_path: Path) -> None:

@@ -163,6 +163,37 @@ def test_tree_from_a_recording_recovers_the_transforms(tmp_path: Path) -> None:
     np.testing.assert_allclose(tree.lookup("base_link", "cam0"), T_BASE_CAM, atol=1e-9)
 
 
+def test_translations_out_of_range_are_skipped_and_counted_naming_topic_and_frames(
+    tmp_path: Path,
+) -> None:
+    # before 2026-12-21 a tf_static translation of 1e308 or 1e15 m was taken: lookups through
+    # it gave inf and NaN, and the solve ended in a LinAlgError or NaN outputs
+    far = make_T(rot_z(0.0), [1e308, 0.0, 0.0])
+    path = tmp_path / "tf.mcap"
+    with RecordingWriter(path) as w:
+        w.write_tf(0, [("base_link", "cam0", T_BASE_CAM), ("base_link", "lidar", far)], static=True)
+        w.write_tf(0, [("base_link", "lidar", make_T(rot_z(0.0), [0.0, -1e15, 0.0]))], static=True)
+        for stamp, T in ((1000, T_ODOM_BASE_0), (2000, far), (3000, T_ODOM_BASE_1)):
+            w.write_tf(stamp, [("odom", "base_link", T)])
+    tree = TfTree.from_recording(open_recording(path))
+    assert set(tree.static) == {("base_link", "cam0")}
+    assert tree.dynamic["odom", "base_link"].stamps_ns.tolist() == [1000, 3000]
+    skipped = [f for f in tree.findings if f.kind == "tf_transform_out_of_range"]
+    keys = ("source", "parent", "child", "skipped")
+    assert [tuple(f.data[k] for k in keys) for f in skipped] == [
+        ("/tf_static", "base_link", "lidar", 2),
+        ("/tf", "odom", "base_link", 1),
+    ]
+    assert skipped[0].message.startswith(
+        "/tf_static: skipped 2 transform(s) 'base_link' -> 'lidar' whose translation is beyond"
+        " 10000 m (the first, at stamp 0 ns: [1e+308, 0.0, 0.0])"
+    )
+    assert np.isfinite(tree.lookup("odom", "cam0", 2000)).all()
+    direct = TfTree.from_transforms(static=[_edge("a", "b", far)])
+    assert not direct.static
+    assert [f.data["source"] for f in direct.findings] == ["static transforms"]
+
+
 def test_tagslam_test_22_links_the_odometry_frame_and_the_camera_to_base_link() -> None:
     recording = open_recording(TAGSLAM / "test_22" / "session.mcap")
     tree = TfTree.from_recording(recording)

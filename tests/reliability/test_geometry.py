@@ -29,7 +29,7 @@ from qrgraph.geometry import (
     rot_z,
 )
 from qrgraph.graph.camera import normalized_points
-from qrgraph.graph.init import ippe_hypotheses
+from qrgraph.graph.ippe import ippe_hypotheses
 from qrgraph.graph.observations import CameraModel, LandmarkPrior, make_problem
 from qrgraph.io.tum import read_tum
 from qrgraph.types import Detection, Trajectory, of_kind

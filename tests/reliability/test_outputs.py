@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -34,6 +35,9 @@ ROOT = Path(__file__).parents[2]
 DEMO = ROOT / "recordings" / "demo" / "session.mcap"
 TAGSLAM = ROOT / "tests" / "data" / "tagslam" / "test_16"
 CHESSBOARD = ROOT / "tests" / "data" / "calibration" / "opencv_chessboard"
+TALKER = (
+    ROOT / "tests" / "data" / "rosbag2" / "rosbag2_py" / "test" / "resources" / "mcap" / "talker"
+)
 CLI = "import sys; from qrgraph.cli import main; sys.exit(main())"
 
 
@@ -109,7 +113,8 @@ def _interrupt_mid_solve(tmp_path: Path, long_session: list[str], mid_solve_s: f
         assert "Traceback" not in stderr
         assert "wrote" not in stdout
         assert_complete(fresh)
-        assert not [p.name for p in fresh.iterdir() if ".tmp" in p.name]
+        # the folder the run made is removed again when nothing was written into it
+        assert not fresh.exists() or not [p.name for p in fresh.iterdir() if ".tmp" in p.name]
         break
     else:
         pytest.fail("every run finished before its SIGINT")
@@ -321,3 +326,73 @@ def test_ctrl_c_to_the_process_group_with_workers_is_one_line(when: str, tmp_pat
         "qrgraph detect: interrupted; outputs not yet complete were not written"
     )
     assert not detect_outputs(out)[0].exists()
+
+
+def _input_cases(tmp_path: Path) -> dict[str, tuple[list[str], Path, str]]:
+    """Runs whose outputs would overwrite an input: the arguments, that input, what it is."""
+    out = tmp_path / "X"
+    out.mkdir()
+    recording = out / "refined.mcap"  # a refined recording, refined again into its own folder
+    shutil.copy(TAGSLAM / "session.mcap", recording)
+    user_map = out / "landmarks.json"  # the user's map, in the folder the outputs go to
+    shutil.copy(TAGSLAM / "map.json", user_map)
+    session = str(TAGSLAM / "session.mcap")
+    bag = tmp_path / "bag"
+    shutil.copytree(TALKER, bag)
+    calibration = out / "trajectory.tum"
+    calibration.write_text("a camera_info YAML under an output's name\n")
+    return {
+        "refine recording": (
+            ["refine", str(recording), "--map", str(TAGSLAM / "map.json"), "--out", str(out)],
+            recording,
+            "the recording",
+        ),
+        "refine map": (
+            ["refine", session, "--map", str(user_map), "--out", str(out)],
+            user_map,
+            "the --map file",
+        ),
+        "audit map": (
+            ["audit", session, "--map", str(user_map), "--out", str(out)],
+            user_map,
+            "the --map file",
+        ),
+        "baseline camera info": (
+            ["baseline", session, "--camera-info", f"cam0={calibration}", "--out", str(out)],
+            calibration,
+            "the --camera-info file",
+        ),
+        "detect into a bag folder": (
+            ["detect", str(bag / "metadata.yaml"), "--out", str(bag / "dets.jsonl")],
+            bag,
+            "the recording",
+        ),
+    }
+
+
+@pytest.mark.parametrize(
+    "case",
+    [
+        "refine recording",
+        "refine map",
+        "audit map",
+        "baseline camera info",
+        "detect into a bag folder",
+    ],
+)
+@pytest.mark.parametrize("force", [True, False])
+def test_an_input_is_never_overwritten_even_with_force(
+    case: str, force: bool, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # before 2026-12-21 `refine X/refined.mcap --out X --force` replaced the recording with
+    # the output, and `--map OUT/landmarks.json --out OUT --force` the user's map
+    argv, given, what = _input_cases(tmp_path)[case]
+    folders = (tmp_path / "X", tmp_path / "bag")
+    before = {p: p.read_bytes() for f in folders for p in sorted(f.rglob("*")) if p.is_file()}
+    assert main([*argv, "--force"] if force else argv) == 1
+    err = capsys.readouterr().err
+    assert err.startswith(f"qrgraph {argv[0]}: error: output {given if given.is_file() else ''}")
+    assert f" {what} {given}, an input of this run" in err
+    assert err.count("\n") == 1
+    after = {p: p.read_bytes() for f in folders for p in sorted(f.rglob("*")) if p.is_file()}
+    assert after == before  # nothing written, nothing changed
