@@ -34,6 +34,7 @@ if TYPE_CHECKING:
     )
     from qrgraph.api.refine import RefineResult, refine
     from qrgraph.api.session import SessionInputs
+    from qrgraph.api.survey import SurveyResult, survey
     from qrgraph.errors import QrgraphError
     from qrgraph.evaluation.evaluate_files import EvaluationResult
     from qrgraph.types import Finding, LandmarkMap, MapLandmark, Trajectory
@@ -55,6 +56,8 @@ _EXPORTS = {
     "RefineResult": "qrgraph.api.refine",
     "refine": "qrgraph.api.refine",
     "SessionInputs": "qrgraph.api.session",
+    "SurveyResult": "qrgraph.api.survey",
+    "survey": "qrgraph.api.survey",
     "QrgraphError": "qrgraph.errors",
     "Finding": "qrgraph.types",
     "LandmarkMap": "qrgraph.types",
@@ -79,12 +82,14 @@ __all__ = [
     "RefineSummary",
     "RefinedTrajectory",
     "SessionInputs",
+    "SurveyResult",
     "Trajectory",
     "__version__",
     "audit",
     "detect",
     "evaluate",
     "refine",
+    "survey",
 ]
 
 

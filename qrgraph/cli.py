@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -102,6 +103,21 @@ def _add_simulate(sub: Subparsers) -> None:
     simulate.add_argument("--rate-hz", type=float, help="override the camera frame rate")
     simulate.add_argument("--force", action="store_true", help="overwrite existing outputs")
     simulate.add_argument("--list", action="store_true", help="list the scenarios and exit")
+    simulate.add_argument(
+        "--speed-m-s", type=float, help="override the scenario's speed (another path timing)"
+    )
+    simulate.add_argument(
+        "--start-s", type=float, help="start the session this many seconds after the default"
+    )
+    simulate.add_argument(
+        "--move-label",
+        nargs=4,
+        action="append",
+        metavar=("ID", "DX", "DY", "DZ"),
+        default=[],
+        help="hang label ID this far (m, in map) from its place: a label moved since another"
+        " session (repeatable)",
+    )
     errors = simulate.add_argument_group(
         "sensor errors", "what the recording gets wrong (the truth is in DIR/truth/rig.json)"
     )
@@ -165,8 +181,8 @@ def _add_detect(sub: Subparsers) -> None:
     detect.add_argument(
         "--workers",
         type=_positive_int,
-        default=1,
-        help="detection processes (default %(default)s)",
+        default=len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1,
+        help="detection processes (default: one per core, here %(default)s)",
     )
     detect.add_argument("--force", action="store_true", help="overwrite existing outputs")
     detect.add_argument(
@@ -504,7 +520,44 @@ def build_parser() -> argparse.ArgumentParser:
     _add_refine(sub)
     _add_baseline(sub)
     _add_audit(sub)
+    _add_survey(sub)
     return parser
+
+
+def _add_survey(sub: Subparsers) -> None:
+    survey = sub.add_parser(
+        "survey",
+        help="one site map from several sessions",
+        description="Refine each recording on its own (in parallel), reduce each to a Gaussian "
+        "over the landmarks it saw and solve one site map; a label that moved between sessions "
+        "is kept as one landmark per place and flagged moved_between_sessions. Writes "
+        "DIR/landmarks.json (usable as --map), DIR/trajectories/<session>.tum and "
+        "DIR/survey.json (docs/scaling.md).",
+    )
+    survey.add_argument("recordings", type=Path, nargs="+", metavar="REC", help="sessions")
+    survey.add_argument("--map", type=Path, metavar="MAP", help="landmark map for every session")
+    survey.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    survey.add_argument(
+        "--workers", type=_positive_int, help="local worker processes (default: one per core)"
+    )
+    survey.add_argument(
+        "--ray",
+        nargs="?",
+        const="",
+        metavar="ADDRESS",
+        help="run the sessions on Ray: a local Ray without ADDRESS (or RAY_ADDRESS), else that "
+        "cluster (pip install qrgraph[ray])",
+    )
+    survey.add_argument(
+        "--mode",
+        choices=("reduced", "exact"),
+        default="reduced",
+        help="fuse the sessions' Gaussians, or solve one graph over all their views",
+    )
+    survey.add_argument("--force", action="store_true", help="overwrite existing outputs")
+    survey.add_argument("--verbose", action="store_true", help="also print information")
+    survey.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    survey.set_defaults(command_module="survey")
 
 
 def _interrupted(command: str) -> int:

@@ -9,7 +9,10 @@ file, :class:`IsADirectoryError` or :class:`PermissionError`); ``main`` reports 
 from __future__ import annotations
 
 import math
-from typing import Final
+from typing import TYPE_CHECKING, Final
+
+if TYPE_CHECKING:
+    from qrgraph.types import Finding
 
 MESSAGE_TEXT_CHARS: Final = 80
 """Longest text from an input (an id, a payload, a name) that a message quotes in full."""
@@ -27,7 +30,13 @@ def shorten(text: str, limit: int = MESSAGE_TEXT_CHARS) -> str:
 
 
 class QrgraphError(Exception):
-    """Root of all errors that qrgraph reports to the user."""
+    """Root of all errors that qrgraph reports to the user.
+
+    ``findings`` are what the run had found when it failed (a damaged recording's warnings),
+    which the commands print before the error they may have caused.
+    """
+
+    findings: tuple[Finding, ...] = ()
 
 
 class RecordingError(QrgraphError):

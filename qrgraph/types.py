@@ -330,6 +330,41 @@ def warning(kind: str, message: str, subject: str = "", **data: object) -> Findi
     return Finding(kind=kind, severity="warning", message=message, subject=subject, data=data)
 
 
+AGGREGATE_KEEP = 5
+"""Findings of one kind beyond this many are shown as one (:func:`aggregate`)."""
+
+
+def aggregate(findings: Iterable[Finding], keep: int = AGGREGATE_KEEP) -> list[Finding]:
+    """``findings`` with each kind found more than ``keep`` times made one finding.
+
+    The one finding, in the place of the kind's first, has the kind, its most severe
+    severity, the first message with the count, and ``data`` ``{"count": N, "examples": [the
+    first keep findings' JSON]}``; kinds found ``keep`` times or fewer are left as they are.
+    """
+    found = list(findings)
+    by_kind: dict[str, list[Finding]] = {}
+    for finding in found:
+        by_kind.setdefault(finding.kind, []).append(finding)
+    out: list[Finding] = []
+    for finding in found:
+        same = by_kind[finding.kind]
+        if len(same) <= keep:
+            out.append(finding)
+        elif finding is same[0]:
+            severity = max((f.severity for f in same), key=SEVERITIES.index)
+            subjects = {f.subject for f in same}
+            out.append(
+                Finding(
+                    kind=finding.kind,
+                    severity=severity,
+                    message=f"{finding.message} (and {len(same) - 1} more {finding.kind})",
+                    subject=finding.subject if len(subjects) == 1 else "",
+                    data={"count": len(same), "examples": [f.to_json() for f in same[:keep]]},
+                )
+            )
+    return out
+
+
 def of_kind(findings: Iterable[Finding], kind: str) -> list[Finding]:
     """The findings of one ``kind``."""
     return [f for f in findings if f.kind == kind]

@@ -6,6 +6,7 @@
     .venv/bin/python scripts/bench.py detect [--frames 200] [--long-frames 1000] [--repeats 3]
     .venv/bin/python scripts/bench.py detect --what decoders|accuracy|photos [--frames N]
     .venv/bin/python scripts/bench.py detect --what accuracy [--frames 200] [--seed-offset 0]
+    .venv/bin/python scripts/bench.py detect --what jpeg [--frames 20] [--repeats 5]
     .venv/bin/python scripts/bench.py scale [--frames 27000 216000] [--rate-hz 30]
     .venv/bin/python scripts/bench.py motion [--frames 2000] [--repeats 3]
 
@@ -19,8 +20,10 @@ and of the workers per frame. ``--what
 decoders`` compares the decoders' speed and recall on rendered frames, ``--what accuracy``
 measures corner error against the renderer's truth per px-per-module and viewing-angle bin
 (``--seed-offset`` renders another sample) and says why each missed view at >= 3 px per
-module and <= 60 deg was missed, and ``--what photos`` counts exact decodes on the real
-photos in tests/data/qr_photos.
+module and <= 60 deg was missed, ``--what photos`` counts exact decodes on the real
+photos in tests/data/qr_photos, and ``--what jpeg`` times the JPEG decoders that are
+installed (OpenCV, and PyTurboJPEG, simplejpeg, Pillow if importable) to grey on the rendered
+frames, grey and colour, and checks that they give OpenCV's pixels.
 
 ``scale`` writes a long synthetic session (the ``solve`` ring, recorded as AprilTag detections
 at ``--rate-hz`` with odometry, so no image is rendered) and runs ``qrgraph refine`` on it in a
@@ -504,6 +507,76 @@ def _bench_stages(size: str) -> None:
         print(f"  {label:>45}: {cpu_ms(work, count):.3f}")
 
 
+def _jpeg_decoders():  # noqa: ANN202
+    """Name -> function from JPEG bytes to a grey (H, W) uint8 image, for each one installed."""
+    import importlib.util  # noqa: PLC0415
+    import io  # noqa: PLC0415
+
+    import cv2  # noqa: PLC0415
+
+    decoders = {"cv2.imdecode (IMREAD_GRAYSCALE)": lambda data: cv2.imdecode(
+        np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)}
+    if importlib.util.find_spec("turbojpeg") is not None:
+        import turbojpeg  # noqa: PLC0415
+
+        tj = turbojpeg.TurboJPEG()
+        decoders["PyTurboJPEG (TJPF_GRAY)"] = lambda data: tj.decode(
+            data, pixel_format=turbojpeg.TJPF_GRAY)[:, :, 0]
+    if importlib.util.find_spec("simplejpeg") is not None:
+        import simplejpeg  # noqa: PLC0415
+
+        decoders["simplejpeg (GRAY)"] = lambda data: simplejpeg.decode_jpeg(
+            data, colorspace="GRAY")[:, :, 0]
+    if importlib.util.find_spec("PIL") is not None:
+        from PIL import Image  # noqa: PLC0415
+
+        def pillow(data: bytes) -> np.ndarray:
+            image = Image.open(io.BytesIO(data))
+            image.draft("L", image.size)  # libjpeg's grey output, as OpenCV asks for
+            return np.asarray(image.convert("L"))
+
+        decoders["Pillow (draft L)"] = pillow
+    return decoders
+
+
+def _bench_jpeg(frames: int, repeats: int) -> None:
+    """Milliseconds per frame of each installed JPEG decoder to grey; are its pixels cv2's."""
+    import importlib.util  # noqa: PLC0415
+
+    import cv2  # noqa: PLC0415
+
+    decoders = _jpeg_decoders()
+    print(f"jpeg: {frames} rendered frames per set (quality 85), grey output; median of"
+          f" {repeats}; 'same pixels': identical to cv2.imdecode on every frame")
+    print("| frames | decoder | ms per frame | same pixels |")
+    print("|---|---|---|---|")
+    for size in _SIZES:
+        _, rendered = _render_frames(size, frames, seed=5)
+        grey = [bytes(j) for j, _ in rendered]
+        colour = []
+        for data in grey:  # a colour JPEG of the same scene (chroma subsampled, as cameras do)
+            image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+            bgr = cv2.merge([image, np.clip(image * 0.9, 0, 255).astype(np.uint8), image])
+            colour.append(bytes(cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 85])[1]))
+        for label, jpegs in ((f"{size} grey", grey), (f"{size} colour", colour)):
+            reference = [decoders["cv2.imdecode (IMREAD_GRAYSCALE)"](j) for j in jpegs]
+            for name, decode_jpeg in decoders.items():
+                times = []
+                for _ in range(repeats):
+                    start = time.perf_counter()
+                    out = [decode_jpeg(j) for j in jpegs]
+                    times.append(time.perf_counter() - start)
+                same = all(np.array_equal(a, b) for a, b in zip(out, reference, strict=True))
+                worst = max(int(np.abs(a.astype(int) - b).max()) if a.shape == b.shape else -1
+                            for a, b in zip(out, reference, strict=True))
+                print(f"| {label} | {name} | {1000 * statistics.median(times) / len(jpegs):.2f}"
+                      f" | {'yes' if same else f'no (max diff {worst})'} |")
+    missing = [name for name, module in (("PyTurboJPEG", "turbojpeg"), ("simplejpeg", "simplejpeg"))
+               if importlib.util.find_spec(module) is None]
+    if missing:
+        print(f"not installed: {', '.join(missing)}")
+
+
 def _print_bin(label: str, sel: list) -> None:
     found = [r for r in sel if r[2] is not None]
     if not found:
@@ -689,6 +762,9 @@ def _bench_detect(args: argparse.Namespace) -> None:
     if args.what == "photos":
         _bench_photos()
         return
+    if args.what == "jpeg":
+        _bench_jpeg(args.frames, args.repeats)
+        return
     if args.what == "stages":
         for size in _SIZES:
             _bench_stages(size)
@@ -708,7 +784,8 @@ def _bench_detect(args: argparse.Namespace) -> None:
 
 def _add_detect_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     det = sub.add_parser("detect", help="detection speed per stage, decoders, accuracy, photos")
-    det.add_argument("--what", choices=["speed", "decoders", "accuracy", "photos", "stages"],
+    det.add_argument("--what", choices=["speed", "decoders", "accuracy", "photos", "stages",
+                                        "jpeg"],
                      default="speed")
     det.add_argument("--frames", type=int, default=200)
     det.add_argument("--repeats", type=int, default=3)

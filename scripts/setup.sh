@@ -51,7 +51,7 @@ if [ ! -x .venv/bin/python ]; then
     "$PYTHON" -m venv .venv
 fi
 EXTRAS=""
-[ "$TEST" = 1 ] && EXTRAS="[test]"
+[ "$TEST" = 1 ] && EXTRAS="[test,ray]"  # the tests run survey on a real local Ray cluster
 if .venv/bin/python -c "import qrgraph" 2>/dev/null && [ "$TEST" = 0 ]; then
     echo "setup: qrgraph is installed in $(pwd)/.venv; checking its dependencies"
 else

@@ -63,10 +63,14 @@ class AuditResult:
     online: tuple[OnlineComparison, ...]
 
     def write(self, out_dir: Path | str, outputs: OutputOptions | None = None) -> tuple[Path, ...]:
-        """Write refine's files, ``audit.json`` and the audit's ``report.html``."""
-        from qrgraph.api.outputs import REFINE_OUTPUTS, check_outputs  # noqa: PLC0415
+        """Write refine's files, ``audit.json`` and the audit's ``report.html``, as one set.
+
+        They are rendered in a staging folder and renamed into ``out_dir`` together,
+        ``summary.json`` last (:func:`~qrgraph.io.atomic.staged_outputs`).
+        """
+        from qrgraph.api.outputs import REFINE_OUTPUTS, check_outputs, render_refine  # noqa: PLC0415
         from qrgraph.evaluation.report import write_report  # noqa: PLC0415
-        from qrgraph.io.atomic import atomic_write_text  # noqa: PLC0415
+        from qrgraph.io.atomic import atomic_write_text, staged_outputs  # noqa: PLC0415
 
         out_dir = Path(out_dir)
         outputs = outputs or OutputOptions()
@@ -83,11 +87,12 @@ class AuditResult:
             list(self.online),
             self.residuals,
         )
-        # the audit's report.html, a superset, takes the place of refine's
-        written = self.refine.write(out_dir, replace(outputs, report=False, force=True))
-        atomic_write_text(out_dir / "audit.json", text + "\n")
-        atomic_write_text(out_dir / "report.html", html)
-        return (*written, out_dir / "audit.json", out_dir / "report.html")
+        with staged_outputs(out_dir, names, last="summary.json") as staging:
+            # the audit's report.html, a superset, takes the place of refine's
+            written = render_refine(self.refine, staging, replace(outputs, report=False))
+            atomic_write_text(staging / "audit.json", text + "\n")
+            atomic_write_text(staging / "report.html", html)
+        return tuple(out_dir / n for n in (*written, "audit.json", "report.html"))
 
 
 def audit(

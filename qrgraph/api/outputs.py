@@ -1,7 +1,8 @@
 """A refined session's files: the trajectory, the map, the summary, refined.mcap and the report.
 
-Every file is rendered before the first is written, each is written atomically, and
-``summary.json`` is written last: a folder with a ``summary.json`` holds a complete set.
+The files are rendered in a staging folder inside the output folder, then renamed into it
+together, stale ones removed first and ``summary.json`` last: a folder with a
+``summary.json`` holds one run's complete set.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import numpy.typing as npt
 
 from qrgraph.errors import OutputError
 from qrgraph.geometry import MAP_FRAME, invert_T
-from qrgraph.io.atomic import atomic_write_text, make_output_dir
+from qrgraph.io.atomic import atomic_write_text, make_output_dir, staged_outputs
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
@@ -62,33 +63,45 @@ def _json_text(document: object, out_dir: Path) -> str:
 
 
 def write_refine(result: RefineResult, out_dir: Path, outputs: OutputOptions) -> tuple[Path, ...]:
-    """Write ``result``'s files into ``out_dir``; returns their paths, ``summary.json`` last.
+    """Write ``result``'s files into ``out_dir`` as one set; returns their paths, summary last.
 
-    ``outputs.mcap`` and ``outputs.report`` false leave out the recording and the report. A
-    stale ``summary.json`` is removed before the other files are replaced.
+    ``outputs.mcap`` and ``outputs.report`` false leave out the recording and the report. The
+    files are rendered in a staging folder and renamed into ``out_dir`` together
+    (:func:`~qrgraph.io.atomic.staged_outputs`): a folder with a ``summary.json`` holds one
+    run's complete set.
+    """
+    check_outputs(out_dir, REFINE_OUTPUTS, force=outputs.force)
+    with staged_outputs(out_dir, REFINE_OUTPUTS, last="summary.json") as staging:
+        names = render_refine(result, staging, outputs)
+    return tuple(out_dir / name for name in names)
+
+
+def render_refine(result: RefineResult, folder: Path, outputs: OutputOptions) -> list[str]:
+    """Write ``result``'s files into ``folder`` (a staging folder); their names, summary last.
+
+    Every text is rendered before the first file is written.
     """
     from qrgraph.io.tum import write_tum  # noqa: PLC0415
 
-    check_outputs(out_dir, REFINE_OUTPUTS, force=outputs.force)
     landmarks = [lm.to_json() for lm in result.landmarks]
     summary = result.summary.to_json()
     texts = {
-        "landmarks.json": _json_text({"frame": MAP_FRAME, "landmarks": landmarks}, out_dir),
-        "summary.json": _json_text(summary, out_dir),
+        "landmarks.json": _json_text({"frame": MAP_FRAME, "landmarks": landmarks}, folder.parent),
+        "summary.json": _json_text(summary, folder.parent),
     }
     html = _report(result, summary, landmarks) if outputs.report else None
-    (out_dir / "summary.json").unlink(missing_ok=True)
-    written = [out_dir / "trajectory.tum", out_dir / "landmarks.json"]
-    write_tum(written[0], result.trajectory.to_trajectory())
-    atomic_write_text(written[1], texts["landmarks.json"])
+    written = ["trajectory.tum", "landmarks.json"]
+    write_tum(folder / "trajectory.tum", result.trajectory.to_trajectory())
+    atomic_write_text(folder / "landmarks.json", texts["landmarks.json"])
     if outputs.mcap:
-        written.append(_write_mcap(result, out_dir / "refined.mcap"))
+        _write_mcap(result, folder / "refined.mcap")
+        written.append("refined.mcap")
     if html is not None:
-        atomic_write_text(out_dir / "report.html", html)
-        written.append(out_dir / "report.html")
-    atomic_write_text(out_dir / "summary.json", texts["summary.json"])
-    written.append(out_dir / "summary.json")
-    return tuple(written)
+        atomic_write_text(folder / "report.html", html)
+        written.append("report.html")
+    atomic_write_text(folder / "summary.json", texts["summary.json"])
+    written.append("summary.json")
+    return written
 
 
 def _report(result: RefineResult, summary: dict[str, Any], landmarks: list[dict[str, Any]]) -> str:

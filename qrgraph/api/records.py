@@ -18,7 +18,7 @@ import numpy.typing as npt
 
 from qrgraph.errors import GraphError, require_positive
 from qrgraph.geometry import BASE_FRAME, MAP_FRAME, matrix_to_quat_xyzw
-from qrgraph.types import Finding, Trajectory
+from qrgraph.types import Finding, Trajectory, aggregate
 
 if TYPE_CHECKING:
     from collections.abc import Iterable, Sequence
@@ -461,7 +461,7 @@ class RefineSummary:
             "timings_s": self.timings_s,
             "rejected_detections": list(self.rejected_detections),
             "rejected_payloads": list(self.rejected_payloads),
-            "findings": [f.to_json() for f in self.findings],
+            "findings": [f.to_json() for f in aggregate(self.findings)],
             "rejected_views": self.rejected_views,
         }
         if self.detection is not None:

@@ -9,11 +9,12 @@ map's priors, and estimate (:func:`qrgraph.graph.estimate.estimate`). Nothing is
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Concatenate, ParamSpec, TypeVar
 
 from qrgraph.api.records import (
     LandmarkEstimate,
@@ -37,7 +38,7 @@ from qrgraph.api.session import (
     shifted_session,
     why_none,
 )
-from qrgraph.errors import GraphError
+from qrgraph.errors import GraphError, QrgraphError
 from qrgraph.geometry import BASE_FRAME
 from qrgraph.graph.timeoffset import widening_findings
 
@@ -50,6 +51,9 @@ if TYPE_CHECKING:
     from qrgraph.io.session import SessionLayout
     from qrgraph.io.tf import TfTree
     from qrgraph.types import Detection, Finding, LandmarkMap
+
+P = ParamSpec("P")
+R = TypeVar("R")
 
 DetectionSource = Callable[["Recording", "SessionLayout"], "Iterable[Detection]"]
 """A detection front end: ``(recording, layout) -> detections``."""
@@ -145,6 +149,27 @@ def refine(
     )
 
 
+def _keeping_findings(
+    run: Callable[Concatenate[Recording, SessionLayout, P], R],
+) -> Callable[Concatenate[Recording, SessionLayout, P], R]:
+    """``run``, whose :class:`QrgraphError` carries the recording's and layout's findings.
+
+    A damaged recording's warnings are often the cause of the error, so the commands print
+    them before it (:attr:`QrgraphError.findings`).
+    """
+
+    @functools.wraps(run)
+    def wrapped(recording: Recording, layout: SessionLayout, /, *args: P.args, **kw: P.kwargs) -> R:
+        try:
+            return run(recording, layout, *args, **kw)
+        except QrgraphError as err:
+            err.findings = (*recording.findings, *layout.findings, *err.findings)
+            raise
+
+    return wrapped
+
+
+@_keeping_findings
 def refine_opened(
     recording: Recording,
     layout: SessionLayout,
@@ -174,10 +199,11 @@ def refine_opened(
     t = time.perf_counter()
     detection_counts = stamps = None
     if detections is None:  # the front end: every camera frame gets a pose
-        detections, detection_counts = _detect(recording, layout, cache_dir)
-        from qrgraph.api.session import camera_stamps  # noqa: PLC0415
+        found_now, detection_counts = _detect(recording, layout, cache_dir)
+        from qrgraph.api.session import ordered_camera_stamps  # noqa: PLC0415
 
-        stamps = camera_stamps(recording, layout)
+        stamps, backwards = ordered_camera_stamps(recording, layout)
+        detections = [d for d in found_now if d.stamp_ns not in backwards.get(d.camera, ())]
     session = read_session(
         recording,
         layout,

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Final
 
 import numpy as np
 
-from qrgraph.errors import GraphError, MapError, RecordingError, shorten
+from qrgraph.errors import GraphError, MapError, QrgraphError, RecordingError, shorten
 from qrgraph.geometry import make_T, matrix_to_quat_xyzw, quat_xyzw_to_matrix
 from qrgraph.io.session import TopicChoice
 from qrgraph.types import Finding, Trajectory, warning
@@ -42,16 +42,25 @@ class SessionInputs(TopicChoice):
 
 
 def open_session(inputs: SessionInputs) -> tuple[Recording, SessionLayout, TfTree]:
-    """Open a recording, read its tf, and find what qrgraph will use in it."""
+    """Open a recording, read its tf, and find what qrgraph will use in it.
+
+    An error carries the recording's findings so far (:attr:`QrgraphError.findings`).
+    """
     from qrgraph.io.recording import open_recording  # noqa: PLC0415
     from qrgraph.io.session import discover, require_image_sizes, require_observations  # noqa: PLC0415
     from qrgraph.io.tf import TfTree  # noqa: PLC0415
 
     recording = open_recording(inputs.recording_path)
-    tf = TfTree.from_recording(recording)
-    layout = discover(recording, inputs, tf=tf)
-    require_observations(layout, recording)
-    require_image_sizes(recording, layout)
+    layout = None
+    try:
+        tf = TfTree.from_recording(recording)
+        layout = discover(recording, inputs, tf=tf)
+        require_observations(layout, recording)
+        require_image_sizes(recording, layout)
+    except QrgraphError as err:  # the damage found so far may be the cause: keep it
+        more = () if layout is None else layout.findings
+        err.findings = (*recording.findings, *more, *err.findings)
+        raise
     return recording, layout, tf
 
 
@@ -82,6 +91,60 @@ class SessionData:
 
 def camera_stamps(recording: Recording, layout: SessionLayout) -> dict[str, tuple[int, ...]]:
     """The header stamps of every frame of each camera (images or recorded detections)."""
+    return {name: tuple(sorted(s)) for name, s in _logged_camera_stamps(recording, layout).items()}
+
+
+BACKWARDS_REFUSED_FRACTION: Final = 0.5
+"""A camera more than this fraction of whose frames step back in stamp is refused."""
+
+
+def ordered_camera_stamps(
+    recording: Recording, layout: SessionLayout
+) -> tuple[dict[str, tuple[int, ...]], dict[str, frozenset[int]]]:
+    """:func:`camera_stamps` without the frames whose header stamps step back in log order.
+
+    A stamp that goes back is a frame labelled with another's time: solving on it places
+    the frame where the odometry was at the wrong time. Both frames of each backward step
+    are dropped (a swapped pair is both wrong), and counted in an ``image_stamps_backwards``
+    warning on ``recording.findings``; returns the stamps kept and those dropped, per camera.
+    A camera that would lose more than half of its frames this way is a
+    :class:`RecordingError`: its stamps are not capture times.
+    """
+    kept: dict[str, tuple[int, ...]] = {}
+    dropped: dict[str, frozenset[int]] = {}
+    topics = {c.name: c.image_topic or c.detection_topic for c in layout.cameras}
+    for name, logged in _logged_camera_stamps(recording, layout).items():
+        stamps = np.asarray(logged, dtype=np.int64)
+        back = np.flatnonzero(np.diff(stamps) < 0) + 1
+        bad = frozenset(stamps[np.union1d(back - 1, back)].tolist())
+        kept[name] = tuple(sorted(t for t in logged if t not in bad))
+        dropped[name] = bad
+        if not back.size:
+            continue
+        what = f"camera {name!r} ({topics.get(name)}): header stamps go backwards {back.size}"
+        if len(bad) > BACKWARDS_REFUSED_FRACTION * len(logged):
+            msg = (
+                f"{what} times in log order over {len(logged)} frames, so they are not the"
+                " frames' capture times and refine would solve on wrong times; fix the"
+                " header stamps (qrgraph inspect lists them)"
+            )
+            raise RecordingError(msg)
+        recording.findings.append(
+            warning(
+                "image_stamps_backwards",
+                f"{what} times in log order; the {len(bad)} frames on either side of those"
+                f" steps (of {len(logged)}) were dropped, their times being wrong",
+                name,
+                steps=int(back.size),
+                dropped=len(bad),
+                frames=len(logged),
+            )
+        )
+    return kept, dropped
+
+
+def _logged_camera_stamps(recording: Recording, layout: SessionLayout) -> dict[str, list[int]]:
+    """The header stamps of every frame of each camera, in log order."""
     from qrgraph.io.ros import header_stamp_ns  # noqa: PLC0415
 
     topics: dict[str, str] = {}
@@ -94,7 +157,7 @@ def camera_stamps(recording: Recording, layout: SessionLayout) -> dict[str, tupl
         stamp = header_stamp_ns(message.data)
         if stamp is not None:
             out[topics[message.topic]].append(stamp)
-    return {name: tuple(sorted(stamps)) for name, stamps in out.items()}
+    return out
 
 
 def read_session(
@@ -156,6 +219,7 @@ def read_session(
     odometry = None
     if layout.odom_topic:
         stream = read_pose_stream(recording, layout.odom_topic)
+        stream = without_glitches(stream, layout.odom_topic, recording.findings)
         odometry = odometry_of_base(stream, tf, base_frame)
     return SessionData(
         detections=usable,
@@ -166,6 +230,58 @@ def read_session(
         findings=tuple(findings),
         rejected_views=rejected,
         rejected_view_examples=examples,
+    )
+
+
+MAX_ODOMETRY_SPEED_M_S: Final = 50.0
+"""Faster than this between an odometry pose and its neighbours is a glitch, not motion."""
+GLITCH_WINDOW: Final = 5
+"""An odometry pose is compared with the median of this many neighbours on each side."""
+
+
+def without_glitches(stream: Trajectory, topic: str, findings: list[Finding]) -> Trajectory:
+    """``stream`` without the poses no motion could reach (a glitch such as x = 1e9).
+
+    A pose farther from the median position of its :data:`GLITCH_WINDOW` neighbours on each
+    side than :data:`MAX_ODOMETRY_SPEED_M_S` over the window's time span, plus 1 m, is
+    dropped, and counted in an ``odometry_messages_dropped`` warning appended to
+    ``findings``. A jump that stays (a reset) is kept: the neighbours past it follow it. Only
+    poses next to a step that fast are examined, so a sound stream costs one pass.
+    """
+    p, t_ns, n = stream.positions_xyz, stream.stamps_ns, len(stream)
+    fast = np.flatnonzero(
+        np.linalg.norm(np.diff(p, axis=0), axis=1)
+        > MAX_ODOMETRY_SPEED_M_S * np.diff(t_ns) * 1e-9 + 1.0
+    )
+    glitches = []
+    for i in np.union1d(fast, fast + 1).tolist():
+        lo, hi = max(i - GLITCH_WINDOW, 0), min(i + GLITCH_WINDOW, n - 1)
+        reach_m = MAX_ODOMETRY_SPEED_M_S * int(t_ns[hi] - t_ns[lo]) * 1e-9 + 1.0
+        if np.linalg.norm(p[i] - np.median(p[lo : hi + 1], axis=0)) > reach_m:
+            glitches.append(i)
+    if not glitches or len(glitches) * 2 > n:
+        return stream
+    first = glitches[0]
+    findings.append(
+        warning(
+            "odometry_messages_dropped",
+            f"{topic}: {len(glitches)} of {n} messages dropped as outliers, their positions"
+            f" beyond any motion (over {MAX_ODOMETRY_SPEED_M_S:g} m/s from their neighbours;"
+            f" the first at stamp {int(t_ns[first])} ns, position {p[first].tolist()})",
+            topic,
+            dropped=len(glitches),
+            messages=n,
+            first_stamp_ns=int(t_ns[first]),
+        )
+    )
+    keep = np.ones(n, dtype=bool)
+    keep[glitches] = False
+    return replace(
+        stream,
+        stamps_ns=t_ns[keep],
+        positions_xyz=p[keep],
+        orientations_quat_xyzw=stream.orientations_quat_xyzw[keep],
+        covariances=None if stream.covariances is None else stream.covariances[keep],
     )
 
 

@@ -4,7 +4,15 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from qrgraph.commands.common import given, output_options, refine_options, say, session_inputs
+from qrgraph.commands.common import (
+    given,
+    output_options,
+    print_findings,
+    refine_options,
+    say,
+    session_inputs,
+)
+from qrgraph.errors import QrgraphError
 
 if TYPE_CHECKING:
     import argparse
@@ -15,15 +23,20 @@ def run(args: argparse.Namespace) -> int:
 
     An output that is one of the inputs is refused first, even with ``--force``; an ``--out``
     folder the run creates is removed again if the run fails before writing into it.
+    A second run into the same folder while this one runs is refused (``.qrgraph.lock``).
     """
     from qrgraph.api.audit import AUDIT_OUTPUTS  # noqa: PLC0415
     from qrgraph.api.outputs import REFINE_OUTPUTS  # noqa: PLC0415
-    from qrgraph.commands.common import run_inputs  # noqa: PLC0415
-    from qrgraph.io.atomic import refuse_inputs_as_outputs, removed_if_unused  # noqa: PLC0415
+    from qrgraph.commands.common import command_text, run_inputs  # noqa: PLC0415
+    from qrgraph.io.atomic import (  # noqa: PLC0415
+        output_lock,
+        refuse_inputs_as_outputs,
+        removed_if_unused,
+    )
 
     names = (*AUDIT_OUTPUTS, *REFINE_OUTPUTS)
     refuse_inputs_as_outputs(args.out, names, run_inputs(args, [args.recording]))
-    with removed_if_unused(args.out):
+    with removed_if_unused(args.out), output_lock(args.out, command_text(args)):
         return _run(args)
 
 
@@ -45,13 +58,17 @@ def _run(args: argparse.Namespace) -> int:
     )
     names = tuple(dict.fromkeys((*AUDIT_OUTPUTS, *REFINE_OUTPUTS)))
     check_outputs(args.out, names, force=outputs.force)
-    result = audit(
-        session_inputs(args),
-        map=args.map,
-        options=options,
-        cache_dir=args.out / CACHE_DIR_NAME,
-        command_line=getattr(args, "command_line", None),
-    )
+    try:
+        result = audit(
+            session_inputs(args),
+            map=args.map,
+            options=options,
+            cache_dir=args.out / CACHE_DIR_NAME,
+            command_line=getattr(args, "command_line", None),
+        )
+    except QrgraphError as err:  # what was found before the error may be its cause
+        print_findings(args, err.findings)
+        raise
     report(args, result.refine)
     document = result.document
     verdict = document["verdict"]

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from qrgraph.errors import GraphError
+from qrgraph.types import aggregate
 
 if TYPE_CHECKING:
     import argparse
@@ -47,6 +48,11 @@ def write_error_line(err: OSError) -> str | None:
     return str(write_error(Path(err.filename) if err.filename else Path("an output"), err))
 
 
+def command_text(args: argparse.Namespace) -> str:
+    """The run's command line, as ``--out``'s lock file names it for a refused second run."""
+    return " ".join(getattr(args, "command_line", None) or ("qrgraph",))
+
+
 def say(args: argparse.Namespace, text: str) -> None:
     """Print a line of the command's result, unless ``--quiet``."""
     if not getattr(args, "quiet", False):
@@ -54,11 +60,14 @@ def say(args: argparse.Namespace, text: str) -> None:
 
 
 def print_findings(args: argparse.Namespace, findings: Iterable[Finding]) -> None:
-    """Warnings as ``warning:`` lines, information too with ``--verbose``; none with ``--quiet``."""
+    """Warnings as ``warning:`` lines, information too with ``--verbose``; none with ``--quiet``.
+
+    More than a few findings of one kind are one line with their count (:func:`aggregate`).
+    """
     if getattr(args, "quiet", False):
         return
     verbose = getattr(args, "verbose", False)
-    for finding in findings:
+    for finding in aggregate(findings):
         if finding.severity != "info":
             print(f"warning: {plain(finding.message)}")  # noqa: T201
         elif verbose:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from typing import TYPE_CHECKING
 
+from qrgraph.commands.common import plain
+
 if TYPE_CHECKING:
     import argparse
 
@@ -38,11 +40,11 @@ def run(args: argparse.Namespace) -> int:
         document = result.to_json(arrays=getattr(args, "json_arrays", False))
         print(json_text(document))  # noqa: T201
     else:
-        print(format_evaluation(result), end="")  # noqa: T201
+        print(plain(format_evaluation(result)), end="")  # noqa: T201
     if args.plot is not None:
         write_evaluation_plot(args.plot, result)
         if not as_json:
-            print(f"wrote {args.plot}")  # noqa: T201
+            print(plain(f"wrote {args.plot}"))  # noqa: T201
     return 0
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from qrgraph.commands.common import (
+    command_text,
     output_options,
     print_findings,
     refine_options,
@@ -16,6 +17,7 @@ from qrgraph.commands.common import (
     say,
     session_inputs,
 )
+from qrgraph.errors import QrgraphError
 
 if TYPE_CHECKING:
     import argparse
@@ -28,12 +30,17 @@ def run(args: argparse.Namespace) -> int:
 
     An output that is one of the inputs is refused first, even with ``--force``; an ``--out``
     folder the run creates is removed again if the run fails before writing into it.
+    A second run into the same folder while this one runs is refused (``.qrgraph.lock``).
     """
     from qrgraph.api.outputs import REFINE_OUTPUTS  # noqa: PLC0415
-    from qrgraph.io.atomic import refuse_inputs_as_outputs, removed_if_unused  # noqa: PLC0415
+    from qrgraph.io.atomic import (  # noqa: PLC0415
+        output_lock,
+        refuse_inputs_as_outputs,
+        removed_if_unused,
+    )
 
     refuse_inputs_as_outputs(args.out, REFINE_OUTPUTS, run_inputs(args, [args.recording]))
-    with removed_if_unused(args.out):
+    with removed_if_unused(args.out), output_lock(args.out, command_text(args)):
         return _run(args)
 
 
@@ -47,13 +54,17 @@ def _run(args: argparse.Namespace) -> int:
     options = refine_options(args)  # bad options are refused before the output folder is made
     load_run_map(args.map)  # and so is a map that would mislead
     check_outputs(args.out, REFINE_OUTPUTS, force=outputs.force)
-    result = refine(
-        session_inputs(args),
-        map=args.map,
-        options=options,
-        cache_dir=args.out / CACHE_DIR_NAME,
-        command_line=getattr(args, "command_line", None),
-    )
+    try:
+        result = refine(
+            session_inputs(args),
+            map=args.map,
+            options=options,
+            cache_dir=args.out / CACHE_DIR_NAME,
+            command_line=getattr(args, "command_line", None),
+        )
+    except QrgraphError as err:  # what was found before the error may be its cause
+        print_findings(args, err.findings)
+        raise
     report(args, result)
     for path in result.write(args.out, outputs):
         say(args, f"wrote {path}")

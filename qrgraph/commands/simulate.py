@@ -11,7 +11,7 @@ from qrgraph.errors import QrgraphError, SimulationError
 if TYPE_CHECKING:
     import argparse
 
-    from qrgraph.sim.scenarios import CalibrationError
+    from qrgraph.sim.scenarios import CalibrationError, Scenario
 
 SIMULATED_ERRORS: Final = (
     ("--info-fx-error-pct", "%%", "published fx too large by this much"),
@@ -38,7 +38,11 @@ def run(args: argparse.Namespace) -> int:
         raise QrgraphError(msg)
     overrides = {
         key: value
-        for key, value in (("duration_s", args.duration_s), ("camera_rate_hz", args.rate_hz))
+        for key, value in (
+            ("duration_s", args.duration_s),
+            ("camera_rate_hz", args.rate_hz),
+            ("speed_m_s", getattr(args, "speed_m_s", None)),
+        )
         if value is not None
     }
     calibration_error = _calibration_error(args)  # checks every flag of SIMULATED_ERRORS
@@ -47,9 +51,30 @@ def run(args: argparse.Namespace) -> int:
         calibration_error=calibration_error,
         image_delay_ns=round(args.image_delay_ms * 1e6),
     )
+    scenario = _moved_scenario(scenario, args)
     result = simulate(scenario, args.out, seed=args.seed, force=args.force)
     print(result.summary())  # noqa: T201
     return 0
+
+
+def _moved_scenario(scenario: Scenario, args: argparse.Namespace) -> Scenario:
+    """``scenario`` with ``--move-label`` labels moved and ``--start-s`` applied."""
+    from qrgraph.sim.moves import relocated  # noqa: PLC0415
+
+    moves = {}
+    for label, *offset in getattr(args, "move_label", None) or []:
+        try:
+            moves[label] = tuple(float(v) for v in offset)
+        except ValueError as err:
+            msg = f"--move-label {label}: DX DY DZ must be numbers (m), found {offset}"
+            raise SimulationError(msg) from err
+    scenario = relocated(scenario, moves)
+    start_s = getattr(args, "start_s", None)
+    if start_s is not None:
+        scenario = replace(
+            scenario, start_stamp_ns=scenario.start_stamp_ns + round(start_s * 1e9)
+        )
+    return scenario
 
 
 def _calibration_error(args: argparse.Namespace) -> CalibrationError | None:

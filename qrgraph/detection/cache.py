@@ -2,8 +2,8 @@
 
 An entry is keyed by a hash of everything that decides the detections:
 
-- the inputs: every file of the recording (or every image), by resolved path, size and
-  modification time (nanoseconds);
+- the inputs: every file of the recording (or every image), by resolved path, size and the
+  SHA-256 of its bytes (a file's modification time can be restored, its content cannot);
 - the cameras read (names, topics, calibrations) and the settings (decoder, tag dictionaries);
 - the code: the qrgraph version, a hash of the sources of :mod:`qrgraph.detection` and of the
   image decoding in :mod:`qrgraph.io.ros`, and the versions of OpenCV, zxing-cpp and pyzbar.
@@ -58,6 +58,7 @@ from qrgraph.detection.stream import (
 )
 from qrgraph.detection.tags import tag_warnings
 from qrgraph.errors import QrgraphError
+from qrgraph.io.digest import sha256_file
 from qrgraph.types import info
 
 if TYPE_CHECKING:
@@ -97,11 +98,11 @@ def code_fingerprint() -> dict[str, Any]:
 
 
 def files_fingerprint(paths: Iterable[Path]) -> list[list[object]]:
-    """``[path, size, mtime_ns]`` of each file, paths resolved."""
+    """``[path, size, sha256]`` of each file, paths resolved: the content, not its mtime."""
     out: list[list[object]] = []
     for path in paths:
         stat = Path(path).stat()
-        out.append([str(Path(path).resolve()), stat.st_size, stat.st_mtime_ns])
+        out.append([str(Path(path).resolve()), stat.st_size, sha256_file(Path(path))])
     return out
 
 
@@ -403,13 +404,13 @@ def detect_cached(
     settings: DetectSettings,
     cache_dir: Path | None,
     *,
-    workers: int = 1,
+    workers: int | None = None,
     on_frame: Callable[[], None] | None = None,
 ) -> DetectRun:
     """:func:`~qrgraph.detection.stream.detect_recording_rows` over a whole recording, cached.
 
     The cache in ``cache_dir`` is keyed (see the module docstring) by the recording's files
-    (path, size, modification time), the cameras of ``layout`` (topics, calibrations),
+    (path, size and SHA-256), the cameras of ``layout`` (topics, calibrations),
     ``settings`` and the detection code; a hit returns the stored rows and report
     (``report.cached``). ``cache_dir`` None detects without the cache.
     """
@@ -453,7 +454,7 @@ def cached_detections(
     settings: DetectSettings | None = None,
     cache_dir: Path | None = None,
     *,
-    workers: int = 1,
+    workers: int | None = None,
 ) -> list[Detection]:
     """The detections of a recording, from the cache in ``cache_dir`` when it has them.
 
@@ -473,13 +474,13 @@ def detect_images_cached(
     settings: DetectSettings,
     cache_dir: Path | None,
     *,
-    workers: int = 1,
+    workers: int | None = None,
     on_frame: Callable[[], None] | None = None,
 ) -> DetectRun:
     """:func:`~qrgraph.detection.stream.detect_images` over image files, cached.
 
     As :func:`detect_cached`, with ``label`` naming the inputs in the report. The key covers
-    the files (path, size, modification time), ``calibration``, ``settings``
+    the files (path, size, SHA-256), ``calibration``, ``settings``
     and the detection code. ``cache_dir`` None detects without the cache.
     """
     material = {

@@ -7,6 +7,10 @@ pass found. The codes that only the second pass reads are nearly all in such fra
 other frames are spared it. The two passes also cross-check each other (the detector rejects
 a symbol they read differently) in the frames where both run.
 
+In a frame where the first pass read nothing, the inverted image is read too (codes marked
+``inverted``), so that a light-on-dark label is found; the detector orders and refines such
+a code in the inverted image.
+
 In the same frames a third pass, :func:`decode_located`, reads again around every located
 but unread symbol that lies outside the codes found: zxing-cpp keeps only the 256 most
 square-looking triplets of finder patterns in a frame, so an oblique code's triplet loses
@@ -27,7 +31,7 @@ from __future__ import annotations
 
 import functools
 import warnings
-from typing import TYPE_CHECKING, Final, Literal, NamedTuple
+from typing import TYPE_CHECKING, Any, Final, Literal, NamedTuple
 
 import cv2
 import numpy as np
@@ -51,13 +55,15 @@ ZBAR_INSTALL_HINT = (
 class RawCode(NamedTuple):
     """One decoded symbol: payload bytes and its outline (N, 2) in pixels, library order.
 
-    ``modules`` is the symbol's module count when the decoder reports its version.
+    ``modules`` is the symbol's module count when the decoder reports its version;
+    ``inverted`` says the symbol was read light on dark (in the inverted image).
     """
 
     payload: bytes
     polygon_px: npt.NDArray[np.float64]
     decoder: str
     modules: int | None = None
+    inverted: bool = False
 
 
 @functools.cache
@@ -115,14 +121,21 @@ def decode_opencv(gray: npt.NDArray[np.uint8]) -> list[RawCode]:
     ]
 
 
-def decode_zxing(gray: npt.NDArray[np.uint8], *, fixed_threshold: bool = False) -> list[RawCode]:
+def decode_zxing(
+    gray: npt.NDArray[np.uint8], *, fixed_threshold: bool = False, inverted: bool = False
+) -> list[RawCode]:
     """Decode every QR code in a grey image with zxing-cpp.
 
-    Inverted (light on dark) and downscaled searches are off: printed labels are dark on
-    light, and the full-resolution pass reads smaller modules. ``fixed_threshold`` swaps the
-    local-average binarizer for a fixed threshold. The outline is zxing-cpp's TL, TR, BR,
-    BL, and ``modules`` comes from the decoded version.
+    zxing-cpp's own inverted and downscaled searches are off: the full-resolution pass
+    reads smaller modules, and ``inverted`` reads light-on-dark symbols by decoding the
+    inverted image (its codes are marked ``inverted``), which :func:`decode_passes` asks for
+    only in frames where nothing else was read. ``fixed_threshold`` swaps the local-average
+    binarizer for a fixed threshold. The outline is zxing-cpp's TL, TR, BR, BL, and
+    ``modules`` comes from the decoded version.
     """
+    if inverted:
+        codes = _read_zxing(np.bitwise_not(gray), fixed_threshold=fixed_threshold)[0]
+        return [c._replace(inverted=True) for c in codes]
     return _read_zxing(gray, fixed_threshold=fixed_threshold)[0]
 
 
@@ -163,13 +176,35 @@ def _read_zxing(
         version = str(code.extra.get("Version", "")) if isinstance(code.extra, dict) else ""
         out.append(
             RawCode(
-                payload=bytes(code.bytes),
+                payload=_payload_bytes(code),
                 polygon_px=np.array([(c.x, c.y) for c in corners], dtype=np.float64),
                 decoder="zxing",
                 modules=17 + 4 * int(version) if version.isdigit() else None,
             )
         )
     return out, unread
+
+
+def _payload_bytes(code: Any) -> bytes:  # noqa: ANN401 - a zxingcpp.Barcode
+    """A zxing-cpp symbol's payload: its bytes, or its text as UTF-8 if they are not UTF-8.
+
+    Kanji-mode segments (Japanese text) and ECI-declared charsets come as bytes in their own
+    encoding (Shift_JIS, ...), which would be read as Latin-1 noise; zxing-cpp's text has
+    decoded them, and ZBar and OpenCV return UTF-8 too.
+    """
+    raw = bytes(code.bytes)
+    try:
+        raw.decode("utf-8")
+    except UnicodeDecodeError:
+        if code.content_type == _text_content():
+            return str(code.text).encode("utf-8")
+    return raw
+
+
+def _text_content() -> object:
+    import zxingcpp  # noqa: PLC0415
+
+    return zxingcpp.ContentType.Text
 
 
 def _same_code(a: RawCode, b: RawCode) -> bool:
@@ -349,12 +384,16 @@ def decode_passes(
         msg = f"unknown decoder {decoder!r}; expected one of {list(DECODERS)}"
         raise QrgraphError(msg)
     first, unread = _read_zxing(gray)
+    # a light-on-dark label shows no dark finder pattern: the inverted image is read where
+    # the first pass read nothing
+    inverted = [] if first else [decode_zxing(gray, inverted=True)]
     if decoder == "auto" and not unread:
         # every symbol the first pass located was read; the second binarizer then rarely
         # adds a code (docs/accuracy.md, "Decoders")
-        return [first]
+        return [first, *inverted]
     passes = [first, decode_zxing(gray, fixed_threshold=True)]
     passes.append(decode_located(gray, merge_codes(*passes), unread))
+    passes.extend(inverted)
     if decoder == "all":
         if zbar_problem() is None:
             passes.append(decode_zbar(gray))

@@ -5,7 +5,9 @@ is put into the TL, TR, BR, BL order from its finder patterns (:mod:`qrgraph.det
 checked, refined to sub-pixel corners by fitting its border edges, and its payload parsed
 (:func:`qrgraph.detection.payload.parse_payload`). Nothing in a frame raises: a code that fails a
 check becomes a :class:`Rejection` whose ``reason`` is one of :data:`QUAD_REASONS` or a
-payload rejection reason. AprilTag and ArUco markers are detected too when ``tags`` names
+payload rejection reason; a code cut by the image border is kept for its payload only,
+with corners that :func:`check_views` rejects and a large sigma (:func:`_cut`). AprilTag and
+ArUco markers are detected too when ``tags`` names
 their dictionaries (:mod:`qrgraph.detection.tags`). :func:`check_views` is the same gate on
 corners from any source.
 
@@ -209,7 +211,9 @@ def _corner_spread_px(a: F64, b: F64) -> float:
     return float(d.min(axis=1).max())
 
 
-def _check_outline(polygon_px: F64, shape: tuple[int, int]) -> tuple[str, str] | None:
+def _check_outline(
+    polygon_px: F64, shape: tuple[int, int], *, border: bool = True
+) -> tuple[str, str] | None:
     quad = polygon_px
     if quad.shape != (4, 2) or not is_convex(quad):
         return NOT_CONVEX, f"outline {np.round(quad, 1).tolist()}"
@@ -221,7 +225,7 @@ def _check_outline(polygon_px: F64, shape: tuple[int, int]) -> tuple[str, str] |
         return TOO_OBLIQUE, f"interior angle {angles.min():.0f} deg < {MIN_ANGLE_DEG:.0f} deg"
     # decoders' outlines can be a few pixels off: only a clearly cut symbol is rejected here,
     # the refined corners are checked again with the full margin
-    return _check_border(quad, shape, margin_px=-DECODER_OUTLINE_SLACK_PX)
+    return _check_border(quad, shape, margin_px=-DECODER_OUTLINE_SLACK_PX) if border else None
 
 
 MIN_EDGE_RATIO: Final = 0.25
@@ -343,9 +347,14 @@ def _sigma_px(edge_rms_px: float, edge_points: Sequence[int], module_px: float) 
     return max(floor, 2.0 * edge_rms_px / math.sqrt(n))
 
 
-def _ordered(gray: U8, code: RawCode) -> OrderedQuad | tuple[str, str]:
-    """The checked, ordered outline of a decoded code, or ``(reason, detail)``."""
-    problem = _check_outline(code.polygon_px, (gray.shape[0], gray.shape[1]))
+def _ordered(gray: U8, code: RawCode, *, cut: bool = False) -> OrderedQuad | tuple[str, str]:
+    """The checked, ordered outline of a decoded code, or ``(reason, detail)``.
+
+    ``cut`` skips the image border check of the decoder's outline (for a code already
+    known to be cut, kept for its payload).
+    """
+    shape = (gray.shape[0], gray.shape[1])
+    problem = _check_outline(code.polygon_px, shape, border=not cut)
     if problem is not None:
         return problem
     quad = order_corners(gray, code.polygon_px, modules_hint=code.modules)
@@ -372,11 +381,44 @@ class _Measured(NamedTuple):
     module_px: float
 
 
+CUT_SIGMA_MODULES: Final = 4.0
+"""Sigma (in modules, at least the unrefined one) of a code cut by the image border: it is
+kept for its payload, and its view fails :func:`check_views`, so it is no measurement."""
+
+
+def _cut(code: RawCode, quad: OrderedQuad | None, corners_px: F64 | None) -> _Measured:
+    """A code cut by the image border, kept for its payload (see :data:`CUT_SIGMA_MODULES`).
+
+    Its corners are the refined ones where the edges could be fitted, else the ordered or,
+    failing that, the decoder's outline (zxing-cpp's is in symbol order); at least one of
+    them is outside the image or unreliably near its edge, so the graph's gate drops it.
+    """
+    if quad is not None:
+        module_px = _module_px(quad)
+        corners = quad.corners_px if corners_px is None else corners_px
+    else:
+        corners = np.asarray(code.polygon_px, dtype=np.float64)
+        module_px = min(side_lengths_px(corners)) / (code.modules or 21)
+    sigma_px = max(1.0, FALLBACK_SIGMA_MODULES * module_px, CUT_SIGMA_MODULES * module_px)
+    return _Measured(corners, sigma_px, refined=False, edge_rms_px=None, module_px=module_px)
+
+
 def _measure(
     gray: U8, code: RawCode, calibration: CameraCalibration | None
 ) -> _Measured | tuple[str, str]:
-    """The corners of one decoded code and how well they are known, or ``(reason, detail)``."""
+    """The corners of one decoded code and how well they are known, or ``(reason, detail)``.
+
+    A code read light on dark (``code.inverted``) is measured in the inverted image, where
+    its finder patterns and border modules are dark as the ordering and the edge fits expect.
+    """
+    if code.inverted:
+        gray = np.bitwise_not(gray)
     quad = _ordered(gray, code)
+    if not isinstance(quad, OrderedQuad) and quad[0] == CUT_BY_BORDER:
+        quad = _ordered(gray, code, cut=True)
+        if not isinstance(quad, OrderedQuad):
+            # not orderable with a finder pattern cut off: the decoder's outline
+            return _cut(code, None, None) if code.polygon_px.shape == (4, 2) else quad
     if not isinstance(quad, OrderedQuad):
         return quad
     module_px = _module_px(quad)
@@ -401,9 +443,8 @@ def _measure(
             and _score_at(gray, quad, sampled, refined.corners_px) >= MIN_GRID_SCORE
         )
     corners_px = refined.corners_px if refined is not None and usable else quad.corners_px
-    border = _check_border(corners_px, (gray.shape[0], gray.shape[1]))
-    if border is not None:
-        return border
+    if _check_border(corners_px, (gray.shape[0], gray.shape[1])) is not None:
+        return _cut(code, quad, corners_px)
     if refined is None or not usable:
         return _Measured(
             quad.corners_px, fallback_sigma, refined=False, edge_rms_px=None, module_px=module_px

@@ -12,6 +12,7 @@ detections besides the inputs.
 from __future__ import annotations
 
 import itertools
+import os
 from dataclasses import dataclass, replace
 from pathlib import Path
 from types import SimpleNamespace
@@ -65,7 +66,7 @@ def detect_recording(
     decoder: DecoderName = "auto",
     tally: DetectTally | None = None,
     on_frame: Callable[[], None] | None = None,
-    workers: int = 1,
+    workers: int | None = None,
     tags: Sequence[str] = (),
 ) -> Iterator[Detection]:
     """Stream the detections of every camera of ``layout``, in log-time order.
@@ -75,7 +76,8 @@ def detect_recording(
     (``apriltag_msgs/AprilTagDetectionArray``) has those converted by
     :func:`qrgraph.io.ros.detections_from_apriltag`. Frames that cannot be used (corrupt
     image, bad header) are counted in ``tally`` with their reason and skipped. ``on_frame``
-    is called once per message read (for a progress bar). With ``workers`` > 1, images are
+    is called once per message read (for a progress bar). ``workers`` None (the default)
+    is one per core (:func:`default_workers`). With ``workers`` > 1, images are
     decoded and detected by that many processes, :data:`BATCH_PER_WORKER` frames each at a
     time, so memory stays bounded; the output is the same, in the same order. Workers are
     spawned, so a script that asks for them must guard its entry point with
@@ -100,7 +102,7 @@ def detect_recording_rows(
     decoder: DecoderName = "auto",
     tally: DetectTally | None = None,
     on_frame: Callable[[], None] | None = None,
-    workers: int = 1,
+    workers: int | None = None,
     tags: Sequence[str] = (),
     start: int = 0,
     checkpoint: Callable[[int], None] | None = None,
@@ -140,6 +142,18 @@ def detect_recording_rows(
 
 
 BATCH_PER_WORKER: Final = 16
+
+
+def default_workers() -> int:
+    """The number of cores this process may run on: the default number of workers.
+
+    The output does not depend on it (the batches keep the input order).
+    """
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return max(1, os.cpu_count() or 1)  # pragma: no cover - platforms without affinity
+
+
 _T = TypeVar("_T")
 _R = TypeVar("_R")
 
@@ -147,7 +161,7 @@ _R = TypeVar("_R")
 def _batched(
     items: Iterable[_T],
     run: Callable[[Pool | None, list[_T]], Iterator[_R]],
-    workers: int,
+    workers: int | None,
     on_frame: Callable[[], None] | None,
     checkpoint: Callable[[int], None] | None = None,
 ) -> Iterator[_R]:
@@ -156,7 +170,9 @@ def _batched(
     ``run(pool, batch)`` starts the batch on the pool when called and returns its results
     lazily, so that the next batch is read while this one is detected (two at most at once).
     ``checkpoint(n)`` follows the results of each batch, ``n`` being the items done so far.
+    ``workers`` None is :func:`default_workers`.
     """
+    workers = default_workers() if workers is None else workers
     if workers <= 1:
         for done, item in enumerate(items, start=1):
             if on_frame is not None:
@@ -268,16 +284,40 @@ def _job(message: RawMessage, camera: Camera, settings: DetectSettings) -> _Job:
     )
 
 
+FAR_LARGER_PIXELS: Final = 4
+"""A frame with more than this many times its CameraInfo's pixels is not decoded."""
+
+
+class OtherSize(str):
+    """Why a frame was skipped: its size is not its CameraInfo's (a warning finding too)."""
+
+    __slots__ = ()
+
+
 def _run_job(job: _Job) -> FrameResult | str:
-    """Detections of one image message, or the reason it cannot be used."""
-    from qrgraph.io.ros import decode_image, header_of  # noqa: PLC0415
+    """Detections of one image message, or the reason it cannot be used.
+
+    The image's size is read from its header first: a frame of another size than its
+    CameraInfo is not detected (its corners would be judged against the wrong image size),
+    and one of more than :data:`FAR_LARGER_PIXELS` times the CameraInfo's pixels (or
+    :data:`qrgraph.io.ros.MAX_IMAGE_PIXELS` without one) is not even decoded.
+    """
+    from qrgraph.io.ros import MAX_IMAGE_PIXELS, decode_image, header_of, image_size  # noqa: PLC0415
 
     message = SimpleNamespace(**job.fields)
+    cal = job.calibration
+    expected = None if cal is None else (cal.width_px, cal.height_px)
+    limit = MAX_IMAGE_PIXELS if expected is None else FAR_LARGER_PIXELS * expected[0] * expected[1]
     try:
         stamp_ns, _ = header_of(message, job.topic)
-        gray = decode_image(message, job.msg_type, job.topic)
+        size = image_size(message, job.msg_type, job.topic)
+        if size is not None and expected is not None and size != expected:
+            return _other_size(job.topic, size, expected)
+        gray = decode_image(message, job.msg_type, job.topic, max_pixels=limit)
     except RecordingError as err:
         return str(err)
+    if expected is not None and (gray.shape[1], gray.shape[0]) != expected:
+        return _other_size(job.topic, (gray.shape[1], gray.shape[0]), expected)
     return detect_frame(
         gray,
         stamp_ns=stamp_ns,
@@ -288,12 +328,45 @@ def _run_job(job: _Job) -> FrameResult | str:
     )
 
 
+def _other_size(topic: str, size: tuple[int, int], expected: tuple[int, int]) -> OtherSize:
+    far = size[0] * size[1] > FAR_LARGER_PIXELS * expected[0] * expected[1]
+    what = "far larger than" if far else "not the size of"
+    return OtherSize(
+        f"{topic}: the image is {size[0]}x{size[1]}, {what} its CameraInfo's"
+        f" {expected[0]}x{expected[1]}; not detected"
+    )
+
+
+OTHER_SIZE_KIND: Final = "frames_of_another_size"
+
+
 def _tallied(result: FrameResult | str, tally: DetectTally) -> list[DetectionRow]:
     if isinstance(result, str):
         tally.skip(RecordingError(result))
+        if isinstance(result, OtherSize):
+            _count_other_size(tally, result)
         return []
     tally.add_frame(result)
     return result.rows()
+
+
+def _count_other_size(tally: DetectTally, reason: str) -> None:
+    """One warning for all the frames of another size than their CameraInfo, with a count."""
+    at = next((k for k, f in enumerate(tally.findings) if f.kind == OTHER_SIZE_KIND), None)
+    data = {} if at is None else tally.findings[at].data
+    frames = int(str(data.get("frames", 0))) + 1
+    first = str(data.get("first", reason))
+    found = warning(
+        OTHER_SIZE_KIND,
+        f"{frames} frames are not the size of their CameraInfo and were not detected (their"
+        f" corners would be judged against the wrong image size); first: {first}",
+        frames=frames,
+        first=first,
+    )
+    if at is None:
+        tally.findings.append(found)
+    else:
+        tally.findings[at] = found
 
 
 def _run_batch(
@@ -397,7 +470,7 @@ def detect_images(
     calibration: CameraCalibration | None = None,
     tally: DetectTally | None = None,
     on_frame: Callable[[], None] | None = None,
-    workers: int = 1,
+    workers: int | None = None,
     start: int = 0,
     checkpoint: Callable[[int], None] | None = None,
 ) -> Iterator[DetectionRow]:

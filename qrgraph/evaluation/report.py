@@ -1,273 +1,165 @@
-"""Self-contained ``report.html`` files: tables and matplotlib plots.
+"""Self-contained ``report.html`` files: a verdict, an interactive map, plots and tables.
 
-:func:`write_report` is the audit's (verdict, online localization, labels, coverage, data);
-:func:`refine_report` is refine's (trajectory and map, residuals over time and per landmark,
-the landmark table). The plots are PNGs embedded as base64 ``data:`` URIs, so the file opens
-offline with no other files and no scripts.
+:func:`write_report` is the audit's (verdict, map with the online localizations, labels,
+coverage, data); :func:`refine_report` is refine's (verdict, map over the odometry, residuals
+over time, per landmark and their uncertainty, the landmark table). Plots are PNGs embedded
+as base64 ``data:`` URIs and the map an inline SVG with a small inline script (zoom,
+tooltips), so the file opens offline with no other files.
 """
 
 from __future__ import annotations
 
-import base64
 import html
-import io
 import json
-import math
 import shlex
 from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
 import numpy.typing as npt
 
+from qrgraph.evaluation.report_common import (
+    BAD_FLAGS,
+    BLUE,
+    CSS,
+    MAP_JS,
+    NS_PER_S,
+    PURPLE,
+    fmt,
+    landmark_status,
+)
+from qrgraph.evaluation.report_plots import (
+    ONLINE_COLOURS,
+    is_planar,
+    map_comparison_png,
+    plot_corner_histogram,
+    plot_landmark_residuals,
+    plot_landmark_sigmas,
+    plot_online_error,
+    plot_online_side,
+    plot_residuals_over_time,
+    plot_side_view,
+    trajectory_evaluation_png,
+)
+from qrgraph.evaluation.report_svg import MapMark, MapPath, svg_map
+from qrgraph.evaluation.report_verdict import (
+    flag_chips,
+    misfit_item,
+    mm,
+    refine_attention,
+    verdict_section,
+)
+
 if TYPE_CHECKING:
     from collections.abc import Sequence
 
-    from matplotlib.figure import Figure
-
-    from qrgraph.evaluation.evaluate import MapComparison, TrajectoryEvaluation
     from qrgraph.evaluation.health import CornerResiduals, OnlineComparison
     from qrgraph.graph.observations import Problem
     from qrgraph.graph.solve import Solution
     from qrgraph.types import Trajectory
 
-F64 = npt.NDArray[np.float64]
-NS_PER_S: Final = 1_000_000_000
-MAX_MARKERS: Final = 2000
-"""Frames drawn as markers in the residuals-over-time plot; a line beyond."""
-BAD_FLAGS: Final = ("moved", "size_mismatch", "high_reprojection", "payload_conflict")
+__all__ = [
+    "BAD_FLAGS",
+    "map_comparison_png",
+    "refine_attention",
+    "refine_report",
+    "trajectory_evaluation_png",
+    "write_report",
+]
 
-_CSS: Final = """
-body{font-family:system-ui,sans-serif;margin:2em;max-width:1200px;color:#222}
-h1{margin-bottom:0.2em} .ok{background:#dff3df;border-left:6px solid #2a8a2a}
-.bad{background:#fbe3e3;border-left:6px solid #c22}
-.verdict{padding:0.8em 1.2em;margin:1em 0;font-size:1.1em}
-table{border-collapse:collapse;margin:0.5em 0 1.5em} td,th{border:1px solid #ccc;padding:3px 8px}
-th{background:#f3f3f3} tr.flagged{background:#fff0f0} .flag{display:inline-block;
-padding:0 6px;margin:1px;border-radius:4px;background:#eee;font-size:0.9em}
-.flag-moved,.flag-size_mismatch,.flag-high_reprojection,.flag-payload_conflict{background:#c22;color:#fff}
-.plots{display:flex;flex-wrap:wrap;gap:1em} figure{margin:0} img{max-width:580px;
-border:1px solid #ddd} figcaption{font-size:0.9em;color:#555}
-footer{margin-top:2em;font-size:0.9em;color:#555} pre{white-space:pre-wrap}
+F64 = npt.NDArray[np.float64]
+WIDE_PLOTS: Final = ("side-view",)
+"""Plots as wide as the page (their x axis is the whole session)."""
+MAP_HINT: Final = (
+    '<p class="hint">Wheel or +/&minus; to zoom, drag to pan; hover a landmark, or a row of the'
+    " landmark table, for its sigmas, views and residuals.</p>"
+)
+
+
+def _page(title: str, heading: str, subtitle: str, body: str) -> str:
+    """The whole page: style, heading, the sections in ``body``, tooltip and script."""
+    return f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}</title>
+<meta name="viewport" content="width=device-width, initial-scale=1">
+<style>{CSS}</style></head><body>
+<h1>{html.escape(heading)}</h1>
+<p>{subtitle}</p>
+{body}
+<div id="tip" role="tooltip" hidden></div>
+<script>{MAP_JS}</script>
+</body></html>
 """
 
 
-def _plain(text: object) -> str:
-    r"""``text`` as matplotlib shows it verbatim: every ``$`` escaped, so no math text.
+def _figures(plots: Sequence[tuple[str, str, str, str | None]]) -> str:
+    """``<figure>``s of ``(name, data URI, title, caption)`` plots, ids ``plot-NAME``.
 
-    Ids, topics and frame names come from recordings and maps; a ``$`` pair in one would
-    start matplotlib's math-text parser, which fails on what is not TeX (``$\foo{$``).
+    The title is the image's alt text; a caption only where it says more than the title.
     """
-    return str(text).replace("$", r"\$")
-
-
-def _png_bytes(fig: Figure) -> bytes:
-    """The figure as PNG bytes (the figure is closed)."""
-    import matplotlib.pyplot as plt  # noqa: PLC0415
-
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=90, bbox_inches="tight")
-    plt.close(fig)
-    return buffer.getvalue()
-
-
-def _png(fig: Figure) -> str:
-    """The figure as a base64 PNG data URI (the figure is closed)."""
-    return "data:image/png;base64," + base64.b64encode(_png_bytes(fig)).decode("ascii")
-
-
-def _figure(columns: int = 1) -> tuple[Figure, Any]:
-    """A figure of ``columns`` axes side by side (one ``Axes``, or an array of them)."""
-    import matplotlib as mpl  # noqa: PLC0415
-
-    mpl.use("Agg")
-    import matplotlib.pyplot as plt  # noqa: PLC0415
-
-    fig, ax = plt.subplots(1, columns, figsize=(6.4 * columns, 4.4))
-    return fig, ax
-
-
-def _top_view(ax: Any, title: str) -> None:  # noqa: ANN401 - a matplotlib Axes
-    """Equal scales, map x and y in metres, the title, a grid and the legend."""
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("map x (m)")
-    ax.set_ylabel("map y (m)")
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="best")
-
-
-def plot_map(
-    landmarks: Sequence[dict[str, Any]],
-    refined: Trajectory,
-    online: Sequence[OnlineComparison],
-    coverage: dict[str, Any],
-) -> str:
-    """Top view: landmarks (flagged ones red, with their stated position), trajectories."""
-    fig, ax = _figure()
-    p = refined.positions_xyz
-    ax.plot(p[:, 0], p[:, 1], "-", color="#1f5fbf", lw=1.6, label="refined (qrgraph)")
-    for o in online:
-        ax.plot(
-            o.positions_xyz[:, 0],
-            o.positions_xyz[:, 1],
-            "-",
-            lw=0.9,
-            alpha=0.8,
-            color="#e08a00",
-            label=_plain(f"online {o.topic}"),
-        )
-    for gap in coverage.get("gaps", []):
-        a, b = gap.get("from_position_m"), gap.get("to_position_m")
-        if a is not None and b is not None:
-            ax.plot([a[0], b[0]], [a[1], b[1]], ":", color="#c22", lw=2.5)
-    for lm in landmarks:
-        moved = "moved" in lm["flags"] and lm.get("images_position_m")
-        pos = (
-            lm.get("images_position_m")
-            if moved
-            else lm.get("refined_position_m") or lm.get("stated_position_m")
-        )
-        if pos is None or pos[0] is None or pos[1] is None:
-            continue
-        bad = any(f in BAD_FLAGS for f in lm["flags"])
-        color = "#c22" if bad else ("#999" if lm["flags"] else "#2a8a2a")
-        ax.plot(pos[0], pos[1], "s", color=color, ms=7)
-        ax.annotate(_plain(lm["id"]), (pos[0], pos[1]), textcoords="offset points", xytext=(4, 4))
-        stated = lm.get("stated_position_m")
-        if moved and stated and stated[0] is not None and stated[1] is not None:
-            ax.annotate(
-                "",
-                xy=(stated[0], stated[1]),
-                xytext=(pos[0], pos[1]),
-                arrowprops={"arrowstyle": "->", "color": "#c22"},
-            )
-            label = _plain(f"label {lm['id']} says")
-            ax.plot(stated[0], stated[1], "x", color="#c22", ms=8, label=label)
-    _top_view(ax, "Map: landmarks (red = flagged) and trajectories; dotted = no code in view")
-    return _png(fig)
-
-
-def plot_online_error(online: Sequence[OnlineComparison]) -> str:
-    """Online position error over time (and heading error on a second axis)."""
-    fig, ax = _figure()
-    t0 = min((int(o.stamps_ns[0]) for o in online if o.stamps_ns.size), default=0)
-    for o in online:
-        t = (o.stamps_ns - t0) / NS_PER_S
-        ax.plot(t, o.errors_m, "-", lw=1.2, label=_plain(f"{o.topic} position"))
-        for s in o.worst_segments:
-            ax.axvspan(
-                (s.start_ns - t0) / NS_PER_S, (s.end_ns - t0) / NS_PER_S, color="#c22", alpha=0.1
-            )
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("position error (m)")
-    ax.grid(alpha=0.3)
-    if online:
-        twin = ax.twinx()
-        for o in online:
-            twin.plot(
-                (o.stamps_ns - t0) / NS_PER_S,
-                np.abs(o.heading_errors_deg),
-                ":",
-                lw=0.8,
-                color="#777",
-            )
-        twin.set_ylabel("|heading error| (deg, dotted)")
-        ax.legend(fontsize=8, loc="upper left")
-    else:
-        ax.text(0.5, 0.5, "no online pose stream", ha="center", transform=ax.transAxes)
-    ax.set_title("Online localization error against the refined trajectory")
-    return _png(fig)
-
-
-def plot_landmark_residuals(landmarks: Sequence[dict[str, Any]], threshold_px: float | None) -> str:
-    """RMS reprojection error per landmark, flagged ones red (and the audit's threshold)."""
-    fig, ax = _figure()
-    seen = [lm for lm in landmarks if lm.get("reprojection_rms_px") is not None]
-    names = [_plain(lm["id"]) for lm in seen]
-    values = [float(lm["reprojection_rms_px"]) for lm in seen]
-    colors = ["#c22" if any(f in BAD_FLAGS for f in lm["flags"]) else "#1f5fbf" for lm in seen]
-    ax.bar(range(len(values)), values, color=colors)
-    ax.set_xticks(range(len(values)), names, rotation=45 if len(names) > 10 else 0)
-    if threshold_px is not None:
-        ax.axhline(
-            threshold_px, color="#c22", ls="--", lw=1, label=f"high_reprojection {threshold_px} px"
-        )
-        ax.legend(fontsize=8)
-    ax.set_ylabel("RMS reprojection error (px)")
-    ax.set_xlabel("landmark")
-    ax.set_title("Residuals per landmark (red = flagged)")
-    ax.grid(alpha=0.3, axis="y")
-    return _png(fig)
-
-
-def plot_corner_histogram(residuals: CornerResiduals) -> str:
-    """Histogram of corner residual lengths."""
-    fig, ax = _figure()
-    mag = residuals.magnitude_px.reshape(-1)
-    if mag.size:
-        top = max(float(np.percentile(mag, 99.5)), 0.5)
-        ax.hist(np.clip(mag, 0, top), bins=40, color="#1f5fbf")
-        ax.axvline(float(np.median(mag)), color="k", ls="--", lw=1, label="median")
-        ax.legend(fontsize=8)
-    ax.set_xlabel("corner residual (px)")
-    ax.set_ylabel("corners")
-    ax.set_title(f"Corner residuals ({mag.size} corners)")
-    ax.grid(alpha=0.3)
-    return _png(fig)
-
-
-def _figures(plots: Sequence[tuple[str, str, str]]) -> str:
-    """``<figure>`` elements of ``(name, data URI, caption)`` plots, ids ``plot-NAME``."""
     return "".join(
-        f'<figure><img id="plot-{name}" alt="{html.escape(caption)}" src="{uri}">'
-        f"<figcaption>{html.escape(caption)}</figcaption></figure>"
-        for name, uri, caption in plots
+        ('<figure class="wide">' if name in WIDE_PLOTS else "<figure>")
+        + f'<img id="plot-{name}" alt="{html.escape(title)}" src="{uri}">'
+        + (f"<figcaption>{html.escape(caption)}</figcaption>" if caption else "")
+        + "</figure>"
+        for name, uri, title, caption in plots
     )
 
 
-def _fmt(value: Any, digits: int = 3) -> str:  # noqa: ANN401
-    if value is None:
-        return "-"
-    if isinstance(value, list):
-        return "(" + ", ".join(_fmt(v, digits) for v in value) + ")"
-    if isinstance(value, float):
-        return "-" if not math.isfinite(value) else f"{value:.{digits}f}"
-    return html.escape(str(value))
+def _landmark_row(lm: dict[str, Any], tip: str, cells: str) -> str:
+    status = landmark_status(lm["flags"])
+    cls = "" if status == "ok" else f' class="{status}"'
+    ident = html.escape(str(lm["id"]))
+    return (
+        f'<tr data-landmark="{ident}"{cls} data-tip="{html.escape(tip)}">'
+        f'<td class="id">{fmt(lm["id"])}</td>{cells}</tr>'
+    )
 
 
-def _landmark_rows(landmarks: Sequence[dict[str, Any]]) -> str:
-    rows = []
-    for lm in landmarks:
-        flags = "".join(
-            f'<span class="flag flag-{html.escape(f)}">{html.escape(f)}</span>' for f in lm["flags"]
-        )
-        cls = ' class="flagged"' if any(f in BAD_FLAGS for f in lm["flags"]) else ""
-        rows.append(
-            f'<tr{cls} data-landmark="{html.escape(str(lm["id"]))}"><td>{_fmt(lm["id"])}</td>'
-            f"<td>{flags or 'ok'}</td><td>{_fmt(lm.get('source'))}</td>"
-            f"<td>{_fmt(lm.get('observations'))}</td>"
-            f"<td>{_fmt(lm.get('reprojection_rms_px'), 2)}</td>"
-            f"<td>{_fmt(lm.get('moved_distance_m'))}</td><td>{_fmt(lm.get('moved_nsigma'), 1)}</td>"
-            f"<td>{_fmt(lm.get('stated_size_m'))}</td><td>{_fmt(lm.get('images_size_m'))}</td>"
-            f"<td>{_fmt(lm.get('view_spread_deg'), 0)}</td>"
-            f"<td>{html.escape('; '.join(lm.get('notes', [])))}</td></tr>"
-        )
-    return "".join(rows)
+def _audit_tip(lm: dict[str, Any]) -> str:
+    lines = [
+        f"landmark {lm['id']} ({lm.get('source') or 'no stated position'})",
+        "flags: " + (", ".join(lm["flags"]) or "none"),
+        (
+            f"views: {_plain_num(lm.get('observations'), 0)}, spread"
+            f" {_plain_num(lm.get('view_spread_deg'), 0)} deg"
+        ),
+        f"RMS residual: {_plain_num(lm.get('reprojection_rms_px'), 2)} px",
+        f"sigma (refined, 1 sigma): {_plain_num(mm(lm.get('refined_sigma_m')), 1)} mm",
+        (
+            f"label vs images: {_plain_num(mm(lm.get('moved_distance_m')), 0)} mm"
+            f" ({_plain_num(lm.get('moved_nsigma'), 1)} sigma)"
+        ),
+    ]
+    return "\n".join(lines)
 
 
-def _online_rows(online: Sequence[dict[str, Any]]) -> str:
-    rows = []
-    for o in online:
-        worst = "; ".join(
-            f"{s['duration_s']:.1f} s, RMS {s['rms_m']:.3f} m, max {s['max_m']:.3f} m"
-            for s in o["worst_segments"]
-        )
-        rows.append(
-            f"<tr><td>{_fmt(o['topic'])}</td><td>{_fmt(o['compared_count'])}</td>"
-            f"<td>{_fmt(o['position_rmse_m'])}</td><td>{_fmt(o['position_max_m'])}</td>"
-            f"<td>{_fmt(o['heading_rmse_deg'], 2)}</td><td>{html.escape(worst)}</td></tr>"
-        )
-    return "".join(rows)
+def _refine_tip(lm: dict[str, Any]) -> str:
+    given = "estimated" if lm["position_estimated"] else "given"
+    size = f"{_plain_num(lm['size_m'], 3)} m" + (
+        f" ± {_plain_num(mm(lm.get('size_sigma_m')), 1)} mm (estimated)"
+        if lm["size_estimated"]
+        else ""
+    )
+    lines = [
+        f"landmark {lm['id']}",
+        "flags: " + (", ".join(lm["flags"]) or "none"),
+        f"position ({given}): {fmt(lm['position_m'])} m",
+        (
+            f"sigma (1 sigma, largest axis): {_plain_num(mm(lm.get('position_sigma_m')), 1)} mm,"
+            f" orientation {_plain_num(_deg(lm.get('orientation_sigma_rad')), 2)} deg"
+        ),
+        f"views: {_plain_num(lm.get('observations'), 0)}",
+        f"RMS residual: {_plain_num(lm.get('reprojection_rms_px'), 2)} px",
+        f"size: {size}",
+    ]
+    return "\n".join(lines)
+
+
+def _deg(value: float | None) -> float | None:
+    return None if value is None else float(np.degrees(value))
+
+
+def _plain_num(value: Any, digits: int) -> str:  # noqa: ANN401 - a JSON number or None
+    return html.unescape(fmt(value if value is None else float(value), digits))
 
 
 def _data_items(document: dict[str, Any]) -> str:
@@ -284,18 +176,16 @@ def _data_items(document: dict[str, Any]) -> str:
     if odometry:
         items.append(_odometry_item(odometry))
     if data.get("odometry_misfit"):
-        items.append(_misfit_item(data["odometry_misfit"]))
+        items.append(misfit_item(data["odometry_misfit"]))
     for cam, calib in data["calibration"].items():
         items.append(
             f"Camera {html.escape(cam)}: corner residual median centre"
-            f" {_fmt(calib.get('inner_median_px'), 2)} px, border"
-            f" {_fmt(calib.get('outer_median_px'), 2)} px"
+            f" {fmt(calib.get('inner_median_px'), 2)} px, border"
+            f" {fmt(calib.get('outer_median_px'), 2)} px"
             + (" — <b>calibration suspect</b>" if calib["suspect"] else "")
         )
     items.extend(
-        html.escape(f"warning: {f['message']}")
-        for f in data["findings"]
-        if f["severity"] != "info"
+        html.escape(f"warning: {f['message']}") for f in data["findings"] if f["severity"] != "info"
     )
     return "".join(f"<li>{i}</li>" for i in items)
 
@@ -303,28 +193,19 @@ def _data_items(document: dict[str, Any]) -> str:
 def _odometry_item(odometry: dict[str, Any]) -> str:
     """One line on the fitted odometry errors (``summary.json`` ``odometry_calibration``)."""
     applied = ", ".join(odometry["applied"]) or "none (nothing significant)"
+    turns = (
+        f" turns {100 * odometry['yaw_scale_error']:+.2f} %"
+        f" (sigma {100 * odometry['yaw_scale_error_sigma']:.2f}), yaw drift"
+        f" {odometry['yaw_rate_bias_deg_s']:+.3f} deg/s"
+        f" (sigma {odometry['yaw_rate_bias_sigma_deg_s']:.3f})"
+        if odometry.get("turn_axis_defined", True)
+        else " turns not fitted (the rotations spread over the axes, no single turn axis)"
+    )
     return (
         f"Odometry against the refined trajectory: distances"
         f" {100 * odometry['scale_error']:+.2f} %"
         f" (sigma {100 * odometry['scale_error_sigma']:.2f}),"
-        f" turns {100 * odometry['yaw_scale_error']:+.2f} %"
-        f" (sigma {100 * odometry['yaw_scale_error_sigma']:.2f}), yaw drift"
-        f" {odometry['yaw_rate_bias_deg_s']:+.3f} deg/s"
-        f" (sigma {odometry['yaw_rate_bias_sigma_deg_s']:.3f}); taken out: {applied}"
-    )
-
-
-def _misfit_item(misfit: dict[str, Any]) -> str:
-    """One line on the odometry's residuals (``summary.json`` ``odometry_misfit``)."""
-
-    def axes(values: list[float]) -> str:
-        return "/".join(f"{v:.1f}" for v in values)
-
-    return (
-        f"Odometry residuals between frames that see a code ({misfit['edges']} edges, robust"
-        f" RMS in sigmas, x/y/z): rotation {axes(misfit['rotation_rms_sigmas'])}, translation"
-        f" {axes(misfit['translation_rms_sigmas'])}; about 1 where its noise model fits"
-        + (" — <b>noise model too confident?</b>" if misfit["flagged"] else "")
+        f"{turns}; taken out: {applied}"
     )
 
 
@@ -332,15 +213,15 @@ def _calibration_section(document: dict[str, Any]) -> str:
     """Published against estimated calibration and time offsets, when refine estimated them."""
     rows = "".join(
         f"<tr><td>{html.escape(entry['camera'])}</td><td>{name}</td>"
-        f"<td>{_fmt(row['published'], 4)}</td><td>{_fmt(row['estimated'], 4)}</td>"
-        f"<td>{_fmt(row['sigma'], 4)}</td><td>{_fmt(row['off_sigmas'], 1)}</td>"
+        f"<td>{fmt(row['published'], 4)}</td><td>{fmt(row['estimated'], 4)}</td>"
+        f"<td>{fmt(row['sigma'], 4)}</td><td>{fmt(row['off_sigmas'], 1)}</td>"
         f"<td>{'published' if row['held'] else 'estimate'}</td></tr>"
         for entry in document.get("calibration", [])
         for name, row in entry["intrinsics"].items()
     )
     offsets = "".join(
-        f"<li>camera {html.escape(o['camera'])}: image stamps {_fmt(o['offset_ms'], 2)} ms"
-        f" after capture (sigma {_fmt(o['sigma_ms'], 2)} ms)</li>"
+        f"<li>camera {html.escape(o['camera'])}: image stamps {fmt(o['offset_ms'], 2)} ms"
+        f" after capture (sigma {fmt(o['sigma_ms'], 2)} ms)</li>"
         for o in document.get("time_offset", [])
     )
     if not rows and not offsets:
@@ -365,19 +246,96 @@ def _provenance_section(provenance: dict[str, Any] | None) -> str:
     said = "(a library call: no command line)" if command is None else shlex.join(command)
     given = provenance.get("input", {})
     files = "".join(
-        f"<tr><td>{html.escape(str(f['name']))}</td><td>{_fmt(f['size_bytes'])}</td>"
+        f"<tr><td>{html.escape(str(f['name']))}</td><td>{fmt(f['size_bytes'])}</td>"
         f"<td><code>{html.escape(str(f['sha256']))}</code></td></tr>"
         for f in given.get("files", [])
     )
     options = json.dumps(provenance.get("options"), indent=1, sort_keys=True)
     version, when = provenance.get("qrgraph_version"), provenance.get("run_utc")
     return f"""<footer><details id="provenance">
-<summary>Provenance: qrgraph {_fmt(version)}, run {_fmt(when)} (UTC)</summary>
+<summary>Provenance: qrgraph {fmt(version)}, run {fmt(when)} (UTC)</summary>
 <ul><li>command line: <code>{html.escape(said)}</code></li>
-<li>recording: {_fmt(given.get("recording"))}</li></ul>
+<li>recording: {fmt(given.get("recording"))}</li></ul>
 <table id="input-files"><tr><th>input file</th><th>bytes</th><th>sha256</th></tr>{files}</table>
 <p>options:</p><pre id="options">{html.escape(options)}</pre>
 </details></footer>"""
+
+
+def _audit_landmark_rows(landmarks: Sequence[dict[str, Any]]) -> str:
+    return "".join(
+        _landmark_row(
+            lm,
+            _audit_tip(lm),
+            f"<td>{flag_chips(lm['flags']) or 'ok'}</td><td>{fmt(lm.get('source'))}</td>"
+            f'<td class="num">{fmt(lm.get("observations"))}</td>'
+            f'<td class="num">{fmt(lm.get("reprojection_rms_px"), 2)}</td>'
+            f'<td class="num">{fmt(lm.get("moved_distance_m"))}</td>'
+            f'<td class="num">{fmt(lm.get("moved_nsigma"), 1)}</td>'
+            f'<td class="num">{fmt(lm.get("stated_size_m"))}</td>'
+            f'<td class="num">{fmt(lm.get("images_size_m"))}</td>'
+            f'<td class="num">{fmt(lm.get("view_spread_deg"), 0)}</td>'
+            f"<td>{html.escape('; '.join(lm.get('notes', [])))}</td>",
+        )
+        for lm in landmarks
+    )
+
+
+def _online_rows(online: Sequence[dict[str, Any]]) -> str:
+    rows = []
+    for o in online:
+        worst = "; ".join(
+            f"{s['duration_s']:.1f} s, RMS {s['rms_m']:.3f} m, max {s['max_m']:.3f} m"
+            for s in o["worst_segments"]
+        )
+        rows.append(
+            f"<tr><td>{fmt(o['topic'])}</td><td>{fmt(o['compared_count'])}</td>"
+            f"<td>{fmt(o['position_rmse_m'])}</td><td>{fmt(o['position_max_m'])}</td>"
+            f"<td>{fmt(o['heading_rmse_deg'], 2)}</td><td>{html.escape(worst)}</td></tr>"
+        )
+    return "".join(rows)
+
+
+def _audit_marks(landmarks: Sequence[dict[str, Any]]) -> list[MapMark]:
+    """The audit's landmarks on the map, each at its refined (or stated) position.
+
+    A moved one is drawn where the images put it, with a cross where its label says it is.
+    """
+    marks = []
+    for lm in landmarks:
+        images: list[float] | None = lm.get("images_position_m")
+        stated: list[float] | None = lm.get("stated_position_m")
+        moved = "moved" in lm["flags"] and images is not None
+        pos = images if moved else lm.get("refined_position_m") or stated
+        if pos is None or pos[0] is None or pos[1] is None:
+            continue
+        sigma = lm.get("refined_sigma_m")
+        has_stated = stated is not None and stated[0] is not None and stated[1] is not None
+        marks.append(
+            MapMark(
+                landmark_id=str(lm["id"]),
+                x=float(pos[0]),
+                y=float(pos[1]),
+                status=landmark_status(lm["flags"]),
+                estimated=stated is None,
+                tip=_audit_tip(lm),
+                ring_m=None if sigma is None else 3 * float(sigma),
+                stated_xy=(
+                    (float(stated[0]), float(stated[1]))
+                    if moved and has_stated and stated is not None
+                    else None
+                ),
+            )
+        )
+    return marks
+
+
+def _gap_mask(stamps_ns: npt.NDArray[np.int64], gaps: Sequence[dict[str, Any]]) -> F64:
+    """1 inside a coverage gap, NaN elsewhere, per stamp."""
+    inside = np.zeros(len(stamps_ns), dtype=bool)
+    for g in gaps:
+        start = int(g["start_ns"])
+        inside |= (stamps_ns >= start) & (stamps_ns <= start + g["duration_s"] * NS_PER_S)
+    return np.where(inside, 1.0, np.nan)
 
 
 def write_report(
@@ -390,145 +348,163 @@ def write_report(
     landmarks = document["landmarks"]
     verdict = document["verdict"]
     threshold = float(document["settings"]["high_residual_px"])
-    plots = [
-        ("map", plot_map(landmarks, refined, online, document["coverage"]), "Map"),
-        ("online-error", plot_online_error(online), "Online error over time"),
-        ("landmark-residuals", plot_landmark_residuals(landmarks, threshold), "Residuals"),
-        ("corner-histogram", plot_corner_histogram(residuals), "Corner residuals"),
-    ]
-    figures = _figures(plots)
-    cls = "ok" if verdict["healthy"] else "bad"
-    headline = (
-        "Healthy: nothing needs attention"
-        if verdict["healthy"]
-        else f"Needs attention: {len(verdict['reasons'])} finding(s)"
-    )
-    reasons = "".join(f"<li>{html.escape(r)}</li>" for r in verdict["reasons"])
     cov = document["coverage"]
+    xy = refined.positions_xyz[:, :2]
+    paths = [MapPath(label="refined (qrgraph)", colour=BLUE, xy=xy, width_px=1.8)]
+    paths += [
+        MapPath(
+            label=f"online {o.topic}",
+            colour=ONLINE_COLOURS[k % len(ONLINE_COLOURS)],
+            xy=o.positions_xyz[:, :2],
+            width_px=1.1,
+        )
+        for k, o in enumerate(online)
+    ]
+    no_code = xy * _gap_mask(refined.stamps_ns, cov.get("gaps", []))[:, None]
+    plots: list[tuple[str, str, str, str | None]] = [
+        ("online-error", plot_online_error(online), "Online error over time", None)
+    ]
+    side = plot_online_side(refined, online)
+    if side is not None:
+        plots.append(("side-view", side, "Side view", None))
+    plots += [
+        (
+            "landmark-residuals",
+            plot_landmark_residuals(landmarks, threshold),
+            "Reprojection error per landmark",
+            None,
+        ),
+        (
+            "landmark-sigmas",
+            plot_landmark_sigmas(landmarks, "refined_sigma_m"),
+            "Landmark position uncertainty",
+            None,
+        ),
+        ("corner-histogram", plot_corner_histogram(residuals), "Corner residuals", None),
+    ]
+    items = [(html.escape(r), "") for r in verdict["reasons"]]
+    info = [f for f in document["data_problems"]["findings"] if f["severity"] == "info"]
     gaps = "".join(
         f"<tr><td>{(g['start_ns'] - cov_start) / NS_PER_S:.1f}</td><td>{g['duration_s']:.1f}</td>"
-        f"<td>{g['frames_without_code']}</td><td>{_fmt(g.get('from_position_m'))}</td>"
-        f"<td>{_fmt(g.get('to_position_m'))}</td></tr>"
+        f"<td>{g['frames_without_code']}</td><td>{fmt(g.get('from_position_m'))}</td>"
+        f"<td>{fmt(g.get('to_position_m'))}</td></tr>"
         for cov_start in [cov.get("first_frame_ns", 0)]
         for g in cov.get("gaps", [])
     )
-    return f"""<!DOCTYPE html>
-<html lang="en"><head><meta charset="utf-8"><title>qrgraph audit</title>
-<style>{_CSS}</style></head><body>
-<h1>qrgraph deployment audit</h1>
-<p>{html.escape(document["recording"])} — frame {html.escape(str(document["frame"]))}</p>
-<div id="verdict" class="verdict {cls}"><b>{html.escape(headline)}</b><ul>{reasons}</ul></div>
-<div class="plots">{figures}</div>
-<h2>Online localization</h2>
+    body = f"""{verdict_section(items, info)}
+<section id="map"><h2>Map (top view)</h2>{MAP_HINT}
+{svg_map(paths, no_code, _audit_marks(landmarks))}</section>
+<section id="plots"><h2>Plots</h2><div class="plots">{_figures(plots)}</div></section>
+<section><h2>Online localization</h2>
 <table id="online"><tr><th>topic</th><th>poses compared</th><th>RMSE (m)</th><th>max (m)</th>
 <th>heading RMSE (deg)</th><th>worst segments</th></tr>{_online_rows(document["online"])}</table>
-<h2>Landmarks</h2>
+</section>
+<section><h2>Landmarks</h2>
 <table id="landmarks"><tr><th>id</th><th>flags</th><th>source</th><th>views</th>
 <th>RMS (px)</th><th>label vs images (m)</th><th>sigmas</th><th>printed size (m)</th>
 <th>images' size (m)</th><th>view spread (deg)</th><th>notes</th></tr>
-{_landmark_rows(landmarks)}</table>
-<h2>Coverage</h2>
+{_audit_landmark_rows(landmarks)}</table></section>
+<section><h2>Coverage</h2>
 <p>{cov.get("frames_with_code", 0)} of {cov.get("frames", 0)} frames had a code in view;
-{_fmt(cov.get("time_without_code_s"), 1)} s without a code
-(gaps over {_fmt(cov.get("min_gap_s"), 1)} s),
-longest {_fmt(cov.get("longest_gap_s"), 1)} s.</p>
+{fmt(cov.get("time_without_code_s"), 1)} s without a code
+(gaps over {fmt(cov.get("min_gap_s"), 1)} s),
+longest {fmt(cov.get("longest_gap_s"), 1)} s.</p>
 <table id="coverage"><tr><th>start (s from first frame)</th><th>duration (s)</th><th>frames</th>
-<th>from (m)</th><th>to (m)</th></tr>{gaps}</table>
-<h2>Data problems</h2><ul id="data-problems">{_data_items(document)}</ul>
+<th>from (m)</th><th>to (m)</th></tr>{gaps}</table></section>
+<section><h2>Data problems</h2><ul id="data-problems">{_data_items(document)}</ul></section>
 {_calibration_section(document)}
-{_provenance_section(document.get("provenance"))}
-</body></html>
-"""
+{_provenance_section(document.get("provenance"))}"""
+    subtitle = f"{html.escape(document['recording'])} — frame {html.escape(str(document['frame']))}"
+    return _page("qrgraph audit", "qrgraph deployment audit", subtitle, body)
 
 
 # --------------------------------------------------------------------------- refine's report
 
 
-def plot_refined_map(
-    positions_xyz: F64, seen: npt.NDArray[np.bool_], landmarks: Sequence[dict[str, Any]]
-) -> str:
-    """Top view: the refined trajectory (dark where a code is in view) and the landmarks.
-
-    Landmarks whose position a payload or the map gave are green, estimated ones blue with
-    a circle of 3 sigma (largest axis) drawn to scale. Lines, not markers, so that a
-    session of 100k frames draws as fast as a short one.
-    """
-    import matplotlib.patches as mpatches  # noqa: PLC0415
-
-    fig, ax = _figure()
-    p = positions_xyz
-    ax.plot(p[:, 0], p[:, 1], "-", color="#f0a0a0", lw=2.2, label="no code in view (odometry)")
-    with_code = np.where(seen[:, None], p[:, :2], np.nan)
-    ax.plot(with_code[:, 0], with_code[:, 1], "-", color="#1f5fbf", lw=1.4, label="code in view")
-    for lm in landmarks:
-        x, y = lm["position_m"][:2]
-        estimated = lm["position_estimated"]
-        color = "#c22" if lm["flags"] else ("#1f5fbf" if estimated else "#2a8a2a")
-        ax.plot(x, y, "s", color=color, ms=7)
-        sigma = lm.get("position_sigma_m")
-        text = str(lm["id"])
-        if estimated and sigma is not None:
-            ax.add_patch(mpatches.Circle((x, y), 3 * sigma, fill=False, color=color, lw=0.8))
-            text += f" ±{1e3 * sigma:.0f} mm"
-        if lm["size_estimated"]:
-            text += f", {1e3 * lm['size_m']:.0f} mm wide"
-        ax.annotate(_plain(text), (x, y), textcoords="offset points", xytext=(4, 4), fontsize=8)
-    _top_view(ax, "Trajectory and landmarks (green: position given; blue: estimated, ring 3 sigma)")
-    return _png(fig)
-
-
-def plot_residuals_over_time(
-    stamps_ns: npt.NDArray[np.int64], rms_px: F64, seen: npt.NDArray[np.bool_]
-) -> str:
-    """RMS corner residual of each frame over time; stretches without a code shaded.
-
-    Markers for up to :data:`MAX_MARKERS` frames, a line beyond (as fast for 100k frames).
-    """
-    fig, ax = _figure()
-    t = (stamps_ns - stamps_ns[0]) / NS_PER_S if stamps_ns.size else np.zeros(0)
-    style = ".-" if seen.sum() <= MAX_MARKERS else "-"
-    ax.plot(
-        t, np.where(seen, rms_px, np.nan), style, color="#1f5fbf", ms=3, lw=0.6, label="frame RMS"
-    )
-    if seen.any():
-        median = float(np.median(rms_px[seen]))
-        ax.axhline(median, color="k", ls="--", lw=1, label=f"median {median:.2f} px")
-    # one shaded span per run of frames without a code
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], (~seen).astype(np.int8), [0]])))
-    for k, (a, b) in enumerate(zip(edges[::2], edges[1::2], strict=True)):
-        ax.axvspan(
-            t[a],
-            t[b - 1],
-            color="#f0a0a0",
-            alpha=0.5,
-            lw=0,
-            label="no code in view (odometry only)" if k == 0 else None,
-        )
-    ax.set_xlabel("time from the first frame (s)")
-    ax.set_ylabel("RMS corner residual (px)")
-    ax.set_title("Reprojection residuals over time")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="best")
-    return _png(fig)
-
-
 def _refined_landmark_rows(landmarks: Sequence[dict[str, Any]]) -> str:
     rows = []
     for lm in landmarks:
-        flags = "".join(f'<span class="flag">{html.escape(f)}</span>' for f in lm["flags"])
-        sigma = lm.get("position_sigma_m")
-        size = _fmt(lm["size_m"])
+        size = fmt(lm["size_m"])
         if lm["size_estimated"]:
-            size += f" ± {_fmt(lm.get('size_sigma_m'), 4)} (estimated)"
+            size += f" ± {fmt(lm.get('size_sigma_m'), 4)} (estimated)"
         rows.append(
-            f'<tr data-landmark="{html.escape(str(lm["id"]))}"><td>{_fmt(lm["id"])}</td>'
-            f"<td>{_fmt(lm['position_m'])}</td>"
-            f"<td>{'estimated' if lm['position_estimated'] else 'given'}</td>"
-            f"<td>{_fmt(None if sigma is None else 1e3 * sigma, 1)}</td><td>{size}</td>"
-            f"<td>{_fmt(lm['observations'])}</td><td>{_fmt(lm['reprojection_rms_px'], 2)}</td>"
-            f"<td>{flags or 'ok'}</td></tr>"
+            _landmark_row(
+                lm,
+                _refine_tip(lm),
+                f'<td class="num">{fmt(lm["position_m"])}</td>'
+                f"<td>{'estimated' if lm['position_estimated'] else 'given'}</td>"
+                f'<td class="num">{fmt(mm(lm.get("position_sigma_m")), 1)}</td><td>{size}</td>'
+                f'<td class="num">{fmt(lm["observations"])}</td>'
+                f'<td class="num">{fmt(lm["reprojection_rms_px"], 2)}</td>'
+                f"<td>{flag_chips(lm['flags']) or 'ok'}</td>",
+            )
         )
     return "".join(rows)
+
+
+def odometry_in_map(problem: Problem, T_map_base: F64) -> F64 | None:
+    """The odometry's base positions (F, 3) in ``map``; None without odometry.
+
+    Aligned to the refined pose at the first frame the odometry reaches; NaN where it does
+    not reach a frame.
+    """
+    T_odom_base = problem.T_odom_base
+    if T_odom_base is None:
+        return None
+    known = np.flatnonzero(np.all(np.isfinite(T_odom_base), axis=(1, 2)))
+    if not known.size:
+        return None
+    k = int(known[0])
+    T_map_odom = T_map_base[k] @ np.linalg.inv(T_odom_base[k])
+    p_map: F64 = T_odom_base[:, :3, 3] @ T_map_odom[:3, :3].T + T_map_odom[:3, 3]
+    return p_map
+
+
+def _refine_marks(landmarks: Sequence[dict[str, Any]]) -> list[MapMark]:
+    return [
+        MapMark(
+            landmark_id=str(lm["id"]),
+            x=float(lm["position_m"][0]),
+            y=float(lm["position_m"][1]),
+            status=landmark_status(lm["flags"]),
+            estimated=bool(lm["position_estimated"]),
+            tip=_refine_tip(lm),
+            ring_m=(
+                None if lm.get("position_sigma_m") is None else 3 * float(lm["position_sigma_m"])
+            ),
+        )
+        for lm in landmarks
+    ]
+
+
+def _solve_items(
+    problem: Problem, solution: Solution, summary: dict[str, Any], seen: npt.NDArray[np.bool_]
+) -> str:
+    counts, solver = summary["counts"], summary["solver"]
+    given = sum(1 for prior in problem.priors.values() if prior.has_position)
+    items = [
+        (
+            f"{counts['frames']} frames placed, {int(seen.sum())} of them seeing a code;"
+            f" {counts['landmarks']} landmarks ({given} with a given position,"
+            f" {int(np.sum(solution.size_estimated))} sizes estimated);"
+            f" {counts['detections_used']} of {counts['detections']} detections used"
+        ),
+        (
+            f"{solver['iterations']} iterations, error {solver['initial_error']:.4g} →"
+            f" {solver['final_error']:.4g}; level plane {'on' if summary['planar'] else 'off'}"
+        ),
+    ]
+    if summary.get("odometry_calibration"):
+        items.append(_odometry_item(summary["odometry_calibration"]))
+    if summary.get("odometry_misfit"):
+        items.append(misfit_item(summary["odometry_misfit"]))
+    sigmas = [v for v in summary.get("frame_sigmas", {}).get("position_m", []) if v is not None]
+    if sigmas:
+        items.append(
+            f"Pose uncertainty of {len(sigmas)} sampled frames (1 sigma, largest axis): median"
+            f" {1000 * float(np.median(sigmas)):.1f} mm, largest {1000 * max(sigmas):.1f} mm"
+        )
+    return "".join(f"<li>{i}</li>" for i in items)
 
 
 def refine_report(
@@ -552,113 +528,59 @@ def refine_report(
     rms_px = np.sqrt(total / np.maximum(corners, 1))
     given = {lid for lid, prior in problem.priors.items() if prior.has_position}
     marked = [{**lm, "position_estimated": lm["id"] not in given} for lm in landmarks]
-    plots = [
-        ("map", plot_refined_map(solution.T_map_base[:, :3, 3], seen, marked), "Map"),
+    p_map = solution.T_map_base[:, :3, 3]
+    odometry = odometry_in_map(problem, solution.T_map_base)
+    paths = [MapPath(label="refined (qrgraph)", colour=BLUE, xy=p_map[:, :2], width_px=1.8)]
+    if odometry is not None:
+        paths.append(
+            MapPath(
+                label="odometry, aligned at its first frame",
+                colour=PURPLE,
+                xy=odometry[:, :2],
+                width_px=1.1,
+                dash="5 3",
+            )
+        )
+    no_code = np.where(seen[:, None], np.nan, p_map[:, :2])
+    plots: list[tuple[str, str, str, str | None]] = []
+    sides = [("refined (qrgraph)", BLUE, p_map)]
+    if odometry is not None:
+        sides.append(("odometry", PURPLE, odometry))
+    if not is_planar(*(p for _, _, p in sides)):
+        plots.append(("side-view", plot_side_view(sides, landmarks), "Side view", None))
+    plots += [
         (
             "residuals-over-time",
             plot_residuals_over_time(solution.frame_stamps_ns, rms_px, seen),
             "Residuals over time",
-        ),
-        ("landmark-residuals", plot_landmark_residuals(landmarks, None), "Residuals per landmark"),
-        ("corner-histogram", plot_corner_histogram(residuals), "Corner residuals"),
-    ]
-    figures = _figures(plots)
-    counts, solver = summary["counts"], summary["solver"]
-    items = [
-        (
-            f"{counts['frames']} frames placed, {int(seen.sum())} of them seeing a code;"
-            f" {counts['landmarks']} landmarks ({len(given)} with a given position,"
-            f" {int(np.sum(solution.size_estimated))} sizes estimated);"
-            f" {counts['detections_used']} of {counts['detections']} detections used"
+            None,
         ),
         (
-            f"{solver['iterations']} iterations, error {solver['initial_error']:.4g} →"
-            f" {solver['final_error']:.4g}; level plane {'on' if summary['planar'] else 'off'}"
+            "landmark-residuals",
+            plot_landmark_residuals(landmarks, None),
+            "Reprojection error per landmark",
+            None,
         ),
+        (
+            "landmark-sigmas",
+            plot_landmark_sigmas(landmarks, "position_sigma_m"),
+            "Landmark position uncertainty",
+            "Given positions are held to their prior; estimated ones carry the solve's sigma.",
+        ),
+        ("corner-histogram", plot_corner_histogram(residuals), "Corner residuals", None),
     ]
-    if summary.get("odometry_calibration"):
-        items.append(_odometry_item(summary["odometry_calibration"]))
-    if summary.get("odometry_misfit"):
-        items.append(_misfit_item(summary["odometry_misfit"]))
-    sigmas = [v for v in summary.get("frame_sigmas", {}).get("position_m", []) if v is not None]
-    if sigmas:
-        items.append(
-            f"Pose uncertainty of {len(sigmas)} sampled frames (1 sigma, largest axis): median"
-            f" {1000 * float(np.median(sigmas)):.1f} mm, largest {1000 * max(sigmas):.1f} mm"
-        )
-    items.extend(
-        html.escape(f"warning: {f['message']}")
-        for f in summary["findings"]
-        if f["severity"] != "info"
-    )
-    listed = "".join(f"<li>{i}</li>" for i in items)
-    return f"""<!DOCTYPE html>
-<html lang="en"><head><meta charset="utf-8"><title>qrgraph refine</title>
-<style>{_CSS}</style></head><body>
-<h1>qrgraph refine</h1>
-<p>{html.escape(summary["recording"])} — frame {html.escape(str(summary["frame"]))}</p>
-<ul id="summary">{listed}</ul>
-<div class="plots">{figures}</div>
-<h2>Landmarks</h2>
+    info = [f for f in summary["findings"] if f["severity"] == "info"]
+    body = f"""{verdict_section(refine_attention(summary, landmarks), info)}
+<section id="map"><h2>Map (top view)</h2>{MAP_HINT}
+{svg_map(paths, no_code, _refine_marks(marked))}</section>
+<section id="plots"><h2>Plots</h2><div class="plots">{_figures(plots)}</div></section>
+<section><h2>Solve</h2><ul id="summary">{_solve_items(problem, solution, summary, seen)}</ul>
+</section>
+<section><h2>Landmarks</h2>
 <table id="landmarks"><tr><th>id</th><th>position (m)</th><th>position</th>
 <th>sigma (mm)</th><th>size (m)</th><th>views</th><th>RMS (px)</th><th>flags</th></tr>
-{_refined_landmark_rows(marked)}</table>
+{_refined_landmark_rows(marked)}</table></section>
 {_calibration_section(summary)}
-{_provenance_section(summary.get("provenance"))}
-</body></html>
-"""
-
-
-# --------------------------------------------------------------------------- evaluate --plot
-
-
-def trajectory_evaluation_png(
-    evaluation: TrajectoryEvaluation, estimate: Trajectory, reference: Trajectory
-) -> bytes:
-    """Top view of both trajectories (the estimate aligned) and the errors over time."""
-    a = evaluation.association
-    fig, (top, errors) = _figure(2)
-    ref = reference.positions_xyz
-    est = evaluation.S_ref_est.apply_points(estimate.positions_xyz)
-    top.plot(ref[:, 0], ref[:, 1], "-", color="#888", lw=2.0, label="reference")
-    top.plot(est[:, 0], est[:, 1], "-", color="#1f5fbf", lw=1.0, label="estimate")
-    _top_view(top, f"Trajectories (alignment: {evaluation.alignment})")
-    t = (a.stamps_ns - a.stamps_ns[0]) / NS_PER_S if len(a) else np.zeros(0)
-    errors.plot(t, 1e3 * evaluation.ate_errors_m, "-", color="#1f5fbf", lw=1.0)
-    errors.set_xlabel("time from the first associated pose (s)")
-    errors.set_ylabel("position error (mm)", color="#1f5fbf")
-    errors.set_title(
-        f"Error over time: ATE RMSE {1e3 * evaluation.ate_m.rmse:.1f} mm,"
-        f" heading RMSE {evaluation.heading_deg.rmse:.2f} deg"
-    )
-    errors.grid(alpha=0.3)
-    heading = errors.twinx()
-    heading.plot(t, evaluation.heading_errors_deg, "-", color="#e08a00", lw=0.8)
-    heading.set_ylabel("heading error (deg)", color="#e08a00")
-    return _png_bytes(fig)
-
-
-def map_comparison_png(comparison: MapComparison) -> bytes:
-    """Position error per landmark, and the size error where both maps give a size."""
-    fig, (positions, sizes) = _figure(2)
-    names = [_plain(e.landmark_id) for e in comparison.landmarks]
-    ticks = range(len(names))
-    values = [
-        np.nan if e.position_error_m is None else 1e3 * e.position_error_m
-        for e in comparison.landmarks
-    ]
-    positions.bar(ticks, values, color="#1f5fbf")
-    positions.set_xticks(ticks, names, rotation=45 if len(names) > 10 else 0)
-    positions.set_ylabel("position error (mm)")
-    positions.set_title(f"Position error per landmark (alignment: {comparison.alignment})")
-    positions.grid(alpha=0.3, axis="y")
-    values = [
-        np.nan if e.size_error_m is None else 1e3 * e.size_error_m for e in comparison.landmarks
-    ]
-    sizes.bar(ticks, values, color="#2a8a2a")
-    sizes.axhline(0.0, color="k", lw=0.8)
-    sizes.set_xticks(ticks, names, rotation=45 if len(names) > 10 else 0)
-    sizes.set_ylabel("size error, estimate - reference (mm)")
-    sizes.set_title("Size error per landmark")
-    sizes.grid(alpha=0.3, axis="y")
-    return _png_bytes(fig)
+{_provenance_section(summary.get("provenance"))}"""
+    subtitle = f"{html.escape(summary['recording'])} — frame {html.escape(str(summary['frame']))}"
+    return _page("qrgraph refine", "qrgraph refine", subtitle, body)

@@ -11,11 +11,10 @@ Variables (``gtsam.symbol``):
 - ``V(i)``: the body-frame twist of ``base_link`` at frame ``i`` (6-vector: rad/s, then m/s),
   only for the frames the motion prior links (:mod:`qrgraph.graph.motion`).
 
-Factors, measured to be the fastest all-C++ form (see ``docs/performance.md``, "Batch solve";
-the corner points ``P`` and ``Q`` stay: no GTSAM C++ factor projects a landmark-frame corner
-through two Pose3 variables and a constant ``T_base_cam``, and private per-detection corner
-points, which would take ``P`` out of the frames' separators, made each LM step twice as
-slow):
+Factors, the fastest all-C++ form (``docs/performance.md``, "Batch solve"; the corner
+points ``P`` and ``Q`` stay: no GTSAM C++ factor projects a landmark-frame corner through two
+Pose3 variables and a constant ``T_base_cam``, and private per-detection corner points would
+take ``P`` out of the frames' separators):
 
 - per detection corner, ``GenericProjectionFactor{Cal3DS2,Cal3Fisheye,Cal3_S2}`` from ``X(i)``
   with ``body_P_sensor = T_base_cam`` onto ``P(4j+k)``, robust, sigma ``Detection.sigma_px``;

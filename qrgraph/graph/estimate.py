@@ -24,6 +24,7 @@ from qrgraph.graph.observability import LANDMARK_IN_TWO_PLACES
 from qrgraph.graph.observations import LandmarkPrior, PriorSettings
 from qrgraph.graph.odomcal import (
     MISFIT_FACTOR,
+    SIGNIFICANCE,
     calibrated_problem,
     estimate_odometry_calibration,
     odometry_misfit,
@@ -88,6 +89,7 @@ def estimate(
         problem, settings, timings, noise_given=noise_given
     )
     check_fit(problem, solution, map_name)
+    check_odometry_scale(solution, odometry_calibration, odometry_name, map_name)
     solution = _with_weak_frames(problem, solution)
     solution, misfit = _with_odometry_misfit(problem, solution, odometry_name, association)
     solution = _with_frame_sigmas(problem, solution)
@@ -143,6 +145,40 @@ def check_fit(problem: Problem, solution: Solution, map_name: str | None = None)
         f" positions, the views and the odometry contradict each other. Check{where} the"
         " payloads' positions and units (the map is in metres, in the session's map frame),"
         " the camera calibration and the odometry"
+    )
+    split = [f.message for f in of_kind(solution.findings, LANDMARK_IN_TWO_PLACES)]
+    raise GraphError(". ".join([msg, *split]))
+
+
+MAX_ODOMETRY_SCALE_ERROR: Final = 0.1
+"""Odometry whose distances are off the codes' by more than this share (significantly) is
+not odometry with a worn wheel: the map, the payloads or the odometry are in other units."""
+
+
+def check_odometry_scale(
+    solution: Solution,
+    calibration: OdometryCalibration | None,
+    odometry_name: str,
+    map_name: str | None,
+) -> None:
+    """Raise :class:`GraphError` when the odometry's scale contradicts the map's.
+
+    A wheel radius a few percent off is fitted and taken out (:mod:`qrgraph.graph.odomcal`);
+    a scale error beyond :data:`MAX_ODOMETRY_SCALE_ERROR` and its significance means the two
+    measure distance in different units (a map in feet), which no solution reconciles.
+    """
+    if calibration is None:
+        return
+    error, sigma = calibration.scale_error, calibration.scale_error_sigma
+    if not (abs(error) > MAX_ODOMETRY_SCALE_ERROR and abs(error) > SIGNIFICANCE * sigma):
+        return
+    where = f" the map ({map_name})," if map_name is not None else ""
+    msg = (
+        f"the solution does not fit the measurements: the odometry's ({odometry_name})"
+        f" distances are {100 * error:+.0f} % off those the codes and the known landmark"
+        f" positions give ({abs(error) / sigma:.0f} sigmas), far beyond a wheel's error. Check"
+        f"{where} the payloads' positions and units (the map is in metres, in the session's"
+        " map frame), the camera calibration and the odometry"
     )
     split = [f.message for f in of_kind(solution.findings, LANDMARK_IN_TWO_PLACES)]
     raise GraphError(". ".join([msg, *split]))

@@ -4,9 +4,8 @@ Views and odometry are unchanged when every frame and landmark moves by one rigi
 ``G``; only the landmark priors (and the datum) are not. Where they hold that motion weakly,
 as one map tag with a 0.1 rad orientation sigma does, Levenberg-Marquardt barely moves along
 it: its damping is scaled by the views' curvature, and the error it would gain there is far
-below its stopping tolerance. Grown from one far tag, TagSLAM's test_14 stopped with the
-whole map turned 3.9 degrees off that tag's stated orientation (0.3 degrees in TagSLAM's
-solution): 144 mm median off TagSLAM's trajectory, 30 mm once turned back.
+below its stopping tolerance: a map grown from one far tag can stop turned degrees off that
+tag's stated orientation (``docs/accuracy.md``, "Refine on real sessions (TagSLAM)").
 
 :func:`fit_gauge` finds ``G`` by Gauss-Newton over the prior factors only (GTSAM's own
 linearization, robust weights included) and :func:`moved` applies it.

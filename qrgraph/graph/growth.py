@@ -17,6 +17,7 @@ import numpy as np
 import numpy.typing as npt
 
 from qrgraph.geometry import invert_T, landmark_corners, make_T
+from qrgraph.graph.bundle import bundle_adjust
 from qrgraph.graph.camera import normalized_points
 from qrgraph.graph.ippe import fit_square, invert_many, ippe_square, pose_distance, triangulate
 
@@ -372,21 +373,25 @@ def _grow_pass(st: GrowthState) -> bool:
     return progress
 
 
-def grow(st: GrowthState) -> None:
+def grow(st: GrowthState, fixed: set[int] | None = None) -> None:
     """Initialize from the best-constrained frame outwards, then alternate until stuck.
 
     The seed frame sees the most initialized landmarks (ties: the least ambiguous view);
-    :func:`_grow_pass` then repeats until nothing more can be initialized.
+    :func:`_grow_pass` then repeats until nothing more can be initialized. With ``fixed``
+    (the landmarks that hold), every pass ends with a bundle adjustment of the placed part
+    (:func:`bundle_adjust`), so that one wave's errors do not compound in the next.
     """
     while _grow_pass(st):
-        pass
+        if fixed is not None:
+            bundle_adjust(st, fixed)
     while True:
         todo = [i for i in range(st.p.n_frames) if not st.frame_ok(i) and _known_views(st, i) > 0]
         if not todo:
             return
         st.init_frame(max(todo, key=lambda i: (_known_views(st, i), _best_ratio(st, i))))
         while _grow_pass(st):
-            pass
+            if fixed is not None:
+                bundle_adjust(st, fixed)
 
 
 def _chunk_candidates(st: GrowthState, dets: I64, T_odom_cam: F64, max_sources: int = 12) -> F64:

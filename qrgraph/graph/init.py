@@ -32,6 +32,9 @@ I64 = npt.NDArray[np.int64]
 
 FALLBACK_SIZE_M = 0.2
 
+MAX_SEEDS_ADJUSTED = 2
+"""Growth from at most this many known (or anchor) landmarks bundle-adjusts after each wave."""
+
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Initial:
@@ -176,7 +179,9 @@ def initialize(
     seeds, anchor = _seed_landmarks(st)
     if problem.T_odom_base is not None:
         init_chunks(st, chunk_frames)
-    grow(st)
+    # Grown from one or two landmarks, each wave is placed from the last and its errors
+    # compound: a bundle adjustment after each wave holds them (see :func:`grow`).
+    grow(st, seeds if len(seeds) <= MAX_SEEDS_ADJUSTED else None)
     for _ in range(sweeps):
         sweep(st, seeds)
     if anchor is not None:

@@ -3,9 +3,8 @@
 Levenberg-Marquardt cannot leave a landmark locked in the mirrored planar (IPPE) pose of its
 views, nor a frame initialized before most of the landmarks it sees (its corners then land
 behind the camera or tens of pixels off): the outlier test would drop those views, the good
-ones, and keep the wrong pose. On TagSLAM's test_14, tags 86, 91 and 92 ended 77-100 degrees
-off TagSLAM's orientation, and a frame seeing six tags 3.2 m off; on test_10 one frame seeing
-three tags 3.6 m off, two of its three views dropped.
+ones, and keep the wrong pose: whole tags end tens of degrees off, and frames metres off
+with their good views dropped (TagSLAM's test_14 and test_10, ``docs/accuracy.md``).
 
 :func:`repair` instead re-initializes each landmark with views the solution cannot explain
 from every planar pose of its views, and keeps whichever explains more of its views from
@@ -164,14 +163,56 @@ def _jumps(st: GrowthState, window: int = 3) -> list[int]:
     return out
 
 
+def _bracketed(st: GrowthState, i: int, trusted: Mask, per_side: int = 3) -> F64 | None:
+    """Where frame i's neighbours put it: the median of the trusted placed frames around it.
+
+    Up to ``per_side`` on each side within :data:`NEIGHBOUR_NS`, each moved to frame i's stamp
+    along the line through the nearest ones of both sides; None unless both sides have one (a
+    frame at the session's ends, or beside a gap, is not judged by its neighbours).
+    """
+    stamps = st.p.frame_stamps_ns
+    sides: list[list[int]] = []
+    for step in (-1, 1):
+        found: list[int] = []
+        n = i + step
+        while 0 <= n < st.p.n_frames and abs(int(stamps[n]) - int(stamps[i])) <= NEIGHBOUR_NS:
+            if trusted[n] and st.frame_ok(n):
+                found.append(n)
+                if len(found) == per_side:
+                    break
+            n += step
+        sides.append(found)
+    if not sides[0] or not sides[1]:
+        return None
+    a, b = sides[0][0], sides[1][0]
+    velocity = (st.T_map_base[b, :3, 3] - st.T_map_base[a, :3, 3]) / max(
+        int(stamps[b]) - int(stamps[a]), 1
+    )
+    around = [*sides[0], *sides[1]]
+    at_i = [st.T_map_base[n, :3, 3] + velocity * (int(stamps[i]) - int(stamps[n])) for n in around]
+    return np.asarray(np.median(np.array(at_i), axis=0), dtype=np.float64)
+
+
 def _repair_jump(st: GrowthState, i: int, trusted: Mask) -> bool:
-    """Frame i, among the poses that fit its views as well, at the one nearest its neighbours."""
+    """Frame i, among the poses that fit its views as well, at the one its neighbours predict.
+
+    The prediction is the position interpolated between the trusted frames on either side
+    (:func:`_bracketed`); a frame is moved only when it lies farther than :data:`JUMP_M` from
+    it and another of its equally good poses lies within half of that.
+    """
+    predicted = _bracketed(st, i, trusted)
+    if predicted is None:
+        return False
+    if float(np.linalg.norm(st.T_map_base[i, :3, 3] - predicted)) <= JUMP_M:
+        return False
     candidates = st.frame_candidates(i)
     if len(candidates) < 2:
         return False
     scores = [st.frame_score(i, c) for c in candidates]
     chosen = st.nearest_in_time(i, candidates, scores, trusted)
     if chosen is candidates[0] or pose_distance(chosen, candidates[0]) < 1e-6:
+        return False
+    if float(np.linalg.norm(chosen[:3, 3] - predicted)) > JUMP_M:
         return False
     st.T_map_base[i] = st.refine_frame(i, chosen)
     return True

@@ -33,14 +33,13 @@ F64 = npt.NDArray[np.float64]
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class SolveSettings:
-    """Solver options; ``ordering`` METIS was measured faster than COLAMD.
+    """Solver options.
 
     LM stops once an iteration lowers the error by less than ``relative_error_tol`` of it.
     ``remaining_error_tol`` > 0 also stops it once the error still to gain, extrapolated from
     the last decreases as a geometric series, is below that fraction of the error
-    (:func:`converged`): 4 instead of 7 iterations on the synthetic benchmark at the same
-    accuracy, but it is off by default because it stopped the audit's leave-one-out solves
-    early (their free landmarks ended 20 cm off; ``docs/performance.md``).
+    (:func:`converged`); it is off by default because it stops the audit's leave-one-out
+    solves early (``docs/performance.md``).
     """
 
     graph: GraphSettings = field(default_factory=GraphSettings)
@@ -54,9 +53,8 @@ class SolveSettings:
     reject_px: float = 5.0
     loose_corner_sigma_m: float | None = 0.01
     """Converge first with the corner geometry this soft (m), then tight; None: tight only.
-    On TagSLAM's test_10 (83 tags, priors at 0.5 m) tight-only LM stopped after 45
-    iterations 14.7 mm median off TagSLAM's trajectory, still crawling (6.8 mm after 435
-    iterations at a 1e-9 tolerance); with the continuation, 6.8 mm after 43."""
+    With the stiff geometry alone LM can stop while still crawling towards the optimum (a
+    map of many weakly held tags)."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -349,6 +347,10 @@ def _limit_px(problem: Problem, settings: SolveSettings) -> F64:
     return np.asarray(settings.reject_px + 10.0 * sigma, dtype=np.float64)
 
 
+REPAIR_SHIFT_M: Final = 0.5
+"""A repair whose re-solve moves a frame it did not place by more than this is not kept."""
+
+
 def _repaired(  # noqa: PLR0917 - a private step of _solve_robustly
     problem: Problem,
     initial: Initial,
@@ -381,7 +383,12 @@ def _repaired(  # noqa: PLR0917 - a private step of _solve_robustly
         for k in range(4):
             start.update(P(j, k), new_l[j][:3, :3] @ (UNIT_CORNERS[k] * sz[j]) + new_l[j][:3, 3])
     again, iterations, _, e1 = optimize(problem, replace(built, values=start), settings, ordering)
+    before = T_b
     T_b, T_l, sz = _values_of(problem, again, initial)
+    shifted = np.linalg.norm(T_b[:, :3, 3] - before[:, :3, 3], axis=1) > REPAIR_SHIFT_M
+    shifted[frames] = False
+    if shifted.any():  # the re-solve flipped frames the repair did not place: not a repair
+        return result, rms, iterations, error, None
     rms_again = reprojection_rms(_calibrated(problem, again, settings), T_b, T_l, sz, built.active)
     explained = int(np.count_nonzero(built.active & (rms <= limit)))
     explained_again = int(np.count_nonzero(built.active & (rms_again <= limit)))
@@ -410,8 +417,8 @@ def _scale_free(problem: Problem) -> bool:
     """Whether a landmark of unknown size is seen from one frame only (its size is free).
 
     Its size and distance are then one unobservable direction, along which the loose start
-    of :func:`_solve_robustly` lets LM shrink it to nothing (1.8e-6 m on a synthetic
-    session), where its marginals no longer show that it is unobservable.
+    of :func:`_solve_robustly` lets LM shrink it to nothing, where its marginals no longer
+    show that it is unobservable.
     """
     pairs = np.unique(np.stack([problem.det_landmark, problem.det_frame], axis=1), axis=0)
     frames_per_landmark = np.bincount(pairs[:, 0], minlength=problem.n_landmarks)

@@ -10,8 +10,11 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import fcntl
 import os
+import shutil
 import stat
+import sys
 import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Final
@@ -179,6 +182,130 @@ def _same_file(a: Path, b: Path) -> bool:
         return a.samefile(b)  # a hard link, or the same file under two names
     except OSError:  # one of them does not exist
         return False
+
+
+STAGING_PREFIX: Final = ".qrgraph-staging-"
+"""A run's outputs are rendered in ``<out>/.qrgraph-staging-<pid>`` before they are renamed."""
+LOCK_NAME: Final = ".qrgraph.lock"
+"""The lock file a run holds in its ``--out`` folder (:func:`output_lock`)."""
+
+
+@contextlib.contextmanager
+def staged_outputs(out_dir: Path, names: Iterable[str], *, last: str) -> Iterator[Path]:
+    """Yield a staging folder in ``out_dir``; move its files into ``out_dir`` as one set.
+
+    The block writes the run's files (a subset of ``names``) into the staging folder. Once it
+    succeeds, every one of ``names`` left in ``out_dir`` by an earlier run is removed,
+    ``last`` first, and the staged files are renamed into place, ``last`` at the end: a
+    folder holding ``last`` holds one run's complete set, and one without it an incomplete
+    set (a run killed while renaming). If the block raises, the staging folder is deleted
+    and ``out_dir`` is left as it was. Staging folders of processes that no longer run are
+    deleted first.
+    """
+    out_dir = Path(out_dir)
+    names = tuple(names)
+    _remove_dead_staging(out_dir)
+    staging = out_dir / f"{STAGING_PREFIX}{os.getpid()}"
+    try:
+        staging.mkdir()
+    except OSError as err:
+        if err.errno in WRITE_ERRNOS:
+            raise write_error(staging, err) from err
+        raise
+    try:
+        yield staging
+        staged = [n for n in names if n != last and (staging / n).exists()]
+        if (staging / last).exists():
+            staged.append(last)
+        for name in (last, *(n for n in names if n != last)):
+            (out_dir / name).unlink(missing_ok=True)
+        for name in staged:
+            (staging / name).replace(out_dir / name)
+        if os.name == "posix":
+            _fsync_path(out_dir)
+    except OSError as err:
+        if err.errno in WRITE_ERRNOS:
+            raise write_error(out_dir, err) from err
+        raise
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+def _remove_dead_staging(out_dir: Path) -> None:
+    """Delete the staging folders in ``out_dir`` of processes that no longer run."""
+    for old in out_dir.glob(f"{STAGING_PREFIX}*"):
+        pid = old.name.removeprefix(STAGING_PREFIX)
+        alive = pid.isdigit() and int(pid) != os.getpid() and _running(int(pid))
+        if not alive:
+            shutil.rmtree(old, ignore_errors=True)
+
+
+def _running(pid: int) -> bool:
+    """Whether a process ``pid`` exists (one of another user's counts)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+@contextlib.contextmanager
+def output_lock(out_dir: Path, command: str = "") -> Iterator[None]:
+    """Hold ``out_dir/.qrgraph.lock`` for the block, or refuse: another run writes there.
+
+    The lock is an ``fcntl.flock`` on the file, which the system releases when the process
+    ends, however it ends: a lock file left by a dead process does not block. The file holds
+    the holder's pid and ``command``, which the refusal names; it is removed on release, so
+    that a failed run's empty ``--out`` can be removed too. Creates ``out_dir`` (see
+    :func:`make_output_dir`).
+    """
+    out_dir = Path(out_dir)
+    make_output_dir(out_dir)
+    path = out_dir / LOCK_NAME
+    command = command or " ".join(["qrgraph", *sys.argv[1:]])
+    while True:
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as err:
+            if err.errno in WRITE_ERRNOS:
+                raise write_error(path, err) from err
+            raise
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _lock_holder(fd)
+            os.close(fd)
+            msg = (
+                f"output folder {out_dir} is in use by another qrgraph run ({holder}); wait"
+                " for it to end, or give another --out"
+            )
+            raise OutputError(msg) from None
+        try:  # the holder before may have removed the file after we opened it: lock again
+            same = os.fstat(fd).st_ino == path.stat().st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n{command}\n".encode())
+        yield
+    finally:
+        path.unlink(missing_ok=True)
+        os.close(fd)  # closing releases the lock
+
+
+def _lock_holder(fd: int) -> str:
+    """``pid N: COMMAND`` of the lock file open as ``fd``, as far as it says."""
+    text = os.pread(fd, 4096, 0).decode(errors="replace")
+    pid, _, command = text.partition("\n")
+    if not pid.strip().isdigit():
+        return "its pid is not known yet"
+    command = command.strip()
+    return f"pid {pid.strip()}" + (f": {command}" if command else "")
 
 
 def prepare_output_file(path: Path) -> None:

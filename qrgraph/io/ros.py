@@ -253,7 +253,54 @@ def calibration_from_camera_info(
 # --------------------------------------------------------------------------- images
 
 
-def _decode_compressed(msg: object, topic: str) -> U8:
+MAX_IMAGE_PIXELS: Final = 100_000_000
+"""Largest image (pixels) decoded when nothing says how large a frame should be."""
+_PNG_SIGNATURE: Final = b"\x89PNG\r\n\x1a\n"
+_JPEG_SOF: Final = frozenset(
+    {*range(0xC0, 0xC4), *range(0xC5, 0xC8), *range(0xC9, 0xCC)} | {*range(0xCD, 0xD0)}
+)
+_JPEG_STANDALONE: Final = frozenset({0x01, *range(0xD0, 0xDA)})
+
+
+def compressed_image_size(data: bytes) -> tuple[int, int] | None:
+    """``(width, height)`` from a PNG's IHDR or a JPEG's SOF header, without decoding.
+
+    None when ``data`` is neither (or its header is cut short): the decoder then decides.
+    """
+    if data.startswith(_PNG_SIGNATURE) and data[12:16] == b"IHDR" and len(data) >= 24:
+        width, height = struct.unpack(">II", data[16:24])
+        return int(width), int(height)
+    return _jpeg_size(data) if data.startswith(b"\xff\xd8") else None
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int] | None:
+    """The size in the first SOF marker of JPEG ``data``, walking the markers before it."""
+    pos = 2
+    while pos + 9 <= len(data) and data[pos] == 0xFF:
+        marker = data[pos + 1]
+        if marker == 0xFF or marker in _JPEG_STANDALONE:  # a fill byte, or no length
+            pos += 1 if marker == 0xFF else 2
+            continue
+        (length,) = struct.unpack(">H", data[pos + 2 : pos + 4])
+        if marker in _JPEG_SOF:
+            height, width = struct.unpack(">HH", data[pos + 5 : pos + 9])
+            return int(width), int(height)
+        if marker == 0xDA or length < 2:  # scan data before any frame header
+            return None
+        pos += 2 + length
+    return None
+
+
+def image_size(msg: object, msg_type: str, topic: str) -> tuple[int, int] | None:
+    """``(width, height)`` of an image message, read from its fields or header bytes only."""
+    if msg_type == IMAGE:
+        return int(_get(msg, "width", topic)), int(_get(msg, "height", topic))
+    if msg_type == COMPRESSED_IMAGE:
+        return compressed_image_size(bytes(_get(msg, "data", topic)[:65536]))
+    return None
+
+
+def _decode_compressed(msg: object, topic: str, max_pixels: int) -> U8:
     image_format = str(_get(msg, "format", topic))
     data = _get(msg, "data", topic)
     if "compresseddepth" in image_format.lower():
@@ -261,6 +308,13 @@ def _decode_compressed(msg: object, topic: str) -> U8:
         raise RecordingError(text)
     if len(data) == 0:
         text = f"{topic}: compressed image data is empty (format {image_format!r})"
+        raise RecordingError(text)
+    size = compressed_image_size(bytes(data[:65536]))
+    if size is not None and size[0] * size[1] > max_pixels:
+        text = (
+            f"{topic}: the {image_format!r} image is {size[0]}x{size[1]} by its header, more"
+            f" than {max_pixels} pixels; not decoded"
+        )
         raise RecordingError(text)
     buffer = np.frombuffer(bytes(data), dtype=np.uint8)
     try:
@@ -324,8 +378,13 @@ def _decode_raw(msg: object, topic: str) -> U8:
     return np.ascontiguousarray(grey, dtype=np.uint8)
 
 
-def decode_image(msg: object, msg_type: str, topic: str) -> U8:
+def decode_image(
+    msg: object, msg_type: str, topic: str, *, max_pixels: int = MAX_IMAGE_PIXELS
+) -> U8:
     """The (H, W) uint8 grey image of a ``CompressedImage`` or ``Image`` message.
+
+    A compressed image whose PNG or JPEG header states more than ``max_pixels`` pixels is
+    refused before it is decoded (a small file can hold a huge image).
 
     Compressed images may be JPEG or PNG, whatever their ``format`` string says beyond that
     (``"jpeg"``, ``"bgr8; jpeg compressed bgr8"``, ``"rgb8; png compressed"``). Raw images
@@ -333,7 +392,7 @@ def decode_image(msg: object, msg_type: str, topic: str) -> U8:
     16-bit images keep their high byte.
     """
     if msg_type == COMPRESSED_IMAGE:
-        return _decode_compressed(msg, topic)
+        return _decode_compressed(msg, topic, max_pixels)
     if msg_type == IMAGE:
         return _decode_raw(msg, topic)
     text = f"{topic}: type {msg_type!r} is not an image; expected one of {list(IMAGE_TYPES)}"

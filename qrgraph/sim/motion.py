@@ -301,6 +301,9 @@ class OdometryModel:
     + ``yaw_rate_bias_rad_s`` * dt + noise of variance ``yaw_noise_rad2_per_rad * |turn| +
     yaw_noise_rad2_per_m * |distance|``; a lateral slip of variance
     ``lateral_noise_m2_per_m * |distance|``. So the pose error is a random walk in distance.
+    The reported covariance grows by ``covariance_factor`` times each step's noise variance
+    (4: twice as wide as the drift; below 1 the odometry drifts more than it says, as a
+    visual-inertial odometry's often does).
     """
 
     rate_hz: float = 50.0
@@ -313,6 +316,7 @@ class OdometryModel:
     yaw_noise_rad2_per_rad: float = 4e-4
     yaw_noise_rad2_per_m: float = 2.5e-5
     lateral_noise_m2_per_m: float = 4e-6
+    covariance_factor: float = 4.0
 
     def quieter(self, factor: float) -> OdometryModel:
         """The same odometry with every noise variance divided by ``factor`` (biases kept)."""
@@ -399,9 +403,10 @@ def simulate_odometry(
         x += c * mx - s * my
         y += s * mx + c * my
         yaw += myaw
-        # reported covariance: a random walk twice as wide as the noise, plus time
-        var_xy += 4.0 * (model.distance_noise_m2_per_m + model.lateral_noise_m2_per_m) * dist
-        var_yaw += 4.0 * yaw_var + 1e-6 * dt
+        # reported covariance: the noise's random walk times covariance_factor, plus time
+        factor = model.covariance_factor
+        var_xy += factor * (model.distance_noise_m2_per_m + model.lateral_noise_m2_per_m) * dist
+        var_yaw += factor * yaw_var + 1e-6 * dt
         poses.append((x, y, yaw))
         covs.append(_odom_covariance(var_xy, var_yaw))
         v_out.append(mx / dt if dt > 0 else 0.0)

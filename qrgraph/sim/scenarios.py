@@ -527,12 +527,80 @@ def stereo_scenario(
     )
 
 
+def vio_gaps_scenario(
+    *,
+    duration_s: float = 110.0,
+    camera_rate_hz: float = 10.0,
+    width_px: int = 640,
+    height_px: int = 480,
+    jpeg_quality: int = 80,
+    supersampling: int = 1,
+    speed_m_s: float = 0.5,
+    localization: bool = False,
+) -> Scenario:
+    """An 18 m x 10 m hall, four wall codes, a right-looking narrow camera, drifting odometry.
+
+    The loop runs 1.8 m from the walls and the camera (40 degree field of view) sees each
+    mid-wall code for a few seconds, then none for about 19 s. The odometry comes at the
+    camera's rate with a per-step noise about twice the wheel model's floors
+    (:class:`~qrgraph.graph.observations.OdometryNoise`) and reports a covariance about half
+    as wide as its drift (``covariance_factor`` 0.15), as a visual-inertial odometry might.
+    """
+    room = Room(x_min_m=0.0, x_max_m=18.0, y_min_m=0.0, y_max_m=10.0, height_m=3.0)
+    landmarks = (
+        _wall(1, "json", room, "south", at_m=(9.0, 0.8), size_m=0.30),
+        _wall(2, "json", room, "east", at_m=(5.0, 0.7), size_m=0.30),
+        _wall(3, "json", room, "north", at_m=(9.0, 0.9), size_m=0.30),
+        _wall(4, "json", room, "west", at_m=(5.0, 0.75), size_m=0.30),
+    )
+    camera = CameraSpec(
+        name="camera",
+        calibration=make_calibration(
+            "camera_optical_frame",
+            width_px=width_px,
+            height_px=height_px,
+            hfov_deg=40.0,
+            distortion_model="plumb_bob",
+            D=_PLUMB_BOB_D,
+            principal_offset_px=(2.0, -1.5),
+        ),
+        T_base_cam=camera_mount((0.0, -0.15, 0.6), yaw_deg=-90.0, pitch_deg=3.0),
+        rate_hz=camera_rate_hz,
+        phase_s=0.013,
+    )
+    odometry = OdometryModel(
+        rate_hz=camera_rate_hz,
+        phase_s=0.0037,
+        scale_error=0.0,
+        yaw_scale_error=0.0,
+        yaw_rate_bias_rad_s=0.0,
+        distance_noise_m2_per_m=7e-4,
+        yaw_noise_rad2_per_rad=4e-4,
+        yaw_noise_rad2_per_m=4e-4,
+        lateral_noise_m2_per_m=7e-4,
+        covariance_factor=0.15,
+    )
+    return Scenario(
+        name="vio_gaps",
+        description="hall loop, four codes seen now and then, odometry drifting 2x its covariance",
+        room=room,
+        landmarks=landmarks,
+        rig=(camera,),
+        path=PathSpec(waypoints_xy=_loop(1.8, 1.8, 16.2, 8.2), speed_m_s=speed_m_s),
+        duration_s=duration_s,
+        odometry=odometry,
+        localization=LocalizationModel() if localization else None,
+        render=_render(jpeg_quality, supersampling),
+    )
+
+
 SCENARIOS: Final[dict[str, Callable[..., Scenario]]] = {
     "demo": demo_scenario,
     "corridor": corridor_scenario,
     "lawnmower": lawnmower_scenario,
     "ceiling": ceiling_scenario,
     "stereo": stereo_scenario,
+    "vio_gaps": vio_gaps_scenario,
 }
 """Scenario factories by name; each takes keyword overrides only."""
 

@@ -112,8 +112,9 @@ def test_auto_runs_the_second_binarizer_only_for_an_unread_symbol() -> None:
     unread = [d for d in damaged if not decode_zxing(d)]
     assert unread, "no damage made the code unreadable"
     # the data is destroyed, the finder patterns are not: zxing-cpp locates the symbol, and
-    # the fixed threshold and the read around the unread symbol run (and find nothing)
-    assert any([len(found) for found in decode_passes(d, "auto")] == [0, 0, 0] for d in unread)
+    # the fixed threshold, the read around the unread symbol and, as nothing was read, the
+    # read of the inverted image run (and find nothing)
+    assert any([len(found) for found in decode_passes(d, "auto")] == [0, 0, 0, 0] for d in unread)
 
 
 def _tilted(angle_deg: float, axis_deg: float, roll_deg: float, t: tuple[float, ...]) -> np.ndarray:

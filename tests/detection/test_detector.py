@@ -94,7 +94,7 @@ def test_bad_payload_is_counted_never_raised():
     assert "50" in rejection.detail
 
 
-def test_code_cut_by_the_image_border_is_rejected():
+def test_code_cut_by_the_image_border_is_kept_only_for_its_payload():
     frame = render_frame([Code("LM-3", 0.1, code_pose(roll_deg=5, t=(0.0, 0.0, 0.3)))], seed=3)
     truth = frame.views[0].corners_px
     # crop so that the image ends just inside the code's right edge
@@ -103,8 +103,11 @@ def test_code_cut_by_the_image_border_is_rejected():
     whole = detect_frame(frame.image, stamp_ns=0, camera="c")
     assert len(whole.detections) == 1
     cut = detect_frame(cropped, stamp_ns=0, camera="c", decoder="zbar")
-    assert cut.detections == ()
-    assert [r.reason for r in cut.rejections] in ([CUT_BY_BORDER], [])
+    assert cut.rejections == ()
+    for det in cut.detections:  # kept for its payload; its view fails the graph's gate
+        assert det.landmark_id == "LM-3"
+        assert det.sigma_px > 5.0
+        assert check_views(det.corners_px[None], cropped.shape)[0] is not None
 
 
 def _square(centre: tuple[float, float], roll_deg: float, edge_px: float = 60.0) -> np.ndarray:
@@ -156,7 +159,8 @@ def _at_right_edge(roll_deg: float, gap_px: float, width: int = 320) -> Code:
 def test_a_code_touching_the_border_keeps_exact_corners_or_is_rejected():
     """A rendered code 0.6 px from the image edge with 30 deg edges is detected with its
     corners at the truth; turned 6 deg, its right edge runs along the image edge, where the
-    fit would be pulled inward by about 0.4 px with a small sigma, so it is rejected."""
+    fit would be pulled inward by about 0.4 px with a small sigma, so it is kept only for its
+    payload: with a large sigma and corners that the graph's gate drops."""
     steep = render_frame([_at_right_edge(30.0, 0.6)], seed=3)
     kept = detect_frame(steep.image, stamp_ns=0, camera="c", calibration=steep.calibration)
     assert len(kept.detections) == 1
@@ -164,8 +168,13 @@ def test_a_code_touching_the_border_keeps_exact_corners_or_is_rejected():
     assert error.max() < 0.1
     along = render_frame([_at_right_edge(6.0, 0.2)], seed=3)
     cut = detect_frame(along.image, stamp_ns=0, camera="c", calibration=along.calibration)
-    assert cut.detections == ()
-    assert [r.reason for r in cut.rejections] == [CUT_BY_BORDER]
+    assert cut.rejections == ()
+    (det,) = cut.detections
+    assert det.sigma_px > 5.0
+    assert not cut.qualities[0].refined
+    reason = check_views(det.corners_px[None], along.image.shape)[0]
+    assert reason is not None
+    assert reason[0] == CUT_BY_BORDER
 
 
 def test_unknown_decoder_is_an_error():

@@ -162,6 +162,10 @@ def test_a_rerun_reads_the_cache_and_a_changed_setting_does_not(tmp_path):
     assert not run_detect(rec, out, force=True, tags=["tag36h11"], progress=False).cached
     assert run_detect(rec, out, force=True, tags=["tag36h11"], progress=False).cached
     os.utime(rec, ns=(rec.stat().st_atime_ns, rec.stat().st_mtime_ns + 1))
+    assert run_detect(rec, out, force=True, progress=False).cached  # keyed on content, not time
+    rec.write_bytes(rec.read_bytes())  # the same bytes: still the same recording
+    assert run_detect(rec, out, force=True, progress=False).cached
+    entry.unlink()  # the cache entry gone: detected again
     again = run_detect(rec, out, force=True, progress=False)
     assert not again.cached
     assert {d.landmark_id for d in read_detections_jsonl(out)} == {"7"}

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import functools
 import html
+import json
+import re
 import shutil
 import subprocess
+from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pytest
@@ -20,13 +24,22 @@ from qrgraph.evaluation.health import (
     landmark_health,
     solution_residuals,
 )
-from qrgraph.evaluation.report import refine_report, write_report
+from qrgraph.evaluation.report import (
+    odometry_in_map,
+    refine_attention,
+    refine_report,
+    write_report,
+)
+from qrgraph.evaluation.report_common import BIG_RING_PX, landmark_status, place_labels
 from qrgraph.graph.solve import solve
 from qrgraph.types import Trajectory
 from tests.synthetic import synthetic_session
 
 if TYPE_CHECKING:
     from collections.abc import Callable
+
+    from qrgraph.graph.observations import Problem
+    from qrgraph.graph.solve import Solution
 
 S = 1_000_000_000
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
@@ -138,13 +151,16 @@ def test_report_is_self_contained_and_its_plots_decode(
     assert "taken out: scale" in text
     assert "rotation 3.9/5.3/1.3, translation 1.8/1.3/0.7" in text
     assert "noise model too confident?" in text
-    assert "<script" not in text
-    assert report_plots(text) == ["map", "online-error", "landmark-residuals", "corner-histogram"]
+    assert "<script src" not in text
+    assert report_plots(text) == AUDIT_PLOTS
     assert 'data-landmark="7"' in text
     assert '<span class="flag flag-moved">moved</span>' in text
     assert "Needs attention" in text
-    assert "<li>warning: landmark 5 seen once</li>" in text  # warnings listed, information not
-    assert "held level" not in text
+    assert "<li>warning: landmark 5 seen once</li>" in text
+    # information only in the verdict's folded section
+    folded = text[text.index('<details id="information">') : text.index("</section>")]
+    assert text.count("held level") == 1
+    assert "held level" in folded
 
 
 def test_report_shows_its_provenance_in_a_footer() -> None:
@@ -157,6 +173,9 @@ def test_report_shows_its_provenance_in_a_footer() -> None:
     assert "&quot;focal_sigma_rel&quot;: 0.05" in footer
 
 
+AUDIT_PLOTS = ["online-error", "landmark-residuals", "landmark-sigmas", "corner-histogram"]
+REFINE_PLOTS = ["residuals-over-time", "landmark-residuals", "landmark-sigmas", "corner-histogram"]
+
 MATH_TEXT_IDS = ("$\\foo{$", "$x^$")
 """Ids that matplotlib would parse as math text, and fail on."""
 
@@ -167,36 +186,148 @@ def test_an_audit_report_shows_ids_and_topics_as_plain_text(
     # before 2026-12-21 a QR id such as $\foo{$ reached matplotlib's math-text parser through
     # the plots' annotations: a ValueError traceback
     text = make_report(ids=MATH_TEXT_IDS, topic="/$\\bar{$/pose")
-    assert report_plots(text) == ["map", "online-error", "landmark-residuals", "corner-histogram"]
+    assert report_plots(text) == AUDIT_PLOTS
     assert f'data-landmark="{html.escape(MATH_TEXT_IDS[0])}"' in text
 
 
-def test_a_refine_report_shows_ids_as_plain_text(
-    report_plots: Callable[[str], list[str]],
-) -> None:
-    problem, _ = synthetic_session(30, seed=1, n_landmarks=12)
-    solution = solve(problem)
+def make_refine_report(
+    ids: Callable[[int], str] = str, flag: tuple[int, str] | None = None
+) -> tuple[str, list[dict[str, Any]]]:
+    """Refine's report of a small synthetic session, landmark ids ``ids(k)``; ``flag`` adds
+    a flag to the ``k``-th landmark. Returns the report and its landmarks."""
+    problem, solution, residuals = _solved()
     landmarks = [lm.to_json() for lm in landmark_estimates(problem, solution)]
     for k, lm in enumerate(landmarks):
-        lm["id"] = f"{MATH_TEXT_IDS[k % 2]}{k}"
+        lm["id"] = ids(k)
+    if flag is not None:
+        landmarks[flag[0]]["flags"] = [*landmarks[flag[0]]["flags"], flag[1]]
     summary = {
         "counts": {"frames": problem.n_frames, "landmarks": len(landmarks)}
         | {"detections": len(problem.detections), "detections_used": len(problem.detections)},
         "solver": {"iterations": solution.iterations, "initial_error": 1.0, "final_error": 0.5},
         "planar": False,
-        "findings": [],
+        "findings": [
+            {"kind": "planar", "severity": "info", "message": "held level"},
+            {"kind": "slow", "severity": "warning", "message": "converged slowly"},
+        ],
         "recording": "$\\foo{$.mcap",
         "frame": "map",
     }
-    residuals = solution_residuals(problem, solution)
-    text = refine_report(problem, solution, summary, landmarks, residuals)
-    assert report_plots(text) == [
-        "map",
-        "residuals-over-time",
-        "landmark-residuals",
-        "corner-histogram",
-    ]
+    return refine_report(problem, solution, summary, landmarks, residuals), landmarks
+
+
+@functools.cache
+def _solved() -> tuple[Problem, Solution, CornerResiduals]:
+    """A small synthetic session, solved once for every test of this module."""
+    problem, _ = synthetic_session(30, seed=1, n_landmarks=12)
+    solution = solve(problem)
+    return problem, solution, solution_residuals(problem, solution)
+
+
+def test_a_refine_report_shows_ids_as_plain_text(
+    report_plots: Callable[[str], list[str]],
+) -> None:
+    text, landmarks = make_refine_report(lambda k: f"{MATH_TEXT_IDS[k % 2]}{k}")
+    assert report_plots(text)[-4:] == REFINE_PLOTS
     assert text.count("<tr data-landmark=") == len(landmarks)
+
+
+def test_a_refine_report_opens_with_its_verdict_and_draws_a_flagged_landmark_red() -> None:
+    text, landmarks = make_refine_report(lambda k: f"LM-{k}", flag=(2, "high_reprojection"))
+    assert text.index('<section id="verdict" class="verdict bad">') == text.index("<section")
+    verdict = text[text.index('<section id="verdict"') : text.index("</section>")]
+    assert "Needs attention: 2 finding(s)" in verdict
+    # the flagged landmark first, then the warning, each folded; information folded apart
+    assert verdict.index("landmark <b>LM-2</b>: high_reprojection") < verdict.index(
+        "warning: converged slowly"
+    )
+    assert verdict.count("<details><summary>") == 2
+    assert '<details id="information"><summary>Information (1)</summary>' in verdict
+    assert '<g class="lm flagged' in text
+    assert re.search(r'<g class="lm flagged[^"]*" data-landmark="LM-2"', text)
+    assert '<tr data-landmark="LM-2" class="flagged"' in text
+    assert '<td class="id">LM-2</td>' in text
+    assert not re.search(r'class="lm flagged[^"]*" data-landmark="LM-(?!2")', text)
+    assert len(landmarks) == text.count('<g class="lm ')
+
+
+def test_a_healthy_refine_report_says_so_and_keeps_an_anchor_green() -> None:
+    summary = {"findings": [{"kind": "planar", "severity": "info", "message": "held level"}]}
+    landmarks = [{"id": "A", "flags": ["anchor"], "reprojection_rms_px": 0.1}]
+    assert refine_attention(summary, landmarks) == []
+    assert landmark_status(["anchor"]) == "ok"
+    assert landmark_status(["one_side"]) == "caution"
+    assert landmark_status(["one_side", "high_reprojection"]) == "flagged"
+
+
+def test_refine_attention_ranks_errors_landmarks_warnings_then_the_odometry() -> None:
+    misfit = {
+        "rotation_rms_sigmas": [3.9, 5.3, 1.3],
+        "translation_rms_sigmas": [1.8, 1.3, 0.7],
+        "edges": 57,
+        "flagged": True,
+    }
+    summary = {
+        "odometry_misfit": misfit,
+        "findings": [
+            {"kind": "odometry_misfit", "severity": "warning", "message": "odometry disagrees"},
+            {"kind": "slow", "severity": "warning", "message": "converged slowly"},
+            {"kind": "payload_conflict", "severity": "warning", "subject": "B", "message": "B!"},
+            {"kind": "broken", "severity": "error", "message": "a frame is broken"},
+            {"kind": "planar", "severity": "info", "message": "held level"},
+        ],
+    }
+    landmarks = [
+        {"id": "A", "flags": ["high_reprojection"], "reprojection_rms_px": 4.0},
+        {"id": "B", "flags": ["payload_conflict"], "reprojection_rms_px": 9.0},
+        {"id": "C", "flags": ["seen_once"], "reprojection_rms_px": 0.2},
+    ]
+    heads = [head for head, _ in refine_attention(summary, landmarks)]
+    assert heads == [
+        "error: a frame is broken",
+        "landmark <b>B</b>: payload_conflict (RMS 9.00 px over - views)",
+        "landmark <b>A</b>: high_reprojection (RMS 4.00 px over - views)",
+        "warning: converged slowly",
+        "odometry: odometry disagrees",
+    ]
+    details = dict(refine_attention(summary, landmarks))
+    assert "B!" in details[heads[1]]  # the landmark's own warning folded into its item
+    assert "rotation 3.9/5.3/1.3" in details[heads[4]]
+
+
+def test_the_odometry_is_drawn_from_the_first_refined_pose() -> None:
+    problem, solution, _ = _solved()
+    assert problem.T_odom_base is not None
+    T_odom_base = problem.T_odom_base.copy()
+    T_odom_base[0] = np.nan  # the odometry reaches the second frame first
+    p_map = odometry_in_map(replace(problem, T_odom_base=T_odom_base), solution.T_map_base)
+    assert p_map is not None
+    assert np.isnan(p_map[0]).all()
+    np.testing.assert_allclose(p_map[1], solution.T_map_base[1, :3, 3], atol=1e-9)
+    assert odometry_in_map(replace(problem, T_odom_base=None), solution.T_map_base) is None
+
+
+def test_labels_are_placed_apart() -> None:
+    # a cluster of five landmarks 4 px apart, one with a ring, one with a ring wider than
+    # BIG_RING_PX, whose label stays by its square
+    points = [(100.0 + 4 * k, 100.0) for k in range(5)] + [(300.0, 100.0), (500.0, 100.0)]
+    widths = [30.0] * 7
+    offsets = place_labels(points, widths, [0.0] * 5 + [18.0, 3 * BIG_RING_PX])
+    boxes = [
+        (x + dx, y + dy - 12, x + dx + w, y + dy)
+        for (x, y), (dx, dy), w in zip(points, offsets, widths, strict=True)
+    ]
+    for i, a in enumerate(boxes):
+        for b in boxes[i + 1 :]:
+            assert a[2] <= b[0] or b[2] <= a[0] or a[3] <= b[1] or b[3] <= a[1], (a, b)
+
+    def distance(k: int) -> float:
+        x, y = points[k]
+        box = boxes[k]
+        return float(np.hypot(min(max(x, box[0]), box[2]) - x, min(max(y, box[1]), box[3]) - y))
+
+    assert distance(5) >= 18
+    assert distance(6) < 15
 
 
 def _chromium(args: list[str], profile: Path) -> subprocess.CompletedProcess[str]:
@@ -255,6 +386,59 @@ def test_report_renders_in_headless_chromium(tmp_path: Path) -> None:
         if "CONSOLE" in line or "Uncaught" in line
     ]
     assert not console, console
+
+
+def _console(run: subprocess.CompletedProcess[str]) -> list[str]:
+    return [line for line in run.stderr.splitlines() if "CONSOLE" in line or "Uncaught" in line]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="chromium is not installed")
+@pytest.mark.parametrize("width", [1366, 1024])
+@pytest.mark.parametrize("which", ["refine", "audit"])
+def test_both_reports_render_and_hover_at_desktop_and_laptop_width(
+    tmp_path: Path, which: str, width: int
+) -> None:
+    # the flagged landmark: refine's gets an injected high_reprojection, the audit's is moved
+    if which == "refine":
+        text, _ = make_refine_report(lambda k: f"LM-{k}", flag=(3, "high_reprojection"))
+        flagged = "LM-3"
+    else:
+        text, flagged = make_report(), "7"
+    page = tmp_path / "report.html"
+    page.write_text(text, encoding="utf-8")
+    dom = _chromium(
+        [
+            f"--window-size={width},900",
+            "--virtual-time-budget=5000",
+            "--dump-dom",
+            page.as_uri() + "#selftest",
+        ],
+        tmp_path / "p1",
+    )
+    assert dom.returncode == 0, dom.stderr[-2000:]
+    found = re.search(r'<pre id="selftest-out">(.*?)</pre>', dom.stdout)
+    assert found, dom.stdout[-2000:]
+    seen = json.loads(html.unescape(found.group(1)))
+    assert seen["first"] == "verdict"
+    assert seen["landmark"] == flagged
+    assert seen["fill"] == "rgb(204, 34, 34)"  # red: flagged
+    assert seen["shown"]
+    assert seen["tip"].startswith(f"landmark {flagged}")
+    assert "views:" in seen["tip"]
+    assert "RMS residual:" in seen["tip"]
+    assert "sigma" in seen["tip"]
+    assert seen["rowTip"].startswith("landmark ")  # a table row shows its landmark's tip
+    assert seen["highlighted"] == 1  # and marks it on the map
+    assert seen["zoomed"]
+    assert not seen["overflow"], f"the page is wider than {width} px"
+    shot = tmp_path / f"{which}-{width}.png"
+    run = _chromium(
+        [f"--window-size={width},2400", f"--screenshot={shot}", page.as_uri()], tmp_path / "p2"
+    )
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert shot.stat().st_size > 20_000
+    assert not _console(dom) + _console(run)
 
 
 @pytest.mark.slow

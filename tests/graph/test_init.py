@@ -10,6 +10,7 @@ from qrgraph.geometry import invert_T, landmark_corners, make_T, rot_x, rot_y, r
 from qrgraph.graph.init import initialize
 from qrgraph.graph.ippe import fit_square, ippe_hypotheses, triangulate
 from qrgraph.graph.observations import OdometryNoise, odometry_edges
+from qrgraph.graph.solve import solve
 from tests.synthetic import synthetic_session
 
 
@@ -56,6 +57,24 @@ def test_odometry_that_slips_mid_chunk_does_not_misplace_the_frames_after_it() -
     initial = initialize(slipped)
     err = np.linalg.norm(initial.T_map_base[:, :3, 3] - truth.T_map_base[:, :3, 3], axis=1)
     assert np.percentile(err, 90) < 0.1
+
+
+def test_a_ring_grown_from_one_code_without_odometry_does_not_drift() -> None:
+    """36 codes on a ring, one of known pose, no odometry: each wave of frames and codes is
+    placed from the last, so without a bundle adjustment after each wave the single-view
+    rotations compound around the loop (0.77 m median, codes 60-90 deg off; the solve then
+    stops at its iteration limit 0.35 m off)."""
+    problem, truth = synthetic_session(120, seed=5, odometry=False, known_pose_ids=(0,))
+    initial = initialize(problem)
+    err = np.linalg.norm(initial.T_map_base[:, :3, 3] - truth.T_map_base[:, :3, 3], axis=1)
+    assert np.median(err) < 0.15
+    for j, lid in enumerate(problem.landmark_ids):
+        R = initial.T_map_landmark[j][:3, :3]
+        assert _angle_deg(R, truth.T_map_landmark[int(lid)][:3, :3]) < 15.0, lid
+    solution = solve(problem, initial=initial)
+    err = np.linalg.norm(solution.T_map_base[:, :3, 3] - truth.T_map_base[:, :3, 3], axis=1)
+    assert np.median(err) < 0.05
+    assert solution.iterations < 50
 
 
 def test_triangulate_and_fit_square_recover_a_landmark_and_its_size() -> None:

@@ -153,7 +153,10 @@ def test_a_map_in_other_units_is_refused_not_solved_into_nonsense(
 ) -> None:
     # the residuals' RMS (558 sigmas for this ring in feet) or most landmarks reprojecting
     # far off (the bundled demo in feet: 8 of 8, median 50 px): either says it does not fit
-    found = r"(its residuals are [\d.e+]+ sigmas RMS|\d+ of its \d+ landmarks reproject far)"
+    found = (
+        r"(its residuals are [\d.e+]+ sigmas RMS|\d+ of its \d+ landmarks reproject far"
+        r"|the odometry's \(/odom\) distances are [+-]\d+ % off)"
+    )
     problem, truth = synthetic_session(60, seed=5)
     recording, map_path = tag_session(tmp_path, problem, truth, problem.detections)
     document = json.loads(map_path.read_text())

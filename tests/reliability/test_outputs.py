@@ -162,18 +162,17 @@ def test_refine_interrupted_mid_solve_or_killed_leaves_no_half_written_file(
         assert assert_complete(first) == list(REFINE_OUTPUTS)
     before = _digests(first)
 
-    # a crash while refined.mcap is being written: whatever has its final name is whole, the
-    # earlier refined.mcap is untouched, and the folder has no summary.json: it is not a set
+    # a crash while refined.mcap is being written (in the staging folder): the earlier set
+    # is untouched, every file of it, since nothing is renamed before all are rendered
     proc = start("refine", *long_session, "--out", first, "--force")
     deadline = time.monotonic() + 60
-    while not any(p.name.startswith(".refined.") for p in first.iterdir()):
+    while not any(p.name.startswith(".refined.") for p in first.glob(".qrgraph-staging-*/*")):
         assert time.monotonic() < deadline
         time.sleep(0.002)
     proc.kill()
     finish(proc)
-    assert assert_complete(first) == [n for n in REFINE_OUTPUTS if n != "summary.json"]
-    mcap = hashlib.sha256((first / "refined.mcap").read_bytes()).hexdigest()
-    assert mcap == before["refined.mcap"]
+    assert assert_complete(first) == list(REFINE_OUTPUTS)
+    assert _digests(first) == before
 
 
 @pytest.mark.slow

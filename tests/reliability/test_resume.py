@@ -56,7 +56,8 @@ def _interrupt(
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        detect_cached(recording, layout, DetectSettings(), cache_dir, on_frame=stop)
+        # one worker: frames are then read one at a time, between the checkpoints
+        detect_cached(recording, layout, DetectSettings(), cache_dir, workers=1, on_frame=stop)
     assert not list(cache_dir.glob("*.report.json"))  # no entry: the run did not finish
 
 
