@@ -6,9 +6,11 @@ from typing import TYPE_CHECKING
 
 from qrgraph.commands.common import (
     given,
+    guarded_out,
     output_options,
     print_findings,
     refine_options,
+    run_inputs,
     say,
     session_inputs,
 )
@@ -21,22 +23,13 @@ if TYPE_CHECKING:
 def run(args: argparse.Namespace) -> int:
     """Run ``qrgraph audit`` with the parsed ``args``.
 
-    An output that is one of the inputs is refused first, even with ``--force``; an ``--out``
-    folder the run creates is removed again if the run fails before writing into it.
-    A second run into the same folder while this one runs is refused (``.qrgraph.lock``).
+    The output folder is guarded (:func:`~qrgraph.commands.common.guarded_out`).
     """
     from qrgraph.api.audit import AUDIT_OUTPUTS  # noqa: PLC0415
     from qrgraph.api.outputs import REFINE_OUTPUTS  # noqa: PLC0415
-    from qrgraph.commands.common import command_text, run_inputs  # noqa: PLC0415
-    from qrgraph.io.atomic import (  # noqa: PLC0415
-        output_lock,
-        refuse_inputs_as_outputs,
-        removed_if_unused,
-    )
 
     names = (*AUDIT_OUTPUTS, *REFINE_OUTPUTS)
-    refuse_inputs_as_outputs(args.out, names, run_inputs(args, [args.recording]))
-    with removed_if_unused(args.out), output_lock(args.out, command_text(args)):
+    with guarded_out(args, args.out, names, run_inputs(args, [args.recording])):
         return _run(args)
 
 

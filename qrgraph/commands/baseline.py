@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from qrgraph.commands.common import command_text, print_findings, say, session_inputs
+from qrgraph.commands.common import guarded_out, print_findings, run_inputs, say, session_inputs
 
 if TYPE_CHECKING:
     import argparse
@@ -13,20 +13,11 @@ if TYPE_CHECKING:
 def run(args: argparse.Namespace) -> int:
     """Run ``qrgraph baseline`` with the parsed ``args``.
 
-    An output that is one of the inputs is refused first, even with ``--force``; an ``--out``
-    folder the run creates is removed again if the run fails before writing into it.
-    A second run into the same folder while this one runs is refused (``.qrgraph.lock``).
+    The output folder is guarded (:func:`~qrgraph.commands.common.guarded_out`).
     """
     from qrgraph.api.baseline import BASELINE_OUTPUTS  # noqa: PLC0415
-    from qrgraph.commands.common import run_inputs  # noqa: PLC0415
-    from qrgraph.io.atomic import (  # noqa: PLC0415
-        output_lock,
-        refuse_inputs_as_outputs,
-        removed_if_unused,
-    )
 
-    refuse_inputs_as_outputs(args.out, BASELINE_OUTPUTS, run_inputs(args, [args.recording]))
-    with removed_if_unused(args.out), output_lock(args.out, command_text(args)):
+    with guarded_out(args, args.out, BASELINE_OUTPUTS, run_inputs(args, [args.recording])):
         return _run(args)
 
 

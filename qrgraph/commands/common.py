@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import re
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -17,7 +18,7 @@ from qrgraph.types import aggregate
 
 if TYPE_CHECKING:
     import argparse
-    from collections.abc import Iterable
+    from collections.abc import Iterable, Iterator, Sequence
 
     from qrgraph.api.records import OutputOptions, RefineOptions
     from qrgraph.api.session import SessionInputs
@@ -210,3 +211,27 @@ def _motion_prior(args: argparse.Namespace) -> MotionPrior | None:
         msg = "--motion-accel-psd and --motion-angular-accel-psd contradict --motion-prior off"
         raise GraphError(msg)
     return MotionPrior(**noise) if noise else None
+
+
+@contextmanager
+def guarded_out(
+    args: argparse.Namespace,
+    out_dir: Path,
+    names: Sequence[str],
+    inputs: list[tuple[str, Path | None]],
+) -> Iterator[None]:
+    """Run a command's work with its output folder guarded.
+
+    An output that is one of the ``inputs`` is refused first, even with ``--force``; a
+    second run into the same folder while this one runs is refused (``.qrgraph.lock``); an
+    ``out_dir`` the run creates is removed again if the run fails before writing into it.
+    """
+    from qrgraph.io.atomic import (  # noqa: PLC0415
+        output_lock,
+        refuse_inputs_as_outputs,
+        removed_if_unused,
+    )
+
+    refuse_inputs_as_outputs(out_dir, names, inputs)
+    with removed_if_unused(out_dir), output_lock(out_dir, command_text(args)):
+        yield

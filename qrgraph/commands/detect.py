@@ -79,24 +79,16 @@ def run_detect(
 def run(args: argparse.Namespace) -> int:
     """Run ``qrgraph detect`` with the parsed ``args``.
 
-    An output that is one of the inputs is refused first, even with ``--force``; an ``--out``
-    folder the run creates is removed again if the run fails before writing into it.
-    A second run into the same folder while this one runs is refused (``.qrgraph.lock``).
+    The output folder is guarded (:func:`~qrgraph.commands.common.guarded_out`).
     """
     from qrgraph.api.detect import detect_outputs  # noqa: PLC0415
-    from qrgraph.commands.common import command_text, run_inputs  # noqa: PLC0415
+    from qrgraph.commands.common import guarded_out, run_inputs  # noqa: PLC0415
     from qrgraph.detection.images import is_recording  # noqa: PLC0415
-    from qrgraph.io.atomic import (  # noqa: PLC0415
-        output_lock,
-        refuse_inputs_as_outputs,
-        removed_if_unused,
-    )
 
     jsonl, summary = detect_outputs(args.out)
     inputs = run_inputs(args, [p for p in args.inputs if is_recording(p)])
     inputs.extend(("the input", p) for p in args.inputs if p.is_file() and not is_recording(p))
-    refuse_inputs_as_outputs(jsonl.parent, (jsonl.name, summary.name), inputs)
-    with removed_if_unused(jsonl.parent), output_lock(jsonl.parent, command_text(args)):
+    with guarded_out(args, jsonl.parent, (jsonl.name, summary.name), inputs):
         return _run(args)
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from qrgraph.commands.common import (
-    command_text,
+    guarded_out,
     output_options,
     print_findings,
     refine_options,
@@ -28,19 +28,11 @@ if TYPE_CHECKING:
 def run(args: argparse.Namespace) -> int:
     """Run ``qrgraph refine`` with the parsed ``args``.
 
-    An output that is one of the inputs is refused first, even with ``--force``; an ``--out``
-    folder the run creates is removed again if the run fails before writing into it.
-    A second run into the same folder while this one runs is refused (``.qrgraph.lock``).
+    The output folder is guarded (:func:`~qrgraph.commands.common.guarded_out`).
     """
     from qrgraph.api.outputs import REFINE_OUTPUTS  # noqa: PLC0415
-    from qrgraph.io.atomic import (  # noqa: PLC0415
-        output_lock,
-        refuse_inputs_as_outputs,
-        removed_if_unused,
-    )
 
-    refuse_inputs_as_outputs(args.out, REFINE_OUTPUTS, run_inputs(args, [args.recording]))
-    with removed_if_unused(args.out), output_lock(args.out, command_text(args)):
+    with guarded_out(args, args.out, REFINE_OUTPUTS, run_inputs(args, [args.recording])):
         return _run(args)
 
 
