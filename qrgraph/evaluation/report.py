@@ -361,9 +361,9 @@ def write_report(
         for k, o in enumerate(online)
     ]
     no_code = xy * _gap_mask(refined.stamps_ns, cov.get("gaps", []))[:, None]
-    plots: list[tuple[str, str, str, str | None]] = [
-        ("online-error", plot_online_error(online), "Online error over time", None)
-    ]
+    plots: list[tuple[str, str, str, str | None]] = []
+    if online:
+        plots.append(("online-error", plot_online_error(online), "Online error over time", None))
     side = plot_online_side(refined, online)
     if side is not None:
         plots.append(("side-view", side, "Side view", None))

@@ -18,6 +18,8 @@ if TYPE_CHECKING:
 
 SEVERITY_RANK: Final = {"error": 0, "warning": 2}
 """Rank of a finding in the verdict; flagged landmarks rank 1, the odometry's misfit 3."""
+SHOWN: Final = 10
+"""Items the verdict lists open; the rest fold under "and N more"."""
 
 
 def flag_chips(flags: Sequence[str]) -> str:
@@ -34,13 +36,18 @@ def verdict_section(items: Sequence[tuple[str, str]], info: Sequence[dict[str, A
     """
     if items:
         cls, headline = "bad", f"Needs attention: {len(items)} finding(s), most important first"
-        listed = "".join(
+        listed = [
             f'<li><details><summary>{head}</summary><div class="more">{more}</div></details></li>'
             if more
             else f"<li>{head}</li>"
             for head, more in items
-        )
-        body = f"<ol>{listed}</ol>"
+        ]
+        body = f"<ol>{''.join(listed[:SHOWN])}</ol>"
+        if len(listed) > SHOWN:
+            body += (
+                f"<details><summary>and {len(listed) - SHOWN} more</summary>"
+                f'<ol start="{SHOWN + 1}">{"".join(listed[SHOWN:])}</ol></details>'
+            )
     else:
         cls, headline, body = "ok", "Healthy: nothing needs attention", ""
     notes = "".join(f"<li>{html.escape(f['message'])}</li>" for f in info)

@@ -31,6 +31,7 @@ from qrgraph.evaluation.report import (
     write_report,
 )
 from qrgraph.evaluation.report_common import BIG_RING_PX, landmark_status, place_labels
+from qrgraph.evaluation.report_verdict import verdict_section
 from qrgraph.graph.solve import solve
 from qrgraph.types import Trajectory
 from tests.synthetic import synthetic_session
@@ -450,3 +451,13 @@ def test_the_console_check_sees_script_errors(tmp_path: Path) -> None:
     assert any(
         "CONSOLE" in line and "Uncaught Error: boom" in line for line in run.stderr.splitlines()
     )
+
+
+def test_a_long_verdict_folds_all_but_its_first_items() -> None:
+    items = [(f"reason {k}", "") for k in range(1, 13)]
+    text = verdict_section(items, [])
+    assert "Needs attention: 12 finding(s)" in text
+    shown = text[: text.index("<details>")]
+    assert "<li>reason 10</li>" in shown
+    assert "reason 11" not in shown
+    assert '<details><summary>and 2 more</summary><ol start="11"><li>reason 11</li>' in text
