@@ -209,6 +209,8 @@ def plot_side_view(
     first: F64 | None = None
     for label, colour, p in paths:
         q = p[np.all(np.isfinite(p), axis=1)]
+        if len(q) < 2:  # an online stream none of whose poses lies in the session: no line
+            continue
         step = np.linalg.norm(np.diff(q[:, :2], axis=0), axis=1)
         s = np.concatenate([[0.0], np.cumsum(step)])
         ax.plot(s, q[:, 2], "-", color=colour, lw=1.4 if first is None else 1.0, label=plain(label))
