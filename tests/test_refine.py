@@ -329,10 +329,11 @@ def test_outputs_are_complete_and_not_overwritten_without_force(
     assert weak["severity"] == "warning"
     assert "against the 1.00 px they are given" in weak["message"]
     assert "--sigma-px" in weak["message"]
-    assert report_plots(report) == [
-        "map",
+    assert report_plots(report) == [  # the map is the interactive SVG; a handheld camera's
+        "side-view",  # path is not planar
         "residuals-over-time",
         "landmark-residuals",
+        "landmark-sigmas",
         "corner-histogram",
     ]
     assert report.count("<tr data-landmark=") == summary["counts"]["landmarks"]

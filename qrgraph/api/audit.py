@@ -102,9 +102,12 @@ def audit(
     options: AuditOptions | None = None,
     detections: DetectionSource | None = None,
     cache_dir: Path | None = None,
+    workers: int = 1,
     command_line: Sequence[str] | None = None,
 ) -> AuditResult:
     """Refine ``recording`` and audit it; nothing is written until :meth:`AuditResult.write`.
+
+    ``workers`` as for :func:`~qrgraph.api.refine.refine`.
 
     ``command_line`` is the CLI's argv for the provenance that ``summary.json`` and
     ``audit.json`` share (None from the library).
@@ -145,6 +148,7 @@ def audit(
         map_name=map_name(source),
         detections=found,
         cache_dir=cache_dir,
+        workers=workers,
         command_line=command_line,
     )
     # Labels are checked against the payloads as stated, which refine's second pass may have

@@ -113,6 +113,7 @@ def refine(
     options: RefineOptions | None = None,
     detections: DetectionSource | None = None,
     cache_dir: Path | None = None,
+    workers: int = 1,
     command_line: Sequence[str] | None = None,
 ) -> RefineResult:
     """Refine a recording in memory: the trajectory, the landmark map and what was found.
@@ -121,6 +122,8 @@ def refine(
     CLI's topic and calibration overrides. ``map`` is a map file or a
     :class:`~qrgraph.types.LandmarkMap`. ``detections`` replaces the detection front end
     (tests feed truth corners); ``cache_dir`` keeps the detections there for a re-run.
+    ``workers`` > 1 detects in that many spawned processes (then a script must guard its entry
+    point with ``if __name__ == "__main__":``; the CLI uses one per core).
     ``command_line`` is the CLI's argv, for the summary's
     :class:`~qrgraph.api.records.Provenance` (None from the library).
     """
@@ -144,6 +147,7 @@ def refine(
         map_name=map_name(source),
         detections=found,
         cache_dir=cache_dir,
+        workers=workers,
         timings=timings,
         command_line=command_line,
     )
@@ -180,6 +184,7 @@ def refine_opened(
     map_name: str | None = None,
     detections: Iterable[Detection] | None = None,
     cache_dir: Path | None = None,
+    workers: int = 1,
     timings: dict[str, float] | None = None,
     command_line: Sequence[str] | None = None,
 ) -> RefineResult:
@@ -199,7 +204,7 @@ def refine_opened(
     t = time.perf_counter()
     detection_counts = stamps = None
     if detections is None:  # the front end: every camera frame gets a pose
-        found_now, detection_counts = _detect(recording, layout, cache_dir)
+        found_now, detection_counts = _detect(recording, layout, cache_dir, workers)
         from qrgraph.api.session import ordered_camera_stamps  # noqa: PLC0415
 
         stamps, backwards = ordered_camera_stamps(recording, layout)
@@ -279,7 +284,7 @@ def refine_opened(
 
 
 def _detect(
-    recording: Recording, layout: SessionLayout, cache_dir: Path | None
+    recording: Recording, layout: SessionLayout, cache_dir: Path | None, workers: int
 ) -> tuple[list[Detection], dict[str, object]]:
     """The detections of all cameras, and the detection run's counts for ``summary.json``.
 
@@ -290,7 +295,8 @@ def _detect(
     from qrgraph.detection.stream import DetectSettings  # noqa: PLC0415
 
     images = any(camera.image_topic is not None for camera in layout.cameras)
-    run = detect_cached(recording, layout, DetectSettings(), cache_dir if images else None)
+    cache = cache_dir if images else None
+    run = detect_cached(recording, layout, DetectSettings(), cache, workers=workers)
     report = run.report.to_json()
     keys = ("frames", "frames_skipped", "codes_found", "detections", "cached")
     more = ("quad_rejections", "payload_rejections", "conflicts", "findings")

@@ -38,6 +38,7 @@ def _run(args: argparse.Namespace) -> int:
     from qrgraph.api.outputs import REFINE_OUTPUTS, check_outputs  # noqa: PLC0415
     from qrgraph.commands.refine import report  # noqa: PLC0415
     from qrgraph.detection.cache import CACHE_DIR_NAME  # noqa: PLC0415
+    from qrgraph.detection.stream import default_workers  # noqa: PLC0415
     from qrgraph.evaluation.health import AuditSettings  # noqa: PLC0415
     from qrgraph.io.mapfile import load_run_map  # noqa: PLC0415
 
@@ -57,6 +58,7 @@ def _run(args: argparse.Namespace) -> int:
             map=args.map,
             options=options,
             cache_dir=args.out / CACHE_DIR_NAME,
+            workers=default_workers(),
             command_line=getattr(args, "command_line", None),
         )
     except QrgraphError as err:  # what was found before the error may be its cause

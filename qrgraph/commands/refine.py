@@ -40,6 +40,7 @@ def _run(args: argparse.Namespace) -> int:
     from qrgraph.api.outputs import REFINE_OUTPUTS, check_outputs  # noqa: PLC0415
     from qrgraph.api.refine import refine  # noqa: PLC0415
     from qrgraph.detection.cache import CACHE_DIR_NAME  # noqa: PLC0415
+    from qrgraph.detection.stream import default_workers  # noqa: PLC0415
     from qrgraph.io.mapfile import load_run_map  # noqa: PLC0415
 
     outputs = output_options(args)
@@ -52,6 +53,7 @@ def _run(args: argparse.Namespace) -> int:
             map=args.map,
             options=options,
             cache_dir=args.out / CACHE_DIR_NAME,
+            workers=default_workers(),
             command_line=getattr(args, "command_line", None),
         )
     except QrgraphError as err:  # what was found before the error may be its cause
