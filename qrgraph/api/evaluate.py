@@ -10,8 +10,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from qrgraph.api.records import RefinedTrajectory
-from qrgraph.evaluation.evaluate import compare_maps, evaluate_trajectories
-from qrgraph.evaluation.evaluate_files import EvaluationResult, check_coverage, evaluate_files
+from qrgraph.evaluation.evaluate_files import EvaluationResult, compare, evaluate_files, file_kind
+from qrgraph.io.mapfile import load_map
+from qrgraph.io.tum import read_tum
 from qrgraph.types import LandmarkMap, Trajectory
 
 if TYPE_CHECKING:
@@ -39,8 +40,8 @@ def evaluate(
     Two files are read and dispatched on their suffixes (``qrgraph evaluate``); two
     trajectories, or two maps, in memory are compared directly. Map comparisons take
     ``align`` ``"none"`` or ``"se3"``. A trajectory comparison over fewer than half of the
-    reference's stamps is refused unless ``allow_partial``
-    (:func:`~qrgraph.evaluation.evaluate_files.check_coverage`).
+    reference's stamps is refused unless ``allow_partial``; the checks are the command's
+    (:func:`~qrgraph.evaluation.evaluate_files.compare`).
     """
     if isinstance(estimate, str | Path) and isinstance(reference, str | Path):
         return evaluate_files(
@@ -53,36 +54,29 @@ def evaluate(
             align_origin=align_origin,
             allow_partial=allow_partial,
         )
-    if isinstance(estimate, LandmarkMap) and isinstance(reference, LandmarkMap):
-        comparison = compare_maps(estimate, reference, align="se3" if align == "se3" else "none")
-        return EvaluationResult(
-            estimate_path=_IN_MEMORY, reference_path=_IN_MEMORY, landmarks=comparison
-        )
-    ours, theirs = _trajectory(estimate), _trajectory(reference)
-    evaluation = evaluate_trajectories(
-        ours,
-        theirs,
+    return compare(
+        _record(estimate),
+        _record(reference),
+        estimate_path=_name(estimate),
+        reference_path=_name(reference),
         align=align,
-        align_origin=align_origin,
-        max_diff_ns=round(max_diff_s * 1e9),
+        max_diff_s=max_diff_s,
         rpe_delta=rpe_delta,
         rpe_unit=rpe_unit,
-    )
-    evaluation = check_coverage(evaluation, _IN_MEMORY, _IN_MEMORY, allow_partial=allow_partial)
-    return EvaluationResult(
-        estimate_path=_IN_MEMORY, reference_path=_IN_MEMORY, trajectory=evaluation
+        align_origin=align_origin,
+        allow_partial=allow_partial,
     )
 
 
-def _trajectory(value: Evaluated) -> Trajectory:
-    """``value`` as a trajectory, read from a TUM file when it is a path."""
-    from qrgraph.io.tum import read_tum  # noqa: PLC0415
+def _name(value: Evaluated) -> Path:
+    return Path(value) if isinstance(value, str | Path) else _IN_MEMORY
 
+
+def _record(value: Evaluated) -> Trajectory | LandmarkMap:
+    """``value`` as a trajectory or map, read by its suffix when it is a path."""
     if isinstance(value, RefinedTrajectory):
         return value.to_trajectory()
-    if isinstance(value, Trajectory):
+    if isinstance(value, Trajectory | LandmarkMap):
         return value
-    if isinstance(value, str | Path):
-        return read_tum(Path(value))
-    msg = f"cannot compare a {type(value).__name__} with a trajectory"
-    raise TypeError(msg)
+    path = Path(value)
+    return load_map(path) if file_kind(path) == "map" else read_tum(path)

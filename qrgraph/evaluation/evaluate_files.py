@@ -25,6 +25,7 @@ from qrgraph.evaluation.evaluate import (
 from qrgraph.io.atomic import atomic_write_bytes
 from qrgraph.io.mapfile import load_map
 from qrgraph.io.tum import read_tum
+from qrgraph.types import LandmarkMap, Trajectory
 
 if TYPE_CHECKING:
     from pathlib import Path
@@ -115,33 +116,73 @@ def evaluate_files(
             " with a map"
         )
         raise QrgraphError(msg)
-    if kind == "map":
+    load = load_map if kind == "map" else read_tum
+    return compare(
+        load(estimate),
+        load(reference),
+        estimate_path=estimate,
+        reference_path=reference,
+        align=align,
+        max_diff_s=max_diff_s,
+        rpe_delta=rpe_delta,
+        rpe_unit=rpe_unit,
+        align_origin=align_origin,
+        allow_partial=allow_partial,
+    )
+
+
+def compare(
+    estimate: Trajectory | LandmarkMap,
+    reference: Trajectory | LandmarkMap,
+    *,
+    estimate_path: Path,
+    reference_path: Path,
+    align: AlignMode = "none",
+    max_diff_s: float = 0.01,
+    rpe_delta: float = 1,
+    rpe_unit: RpeUnit = "frames",
+    align_origin: bool = False,
+    allow_partial: bool = False,
+) -> EvaluationResult:
+    """:func:`evaluate_files` on a trajectory or map already read; the paths name them."""
+    if isinstance(estimate, LandmarkMap) != isinstance(reference, LandmarkMap):
+        msg = (
+            f"estimate {estimate_path} and reference {reference_path} are not both"
+            " trajectories or both maps; compare a trajectory with a trajectory or a map with"
+            " a map"
+        )
+        raise QrgraphError(msg)
+    if isinstance(estimate, LandmarkMap) and isinstance(reference, LandmarkMap):
         if align not in MAP_ALIGN_MODES:
             msg = (
                 f"--align {align} applies to trajectories; landmark maps take"
                 f" {' or '.join(MAP_ALIGN_MODES)}"
             )
             raise QrgraphError(msg)
-        comparison = compare_maps(
-            load_map(estimate), load_map(reference), align="se3" if align == "se3" else "none"
-        )
+        comparison = compare_maps(estimate, reference, align="se3" if align == "se3" else "none")
         return EvaluationResult(
-            estimate_path=estimate, reference_path=reference, landmarks=comparison
+            estimate_path=estimate_path, reference_path=reference_path, landmarks=comparison
         )
+    assert isinstance(estimate, Trajectory)
+    assert isinstance(reference, Trajectory)
     if not (math.isfinite(max_diff_s) and max_diff_s >= 0):
         msg = f"--max-diff-s must be a finite number >= 0, found {max_diff_s!r}"
         raise QrgraphError(msg)
     evaluation = evaluate_trajectories(
-        read_tum(estimate),
-        read_tum(reference),
+        estimate,
+        reference,
         align=align,
         align_origin=align_origin,
         max_diff_ns=round(max_diff_s * 1e9),
         rpe_delta=rpe_delta,
         rpe_unit=rpe_unit,
     )
-    evaluation = check_coverage(evaluation, estimate, reference, allow_partial=allow_partial)
-    return EvaluationResult(estimate_path=estimate, reference_path=reference, trajectory=evaluation)
+    evaluation = check_coverage(
+        evaluation, estimate_path, reference_path, allow_partial=allow_partial
+    )
+    return EvaluationResult(
+        estimate_path=estimate_path, reference_path=reference_path, trajectory=evaluation
+    )
 
 
 MIN_ASSOCIATED_FRACTION: Final = 0.5
