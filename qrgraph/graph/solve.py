@@ -136,18 +136,30 @@ def elimination_ordering(problem: Problem, built: Built, settings: SolveSettings
     """``settings.ordering`` (METIS or COLAMD) of ``built``, landmark poses and sizes last.
 
     Computed once and reused by every LM iteration, the outlier re-solve and the marginals,
-    whose landmark covariances then come straight from the root clique.
+    whose landmark covariances then come straight from the root clique. A variable that only
+    unary factors hold (a camera mount held by its prior alone) goes first, outside the
+    ordering's input: GTSAM's METIS ordering crashes the process on a graph with such an
+    isolated variable.
     """
     graph = built.graph
-    base = (
-        gtsam.Ordering.MetisNonlinearFactorGraph(graph)
-        if settings.ordering == "METIS"
-        else gtsam.Ordering.ColamdNonlinearFactorGraph(graph)
-    )
+    linked = gtsam.NonlinearFactorGraph()
+    for n in range(graph.size()):
+        factor = graph.at(n)
+        if factor is not None and len(factor.keys()) > 1:
+            linked.push_back(factor)
+    in_links = set(linked.keyVector())
+    alone = [key for key in graph.keyVector() if key not in in_links]
+    if not linked.size():
+        base = gtsam.Ordering()
+    elif settings.ordering == "METIS":
+        base = gtsam.Ordering.MetisNonlinearFactorGraph(linked)
+    else:
+        base = gtsam.Ordering.ColamdNonlinearFactorGraph(linked)
     last = [L(j) for j in range(problem.n_landmarks)]
     last += [S(j) for j in range(problem.n_landmarks) if problem.size_known(j) is None]
     moved = set(last)
     keys = [key for key in (base.at(n) for n in range(base.size())) if key not in moved]
+    keys = [key for key in alone if key not in moved] + keys
     return gtsam.Ordering([*keys, *(key for key in last if built.values.exists(key))])
 
 

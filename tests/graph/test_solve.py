@@ -271,3 +271,44 @@ def test_the_default_solve_ends_near_the_optimum_without_odometry() -> None:
     solution = solve(problem, SolveSettings(marginals=False), initial)
     err = np.linalg.norm(solution.T_map_base[:, :3, 3] - reference.T_map_base[:, :3, 3], axis=1)
     assert np.max(err) < 0.001, np.max(err)
+
+
+_ISOLATED_ORDERING = """
+import gtsam
+import numpy as np
+from qrgraph.graph.build import build_graph
+from qrgraph.graph.init import initialize
+from qrgraph.graph.solve import SolveSettings, elimination_ordering
+from tests.synthetic import synthetic_session
+
+problem, _ = synthetic_session(40, seed=3, sigma_px=0.5)
+settings = SolveSettings()
+built = build_graph(problem, initialize(problem), settings.graph)
+alone = gtsam.symbol("e", 7)  # held by its prior only, as a mount no detection uses
+built.values.insert(alone, gtsam.Pose3())
+built.graph.push_back(
+    gtsam.PriorFactorPose3(alone, gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 0.01))
+)
+ordering = elimination_ordering(problem, built, settings)
+keys = [ordering.at(n) for n in range(ordering.size())]
+assert sorted(keys) == sorted(built.graph.keyVector()), "every variable is ordered once"
+print(keys.index(alone))
+"""
+
+
+def test_a_variable_held_by_its_prior_alone_is_ordered_without_crashing() -> None:
+    # GTSAM's METIS ordering crashes the process on a graph with an isolated variable, as a
+    # refined camera mount that no detection uses (TagSLAM test_4 with --refine-extrinsics).
+    import subprocess  # noqa: PLC0415
+    import sys  # noqa: PLC0415
+    from pathlib import Path  # noqa: PLC0415
+
+    done = subprocess.run(
+        [sys.executable, "-c", _ISOLATED_ORDERING],
+        capture_output=True,
+        text=True,
+        check=False,
+        cwd=Path(__file__).parents[2],
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip() == "0"  # eliminated first: it links nothing
