@@ -396,8 +396,12 @@ def _add_solve_arguments(parser: argparse.ArgumentParser) -> None:
     )
     calib.add_argument(
         "--refine-extrinsics",
-        action="store_true",
-        help="estimate T_base_cam per camera (prior: tf)",
+        nargs="?",
+        choices=["auto", "on", "off"],
+        const="on",
+        default="auto",
+        help="estimate T_base_cam per camera (prior: tf): on (the flag alone), off, or auto:"
+        " on a rig of two or more cameras (default: auto)",
     )
     calib.add_argument(
         "--estimate-time-offset",

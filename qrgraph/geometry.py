@@ -214,9 +214,7 @@ def interpolate_poses(t0_xyz: F64, q0_xyzw: F64, t1_xyz: F64, q1_xyzw: F64, alph
     return out
 
 
-def distort_normalized(
-    xy: npt.ArrayLike, distortion_model: str, D: npt.ArrayLike
-) -> F64:
+def distort_normalized(xy: npt.ArrayLike, distortion_model: str, D: npt.ArrayLike) -> F64:
     """Apply lens distortion to normalised image coordinates (N, 2) ``x/z, y/z``.
 
     ``D`` follows ``sensor_msgs/CameraInfo``: plumb_bob ``k1 k2 p1 p2 k3``; rational_polynomial

@@ -168,8 +168,13 @@ def _reprojection_px(
     T_map_base: np.ndarray,
     landmarks: dict[str, tuple[np.ndarray, float]],
     T_base_cam: dict[str, np.ndarray],
+    *,
+    calibrations: dict[str, object] | None = None,
 ) -> np.ndarray:
-    """Corner reprojection errors (px) of detections ``dets`` of ``problem`` at a solution."""
+    """Corner reprojection errors (px) of detections ``dets`` of ``problem`` at a solution.
+
+    ``calibrations`` by camera (default: the recorded ones).
+    """
     from qrgraph.evaluation.health import corner_residuals  # noqa: PLC0415
 
     chosen = [d for d in dets if problem.detections[d].landmark_id in landmarks]  # type: ignore[attr-defined]
@@ -182,7 +187,7 @@ def _reprojection_px(
         np.stack([T_map_base[f] @ T_base_cam[d.camera] for f, d in zip(frames, det, strict=True)]),
         {lid: T for lid, (T, _) in landmarks.items()},
         {lid: size for lid, (_, size) in landmarks.items()},
-        {name: cam.calibration for name, cam in problem.cameras.items()},  # type: ignore[attr-defined]
+        calibrations or {name: cam.calibration for name, cam in problem.cameras.items()},  # type: ignore[attr-defined]
     )
     return np.asarray(residuals.magnitude_px).ravel()
 
@@ -214,14 +219,23 @@ def _tagslam_row(test_dir: Path) -> dict[str, object]:
         for j, lid in enumerate(solution.landmark_ids)
     }
     theirs_doc = json.loads((test_dir / "reference" / "tagslam_landmarks.json").read_text())
-    theirs = {
-        str(lm["id"]): (_pose_of(lm), float(lm["size_m"])) for lm in theirs_doc["landmarks"]
-    }
+    theirs = {str(lm["id"]): (_pose_of(lm), float(lm["size_m"])) for lm in theirs_doc["landmarks"]}
     shared = sorted(set(ours) & set(theirs))
     landmark_m = np.array([np.linalg.norm(ours[i][0][:3, 3] - theirs[i][0][:3, 3]) for i in shared])
     mounts = {name: cam.T_base_cam for name, cam in problem.cameras.items()}
+    estimated = {c.camera: c for c in solution.cameras}  # what the solve estimated, if any
     dets = np.flatnonzero((seen & matched)[problem.det_frame])
-    ours_px = _reprojection_px(problem, dets, solution.T_map_base, ours, mounts)
+    ours_px = _reprojection_px(
+        problem,
+        dets,
+        solution.T_map_base,
+        ours,
+        {n: estimated[n].T_base_cam_estimated if n in estimated else T for n, T in mounts.items()},
+        calibrations={
+            n: estimated[n].estimated if n in estimated else cam.calibration
+            for n, cam in problem.cameras.items()
+        },
+    )
     theirs_px = _reprojection_px(problem, dets, T_ref, theirs, mounts)
     solved_path = test_dir / "reference" / "tagslam_extrinsics.json"
     if solved_path.exists():  # TagSLAM solved the mounts too: its best explanation uses them

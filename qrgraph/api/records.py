@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections import Counter
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from typing import TYPE_CHECKING, Any
@@ -40,6 +41,7 @@ F64 = npt.NDArray[np.float64]
 
 LOSSES = ("huber", "cauchy", "none")
 MOTION_PRIOR_MODES = ("auto", "on", "off")
+EXTRINSICS_MODES = ("auto", "on", "off")
 ODOMETRY_ASSOCIATIONS = ("auto", "interpolate", "paired")
 
 
@@ -63,7 +65,13 @@ class RefineOptions:
     odom_sigma_rad: float | None = None
     odom_association: str = "auto"
     selfcal: SelfCalSettings | None = None
-    """``--refine-intrinsics``/``--refine-extrinsics`` and their priors; None: held."""
+    """``--refine-intrinsics`` and the self-calibration priors; None: intrinsics held."""
+    extrinsics: str = "auto"
+    """``--refine-extrinsics``: ``on`` estimates every camera's ``T_base_cam`` (prior: tf, with
+    :attr:`selfcal`'s sigmas), ``off`` holds them, ``auto`` estimates them on a rig of two or
+    more cameras, whose relative mounts the codes observe (``docs/accuracy.md``, "Camera
+    mounts"), and holds a single camera's, which only the odometry could tell apart from the
+    motion. ``auto`` also keeps ``selfcal.extrinsics`` when that asks for them."""
     time_offset: TimeOffsetSettings | None = None
     """``--estimate-time-offset`` and its search; None: image stamps taken as they are."""
     motion_prior: MotionPrior | None = None
@@ -85,6 +93,7 @@ class RefineOptions:
             ("loss", self.loss, LOSSES),
             ("motion prior mode", self.motion_prior_mode, MOTION_PRIOR_MODES),
             ("odometry association", self.odom_association, ODOMETRY_ASSOCIATIONS),
+            ("extrinsics mode", self.extrinsics, EXTRINSICS_MODES),
         ):
             if value not in allowed:
                 listed = ", ".join(repr(a) for a in allowed[:-1]) + f" or {allowed[-1]!r}"
@@ -136,14 +145,31 @@ class RefineOptions:
         assert isinstance(document, dict)
         return document
 
-    def solve_settings(self) -> SolveSettings:
-        """The graph's settings: the loss and the self-calibration."""
+    def solve_settings(self, problem: Problem | None = None) -> SolveSettings:
+        """The graph's settings for ``problem``: the loss and the self-calibration.
+
+        ``auto`` extrinsics on a rig (:attr:`extrinsics`) hold the mount of the camera with the
+        most detections, which defines the base frame, and estimate the others' against it.
+        Without ``problem``, ``auto`` estimates none.
+        """
         from qrgraph.graph.build import GraphSettings  # noqa: PLC0415
+        from qrgraph.graph.selfcal import SelfCalSettings  # noqa: PLC0415
         from qrgraph.graph.solve import SolveSettings  # noqa: PLC0415
 
-        return SolveSettings(
-            graph=GraphSettings(loss=self.loss, selfcal=self.selfcal)  # type: ignore[arg-type]
-        )
+        selfcal = self.selfcal
+        asked = selfcal is not None and selfcal.extrinsics
+        rig = problem is not None and len(problem.cameras) >= 2
+        extrinsics = self.extrinsics == "on" or (self.extrinsics == "auto" and (asked or rig))
+        if selfcal is None and extrinsics:
+            selfcal = SelfCalSettings(intrinsics=False, extrinsics=True)
+        elif selfcal is not None:
+            selfcal = replace(selfcal, extrinsics=extrinsics)
+        if selfcal is not None and self.extrinsics == "auto" and not asked and rig:
+            assert problem is not None  # rig, for mypy
+            seen = Counter(d.camera for d in problem.detections)
+            reference = max(sorted(problem.cameras), key=lambda name: seen[name])
+            selfcal = replace(selfcal, reference_camera=reference)
+        return SolveSettings(graph=GraphSettings(loss=self.loss, selfcal=selfcal))  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

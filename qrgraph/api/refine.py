@@ -41,6 +41,7 @@ from qrgraph.api.session import (
 from qrgraph.errors import GraphError, QrgraphError
 from qrgraph.geometry import BASE_FRAME
 from qrgraph.graph.timeoffset import widening_findings
+from qrgraph.types import info
 
 if TYPE_CHECKING:
     from qrgraph.graph.estimate import Estimate
@@ -243,11 +244,12 @@ def refine_opened(
     problem, rejected_payloads = problem_of(session)
     unseen = check_map_seen(landmark_map, problem.landmark_ids, map_name)
     problem = replace(problem, findings=(*problem.findings, *unseen, *split_landmarks(problem)))
-    settings = options.solve_settings()
-    if options.selfcal is not None:
+    settings = options.solve_settings(problem)
+    selfcal = settings.graph.selfcal
+    if selfcal is not None:
         from qrgraph.graph.selfcal import require_supported  # noqa: PLC0415
 
-        require_supported(problem, options.selfcal)
+        require_supported(problem, selfcal)
     offsets: tuple[TimeOffset, ...] = ()
     if options.time_offset is not None:
         t = time.perf_counter()
@@ -258,6 +260,9 @@ def refine_opened(
             findings=(*session.findings, *widening_findings(offsets, options.time_offset)),
         )
         problem, rejected_payloads = problem_of(session)
+    if selfcal is not None and selfcal.extrinsics and options.extrinsics == "auto":
+        mounts = _mounts_refined(problem, selfcal.reference_camera)
+        problem = replace(problem, findings=(*problem.findings, mounts))
     found = estimate(
         problem,
         settings,
@@ -280,6 +285,20 @@ def refine_opened(
     )
     return RefineResult(
         estimate=found, session=session, summary=summary, base_frame=layout.base_frame
+    )
+
+
+def _mounts_refined(problem: Problem, reference: str | None) -> Finding:
+    """What ``--refine-extrinsics auto`` chose on a rig of several cameras."""
+    return info(
+        "camera_mounts_refined",
+        f"the camera mounts (T_base_cam) of this rig of {len(problem.cameras)} cameras are"
+        f" estimated against camera {reference!r}'s, which defines the base frame, each with"
+        " its tf as a prior: the codes that several cameras see fix where each camera sits."
+        " A mount whose tf lies within 3 sigmas of its estimate is held at the tf; give"
+        " --refine-extrinsics off to hold them all",
+        cameras=sorted(problem.cameras),
+        reference_camera=reference,
     )
 
 

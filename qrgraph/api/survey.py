@@ -12,6 +12,7 @@ solves one graph over all sessions' views instead (:func:`qrgraph.graph.fuse.sol
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import multiprocessing
@@ -174,7 +175,8 @@ def refine_session(task: SessionTask) -> SessionOutcome:
 
     t = time.perf_counter()
     result = refine(task.recording, map=task.landmark_map, options=task.options)
-    gaussian = reduce_session(result.problem, result.solution, task.options.solve_settings())
+    problem = _at_estimated_cameras(result.problem, result.solution)
+    gaussian = reduce_session(problem, result.solution, task.options.solve_settings())
     return SessionOutcome(
         name=task.name,
         recording=task.recording,
@@ -184,9 +186,27 @@ def refine_session(task: SessionTask) -> SessionOutcome:
         gaussian=gaussian,
         priors=dict(result.problem.priors),
         seconds=time.perf_counter() - t,
-        problem=result.problem if task.keep_problem else None,
+        problem=problem if task.keep_problem else None,
         solution=result.solution if task.keep_problem else None,
     )
+
+
+def _at_estimated_cameras(problem: Problem, solution: Solution) -> Problem:
+    """``problem`` with the calibrations and mounts ``solution`` estimated, to be held there.
+
+    The site solve holds each session's cameras (the E and C keys of two sessions would
+    clash in one graph); a session that estimated its mounts is held at its estimate.
+    """
+    if not solution.cameras:
+        return problem
+    cameras = dict(problem.cameras)
+    for estimate in solution.cameras:
+        cameras[estimate.camera] = dataclasses.replace(
+            cameras[estimate.camera],
+            calibration=estimate.estimated,
+            T_base_cam=estimate.T_base_cam_estimated,
+        )
+    return dataclasses.replace(problem, cameras=cameras)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

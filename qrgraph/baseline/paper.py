@@ -236,9 +236,7 @@ def run_baseline(
         if p_xy is not None:
             frames.append((stamp_ns, camera_name, p_xy))
     stats.frames_solved = len(frames)
-    return BaselineResult(
-        trajectory=_with_heading(frames, cameras, min_step_m), stats=stats
-    )
+    return BaselineResult(trajectory=_with_heading(frames, cameras, min_step_m), stats=stats)
 
 
 def _frames(detections: Iterable[Detection]) -> Iterable[tuple[tuple[int, str], list[Detection]]]:

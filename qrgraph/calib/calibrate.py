@@ -120,9 +120,7 @@ def _fit(
     return np.asarray(K, np.float64), np.asarray(D, np.float64).ravel()[:count], rvecs_f, tvecs_f
 
 
-def _reprojection_sq(
-    view: BoardView, K: F64, D: F64, model: str, *, rvec: F64, tvec: F64
-) -> F64:
+def _reprojection_sq(view: BoardView, K: F64, D: F64, model: str, *, rvec: F64, tvec: F64) -> F64:
     if model == "equidistant":
         projected, _ = cv2.fisheye.projectPoints(
             view.points_board.reshape(-1, 1, 3), rvec, tvec, K, D
@@ -177,9 +175,7 @@ def calibrate_views(
         reasons = "; ".join(f"{n}: {r}" for n, r in rejected[:5]) or "no images"
         msg = f"the board was found in {len(views)} views, need {MIN_VIEWS} ({reasons})"
         raise CalibrationError(msg)
-    K, D, rvecs, tvecs = _fit(
-        views, size, model, fix_aspect_ratio=fix_aspect_ratio, fix_k3=fix_k3
-    )
+    K, D, rvecs, tvecs = _fit(views, size, model, fix_aspect_ratio=fix_aspect_ratio, fix_k3=fix_k3)
     squared = [
         _reprojection_sq(view, K, D, model, rvec=rvec, tvec=tvec)
         for view, rvec, tvec in zip(views, rvecs, tvecs, strict=True)
@@ -304,8 +300,10 @@ def run_calibrate(
     if not source.exists():
         raise FileNotFoundError(source)
     prepare_output_file(out)
-    if source.is_dir() and not (source / "metadata.yaml").exists() and not any(
-        source.glob("*.mcap")
+    if (
+        source.is_dir()
+        and not (source / "metadata.yaml").exists()
+        and not any(source.glob("*.mcap"))
     ):
         images = images_in_folder(source)
     else:

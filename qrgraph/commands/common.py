@@ -175,12 +175,12 @@ def _self_calibration(args: argparse.Namespace) -> dict[str, Any]:
     from qrgraph.graph.timeoffset import TimeOffsetSettings  # noqa: PLC0415
 
     selfcal = None
-    if args.refine_intrinsics or args.refine_extrinsics:
+    if args.refine_intrinsics or args.refine_extrinsics != "off":
         rot_deg, trans_m = args.extrinsic_sigmas or (None, None)
         focal_pct = args.focal_sigma_pct
-        selfcal = SelfCalSettings(
+        selfcal = SelfCalSettings(  # extrinsics: RefineOptions.extrinsics decides per session
             intrinsics=args.refine_intrinsics,
-            extrinsics=args.refine_extrinsics,
+            extrinsics=False,
             **given(
                 focal_sigma_rel=None if focal_pct is None else focal_pct / 100,
                 principal_sigma_px=args.principal_sigma_px,
@@ -192,7 +192,9 @@ def _self_calibration(args: argparse.Namespace) -> dict[str, Any]:
     offset = None
     if args.estimate_time_offset:
         offset = TimeOffsetSettings(**given(range_ms=args.time_offset_range_ms))
-    return {"selfcal": selfcal, "time_offset": offset}
+    if selfcal == SelfCalSettings(intrinsics=False, extrinsics=False):
+        selfcal = None  # the defaults: nothing to carry
+    return {"selfcal": selfcal, "extrinsics": args.refine_extrinsics, "time_offset": offset}
 
 
 def _motion_prior(args: argparse.Namespace) -> MotionPrior | None:

@@ -71,9 +71,7 @@ def _moved_scenario(scenario: Scenario, args: argparse.Namespace) -> Scenario:
     scenario = relocated(scenario, moves)
     start_s = getattr(args, "start_s", None)
     if start_s is not None:
-        scenario = replace(
-            scenario, start_stamp_ns=scenario.start_stamp_ns + round(start_s * 1e9)
-        )
+        scenario = replace(scenario, start_stamp_ns=scenario.start_stamp_ns + round(start_s * 1e9))
     return scenario
 
 

@@ -200,9 +200,7 @@ def _sample_grid(gray: U8, corners_px: F64, modules: int) -> BoolGrid:
 
 
 @_compiled
-def _pattern_scores(
-    grid: BoolGrid, cells: npt.NDArray[np.intp], expected: BoolGrid
-) -> F64:
+def _pattern_scores(grid: BoolGrid, cells: npt.NDArray[np.intp], expected: BoolGrid) -> F64:
     """Per row of ``cells`` (R, K), the fraction of ``grid`` matching ``expected`` (R, K).
 
     ``cells`` are flat indices into ``grid``.
@@ -492,9 +490,7 @@ def _lobe(grad: F64, first: int, last: int, half: int) -> tuple[float, float]:
 
 
 @_compiled
-def _edge_points(
-    gray: U8, H: F64, pts: F64, normal: F64, search: float
-) -> tuple[F64, BoolMask]:
+def _edge_points(gray: U8, H: F64, pts: F64, normal: F64, search: float) -> tuple[F64, BoolMask]:
     """Sub-pixel light-to-dark edge points (M, 2) along the normals, and which were found.
 
     ``pts`` (M, 2) and their inward ``normal`` (M, 2) are in grid coordinates, mapped to

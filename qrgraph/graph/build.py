@@ -155,7 +155,6 @@ def build_graph(
     if settings.selfcal is None:
         _add_corner_factors(problem, graph, active, corner_factors, settings)
     else:
-
         add_selfcal_factors(problem, graph, values, active, corner_factors, settings=settings)
     first_prior = graph.size()
     _add_priors(problem, initial, graph, settings)
@@ -265,9 +264,6 @@ def _add_priors(
         at[sig == big] = initial.T_map_base[held[0]][:3, 3][sig == big]
         noise = gtsam.noiseModel.Diagonal.Sigmas(sig)
         graph.add(gtsam.PoseTranslationPrior3D(X(held[0]), _point3(at), noise))
-
-
-
 
 
 def _add_planar(

@@ -243,25 +243,27 @@ def _solve_passes(
     if note is not None:
         timings["odometry_noise_s"] = time.perf_counter() - t
         solution = replace(solution, findings=(*solution.findings, note))
-    solution = _holding_consistent_intrinsics(problem, solution, settings, timings)
+    solution = _holding_consistent_calibration(problem, solution, settings, timings)
     solution = _with_conflicts(solution, conflicts)
     return problem, solution, stated_problem, odometry_calibration, noise
 
 
-def _holding_consistent_intrinsics(
+def _holding_consistent_calibration(
     problem: Problem, solution: Solution, settings: SolveSettings, timings: dict[str, float]
 ) -> Solution:
-    """``solution`` solved again with the intrinsics that the session confirms held.
+    """``solution`` solved again with the intrinsics and mounts that the session confirms held.
 
     Estimating a parameter the published calibration already has right costs accuracy
     (``docs/accuracy.md``, "Self-calibration"). So each group of
-    :data:`~qrgraph.graph.selfcal.GROUPS` whose published values lie within the estimate's
-    1-sigma region (:func:`~qrgraph.graph.selfcal.consistent_groups`) is held at them; the
-    others are estimated again. The new solution's cameras keep the free estimate
-    (``CameraEstimate.free``) for the report.
+    :data:`~qrgraph.graph.selfcal.GROUPS`, and each camera's mount, whose published values
+    lie within the estimate's 1-sigma region (:func:`~qrgraph.graph.selfcal.consistent_groups`)
+    is held at them; the others are estimated again. The new solution's cameras keep the free
+    estimate (``CameraEstimate.free``) for the report.
     """
     selfcal = settings.graph.selfcal
-    if selfcal is None or not selfcal.intrinsics or not selfcal.hold_consistent:
+    if selfcal is None or not (selfcal.intrinsics or selfcal.extrinsics):
+        return solution
+    if not selfcal.hold_consistent:
         return solution
     held = consistent_groups(solution.cameras)
     if not held:
@@ -271,7 +273,16 @@ def _holding_consistent_intrinsics(
     free = {e.camera: e for e in solution.cameras}
     solution = solve(problem, holding, initial_of(solution))
     cameras = tuple(replace(e, free=free[e.camera]) for e in solution.cameras)
-    notes = []
+    notes = [
+        info(
+            "mount_held",
+            f"camera {e.camera!r}: its mount (T_base_cam) from tf lies within 3 sigmas of the"
+            " session's estimate; it is held at the tf",
+            e.camera,
+        )
+        for e in cameras
+        if e.mount_held
+    ]
     for e in cameras:
         if e.held:
             rest = [g for g in GROUPS if g not in e.held]
@@ -281,13 +292,12 @@ def _holding_consistent_intrinsics(
                     f"camera {e.camera!r}: the published {_and(e.held)}"
                     f" {'lie' if len(e.held) > 1 else 'lies'} within 1 sigma of the session's"
                     f" estimate; {'they are' if len(e.held) > 1 else 'it is'} held at the"
-                    " published values"
-                    + (f"; the {_and(rest)} estimated" if rest else ""),
+                    " published values" + (f"; the {_and(rest)} estimated" if rest else ""),
                     e.camera,
                     held=list(e.held),
                 )
             )
-    timings["intrinsics_pass_s"] = time.perf_counter() - t
+    timings["calibration_pass_s"] = time.perf_counter() - t
     return replace(solution, cameras=cameras, findings=(*solution.findings, *notes))
 
 

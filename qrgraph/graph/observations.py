@@ -349,9 +349,7 @@ _MIN_SIGMA: Final = 1e-4
 """Sigma floor (m, rad) of a step whose reported covariance did not grow."""
 
 
-def reported_variances(
-    odometry: Trajectory, stamps_ns: I64, notes: list[Finding]
-) -> F64 | None:
+def reported_variances(odometry: Trajectory, stamps_ns: I64, notes: list[Finding]) -> F64 | None:
     """Variances (F, 3) of x, y and yaw that the odometry reports at ``stamps_ns``, if sane.
 
     Dead reckoning's pose covariance grows along the session, and what it grows by over a

@@ -53,6 +53,13 @@ a group of intrinsics whose published values lie within the estimate's 1-sigma r
 GROUPS: Final = {"focal length": (0, 1), "principal point": (3, 4), "distortion": (5, 6, 7, 8)}
 """Intrinsics that change together (a refocus, a bumped sensor, another lens), as indexes
 into a GTSAM calibration vector: held or estimated as one."""
+MOUNT: Final = "mount"
+"""The group of a camera's six mount parameters (``T_base_cam``), held or estimated as one."""
+MOUNT_HOLD_CHI2: Final = 20.06
+"""Chi-square quantile, 6 degrees of freedom, of 3 sigmas' two-sided probability 0.9973: a
+mount whose tf lies within the estimate's 3-sigma region is held there. Rendered rigs with
+exact mounts estimate them 2.6-3.2 units of sigma off (Mahalanobis distance 6.7-9.9 squared),
+the real rigs' mounts that move 17-1,600 (``docs/accuracy.md``, "Camera mounts")."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -74,6 +81,10 @@ class SelfCalSettings:
     extrinsic_translation_sigma_m: float = 0.02
     hold_consistent: bool = True
     held: frozenset[tuple[str, str]] = frozenset()
+    reference_camera: str | None = None
+    """With ``extrinsics``, a camera whose mount stays at its tf: it defines the base frame on
+    the rig, and the others' mounts are estimated against it. None: every mount is estimated,
+    and a shift of all of them against the base is held by their priors only."""
 
     def __post_init__(self) -> None:
         for name, flag, value in (
@@ -115,6 +126,10 @@ class CameraEstimate:
     extrinsic_sigmas: F64 | None
     intrinsic_covariance: F64 | None = None
     """The marginal covariance (9, 9) whose diagonal ``intrinsic_sigmas`` is."""
+    extrinsic_covariance: F64 | None = None
+    """The marginal covariance (6, 6) whose diagonal ``extrinsic_sigmas`` is."""
+    mount_held: bool = False
+    """The mount was held at the tf after the session confirmed it (:func:`consistent_groups`)."""
     held: tuple[str, ...] = ()
     """Groups of :data:`GROUPS` held at the published values in this solve."""
     free: CameraEstimate | None = None
@@ -180,6 +195,8 @@ def consistent_groups(estimates: Sequence[CameraEstimate]) -> frozenset[tuple[st
     """
     out = set()
     for estimate in estimates:
+        if _mount_confirmed(estimate):
+            out.add((estimate.camera, MOUNT))
         covariance = estimate.intrinsic_covariance
         if not estimate.intrinsics_refined or covariance is None:
             continue
@@ -193,6 +210,23 @@ def consistent_groups(estimates: Sequence[CameraEstimate]) -> frozenset[tuple[st
             if distance <= HOLD_CHI2[len(index)]:
                 out.add((estimate.camera, group))
     return frozenset(out)
+
+
+def _mount_confirmed(estimate: CameraEstimate) -> bool:
+    """Whether the tf's mount lies within the 3-sigma region of the estimated one."""
+    covariance = estimate.extrinsic_covariance
+    if not estimate.extrinsics_refined or covariance is None:
+        return False
+    off = np.asarray(
+        gtsam.Pose3.Logmap(
+            pose3(estimate.T_base_cam_estimated).between(pose3(estimate.T_base_cam_published))
+        )
+    )
+    try:
+        distance = float(off @ np.linalg.solve(covariance, off))
+    except np.linalg.LinAlgError:
+        return False
+    return distance <= MOUNT_HOLD_CHI2
 
 
 def _add_camera_variables(
@@ -209,7 +243,8 @@ def _add_camera_variables(
     for c, name in enumerate(camera_names(problem)):
         cam = problem.cameras[name]
         values.insert(E(c), pose3(cam.T_base_cam))
-        noise = gtsam.noiseModel.Diagonal.Sigmas(ext_sigmas)
+        held = name == selfcal.reference_camera or (name, MOUNT) in selfcal.held
+        noise = gtsam.noiseModel.Diagonal.Sigmas(np.full(6, _HELD) if held else ext_sigmas)
         graph.add(gtsam.PriorFactorPose3(E(c), pose3(cam.T_base_cam), noise))
         if selfcal.intrinsics:
             kind = calibration_kind(cam.calibration)
@@ -325,18 +360,21 @@ def solved_cameras(
     cameras = estimated_cameras(problem, result, settings)
     out = []
     for c, name in enumerate(camera_names(problem)):
-        intrinsic = extrinsic = covariance = None
+        intrinsic = extrinsic = covariance = mount_covariance = None
+        mount_held = (name, MOUNT) in settings.held
+        mount_free = settings.extrinsics and name != settings.reference_camera and not mount_held
         if marginals is not None:
             if settings.intrinsics:
                 covariance = np.asarray(marginals.marginalCovariance(C(c)))
                 intrinsic = np.sqrt(np.clip(np.diag(covariance), 0, None))
-            if settings.extrinsics:
-                extrinsic = np.sqrt(np.clip(np.diag(marginals.marginalCovariance(E(c))), 0, None))
+            if mount_free:
+                mount_covariance = np.asarray(marginals.marginalCovariance(E(c)))
+                extrinsic = np.sqrt(np.clip(np.diag(mount_covariance), 0, None))
         out.append(
             CameraEstimate(
                 camera=name,
                 intrinsics_refined=settings.intrinsics,
-                extrinsics_refined=settings.extrinsics,
+                extrinsics_refined=mount_free,
                 published=problem.cameras[name].calibration,
                 estimated=cameras[name].calibration,
                 intrinsic_sigmas=intrinsic,
@@ -344,6 +382,8 @@ def solved_cameras(
                 T_base_cam_estimated=cameras[name].T_base_cam,
                 extrinsic_sigmas=extrinsic,
                 intrinsic_covariance=covariance,
+                extrinsic_covariance=mount_covariance,
+                mount_held=mount_held,
                 held=tuple(g for g in GROUPS if (name, g) in settings.held),
             )
         )
@@ -407,11 +447,13 @@ def calibration_document(estimate: CameraEstimate) -> dict[str, Any]:
         "extrinsics_estimated": estimate.extrinsics_refined,
         "intrinsics": rows,
     }
-    delta = np.linalg.inv(estimate.T_base_cam_published) @ estimate.T_base_cam_estimated
-    ext_sigmas = estimate.extrinsic_sigmas
+    mount = estimate.free if estimate.mount_held and estimate.free is not None else estimate
+    delta = np.linalg.inv(mount.T_base_cam_published) @ mount.T_base_cam_estimated
+    ext_sigmas = mount.extrinsic_sigmas
     entry["extrinsics"] = {
-        "published_position_m": [float(v) for v in estimate.T_base_cam_published[:3, 3]],
-        "estimated_position_m": [float(v) for v in estimate.T_base_cam_estimated[:3, 3]],
+        "held": estimate.mount_held,
+        "published_position_m": [float(v) for v in mount.T_base_cam_published[:3, 3]],
+        "estimated_position_m": [float(v) for v in mount.T_base_cam_estimated[:3, 3]],
         "change_m": float(np.linalg.norm(delta[:3, 3])),
         "change_deg": math.degrees(_angle(delta[:3, :3])),
         "sigmas_rad_m": None if ext_sigmas is None else [float(v) for v in ext_sigmas],

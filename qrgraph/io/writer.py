@@ -132,9 +132,7 @@ class RecordingWriter:
         topic = "/tf_static" if static else "/tf"
         self.write(topic, "tf2_msgs/msg/TFMessage", {"transforms": items}, stamp_ns)
 
-    def write_camera_info(
-        self, topic: str, stamp_ns: int, calibration: CameraCalibration
-    ) -> None:
+    def write_camera_info(self, topic: str, stamp_ns: int, calibration: CameraCalibration) -> None:
         """Write ``sensor_msgs/CameraInfo`` (unrectified: R = I, P = [K | 0])."""
         K = calibration.K
         P = np.zeros((3, 4))

@@ -173,10 +173,10 @@ def test_what_the_session_contradicts_is_estimated_and_the_rest_held(
     assert estimate.held == ("focal length", "distortion")
     assert estimate.free is not None
     assert estimate.estimated.fx == pytest.approx(estimate.published.fx, abs=1e-3)
-    assert "intrinsics_pass_s" in result.summary.timings_s
+    assert "calibration_pass_s" in result.summary.timings_s
     free = run(out, RefineOptions(selfcal=SelfCalSettings(hold_consistent=False)))
     assert free.solution.cameras[0].held == ()
-    assert "intrinsics_pass_s" not in free.summary.timings_s
+    assert "calibration_pass_s" not in free.summary.timings_s
     assert ate_m(out, result) <= 1.05 * ate_m(out, free)
 
 
