@@ -8,7 +8,7 @@ is integer nanoseconds; lengths are metres; image coordinates are pixels.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, Final, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -20,6 +20,39 @@ if TYPE_CHECKING:
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
+
+NS_PER_S: Final = 1_000_000_000
+_NS_PER_MS: Final = 1_000_000
+
+
+def format_stamp(stamp_ns: int, start_ns: int | None) -> str:
+    """A header stamp as a message says it (``docs/conventions.md``, Time).
+
+    In a session (``start_ns``, the session start), seconds from it to the millisecond:
+    ``t=12.345 s``, the time axis of the reports' plots. Without one (None), the stamp itself
+    in seconds with all nine decimals, as a TUM file writes it: ``1690000000.123456789 s``.
+    """
+    if start_ns is not None:
+        ms = (int(stamp_ns) - int(start_ns) + _NS_PER_MS // 2) // _NS_PER_MS  # exact, half up
+        sign = "-" if ms < 0 else ""
+        return f"t={sign}{abs(ms) // 1000}.{abs(ms) % 1000:03d} s"
+    return f"{_absolute_seconds(int(stamp_ns))} s"
+
+
+def format_span(first_ns: int, last_ns: int, start_ns: int | None) -> str:
+    """Two stamps as :func:`format_stamp` says them, one unit: ``t=1.200\u20133.400 s``.
+
+    A span of one stamp is that stamp.
+    """
+    if int(first_ns) == int(last_ns):
+        return format_stamp(first_ns, start_ns)
+    first, last = format_stamp(first_ns, start_ns), format_stamp(last_ns, start_ns)
+    return f"{first.removesuffix(' s')}\u2013{last.removeprefix('t=')}"
+
+
+def _absolute_seconds(stamp_ns: int) -> str:
+    whole, frac = divmod(abs(stamp_ns), NS_PER_S)
+    return f"{'-' if stamp_ns < 0 else ''}{whole}.{frac:09d}"
 
 
 def _check_shape(name: str, array: npt.NDArray[np.generic], shape: tuple[int | None, ...]) -> None:
@@ -188,7 +221,7 @@ class Trajectory:
             k = int(bad[0])
             msg = (
                 f"trajectory {self.frame_id} -> {self.child_frame_id}: sample {k} (stamp"
-                f" {int(self.stamps_ns[k])} ns) has quaternion xyzw"
+                f" {format_stamp(int(self.stamps_ns[k]), None)}) has quaternion xyzw"
                 f" {self.orientations_quat_xyzw[k].tolist()}, which has no rotation"
             )
             raise ValueError(msg)

@@ -169,8 +169,9 @@ def audit(
     )
     health = [landmark_health(e, settings) for e in evidence]
     refined = result.trajectory.to_trajectory()
+    start_ns = result.problem.session_start_ns  # the origin of the messages' and plots' times
     online, online_notes, online_unreadable = online_comparisons(
-        recording_, layout, refined, session.odometry, settings
+        recording_, layout, refined, session.odometry, settings, start_ns=start_ns
     )
     residuals = solution_residuals(problem, solution)
     positions_at = {
@@ -186,6 +187,7 @@ def audit(
     damage = recording_.damage
     document: dict[str, Any] = {
         "recording": str(inputs.recording_path),
+        "session_start_ns": start_ns,
         "frame": summary.frame,
         "settings": {k: getattr(settings, k) for k in settings.__dataclass_fields__},
         "moved_labels": moved,
@@ -197,7 +199,7 @@ def audit(
         "data_problems": {
             "damage": damage.to_json(),
             "damage_summary": damage.summary(),
-            "timing": check_timing(recording_, layout).to_json(),
+            "timing": check_timing(recording_, layout, start_ns=start_ns).to_json(),
             "detection": session.detection or {},
             "rejected_payloads": list(summary.rejected_payloads),
             "rejected_detections": list(summary.rejected_detections),

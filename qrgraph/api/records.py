@@ -332,6 +332,8 @@ class RefineSummary:
     ``frame`` is ``map``, or the local frame of ``anchor_landmark`` when no landmark position
     was known. ``frame_sigmas`` samples the trajectory's 1-sigma position (m) and
     orientation (deg) at some frames. ``findings`` are every stage's, in order.
+    ``session_start_ns`` is the session start: the messages' ``t=`` times and the report's
+    time axes are seconds from it.
     """
 
     recording: str
@@ -360,6 +362,7 @@ class RefineSummary:
     findings: tuple[Finding, ...] = field(default_factory=tuple)
     provenance: Provenance | None = None
     """What made the summary, from what, when; :func:`~qrgraph.api.refine.refine` sets it."""
+    session_start_ns: int | None = None
 
     @classmethod
     def of(
@@ -437,6 +440,7 @@ class RefineSummary:
             map=map_entry,
             findings=solution.findings,
             provenance=provenance,
+            session_start_ns=problem.session_start_ns,
         )
 
     @property
@@ -448,6 +452,7 @@ class RefineSummary:
         """The summary as plain JSON types (``summary.json``)."""
         out: dict[str, Any] = {
             "recording": self.recording,
+            "session_start_ns": self.session_start_ns,
             "frame": self.frame,
             "anchor_landmark": self.anchor_landmark,
             "planar": self.planar,

@@ -17,7 +17,7 @@ import numpy as np
 from qrgraph.errors import GraphError, MapError, QrgraphError, RecordingError, shorten
 from qrgraph.geometry import make_T, matrix_to_quat_xyzw, quat_xyzw_to_matrix
 from qrgraph.io.session import TopicChoice
-from qrgraph.types import Finding, Trajectory, warning
+from qrgraph.types import Finding, Trajectory, format_span, format_stamp, warning
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -73,6 +73,8 @@ class SessionData:
     (``summary.json``'s ``detection``; None for detections given by the caller).
     ``rejected_views`` counts the detections refused as degenerate views, by reason
     (:func:`screen_views`), with the first few in ``rejected_view_examples``.
+    ``start_ns`` is the session start (:func:`session_start_ns`), the origin of the times
+    that messages and the reports' plots give; None for a session without frames.
     """
 
     detections: tuple[Detection, ...]
@@ -83,6 +85,7 @@ class SessionData:
     findings: tuple[Finding, ...] = ()
     rejected_views: dict[str, int] = field(default_factory=dict)
     rejected_view_examples: tuple[str, ...] = ()
+    start_ns: int | None = None
 
     def all_camera_stamps(self) -> list[int]:
         """The stamps of every camera frame read, of the cameras with a calibration."""
@@ -160,6 +163,26 @@ def _logged_camera_stamps(recording: Recording, layout: SessionLayout) -> dict[s
     return out
 
 
+def session_start_ns(
+    camera_stamps_ns: Mapping[str, Sequence[int]],
+    detections: Sequence[Detection],
+    cameras: Iterable[str],
+) -> int | None:
+    """The session start: the stamp of the first frame of the calibrated ``cameras``.
+
+    From their frames' stamps when read, else from their detections (or any detection's);
+    None when there are neither. It is the origin of the times that messages give
+    (``t=12.345 s``, :func:`~qrgraph.types.format_stamp`) and of the reports' time axes.
+    """
+    names = set(cameras)
+    frames = [t for name in names for t in camera_stamps_ns.get(name, ())]
+    if not frames:
+        frames = [d.stamp_ns for d in detections if d.camera in names]
+    if not frames:
+        frames = [d.stamp_ns for d in detections]
+    return min(frames) if frames else None
+
+
 def read_session(
     recording: Recording,
     layout: SessionLayout,
@@ -192,6 +215,7 @@ def read_session(
         )
     dets = tuple(detections)
     calibrated = tuple(camera for camera in layout.cameras if camera.calibration is not None)
+    start_ns = session_start_ns(camera_stamps_ns or {}, dets, (c.name for c in calibrated))
     require_camera_frames(replace(layout, cameras=calibrated), tf)
     cameras: dict[str, CameraModel] = {}
     for camera in layout.cameras:
@@ -207,19 +231,29 @@ def read_session(
         stamp = (
             None if tf.is_static(base_frame, camera.frame_id) else _first_stamp(dets, camera.name)
         )
-        T_base_cam = tf.lookup(base_frame, camera.frame_id, stamp)
+        T_base_cam = tf.lookup(base_frame, camera.frame_id, stamp, start_ns=start_ns)
         if stamp is not None:
             findings.extend(
-                _moving_mount(tf, base_frame, camera, dets, T_base_cam=T_base_cam, stamp_ns=stamp)
+                _moving_mount(
+                    tf,
+                    base_frame,
+                    camera,
+                    dets,
+                    T_base_cam=T_base_cam,
+                    stamp_ns=stamp,
+                    start_ns=start_ns,
+                )
             )
         cameras[camera.name] = CameraModel(
             name=camera.name, calibration=camera.calibration, T_base_cam=T_base_cam
         )
-    usable, rejected, examples = screen_views([d for d in dets if d.camera in cameras], cameras)
+    usable, rejected, examples = screen_views(
+        [d for d in dets if d.camera in cameras], cameras, start_ns=start_ns
+    )
     odometry = None
     if layout.odom_topic:
-        stream = read_pose_stream(recording, layout.odom_topic)
-        stream = without_glitches(stream, layout.odom_topic, recording.findings)
+        stream = read_pose_stream(recording, layout.odom_topic, start_ns=start_ns)
+        stream = without_glitches(stream, layout.odom_topic, recording.findings, start_ns=start_ns)
         odometry = odometry_of_base(stream, tf, base_frame)
     return SessionData(
         detections=usable,
@@ -230,6 +264,7 @@ def read_session(
         findings=tuple(findings),
         rejected_views=rejected,
         rejected_view_examples=examples,
+        start_ns=start_ns,
     )
 
 
@@ -239,7 +274,9 @@ GLITCH_WINDOW: Final = 5
 """An odometry pose is compared with the median of this many neighbours on each side."""
 
 
-def without_glitches(stream: Trajectory, topic: str, findings: list[Finding]) -> Trajectory:
+def without_glitches(
+    stream: Trajectory, topic: str, findings: list[Finding], *, start_ns: int | None = None
+) -> Trajectory:
     """``stream`` without the poses no motion could reach (a glitch such as x = 1e9).
 
     A pose farther from the median position of its :data:`GLITCH_WINDOW` neighbours on each
@@ -247,6 +284,7 @@ def without_glitches(stream: Trajectory, topic: str, findings: list[Finding]) ->
     dropped, and counted in an ``odometry_messages_dropped`` warning appended to
     ``findings``. A jump that stays (a reset) is kept: the neighbours past it follow it. Only
     poses next to a step that fast are examined, so a sound stream costs one pass.
+    ``start_ns`` is the session start its message gives times from.
     """
     p, t_ns, n = stream.positions_xyz, stream.stamps_ns, len(stream)
     fast = np.flatnonzero(
@@ -267,7 +305,8 @@ def without_glitches(stream: Trajectory, topic: str, findings: list[Finding]) ->
             "odometry_messages_dropped",
             f"{topic}: {len(glitches)} of {n} messages dropped as outliers, their positions"
             f" beyond any motion (over {MAX_ODOMETRY_SPEED_M_S:g} m/s from their neighbours;"
-            f" the first at stamp {int(t_ns[first])} ns, position {p[first].tolist()})",
+            f" the first at {format_stamp(int(t_ns[first]), start_ns)}, position"
+            f" {p[first].tolist()})",
             topic,
             dropped=len(glitches),
             messages=n,
@@ -432,9 +471,11 @@ def check_odometry_overlap(session: SessionData, topic: str | None, recording_pa
     gap_s = 1e-9 * (first - end if first > end else start - last)
     side = "ends" if first > end else "starts"
     where = "before the first" if first > end else "after the last"
+    at = session.start_ns
     msg = (
-        f"{recording_path}: none of the {frames.size} camera frames (stamps {first} to {last}"
-        f" ns) lies within the time span of the odometry {topic!r} ({start} to {end} ns): it"
+        f"{recording_path}: none of the {frames.size} camera frames (at"
+        f" {format_span(first, last, at)}) lies within the time span of the odometry"
+        f" {topic!r} ({format_span(start, end, at)}): it"
         f" {side} {gap_s:.3f} s {where} frame. The camera and odometry clocks disagree, or the"
         " odometry is of another run; fix the header stamps, or solve without odometry"
         " (--odom-topic '')"
@@ -446,12 +487,16 @@ _MAX_EXAMPLES = 20
 
 
 def screen_views(
-    detections: Sequence[Detection], cameras: Mapping[str, CameraModel]
+    detections: Sequence[Detection],
+    cameras: Mapping[str, CameraModel],
+    *,
+    start_ns: int | None = None,
 ) -> tuple[tuple[Detection, ...], dict[str, int], tuple[str, ...]]:
     """Detections whose view is usable; counts of the others by reason, and examples.
 
     Every detection passes :func:`qrgraph.detection.frame.check_views` in its camera's image
-    before it reaches the graph, whatever its source (recorded, a file, the detector).
+    before it reaches the graph, whatever its source (recorded, a file, the detector). The
+    examples give times from the session start ``start_ns``.
     """
     from qrgraph.detection.frame import check_views  # noqa: PLC0415
 
@@ -472,7 +517,8 @@ def screen_views(
         counts[reason[0]] = counts.get(reason[0], 0) + 1
         if len(examples) < _MAX_EXAMPLES:
             examples.append(
-                f"{det.family} {det.landmark_id!r} by {det.camera!r} at {det.stamp_ns}:"
+                f"{det.family} {det.landmark_id!r} by {det.camera!r} at"
+                f" {format_stamp(det.stamp_ns, start_ns)}:"
                 f" {reason[0]} ({reason[1]})"
             )
     kept = tuple(det for det, reason in zip(detections, found, strict=True) if reason is None)
@@ -492,15 +538,17 @@ def _moving_mount(
     *,
     T_base_cam: npt.NDArray[np.float64],
     stamp_ns: int,
+    start_ns: int | None,
 ) -> list[Finding]:
     """A finding when a camera's tf mount, held at ``stamp_ns``, moves during its detections.
 
     The graph holds one ``T_base_cam`` per camera; a mount on a pan-tilt head, or a tf that
-    drifts, is not modelled. The mount is sampled at up to 200 of the camera's stamps.
+    drifts, is not modelled. The mount is sampled at up to 200 of the camera's stamps. The
+    message gives times from the session start ``start_ns``.
     """
     stamps = sorted({d.stamp_ns for d in dets if d.camera == camera.name})
     picked = [stamps[k] for k in np.linspace(0, len(stamps) - 1, min(200, len(stamps))).astype(int)]
-    T = np.array([tf.lookup(base_frame, camera.frame_id, t) for t in picked])
+    T = np.array([tf.lookup(base_frame, camera.frame_id, t, start_ns=start_ns) for t in picked])
     moved = float(np.max(np.linalg.norm(T[:, :3, 3] - T_base_cam[:3, 3], axis=1)))
     R = np.einsum("ji,njk->nik", T_base_cam[:3, :3], T[:, :3, :3])
     turned = float(np.max(np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1, 1))))
@@ -510,11 +558,13 @@ def _moving_mount(
         "moving_camera_mount",
         f"camera {camera.name!r}: its mount (tf {base_frame!r} -> {camera.frame_id!r}) is not"
         f" static and moves by up to {1000 * moved:.1f} mm and {math.degrees(turned):.2f} deg"
-        f" over the session; the graph holds one mount per camera, the one at stamp {stamp_ns}"
-        " (a moving mount, such as a pan-tilt head, is not modelled)",
+        f" over the session; the graph holds one mount per camera, the one at"
+        f" {format_stamp(stamp_ns, start_ns)} (a moving mount, such as a pan-tilt head, is not"
+        " modelled)",
         camera.name,
         moved_m=moved,
         turned_deg=math.degrees(turned),
+        stamp_ns=stamp_ns,
     )
     return [note]
 
@@ -584,6 +634,7 @@ def make_session_problem(
         planar=planar,
         findings=[*findings, *session.findings, *notes],
         motion_prior=motion_prior,
+        start_ns=session.start_ns,
     )
     if landmark_map is not None and landmark_map.default_size_m is not None:
         problem = _with_default_sizes(problem, landmark_map.default_size_m)

@@ -28,6 +28,7 @@ from qrgraph.evaluation.health import (
     moved_test,
 )
 from qrgraph.geometry import MAP_FRAME
+from qrgraph.types import format_stamp
 
 if TYPE_CHECKING:
     from collections.abc import Iterable
@@ -288,17 +289,22 @@ def online_comparisons(
     refined: Trajectory,
     odometry: Trajectory | None,
     settings: AuditSettings,
+    *,
+    start_ns: int | None = None,
 ) -> tuple[list[OnlineComparison], list[str], dict[str, str]]:
     """Every online pose topic of ``layout`` against the refined trajectory.
 
-    Returns the comparisons, notes, and why each topic that could not be read was not.
+    Returns the comparisons, notes, and why each topic that could not be read was not (with
+    times from the session start ``start_ns``).
     """
     from qrgraph.io.ros import read_pose_stream  # noqa: PLC0415
 
     online, notes, unreadable = [], [], {}
     for topic in layout.online_topics:
         try:
-            stream = read_pose_stream(recording, topic, child_frame_id=layout.base_frame)
+            stream = read_pose_stream(
+                recording, topic, child_frame_id=layout.base_frame, start_ns=start_ns
+            )
         except QrgraphError as err:
             unreadable[topic] = str(err)
             continue
@@ -377,7 +383,10 @@ def verdict(document: dict[str, Any]) -> dict[str, Any]:
         for flag in entry["flags"]
     )
     reasons.extend(f["message"] for f in data["timing"]["findings"])
-    reasons.extend(f"odometry jump at {j['stamp_ns']}" for j in data["odometry_jumps"])
+    start = document.get("session_start_ns")
+    reasons.extend(
+        f"odometry jump at {format_stamp(j['stamp_ns'], start)}" for j in data["odometry_jumps"]
+    )
     misfit = data["odometry_misfit"]
     if misfit and misfit["flagged"]:
         worst = max(*misfit["rotation_rms_sigmas"], *misfit["translation_rms_sigmas"])

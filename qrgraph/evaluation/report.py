@@ -48,6 +48,7 @@ from qrgraph.evaluation.report_verdict import (
     refine_attention,
     verdict_section,
 )
+from qrgraph.types import format_span
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
@@ -280,11 +281,12 @@ def _audit_landmark_rows(landmarks: Sequence[dict[str, Any]]) -> str:
     )
 
 
-def _online_rows(online: Sequence[dict[str, Any]]) -> str:
+def _online_rows(online: Sequence[dict[str, Any]], start_ns: int) -> str:
     rows = []
     for o in online:
         worst = "; ".join(
-            f"{s['duration_s']:.1f} s, RMS {s['rms_m']:.3f} m, max {s['max_m']:.3f} m"
+            f"{s['duration_s']:.1f} s at {format_span(s['start_ns'], s['end_ns'], start_ns)},"
+            f" RMS {s['rms_m']:.3f} m, max {s['max_m']:.3f} m"
             for s in o["worst_segments"]
         )
         rows.append(
@@ -349,6 +351,7 @@ def write_report(
     verdict = document["verdict"]
     threshold = float(document["settings"]["high_residual_px"])
     cov = document["coverage"]
+    start_ns = int(document["session_start_ns"])  # the origin of the messages' times
     xy = refined.positions_xyz[:, :2]
     paths = [MapPath(label="refined (qrgraph)", colour=BLUE, xy=xy, width_px=1.8)]
     paths += [
@@ -363,7 +366,8 @@ def write_report(
     no_code = xy * _gap_mask(refined.stamps_ns, cov.get("gaps", []))[:, None]
     plots: list[tuple[str, str, str, str | None]] = []
     if online:
-        plots.append(("online-error", plot_online_error(online), "Online error over time", None))
+        error = plot_online_error(online, start_ns)
+        plots.append(("online-error", error, "Online error over time", None))
     side = plot_online_side(refined, online)
     if side is not None:
         plots.append(("side-view", side, "Side view", None))
@@ -388,16 +392,17 @@ def write_report(
         f"<tr><td>{(g['start_ns'] - cov_start) / NS_PER_S:.1f}</td><td>{g['duration_s']:.1f}</td>"
         f"<td>{g['frames_without_code']}</td><td>{fmt(g.get('from_position_m'))}</td>"
         f"<td>{fmt(g.get('to_position_m'))}</td></tr>"
-        for cov_start in [cov.get("first_frame_ns", 0)]
+        for cov_start in [start_ns]
         for g in cov.get("gaps", [])
     )
+    online_rows = _online_rows(document["online"], start_ns)
     body = f"""{verdict_section(items, info)}
 <section id="map"><h2>Map (top view)</h2>{MAP_HINT}
 {svg_map(paths, no_code, _audit_marks(landmarks))}</section>
 <section id="plots"><h2>Plots</h2><div class="plots">{_figures(plots)}</div></section>
 <section><h2>Online localization</h2>
 <table id="online"><tr><th>topic</th><th>poses compared</th><th>RMSE (m)</th><th>max (m)</th>
-<th>heading RMSE (deg)</th><th>worst segments</th></tr>{_online_rows(document["online"])}</table>
+<th>heading RMSE (deg)</th><th>worst segments</th></tr>{online_rows}</table>
 </section>
 <section><h2>Landmarks</h2>
 <table id="landmarks"><tr><th>id</th><th>flags</th><th>source</th><th>views</th>
@@ -409,8 +414,8 @@ def write_report(
 {fmt(cov.get("time_without_code_s"), 1)} s without a code
 (gaps over {fmt(cov.get("min_gap_s"), 1)} s),
 longest {fmt(cov.get("longest_gap_s"), 1)} s.</p>
-<table id="coverage"><tr><th>start (s from first frame)</th><th>duration (s)</th><th>frames</th>
-<th>from (m)</th><th>to (m)</th></tr>{gaps}</table></section>
+<table id="coverage"><tr><th>start (t, s from the session start)</th><th>duration (s)</th>
+<th>frames</th><th>from (m)</th><th>to (m)</th></tr>{gaps}</table></section>
 <section><h2>Data problems</h2><ul id="data-problems">{_data_items(document)}</ul></section>
 {_calibration_section(document)}
 {_provenance_section(document.get("provenance"))}"""
@@ -551,7 +556,9 @@ def refine_report(
     plots += [
         (
             "residuals-over-time",
-            plot_residuals_over_time(solution.frame_stamps_ns, rms_px, seen),
+            plot_residuals_over_time(
+                solution.frame_stamps_ns, rms_px, seen, problem.session_start_ns
+            ),
             "Residuals over time",
             None,
         ),

@@ -147,14 +147,15 @@ def plot_corner_histogram(residuals: CornerResiduals) -> str:
 
 
 def plot_residuals_over_time(
-    stamps_ns: npt.NDArray[np.int64], rms_px: F64, seen: npt.NDArray[np.bool_]
+    stamps_ns: npt.NDArray[np.int64], rms_px: F64, seen: npt.NDArray[np.bool_], start_ns: int
 ) -> str:
     """RMS corner residual of each frame over time; stretches without a code shaded grey.
 
-    Markers for up to :data:`MAX_MARKERS` frames, a line beyond (as fast for 100k frames).
+    Time is seconds from the session start ``start_ns``, as the messages give it. Markers for
+    up to :data:`MAX_MARKERS` frames, a line beyond (as fast for 100k frames).
     """
     fig, ax = figure()
-    t = (stamps_ns - stamps_ns[0]) / NS_PER_S if stamps_ns.size else np.zeros(0)
+    t = (stamps_ns - start_ns) / NS_PER_S
     style = ".-" if seen.sum() <= MAX_MARKERS else "-"
     ax.plot(t, np.where(seen, rms_px, np.nan), style, color=BLUE, ms=3, lw=0.6, label="frame RMS")
     if seen.any():
@@ -170,7 +171,7 @@ def plot_residuals_over_time(
             lw=0,
             label="no code in view" if k == 0 else None,
         )
-    ax.set_xlabel("time from the first frame (s)")
+    ax.set_xlabel("t, time from the session start (s)")
     ax.set_ylabel("RMS corner residual (px)")
     ax.set_title("Reprojection residuals over time")
     ax.grid(alpha=0.3)
@@ -234,13 +235,16 @@ def plot_side_view(
     return png(fig)
 
 
-def plot_online_error(online: Sequence[OnlineComparison]) -> str:
-    """Online position error over time, worst segments shaded, heading error dotted."""
+def plot_online_error(online: Sequence[OnlineComparison], start_ns: int) -> str:
+    """Online position error over time, worst segments shaded, heading error dotted.
+
+    Time is seconds from the session start ``start_ns``, as the messages give it.
+    """
     from matplotlib.lines import Line2D  # noqa: PLC0415
     from matplotlib.patches import Patch  # noqa: PLC0415
 
     fig, ax = figure()
-    t0 = min((int(o.stamps_ns[0]) for o in online if o.stamps_ns.size), default=0)
+    t0 = start_ns
     handles: list[Any] = []
     shaded = False
     for k, o in enumerate(online):
@@ -257,7 +261,7 @@ def plot_online_error(online: Sequence[OnlineComparison]) -> str:
                 alpha=0.15,
                 lw=0,
             )
-    ax.set_xlabel("time (s)")
+    ax.set_xlabel("t, time from the session start (s)")
     ax.set_ylabel("position error (m)")
     ax.grid(alpha=0.3)
     if online:

@@ -300,13 +300,13 @@ def _with_weak_frames(problem: Problem, solution: Solution) -> Solution:
     weak = frames_seen_only_ambiguously(problem, solution.size_m)
     if not weak.size:
         return solution
-    stamps = ", ".join(str(int(problem.frame_stamps_ns[i])) for i in weak[:3])
+    stamps = ", ".join(problem.when_frames(int(i)) for i in weak[:3])
     note = info(
         "frames_seen_ambiguously",
         f"{weak.size} of {problem.n_frames} frames see only codes whose two planar-pose"
         " solutions (IPPE) fit their corners about equally (far away or seen head-on): their"
         " own views hold their orientation, and so their position, weakly; odometry and the"
-        f" other frames hold them, and their errors can be larger (stamps {stamps}"
+        f" other frames hold them, and their errors can be larger (at {stamps}"
         f"{', ...' if weak.size > 3 else ''})",
         frames=int(weak.size),
         stamps_ns=[int(problem.frame_stamps_ns[i]) for i in weak[:20]],
@@ -344,8 +344,8 @@ def _with_frame_sigmas(problem: Problem, solution: Solution) -> Solution:
         )
     note = warning(
         "trajectory_held_weakly",
-        f"the trajectory is held weakly: of {position.size} frames sampled, the frame at stamp"
-        f" {int(problem.frame_stamps_ns[frame])} has a 1-sigma position uncertainty of"
+        f"the trajectory is held weakly: of {position.size} frames sampled, the frame at"
+        f" {problem.when_frames(frame)} has a 1-sigma position uncertainty of"
         f" {position[k]:.3f} m and orientation of {degrees:.2f} deg (the sample's median"
         f" {float(np.nanmedian(position)):.3f} m; linearized, the map's uncertainty included),"
         " so errors that large or larger are possible: the codes it and its neighbours see"

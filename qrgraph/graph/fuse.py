@@ -412,6 +412,7 @@ def joint_problem(
         default_size_m=problems[0].default_size_m,
         planar=planar == {True},
         motion_prior=problems[0].motion_prior,
+        start_ns=problems[0].session_start_ns,  # the first session's stamps are not shifted
     )
     return joint, spans
 

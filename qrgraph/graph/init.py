@@ -129,7 +129,8 @@ def _reject_non_squares(st: GrowthState, ippe_outlier_px: float) -> tuple[list[i
             st.active[k] = False
             rejected.append(k)
             reasons.append(
-                f"detection of {det.landmark_id!r} by {det.camera!r} at {det.stamp_ns}: corners"
+                f"detection of {det.landmark_id!r} by {det.camera!r} at"
+                f" {st.p.when(det.stamp_ns)}: corners"
                 f" are not the image of a square (IPPE RMS {st.hyp_err_px[k, 0]:.1f} px >"
                 f" {allowance:.1f} px)"
             )
@@ -321,8 +322,8 @@ def require_initialized(problem: Problem, initial: Initial) -> None:
     ]
     if frames.size or lms:
         msg = (
-            f"{frames.size} frames (first at stamp"
-            f" {int(problem.frame_stamps_ns[frames[0]]) if frames.size else '-'}) and landmarks"
+            f"{frames.size} frames (the first at"
+            f" {problem.when_frames(int(frames[0])) if frames.size else '-'}) and landmarks"
             f" {lms} are not connected to the known landmarks by detections or odometry"
         )
         raise GraphError(msg)

@@ -15,7 +15,7 @@ import numpy.typing as npt
 from qrgraph.errors import GraphError
 from qrgraph.graph.camera import normalized_points
 from qrgraph.graph.motion import motion_pairs
-from qrgraph.types import Finding, warning
+from qrgraph.types import Finding, format_span, warning
 
 if TYPE_CHECKING:
     from qrgraph.graph.observations import Problem
@@ -95,10 +95,10 @@ def diagnose(problem: Problem, rejected: tuple[int, ...] = ()) -> Diagnosis:
         c = floating[0]
         frames = [n for n in c if n < n_f]
         lms = [problem.landmark_ids[n - n_f] for n in c if n >= n_f]
-        first = int(problem.frame_stamps_ns[frames[0]]) if frames else None
+        first = problem.when_frames(min(frames)) if frames else "-"
         msg = (
             f"the session is disconnected: {len(comps)} groups of frames and landmarks share no"
-            f" detection or odometry; a group of {len(frames)} frames (first stamp {first}) and"
+            f" detection or odometry; a group of {len(frames)} frames (the first at {first}) and"
             f" landmarks {lms} has no known landmark position. Add odometry across the gap, a"
             f" detection linking it to the rest, or a map entry (--map) with the position of"
             f" one of {lms}"
@@ -160,7 +160,7 @@ def _require_scale_per_group(
         known = len(positioned.intersection(lms))
         msg = (
             f"scale cannot be observed for landmarks {ids} and the {len(frames)} frames that see"
-            f" them (first stamp {int(problem.frame_stamps_ns[min(frames)])}): no frame sees"
+            f" them (the first at {problem.when_frames(min(frames))}): no frame sees"
             " them beside a landmark of known size, no odometry links those frames to the"
             f" rest, and {known} of their positions {'is' if known == 1 else 'are'} known, so"
             " their sizes trade against the frames' distance to them; add the size of one of"
@@ -222,20 +222,21 @@ def split_landmarks(problem: Problem) -> list[Finding]:
         between = float(np.min(np.abs(driven[frames_a][:, None] - driven[frames_b][None, :])))
         if between < SPLIT_MIN_M or apart <= max(SPLIT_MIN_M + SPLIT_DRIFT * between, 5.0 * spread):
             continue
+        spans = [(int(f.min()), int(f.max())) for f in (frames_a, frames_b)]
         stamps = problem.frame_stamps_ns
         findings.append(
             warning(
                 LANDMARK_IN_TWO_PLACES,
                 f"landmark {lid!r} is seen in two places {apart:.1f} m apart by the odometry:"
-                f" {near_a.sum()} views (stamps {int(stamps[frames_a.min()])} to"
-                f" {int(stamps[frames_a.max()])}) and {(~near_a).sum()} views (stamps"
-                f" {int(stamps[frames_b.min()])} to {int(stamps[frames_b.max()])}), with"
+                f" {near_a.sum()} views (at {problem.when_frames(*spans[0])}) and"
+                f" {(~near_a).sum()} views (at {problem.when_frames(*spans[1])}), with"
                 f" {between:.1f} m driven between them: two labels printed with one id? Give"
                 f" one of them another id, or list {lid!r} in the map's ignore_ids",
                 lid,
                 apart_m=apart,
                 driven_between_m=between,
                 views=[int(near_a.sum()), int((~near_a).sum())],
+                stamps_ns=[[int(stamps[a]), int(stamps[b])] for a, b in spans],
             )
         )
     return findings
@@ -345,7 +346,7 @@ def without_unanchored(problem: Problem) -> Problem:
 def _unanchored_finding(groups: list[UnanchoredGroup], problem: Problem) -> Finding:
     frames = sum(g.frames for g in groups)
     listed = "; ".join(
-        f"{g.frames} frames (stamps {g.first_stamp_ns} to {g.last_stamp_ns}), landmarks"
+        f"{g.frames} frames ({_group_span(g, problem)}), landmarks"
         f" {list(g.landmarks)}, {g.detections} detections"
         for g in groups[:_LISTED_GROUPS]
     )
@@ -362,7 +363,15 @@ def _unanchored_finding(groups: list[UnanchoredGroup], problem: Problem) -> Find
         groups=len(groups),
         frames=frames,
         landmarks=ids,
+        stamps_ns=[[g.first_stamp_ns, g.last_stamp_ns] for g in groups[:_LISTED_GROUPS]],
     )
+
+
+def _group_span(group: UnanchoredGroup, problem: Problem) -> str:
+    """When a group's frames were, as a message says it; "no frames" for landmarks alone."""
+    if group.first_stamp_ns is None or group.last_stamp_ns is None:
+        return "no frames"
+    return "at " + format_span(group.first_stamp_ns, group.last_stamp_ns, problem.session_start_ns)
 
 
 def _subproblem(

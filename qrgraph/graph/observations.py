@@ -23,7 +23,7 @@ from qrgraph.geometry import (
     quat_xyzw_to_matrix,
     quats_xyzw_to_matrices,
 )
-from qrgraph.types import Finding, info, warning
+from qrgraph.types import Finding, format_span, format_stamp, info, warning
 
 if TYPE_CHECKING:
     from collections.abc import Iterable, Mapping
@@ -153,6 +153,8 @@ class Problem:
       (:mod:`qrgraph.graph.motion`), or None.
     - ``unanchored``: the groups of frames and landmarks left out as nothing anchors them
       (:func:`~qrgraph.graph.observability.without_unanchored`).
+    - ``start_ns``: the session start, the origin of the times that messages and the
+      report's plots give (:func:`~qrgraph.types.format_stamp`); None: the first frame's stamp.
     """
 
     frame_stamps_ns: I64
@@ -169,6 +171,7 @@ class Problem:
     findings: tuple[Finding, ...] = ()
     motion_prior: MotionPrior | None = None
     unanchored: tuple[UnanchoredGroup, ...] = ()
+    start_ns: int | None = None
 
     def __post_init__(self) -> None:
         d = len(self.detections)
@@ -196,6 +199,23 @@ class Problem:
     def n_frames(self) -> int:
         """Number of base poses."""
         return int(self.frame_stamps_ns.shape[0])
+
+    @property
+    def session_start_ns(self) -> int:
+        """``start_ns``, or the first frame's stamp when it is not given (0 without frames)."""
+        if self.start_ns is not None:
+            return self.start_ns
+        return int(self.frame_stamps_ns[0]) if self.n_frames else 0
+
+    def when(self, stamp_ns: int) -> str:
+        """``stamp_ns`` as a message says it: seconds from the session start."""
+        return format_stamp(stamp_ns, self.session_start_ns)
+
+    def when_frames(self, first: int, last: int | None = None) -> str:
+        """The stamp of frame ``first``, or the span of frames ``first`` to ``last``, as said."""
+        a = int(self.frame_stamps_ns[first])
+        b = a if last is None else int(self.frame_stamps_ns[last])
+        return format_span(a, b, self.session_start_ns)
 
     @property
     def n_landmarks(self) -> int:
@@ -431,6 +451,7 @@ def make_problem(
     planar: bool | None = False,
     findings: Iterable[Finding] = (),
     motion_prior: MotionPrior | None = None,
+    start_ns: int | None = None,
 ) -> Problem:
     """Collect detections, cameras, odometry (``T_odom_base``) and priors into a Problem.
 
@@ -441,15 +462,20 @@ def make_problem(
     Detections of ignored ids are dropped; a landmark seen in one detection only is kept and
     reported (it constrains nothing but itself). ``planar`` None holds the base poses level
     when the odometry is planar and a landmark position fixes the map frame
-    (:func:`planar_by_default`).
+    (:func:`planar_by_default`). ``start_ns`` is the session start (``Problem.start_ns``);
+    by default the first of the camera stamps and detections given.
     """
+    given = tuple(detections)
+    camera_stamps = set(camera_stamps_ns)
+    if start_ns is None and (given or camera_stamps):
+        start_ns = min([*(d.stamp_ns for d in given), *camera_stamps])
     ignored = frozenset(ignore_ids)
-    dets = tuple(d for d in detections if d.landmark_id not in ignored)
+    dets = tuple(d for d in given if d.landmark_id not in ignored)
     if not dets:
         msg = "no detections to solve from (after dropping ignored ids)"
         raise GraphError(msg)
     notes = list(findings)
-    blank = set(camera_stamps_ns) - {d.stamp_ns for d in dets}
+    blank = camera_stamps - {d.stamp_ns for d in dets}
     extra = _odometry_covered(blank, odometry, notes if motion_prior is None else [])
     if motion_prior is not None:
         anchors = [*(d.stamp_ns for d in dets), *extra]
@@ -465,8 +491,8 @@ def make_problem(
             notes.append(
                 warning(
                     "repeated_detection",
-                    f"landmark {det.landmark_id!r} detected twice by {det.camera!r} at stamp"
-                    f" {det.stamp_ns}; the repeat was dropped",
+                    f"landmark {det.landmark_id!r} detected twice by {det.camera!r} at"
+                    f" {format_stamp(det.stamp_ns, start_ns)}; the repeat was dropped",
                     det.landmark_id,
                     camera=det.camera,
                     stamp_ns=det.stamp_ns,
@@ -514,6 +540,7 @@ def make_problem(
         planar=planar,
         findings=tuple(notes),
         motion_prior=motion_prior,
+        start_ns=start_ns,
     )
 
 

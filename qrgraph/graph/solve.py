@@ -108,7 +108,7 @@ def _describe_key(problem: Problem, key: int) -> str:
     ch, index = chr(sym.chr()), int(sym.index())
     if ch in "xv" and index < problem.n_frames:
         what = "base pose" if ch == "x" else "velocity (motion prior)"
-        return f"the {what} of frame {index} (stamp {int(problem.frame_stamps_ns[index])})"
+        return f"the {what} of frame {index} (at {problem.when_frames(index)})"
     if ch in "lps" and ch != "p":
         return f"landmark {problem.landmark_ids[index]!r}"
     if ch in "pq":
@@ -477,7 +477,8 @@ def _solve_robustly(
     if bad.size:
         reasons.extend(
             f"detection of {problem.detections[d].landmark_id!r} by"
-            f" {problem.detections[d].camera!r} at {problem.detections[d].stamp_ns}: reprojection"
+            f" {problem.detections[d].camera!r} at {problem.when(problem.detections[d].stamp_ns)}:"
+            " reprojection"
             f" {rms[d]:.1f} px after the robust solve (outlier, dropped)"
             for d in bad
         )
@@ -653,10 +654,10 @@ def solve(
             warning(
                 "map_axis_from_base",
                 f"no landmark states its {names} position: the map's {names} is that of the"
-                f" base at frame {held[0]} (stamp {int(problem.frame_stamps_ns[held[0]])}),"
-                " held at 0",
+                f" base at frame {held[0]} (at {problem.when_frames(held[0])}), held at 0",
                 axes=names,
                 frame=held[0],
+                stamp_ns=int(problem.frame_stamps_ns[held[0]]),
             )
         )
     if iterations >= settings.max_iterations:

@@ -28,7 +28,7 @@ from qrgraph.io.session import SessionLayout, TopicChoice, discover
 from qrgraph.io.storage import DamageReport
 from qrgraph.io.tf import TfTree
 from qrgraph.io.timing import TimingReport, check_timing, format_timing
-from qrgraph.types import Camera, CameraCalibration, info, warning
+from qrgraph.types import Camera, CameraCalibration, format_stamp, info, warning
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
@@ -493,8 +493,8 @@ def format_inspect(report: InspectReport) -> str:
     lines = [f"recording: {report.path}"]
     if len(report.files) > 1 or report.files[0] != report.path:
         lines.extend(f"  file: {f}" for f in report.files)
-    start = "-" if report.start_ns is None else f"{report.start_ns} ns"
-    lines.append(f"start: {start}, duration: {_format_duration(report.duration_ns)}")
+    start = "-" if report.start_ns is None else format_stamp(report.start_ns, None)
+    lines.append(f"start (log time): {start}, duration: {_format_duration(report.duration_ns)}")
     if report.damage.damaged:
         lines.append(f"damage: {report.damage.summary()} (details under warnings)")
     lines.append("topics:")

@@ -24,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import heapq
 import io
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
 
@@ -45,7 +46,7 @@ from qrgraph.io.storage import (
 )
 from qrgraph.io.storage_mcap import index_mcap
 from qrgraph.io.storage_sqlite3 import index_db3
-from qrgraph.types import warning
+from qrgraph.types import format_stamp, warning
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Generator, Iterable, Iterator
@@ -263,7 +264,7 @@ class Recording:
             except Exception as err:
                 msg = (
                     f"{self.files[file_number]}: cannot decode the {msg_type} message on"
-                    f" {channel.topic!r} logged at {item.log_time_ns} ns: {err!r}"
+                    f" {channel.topic!r} logged at {format_stamp(item.log_time_ns, None)}: {err!r}"
                 )
                 if self.strict:
                     raise RecordingError(msg) from err
@@ -285,7 +286,10 @@ class Recording:
             damage = index.damage_at(item.offset, "message_skipped", text, size, 1)
             self._damage.append(damage)
             message = f"{text}; skipped (in {index.where(item.offset)})"
-            self.findings.append(damage_finding(damage, message, "undecodable_message", topic))
+            found = damage_finding(damage, message, "undecodable_message", topic)
+            self.findings.append(
+                replace(found, data={**found.data, "log_time_ns": item.log_time_ns})
+            )
             return
         if warned == _WARNED_MESSAGES:
             self.findings.append(

@@ -17,7 +17,7 @@ import numpy.typing as npt
 
 from qrgraph.errors import RecordingError
 from qrgraph.geometry import T_from_xyz_quat_xyzw
-from qrgraph.types import CameraCalibration, Detection, Trajectory, info, warning
+from qrgraph.types import CameraCalibration, Detection, Trajectory, format_stamp, info, warning
 
 if TYPE_CHECKING:
     from collections.abc import Iterator
@@ -609,21 +609,25 @@ def _pose_samples(recording: Recording, topic: str, msg_type: str) -> list[PoseS
     return samples
 
 
-def _one_frame(samples: list[PoseSample], attribute: str, topic: str) -> str:
+def _one_frame(samples: list[PoseSample], attribute: str, topic: str, start_ns: int | None) -> str:
     names = [getattr(s, attribute) for s in samples]
     first = names[0]
     for sample, name in zip(samples, names, strict=True):
         if name != first:
             text = (
-                f"{topic}: {attribute} changes from {first!r} to {name!r} at stamp"
-                f" {sample.stamp_ns} ns; a pose stream must keep one frame"
+                f"{topic}: {attribute} changes from {first!r} to {name!r} at"
+                f" {format_stamp(sample.stamp_ns, start_ns)}; a pose stream must keep one frame"
             )
             raise RecordingError(text)
     return str(first)
 
 
 def read_pose_stream(
-    recording: Recording, topic: str, *, child_frame_id: str | None = None
+    recording: Recording,
+    topic: str,
+    *,
+    child_frame_id: str | None = None,
+    start_ns: int | None = None,
 ) -> Trajectory:
     """The :class:`Trajectory` of a pose topic, ordered by header stamp.
 
@@ -632,7 +636,8 @@ def read_pose_stream(
     ``pose_messages_unordered`` information) are added to ``recording.findings``.
     ``child_frame_id`` names the child frame for types without one (``PoseStamped``,
     ``PoseWithCovarianceStamped``), or overrides the odometry's. Covariances are kept when the
-    type has them and any is nonzero.
+    type has them and any is nonzero. ``start_ns`` is the session start an error gives times
+    from (None: outside a session, absolute stamps).
     """
     topic_info = recording.topics.get(topic)
     if topic_info is None or topic_info.msg_type not in POSE_TYPES:
@@ -689,9 +694,9 @@ def read_pose_stream(
                 )
             )
     if child_frame_id is None:
-        child_frame_id = _one_frame(ordered, "child_frame_id", topic)
+        child_frame_id = _one_frame(ordered, "child_frame_id", topic, start_ns)
     return Trajectory(
-        frame_id=_one_frame(ordered, "frame_id", topic),
+        frame_id=_one_frame(ordered, "frame_id", topic, start_ns),
         child_frame_id=child_frame_id,
         stamps_ns=np.array([s.stamp_ns for s in ordered], dtype=np.int64),
         positions_xyz=np.stack([s.position_xyz for s in ordered]),

@@ -25,7 +25,7 @@ from qrgraph.geometry import (
     matrix_to_quat_xyzw,
 )
 from qrgraph.io.ros import TF_MESSAGE, StampedTransform, frame_name, transforms_from_tf
-from qrgraph.types import warning
+from qrgraph.types import NS_PER_S, format_span, format_stamp, warning
 
 if TYPE_CHECKING:
     from collections.abc import Iterable
@@ -54,16 +54,21 @@ class DynamicEdge:
     positions_xyz: F64
     orientations_quat_xyzw: F64
 
-    def at(self, stamp_ns: int, tolerance_ns: int) -> F64:
-        """``T_parent_child`` (4, 4) at ``stamp_ns``, interpolated between samples."""
+    def at(self, stamp_ns: int, tolerance_ns: int, start_ns: int | None = None) -> F64:
+        """``T_parent_child`` (4, 4) at ``stamp_ns``, interpolated between samples.
+
+        An error gives times from the session start ``start_ns`` (None: outside a session).
+        """
         stamps = self.stamps_ns
         first, last = int(stamps[0]), int(stamps[-1])
         if stamp_ns < first - tolerance_ns or stamp_ns > last + tolerance_ns:
             nearest = first if stamp_ns < first else last
             msg = (
-                f"tf edge {self.parent_frame!r} -> {self.child_frame!r} is known from {first} to"
-                f" {last} ns; stamp {stamp_ns} ns is {abs(stamp_ns - nearest)} ns outside"
-                f" (tolerance {tolerance_ns} ns)"
+                f"tf edge {self.parent_frame!r} -> {self.child_frame!r} is known over"
+                f" {format_span(first, last, start_ns)}; the lookup at"
+                f" {format_stamp(stamp_ns, start_ns)} is {abs(stamp_ns - nearest) / NS_PER_S:g} s"
+                f" {'before' if stamp_ns < first else 'after'} it (tolerance"
+                f" {tolerance_ns / NS_PER_S:g} s)"
             )
             raise RecordingError(msg)
         i = int(np.searchsorted(stamps, stamp_ns, side="right"))
@@ -129,14 +134,15 @@ def _skipped_findings(skipped: _Skipped) -> list[Finding]:
                 "tf_transform_out_of_range",
                 f"{shorten(source)}: skipped {count} transform(s) {shorten(parent)!r} ->"
                 f" {shorten(child)!r} whose translation is beyond {MAX_ABS_COORDINATE_M:g} m"
-                f" (the first, at stamp {stamp_ns} ns: {t_xyz}); expected metres within"
-                f" {MAX_ABS_COORDINATE_M:g} m on each axis",
+                f" (the first, at stamp {format_stamp(stamp_ns, None)}: {t_xyz}); expected metres"
+                f" within {MAX_ABS_COORDINATE_M:g} m on each axis",
                 child,
                 source=source,
                 parent=parent,
                 child=child,
                 skipped=count,
                 translation_m=t_xyz,
+                stamp_ns=stamp_ns,
             )
         )
     return findings
@@ -305,7 +311,7 @@ class TfTree:
             (a, b) in self.static or (b, a) in self.static for a, b in itertools.pairwise(chain)
         )
 
-    def _edge(self, a: str, b: str, stamp_ns: int | None) -> F64:
+    def _edge(self, a: str, b: str, stamp_ns: int | None, start_ns: int | None) -> F64:
         """``T_a_b`` for two adjacent frames."""
         for parent, child, invert in ((a, b, False), (b, a, True)):
             T = self.static.get((parent, child))
@@ -314,19 +320,27 @@ class TfTree:
                 if stamp_ns is None:
                     msg = f"tf edge {parent!r} -> {child!r} is dynamic; the lookup needs a stamp"
                     raise RecordingError(msg)
-                T = edge.at(stamp_ns, self.tolerance_ns)
+                T = edge.at(stamp_ns, self.tolerance_ns, start_ns)
             if T is not None:
                 return invert_T(T) if invert else T
         msg = f"no tf edge between {a!r} and {b!r}"
         raise RecordingError(msg)
 
-    def lookup(self, target_frame: str, source_frame: str, stamp_ns: int | None = None) -> F64:
+    def lookup(
+        self,
+        target_frame: str,
+        source_frame: str,
+        stamp_ns: int | None = None,
+        *,
+        start_ns: int | None = None,
+    ) -> F64:
         """``T_target_source`` (4, 4), so that ``p_target = T @ p_source``.
 
-        ``stamp_ns`` is needed when the chain crosses a dynamic edge.
+        ``stamp_ns`` is needed when the chain crosses a dynamic edge. ``start_ns`` is the
+        session start an error gives times from (None: outside a session, absolute stamps).
         """
         chain = self.path(target_frame, source_frame)
         T = np.eye(4)
         for a, b in itertools.pairwise(chain):
-            T = T @ self._edge(a, b, stamp_ns)
+            T = T @ self._edge(a, b, stamp_ns, start_ns)
         return T

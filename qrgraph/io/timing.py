@@ -20,6 +20,8 @@ with its reason, in :attr:`TimingReport.findings`, about the topic it was found 
 kinds: ``unreadable_headers``, ``stamp_gaps``, ``clock_jumps``, ``stamps_backwards``,
 ``stamps_repeated``, ``log_time_offset``, ``log_time_spread``, and for a camera topic against
 the odometry ``odometry_starts_late``, ``odometry_ends_early``, ``frames_in_odometry_gaps``).
+The findings give header stamps as seconds from the session start (``t=12.345 s``) and log
+times as absolute seconds; their ``data`` holds the raw nanoseconds.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ import numpy as np
 import numpy.typing as npt
 
 from qrgraph.io.ros import header_stamp_ns
-from qrgraph.types import warning
+from qrgraph.types import format_span, format_stamp, warning
 
 if TYPE_CHECKING:
     from qrgraph.io.recording import Recording
@@ -158,13 +160,17 @@ class OdometryCoverage:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class TimingReport:
-    """The time problems of a session: per-topic statistics, coverage and findings."""
+    """The time problems of a session: per-topic statistics, coverage and findings.
+
+    ``start_ns`` is the session start the findings give times from (None: no camera frame).
+    """
 
     topics: tuple[TopicTiming, ...]
     coverage: tuple[OdometryCoverage, ...]
     findings: tuple[Finding, ...]
     gap_factor: float
     jump_ns: int
+    start_ns: int | None = None
 
     @property
     def ok(self) -> bool:
@@ -183,6 +189,7 @@ class TimingReport:
         return {
             "gap_factor": self.gap_factor,
             "jump_ns": self.jump_ns,
+            "start_ns": self.start_ns,
             "topics": [t.to_json() for t in self.topics],
             "coverage": [c.to_json() for c in self.coverage],
             "findings": [f.to_json() for f in self.findings],
@@ -191,10 +198,6 @@ class TimingReport:
 
 def _seconds(ns: int) -> str:
     return f"{ns * 1e-9:.3f} s"
-
-
-def _stamps_text(first: int, last: int) -> str:
-    return f"{first} to {last} ns" if first != last else f"{first} ns"
 
 
 def _topic_timing(
@@ -249,7 +252,7 @@ def _topic_timing(
     )
 
 
-def _topic_findings(t: TopicTiming, gap_factor: float) -> list[Finding]:
+def _topic_findings(t: TopicTiming, gap_factor: float, start_ns: int | None) -> list[Finding]:
     out: list[Finding] = []
     name = f"{t.role} {t.topic}"
 
@@ -265,7 +268,8 @@ def _topic_findings(t: TopicTiming, gap_factor: float) -> list[Finding]:
         )
     if t.gaps and t.median_period_ns is not None:
         listed = "; ".join(
-            f"{_seconds(g.length_ns)} from {g.start_ns} ns" for g in t.gaps[:_LISTED]
+            f"{_seconds(g.length_ns)} from {format_stamp(g.start_ns, start_ns)}"
+            for g in t.gaps[:_LISTED]
         )
         more = f"; and {len(t.gaps) - _LISTED} more" if len(t.gaps) > _LISTED else ""
         found(
@@ -276,12 +280,14 @@ def _topic_findings(t: TopicTiming, gap_factor: float) -> list[Finding]:
             longest_ns=max(g.length_ns for g in t.gaps),
             median_period_ns=t.median_period_ns,
             gap_factor=gap_factor,
+            listed=[g._asdict() for g in t.gaps[:_LISTED]],
         )
     if t.clock_jumps:
         listed = "; ".join(
-            f"header stamp {j.from_stamp_ns} -> {j.to_stamp_ns} ns"
+            f"header stamp {format_stamp(j.from_stamp_ns, start_ns)} ->"
+            f" {format_stamp(j.to_stamp_ns, start_ns)}"
             f" ({'+' if j.step_ns >= 0 else ''}{_seconds(j.step_ns)}) while log time moved"
-            f" {_seconds(j.log_step_ns)}, at log time {j.log_time_ns} ns"
+            f" {_seconds(j.log_step_ns)}, at log time {format_stamp(j.log_time_ns, None)}"
             for j in t.clock_jumps[:_LISTED]
         )
         more = f"; and {len(t.clock_jumps) - _LISTED} more" if len(t.clock_jumps) > _LISTED else ""
@@ -290,6 +296,7 @@ def _topic_findings(t: TopicTiming, gap_factor: float) -> list[Finding]:
             f"{name}: {len(t.clock_jumps)} clock jumps: {listed}{more}",
             jumps=len(t.clock_jumps),
             largest_ns=max((j.step_ns - j.log_step_ns for j in t.clock_jumps), key=abs),
+            listed=[j._asdict() for j in t.clock_jumps[:_LISTED]],
         )
     if t.backward_steps:
         found(
@@ -344,7 +351,7 @@ def _coverage(camera_topic: str, frames: I64, odom: TopicTiming) -> OdometryCove
     )
 
 
-def _coverage_findings(c: OdometryCoverage) -> list[Finding]:
+def _coverage_findings(c: OdometryCoverage, start_ns: int | None) -> list[Finding]:
     out = []
     if c.before_range_ns is not None:
         first, last = c.before_range_ns
@@ -353,12 +360,14 @@ def _coverage_findings(c: OdometryCoverage) -> list[Finding]:
                 "odometry_starts_late",
                 f"odometry {c.odom_topic} starts {_seconds(c.odom_start_ns - first)} after the"
                 f" first frame of {c.camera_topic}: {c.before} of {c.frame_count} frames"
-                f" ({_stamps_text(first, last)}) are before it",
+                f" (at {format_span(first, last, start_ns)}) are before it",
                 c.camera_topic,
                 odom_topic=c.odom_topic,
                 frames=c.before,
                 of=c.frame_count,
                 late_ns=c.odom_start_ns - first,
+                odom_start_ns=c.odom_start_ns,
+                frames_range_ns=[first, last],
             )
         )
     if c.after_range_ns is not None:
@@ -368,12 +377,14 @@ def _coverage_findings(c: OdometryCoverage) -> list[Finding]:
                 "odometry_ends_early",
                 f"odometry {c.odom_topic} ends {_seconds(last - c.odom_end_ns)} before the last"
                 f" frame of {c.camera_topic}: {c.after} of {c.frame_count} frames"
-                f" ({_stamps_text(first, last)}) are after it",
+                f" (at {format_span(first, last, start_ns)}) are after it",
                 c.camera_topic,
                 odom_topic=c.odom_topic,
                 frames=c.after,
                 of=c.frame_count,
                 early_ns=last - c.odom_end_ns,
+                odom_end_ns=c.odom_end_ns,
+                frames_range_ns=[first, last],
             )
         )
     if c.in_gaps:
@@ -411,12 +422,14 @@ def check_timing(
     *,
     gap_factor: float = DEFAULT_GAP_FACTOR,
     jump_ns: int = DEFAULT_JUMP_NS,
+    start_ns: int | None = None,
 ) -> TimingReport:
     """Find the time problems of the topics ``layout`` uses (see the module docstring).
 
     Reads each message's header stamp from its CDR bytes in one pass over those topics.
     Coverage is checked for each camera's image topic (or its detection topic when it has no
-    images) against the odometry topic.
+    images) against the odometry topic. ``start_ns`` is the session start the findings give
+    times from; by default the first header stamp of the cameras' topics.
     """
     roles = {t: r for t, r in _roles(layout).items() if t in recording.topics}
     stamps: dict[str, list[int]] = {t: [] for t in roles}
@@ -443,30 +456,37 @@ def check_timing(
         )
         for t, role in roles.items()
     }
-    findings = [f for t in timings.values() for f in _topic_findings(t, gap_factor)]
+    cameras = [
+        topic
+        for camera in layout.cameras
+        if (topic := camera.image_topic or camera.detection_topic) is not None and topic in timings
+    ]
+    if start_ns is None:
+        starts = [s for t in cameras if (s := timings[t].first_stamp_ns) is not None]
+        start_ns = min(starts, default=None)
+    findings = [f for t in timings.values() for f in _topic_findings(t, gap_factor, start_ns)]
     coverage: list[OdometryCoverage] = []
     odom = timings.get(layout.odom_topic or "")
     if odom is not None:
-        for camera in layout.cameras:
-            topic = camera.image_topic or camera.detection_topic
-            if topic is None or topic not in timings:
-                continue
+        for topic in cameras:
             c = _coverage(topic, arrays[topic], odom)
             if c is not None:
                 coverage.append(c)
-                findings.extend(_coverage_findings(c))
+                findings.extend(_coverage_findings(c, start_ns))
     return TimingReport(
         topics=tuple(timings.values()),
         coverage=tuple(coverage),
         findings=tuple(findings),
         gap_factor=gap_factor,
         jump_ns=jump_ns,
+        start_ns=start_ns,
     )
 
 
 def format_timing(report: TimingReport) -> list[str]:
     """Lines for ``qrgraph inspect``: one per topic, then the findings."""
-    lines = ["time (header stamps):"]
+    start = "-" if report.start_ns is None else format_stamp(report.start_ns, None)
+    lines = [f"time (header stamps; t= is seconds from the first camera frame, {start}):"]
     for t in report.topics:
         period = "-" if t.median_period_ns is None else f"{t.median_period_ns * 1e-6:.1f} ms"
         offset = "-"

@@ -18,7 +18,7 @@ import numpy as np
 from qrgraph.errors import OutputError, RecordingError
 from qrgraph.geometry import BASE_FRAME, MAP_FRAME
 from qrgraph.io.atomic import atomic_write_text
-from qrgraph.types import Trajectory
+from qrgraph.types import Trajectory, format_stamp
 
 if TYPE_CHECKING:
     from pathlib import Path
@@ -101,8 +101,9 @@ def write_tum(path: Path, trajectory: Trajectory) -> None:
     for i in range(1, len(stamps)):
         if stamps[i] <= stamps[i - 1]:
             msg = (
-                f"cannot write {path}: stamp {stamps[i]} ns of pose {i} is not after"
-                f" {stamps[i - 1]} ns of pose {i - 1}; TUM timestamps must increase"
+                f"cannot write {path}: stamp {format_stamp(stamps[i], None)} of pose {i} is not"
+                f" after {format_stamp(stamps[i - 1], None)} of pose {i - 1}; TUM timestamps must"
+                " increase"
             )
             raise OutputError(msg)
     lines = [

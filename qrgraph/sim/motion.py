@@ -22,7 +22,7 @@ import numpy.typing as npt
 
 from qrgraph.errors import SimulationError
 from qrgraph.geometry import BASE_FRAME, MAP_FRAME, ODOM_FRAME, matrix_to_quat_xyzw, rot_z
-from qrgraph.types import Trajectory
+from qrgraph.types import Trajectory, format_span, format_stamp
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
@@ -105,8 +105,8 @@ class PlanarMotion:
         offset = int(stamp_ns) - self.start_stamp_ns
         if offset < 0 or int(stamp_ns) > self.end_stamp_ns:
             msg = (
-                f"stamp {stamp_ns} ns is outside the simulated motion"
-                f" [{self.start_stamp_ns}, {self.end_stamp_ns}] ns"
+                f"stamp {format_stamp(stamp_ns, None)} is outside the simulated motion"
+                f" ({format_span(self.start_stamp_ns, self.end_stamp_ns, None)})"
             )
             raise SimulationError(msg)
         index = min(offset // self.step_ns, int(self.v_m_s.shape[0]) - 1)

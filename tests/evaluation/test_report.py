@@ -88,6 +88,7 @@ def make_report(ids: tuple[str, str] = ("5", "7"), topic: str = "/amcl_pose") ->
     landmarks = [landmark_health(e, settings).to_json() for e in evidence]
     document = {
         "recording": "synthetic.mcap",
+        "session_start_ns": int(t[0]),
         "frame": "map",
         "settings": {"high_residual_px": settings.high_residual_px},
         "online": [comparison.to_json()],
@@ -162,6 +163,14 @@ def test_report_is_self_contained_and_its_plots_decode(
     folded = text[text.index('<details id="information">') : text.index("</section>")]
     assert text.count("held level") == 1
     assert "held level" in folded
+
+
+def test_the_worst_online_segments_say_when_from_the_session_start() -> None:
+    text = make_report()
+    table = text[text.index('<table id="online">') : text.index('<table id="landmarks">')]
+    spans = re.findall(r"[\d.]+ s at t=(\d+\.\d{3})\u2013(\d+\.\d{3}) s, RMS", table)
+    assert spans  # the synthetic session runs 9.8 s from its start, the document's 0
+    assert all(0.0 <= float(a) < float(b) <= 9.8 for a, b in spans)
 
 
 def test_report_shows_its_provenance_in_a_footer() -> None:

@@ -147,10 +147,16 @@ def test_two_labels_with_one_id_are_named_and_one_label_is_not() -> None:
     assert (warning.kind, warning.subject) == (LANDMARK_IN_TWO_PLACES, "0")
     assert re.match(
         r"landmark '0' is seen in two places (5\.[0-9]|6\.[0-9]) m apart by the odometry: \d+ views"
-        r" \(stamps \d+ to \d+\) and \d+ views .* m driven between them: two labels printed with"
-        r" one id\? Give one of them another id, or list '0' in the map's ignore_ids$",
+        r" \(at t=\d+\.\d{3}\u2013\d+\.\d{3} s\) and \d+ views"
+        r" \(at t=\d+\.\d{3}\u2013\d+\.\d{3} s\), with .* m driven between them: two labels"
+        r" printed with one id\? Give one of them another id, or list '0' in the map's ignore_ids$",
         warning.message,
     )
+    # seconds from the session start in the message, the raw stamps in the data
+    start = int(problem.frame_stamps_ns[0])
+    for first, last in warning.data["stamps_ns"]:  # type: ignore[attr-defined]
+        assert f"t={(first - start) / 1e9:.3f}\u2013{(last - start) / 1e9:.3f} s" in warning.message
+        assert int(problem.frame_stamps_ns[0]) <= first <= last <= int(problem.frame_stamps_ns[-1])
 
 
 def test_unobservable_scale_says_what_to_add() -> None:
@@ -256,7 +262,6 @@ def test_gtsam_error_text_names_the_variable() -> None:
         f"{gtsam.symbol('x', 3)} (Symbol: x3).\n"
     )
     assert is_singular(err)
-    assert singular_variable(problem, err) == (
-        f"the base pose of frame 3 (stamp {int(problem.frame_stamps_ns[3])})"
-    )
+    seconds = (int(problem.frame_stamps_ns[3]) - int(problem.frame_stamps_ns[0])) / 1e9
+    assert singular_variable(problem, err) == f"the base pose of frame 3 (at t={seconds:.3f} s)"
     assert not is_singular(RuntimeError("something else"))

@@ -522,7 +522,7 @@ def test_corrupt_message_bytes_raise_naming_topic_and_time(tmp_path: Path) -> No
         writer.finish()
     with pytest.raises(
         RecordingError,
-        match=r"cannot decode the std_msgs/msg/String message on '/s' logged at 7 ns",
+        match=r"cannot decode the std_msgs/msg/String message on '/s' logged at 0\.000000007 s",
     ):
         list(open_recording(path, strict=True).messages())
 

@@ -580,9 +580,12 @@ def test_pose_stream_errors(tmp_path: Path) -> None:
         read_pose_stream(recording, "/tf")
     with pytest.raises(
         RecordingError,
-        match=r"^/odom: child_frame_id changes from 'base_link' to 'base_footprint' at stamp 2",
+        match=r"^/odom: child_frame_id changes from 'base_link' to 'base_footprint' at"
+        r" 0\.000000002 s; a pose stream must keep one frame$",
     ):
         read_pose_stream(recording, "/odom")
+    with pytest.raises(RecordingError, match=r"'base_footprint' at t=0\.000 s; a pose stream"):
+        read_pose_stream(recording, "/odom", start_ns=1)  # in a session: from its start
     with pytest.raises(RecordingError, match=r"^/x: type 'std_msgs/msg/String' is not a pose"):
         pose_sample(SimpleNamespace(), "std_msgs/msg/String", "/x")
 

@@ -423,7 +423,7 @@ def test_inspect_streams_without_decoding_images(
 def test_format_inspect_says_what_will_be_used_for_what(tmp_path: Path) -> None:
     text = format_inspect(inspect_recording(_inspected_recording(tmp_path)))
     expected = [
-        "start: 1000000000 ns, duration: 1.000 s",
+        "start (log time): 1.000000000 s, duration: 1.000 s",
         "  /cam0/camera_info           sensor_msgs/msg/CameraInfo  11 msgs  10.00 Hz",
         "  cam0:",
         "    detections: /cam0/tags: 11 detections of 3 ids [0, 1, 2]",

@@ -94,14 +94,31 @@ def test_dynamic_edges_interpolate_in_time() -> None:
 
 def test_stamps_outside_a_dynamic_edge_are_refused() -> None:
     tree = _tree()
+    # outside a session, the stamps themselves in seconds
     with pytest.raises(
         RecordingError,
-        match=r"^tf edge 'odom' -> 'base_link' is known from 1000 to 2000 ns; stamp 2011 ns is"
-        r" 11 ns outside \(tolerance 10 ns\)$",
+        match=r"^tf edge 'odom' -> 'base_link' is known over 0\.000001000\u20130\.000002000 s; the"
+        r" lookup at 0\.000002011 s is 1\.1e-08 s after it \(tolerance 1e-08 s\)$",
     ):
         tree.lookup("map", "cam0", 2011)
-    with pytest.raises(RecordingError, match=r"stamp 989 ns is 11 ns outside"):
+    with pytest.raises(RecordingError, match=r"at 0\.000000989 s is 1\.1e-08 s before it"):
         tree.lookup("map", "cam0", 989)
+    # in a session, seconds from its start
+    start = 1_700_000_000_000_000_000
+    session = TfTree.from_transforms(
+        static=[],
+        dynamic=[
+            _edge("odom", "base_link", T_ODOM_BASE_0, start + 1_000_000_000),
+            _edge("odom", "base_link", T_ODOM_BASE_1, start + 2_000_000_000),
+        ],
+        tolerance_ns=50_000_000,
+    )
+    with pytest.raises(
+        RecordingError,
+        match=r"known over t=1\.000\u20132\.000 s; the lookup at t=2\.500 s is 0\.5 s after it"
+        r" \(tolerance 0\.05 s\)$",
+    ):
+        session.lookup("odom", "base_link", start + 2_500_000_000, start_ns=start)
     with pytest.raises(
         RecordingError, match=r"^tf edge 'odom' -> 'base_link' is dynamic; the lookup needs a stamp"
     ):
@@ -186,8 +203,9 @@ def test_translations_out_of_range_are_skipped_and_counted_naming_topic_and_fram
     ]
     assert skipped[0].message.startswith(
         "/tf_static: skipped 2 transform(s) 'base_link' -> 'lidar' whose translation is beyond"
-        " 10000 m (the first, at stamp 0 ns: [1e+308, 0.0, 0.0])"
+        " 10000 m (the first, at stamp 0.000000000 s: [1e+308, 0.0, 0.0])"
     )
+    assert [f.data["stamp_ns"] for f in skipped] == [0, 2000]
     assert np.isfinite(tree.lookup("odom", "cam0", 2000)).all()
     direct = TfTree.from_transforms(static=[_edge("a", "b", far)])
     assert not direct.static

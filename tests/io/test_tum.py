@@ -213,8 +213,17 @@ def test_write_refuses_non_finite_and_keeps_the_old_file(tmp_path: Path) -> None
 
 def test_write_refuses_non_increasing_stamps(tmp_path: Path) -> None:
     path = tmp_path / "t.tum"
-    with pytest.raises(OutputError, match="stamp 5 ns of pose 2 is not after 5 ns of pose 1"):
+    with pytest.raises(
+        OutputError, match=r"stamp 0\.000000005 s of pose 2 is not after 0\.000000005 s of pose 1"
+    ):
         write_tum(path, trajectory([1, 5, 5]))
+    # the stamps as the file would write them: exact, so a step back of 0.1 ms shows
+    start = 1_700_000_000_000_000_000
+    with pytest.raises(
+        OutputError,
+        match=r"stamp 1700000000\.000900000 s of pose 1 is not after 1700000000\.001000000 s of",
+    ):
+        write_tum(path, trajectory([start + 1_000_000, start + 900_000]))
     assert not path.exists()
 
 

@@ -402,9 +402,11 @@ def test_an_undecodable_message_is_skipped_and_counted(tmp_path: Path) -> None:
         "bytes_unreadable": recording.damage.bytes_unreadable,
         "file": str(path),
         "messages_lost": 1,
+        "log_time_ns": 300,
     }
-    assert "std_msgs/msg/String message on '/b' logged at 300 ns" in finding.message
-    with pytest.raises(RecordingError, match=r"message on '/b' logged at 300 ns"):
+    # no session: the log time itself in seconds
+    assert "std_msgs/msg/String message on '/b' logged at 0.000000300 s" in finding.message
+    with pytest.raises(RecordingError, match=r"message on '/b' logged at 0\.000000300 s"):
         list(open_recording(path, strict=True).messages())
 
 

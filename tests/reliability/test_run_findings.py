@@ -127,6 +127,47 @@ def test_one_odometry_glitch_is_dropped_and_counted_not_the_whole_run(
     assert float(np.median(error_m)) < 0.05
 
 
+def test_messages_give_seconds_from_the_session_start_and_data_the_raw_stamps(
+    tmp_path: Path,
+    tag_session: Callable[..., tuple[Path, Path]],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # A recording stamped ~1.7e18 ns with an odometry glitch and one detection recorded twice.
+    problem, truth = synthetic_session(120, seed=6)
+    stamps = problem.frame_stamps_ns
+    glitch = int(stamps[60])
+    repeat = next(d for d in problem.detections if d.stamp_ns == int(stamps[30]))
+    write_odometry = RecordingWriter.write_odometry
+
+    def with_glitch(self: RecordingWriter, topic: str, stamp_ns: int, *args: Any) -> None:
+        frame_id, child, T = args
+        if stamp_ns == glitch:
+            T = np.array(T, dtype=np.float64)
+            T[0, 3] = 1e9
+        write_odometry(self, topic, stamp_ns, frame_id, child, T)
+
+    with monkeypatch.context() as patch:
+        patch.setattr(RecordingWriter, "write_odometry", with_glitch)
+        recording, map_path = tag_session(tmp_path, problem, truth, [*problem.detections, repeat])
+    result = qrgraph.refine(recording, map=map_path)
+    start = int(stamps[0])  # the first camera frame: the report's time axis starts there too
+    assert start > 10**18
+    assert result.problem.session_start_ns == start
+    assert result.summary.to_json()["session_start_ns"] == start
+
+    def said(stamp_ns: int) -> str:
+        return f"t={(stamp_ns - start) / 1e9:.3f} s"
+
+    (dropped,) = of_kind(result.findings, "odometry_messages_dropped")
+    assert dropped.data["first_stamp_ns"] == glitch  # the raw stamp, for machines
+    assert f"the first at {said(glitch)}, position" in dropped.message
+    (twice,) = of_kind(result.findings, "repeated_detection")
+    assert twice.data["stamp_ns"] == repeat.stamp_ns
+    assert f"at {said(repeat.stamp_ns)}; the repeat was dropped" in twice.message
+    for message in (dropped.message, twice.message):  # no raw stamp, in ns or in seconds
+        assert str(start // 10**9) not in message
+
+
 def _stream(x_m: np.ndarray) -> Trajectory:
     n = x_m.shape[0]
     positions = np.zeros((n, 3))

@@ -121,12 +121,27 @@ def test_late_and_early_odometry_counts_the_frames_outside_it(tmp_path: Path) ->
     assert c.after_range_ns == (T0 + 8_100 * MS, T0 + 9_900 * MS)
     late, early = report.findings
     assert (late.kind, late.subject) == ("odometry_starts_late", IMAGES)
-    assert late.data == {"odom_topic": "/odom", "frames": 20, "of": 100, "late_ns": 2_000 * MS}
+    assert report.start_ns == T0  # the first camera frame
+    assert late.data == {
+        "odom_topic": "/odom",
+        "frames": 20,
+        "of": 100,
+        "late_ns": 2_000 * MS,
+        "odom_start_ns": T0 + 2_000 * MS,
+        "frames_range_ns": [T0, T0 + 1_900 * MS],
+    }
     assert (early.kind, early.subject) == ("odometry_ends_early", IMAGES)
-    assert early.data == {"odom_topic": "/odom", "frames": 19, "of": 100, "early_ns": 1_900 * MS}
+    assert early.data == {
+        "odom_topic": "/odom",
+        "frames": 19,
+        "of": 100,
+        "early_ns": 1_900 * MS,
+        "odom_end_ns": T0 + 8_000 * MS,
+        "frames_range_ns": [T0 + 8_100 * MS, T0 + 9_900 * MS],
+    }
     assert late.message == (  # what the user reads: the frames before it, and when
         f"odometry /odom starts 2.000 s after the first frame of {IMAGES}: 20 of 100 frames"
-        f" ({T0} to {T0 + 1_900 * MS} ns) are before it"
+        " (at t=0.000\u20131.900 s) are before it"
     )
 
 
@@ -151,7 +166,11 @@ def test_gaps_in_images_and_odometry_and_the_frames_in_them(tmp_path: Path) -> N
         "longest_ns": 2_100 * MS,
         "median_period_ns": 100 * MS,
         "gap_factor": 5.0,
+        "listed": [
+            {"start_ns": T0 + 2_900 * MS, "end_ns": T0 + 5_000 * MS, "length_ns": 2_100 * MS}
+        ],
     }
+    assert image_gaps.message.endswith(": 2.100 s from t=2.900 s")
     assert (odom_gaps.data["role"], odom_gaps.data["longest_ns"]) == ("odometry", 2_020 * MS)
     assert in_gaps.data == {"odom_topic": "/odom", "frames": 10, "of": 60}
     # A looser factor sees no gap in the images.
@@ -171,12 +190,17 @@ def test_clock_jumps_repeats_and_backward_steps_of_image_stamps(tmp_path: Path) 
     assert jump == (T0 + 1_500 * MS, stamps[14], stamps[15], 5_100 * MS, 100 * MS)
     report = check_timing(recording, discover(recording))
     found = {f.kind: f for f in report.findings if f.subject == IMAGES}
-    assert found["clock_jumps"].data == {"role": "images", "jumps": 1, "largest_ns": 5_000 * MS}
+    assert found["clock_jumps"].data == {
+        "role": "images",
+        "jumps": 1,
+        "largest_ns": 5_000 * MS,
+        "listed": [jump._asdict()],
+    }
     assert found["stamps_backwards"].data == {"role": "images", "steps": 1}
     assert found["stamps_repeated"].data == {"role": "images", "messages": 1}
     assert found["clock_jumps"].message == (  # the stamps, and when
-        f"images {IMAGES}: 1 clock jumps: header stamp {stamps[14]} -> {stamps[15]} ns (+5.100 s)"
-        f" while log time moved 0.100 s, at log time {T0 + 1_500 * MS} ns"
+        f"images {IMAGES}: 1 clock jumps: header stamp t=1.400 s -> t=6.500 s (+5.100 s)"
+        f" while log time moved 0.100 s, at log time {T0 // 10**9 + 1}.500000000 s"
     )
 
 
@@ -254,7 +278,13 @@ def test_inspect_shows_the_timing_and_the_damage(tmp_path: Path) -> None:
     assert f"damage: chunks skipped 1, messages lost {lost}, bytes unreadable 301275 (details" in (
         " ".join(text)
     )
-    assert "time (header stamps):" in text
+    start = report.timing.start_ns
+    assert start is not None
+    assert start == images.first_stamp_ns  # the first camera frame
+    assert (
+        "time (header stamps; t= is seconds from the first camera frame,"
+        f" {start // 10**9}.{start % 10**9:09d} s):"
+    ) in text
     assert any(line.startswith("  /odom (odometry): ") for line in text)
     data_json = json.loads(json.dumps(report.to_json()))
     assert data_json["damage"]["chunks_skipped"] == 1
