@@ -118,6 +118,14 @@ def _add_simulate(sub: Subparsers) -> None:
         help="hang label ID this far (m, in map) from its place: a label moved since another"
         " session (repeatable)",
     )
+    simulate.add_argument(
+        "--remove-label",
+        action="append",
+        metavar="ID",
+        default=[],
+        help="take label ID down: not in the scene, as a label removed since another session"
+        " (repeatable)",
+    )
     errors = simulate.add_argument_group(
         "sensor errors", "what the recording gets wrong (the truth is in DIR/truth/rig.json)"
     )
@@ -534,9 +542,11 @@ def _add_survey(sub: Subparsers) -> None:
         help="one site map from several sessions",
         description="Refine each recording on its own (in parallel), reduce each to a Gaussian "
         "over the landmarks it saw and solve one site map; a label that moved between sessions "
-        "is kept as one landmark per place and flagged moved_between_sessions. Writes "
-        "DIR/landmarks.json (usable as --map), DIR/trajectories/<session>.tum and "
-        "DIR/survey.json (docs/scaling.md).",
+        "is kept as one landmark per place and flagged moved_between_sessions, and labels "
+        "that sessions had in view and did not see are flagged missing or new. A session that "
+        "knows no landmark position is placed through the labels it shares with the others. "
+        "Writes DIR/landmarks.json (usable as --map), DIR/trajectories/<session>.tum, "
+        "DIR/report.html and DIR/survey.json (docs/scaling.md, docs/formats.md).",
     )
     survey.add_argument("recordings", type=Path, nargs="+", metavar="REC", help="sessions")
     survey.add_argument("--map", type=Path, metavar="MAP", help="landmark map for every session")
@@ -559,6 +569,7 @@ def _add_survey(sub: Subparsers) -> None:
         help="fuse the sessions' Gaussians, or solve one graph over all their views",
     )
     survey.add_argument("--force", action="store_true", help="overwrite existing outputs")
+    survey.add_argument("--no-report", action="store_true", help="do not write report.html")
     survey.add_argument("--verbose", action="store_true", help="also print information")
     survey.add_argument("--quiet", action="store_true", help="print nothing but errors")
     survey.set_defaults(command_module="survey")

@@ -31,6 +31,15 @@ def _plot_names(html: str) -> list[str]:
     return [name for name, _ in plots]
 
 
+@pytest.fixture(scope="session")
+def survey_sessions(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    """The survey tests' two rendered sessions (:func:`tests.helpers.render_survey_sessions`),
+    rendered once per run."""
+    from tests.helpers import render_survey_sessions  # noqa: PLC0415
+
+    return render_survey_sessions(tmp_path_factory.mktemp("survey"))
+
+
 @pytest.fixture
 def report_plots() -> Callable[[str], list[str]]:
     """Names of an HTML report's plots in page order, each checked to be an inline PNG.

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shutil
+import subprocess
 from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
@@ -42,3 +44,57 @@ def refine_into(
     )
     result.write(out, outputs)
     return result
+
+
+SURVEY_MOVED = "LM-4"
+"""The label moved between the two survey sessions: a text label on the north wall, whose
+views alone place it."""
+SURVEY_MOVE_M = (0.30, 0.0, 0.0)
+
+
+def render_survey_sessions(root: Path) -> list[Path]:
+    """Two rendered sessions of the demo room, ``root/a`` and ``root/b``.
+
+    Seeds 1 and 2; the second slower, an hour later, with :data:`SURVEY_MOVED` moved by
+    :data:`SURVEY_MOVE_M`.
+    """
+    from qrgraph.cli import main  # noqa: PLC0415
+
+    assert main(["simulate", "--out", str(root / "a"), "--seed", "1"]) == 0
+    second = ["simulate", "--out", str(root / "b"), "--seed", "2", "--speed-m-s", "0.4"]
+    second += ["--start-s", "3600", "--move-label", SURVEY_MOVED, *map(str, SURVEY_MOVE_M)]
+    assert main(second) == 0
+    return [root / "a" / "session.mcap", root / "b" / "session.mcap"]
+
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+"""The headless browser the report tests render pages in (skipped where it is missing)."""
+
+
+def run_chromium(args: list[str], profile: Path) -> subprocess.CompletedProcess[str]:
+    """Headless Chromium with ``args``, a fresh ``profile`` folder, its log on stderr."""
+    return subprocess.run(
+        [
+            CHROMIUM,
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            "--no-first-run",
+            "--enable-logging=stderr",
+            "--v=0",
+            f"--user-data-dir={profile}",
+            *args,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+
+
+def console_lines(run: subprocess.CompletedProcess[str]) -> list[str]:
+    """The page's console messages and uncaught errors in a Chromium run's log."""
+    return [line for line in run.stderr.splitlines() if "CONSOLE" in line or "Uncaught" in line]

@@ -22,22 +22,18 @@ from qrgraph.api.survey import (
     survey,
 )
 from qrgraph.cli import main
+from qrgraph.io.digest import sha256_file
 from qrgraph.io.mapfile import load_map
+from tests.helpers import SURVEY_MOVE_M, SURVEY_MOVED
 
-MOVED = "LM-4"
-"""A text label on the north wall: its views alone place it."""
-MOVE_M = (0.30, 0.0, 0.0)
+MOVED = SURVEY_MOVED
+MOVE_M = SURVEY_MOVE_M
 
 
 @pytest.fixture(scope="module")
-def sessions(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+def sessions(survey_sessions: list[Path]) -> list[Path]:
     """The demo room at seeds 1 and 2; the second slower, an hour later, LM-4 moved 30 cm."""
-    root = tmp_path_factory.mktemp("survey")
-    assert main(["simulate", "--out", str(root / "a"), "--seed", "1"]) == 0
-    second = ["simulate", "--out", str(root / "b"), "--seed", "2", "--speed-m-s", "0.4"]
-    second += ["--start-s", "3600", "--move-label", MOVED, *map(str, MOVE_M)]
-    assert main(second) == 0
-    return [root / "a" / "session.mcap", root / "b" / "session.mcap"]
+    return survey_sessions
 
 
 @pytest.fixture(scope="module")
@@ -97,6 +93,78 @@ def test_the_site_map_is_near_the_truth(reduced: SurveyResult, sessions: list[Pa
         assert np.linalg.norm(lm.T_map_landmark[:3, 3] - p_map) < 0.01
 
 
+def _unknown_in_both(result: SurveyResult) -> list[str]:
+    """The labels of no stated position that both sessions saw at one place."""
+    return [
+        lm.landmark_id
+        for lm in result.landmarks
+        if not lm.position_given and len(lm.sessions) == len(result.sessions)
+    ]
+
+
+def _errors_m(result: SurveyResult, truth: dict[str, np.ndarray], lid: str) -> tuple[float, ...]:
+    """The site's error for ``lid``, then each session's own (single-session solve)."""
+    site = next(lm for lm in result.landmarks if lm.landmark_id == lid)
+    singles = [
+        lm.T_map_landmark[:3, 3]
+        for outcome in result.sessions
+        for lm in outcome.landmarks
+        if lm.landmark_id == lid
+    ]
+    return tuple(
+        float(np.linalg.norm(p - truth[lid])) for p in [site.T_map_landmark[:3, 3], *singles]
+    )
+
+
+@pytest.fixture(scope="module")
+def truth(sessions: list[Path]) -> dict[str, np.ndarray]:
+    positions = {}
+    for lm in load_map(sessions[0].parent / "truth" / "landmarks.json").landmarks:
+        assert lm.position_m is not None
+        positions[lm.landmark_id] = lm.position_m
+    return positions
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("which", ["reduced", "exact"])
+def test_the_unknown_landmarks_seen_in_both_sessions_are_held_tighter_and_near_the_truth(
+    which: str, reduced: SurveyResult, exact: SurveyResult, truth: dict[str, np.ndarray]
+) -> None:
+    result = reduced if which == "reduced" else exact
+    shared = _unknown_in_both(result)
+    assert shared == ["LM-6"]  # LM-4 moved: one place per session
+    for lid in shared:
+        site = next(lm for lm in result.landmarks if lm.landmark_id == lid)
+        sigmas = [
+            lm.position_sigma_m
+            for outcome in result.sessions
+            for lm in outcome.landmarks
+            if lm.landmark_id == lid
+        ]
+        assert all(s is not None and site.position_sigma_m < s for s in sigmas)
+        site_error, *single = _errors_m(result, truth, lid)
+        assert site_error <= 2 * site.position_sigma_m
+        assert site_error <= max(single) + 0.5 * site.position_sigma_m
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    strict=True,
+    reason="both sessions place LM-6 about 2 mm behind its wall (x -1.6 and -2.0 mm, the"
+    " label's normal); seeds 3-5 alone give -0.7, -2.4 and -3.8 mm: an error the sessions"
+    " share, which combining them cannot take out, so the site (2.0 mm reduced, 1.9 mm"
+    " exact) is not nearer the truth than session a alone (1.6 mm)",
+)
+@pytest.mark.parametrize("which", ["reduced", "exact"])
+def test_the_unknown_landmarks_seen_in_both_sessions_are_nearer_the_truth_than_either_alone(
+    which: str, reduced: SurveyResult, exact: SurveyResult, truth: dict[str, np.ndarray]
+) -> None:
+    result = reduced if which == "reduced" else exact
+    for lid in _unknown_in_both(result):
+        site_error, *single = _errors_m(result, truth, lid)
+        assert site_error <= min(single)
+
+
 @pytest.mark.slow
 def test_the_files_are_written(reduced: SurveyResult, tmp_path: Path) -> None:
     written = reduced.write(tmp_path)
@@ -112,11 +180,25 @@ def test_the_files_are_written(reduced: SurveyResult, tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_the_command_writes_the_site_map(sessions: list[Path], tmp_path: Path) -> None:
+def test_the_command_writes_the_site_map_and_its_report(
+    sessions: list[Path], tmp_path: Path
+) -> None:
     out = tmp_path / "site"
     args = ["survey", *map(str, sessions), "--out", str(out), "--workers", "2", "--quiet"]
     assert main(args) == 0
     assert len(load_map(out / "landmarks.json").landmarks) == 8
+    assert "LM-4" in (out / "report.html").read_text(encoding="utf-8")
+    provenance = json.loads((out / "survey.json").read_text())["provenance"]
+    assert provenance["command_line"] == ["qrgraph", *args]
+    hashed = {f["name"]: f["sha256"] for f in provenance["input"]["files"]}
+    assert hashed == {str(p): sha256_file(p) for p in sessions}
+    # without the report, a run leaves none of an earlier one behind
+    assert main([*args, "--force", "--no-report"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == [
+        "landmarks.json",
+        "survey.json",
+        "trajectories",
+    ]
 
 
 @pytest.mark.slow

@@ -8,6 +8,11 @@ covariances (chi-square) and by more than :attr:`SurveyOptions.moved_min_m`, was
 becomes one site landmark per stretch of sessions, flagged ``moved_between_sessions``. The
 site solve (:func:`qrgraph.graph.fuse.fuse`) then combines the sessions; ``mode="exact"``
 solves one graph over all sessions' views instead (:func:`qrgraph.graph.fuse.solve_exact`).
+
+A session that knew no landmark position (solved in a local frame) is placed in map through
+the labels it shares with sessions already there (:func:`place_sessions`), and placed again
+from the solved site until its frame settles. Labels ``missing`` and ``new`` are found from where each session's
+cameras looked (:mod:`qrgraph.api.survey_changes`).
 """
 
 from __future__ import annotations
@@ -15,42 +20,58 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import multiprocessing
-import os
 import time
-from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Final, Literal, Protocol, TypeVar
+from typing import TYPE_CHECKING, Any, Final, Literal
 
 import numpy as np
 import numpy.typing as npt
 
+from qrgraph.api.executors import (
+    RAY_HINT,
+    Executor,
+    LocalExecutor,
+    RayExecutor,
+    SurveyError,
+    import_ray,
+)
 from qrgraph.api.records import LandmarkEstimate, RefinedTrajectory, RefineOptions, plain_json
-from qrgraph.errors import QrgraphError
 from qrgraph.types import Finding, info, warning
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Sequence
 
+    from qrgraph.api.survey_changes import SessionCoverage
     from qrgraph.graph.fuse import SessionGaussian
     from qrgraph.graph.observations import LandmarkPrior, Problem
     from qrgraph.graph.solve import Solution
     from qrgraph.types import LandmarkMap
 
 F64 = npt.NDArray[np.float64]
-T = TypeVar("T")
-R = TypeVar("R")
+__all__ = [
+    "RAY_HINT",
+    "Executor",
+    "LocalExecutor",
+    "RayExecutor",
+    "SessionOutcome",
+    "SurveyError",
+    "SurveyOptions",
+    "SurveyResult",
+    "import_ray",
+    "solve_site",
+    "survey",
+]
 
 MOVED_CHI2: Final = 16.27
 """Chi-square (3 degrees of freedom, p = 0.001) of a position difference that means moved."""
 MOVED_MIN_M: Final = 0.05
 """Least position difference (m) flagged as a moved label, whatever the sigmas."""
-RAY_HINT: Final = "pip install qrgraph[ray]"
-
-
-class SurveyError(QrgraphError):
-    """A survey could not run: no sessions, names that clash, a missing executor."""
+FIT_CHI2_MAX: Final = 9.0
+"""Mean chi-square (3 dof) of a session's landmarks against the site map above which the
+session fits the map badly (``session_fits_badly``)."""
+SURVEY_OUTPUTS: Final = ("landmarks.json", "trajectories", "report.html", "survey.json")
+"""The outputs of ``qrgraph survey``, written together; ``survey.json`` last."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -69,74 +90,6 @@ class SurveyOptions:
     moved_min_m: float = MOVED_MIN_M
 
 
-class Executor(Protocol):
-    """Runs one function over many inputs, in any order, and returns the results in order."""
-
-    def map(self, function: Callable[[T], R], items: Sequence[T]) -> list[R]:
-        """``[function(item) for item in items]``, computed wherever the executor runs."""
-        ...
-
-
-@dataclass(frozen=True, slots=True)
-class LocalExecutor:
-    """A pool of ``workers`` local processes (None: one per core, at most one per item)."""
-
-    workers: int | None = None
-
-    def map(self, function: Callable[[T], R], items: Sequence[T]) -> list[R]:
-        """Run ``function`` over ``items`` in a ``ProcessPoolExecutor``, one core per worker.
-
-        Each worker is pinned to a core of its own (where the platform allows), so that the
-        detection inside it runs on one core instead of spawning a pool per worker.
-        """
-        context = multiprocessing.get_context("spawn")
-        workers = min(self.workers or os.cpu_count() or 1, max(len(items), 1))
-        counter = context.Value("i", 0)
-        with ProcessPoolExecutor(
-            max_workers=workers, mp_context=context, initializer=_pin, initargs=(counter,)
-        ) as pool:
-            return list(pool.map(function, items))
-
-
-def _pin(counter: Any) -> None:  # noqa: ANN401 - a multiprocessing Value
-    """Pin this worker process to one core, the next one free."""
-    if not hasattr(os, "sched_setaffinity"):  # pragma: no cover - platforms without affinity
-        return
-    with counter.get_lock():
-        k = int(counter.value)
-        counter.value = k + 1
-    cores = sorted(os.sched_getaffinity(0))
-    os.sched_setaffinity(0, {cores[k % len(cores)]})
-
-
-@dataclass(frozen=True, slots=True)
-class RayExecutor:
-    """Ray tasks: a local Ray (``ray.init()``) or the cluster at ``address`` (or RAY_ADDRESS).
-
-    A Ray already initialized in this process is used as it is.
-    """
-
-    address: str | None = None
-
-    def map(self, function: Callable[[T], R], items: Sequence[T]) -> list[R]:
-        """Run ``function`` over ``items`` as Ray tasks, one per item."""
-        ray = import_ray()
-        if not ray.is_initialized():
-            ray.init(address=self.address or os.environ.get("RAY_ADDRESS"))
-        remote = ray.remote(function)
-        return list(ray.get([remote.remote(item) for item in items]))
-
-
-def import_ray() -> Any:  # noqa: ANN401 - ray is an optional dependency without stubs here
-    """The ``ray`` module, or a :class:`SurveyError` saying how to install it."""
-    try:
-        import ray  # noqa: PLC0415
-    except ImportError as err:
-        msg = f"the Ray executor needs ray, which is not installed: {RAY_HINT}"
-        raise SurveyError(msg) from err
-    return ray
-
-
 @dataclass(frozen=True, slots=True, kw_only=True)
 class SessionTask:
     """One session to refine: what a worker process needs (picklable)."""
@@ -152,8 +105,11 @@ class SessionTask:
 class SessionOutcome:
     """A refined session reduced to plain records (what a worker returns).
 
-    ``summary`` is the session's ``summary.json``; ``problem`` and ``solution`` are kept only
-    for the exact mode.
+    ``summary`` is the session's ``summary.json``; ``coverage`` where its cameras looked;
+    ``problem`` and ``solution`` are kept only for the exact mode. ``T_map_local`` is where a
+    session solved in a local frame (``gaussian.anchor`` set) was placed in map, and
+    ``placed_through`` the labels that placed it; a placed session's trajectory, landmarks
+    and coverage are in map.
     """
 
     name: str
@@ -164,13 +120,44 @@ class SessionOutcome:
     gaussian: SessionGaussian
     priors: dict[str, LandmarkPrior]
     seconds: float
+    coverage: SessionCoverage
     problem: Problem | None = None
     solution: Solution | None = None
+    T_map_local: F64 | None = None
+    placed_through: tuple[str, ...] = ()
+
+    def placed(self, T_map_local: F64, through: Sequence[str]) -> SessionOutcome:
+        """The session (of a local frame) with that frame at ``T_map_local`` (4, 4) in map."""
+        T = np.asarray(T_map_local, dtype=np.float64)
+        T_new_old = T if self.T_map_local is None else T @ np.linalg.inv(self.T_map_local)
+        solution = self.solution
+        if solution is not None:
+            solution = replace(
+                solution,
+                T_map_base=T_new_old @ solution.T_map_base,
+                T_map_landmark=T_new_old @ solution.T_map_landmark,
+            )
+        return replace(
+            self,
+            trajectory=RefinedTrajectory(
+                stamps_ns=self.trajectory.stamps_ns,
+                T_map_base=T_new_old @ self.trajectory.T_map_base,
+            ),
+            landmarks=tuple(
+                replace(lm, T_map_landmark=T_new_old @ lm.T_map_landmark) for lm in self.landmarks
+            ),
+            gaussian=self.gaussian.placed(T),
+            coverage=self.coverage.moved(T_new_old),
+            solution=solution,
+            T_map_local=T,
+            placed_through=tuple(through),
+        )
 
 
 def refine_session(task: SessionTask) -> SessionOutcome:
     """Refine one session and reduce it (:func:`~qrgraph.graph.fuse.reduce_session`)."""
     from qrgraph.api.refine import refine  # noqa: PLC0415
+    from qrgraph.api.survey_changes import session_coverage  # noqa: PLC0415
     from qrgraph.graph.fuse import reduce_session  # noqa: PLC0415
 
     t = time.perf_counter()
@@ -186,6 +173,7 @@ def refine_session(task: SessionTask) -> SessionOutcome:
         gaussian=gaussian,
         priors=dict(result.problem.priors),
         seconds=time.perf_counter() - t,
+        coverage=session_coverage(problem, result.solution.T_map_base),
         problem=problem if task.keep_problem else None,
         solution=result.solution if task.keep_problem else None,
     )
@@ -232,6 +220,11 @@ class SurveyLandmark:
     sessions: tuple[str, ...]
     observations: int
     agreement: tuple[dict[str, Any], ...] = ()
+    flags: tuple[str, ...] = ()
+    """``missing`` or ``new`` (:mod:`qrgraph.api.survey_changes`); a moved label's places
+    also carry ``moved_between_sessions``."""
+    position_given: bool = False
+    """Whether a payload or the map stated the label's position (a prior), else estimated."""
 
     @property
     def position_sigma_m(self) -> float:
@@ -251,22 +244,30 @@ class SurveyLandmark:
             size_sigma_m=None if math.isnan(self.size_sigma_m) else self.size_sigma_m,
             observations=self.observations,
             reprojection_rms_px=None,
-            flags=("moved_between_sessions",) if self.place or not self.current else (),
+            flags=(("moved_between_sessions",) if self.place or not self.current else ())
+            + self.flags,
         )
 
     def to_json(self) -> dict[str, Any]:
         """The ``survey.json`` entry."""
         entry = self.estimate().to_json()
         entry.update(
-            place=self.place, current=self.current, sessions=list(self.sessions), agreement=[]
+            place=self.place,
+            current=self.current,
+            position_given=self.position_given,
+            sessions=list(self.sessions),
+            agreement=[plain_json(a) for a in self.agreement],
         )
-        entry["agreement"] = [plain_json(a) for a in self.agreement]
         return entry
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class SurveyResult:
-    """A survey: the sessions, the site landmarks and what was found."""
+    """A survey: the sessions, the site landmarks and what was found.
+
+    ``provenance`` is what ran, on which files and when (``survey.json`` ``provenance``),
+    None for a result made by :func:`solve_site` alone.
+    """
 
     sessions: tuple[SessionOutcome, ...]
     landmarks: tuple[SurveyLandmark, ...]
@@ -274,6 +275,7 @@ class SurveyResult:
     mode: str
     fit: dict[str, dict[str, Any]]
     timings_s: dict[str, float]
+    provenance: dict[str, Any] | None = None
 
     def site_map(self) -> tuple[LandmarkEstimate, ...]:
         """The current place of every label: what ``landmarks.json`` holds."""
@@ -291,17 +293,30 @@ class SurveyResult:
         """``survey.json``."""
         sessions = []
         for outcome in self.sessions:
-            counts = {
-                key: outcome.summary[key]
-                for key in ("frames", "detections", "landmarks", "iterations")
-                if key in outcome.summary
-            }
+            counts = outcome.summary.get("counts", {})
+            local = None
+            if outcome.gaussian.anchor is not None:
+                local = {
+                    "anchor": outcome.gaussian.anchor,
+                    "placed_through": list(outcome.placed_through),
+                    "T_map_local": None
+                    if outcome.T_map_local is None
+                    else outcome.T_map_local.tolist(),
+                }
             sessions.append(
                 {
                     "name": outcome.name,
                     "recording": str(outcome.recording),
                     "landmarks_seen": list(outcome.gaussian.landmark_ids),
-                    "summary": plain_json(counts),
+                    "summary": plain_json(
+                        {
+                            key: counts[key]
+                            for key in ("frames", "detections", "detections_used", "landmarks")
+                            if key in counts
+                        }
+                        | {"iterations": outcome.summary.get("solver", {}).get("iterations")}
+                    ),
+                    "local_frame": local,
                     "fit_to_map": plain_json(self.fit.get(outcome.name, {})),
                     "refine_s": outcome.seconds,
                 }
@@ -312,33 +327,59 @@ class SurveyResult:
             "landmarks": [lm.to_json() for lm in self.landmarks],
             "findings": [f.to_json() for f in self.findings],
             "timings_s": self.timings_s,
+            "provenance": self.provenance,
         }
 
-    def write(self, out_dir: Path | str, *, force: bool = False) -> tuple[Path, ...]:
-        """Write ``landmarks.json``, ``trajectories/<session>.tum`` and ``survey.json`` (last)."""
+    def report(self) -> str:
+        """The text of ``report.html`` (:func:`qrgraph.evaluation.survey_report.survey_report`)."""
+        from qrgraph.evaluation.survey_report import survey_report  # noqa: PLC0415
+
+        positions = {o.name: o.trajectory.T_map_base[:, :3, 3] for o in self.sessions}
+        text: str = survey_report(self.to_json(), positions)
+        return text
+
+    def write(
+        self, out_dir: Path | str, *, force: bool = False, report: bool = True
+    ) -> tuple[Path, ...]:
+        """Write the survey's files (:data:`SURVEY_OUTPUTS`) as one set; ``survey.json`` last.
+
+        ``landmarks.json``, ``trajectories/<session>.tum``, ``report.html`` (unless ``report``
+        is false) and ``survey.json``; returns their paths. Every file is rendered in a
+        staging folder and the set renamed into ``out_dir`` together
+        (:func:`~qrgraph.io.atomic.staged_outputs`): a folder with a ``survey.json`` holds one
+        survey's complete set, and no file of an earlier survey.
+        """
         from qrgraph.api.outputs import check_outputs  # noqa: PLC0415
         from qrgraph.geometry import MAP_FRAME  # noqa: PLC0415
-        from qrgraph.io.atomic import atomic_write_text, make_output_dir  # noqa: PLC0415
+        from qrgraph.io.atomic import (  # noqa: PLC0415
+            atomic_write_text,
+            make_output_dir,
+            staged_outputs,
+        )
         from qrgraph.io.tum import write_tum  # noqa: PLC0415
 
         out = Path(out_dir)
-        check_outputs(out, ("landmarks.json", "survey.json", "trajectories"), force=force)
+        check_outputs(out, SURVEY_OUTPUTS, force=force)
         landmarks = {"frame": MAP_FRAME, "landmarks": [lm.to_json() for lm in self.site_map()]}
         texts = {
             "landmarks.json": _json_text(landmarks, out),
             "survey.json": _json_text(self.to_json(), out),
         }
-        (out / "survey.json").unlink(missing_ok=True)
-        make_output_dir(out / "trajectories")
-        written = []
-        for outcome in self.sessions:
-            path = out / "trajectories" / f"{outcome.name}.tum"
-            write_tum(path, outcome.trajectory.to_trajectory())
-            written.append(path)
-        for name in ("landmarks.json", "survey.json"):
-            atomic_write_text(out / name, texts[name])
-            written.append(out / name)
-        return tuple(written)
+        if report:
+            texts["report.html"] = self.report()
+        with staged_outputs(out, SURVEY_OUTPUTS, last="survey.json") as staging:
+            make_output_dir(staging / "trajectories")
+            for outcome in self.sessions:
+                write_tum(
+                    staging / "trajectories" / f"{outcome.name}.tum",
+                    outcome.trajectory.to_trajectory(),
+                )
+            for name, text in texts.items():
+                atomic_write_text(staging / name, text)
+        written = [out / "landmarks.json"]
+        written += [out / "trajectories" / f"{o.name}.tum" for o in self.sessions]
+        written += [out / "report.html"] if report else []
+        return (*written, out / "survey.json")
 
 
 def _json_text(document: object, out_dir: Path) -> str:
@@ -362,7 +403,7 @@ def session_names(recordings: Sequence[Path]) -> list[str]:
 
 
 @dataclass(slots=True)
-class _Place:
+class Place:
     """One place of a label: the sessions (and their landmark index) that saw it there."""
 
     key: tuple[str, str]
@@ -370,16 +411,16 @@ class _Place:
     agreement: list[dict[str, Any]]
 
 
-def _places(outcomes: Sequence[SessionOutcome], options: SurveyOptions) -> list[_Place]:
+def _places(outcomes: Sequence[SessionOutcome], options: SurveyOptions) -> list[Place]:
     """Each label's places: a new one where a session disagrees with the one before."""
     by_key: dict[tuple[str, str], list[tuple[int, int]]] = {}
     for s, outcome in enumerate(outcomes):
         g = outcome.gaussian
         for j, lid in enumerate(g.landmark_ids):
             by_key.setdefault((g.families[j], lid), []).append((s, j))
-    places: list[_Place] = []
+    places: list[Place] = []
     for key, seen in by_key.items():
-        place = _Place(key=key, seen=[seen[0]], agreement=[])
+        place = Place(key=key, seen=[seen[0]], agreement=[])
         for s, j in seen[1:]:
             r, i = place.seen[-1]
             a, b = outcomes[r].gaussian, outcomes[s].gaussian
@@ -395,7 +436,7 @@ def _places(outcomes: Sequence[SessionOutcome], options: SurveyOptions) -> list[
             }
             if chi2 > options.moved_chi2 and distance > options.moved_min_m:
                 places.append(place)
-                place = _Place(key=key, seen=[], agreement=[])
+                place = Place(key=key, seen=[], agreement=[])
                 row["moved"] = True
             place.agreement.append(row)
             place.seen.append((s, j))
@@ -409,12 +450,17 @@ def survey(
     map: Path | str | LandmarkMap | None = None,  # noqa: A002 - the library's word for it
     options: SurveyOptions | None = None,
     executor: Executor | None = None,
+    command_line: Sequence[str] | None = None,
 ) -> SurveyResult:
     """Refine ``recordings`` (sessions of one site) and solve the site map, in memory.
 
     ``map`` (a file or a :class:`~qrgraph.types.LandmarkMap`) is given to every session;
-    ``executor`` runs the per-session refines (default: :class:`LocalExecutor`).
+    ``executor`` runs the per-session refines (default: :class:`LocalExecutor`);
+    ``command_line`` is the CLI's argv, for the provenance.
     """
+    from datetime import UTC, datetime  # noqa: PLC0415
+
+    started = datetime.now(UTC)
     options = options or SurveyOptions()
     paths = [Path(r) for r in recordings]
     if not paths:
@@ -436,7 +482,59 @@ def survey(
     ]
     t = time.perf_counter()
     outcomes = (executor or LocalExecutor()).map(refine_session, tasks)
-    return solve_site(outcomes, options, {"sessions_s": time.perf_counter() - t})
+    result = solve_site(outcomes, options, {"sessions_s": time.perf_counter() - t})
+    provenance = _provenance(result.sessions, source, options, command_line, started)
+    return replace(result, provenance=provenance)
+
+
+def _provenance(
+    outcomes: Sequence[SessionOutcome],
+    source: Path | LandmarkMap | None,
+    options: SurveyOptions,
+    command_line: Sequence[str] | None,
+    started: Any,  # noqa: ANN401 - a datetime
+) -> dict[str, Any]:
+    """``survey.json``'s provenance, in the form of refine's.
+
+    The input files are every session's (from its own provenance, named by recording) and
+    the ``--map`` file.
+    """
+    from qrgraph import __version__  # noqa: PLC0415
+    from qrgraph.io.digest import sha256_file  # noqa: PLC0415
+
+    files: list[dict[str, Any]] = []
+    for outcome in outcomes:
+        given = (outcome.summary.get("provenance") or {}).get("input", {})
+        folder = outcome.recording if outcome.recording.is_dir() else outcome.recording.parent
+        files.extend({**f, "name": str(folder / f["name"])} for f in given.get("files", []))
+    if isinstance(source, Path):
+        files.append(
+            {
+                "name": str(source),
+                "size_bytes": source.stat().st_size,
+                "sha256": sha256_file(source),
+            }
+        )
+    return {
+        "qrgraph_version": __version__,
+        "command_line": None if command_line is None else list(command_line),
+        "options": {
+            "mode": options.mode,
+            "moved_chi2": options.moved_chi2,
+            "moved_min_m": options.moved_min_m,
+            "refine": options.refine.to_json(),
+        },
+        "input": {
+            "recording": ", ".join(str(o.recording) for o in outcomes),
+            "map": None
+            if source is None
+            else str(source)
+            if isinstance(source, Path)
+            else "(given)",
+            "files": files,
+        },
+        "run_utc": started.isoformat(timespec="seconds").replace("+00:00", "Z"),
+    }
 
 
 def solve_site(
@@ -444,12 +542,18 @@ def solve_site(
     options: SurveyOptions | None = None,
     timings: dict[str, float] | None = None,
 ) -> SurveyResult:
-    """The site map of sessions already refined and reduced (:func:`refine_session`)."""
+    """The site map of sessions already refined and reduced (:func:`refine_session`).
+
+    Sessions in a local frame are placed first (:func:`place_sessions`); the site solve then
+    estimates their frames, and their trajectories and landmarks are returned in map.
+    """
+    from qrgraph.api.survey_changes import change_findings, session_findings  # noqa: PLC0415
     from qrgraph.graph.fuse import fuse, solve_exact  # noqa: PLC0415
 
     options = options or SurveyOptions()
     timings = dict(timings or {})
     t = time.perf_counter()
+    outcomes = place_sessions(outcomes)
     places = _places(outcomes, options)
     site_of = [[-1] * len(o.gaussian.landmark_ids) for o in outcomes]
     for k, place in enumerate(places):
@@ -460,7 +564,7 @@ def solve_site(
         s, j = place.seen[0]
         priors.append(outcomes[s].priors.get(outcomes[s].gaussian.landmark_ids[j]))
     if options.mode == "exact":
-        site = _exact(outcomes, places, solve_exact, options)
+        site, frames = _exact(outcomes, places, solve_exact, options)
     else:
         graph = options.refine.solve_settings().graph
         fused = fuse([o.gaussian for o in outcomes], site_of, priors, graph)
@@ -474,18 +578,112 @@ def solve_site(
             )
             for lm in fused.landmarks
         ]
+        frames = list(fused.T_map_local)
+    outcomes = [
+        o if T is None else o.placed(T, o.placed_through)
+        for o, T in zip(outcomes, frames, strict=True)
+    ]
     timings["site_s"] = time.perf_counter() - t
     landmarks = _site_landmarks(outcomes, places, site)
-    findings = _moved_findings(landmarks, outcomes, places)
+    changes = change_findings(outcomes, places, landmarks)
+    flagged: dict[tuple[str, str], list[str]] = {}
+    for finding in changes:
+        key = (str(finding.data["family"]), str(finding.subject))
+        flagged.setdefault(key, []).append(finding.kind)
+    landmarks = [
+        replace(
+            lm,
+            flags=tuple(
+                kind
+                for kind in flagged.get((lm.family, lm.landmark_id), ())
+                if (kind == "missing" and lm.current) or (kind == "new" and lm.place == 0)
+            ),
+        )
+        for lm in landmarks
+    ]
     fit = _fit(outcomes, site_of, landmarks)
+    findings = _moved_findings(landmarks, outcomes, places) + changes
+    findings += session_findings(outcomes, fit, FIT_CHI2_MAX)
     return SurveyResult(
         sessions=tuple(outcomes),
         landmarks=tuple(landmarks),
-        findings=tuple(findings),
+        findings=tuple(sorted(findings, key=lambda f: f.severity == "info")),
         mode=options.mode,
         fit=fit,
         timings_s=timings,
     )
+
+
+def place_sessions(outcomes: Sequence[SessionOutcome]) -> list[SessionOutcome]:
+    """Each session of a local frame placed in map through the labels it shares.
+
+    Sessions in map place the labels they saw; a session in a local frame that shares labels
+    (family and id) with placed sessions is put at the frame that best lays its estimates of
+    them onto theirs (:func:`~qrgraph.graph.fuse.frame_from_shared`; the nearest session in
+    the given order for each label), and then places its own labels; and so on. A session
+    left with no shared label is refused, named, with why.
+    """
+    from qrgraph.graph.fuse import frame_from_shared  # noqa: PLC0415
+
+    out = list(outcomes)
+    placed = {s for s, o in enumerate(out) if o.gaussian.anchor is None}
+    if not placed:
+        names = ", ".join(f"{o.name!r} (anchored on {o.gaussian.anchor!r})" for o in out)
+        msg = (
+            f"no session knows a landmark position: every one is in a local frame ({names});"
+            " give --map with the positions of some of their labels, or add a session whose"
+            " codes state their positions"
+        )
+        raise SurveyError(msg)
+    while len(placed) < len(out):
+        progress = False
+        for s, outcome in enumerate(out):
+            if s in placed:
+                continue
+            g = outcome.gaussian
+            local, in_map, through = [], [], []
+            for j, key in enumerate(zip(g.families, g.landmark_ids, strict=True)):
+                holders = sorted(
+                    (abs(r - s), r, i)
+                    for r in placed
+                    for i in [_landmark_index(out[r].gaussian, key)]
+                    if i is not None
+                )
+                if holders:
+                    _, r, i = holders[0]
+                    local.append(g.T_local_landmark[j])
+                    in_map.append(out[r].gaussian.T_map_landmark[i])
+                    through.append(key[1])
+            if not local:
+                continue
+            T_map_local, used = frame_from_shared(local, in_map)
+            out[s] = outcome.placed(T_map_local, [through[i] for i in used])
+            placed.add(s)
+            progress = True
+        if not progress:
+            break
+    left = [o for s, o in enumerate(out) if s not in placed]
+    if left:
+        said = "; ".join(
+            f"session {o.name!r} (anchored on {o.gaussian.anchor!r}) saw"
+            f" {sorted(o.gaussian.landmark_ids)}, none of which a session in map saw"
+            for o in left
+        )
+        msg = (
+            f"cannot place {len(left)} session(s) in map: each knows no landmark position and"
+            f" shares no label with a session that does: {said}; give --map with the positions"
+            " of some of their labels, or add a session that sees them and known ones"
+        )
+        raise SurveyError(msg)
+    return out
+
+
+def _landmark_index(gaussian: SessionGaussian, key: tuple[str, str]) -> int | None:
+    """The index of the label ``(family, id)`` in a session's Gaussian, None if not seen."""
+    for j, seen in enumerate(zip(gaussian.families, gaussian.landmark_ids, strict=True)):
+        if seen == key:
+            return j
+    return None
 
 
 SiteRow = tuple[F64, float, F64, float, float]
@@ -497,17 +695,23 @@ def _largest_sigma(cov: F64) -> float:
     return math.sqrt(max(0.0, float(np.max(np.linalg.eigvalsh(cov)))))
 
 
-def _site_id(place: _Place, k: int) -> str:
+def _site_id(place: Place, k: int) -> str:
     return f"{place.key[1]}#place{k}"
 
 
 def _exact(
     outcomes: Sequence[SessionOutcome],
-    places: Sequence[_Place],
+    places: Sequence[Place],
     solve_exact: Callable[..., tuple[Problem, Solution]],
     options: SurveyOptions,
-) -> list[SiteRow]:
-    """The site landmarks of one graph over every session's views."""
+) -> tuple[list[SiteRow], list[F64 | None]]:
+    """The site landmarks of one graph over every session's views, and the local frames.
+
+    A session in a local frame is started where :func:`place_sessions` put it; its frame is
+    then the one laying its own landmark estimates onto the joint solution's.
+    """
+    from qrgraph.graph.fuse import frame_from_shared  # noqa: PLC0415
+
     site_ids: list[dict[str, str]] = [{} for _ in outcomes]
     for k, place in enumerate(places):
         for s, j in place.seen:
@@ -522,6 +726,16 @@ def _exact(
 
     covs = landmark_covariances(joint, solution, options.refine.solve_settings())
     index = {lid: j for j, lid in enumerate(joint.landmark_ids)}
+    frames: list[F64 | None] = []
+    for s, outcome in enumerate(outcomes):
+        if outcome.gaussian.anchor is None:
+            frames.append(None)
+            continue
+        joint_T = [
+            solution.T_map_landmark[index[site_ids[s][lid]]]
+            for lid in outcome.gaussian.landmark_ids
+        ]
+        frames.append(frame_from_shared(list(outcome.gaussian.T_local_landmark), joint_T)[0])
     rows: list[SiteRow] = []
     for k, place in enumerate(places):
         j = index[_site_id(place, k)]
@@ -536,11 +750,11 @@ def _exact(
                 float(solution.size_sigma_m[j]),
             )
         )
-    return rows
+    return rows, frames
 
 
 def _site_landmarks(
-    outcomes: Sequence[SessionOutcome], places: Sequence[_Place], site: Sequence[SiteRow]
+    outcomes: Sequence[SessionOutcome], places: Sequence[Place], site: Sequence[SiteRow]
 ) -> list[SurveyLandmark]:
     count: dict[tuple[str, str], int] = {}
     for place in places:
@@ -551,11 +765,13 @@ def _site_landmarks(
         n = seen_places.get(place.key, 0)
         seen_places[place.key] = n + 1
         observations = 0
-        estimated = False
+        estimated = given = False
         for s, j in place.seen:
             lm = outcomes[s].landmarks[j]
             observations += lm.observations
             estimated = estimated or lm.size_estimated
+            prior = outcomes[s].priors.get(lm.landmark_id)
+            given = given or (prior is not None and prior.has_position)
         out.append(
             SurveyLandmark(
                 landmark_id=place.key[1],
@@ -571,6 +787,7 @@ def _site_landmarks(
                 sessions=tuple(outcomes[s].name for s, _ in place.seen),
                 observations=observations,
                 agreement=tuple(place.agreement),
+                position_given=given,
             )
         )
     return out
@@ -579,7 +796,7 @@ def _site_landmarks(
 def _moved_findings(
     landmarks: Sequence[SurveyLandmark],
     outcomes: Sequence[SessionOutcome],
-    places: Sequence[_Place],
+    places: Sequence[Place],
 ) -> list[Finding]:
     """A ``moved_between_sessions`` warning per move, with the displacement of the site solve."""
     found: list[Finding] = []

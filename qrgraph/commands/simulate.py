@@ -58,8 +58,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _moved_scenario(scenario: Scenario, args: argparse.Namespace) -> Scenario:
-    """``scenario`` with ``--move-label`` labels moved and ``--start-s`` applied."""
-    from qrgraph.sim.moves import relocated  # noqa: PLC0415
+    """``scenario`` with ``--move-label``, ``--remove-label`` and ``--start-s`` applied."""
+    from qrgraph.sim.moves import relocated, without_labels  # noqa: PLC0415
 
     moves = {}
     for label, *offset in getattr(args, "move_label", None) or []:
@@ -68,7 +68,7 @@ def _moved_scenario(scenario: Scenario, args: argparse.Namespace) -> Scenario:
         except ValueError as err:
             msg = f"--move-label {label}: DX DY DZ must be numbers (m), found {offset}"
             raise SimulationError(msg) from err
-    scenario = relocated(scenario, moves)
+    scenario = without_labels(relocated(scenario, moves), getattr(args, "remove_label", []))
     start_s = getattr(args, "start_s", None)
     if start_s is not None:
         scenario = replace(scenario, start_stamp_ns=scenario.start_stamp_ns + round(start_s * 1e9))

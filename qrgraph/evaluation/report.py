@@ -10,8 +10,6 @@ tooltips), so the file opens offline with no other files.
 from __future__ import annotations
 
 import html
-import json
-import shlex
 from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
@@ -20,12 +18,12 @@ import numpy.typing as npt
 from qrgraph.evaluation.report_common import (
     BAD_FLAGS,
     BLUE,
-    CSS,
-    MAP_JS,
     NS_PER_S,
     PURPLE,
     fmt,
     landmark_status,
+    page,
+    provenance_section,
 )
 from qrgraph.evaluation.report_plots import (
     ONLINE_COLOURS,
@@ -74,21 +72,6 @@ MAP_HINT: Final = (
     '<p class="hint">Wheel or +/&minus; to zoom, drag to pan; hover a landmark, or a row of the'
     " landmark table, for its sigmas, views and residuals.</p>"
 )
-
-
-def _page(title: str, heading: str, subtitle: str, body: str) -> str:
-    """The whole page: style, heading, the sections in ``body``, tooltip and script."""
-    return f"""<!DOCTYPE html>
-<html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}</title>
-<meta name="viewport" content="width=device-width, initial-scale=1">
-<style>{CSS}</style></head><body>
-<h1>{html.escape(heading)}</h1>
-<p>{subtitle}</p>
-{body}
-<div id="tip" role="tooltip" hidden></div>
-<script>{MAP_JS}</script>
-</body></html>
-"""
 
 
 def _figures(plots: Sequence[tuple[str, str, str, str | None]]) -> str:
@@ -233,33 +216,6 @@ def _calibration_section(document: dict[str, Any]) -> str:
         f"{rows}</table>"
     )
     return f'<h2>Calibration</h2>{table if rows else ""}<ul id="time-offset">{offsets}</ul>'
-
-
-def _provenance_section(provenance: dict[str, Any] | None) -> str:
-    """A closed ``<details>`` footer of the ``provenance`` of summary.json or audit.json.
-
-    The qrgraph version, the command line, the run's time, the input files' SHA-256 and the
-    options.
-    """
-    if not provenance:
-        return ""
-    command = provenance.get("command_line")
-    said = "(a library call: no command line)" if command is None else shlex.join(command)
-    given = provenance.get("input", {})
-    files = "".join(
-        f"<tr><td>{html.escape(str(f['name']))}</td><td>{fmt(f['size_bytes'])}</td>"
-        f"<td><code>{html.escape(str(f['sha256']))}</code></td></tr>"
-        for f in given.get("files", [])
-    )
-    options = json.dumps(provenance.get("options"), indent=1, sort_keys=True)
-    version, when = provenance.get("qrgraph_version"), provenance.get("run_utc")
-    return f"""<footer><details id="provenance">
-<summary>Provenance: qrgraph {fmt(version)}, run {fmt(when)} (UTC)</summary>
-<ul><li>command line: <code>{html.escape(said)}</code></li>
-<li>recording: {fmt(given.get("recording"))}</li></ul>
-<table id="input-files"><tr><th>input file</th><th>bytes</th><th>sha256</th></tr>{files}</table>
-<p>options:</p><pre id="options">{html.escape(options)}</pre>
-</details></footer>"""
 
 
 def _audit_landmark_rows(landmarks: Sequence[dict[str, Any]]) -> str:
@@ -418,9 +374,9 @@ longest {fmt(cov.get("longest_gap_s"), 1)} s.</p>
 <th>frames</th><th>from (m)</th><th>to (m)</th></tr>{gaps}</table></section>
 <section><h2>Data problems</h2><ul id="data-problems">{_data_items(document)}</ul></section>
 {_calibration_section(document)}
-{_provenance_section(document.get("provenance"))}"""
+{provenance_section(document.get("provenance"))}"""
     subtitle = f"{html.escape(document['recording'])} — frame {html.escape(str(document['frame']))}"
-    return _page("qrgraph audit", "qrgraph deployment audit", subtitle, body)
+    return page("qrgraph audit", "qrgraph deployment audit", subtitle, body)
 
 
 # --------------------------------------------------------------------------- refine's report
@@ -588,6 +544,6 @@ def refine_report(
 <th>sigma (mm)</th><th>size (m)</th><th>views</th><th>RMS (px)</th><th>flags</th></tr>
 {_refined_landmark_rows(marked)}</table></section>
 {_calibration_section(summary)}
-{_provenance_section(summary.get("provenance"))}"""
+{provenance_section(summary.get("provenance"))}"""
     subtitle = f"{html.escape(summary['recording'])} — frame {html.escape(str(summary['frame']))}"
-    return _page("qrgraph refine", "qrgraph refine", subtitle, body)
+    return page("qrgraph refine", "qrgraph refine", subtitle, body)

@@ -11,7 +11,9 @@ from __future__ import annotations
 import base64
 import html
 import io
+import json
 import math
+import shlex
 from typing import TYPE_CHECKING, Any, Final
 
 if TYPE_CHECKING:
@@ -24,6 +26,13 @@ BAD_FLAGS: Final = ("moved", "size_mismatch", "high_reprojection", "payload_conf
 """Flags that make a landmark *flagged*: red in every plot and table, and in the verdict."""
 CAUTION_FLAGS: Final = ("seen_once", "few_views", "one_side", "never_seen", "not_checked")
 """Flags that say a landmark is weakly checked: grey."""
+SURVEY_BAD_FLAGS: Final = ("moved_between_sessions", "missing")
+"""The survey's flags that make a landmark flagged (red): it changed between sessions."""
+SURVEY_CAUTION_FLAGS: Final = ("new",)
+"""The survey's flag for a label seen for the first time where earlier sessions looked: grey."""
+SESSION_COLOURS: Final = ("#1f5fbf", "#0b9a9a", "#8c564b", "#17307a", "#6f8faf")
+"""The survey's sessions, one each (blue, the refined trajectory's colour, first), dashed
+after the first round; none is a landmark's, the odometry's or an online colour."""
 
 RED: Final = "#c22"
 GREY: Final = "#999"
@@ -50,6 +59,8 @@ border-radius:4px;background:#eee;font-size:0.9em}}
 background:{RED};color:#fff}}
 .flag-seen_once,.flag-few_views,.flag-one_side,.flag-never_seen,.flag-not_checked{{
 background:{GREY};color:#fff}}
+.flag-moved_between_sessions,.flag-missing,.flag-session_fits_badly{{background:{RED};color:#fff}}
+.flag-new{{background:{GREY};color:#fff}}
 .plots{{display:grid;grid-template-columns:repeat(auto-fill,minmax(420px,1fr));gap:1em}}
 figure{{margin:0}} figure.wide{{grid-column:1/-1}} img{{
 width:100%;border:1px solid #ddd}} figcaption{{font-size:0.9em;color:#555}}
@@ -69,6 +80,9 @@ border-top:1px solid #ddd}} .legend span{{white-space:nowrap}}
 .lm .leader{{stroke:#888;stroke-width:0.8}} .lm{{cursor:pointer}}
 .lm.hl .mark{{stroke:{BLUE};stroke-width:3}} .lm.hl text{{font-weight:bold}}
 #map-grid line{{stroke:#e6e6e6}} #map-grid text{{fill:#666}}
+.trk{{cursor:pointer}} .trk .hit{{pointer-events:stroke}} .trk.hl .line{{stroke-width:4px}}
+.mv{{cursor:pointer}} .mv text{{font-size:11px;font-weight:bold;fill:{RED};paint-order:stroke;
+stroke:#fff;stroke-width:3px}} .mv.hl line{{stroke-width:3px}}
 #tip{{position:fixed;z-index:9;background:#fffff4;border:1px solid #999;padding:4px 8px;
 font-size:0.85em;white-space:pre-line;pointer-events:none;box-shadow:1px 1px 4px #0003}}
 """
@@ -135,6 +149,18 @@ const before=svg.getAttribute('viewBox'),r=svg.getBoundingClientRect();
 svg.dispatchEvent(new WheelEvent('wheel',{deltaY:-100,clientX:r.left+r.width/2,
 clientY:r.top+r.height/2,bubbles:true,cancelable:true}));
 out.zoomed=svg.getAttribute('viewBox')!==before;
+svg.setAttribute('viewBox',before);
+const trk=svg.querySelector('.trk');
+if(trk){trk.dispatchEvent(new MouseEvent('mouseover',{bubbles:true,clientX:50,clientY:50}));
+out.trackTip=tip.textContent;out.trackRows=document.querySelectorAll('tr.hl').length;
+trk.dispatchEvent(new MouseEvent('mouseout',{bubbles:true}));}
+const boxes=[...svg.querySelectorAll('text')].filter(t=>!t.closest('#map-grid'))
+.map(t=>[t.textContent,t.getBoundingClientRect()]);
+out.labels=boxes.length;out.overlaps=[];
+for(let i=0;i<boxes.length;i++)for(let j=i+1;j<boxes.length;j++){const a=boxes[i][1],b=boxes[j][1];
+const w=Math.min(a.right,b.right)-Math.max(a.left,b.left),
+h=Math.min(a.bottom,b.bottom)-Math.max(a.top,b.top);
+if(w>1&&h>1)out.overlaps.push([boxes[i][0],boxes[j][0]]);}
 out.first=(document.querySelector('body>section')||{}).id;
 out.overflow=document.documentElement.scrollWidth>window.innerWidth;
 const o=document.createElement('pre');o.id='selftest-out';o.textContent=JSON.stringify(out);
@@ -143,16 +169,17 @@ document.body.append(o);}
 """
 """The map's zoom (wheel, drag, buttons) and the tooltips of its landmarks and table rows.
 
-With ``#selftest`` in the address it hovers a landmark (a flagged one first) and a table
-row, zooms once and writes what it saw as JSON into ``<pre id="selftest-out">``.
+With ``#selftest`` in the address it hovers a landmark (a flagged one first), a table row
+and a trajectory that has a tip, zooms once (and back), lists the map's labels that overlap
+on screen and writes what it saw as JSON into ``<pre id="selftest-out">``.
 """
 
 
 def landmark_status(flags: Sequence[str]) -> str:
-    """``flagged`` (a flag of :data:`BAD_FLAGS`), ``caution`` or ``ok``: the colour's class."""
-    if any(f in BAD_FLAGS for f in flags):
+    """``flagged`` (a flag of either bad list), ``caution`` or ``ok``: the colour's class."""
+    if any(f in BAD_FLAGS or f in SURVEY_BAD_FLAGS for f in flags):
         return "flagged"
-    if any(f in CAUTION_FLAGS for f in flags):
+    if any(f in CAUTION_FLAGS or f in SURVEY_CAUTION_FLAGS for f in flags):
         return "caution"
     return "ok"
 
@@ -255,3 +282,46 @@ def place_labels(
         offsets.append(best)
         placed.append((x + best[0], y + best[1] - h, x + best[0] + w, y + best[1]))
     return offsets
+
+
+def page(title: str, heading: str, subtitle: str, body: str, css: str = "") -> str:
+    """The whole page: style (and ``css``), heading, the sections in ``body``, tooltip, script."""
+    return f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}</title>
+<meta name="viewport" content="width=device-width, initial-scale=1">
+<style>{CSS}{css}</style></head><body>
+<h1>{html.escape(heading)}</h1>
+<p>{subtitle}</p>
+{body}
+<div id="tip" role="tooltip" hidden></div>
+<script>{MAP_JS}</script>
+</body></html>
+"""
+
+
+def provenance_section(provenance: dict[str, Any] | None) -> str:
+    """A closed ``<details>`` footer of the ``provenance`` of summary.json or audit.json.
+
+    The qrgraph version, the command line, the run's time, the input files' SHA-256 and the
+    options.
+    """
+    if not provenance:
+        return ""
+    command = provenance.get("command_line")
+    said = "(a library call: no command line)" if command is None else shlex.join(command)
+    given = provenance.get("input", {})
+    files = "".join(
+        f"<tr><td>{html.escape(str(f['name']))}</td><td>{fmt(f['size_bytes'])}</td>"
+        f"<td><code>{html.escape(str(f['sha256']))}</code></td></tr>"
+        for f in given.get("files", [])
+    )
+    options = json.dumps(provenance.get("options"), indent=1, sort_keys=True)
+    version, when = provenance.get("qrgraph_version"), provenance.get("run_utc")
+    recording = given.get("recording")
+    return f"""<footer><details id="provenance">
+<summary>Provenance: qrgraph {fmt(version)}, run {fmt(when)} (UTC)</summary>
+<ul><li>command line: <code>{html.escape(said)}</code></li>
+<li>recording: {fmt(recording)}</li></ul>
+<table id="input-files"><tr><th>input file</th><th>bytes</th><th>sha256</th></tr>{files}</table>
+<p>options:</p><pre id="options">{html.escape(options)}</pre>
+</details></footer>"""

@@ -37,13 +37,34 @@ CHAR_PX: Final = 6.4
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class MapPath:
-    """A trajectory drawn as a line: ``xy`` (N, 2) map x, y in metres, NaN rows break it."""
+    """A trajectory drawn as a line: ``xy`` (N, 2) map x, y in metres, NaN rows break it.
+
+    With ``tip``, hovering the line shows it, and highlights what shares its ``key`` (the
+    ``data-landmark`` of a table row, say).
+    """
 
     label: str
     colour: str
     xy: F64
     width_px: float = 1.6
     dash: str | None = None
+    tip: str | None = None
+    key: str | None = None
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class MapArrow:
+    """An arrow from ``start_xy`` to ``end_xy`` (map x, y, m), labelled, with a tooltip.
+
+    ``key`` is the ``data-landmark`` it highlights with (its landmark's id).
+    """
+
+    start_xy: tuple[float, float]
+    end_xy: tuple[float, float]
+    label: str
+    tip: str
+    key: str
+    colour: str = RED
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -52,7 +73,9 @@ class MapMark:
 
     ``status`` is :func:`~qrgraph.evaluation.report_common.landmark_status`; ``estimated`` a
     position the solve estimated (a hollow square); ``ring_m`` the 3-sigma radius (m) to
-    draw; ``stated_xy`` where the label says it is, drawn as a cross joined to it.
+    draw; ``stated_xy`` where the label says it is, drawn as a cross joined to it. ``text`` is
+    the label shown (default the id); ``badge`` marks a label ``missing`` (a cross over its
+    square) or ``new`` (a star beside it).
     """
 
     landmark_id: str
@@ -63,6 +86,17 @@ class MapMark:
     tip: str
     ring_m: float | None = None
     stated_xy: tuple[float, float] | None = None
+    text: str | None = None
+    badge: str | None = None
+
+    @property
+    def shown(self) -> str:
+        """The label's text."""
+        return self.landmark_id if self.text is None else self.text
+
+
+FLAGGED_TEXT: Final = "flagged: high_reprojection, moved, size_mismatch, payload_conflict"
+CAUTION_TEXT: Final = "caution: seen_once, few_views, one_side, never_seen, not_checked"
 
 
 def _thin(xy: F64) -> F64:
@@ -128,7 +162,13 @@ def _swatch_square(fill: str, stroke: str = "#fff") -> str:
 
 
 def _legend(
-    paths: Sequence[MapPath], marks: Sequence[MapMark], no_code: bool, ring_scale: float
+    paths: Sequence[MapPath],
+    marks: Sequence[MapMark],
+    no_code: bool,
+    ring_scale: float,
+    *,
+    arrows: Sequence[MapArrow] = (),
+    texts: tuple[str, str] = (FLAGGED_TEXT, CAUTION_TEXT),
 ) -> str:
     items = []
     if no_code:
@@ -142,14 +182,21 @@ def _legend(
     if any(m.status == "ok" and m.estimated for m in marks):
         items.append(f"{_swatch_square('#fff', GREEN)}landmark ok, position estimated")
     if "caution" in statuses:
-        items.append(
-            f"{_swatch_square(GREY)}caution: seen_once, few_views, one_side, never_seen,"
-            " not_checked"
-        )
+        items.append(f"{_swatch_square(GREY)}{html.escape(texts[1])}")
     items.append(
-        f"{_swatch_square(RED)}flagged: high_reprojection, moved, size_mismatch,"
-        " payload_conflict" + ("" if "flagged" in statuses else " (none)")
+        f"{_swatch_square(RED)}{html.escape(texts[0])}"
+        + ("" if "flagged" in statuses else " (none)")
     )
+    if arrows:
+        items.append(
+            f'<svg class="sw" viewBox="0 0 24 10"><line x1="0" y1="5" x2="17" y2="5"'
+            f' stroke="{RED}" stroke-width="1.6"/><path d="M24,5L16,1.5L16,8.5Z" fill="{RED}"/>'
+            "</svg>moved: from its earlier place to its later one, with the distance"
+        )
+    if any(m.badge == "missing" for m in marks):
+        items.append(f"{_swatch_badge('missing')}missing: in view of later sessions, not seen")
+    if any(m.badge == "new" for m in marks):
+        items.append(f"{_swatch_badge('new')}new: in view of earlier sessions, not seen")
     if any(m.stated_xy is not None for m in marks):
         items.append(f"{_swatch_line(RED, 1.2, '3 2')}to where its label says it is (&times;)")
     if any(m.ring_m is not None for m in marks):
@@ -162,11 +209,38 @@ def _legend(
     return '<div class="legend">' + "".join(f"<span>{i}</span>" for i in items) + "</div>"
 
 
-def svg_map(paths: Sequence[MapPath], no_code_xy: F64 | None, marks: Sequence[MapMark]) -> str:
+_BADGES: Final = {
+    "missing": f'<path class="badge" d="M-7,-7L7,7M-7,7L7,-7" stroke="{RED}" stroke-width="2.2"/>',
+    "new": (
+        '<path class="badge" d="M9,-14L10.8,-9.5L15.6,-9.5L11.7,-6.6L13.2,-2L9,-4.8L4.8,-2L6.3,'
+        f'-6.6L2.4,-9.5L7.2,-9.5Z" fill="{GREY}" stroke="#fff" stroke-width="0.8"/>'
+    ),
+}
+"""What marks a ``missing`` label (a cross over its square) and a ``new`` one (a star)."""
+
+
+def _swatch_badge(badge: str) -> str:
+    fill, box = (RED, "-16 -8 32 16") if badge == "missing" else (GREY, "-14 -15 36 20")
+    return (
+        f'<svg class="sw" viewBox="{box}"><rect x="-4.5" y="-4.5" width="9" height="9"'
+        f' fill="{fill}"/>{_BADGES[badge]}</svg>'
+    )
+
+
+def svg_map(
+    paths: Sequence[MapPath],
+    no_code_xy: F64 | None,
+    marks: Sequence[MapMark],
+    *,
+    arrows: Sequence[MapArrow] = (),
+    legend_texts: tuple[str, str] = (FLAGGED_TEXT, CAUTION_TEXT),
+) -> str:
     """The map's HTML: the SVG, its zoom buttons and its legend.
 
     The SVG draws ``no_code_xy`` (N, 2; the refined positions without a code in view, NaN
-    elsewhere) as a wide light-grey band, the paths over it and the landmarks on top.
+    elsewhere) as a wide light-grey band, the paths over it, the ``arrows`` and the
+    landmarks on top. ``legend_texts`` say what the flagged (red) and caution (grey) colours
+    stand for. Arrow labels are placed with the landmarks' so that none overlap.
     """
     x0, y0, w, h = _extent(paths, marks)
     m_per_px = w / DESIGN_PX
@@ -178,19 +252,22 @@ def svg_map(paths: Sequence[MapPath], no_code_xy: F64 | None, marks: Sequence[Ma
             f'<path d="{_path_d(no_code_xy)}" fill="none" stroke="{NO_CODE}" stroke-width="8"'
             ' stroke-linecap="round" vector-effect="non-scaling-stroke"/>'
         )
-    for p in paths:
-        dashed = f' stroke-dasharray="{p.dash}"' if p.dash else ""
-        layers.append(
-            f'<path d="{_path_d(p.xy)}" fill="none" stroke="{p.colour}"'
-            f' stroke-width="{p.width_px}"{dashed} vector-effect="non-scaling-stroke"/>'
-        )
+    layers.extend(_path(p) for p in paths)
+    middles = [
+        ((a.start_xy[0] + a.end_xy[0]) / 2, (a.start_xy[1] + a.end_xy[1]) / 2) for a in arrows
+    ]
     points = [((m.x - x0) / m_per_px, (-m.y - y0) / m_per_px) for m in marks]
-    widths = [CHAR_PX * len(m.landmark_id) + 4 for m in marks]
+    points += [((x - x0) / m_per_px, (-y - y0) / m_per_px) for x, y in middles]
+    widths = [CHAR_PX * len(m.shown) + 4 for m in marks]
+    widths += [CHAR_PX * len(a.label) + 4 for a in arrows]
     radii = [0.0 if m.ring_m is None else k * m.ring_m / m_per_px for m in marks]
-    offsets = place_labels(points, widths, radii)
-    for m, (dx, dy) in zip(marks, offsets, strict=True):
+    offsets = place_labels(points, widths, radii + [0.0] * len(arrows))
+    for a, (dx, dy) in zip(arrows, offsets[len(marks) :], strict=True):
+        layers.append(_arrow(a, dx, dy, m_per_px))
+    for m, (dx, dy) in zip(marks, offsets, strict=False):
         layers.append(_mark(m, dx, dy, k, m_per_px))
     home = f"{x0:.4f} {y0:.4f} {w:.4f} {h:.4f}"
+    legend = _legend(paths, marks, no_code, k, arrows=arrows, texts=legend_texts)
     return (
         '<div class="mapbox"><div class="zoom"><button data-zoom="in" title="zoom in">+</button>'
         '<button data-zoom="out" title="zoom out">&minus;</button>'
@@ -198,7 +275,43 @@ def svg_map(paths: Sequence[MapPath], no_code_xy: F64 | None, marks: Sequence[Ma
         f'<svg id="map-svg" xmlns="http://www.w3.org/2000/svg" viewBox="{home}"'
         f' data-home="{home}" data-px="{m_per_px:.6g}" preserveAspectRatio="xMidYMid meet"'
         f' role="img" aria-label="top view of the trajectories and landmarks">'
-        f"{''.join(layers)}</svg>{_legend(paths, marks, no_code, k)}</div>"
+        f"{''.join(layers)}</svg>{legend}</div>"
+    )
+
+
+def _path(p: MapPath) -> str:
+    """A path's ``<path>``; with a tip, in a group with a wide invisible line to hover."""
+    dashed = f' stroke-dasharray="{p.dash}"' if p.dash else ""
+    d = _path_d(p.xy)
+    line = (
+        f'<path class="line" d="{d}" fill="none" stroke="{p.colour}"'
+        f' stroke-width="{p.width_px}"{dashed} vector-effect="non-scaling-stroke"/>'
+    )
+    if p.tip is None:
+        return line
+    key = f' data-landmark="{html.escape(p.key)}"' if p.key else ""
+    return (
+        f'<g class="trk"{key} data-tip="{html.escape(p.tip)}">{line}<path class="hit" d="{d}"'
+        ' fill="none" stroke="transparent" stroke-width="12"'
+        ' vector-effect="non-scaling-stroke"/></g>'
+    )
+
+
+def _arrow(a: MapArrow, dx: float, dy: float, m_per_px: float) -> str:
+    """An arrow's ``<g>``: its line (map units), its head and label (pixel units)."""
+    (x0, y0), (x1, y1) = a.start_xy, a.end_xy
+    angle = math.degrees(math.atan2(-(y1 - y0), x1 - x0))
+    mx, my = (x0 + x1) / 2, -(y0 + y1) / 2
+    return (
+        f'<g class="mv" data-landmark="{html.escape(a.key)}" data-tip="{html.escape(a.tip)}">'
+        f'<line x1="{x0:.4f}" y1="{-y0:.4f}" x2="{x1:.4f}" y2="{-y1:.4f}" stroke="{a.colour}"'
+        ' stroke-width="1.6" vector-effect="non-scaling-stroke"/>'
+        f'<g transform="translate({x1:.4f} {-y1:.4f})"><g class="s"'
+        f' transform="scale({m_per_px:.6g})"><path transform="rotate({angle:.2f})"'
+        f' d="M-6,0L-15,-4.5L-15,4.5Z" fill="{a.colour}"/></g></g>'
+        f'<g transform="translate({mx:.4f} {my:.4f})"><g class="s"'
+        f' transform="scale({m_per_px:.6g})"><text x="{dx:.1f}" y="{dy:.1f}">'
+        f"{html.escape(a.label)}</text></g></g></g>"
     )
 
 
@@ -220,10 +333,11 @@ def _mark(m: MapMark, dx: float, dy: float, ring_scale: float, m_per_px: float) 
     leader = ""
     if math.hypot(dx, dy) > 20:
         leader = f'<line class="leader" x1="0" y1="0" x2="{dx:.1f}" y2="{dy - 4:.1f}"/>'
+    badge = _BADGES.get(m.badge or "", "")
     parts.append(
         f'<g class="s" transform="scale({m_per_px:.6g})">{leader}'
-        '<rect class="mark" x="-4.5" y="-4.5" width="9" height="9"/>'
-        f'<text x="{dx:.1f}" y="{dy:.1f}">{html.escape(m.landmark_id)}</text></g>'
+        f'<rect class="mark" x="-4.5" y="-4.5" width="9" height="9"/>{badge}'
+        f'<text x="{dx:.1f}" y="{dy:.1f}">{html.escape(m.shown)}</text></g>'
     )
     ident = html.escape(m.landmark_id)
     return (

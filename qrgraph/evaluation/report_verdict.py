@@ -63,7 +63,8 @@ def verdict_section(items: Sequence[tuple[str, str]], info: Sequence[dict[str, A
     )
 
 
-def _finding_details(finding: dict[str, Any]) -> str:
+def finding_details(finding: dict[str, Any]) -> str:
+    """A finding's message, kind, subject and data (shortened) as HTML paragraphs."""
     data = finding.get("data") or {}
     text = json.dumps(data, sort_keys=True)
     if len(text) > 600:
@@ -78,7 +79,7 @@ def _finding_details(finding: dict[str, Any]) -> str:
     )
 
 
-def _headline(message: str, limit: int = 140) -> str:
+def headline(message: str, limit: int = 140) -> str:
     """The message's first clause (up to ``:`` or ``;``), at most ``limit`` characters."""
     cut = min((i for i in (message.find(": "), message.find("; ")) if i > 20), default=-1)
     head = message[:cut] if cut > 0 else message
@@ -105,7 +106,7 @@ def refine_attention(
     for lm in flagged:
         bad = [f for f in lm["flags"] if f in BAD_FLAGS]
         notes = "".join(
-            _finding_details(f) for f in findings if str(f.get("subject", "")) == str(lm["id"])
+            finding_details(f) for f in findings if str(f.get("subject", "")) == str(lm["id"])
         )
         ranked.append(
             (
@@ -127,12 +128,12 @@ def refine_attention(
         if str(f.get("subject", "")) in ids:
             continue
         if f["kind"] == "odometry_misfit":
-            more = (f"<p>{misfit_item(misfit)}</p>" if misfit else "") + _finding_details(f)
-            ranked.append((3, "odometry: " + _headline(f["message"]), more))
+            more = (f"<p>{misfit_item(misfit)}</p>" if misfit else "") + finding_details(f)
+            ranked.append((3, "odometry: " + headline(f["message"]), more))
             misfit = None
             continue
         rank = SEVERITY_RANK.get(f["severity"], 2)
-        ranked.append((rank, f"{f['severity']}: {_headline(f['message'])}", _finding_details(f)))
+        ranked.append((rank, f"{f['severity']}: {headline(f['message'])}", finding_details(f)))
     if misfit and misfit.get("flagged"):
         ranked.append((3, "odometry residuals beyond its noise model", misfit_item(misfit)))
     ranked.sort(key=lambda r: r[0])

@@ -7,6 +7,11 @@ for fusing. :func:`fuse` solves the site: one pose per landmark, each session's 
 as one dense factor, and each landmark's prior (payload or map) once, where a session's own
 marginal would count it once per session. :func:`joint_problem` and :func:`solve_exact` are
 the exact counterpart: one graph over every session's frames and views.
+
+A session that knew no landmark position is solved in a local frame, anchored on one of its
+landmarks. It is placed in map through the landmarks it shares with sessions already there
+(:func:`frame_from_shared`, :meth:`SessionGaussian.placed`), and the site solve estimates
+its frame as one more Pose3, ``F(s)``, beside the landmarks.
 """
 
 from __future__ import annotations
@@ -40,6 +45,10 @@ _BIG_SIGMA: Final = 1e4
 """Sigma of a prior axis that is not stated (as in :mod:`qrgraph.graph.build`)."""
 SESSION_GAP_NS: Final = 10_000_000_000
 """Least stamp gap between sessions in :func:`joint_problem`: beyond any motion prior's reach."""
+RELINEARIZE: Final = 5
+"""Site solves at most, each linearizing the local sessions where the last one put them."""
+FRAME_STEP: Final = 1e-7
+"""A local frame that moves less than this (tangent norm) in a site solve is converged."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -55,6 +64,12 @@ class SessionGaussian:
     - ``information`` (n, n) and ``information_vector`` (n,): the session's own information
       (views, odometry), the landmark priors left out; ``-0.5 d' I d + v' d`` in the tangent
       ``d`` at the linearization point.
+    - ``anchor``: the landmark of a session solved in a local frame (no landmark position
+      known), else None. Its ``T_map_landmark`` are then in that local frame until
+      :meth:`placed` puts them in map at ``T_map_local``; its covariance is the
+      pseudo-inverse of its information (uncertainty relative to its landmarks as a whole,
+      not to the anchor). The tangents are in the landmark frames, which a change of frame
+      leaves alone: placing changes the linearization point only.
     """
 
     landmark_ids: tuple[str, ...]
@@ -65,6 +80,8 @@ class SessionGaussian:
     covariance: F64
     information: F64
     information_vector: F64
+    anchor: str | None = None
+    T_map_local: F64 | None = None
 
     def __post_init__(self) -> None:
         m = len(self.landmark_ids)
@@ -82,6 +99,22 @@ class SessionGaussian:
         R = self.T_map_landmark[j][:3, :3]
         block = self.covariance[6 * j + 3 : 6 * j + 6, 6 * j + 3 : 6 * j + 6]
         return np.asarray(R @ block @ R.T, dtype=np.float64)
+
+    @property
+    def T_local_landmark(self) -> F64:
+        """The landmark poses (M, 4, 4) in the session's own frame (map, or its local frame)."""
+        if self.T_map_local is None:
+            return self.T_map_landmark
+        T_local_map = np.linalg.inv(self.T_map_local)
+        return np.asarray(T_local_map @ self.T_map_landmark, dtype=np.float64)
+
+    def placed(self, T_map_local: F64) -> SessionGaussian:
+        """The session of a local frame with that frame at ``T_map_local`` (4, 4) in map."""
+        if self.anchor is None:
+            msg = "only a session in a local frame can be placed in map"
+            raise GraphError(msg)
+        T = np.asarray(T_map_local, dtype=np.float64)
+        return replace(self, T_map_landmark=T @ self.T_local_landmark, T_map_local=T)
 
 
 def _kept_detections(problem: Problem, solution: Solution, settings: SolveSettings) -> Initial:
@@ -125,17 +158,12 @@ def reduce_session(
     The session's graph is built again at its solution (views its solve rejected as outliers
     left out), converged again (so that variables the solution does not carry, such as
     velocities, are at their optimum) and linearized. The covariance comes from
-    ``gtsam.Marginals``; the information from eliminating every other variable from the graph
-    without its landmark priors (a Schur complement, ``eliminatePartialMultifrontal``).
+    ``gtsam.Marginals`` (for a session in a local frame, the pseudo-inverse of the
+    information: its anchor's prior only fixes that frame); the information from eliminating
+    every other variable from the graph without its landmark priors (a Schur complement,
+    ``eliminatePartialMultifrontal``).
     """
     settings = settings or SolveSettings()
-    if solution.anchor is not None:
-        msg = (
-            f"the session is in a local frame anchored on landmark {solution.anchor!r}: no"
-            " landmark position is known, so it cannot be fused with other sessions; give"
-            " --map with the positions of some of its landmarks"
-        )
-        raise GraphError(msg)
     built, result = _at_solution(problem, solution, settings)
     M = problem.n_landmarks
     sized = tuple(j for j in range(M) if problem.size_known(j) is None)
@@ -156,6 +184,11 @@ def reduce_session(
     others = [int(key) for key in result.keys() if int(key) not in kept]  # noqa: SIM118
     _, remaining = linear.eliminatePartialMultifrontal(gtsam.Ordering(others))
     information, vector = remaining.hessian(gtsam.Ordering(keys))
+    information = np.asarray(information, dtype=np.float64)
+    if solution.anchor is not None:  # the anchor's prior only fixes the local frame
+        covariance = np.asarray(
+            np.linalg.pinv(information, rcond=1e-10, hermitian=True), dtype=np.float64
+        )
     T_map_landmark = np.array([result.atPose3(L(j)).matrix() for j in range(M)])
     size = np.array(solution.size_m, dtype=np.float64)
     for j in sized:
@@ -170,8 +203,9 @@ def reduce_session(
         size_m=size,
         sized=sized,
         covariance=covariance,
-        information=np.asarray(information, dtype=np.float64),
+        information=information,
         information_vector=np.asarray(vector, dtype=np.float64).reshape(-1),
+        anchor=solution.anchor,
     )
 
 
@@ -197,32 +231,35 @@ class SiteLandmark:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class SiteSolution:
-    """The site solve: one :class:`SiteLandmark` per site landmark, and how LM went."""
+    """The site solve: one :class:`SiteLandmark` per site landmark, and how LM went.
+
+    ``T_map_local`` holds, per session, where its local frame lies once solved (4, 4; None
+    for a session in map): the frame laying its own landmark estimates onto the site's
+    (:func:`frame_from_shared`). ``relinearized`` counts the solves beyond the first.
+    """
 
     landmarks: tuple[SiteLandmark, ...]
     iterations: int
     initial_error: float
     final_error: float
+    T_map_local: tuple[F64 | None, ...] = ()
+    relinearized: int = 0
 
 
-def _hessian_factor(
-    gaussian: SessionGaussian, site_of: Sequence[int], size_key: Mapping[int, int]
-) -> Any:  # noqa: ANN401
-    """The session's information as one dense HessianFactor on the site's keys.
+def _hessian_factor(information: F64, vector: F64, keys: Sequence[int], dims: Sequence[int]) -> Any:  # noqa: ANN401
+    """The information ``-0.5 d' I d + v' d`` as one dense HessianFactor on ``keys``.
 
     Built as the sum of one-key factors (diagonal blocks, information vector) and two-key
     factors (off-diagonal blocks), which GTSAM adds into one factor.
     """
-    keys = [L(site_of[j]) for j in range(len(gaussian.landmark_ids))]
-    keys += [size_key[site_of[j]] for j in gaussian.sized]
-    dims = [6] * len(gaussian.landmark_ids) + [1] * len(gaussian.sized)
     starts = np.concatenate([[0], np.cumsum(dims)])
-    info, vec = gaussian.information, gaussian.information_vector
     graph = gtsam.GaussianFactorGraph()
     n = len(keys)
     for a in range(n):
         sa = slice(starts[a], starts[a + 1])
-        graph.push_back(gtsam.HessianFactor(keys[a], info[sa, sa], vec[sa].reshape(-1, 1), 0.0))
+        graph.push_back(
+            gtsam.HessianFactor(keys[a], information[sa, sa], vector[sa].reshape(-1, 1), 0.0)
+        )
         for b in range(a + 1, n):
             sb = slice(starts[b], starts[b + 1])
             zero_a, zero_b = np.zeros((dims[a], dims[a])), np.zeros((dims[b], dims[b]))
@@ -231,14 +268,36 @@ def _hessian_factor(
                     keys[a],
                     keys[b],
                     zero_a,
-                    info[sa, sb],
+                    information[sa, sb],
                     np.zeros((dims[a], 1)),
                     zero_b,
                     np.zeros((dims[b], 1)),
                     0.0,
                 )
             )
-    return gtsam.HessianFactor(graph), keys
+    return gtsam.HessianFactor(graph)
+
+
+def _session_factor(
+    gaussian: SessionGaussian, site_of: Sequence[int], size_key: Mapping[int, int]
+) -> Any:  # noqa: ANN401
+    """The session's information as a ``LinearContainerFactor`` on the site's keys.
+
+    Linearized at the session's estimates (in map; a session of a local frame where it is
+    placed). A session of a local frame has information that a rigid motion of all its
+    landmarks together leaves alone (its gauge): it ties its landmarks to each other only, and
+    the other sessions place them.
+    """
+    m = len(gaussian.landmark_ids)
+    keys = [L(site_of[j]) for j in range(m)] + [size_key[site_of[j]] for j in gaussian.sized]
+    dims = [6] * m + [1] * len(gaussian.sized)
+    at = gtsam.Values()
+    for j in range(m):
+        at.insert(L(site_of[j]), pose3(gaussian.T_map_landmark[j]))
+    for j in gaussian.sized:
+        at.insert(size_key[site_of[j]], float(gaussian.size_m[j]))
+    factor = _hessian_factor(gaussian.information, gaussian.information_vector, keys, dims)
+    return gtsam.LinearContainerFactor(factor, at)
 
 
 def _prior_factors(prior: LandmarkPrior, key: int, settings: GraphSettings) -> list[Any]:
@@ -267,7 +326,13 @@ def _site_values(
     values = gtsam.Values()
     size_key: dict[int, int] = {}
     first_size: dict[int, float] = {}
-    for gaussian, sites in zip(sessions, site_of, strict=True):
+    for s, (gaussian, sites) in enumerate(zip(sessions, site_of, strict=True)):
+        if gaussian.anchor is not None and gaussian.T_map_local is None:
+            msg = (
+                f"session {s} is in a local frame (anchored on landmark {gaussian.anchor!r})"
+                " and was not placed in map"
+            )
+            raise GraphError(msg)
         for j, k in enumerate(sites):
             if not values.exists(L(k)):
                 values.insert(L(k), pose3(gaussian.T_map_landmark[j]))
@@ -291,61 +356,139 @@ def fuse(
     Each site landmark is one Pose3 ``L(k)`` (and a size ``S(k)`` where some session estimated
     it), started at its first session's estimate; each session adds its information as a
     ``LinearContainerFactor`` linearized at its own estimates, keeping the cross-correlations
-    between the landmarks it saw; ``priors[k]`` is added once.
+    between the landmarks it saw; ``priors[k]`` is added once. A session of a local frame
+    (placed: :meth:`SessionGaussian.placed`) is placed again from the solved landmarks and
+    the site solved again, linearized there, until its frame stops moving
+    (:data:`RELINEARIZE`, :data:`FRAME_STEP`).
     """
     settings = settings or GraphSettings()
     n_site = len(priors)
-    graph = gtsam.NonlinearFactorGraph()
     values, size_key, first_size = _site_values(sessions, site_of)
     missing = [k for k in range(n_site) if not values.exists(L(k))]
     if missing:
         msg = f"site landmarks {missing} are seen by no session"
         raise GraphError(msg)
-    for gaussian, sites in zip(sessions, site_of, strict=True):
-        factor, keys = _hessian_factor(gaussian, sites, size_key)
-        at = gtsam.Values()
-        for j, k in enumerate(sites):
-            at.insert(L(k), pose3(gaussian.T_map_landmark[j]))
-        for j in gaussian.sized:
-            at.insert(size_key[sites[j]], float(gaussian.size_m[j]))
-        assert len(keys) == at.size()
-        graph.add(gtsam.LinearContainerFactor(factor, at))
-    for k, prior in enumerate(priors):
-        if prior is not None:
-            for factor in _prior_factors(prior, L(k), settings):
-                graph.add(factor)
-    params = gtsam.LevenbergMarquardtParams()
-    initial_error = float(graph.error(values))
-    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+    sessions = list(sessions)
+    initial_error = math.nan
+    for relinearized in range(RELINEARIZE):
+        graph = _site_graph(sessions, site_of, priors, settings, size_key=size_key)
+        if relinearized == 0:
+            initial_error = float(graph.error(values))
+        optimizer = gtsam.LevenbergMarquardtOptimizer(
+            graph, values, gtsam.LevenbergMarquardtParams()
+        )
+        try:
+            values = optimizer.optimize()
+        except RuntimeError as err:
+            raise GraphError(_singular(err)) from err
+        step = 0.0
+        for s, gaussian in enumerate(sessions):
+            if gaussian.T_map_local is None:
+                continue
+            solved = [np.asarray(values.atPose3(L(k)).matrix()) for k in site_of[s]]
+            T_map_local, _ = frame_from_shared(list(gaussian.T_local_landmark), solved)
+            moved = pose3(gaussian.T_map_local).localCoordinates(pose3(T_map_local))
+            step = max(step, float(np.linalg.norm(moved)))
+            sessions[s] = gaussian.placed(T_map_local)
+        if step < FRAME_STEP:
+            break
     try:
-        result = optimizer.optimize()
-        marginals = gtsam.Marginals(graph, result)
+        marginals = gtsam.Marginals(graph, values)
     except RuntimeError as err:
-        msg = (
-            f"the site solve is singular ({err}): some landmark is placed by no session's"
-            " anchored views; every session must be in the map frame (payload positions or"
-            " --map)"
-        )
-        raise GraphError(msg) from err
-    landmarks = []
-    for k in range(n_site):
-        key = size_key.get(k)
-        landmarks.append(
-            SiteLandmark(
-                T_map_landmark=np.asarray(result.atPose3(L(k)).matrix(), dtype=np.float64),
-                size_m=first_size[k] if key is None else float(result.atDouble(key)),
-                size_sigma_m=math.nan
-                if key is None
-                else math.sqrt(max(0.0, float(marginals.marginalCovariance(key)[0, 0]))),
-                covariance=np.asarray(marginals.marginalCovariance(L(k)), dtype=np.float64),
-            )
-        )
+        raise GraphError(_singular(err)) from err
+    landmarks = [_site_landmark(k, values, marginals, size_key, first_size) for k in range(n_site)]
     return SiteSolution(
         landmarks=tuple(landmarks),
         iterations=int(optimizer.iterations()),
         initial_error=initial_error,
         final_error=float(optimizer.error()),
+        T_map_local=tuple(g.T_map_local for g in sessions),
+        relinearized=relinearized,
     )
+
+
+def _singular(err: RuntimeError) -> str:
+    return (
+        f"the site solve is singular ({err}): some landmark is placed by no session's anchored"
+        " views; every session must be in the map frame (payload positions or --map) or share"
+        " landmarks with one that is"
+    )
+
+
+def _site_graph(
+    sessions: Sequence[SessionGaussian],
+    site_of: Sequence[Sequence[int]],
+    priors: Sequence[LandmarkPrior | None],
+    settings: GraphSettings,
+    *,
+    size_key: Mapping[int, int],
+) -> Any:  # noqa: ANN401
+    """The site's graph: each session's factor, each prior once."""
+    graph = gtsam.NonlinearFactorGraph()
+    for gaussian, sites in zip(sessions, site_of, strict=True):
+        graph.add(_session_factor(gaussian, sites, size_key))
+    for k, prior in enumerate(priors):
+        if prior is not None:
+            for factor in _prior_factors(prior, L(k), settings):
+                graph.add(factor)
+    return graph
+
+
+def _site_landmark(
+    k: int,
+    values: Any,  # noqa: ANN401
+    marginals: Any,  # noqa: ANN401
+    size_key: Mapping[int, int],
+    first_size: Mapping[int, float],
+) -> SiteLandmark:
+    key = size_key.get(k)
+    return SiteLandmark(
+        T_map_landmark=np.asarray(values.atPose3(L(k)).matrix(), dtype=np.float64),
+        size_m=first_size[k] if key is None else float(values.atDouble(key)),
+        size_sigma_m=math.nan
+        if key is None
+        else math.sqrt(max(0.0, float(marginals.marginalCovariance(key)[0, 0]))),
+        covariance=np.asarray(marginals.marginalCovariance(L(k)), dtype=np.float64),
+    )
+
+
+def frame_from_shared(
+    T_local_landmark: Sequence[F64], T_map_landmark: Sequence[F64], *, outlier_m: float = 0.05
+) -> tuple[F64, tuple[int, ...]]:
+    """``T_map_local`` (4, 4) putting landmark poses of a local frame onto their map poses.
+
+    Three or more landmarks spread out (second singular value of their positions above 0.1
+    m) give the rotation of their positions (Kabsch, no scale); fewer give the mean of each
+    landmark's own rotation ``R_map_landmark R_local_landmark^T`` (chordal mean). The
+    translation is the mean. With four or more, the landmark farthest off beyond
+    ``outlier_m`` is left out (a label moved) while three remain. Returns the frame and the
+    indices used.
+    """
+    used = list(range(len(T_local_landmark)))
+    if not used or len(used) != len(T_map_landmark):
+        msg = (
+            f"placing a local frame needs landmarks in both frames, found"
+            f" {len(T_local_landmark)} local and {len(T_map_landmark)} in map"
+        )
+        raise GraphError(msg)
+    while True:
+        p_local = np.array([T_local_landmark[i][:3, 3] for i in used])
+        p_map = np.array([T_map_landmark[i][:3, 3] for i in used])
+        c_local, c_map = p_local.mean(axis=0), p_map.mean(axis=0)
+        spread = np.linalg.svd(p_local - c_local, compute_uv=False)
+        if len(used) >= 3 and spread[1] > 0.1:
+            M = (p_map - c_map).T @ (p_local - c_local)
+        else:
+            M = sum(T_map_landmark[i][:3, :3] @ T_local_landmark[i][:3, :3].T for i in used)
+        U, _, Vt = np.linalg.svd(M)
+        R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, c_map - R @ c_local
+        off = np.linalg.norm(p_local @ R.T + T[:3, 3] - p_map, axis=1)
+        worst = int(np.argmax(off))
+        if len(used) < 4 or off[worst] <= outlier_m:
+            return T, tuple(used)
+        del used[worst]
 
 
 def joint_problem(

@@ -198,9 +198,10 @@ def staged_outputs(out_dir: Path, names: Iterable[str], *, last: str) -> Iterato
     succeeds, every one of ``names`` left in ``out_dir`` by an earlier run is removed,
     ``last`` first, and the staged files are renamed into place, ``last`` at the end: a
     folder holding ``last`` holds one run's complete set, and one without it an incomplete
-    set (a run killed while renaming). If the block raises, the staging folder is deleted
-    and ``out_dir`` is left as it was. Staging folders of processes that no longer run are
-    deleted first.
+    set (a run killed while renaming). A name may be a folder (``trajectories``): the earlier
+    one is removed whole and the staged one renamed in its place. If the block raises, the
+    staging folder is deleted and ``out_dir`` is left as it was. Staging folders of processes
+    that no longer run are deleted first.
     """
     out_dir = Path(out_dir)
     names = tuple(names)
@@ -218,7 +219,7 @@ def staged_outputs(out_dir: Path, names: Iterable[str], *, last: str) -> Iterato
         if (staging / last).exists():
             staged.append(last)
         for name in (last, *(n for n in names if n != last)):
-            (out_dir / name).unlink(missing_ok=True)
+            _remove_output(out_dir / name)
         for name in staged:
             (staging / name).replace(out_dir / name)
         if os.name == "posix":
@@ -229,6 +230,14 @@ def staged_outputs(out_dir: Path, names: Iterable[str], *, last: str) -> Iterato
         raise
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+
+
+def _remove_output(path: Path) -> None:
+    """Remove an earlier output: a file or symlink, or a folder with what it holds."""
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    else:
+        path.unlink(missing_ok=True)
 
 
 def _remove_dead_staging(out_dir: Path) -> None:

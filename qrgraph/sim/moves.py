@@ -57,3 +57,19 @@ def relocated(scenario: Scenario, moves: Mapping[str, Sequence[float]]) -> Scena
         for lm in scenario.landmarks
     )
     return replace(scenario, landmarks=landmarks)
+
+
+def without_labels(scenario: Scenario, removed: Sequence[str]) -> Scenario:
+    """``scenario`` with the labels ``removed`` (landmark ids) taken down: not in the scene."""
+    if not removed:
+        return scenario
+    ids = [lm.landmark_id for lm in scenario.landmarks]
+    unknown = sorted(set(removed) - set(ids))
+    if unknown:
+        msg = f"scenario {scenario.name!r} has no landmark(s) {unknown} to remove; it has {ids}"
+        raise SimulationError(msg)
+    kept = tuple(lm for lm in scenario.landmarks if lm.landmark_id not in set(removed))
+    if not kept:
+        msg = f"--remove-label would take down every label of scenario {scenario.name!r}"
+        raise SimulationError(msg)
+    return replace(scenario, landmarks=kept)

@@ -6,8 +6,6 @@ import functools
 import html
 import json
 import re
-import shutil
-import subprocess
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -34,6 +32,9 @@ from qrgraph.evaluation.report_common import BIG_RING_PX, landmark_status, place
 from qrgraph.evaluation.report_verdict import verdict_section
 from qrgraph.graph.solve import solve
 from qrgraph.types import Trajectory
+from tests.helpers import CHROMIUM
+from tests.helpers import console_lines as _console
+from tests.helpers import run_chromium as _chromium
 from tests.synthetic import synthetic_session
 
 if TYPE_CHECKING:
@@ -43,7 +44,6 @@ if TYPE_CHECKING:
     from qrgraph.graph.solve import Solution
 
 S = 1_000_000_000
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 
 
 def _trajectory(stamps_ns: np.ndarray, positions_xyz: np.ndarray) -> Trajectory:
@@ -340,29 +340,6 @@ def test_labels_are_placed_apart() -> None:
     assert distance(6) < 15
 
 
-def _chromium(args: list[str], profile: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [
-            CHROMIUM,
-            "--headless",
-            "--no-sandbox",
-            "--disable-gpu",
-            "--disable-background-networking",
-            "--disable-component-update",
-            "--disable-sync",
-            "--no-first-run",
-            "--enable-logging=stderr",
-            "--v=0",
-            f"--user-data-dir={profile}",
-            *args,
-        ],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        check=False,
-    )
-
-
 @pytest.mark.slow
 @pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="chromium is not installed")
 def test_report_renders_in_headless_chromium(tmp_path: Path) -> None:
@@ -396,10 +373,6 @@ def test_report_renders_in_headless_chromium(tmp_path: Path) -> None:
         if "CONSOLE" in line or "Uncaught" in line
     ]
     assert not console, console
-
-
-def _console(run: subprocess.CompletedProcess[str]) -> list[str]:
-    return [line for line in run.stderr.splitlines() if "CONSOLE" in line or "Uncaught" in line]
 
 
 @pytest.mark.slow
@@ -441,6 +414,7 @@ def test_both_reports_render_and_hover_at_desktop_and_laptop_width(
     assert seen["rowTip"].startswith("landmark ")  # a table row shows its landmark's tip
     assert seen["highlighted"] == 1  # and marks it on the map
     assert seen["zoomed"]
+    assert seen["overlaps"] == []  # no two labels of the map overlap on screen
     assert not seen["overflow"], f"the page is wider than {width} px"
     shot = tmp_path / f"{which}-{width}.png"
     run = _chromium(

@@ -147,6 +147,32 @@ def test_a_run_killed_while_renaming_leaves_no_mix_and_no_summary(tmp_path: Path
     )
 
 
+def test_a_folder_output_is_replaced_whole(tmp_path: Path) -> None:
+    # the survey's trajectories/ holds one file per session: a re-run with fewer sessions
+    # must not leave the earlier run's other sessions beside its own
+    out = tmp_path / "out"
+    (out / "trajectories").mkdir(parents=True)
+    for name in ("a.tum", "b.tum"):
+        (out / "trajectories" / name).write_text("old " + name)
+    names = ("trajectories", "survey.json")
+    with staged_outputs(out, names, last="survey.json") as staging:
+        (staging / "trajectories").mkdir()
+        (staging / "trajectories" / "a.tum").write_text("new a.tum")
+        (staging / "survey.json").write_text("new")
+    assert sorted(p.name for p in (out / "trajectories").iterdir()) == ["a.tum"]
+    assert (out / "trajectories" / "a.tum").read_text() == "new a.tum"
+
+    def fail() -> None:
+        with staged_outputs(out, names, last="survey.json") as staging:
+            (staging / "trajectories").mkdir()
+            msg = "boom"
+            raise RuntimeError(msg)
+
+    with pytest.raises(RuntimeError, match="boom"):
+        fail()
+    assert (out / "trajectories" / "a.tum").read_text() == "new a.tum"  # left as it was
+
+
 HOLD_LOCK = """
 import sys, time
 from pathlib import Path
