@@ -212,15 +212,17 @@ def _legend(
 _BADGES: Final = {
     "missing": f'<path class="badge" d="M-7,-7L7,7M-7,7L7,-7" stroke="{RED}" stroke-width="2.2"/>',
     "new": (
-        '<path class="badge" d="M9,-14L10.8,-9.5L15.6,-9.5L11.7,-6.6L13.2,-2L9,-4.8L4.8,-2L6.3,'
-        f'-6.6L2.4,-9.5L7.2,-9.5Z" fill="{GREY}" stroke="#fff" stroke-width="0.8"/>'
+        '<path class="badge" d="M-10.0,-17.0L-8.2,-12.4L-3.3,-12.2L-7.1,-9.1L-5.9,-4.3L-10.0,'
+        '-7.0L-14.1,-4.3L-12.9,-9.1L-16.7,-12.2L-11.8,-12.4Z" fill="#fff" stroke="#444"'
+        ' stroke-width="1.4"/>'
     ),
 }
-"""What marks a ``missing`` label (a cross over its square) and a ``new`` one (a star)."""
+"""What marks a ``missing`` label (a red cross over its square) and a ``new`` one (a star at
+its upper left)."""
 
 
 def _swatch_badge(badge: str) -> str:
-    fill, box = (RED, "-16 -8 32 16") if badge == "missing" else (GREY, "-14 -15 36 20")
+    fill, box = (RED, "-16 -8 32 16") if badge == "missing" else (GREY, "-24 -18 40 20")
     return (
         f'<svg class="sw" viewBox="{box}"><rect x="-4.5" y="-4.5" width="9" height="9"'
         f' fill="{fill}"/>{_BADGES[badge]}</svg>'

@@ -87,6 +87,11 @@ def _agreement(lm: dict[str, Any]) -> list[str]:
     ]
 
 
+def _position(lm: dict[str, Any]) -> str:
+    """A landmark's position for a table or tip, millimetres shown, no ``-0.000``."""
+    return fmt([0.0 if abs(v) < 5e-4 else float(v) for v in lm["position_m"]])
+
+
 def _num(value: Any, digits: int) -> str:  # noqa: ANN401 - a JSON number or None
     return html.unescape(fmt(value if value is None else float(value), digits))
 
@@ -100,7 +105,7 @@ def _landmark_tip(lm: dict[str, Any], places: int) -> str:
     lines = [
         f"landmark {lm['id']} ({lm['family']}){where}" + (" — current" if lm["current"] else ""),
         "flags: " + (", ".join(lm["flags"]) or "none"),
-        f"position ({given}): {html.unescape(fmt(lm['position_m']))} m",
+        f"position ({given}): {html.unescape(_position(lm))} m",
         (
             f"sigma (1 sigma, largest axis): {_num(mm(lm.get('position_sigma_m')), 1)} mm,"
             f" orientation {_num(_deg(lm.get('orientation_sigma_rad')), 2)} deg"
@@ -342,7 +347,7 @@ def _landmark_rows(landmarks: Sequence[dict[str, Any]]) -> str:
             f' data-tip="{html.escape(_landmark_tip(lm, n))}">'
             f'<td class="id">{ident}</td><td>{place}</td>'
             f"<td>{flag_chips(lm['flags']) or 'ok'}</td>"
-            f'<td class="num">{fmt(lm["position_m"])} {given}</td>'
+            f'<td class="num">{_position(lm)} {given}</td>'
             f'<td class="num">{fmt(mm(lm.get("position_sigma_m")), 1)}</td><td>{size}</td>'
             f"<td>{html.escape(', '.join(lm['sessions']))} ({fmt(lm['observations'])})</td>"
             f"<td>{'<br>'.join(map(html.escape, _agreement(lm))) or '-'}</td></tr>"
