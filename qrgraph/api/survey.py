@@ -11,8 +11,8 @@ solves one graph over all sessions' views instead (:func:`qrgraph.graph.fuse.sol
 
 A session that knew no landmark position (solved in a local frame) is placed in map through
 the labels it shares with sessions already there (:func:`place_sessions`), and placed again
-from the solved site until its frame settles. Labels ``missing`` and ``new`` are found from where each session's
-cameras looked (:mod:`qrgraph.api.survey_changes`).
+from the solved site until its frame settles. Labels ``missing`` and ``new`` are found from
+where each session's cameras looked (:mod:`qrgraph.api.survey_changes`).
 """
 
 from __future__ import annotations
