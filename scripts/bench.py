@@ -9,6 +9,7 @@
     .venv/bin/python scripts/bench.py detect --what jpeg [--frames 20] [--repeats 5]
     .venv/bin/python scripts/bench.py scale [--frames 27000 216000] [--rate-hz 30]
     .venv/bin/python scripts/bench.py motion [--frames 2000] [--repeats 3]
+    .venv/bin/python scripts/bench.py pipeline [--minutes 30] [--rate-hz 30] [--size 1280x720]
 
 ``read --storage mcap sqlite3`` also reads the session as a rosbag2 Humble ``.db3`` file (written
 by the tests' ``write_humble_bag``), alternating with the MCAP file, and gives the ratio.
@@ -33,6 +34,10 @@ subprocess: wall time, the stage timings of its summary, and its peak RSS.
 of the ``solve`` ring without odometry, and ``refine`` of the TagSLAM sessions without
 odometry (test_1, test_16, test_17), each with the prior off and on, interleaved.
 
+``pipeline`` (``scripts/bench_pipeline.py``) renders one lap of the demo room, drives it for
+``--minutes`` at ``--rate-hz`` with the same frames, and measures on it the JPEG-decode-only
+rate, a pyzbar loop, ``qrgraph detect`` and ``qrgraph refine`` end to end.
+
 Each case runs in a fresh subprocess so that its peak RSS is its own. Times are medians over
 the repeats; quote them together with ratios from the same run, since the machine is shared.
 """
@@ -55,6 +60,8 @@ import numpy as np
 # repository root goes on the path so that ``tests.synthetic`` imports (``python
 # scripts/bench.py`` puts only scripts/ on it; each case's subprocess runs this file again).
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import bench_pipeline  # beside this file: the script's folder is on the path
 
 
 def _peak_rss_mib() -> float:
@@ -918,6 +925,7 @@ def main() -> None:
     solve.add_argument("--frames", type=int, nargs="+", default=[1000, 10000, 50000])
     solve.add_argument("--landmarks", type=int, default=20)
     _add_scale(sub)
+    bench_pipeline.add_parser(sub)
     motion = sub.add_parser("motion", help="the cost of the motion prior, off against on")
     for name, default in (("--frames", 2000), ("--repeats", 3)):
         motion.add_argument(name, type=int, default=default)
@@ -940,9 +948,9 @@ def main() -> None:
         print(json.dumps(cases[args.kind]()))
         return
 
-    if args.bench in ("read", "detect", "scale", "motion"):
+    if args.bench in ("read", "detect", "scale", "motion", "pipeline"):
         benches = {"read": _bench_read, "detect": _bench_detect, "scale": _bench_scale,
-                   "motion": _bench_motion}
+                   "motion": _bench_motion, "pipeline": bench_pipeline.run}
         benches[args.bench](args)
         return
     if args.bench == "solve":

@@ -165,20 +165,23 @@ class RecordingWriter:
         jpeg_quality: int = 90,
     ) -> None:
         """Encode a grey or BGR image as JPEG or PNG into ``sensor_msgs/CompressedImage``."""
-        if image_format == "jpeg":
-            ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
-        elif image_format == "png":
-            ok, buf = cv2.imencode(".png", image)
-        else:
-            msg = f"image_format must be 'jpeg' or 'png', found {image_format!r}"
-            raise ValueError(msg)
-        if not ok:
-            msg = f"OpenCV could not encode a {image.shape} image as {image_format}"
-            raise ValueError(msg)
+        data = encode_image(image, image_format=image_format, jpeg_quality=jpeg_quality)
+        self.write_compressed_data(topic, stamp_ns, frame_id, data, image_format=image_format)
+
+    def write_compressed_data(
+        self,
+        topic: str,
+        stamp_ns: int,
+        frame_id: str,
+        data: bytes,
+        *,
+        image_format: str = "jpeg",
+    ) -> None:
+        """Write already encoded image bytes (``image_format``) as ``CompressedImage``."""
         message = {
             "header": header_msg(stamp_ns, frame_id),
             "format": image_format,
-            "data": buf.tobytes(),
+            "data": data,
         }
         self.write(topic, "sensor_msgs/msg/CompressedImage", message, stamp_ns)
 
@@ -344,6 +347,23 @@ class RecordingWriter:
             )
         message = {"header": header_msg(stamp_ns, frame_id), "detections": items}
         self.write(topic, "apriltag_msgs/msg/AprilTagDetectionArray", message, stamp_ns)
+
+
+def encode_image(
+    image: npt.NDArray[np.uint8], *, image_format: str = "jpeg", jpeg_quality: int = 90
+) -> bytes:
+    """A grey or BGR image encoded as JPEG (at ``jpeg_quality``) or PNG, as OpenCV does."""
+    if image_format == "jpeg":
+        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+    elif image_format == "png":
+        ok, buf = cv2.imencode(".png", image)
+    else:
+        msg = f"image_format must be 'jpeg' or 'png', found {image_format!r}"
+        raise ValueError(msg)
+    if not ok:
+        msg = f"OpenCV could not encode a {image.shape} image as {image_format}"
+        raise ValueError(msg)
+    return bytes(buf.tobytes())
 
 
 def _transform_msg(T_a_b: npt.ArrayLike) -> dict[str, Any]:

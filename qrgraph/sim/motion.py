@@ -257,6 +257,150 @@ def simulate_motion(
     )
 
 
+# --------------------------------------------------------------------------------------------
+# A closed lap, driven again and again
+
+
+def closed_lap(path: PathSpec, *, step_s: float = 0.005) -> PlanarMotion:
+    """One lap of ``path`` that ends exactly where and as it starts (``start_stamp_ns`` 0).
+
+    The lap runs straight legs between the waypoints and turns each corner with a yaw rate
+    that ramps up at ``max_yaw_accel_rad_s2`` to at most ``max_yaw_rate_rad_s`` and back down,
+    symmetric in time, so that every corner cuts its waypoint symmetrically and turns through
+    exactly the polygon's angle there. Corners go at ``speed_m_s``; each leg keeps a whole
+    number of steps, at that speed or a little below, so that the lap closes in position (to
+    rounding) and in heading (a whole number of turns). It starts leaving the first
+    waypoint's corner, heading to the second, already at speed. Raises
+    :class:`~qrgraph.errors.SimulationError` where the corners do not fit between the waypoints.
+    """
+    waypoints = np.asarray(path.waypoints_xy, dtype=np.float64)
+    n = waypoints.shape[0]
+    if n < 3:
+        msg = f"a closed lap needs at least 3 waypoints, found {n}"
+        raise SimulationError(msg)
+    edges = np.roll(waypoints, -1, axis=0) - waypoints
+    lengths = np.hypot(edges[:, 0], edges[:, 1])
+    if np.any(lengths <= 0):
+        msg = f"the lap's waypoints {waypoints.tolist()} repeat a point"
+        raise SimulationError(msg)
+    headings = np.arctan2(edges[:, 1], edges[:, 0])
+    step_ns = _ns(step_s)
+    dt = step_ns / NS_PER_S
+    v = path.speed_m_s
+    # corner k at waypoint k turns from edge k-1 to edge k; e_k is its tangent length
+    corners = [_corner_rates(path, math.remainder(headings[k] - headings[k - 1], 2 * math.pi), dt)
+               for k in range(n)]
+    tangent = [_tangent_length(rates, v, dt) for rates in corners]
+    vs: list[float] = []
+    ws: list[float] = []
+    for k in range(n):
+        leg_m = float(lengths[k]) - tangent[k] - tangent[(k + 1) % n]
+        if leg_m < 0:
+            msg = (
+                f"the lap's corners at waypoints {waypoints[k].tolist()} and"
+                f" {waypoints[(k + 1) % n].tolist()} need {-leg_m:.3f} m more between them;"
+                " move the waypoints apart or drive slower"
+            )
+            raise SimulationError(msg)
+        steps = math.ceil(leg_m / (v * dt) - 1e-9)
+        if steps > 0:
+            vs.extend([leg_m / (steps * dt)] * steps)
+            ws.extend([0.0] * steps)
+        rates = corners[(k + 1) % n]
+        vs.extend([v] * len(rates))
+        ws.extend(rates)
+    e0 = tangent[0]
+    state = (
+        float(waypoints[0, 0] + e0 * math.cos(headings[0])),
+        float(waypoints[0, 1] + e0 * math.sin(headings[0])),
+        float(headings[0]),
+    )
+    states = [state]
+    for v_step, w_step in zip(vs, ws, strict=True):
+        state = _arc(state, v_step, w_step, dt)
+        states.append(state)
+    xs, ys, yaws = (np.array(column) for column in zip(*states, strict=True))
+    return PlanarMotion(
+        start_stamp_ns=0,
+        step_ns=step_ns,
+        x_m=xs,
+        y_m=ys,
+        yaw_rad=yaws,
+        v_m_s=np.array(vs),
+        omega_rad_s=np.array(ws),
+    )
+
+
+def _corner_rates(path: PathSpec, turn_rad: float, dt: float) -> list[float]:
+    """Yaw rates of a corner turning ``turn_rad``: ramp up, hold, ramp down, symmetric."""
+    if abs(turn_rad) < 1e-12:
+        return []
+    if abs(turn_rad) > math.radians(170):
+        msg = (
+            f"a closed lap turns at most 170 degrees at a waypoint, found"
+            f" {math.degrees(turn_rad):.1f}"
+        )
+        raise SimulationError(msg)
+    accel = path.max_yaw_accel_rad_s2
+    peak = min(0.95 * path.max_yaw_rate_rad_s, math.sqrt(abs(turn_rad) * accel))
+    ramp = max(1, math.ceil(peak / accel / dt))
+    hold = max(0, round((abs(turn_rad) - peak * ramp * dt) / (peak * dt)))
+    up = [peak * (j + 0.5) / ramp for j in range(ramp)]
+    profile = np.array([*up, *([peak] * hold), *up[::-1]])
+    # scaled to turn exactly; the limits hold to the rounding of the step counts
+    scale = math.copysign(abs(turn_rad) / (float(profile.sum()) * dt), turn_rad)
+    return [float(w) for w in scale * profile]
+
+
+def _tangent_length(rates: list[float], v: float, dt: float) -> float:
+    """How far before (and after) its waypoint a corner of ``rates`` at speed ``v`` starts.
+
+    A time-symmetric corner runs symmetric about the bisector of the two legs, so its chord
+    is ``e`` times the sum of the two legs' unit directions.
+    """
+    if not rates:
+        return 0.0
+    state = (0.0, 0.0, 0.0)
+    for w in rates:
+        state = _arc(state, v, w, dt)
+    x, y, turn = state
+    bisector = (1.0 + math.cos(turn), math.sin(turn))
+    return (x * bisector[0] + y * bisector[1]) / (bisector[0] ** 2 + bisector[1] ** 2)
+
+
+def repeat_lap(lap: PlanarMotion, *, start_stamp_ns: int, duration_ns: int) -> PlanarMotion:
+    """``lap`` (from :func:`closed_lap`) driven again and again from ``start_stamp_ns``.
+
+    Every lap has the first lap's states, its heading a whole number of turns on, so that the
+    pose at a stamp is the pose one lap period (``lap.end_stamp_ns``) later; the motion covers
+    at least ``duration_ns``.
+    """
+    lap_steps = int(lap.v_m_s.shape[0])
+    turns = (float(lap.yaw_rad[-1]) - float(lap.yaw_rad[0])) / (2 * math.pi)
+    if lap_steps == 0 or abs(turns - round(turns)) > 1e-9:
+        msg = f"the lap does not close in heading: it turns {turns} times"
+        raise SimulationError(msg)
+    closure_m = math.hypot(lap.x_m[-1] - lap.x_m[0], lap.y_m[-1] - lap.y_m[0])
+    if closure_m > 1e-9:
+        msg = f"the lap does not close in position: it ends {closure_m} m from its start"
+        raise SimulationError(msg)
+    steps = max(1, math.ceil(duration_ns / lap.step_ns))
+    laps = math.ceil(steps / lap_steps)
+    offsets = np.repeat(np.arange(laps + 1) * (2 * math.pi * round(turns)), lap_steps)
+
+    def tiled(values: F64) -> F64:
+        return np.concatenate([np.tile(values[:lap_steps], laps), values[:1]])[: steps + 1]
+    return PlanarMotion(
+        start_stamp_ns=int(start_stamp_ns),
+        step_ns=lap.step_ns,
+        x_m=tiled(lap.x_m),
+        y_m=tiled(lap.y_m),
+        yaw_rad=tiled(lap.yaw_rad) + offsets[: steps + 1],
+        v_m_s=np.tile(lap.v_m_s, laps)[:steps],
+        omega_rad_s=np.tile(lap.omega_rad_s, laps)[:steps],
+    )
+
+
 def sensor_stamps(
     start_ns: int,
     end_ns: int,

@@ -45,7 +45,11 @@ class Scenario:
 
     ``calibration_error`` makes every camera publish a wrong CameraInfo (the images follow
     the true calibration); ``image_delay_ns`` stamps every image (and its CameraInfo) that
-    much after its true capture time, which is the odometry's clock.
+    much after its true capture time, which is the odometry's clock. ``looped_lap`` drives one
+    closed lap of ``path`` (:func:`qrgraph.sim.motion.closed_lap`) again and again for about
+    ``duration_s`` (a whole number of laps): the cameras render the first lap only, and later
+    laps carry the same JPEG bytes at stamps one lap period on, while odometry and
+    localization run on with fresh noise, so a long session costs one lap of rendering.
     """
 
     name: str
@@ -61,6 +65,7 @@ class Scenario:
     start_stamp_ns: int = DEFAULT_START_STAMP_NS
     calibration_error: CalibrationError | None = None
     image_delay_ns: int = 0
+    looped_lap: bool = False
 
     def __post_init__(self) -> None:
         if not self.duration_s > 0:

@@ -13,7 +13,9 @@
 
 Every random draw comes from ``numpy.random.SeedSequence(seed)``, one child stream per
 purpose, so the same seed gives byte-identical files. Frames are rendered one at a time,
-in stamp order with the other messages, and streamed to the writer.
+in stamp order with the other messages, and streamed to the writer. A scenario with
+``looped_lap`` renders its first lap only and writes those JPEG bytes again for every later
+lap (see :class:`~qrgraph.sim.scenarios.Scenario`).
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import io
 import json
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Final
 
@@ -42,12 +44,14 @@ from qrgraph.geometry import (
 from qrgraph.io.atomic import atomic_write_text, make_output_dir
 from qrgraph.io.mapfile import write_map
 from qrgraph.io.tum import write_tum
-from qrgraph.io.writer import RecordingWriter
+from qrgraph.io.writer import RecordingWriter, encode_image
 from qrgraph.sim.motion import (
     NS_PER_S,
     LocalizationStream,
     OdometryStream,
     PlanarMotion,
+    closed_lap,
+    repeat_lap,
     sensor_stamps,
     simulate_localization,
     simulate_motion,
@@ -111,7 +115,9 @@ class SimResult:
     ``code_views`` counts (frame, code) pairs written to ``corners.csv``;
     ``complete_views`` those with all four corners in the image; ``decodable_views`` those
     also at :data:`DECODABLE_PX_PER_MODULE` px per module or more; ``decodable_frames`` the
-    frames with at least one decodable view.
+    frames with at least one decodable view. ``laps`` is the number of laps of a
+    ``looped_lap`` scenario (1 otherwise) and ``rendered_frames`` the frames rendered, the
+    first lap's when looped.
     """
 
     scenario: str
@@ -128,10 +134,18 @@ class SimResult:
     render_ms_per_frame: float
     elapsed_s: float
     recording_bytes: int
+    laps: int = 1
+    rendered_frames: int = 0
 
     def summary(self) -> str:
         """A few lines for the command line."""
-        return (
+        looped = (
+            f"looped lap: {self.rendered_frames} frames rendered, written for each of"
+            f" {self.laps} laps\n"
+            if self.laps > 1
+            else ""
+        )
+        return looped + (
             f"simulated {self.scenario!r} (seed {self.seed}): {self.duration_s:.1f} s,"
             f" {self.frame_count} frames, {self.message_count} messages,"
             f" {self.recording_bytes / 1e6:.2f} MB -> {self.recording_path}\n"
@@ -149,6 +163,8 @@ class _CameraState:
     rays: CameraRays
     stamps_ns: npt.NDArray[np.int64]
     gain_phases: tuple[float, float]
+    lap_frames: int = 0
+    """Frames per lap of a looped session: frame k shows what frame k % lap_frames shows."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -172,12 +188,14 @@ class _World:
     cameras: tuple[_CameraState, ...]
     labels: tuple[_LabelState, ...]
     appearance: RoomAppearance
+    laps: int = 1
 
 
 @dataclass(slots=True)
 class _Tally:
     rows: list[tuple[int, str, str, LabelView]]
     frame_count: int = 0
+    rendered_frames: int = 0
     decodable_frames: int = 0
     render_s: float = 0.0
     message_count: int = 0
@@ -221,39 +239,58 @@ def simulate(scenario: Scenario, out_dir: Path, *, seed: int, force: bool = Fals
         seed=seed,
         recording_path=recording_path,
         truth_dir=truth_dir,
-        duration_s=scenario.duration_s,
+        duration_s=(
+            (world.motion.end_stamp_ns - world.motion.start_stamp_ns) / NS_PER_S
+            if scenario.looped_lap
+            else scenario.duration_s
+        ),
         frame_count=tally.frame_count,
         message_count=tally.message_count,
         code_views=len(rows),
         complete_views=sum(bool(view.in_image.all()) for *_, view in rows),
         decodable_views=sum(_decodable(view) for *_, view in rows),
         decodable_frames=tally.decodable_frames,
-        render_ms_per_frame=1000.0 * tally.render_s / max(tally.frame_count, 1),
+        render_ms_per_frame=1000.0 * tally.render_s / max(tally.rendered_frames, 1),
         elapsed_s=time.perf_counter() - started,
         recording_bytes=recording_path.stat().st_size,
+        laps=world.laps,
+        rendered_frames=tally.rendered_frames,
     )
 
 
 def _build_world(scenario: Scenario, streams: list[np.random.Generator]) -> _World:
     """Draw the session's motion, sensor streams, timing and lighting from ``streams``."""
     rng_odom, rng_loc, rng_stamps, rng_light, _, rng_room = streams[:6]
-    motion = simulate_motion(
-        scenario.path, start_stamp_ns=scenario.start_stamp_ns, duration_s=scenario.duration_s
-    )
     settings = scenario.render
     # stay clear of the motion's ends so that every exposure interval is defined
     margin_ns = round(settings.exposure_s * NS_PER_S) + 1
+    laps, lap_ns = 1, 0
+    if scenario.looped_lap:
+        lap = closed_lap(scenario.path)
+        lap_ns = lap.end_stamp_ns
+        laps = max(1, round(scenario.duration_s * NS_PER_S / lap_ns))
+        motion = repeat_lap(
+            lap, start_stamp_ns=scenario.start_stamp_ns, duration_ns=laps * lap_ns + 2 * margin_ns
+        )
+    else:
+        motion = simulate_motion(
+            scenario.path, start_stamp_ns=scenario.start_stamp_ns, duration_s=scenario.duration_s
+        )
     cameras = tuple(
         _CameraState(
             spec=cam,
             rays=build_camera_rays(cam.calibration, supersampling=settings.supersampling),
-            stamps_ns=sensor_stamps(
-                motion.start_stamp_ns + margin_ns,
-                motion.end_stamp_ns - margin_ns,
-                rate_hz=cam.rate_hz,
-                phase_s=cam.phase_s,
-                jitter_s=cam.stamp_jitter_s,
-                rng=rng_stamps,
+            stamps_ns=(
+                _lap_stamps(motion.start_stamp_ns + margin_ns, lap_ns, laps, cam, rng_stamps)
+                if scenario.looped_lap
+                else sensor_stamps(
+                    motion.start_stamp_ns + margin_ns,
+                    motion.end_stamp_ns - margin_ns,
+                    rate_hz=cam.rate_hz,
+                    phase_s=cam.phase_s,
+                    jitter_s=cam.stamp_jitter_s,
+                    rng=rng_stamps,
+                )
             ),
             gain_phases=(
                 float(rng_light.uniform(0, 2 * math.pi)),
@@ -262,6 +299,8 @@ def _build_world(scenario: Scenario, streams: list[np.random.Generator]) -> _Wor
         )
         for cam in scenario.rig
     )
+    if scenario.looped_lap:
+        cameras = tuple(replace(c, lap_frames=len(c.stamps_ns) // laps) for c in cameras)
     labels = tuple(
         _LabelState(
             spec=lm,
@@ -290,7 +329,29 @@ def _build_world(scenario: Scenario, streams: list[np.random.Generator]) -> _Wor
         cameras=cameras,
         labels=labels,
         appearance=make_room_appearance(scenario.room, rng_room),
+        laps=laps,
     )
+
+
+def _lap_stamps(
+    first_ns: int, lap_ns: int, laps: int, cam: CameraSpec, rng: np.random.Generator
+) -> npt.NDArray[np.int64]:
+    """Stamps (laps * N,) of a camera in a looped session: one lap's, one lap period apart.
+
+    The lap holds a whole number N of frames, so the camera runs at ``N / lap`` (the nearest
+    to its rate); the jitter of the first lap repeats in every lap.
+    """
+    per_lap = max(1, round(lap_ns * cam.rate_hz / NS_PER_S))
+    lap = sensor_stamps(
+        first_ns,
+        first_ns + lap_ns - 1,
+        rate_hz=per_lap * NS_PER_S / lap_ns,
+        phase_s=cam.phase_s,
+        jitter_s=cam.stamp_jitter_s,
+        rng=rng,
+    )
+    offsets = np.arange(laps, dtype=np.int64)[:, None] * lap_ns
+    return np.asarray((lap[None, :] + offsets).reshape(-1), dtype=np.int64)
 
 
 def _events(world: _World) -> list[tuple[int, int, int]]:
@@ -320,6 +381,8 @@ def _write_recording(
         static=True,
     )
     odom = world.odometry
+    # a looped session's first lap: per camera and lap frame, the JPEG bytes and the truth
+    first_lap: dict[tuple[int, int], tuple[bytes, list[tuple[str, LabelView]]]] = {}
     total = sum(len(c.stamps_ns) for c in world.cameras)
     with tqdm(total=total, desc=f"simulate {scenario.name}", unit="frame", disable=None) as bar:
         for stamp, source, index in _events(world):
@@ -351,17 +414,19 @@ def _write_recording(
                 )
             else:
                 cam = world.cameras[source - 2]
-                tic = time.perf_counter()
-                image, views = _render_frame(world, cam, int(cam.stamps_ns[index]), rng_noise)
-                tally.render_s += time.perf_counter() - tic
+                key = (source, index % cam.lap_frames if cam.lap_frames else index)
+                if key in first_lap:
+                    data, views = first_lap[key]
+                else:
+                    tic = time.perf_counter()
+                    image, views = _render_frame(world, cam, int(cam.stamps_ns[index]), rng_noise)
+                    data = encode_image(image, jpeg_quality=scenario.render.jpeg_quality)
+                    tally.render_s += time.perf_counter() - tic
+                    tally.rendered_frames += 1
+                    if cam.lap_frames:
+                        first_lap[key] = (data, views)
                 spec = cam.spec
-                writer.write_compressed_image(
-                    spec.image_topic,
-                    stamp,
-                    spec.frame_id,
-                    image,
-                    jpeg_quality=scenario.render.jpeg_quality,
-                )
+                writer.write_compressed_data(spec.image_topic, stamp, spec.frame_id, data)
                 writer.write_camera_info(spec.info_topic, stamp, _published(scenario, spec))
                 tally.rows.extend((stamp, spec.name, lid, view) for lid, view in views)
                 tally.frame_count += 1
