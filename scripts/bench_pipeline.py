@@ -248,10 +248,11 @@ def _run_cli(args: list[str]) -> dict[str, Any]:
 
     ``peak_rss_mib`` is ``os.wait4``'s (the largest one process of the child's tree reached,
     as ``bench.py scale`` measures); ``peak_tree_rss_mib`` the largest sum over the child and
-    its worker processes, sampled every 0.2 s.
+    its worker processes, sampled every 0.2 s; ``rss_timeline_mib`` that sum every 10 s
+    (seconds from the start, MiB), to tell which stage holds the memory.
     """
     started = time.perf_counter()
-    peak = [0]
+    samples: list[tuple[float, int]] = []
     with tempfile.TemporaryFile("w+") as err:
         proc = subprocess.Popen([sys.executable, "-c", _CLI, *args],  # noqa: S603
                                 stdout=subprocess.DEVNULL, stderr=err, text=True)
@@ -259,7 +260,7 @@ def _run_cli(args: list[str]) -> dict[str, Any]:
 
         def sample() -> None:
             while not done.wait(0.2):
-                peak[0] = max(peak[0], _tree_rss_kib(proc.pid))
+                samples.append((time.perf_counter() - started, _tree_rss_kib(proc.pid)))
 
         sampler = threading.Thread(target=sample, daemon=True)
         sampler.start()
@@ -272,9 +273,15 @@ def _run_cli(args: list[str]) -> dict[str, Any]:
         if proc.returncode != 0:
             msg = f"qrgraph exited with {proc.returncode}: {err.read().strip().splitlines()[-3:]}"
             raise SystemExit(msg)
+    peak_s, peak_kib = max(samples, key=lambda sample: sample[1], default=(0.0, 0))
+    timeline, every_s = [], 10.0
+    for t, kib in samples:
+        if t >= every_s * len(timeline):
+            timeline.append((round(t), round(kib / 1024)))
     return {"wall_s": round(wall, 1), "cpu_s": round(usage.ru_utime + usage.ru_stime, 1),
             "peak_rss_mib": round(usage.ru_maxrss / 1024),
-            "peak_tree_rss_mib": round(peak[0] / 1024)}
+            "peak_tree_rss_mib": round(peak_kib / 1024), "peak_tree_at_s": round(peak_s, 1),
+            "rss_timeline_mib": timeline}
 
 
 def _detect(recording: Path, out: Path, workers: int, frames: int) -> dict[str, Any]:

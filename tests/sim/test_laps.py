@@ -80,12 +80,12 @@ def test_closed_lap_refuses_corners_that_do_not_fit():
 
 
 def test_looped_lap_session_is_one_consistent_session(tmp_path):
+    scenario = get_scenario(
+        "demo", duration_s=40.0, camera_rate_hz=2.0, width_px=160, height_px=90, supersampling=1
+    )
+    odom_hz = 10.0  # fewer messages to write than the default 50 Hz
     scenario = replace(
-        get_scenario(
-            "demo", duration_s=40.0, camera_rate_hz=2.0, width_px=160, height_px=90,
-            supersampling=1,
-        ),
-        looped_lap=True,
+        scenario, looped_lap=True, odometry=replace(scenario.odometry, rate_hz=odom_hz)
     )
     result = simulate(scenario, tmp_path, seed=5)
     assert result.laps == 3
@@ -141,7 +141,7 @@ def test_looped_lap_session_is_one_consistent_session(tmp_path):
     assert np.all(np.diff(odom_stamps) > 0)
     assert odom_stamps[0] <= stamps[0]
     assert odom_stamps[-1] >= stamps[-1]
-    assert np.median(np.diff(odom_stamps)) == pytest.approx(NS_PER_S / 50, rel=0.02)
+    assert np.median(np.diff(odom_stamps)) == pytest.approx(NS_PER_S / odom_hz, rel=0.02)
     x = np.array([p for _, p in odom])
     lap_odom = int(np.searchsorted(odom_stamps, odom_stamps[0] + period))
     assert not np.allclose(x[lap_odom : 2 * lap_odom] - x[lap_odom], x[:lap_odom] - x[0])
