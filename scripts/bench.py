@@ -433,8 +433,10 @@ def _bench_accuracy(frames: int, seed_offset: int = 0) -> None:
                 det = found.get(landmark_id)
                 err = None if det is None else np.linalg.norm(det.corners_px - view.corners_px,
                                                               axis=1)
+                within = None if det is None else np.mean(  # each coordinate, its own sigma
+                    np.abs(det.corners_px - view.corners_px) <= 2.0 * det.sigma_px)
                 rows.append((view.px_per_module, view.view_angle_deg, err,
-                             None if det is None else det.sigma_px))
+                             None if det is None else det.sigma_px, within))
                 if det is None and view.px_per_module >= 3.0 and view.view_angle_deg < 60:
                     reason = rejected.get(landmark_id, "not decoded")
                     why[reason] = why.get(reason, 0) + 1
@@ -442,15 +444,15 @@ def _bench_accuracy(frames: int, seed_offset: int = 0) -> None:
           f"{11 + seed_offset}-{13 + seed_offset}); corner error = distance to the renderer's"
           " truth, all four corners")
     print("| px/module | views | recall | median px | p95 px | max px | BR median"
-          " | median sigma_px |")
-    print("|---|---|---|---|---|---|---|---|")
+          " | median sigma_px | within 2 sigma |")
+    print("|---|---|---|---|---|---|---|---|---|")
     bins = [(1.8, 2.5), (2.5, 3.0), (3.0, 4.0), (4.0, 6.0), (6.0, 9.0), (3.0, 9.0)]
     for lo, hi in bins:
         sel = [r for r in rows if lo <= r[0] < hi]
         _print_bin(f"{lo:g}-{hi:g}", sel)
     print("| angle (>= 3 px/module) | views | recall | median px | p95 px | max px | BR median"
-          " | median sigma_px |")
-    print("|---|---|---|---|---|---|---|---|")
+          " | median sigma_px | within 2 sigma |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for lo, hi in ((0, 20), (20, 40), (40, 50), (50, 60), (60, 70), (0, 60)):
         sel = [r for r in rows if lo <= r[1] < hi and r[0] >= 3.0]
         _print_bin(f"{lo}-{hi} deg", sel)
@@ -587,13 +589,14 @@ def _bench_jpeg(frames: int, repeats: int) -> None:
 def _print_bin(label: str, sel: list) -> None:
     found = [r for r in sel if r[2] is not None]
     if not found:
-        print(f"| {label} | {len(sel)} | 0 | - | - | - | - | - |")
+        print(f"| {label} | {len(sel)} | 0 | - | - | - | - | - | - |")
         return
     errs = np.concatenate([r[2] for r in found])
     br = np.array([r[2][2] for r in found])
     print(f"| {label} | {len(sel)} | {100 * len(found) / len(sel):.1f}% | "
           f"{np.median(errs):.3f} | {np.percentile(errs, 95):.3f} | {errs.max():.2f} | "
-          f"{np.median(br):.3f} | {np.median([r[3] for r in found]):.3f} |")
+          f"{np.median(br):.3f} | {np.median([r[3] for r in found]):.3f} | "
+          f"{100 * np.mean([r[4] for r in found]):.1f}% |")
 
 
 def _bench_photos() -> None:
