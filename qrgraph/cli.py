@@ -545,11 +545,20 @@ def _add_survey(sub: Subparsers) -> None:
         "is kept as one landmark per place and flagged moved_between_sessions, and labels "
         "that sessions had in view and did not see are flagged missing or new. A session that "
         "knows no landmark position is placed through the labels it shares with the others. "
+        "With --map (an earlier survey's landmarks.json), each session is refined without the "
+        "map position of a label moved since, and labels moved_since_map, missing and new "
+        "since the map are reported. "
         "Writes DIR/landmarks.json (usable as --map), DIR/trajectories/<session>.tum, "
         "DIR/report.html and DIR/survey.json (docs/scaling.md, docs/formats.md).",
     )
     survey.add_argument("recordings", type=Path, nargs="+", metavar="REC", help="sessions")
-    survey.add_argument("--map", type=Path, metavar="MAP", help="landmark map for every session")
+    survey.add_argument(
+        "--map",
+        type=Path,
+        metavar="MAP",
+        help="landmark map for every session, such as an earlier survey's landmarks.json: what "
+        "changed since it is reported",
+    )
     survey.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
     survey.add_argument(
         "--workers", type=_positive_int, help="local worker processes (default: one per core)"

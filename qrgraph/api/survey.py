@@ -12,7 +12,10 @@ solves one graph over all sessions' views instead (:func:`qrgraph.graph.fuse.sol
 A session that knew no landmark position (solved in a local frame) is placed in map through
 the labels it shares with sessions already there (:func:`place_sessions`), and placed again
 from the solved site until its frame settles. Labels ``missing`` and ``new`` are found from
-where each session's cameras looked (:mod:`qrgraph.api.survey_changes`).
+where each session's cameras looked (:mod:`qrgraph.api.survey_changes`). Given ``map``
+(``--map``, an earlier survey's ``landmarks.json``), each session is refined against it, a
+label moved since left out of its priors, and the site is compared with it: labels
+``moved_since_map``, ``missing`` and ``new`` (:mod:`qrgraph.api.survey_since`).
 """
 
 from __future__ import annotations
@@ -37,12 +40,15 @@ from qrgraph.api.executors import (
     import_ray,
 )
 from qrgraph.api.records import LandmarkEstimate, RefinedTrajectory, RefineOptions, plain_json
+from qrgraph.api.survey_place import place_sessions
+from qrgraph.api.survey_since import MOVED_CHI2, MOVED_MIN_M, MovedTest
 from qrgraph.types import Finding, info, warning
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Sequence
 
     from qrgraph.api.survey_changes import SessionCoverage
+    from qrgraph.api.survey_since import MapChanges, SetAside
     from qrgraph.graph.fuse import SessionGaussian
     from qrgraph.graph.observations import LandmarkPrior, Problem
     from qrgraph.graph.solve import Solution
@@ -50,6 +56,8 @@ if TYPE_CHECKING:
 
 F64 = npt.NDArray[np.float64]
 __all__ = [
+    "MOVED_CHI2",
+    "MOVED_MIN_M",
     "RAY_HINT",
     "Executor",
     "LocalExecutor",
@@ -59,14 +67,11 @@ __all__ = [
     "SurveyOptions",
     "SurveyResult",
     "import_ray",
+    "place_sessions",
     "solve_site",
     "survey",
 ]
 
-MOVED_CHI2: Final = 16.27
-"""Chi-square (3 degrees of freedom, p = 0.001) of a position difference that means moved."""
-MOVED_MIN_M: Final = 0.05
-"""Least position difference (m) flagged as a moved label, whatever the sigmas."""
 FIT_CHI2_MAX: Final = 9.0
 """Mean chi-square (3 dof) of a session's landmarks against the site map above which the
 session fits the map badly (``session_fits_badly``)."""
@@ -80,8 +85,8 @@ class SurveyOptions:
 
     ``mode`` ``reduced`` fuses the sessions' Gaussians; ``exact`` solves one graph over all
     sessions' views (slower; the reference for the reduced solve). A label moved when its
-    position differs between sessions by a chi-square above ``moved_chi2`` and by more than
-    ``moved_min_m``.
+    position differs between sessions (or from ``--map``) by a chi-square above ``moved_chi2``
+    and by more than ``moved_min_m``.
     """
 
     refine: RefineOptions = field(default_factory=RefineOptions)
@@ -89,16 +94,26 @@ class SurveyOptions:
     moved_chi2: float = MOVED_CHI2
     moved_min_m: float = MOVED_MIN_M
 
+    def moved_test(self) -> MovedTest:
+        """The moved-label test, between sessions and against ``--map``."""
+        return MovedTest(chi2=self.moved_chi2, min_m=self.moved_min_m)
+
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class SessionTask:
-    """One session to refine: what a worker process needs (picklable)."""
+    """One session to refine: what a worker process needs (picklable).
+
+    With a ``landmark_map``, labels that ``moved`` since it are set aside (refined without
+    their map position), ``set_aside`` from the start.
+    """
 
     name: str
     recording: Path
     landmark_map: LandmarkMap | Path | None
     options: RefineOptions
     keep_problem: bool = False
+    moved: MovedTest = field(default_factory=MovedTest)
+    set_aside: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -109,7 +124,8 @@ class SessionOutcome:
     ``problem`` and ``solution`` are kept only for the exact mode. ``T_map_local`` is where a
     session solved in a local frame (``gaussian.anchor`` set) was placed in map, and
     ``placed_through`` the labels that placed it; a placed session's trajectory, landmarks
-    and coverage are in map.
+    and coverage are in map. ``set_aside`` are the map labels it was refined without the
+    map position of (:func:`~qrgraph.api.survey_since.refine_against_map`).
     """
 
     name: str
@@ -125,6 +141,7 @@ class SessionOutcome:
     solution: Solution | None = None
     T_map_local: F64 | None = None
     placed_through: tuple[str, ...] = ()
+    set_aside: tuple[SetAside, ...] = ()
 
     def placed(self, T_map_local: F64, through: Sequence[str]) -> SessionOutcome:
         """The session (of a local frame) with that frame at ``T_map_local`` (4, 4) in map."""
@@ -158,10 +175,17 @@ def refine_session(task: SessionTask) -> SessionOutcome:
     """Refine one session and reduce it (:func:`~qrgraph.graph.fuse.reduce_session`)."""
     from qrgraph.api.refine import refine  # noqa: PLC0415
     from qrgraph.api.survey_changes import session_coverage  # noqa: PLC0415
+    from qrgraph.api.survey_since import refine_against_map  # noqa: PLC0415
     from qrgraph.graph.fuse import reduce_session  # noqa: PLC0415
 
     t = time.perf_counter()
-    result = refine(task.recording, map=task.landmark_map, options=task.options)
+    aside: tuple[SetAside, ...] = ()
+    if task.landmark_map is None:
+        result = refine(task.recording, options=task.options)
+    else:
+        result, aside = refine_against_map(
+            task.recording, task.landmark_map, task.options, test=task.moved, forced=task.set_aside
+        )
     problem = _at_estimated_cameras(result.problem, result.solution)
     gaussian = reduce_session(problem, result.solution, task.options.solve_settings())
     return SessionOutcome(
@@ -176,6 +200,7 @@ def refine_session(task: SessionTask) -> SessionOutcome:
         coverage=session_coverage(problem, result.solution.T_map_base),
         problem=problem if task.keep_problem else None,
         solution=result.solution if task.keep_problem else None,
+        set_aside=aside,
     )
 
 
@@ -266,7 +291,8 @@ class SurveyResult:
     """A survey: the sessions, the site landmarks and what was found.
 
     ``provenance`` is what ran, on which files and when (``survey.json`` ``provenance``),
-    None for a result made by :func:`solve_site` alone.
+    None for a result made by :func:`solve_site` alone. ``since_map`` compares the site
+    with the ``--map`` given (None without one).
     """
 
     sessions: tuple[SessionOutcome, ...]
@@ -276,6 +302,7 @@ class SurveyResult:
     fit: dict[str, dict[str, Any]]
     timings_s: dict[str, float]
     provenance: dict[str, Any] | None = None
+    since_map: MapChanges | None = None
 
     def site_map(self) -> tuple[LandmarkEstimate, ...]:
         """The current place of every label: what ``landmarks.json`` holds."""
@@ -318,6 +345,7 @@ class SurveyResult:
                     ),
                     "local_frame": local,
                     "fit_to_map": plain_json(self.fit.get(outcome.name, {})),
+                    "map_set_aside": [row.to_json() for row in outcome.set_aside],
                     "refine_s": outcome.seconds,
                 }
             )
@@ -326,6 +354,7 @@ class SurveyResult:
             "sessions": sessions,
             "landmarks": [lm.to_json() for lm in self.landmarks],
             "findings": [f.to_json() for f in self.findings],
+            "since_map": None if self.since_map is None else self.since_map.to_json(),
             "timings_s": self.timings_s,
             "provenance": self.provenance,
         }
@@ -434,7 +463,7 @@ def _places(outcomes: Sequence[SessionOutcome], options: SurveyOptions) -> list[
                 "distance_m": distance,
                 "chi2": chi2,
             }
-            if chi2 > options.moved_chi2 and distance > options.moved_min_m:
+            if options.moved_test().exceeds(distance, chi2):
                 places.append(place)
                 place = Place(key=key, seen=[], agreement=[])
                 row["moved"] = True
@@ -454,11 +483,16 @@ def survey(
 ) -> SurveyResult:
     """Refine ``recordings`` (sessions of one site) and solve the site map, in memory.
 
-    ``map`` (a file or a :class:`~qrgraph.types.LandmarkMap`) is given to every session;
-    ``executor`` runs the per-session refines (default: :class:`LocalExecutor`);
-    ``command_line`` is the CLI's argv, for the provenance.
+    ``map`` (a file or a :class:`~qrgraph.types.LandmarkMap`, an earlier survey's
+    ``landmarks.json``) is given to every session, and what changed since is found
+    (:mod:`qrgraph.api.survey_since`): a session that saw a label another set aside is
+    refined again without it. ``executor`` runs the per-session refines (default:
+    :class:`LocalExecutor`); ``command_line`` is the CLI's argv, for the provenance.
     """
     from datetime import UTC, datetime  # noqa: PLC0415
+
+    from qrgraph.api.survey_since import forced_set_aside, keep_own  # noqa: PLC0415
+    from qrgraph.io.mapfile import load_run_map, map_name  # noqa: PLC0415
 
     started = datetime.now(UTC)
     options = options or SurveyOptions()
@@ -470,6 +504,7 @@ def survey(
         if not path.exists():
             raise FileNotFoundError(path)
     source = Path(map) if isinstance(map, str) else map
+    since = load_run_map(source)  # refused here, before any session is refined
     tasks = [
         SessionTask(
             name=name,
@@ -477,12 +512,22 @@ def survey(
             landmark_map=source,
             options=options.refine,
             keep_problem=options.mode == "exact",
+            moved=options.moved_test(),
         )
         for name, path in zip(session_names(paths), paths, strict=True)
     ]
     t = time.perf_counter()
-    outcomes = (executor or LocalExecutor()).map(refine_session, tasks)
-    result = solve_site(outcomes, options, {"sessions_s": time.perf_counter() - t})
+    executor = executor or LocalExecutor()
+    outcomes = executor.map(refine_session, tasks)
+    for _ in tasks:  # until no session holds a label another one set aside
+        again = forced_set_aside(outcomes)
+        if not again:
+            break
+        redo = [replace(tasks[s], set_aside=labels) for s, labels in again.items()]
+        for s, outcome in zip(again, executor.map(refine_session, redo), strict=True):
+            outcomes[s] = keep_own(outcomes[s], outcome)
+    timings = {"sessions_s": time.perf_counter() - t}
+    result = solve_site(outcomes, options, timings, since=since, since_name=map_name(source))
     provenance = _provenance(result.sessions, source, options, command_line, started)
     return replace(result, provenance=provenance)
 
@@ -541,13 +586,19 @@ def solve_site(
     outcomes: Sequence[SessionOutcome],
     options: SurveyOptions | None = None,
     timings: dict[str, float] | None = None,
+    *,
+    since: LandmarkMap | None = None,
+    since_name: str | None = None,
 ) -> SurveyResult:
     """The site map of sessions already refined and reduced (:func:`refine_session`).
 
     Sessions in a local frame are placed first (:func:`place_sessions`); the site solve then
-    estimates their frames, and their trajectories and landmarks are returned in map.
+    estimates their frames, and their trajectories and landmarks are returned in map. With
+    ``since`` (the earlier map the sessions were refined against, named ``since_name``),
+    the site is compared with it (:func:`~qrgraph.api.survey_since.map_changes`).
     """
     from qrgraph.api.survey_changes import change_findings, session_findings  # noqa: PLC0415
+    from qrgraph.api.survey_since import map_changes  # noqa: PLC0415
     from qrgraph.graph.fuse import fuse, solve_exact  # noqa: PLC0415
 
     options = options or SurveyOptions()
@@ -560,8 +611,9 @@ def solve_site(
         for s, j in place.seen:
             site_of[s][j] = k
     priors = []
-    for place in places:
-        s, j = place.seen[0]
+    for place in places:  # a session that set the label's map position aside says its prior
+        aside = [(s, j) for s, j in place.seen if place.key[1] in _aside(outcomes[s])]
+        s, j = (aside or place.seen)[0]
         priors.append(outcomes[s].priors.get(outcomes[s].gaussian.landmark_ids[j]))
     if options.mode == "exact":
         site, frames = _exact(outcomes, places, solve_exact, options)
@@ -586,6 +638,12 @@ def solve_site(
     timings["site_s"] = time.perf_counter() - t
     landmarks = _site_landmarks(outcomes, places, site)
     changes = change_findings(outcomes, places, landmarks)
+    since_map = None
+    if since is not None:
+        since_map, found = map_changes(
+            since, outcomes, places, landmarks, test=options.moved_test(), map_name=since_name
+        )
+        changes += found
     flagged: dict[tuple[str, str], list[str]] = {}
     for finding in changes:
         key = (str(finding.data["family"]), str(finding.subject))
@@ -594,9 +652,11 @@ def solve_site(
         replace(
             lm,
             flags=tuple(
-                kind
-                for kind in flagged.get((lm.family, lm.landmark_id), ())
-                if (kind == "missing" and lm.current) or (kind == "new" and lm.place == 0)
+                dict.fromkeys(
+                    kind
+                    for kind in flagged.get((lm.family, lm.landmark_id), ())
+                    if (kind == "missing" and lm.current) or (kind != "missing" and lm.place == 0)
+                )
             ),
         )
         for lm in landmarks
@@ -611,79 +671,13 @@ def solve_site(
         mode=options.mode,
         fit=fit,
         timings_s=timings,
+        since_map=since_map,
     )
 
 
-def place_sessions(outcomes: Sequence[SessionOutcome]) -> list[SessionOutcome]:
-    """Each session of a local frame placed in map through the labels it shares.
-
-    Sessions in map place the labels they saw; a session in a local frame that shares labels
-    (family and id) with placed sessions is put at the frame that best lays its estimates of
-    them onto theirs (:func:`~qrgraph.graph.fuse.frame_from_shared`; the nearest session in
-    the given order for each label), and then places its own labels; and so on. A session
-    left with no shared label is refused, named, with why.
-    """
-    from qrgraph.graph.fuse import frame_from_shared  # noqa: PLC0415
-
-    out = list(outcomes)
-    placed = {s for s, o in enumerate(out) if o.gaussian.anchor is None}
-    if not placed:
-        names = ", ".join(f"{o.name!r} (anchored on {o.gaussian.anchor!r})" for o in out)
-        msg = (
-            f"no session knows a landmark position: every one is in a local frame ({names});"
-            " give --map with the positions of some of their labels, or add a session whose"
-            " codes state their positions"
-        )
-        raise SurveyError(msg)
-    while len(placed) < len(out):
-        progress = False
-        for s, outcome in enumerate(out):
-            if s in placed:
-                continue
-            g = outcome.gaussian
-            local, in_map, through = [], [], []
-            for j, key in enumerate(zip(g.families, g.landmark_ids, strict=True)):
-                holders = sorted(
-                    (abs(r - s), r, i)
-                    for r in placed
-                    for i in [_landmark_index(out[r].gaussian, key)]
-                    if i is not None
-                )
-                if holders:
-                    _, r, i = holders[0]
-                    local.append(g.T_local_landmark[j])
-                    in_map.append(out[r].gaussian.T_map_landmark[i])
-                    through.append(key[1])
-            if not local:
-                continue
-            T_map_local, used = frame_from_shared(local, in_map)
-            out[s] = outcome.placed(T_map_local, [through[i] for i in used])
-            placed.add(s)
-            progress = True
-        if not progress:
-            break
-    left = [o for s, o in enumerate(out) if s not in placed]
-    if left:
-        said = "; ".join(
-            f"session {o.name!r} (anchored on {o.gaussian.anchor!r}) saw"
-            f" {sorted(o.gaussian.landmark_ids)}, none of which a session in map saw"
-            for o in left
-        )
-        msg = (
-            f"cannot place {len(left)} session(s) in map: each knows no landmark position and"
-            f" shares no label with a session that does: {said}; give --map with the positions"
-            " of some of their labels, or add a session that sees them and known ones"
-        )
-        raise SurveyError(msg)
-    return out
-
-
-def _landmark_index(gaussian: SessionGaussian, key: tuple[str, str]) -> int | None:
-    """The index of the label ``(family, id)`` in a session's Gaussian, None if not seen."""
-    for j, seen in enumerate(zip(gaussian.families, gaussian.landmark_ids, strict=True)):
-        if seen == key:
-            return j
-    return None
+def _aside(outcome: SessionOutcome) -> set[str]:
+    """The labels a session was refined without the map position of."""
+    return {row.landmark_id for row in outcome.set_aside}
 
 
 SiteRow = tuple[F64, float, F64, float, float]

@@ -1,5 +1,8 @@
 """What changed between sessions besides moves: labels ``missing`` and labels ``new``.
 
+(Against an earlier map, :mod:`qrgraph.api.survey_since` finds the same kinds, with
+``since_map`` true in their data.)
+
 A label is *missing* when the sessions after the last one that saw it had it in view and did
 not see it; *new* when the sessions before the first one that saw it had it in view and did
 not see it. "In view" is geometry only (:func:`frames_in_view`): the code's four corners in
@@ -145,6 +148,7 @@ def label_findings(
                     f" {names[last]!r} saw it there: taken down, covered or hidden?",
                     label.landmark_id,
                     family=label.family,
+                    since_map=False,
                     last_seen_session=names[last],
                     not_seen_by=list(after),
                     frames_in_view=after,
@@ -166,6 +170,7 @@ def label_findings(
                     f" ({', '.join(f'{n} frames' for n in before.values())}) and did not see it",
                     label.landmark_id,
                     family=label.family,
+                    since_map=False,
                     first_session=names[first],
                     not_seen_by=list(before),
                     frames_in_view=before,

@@ -49,9 +49,16 @@ def _run(args: argparse.Namespace) -> int:
     written = result.write(args.out, force=args.force, report=not args.no_report)
     print_findings(args, result.findings)
     moved = sum(f.kind == "moved_between_sessions" for f in result.findings)
+    since = ""
+    if result.since_map is not None:
+        counts = [
+            sum(label.status == status for label in result.since_map.labels)
+            for status in ("moved_since_map", "missing", "new")
+        ]
+        since = "; since the map: {} moved, {} missing, {} new".format(*counts)
     say(
         args,
         f"{len(result.sessions)} sessions, {len(result.site_map())} landmarks"
-        f" ({moved} moved between sessions) -> {written[-1].parent}",
+        f" ({moved} moved between sessions{since}) -> {written[-1].parent}",
     )
     return 0

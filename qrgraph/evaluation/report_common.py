@@ -26,8 +26,9 @@ BAD_FLAGS: Final = ("moved", "size_mismatch", "high_reprojection", "payload_conf
 """Flags that make a landmark *flagged*: red in every plot and table, and in the verdict."""
 CAUTION_FLAGS: Final = ("seen_once", "few_views", "one_side", "never_seen", "not_checked")
 """Flags that say a landmark is weakly checked: grey."""
-SURVEY_BAD_FLAGS: Final = ("moved_between_sessions", "missing")
-"""The survey's flags that make a landmark flagged (red): it changed between sessions."""
+SURVEY_BAD_FLAGS: Final = ("moved_between_sessions", "missing", "moved_since_map")
+"""The survey's flags that make a landmark flagged (red): it changed between sessions, or
+since the map given."""
 SURVEY_CAUTION_FLAGS: Final = ("new",)
 """The survey's flag for a label seen for the first time where earlier sessions looked: grey."""
 SESSION_COLOURS: Final = ("#1f5fbf", "#0b9a9a", "#8c564b", "#17307a", "#6f8faf")
@@ -59,7 +60,8 @@ border-radius:4px;background:#eee;font-size:0.9em}}
 background:{RED};color:#fff}}
 .flag-seen_once,.flag-few_views,.flag-one_side,.flag-never_seen,.flag-not_checked{{
 background:{GREY};color:#fff}}
-.flag-moved_between_sessions,.flag-missing,.flag-session_fits_badly{{background:{RED};color:#fff}}
+.flag-moved_between_sessions,.flag-moved_since_map,.flag-missing,.flag-session_fits_badly{{
+background:{RED};color:#fff}}
 .flag-new{{background:{GREY};color:#fff}}
 .plots{{display:grid;grid-template-columns:repeat(auto-fill,minmax(420px,1fr));gap:1em}}
 figure{{margin:0}} figure.wide{{grid-column:1/-1}} img{{

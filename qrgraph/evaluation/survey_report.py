@@ -4,9 +4,11 @@
 in the refine and audit reports' page (:func:`~qrgraph.evaluation.report_common.page`): a
 verdict, the interactive top view (every site landmark with its 3-sigma ring, a moved
 label at each of its places joined by an arrow with the distance, ``missing`` and ``new``
-labels marked, each session's trajectory in its own colour), a table per session and a table
-per landmark, and the provenance. Colours keep their meaning: red flagged (moved, missing),
-grey caution (new), green ok; the sessions take :data:`SESSION_COLOURS`.
+labels marked, each session's trajectory in its own colour; against a ``--map``, a label
+moved since it at its map place too, joined by an arrow, and a map label missing at its map
+place), a table per session and a table per landmark (and one of the map's labels against
+the site), and the provenance. Colours keep their meaning: red flagged (moved, missing), grey
+caution (new), green ok; the sessions take :data:`SESSION_COLOURS`.
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ F64 = npt.NDArray[np.float64]
 
 RANK: Final = {
     "moved_between_sessions": 1,
+    "moved_since_map": 1,
     "missing": 2,
     "new": 3,
     "session_fits_badly": 4,
@@ -148,6 +151,66 @@ def _session_tip(session: dict[str, Any], flags: Sequence[str]) -> str:
     return "\n".join(lines)
 
 
+def _map_tip(row: dict[str, Any]) -> str:
+    """A map label's tip: its map place and what the site made of it."""
+    lines = [
+        f"landmark {row['id']} ({row['family']}) in the map: {row['status']}",
+        (
+            f"map position: {html.unescape(_position(row))} m,"
+            f" sigma {_num(mm(row.get('position_sigma_m')), 1)} mm"
+        ),
+    ]
+    if row.get("displacement_m") is not None:
+        lines.append(
+            f"moved {100 * float(row['distance_m']):.1f} cm (chi2 {_num(row['chi2'], 0)}); seen"
+            f" there by {row['first_session']}"
+        )
+    if row.get("frames_in_view"):
+        seen = ", ".join(f"{k} ({n} frames)" for k, n in row["frames_in_view"].items())
+        lines.append(f"in view of: {seen}, not seen")
+    return "\n".join(lines)
+
+
+def _map_marks(since: dict[str, Any] | None) -> tuple[list[MapMark], list[MapArrow]]:
+    """The map place of each label moved or missing since the map, and a moved one's arrow."""
+    marks: list[MapMark] = []
+    arrows: list[MapArrow] = []
+    for row in (since or {}).get("labels", []):
+        if row["status"] not in ("moved_since_map", "missing"):
+            continue
+        ident, (x, y) = str(row["id"]), row["position_m"][:2]
+        sigma = row.get("position_sigma_m")
+        marks.append(
+            MapMark(
+                landmark_id=ident,
+                x=float(x),
+                y=float(y),
+                status="flagged",
+                estimated=False,
+                tip=_map_tip(row),
+                ring_m=None if sigma is None else 3 * float(sigma),
+                text=f"{ident} (map)",
+                badge="missing" if row["status"] == "missing" else None,
+            )
+        )
+        if row["status"] == "moved_since_map":
+            d, end = row["displacement_m"], row["site_position_m"]
+            arrows.append(
+                MapArrow(
+                    start_xy=(float(x), float(y)),
+                    end_xy=(float(end[0]), float(end[1])),
+                    label=f"{100 * float(row['distance_m']):.1f} cm",
+                    tip=(
+                        f"landmark {ident} moved {100 * float(row['distance_m']):.1f} cm"
+                        f" ({', '.join(f'{v:+.3f}' for v in d)} m in map) since the map; session"
+                        f" {row['first_session']} sees it there"
+                    ),
+                    key=ident,
+                )
+            )
+    return marks, arrows
+
+
 def _marks(landmarks: Sequence[dict[str, Any]]) -> tuple[list[MapMark], list[MapArrow]]:
     """Every site landmark on the map, and an arrow from each moved label's place to its next."""
     places: dict[tuple[str, str], list[dict[str, Any]]] = {}
@@ -229,6 +292,22 @@ def attention(document: dict[str, Any]) -> list[tuple[str, str]]:
                 f"label <b>{subject}</b> moved {100 * float(data['distance_m']):.1f} cm between"
                 f" sessions {html.escape(str(data['previous_session']))} and"
                 f" {html.escape(str(data['first_session']))}"
+            )
+        elif kind == "moved_since_map":
+            head = (
+                f"label <b>{subject}</b> moved {100 * float(data['distance_m']):.1f} cm since the"
+                f" map (seen there by {html.escape(str(data['first_session']))})"
+            )
+        elif kind == "missing" and data.get("since_map"):
+            head = (
+                f"label <b>{subject}</b> missing since the map: not seen by"
+                f" {html.escape(', '.join(map(str, data['not_seen_by'])))}, which had its map"
+                " place in view"
+            )
+        elif kind == "new" and data.get("since_map"):
+            head = (
+                f"label <b>{subject}</b> new since the map: first seen by"
+                f" {html.escape(str(data['first_session']))}, not in the map"
             )
         elif kind == "missing":
             head = (
@@ -355,6 +434,43 @@ def _landmark_rows(landmarks: Sequence[dict[str, Any]]) -> str:
     return "".join(rows)
 
 
+def _since_section(since: dict[str, Any] | None) -> str:
+    """The table of the map's labels (and the new ones) against the site; none without a map."""
+    if since is None:
+        return ""
+    rows = []
+    for row in since["labels"]:
+        status = str(row["status"])
+        flagged = status in ("moved_since_map", "missing")
+        cls = ' class="flagged"' if flagged else ' class="caution"' if status == "new" else ""
+        seen = ", ".join(f"{k} ({n})" for k, n in row.get("frames_in_view", {}).items())
+        off_mm = None if row["distance_m"] is None else 1000 * row["distance_m"]
+        held = "-" if row["status"] in ("missing", "not_in_view", "not_checked", "new") else None
+        held = held or ("held" if row.get("map_prior_held") else "left out")
+        rows.append(
+            f'<tr data-landmark="{html.escape(str(row["id"]))}"{cls}>'
+            f'<td class="id">{fmt(row["id"])}</td>'
+            f"<td>{flag_chips([status]) if flagged or status == 'new' else fmt(status)}</td>"
+            f'<td class="num">{"-" if row["position_m"] is None else _position(row)}</td>'
+            f'<td class="num">{fmt(mm(row.get("position_sigma_m")), 1)}</td>'
+            f'<td class="num">{fmt(off_mm, 1)}</td><td class="num">{fmt(row.get("chi2"), 1)}</td>'
+            f"<td>{fmt(row.get('first_session'))}</td><td>{held}</td>"
+            f"<td>{html.escape(seen) or '-'}</td></tr>"
+        )
+    counts = ", ".join(f"{n} {html.escape(k)}" for k, n in since["counts"].items())
+    return f"""<section id="since-map"><h2>Since the map</h2>
+<p>The map given ({fmt(since["map"])}): {counts}. A label is moved since the map when its first
+place is off the map's beyond both sigmas (chi-square, 3 dof, above the moved-label test) and
+by more than its least distance; the sessions were refined without its map position (left
+out), so its views alone place it. A label held at its map position is compared with its prior
+in the solve. A map label no session saw is missing when a session had its map place in
+view.</p><div class="scroll">
+<table id="since"><tr><th>id</th><th>status</th><th>map position (m)</th><th>map sigma (mm)</th>
+<th>off the map (mm)</th><th>chi2</th><th>seen first by</th><th>map position in refines</th>
+<th>in view of (frames), not seen</th></tr>
+{"".join(rows)}</table></div></section>"""
+
+
 CSS: Final = """
 .scroll{overflow-x:auto;max-width:100%} td.path{word-break:break-all;min-width:8em}
 .flag-note{background:#999;color:#fff;white-space:normal}
@@ -370,6 +486,9 @@ def survey_report(document: dict[str, Any], positions: Mapping[str, F64]) -> str
     notes = _session_notes(document)
     flags = {name: [text for _, text in mine] for name, mine in notes.items()}
     marks, arrows = _marks(landmarks)
+    since = document.get("since_map")
+    map_marks, map_arrows = _map_marks(since)
+    marks, arrows = marks + map_marks, arrows + map_arrows
     info = [f for f in document["findings"] if f["severity"] == "info"]
     site_map = svg_map(
         _paths(sessions, positions, flags), None, marks, arrows=arrows, legend_texts=LEGEND_TEXTS
@@ -393,9 +512,11 @@ over 3 dof near 1 fits its sigmas). Times: {html.escape(timings) or "-"}.</p></s
 <th>sigma (mm)</th><th>size (m)</th><th>seen by (views)</th>
 <th>agreement between sessions</th></tr>
 {_landmark_rows(landmarks)}</table></div></section>
+{_since_section(since)}
 {provenance_section(document.get("provenance"))}"""
     subtitle = (
         f"{len(sessions)} sessions, {labels} labels in {len(landmarks)} places — frame map —"
         f" {html.escape(str(document['mode']))} site solve"
+        + ("" if since is None else f" — against the map {fmt(since['map'])}")
     )
     return page("qrgraph survey", "qrgraph survey", subtitle, body, CSS)
