@@ -21,19 +21,28 @@ class HashedFile(NamedTuple):
     sha256: str
 
 
-_DIGESTS: dict[tuple[str, int, int, int, int], str] = {}
-"""Digests computed in this process, by file identity (path, device, inode, size, mtime)."""
+_DIGESTS: dict[tuple[str, int, int, int, int, int], str] = {}
+"""Digests computed in this process, by file identity: path, device, inode, size, and the
+modification and change times (a write changes the change time, which ``touch -r`` cannot
+set back)."""
 
 
 def sha256_file(path: Path) -> str:
     """The hex SHA-256 of the bytes of ``path``, read in chunks.
 
-    A file hashed before in this process, and unchanged since (same device, inode, size and
-    modification time), is not read again: a run hashes its recording once for the detection
-    cache's key and once for its provenance.
+    A file hashed before in this process, and unchanged since (:data:`_DIGESTS`), is not read
+    again: a run hashes its recording once for the detection cache's key and once for its
+    provenance.
     """
     stat = path.stat()
-    identity = (str(path.resolve()), stat.st_dev, stat.st_ino, stat.st_size, stat.st_mtime_ns)
+    identity = (
+        str(path.resolve()),
+        stat.st_dev,
+        stat.st_ino,
+        stat.st_size,
+        stat.st_mtime_ns,
+        stat.st_ctime_ns,
+    )
     known = _DIGESTS.get(identity)
     if known is None:
         with path.open("rb") as stream:

@@ -33,18 +33,21 @@ def test_a_single_file_is_hashed_by_its_name(tmp_path: Path) -> None:
 
 
 
-def test_a_file_is_read_once_per_process_unless_it_changes(tmp_path: Path) -> None:
+
+def test_a_file_is_hashed_once_per_process_until_it_is_written(tmp_path: Path) -> None:
     import os  # noqa: PLC0415
 
-    from qrgraph.io.digest import sha256_file  # noqa: PLC0415
+    from qrgraph.io import digest  # noqa: PLC0415
 
     path = tmp_path / "session.mcap"
     path.write_bytes(b"first")
-    assert sha256_file(path) == hashlib.sha256(b"first").hexdigest()
+    assert digest.sha256_file(path) == hashlib.sha256(b"first").hexdigest()
+    kept = digest._DIGESTS
+    (identity,) = [k for k in kept if k[0] == str(path.resolve())]
+    kept[identity] = "kept"  # a second call that hashed the file again would not see this
+    assert digest.sha256_file(path) == "kept"
     stat = path.stat()
-    with path.open("r+b") as stream:  # same inode and size, and the old modification time:
+    with path.open("r+b") as stream:  # same inode and size, the old modification time set back
         stream.write(b"other")
     os.utime(path, ns=(stat.st_atime_ns, stat.st_mtime_ns))
-    assert sha256_file(path) == hashlib.sha256(b"first").hexdigest()  # not read again
-    os.utime(path, ns=(stat.st_atime_ns, stat.st_mtime_ns + 1_000_000))  # a change shows
-    assert sha256_file(path) == hashlib.sha256(b"other").hexdigest()
+    assert digest.sha256_file(path) == hashlib.sha256(b"other").hexdigest()
