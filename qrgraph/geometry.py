@@ -103,6 +103,100 @@ def invert_T(T_a_b: npt.ArrayLike) -> F64:
     return make_T(R.T, -R.T @ T[:3, 3])
 
 
+def skew(v: npt.ArrayLike) -> F64:
+    """Cross-product matrices (..., 3, 3) of vectors (..., 3): ``skew(a) @ b = a x b``."""
+    a = np.asarray(v, dtype=np.float64)
+    out = np.zeros((*a.shape, 3))
+    out[..., 0, 1], out[..., 0, 2] = -a[..., 2], a[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = a[..., 2], -a[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -a[..., 1], a[..., 0]
+    return out
+
+
+_SMALL_ANGLE_RAD: Final = 1e-5
+"""Below this rotation angle the SE(3) exponential and logarithm use their Taylor series."""
+
+
+def se3_exp(xi: npt.ArrayLike) -> F64:
+    """``Exp(xi)`` (..., 4, 4) of twists ``xi`` (..., 6): rotation (rad), then translation.
+
+    GTSAM's tangent order and its ``Pose3.Expmap``: ``R = exp(skew(w))``, ``t = V(w) v``.
+    """
+    x = np.asarray(xi, dtype=np.float64)
+    w, v = x[..., :3], x[..., 3:]
+    theta = np.linalg.norm(w, axis=-1)[..., None, None]
+    small = theta < _SMALL_ANGLE_RAD
+    safe = np.where(small, 1.0, theta)
+    W = skew(w)
+    W2 = W @ W
+    a = np.where(small, 1.0 - theta**2 / 6.0, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - theta**2 / 24.0, (1.0 - np.cos(safe)) / safe**2)
+    c = np.where(small, 1.0 / 6.0 - theta**2 / 120.0, (safe - np.sin(safe)) / safe**3)
+    eye = np.eye(3)
+    out = np.zeros((*x.shape[:-1], 4, 4))
+    out[..., :3, :3] = eye + a * W + b * W2
+    out[..., :3, 3] = np.einsum("...ij,...j->...i", eye + b * W + c * W2, v)
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def _rotation_log(R: F64) -> F64:
+    """Rotation vectors (..., 3) of rotations (..., 3, 3), also near a half turn."""
+    cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
+    theta = np.arccos(cos)[..., None]
+    s = 0.5 * np.stack(
+        [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]],
+        axis=-1,
+    )  # sin(theta) * axis
+    sin = np.sin(theta)
+    w = np.where(theta < _SMALL_ANGLE_RAD, s * (1.0 + theta**2 / 6.0), theta * s / np.where(
+        sin > 0.0, sin, 1.0
+    ))
+    near_pi = (np.pi - theta[..., 0]) < 1e-3
+    if np.any(near_pi):  # sin(theta) vanishes: the axis from R + R^T = 2 (I + (1 - c) [aa^T - I])
+        B = 0.5 * (R[near_pi] + np.swapaxes(R[near_pi], -1, -2)) - cos[near_pi][:, None, None] * (
+            np.eye(3)
+        )
+        k = np.argmax(np.diagonal(B, axis1=-2, axis2=-1), axis=-1)
+        axis = B[np.arange(len(k)), :, k]
+        axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
+        sign = np.where(np.sum(axis * s[near_pi], axis=-1) < 0.0, -1.0, 1.0)
+        w[near_pi] = axis * (sign * theta[near_pi, 0])[:, None]
+    return np.asarray(w, dtype=np.float64)
+
+
+def se3_log(T: npt.ArrayLike) -> F64:
+    """``Log(T)`` (..., 6) of rigid transforms (..., 4, 4): the inverse of :func:`se3_exp`."""
+    M = np.asarray(T, dtype=np.float64)
+    w = _rotation_log(M[..., :3, :3])
+    theta = np.linalg.norm(w, axis=-1)[..., None, None]
+    small = theta < _SMALL_ANGLE_RAD
+    safe = np.where(small, 1.0, theta)
+    W = skew(w)
+    half = 0.5 * safe
+    d = np.where(
+        small, 1.0 / 12.0 + theta**2 / 720.0, (1.0 - half * np.cos(half) / np.sin(half)) / safe**2
+    )
+    V_inv = np.eye(3) - 0.5 * W + d * (W @ W)
+    v = np.einsum("...ij,...j->...i", V_inv, M[..., :3, 3])
+    return np.concatenate([w, v], axis=-1)
+
+
+def se3_adjoint(T: npt.ArrayLike) -> F64:
+    """Adjoints (..., 6, 6) of rigid transforms (..., 4, 4), in GTSAM's tangent order.
+
+    ``T @ Exp(xi) @ T^-1 = Exp(se3_adjoint(T) @ xi)``, as GTSAM's ``Pose3.AdjointMap``:
+    ``[[R, 0], [skew(t) R, R]]``.
+    """
+    M = np.asarray(T, dtype=np.float64)
+    R, t = M[..., :3, :3], M[..., :3, 3]
+    out = np.zeros((*M.shape[:-2], 6, 6))
+    out[..., :3, :3] = R
+    out[..., 3:, 3:] = R
+    out[..., 3:, :3] = skew(t) @ R
+    return out
+
+
 def rot_x(angle_rad: float) -> F64:
     """Rotation (3, 3) by ``angle_rad`` about x."""
     c, s = np.cos(angle_rad), np.sin(angle_rad)

@@ -17,7 +17,8 @@ alignment (stamps within 10 ms):
   baseline only places frames that see a code whose payload gives position and heading).
 
 Landmarks: the largest position error of the landmarks whose payload gives no position,
-and the largest relative error of the sizes estimated (payloads without a size).
+and the largest relative error of the sizes estimated (payloads without a size). ``solve_s``
+is the estimator's time: every solve pass (``Estimate.timings_s``), no reading or detection.
 Prints a Markdown table.
 
 ``--audit`` instead renders the demo scenario with label ``1`` printed 20 cm off along its
@@ -104,6 +105,7 @@ def _case(session: Path, work: Path) -> dict[str, object]:
         "landmark_max_mm": 1e3 * max(position_err, default=math.nan),
         "sizes": len(size_err),
         "size_max_pct": 100 * max(size_err, default=math.nan),
+        "solve_s": sum(result.estimate.timings_s.values()),
     }
 
 
@@ -320,6 +322,7 @@ def main() -> None:
         "landmark_max_mm",
         "sizes",
         "size_max_pct",
+        "solve_s",
     ]
     print("| session | " + " | ".join(columns) + " |")
     print("|---" * (len(columns) + 1) + "|")

@@ -73,6 +73,9 @@ class RefineOptions:
     ``auto``: on when the session has odometry, so that only frames outside its span (or a
     pair it skips) are tied by the prior; off without odometry, where the prior would tie
     every frame (``docs/accuracy.md``, "Motion prior")."""
+    compose_codeless: bool = True
+    """Compose the frames that see no code out of the graph and place them from their odometry
+    after the solve (:mod:`qrgraph.graph.codeless`); False: every frame is a variable."""
 
     def check(self, layout: SessionLayout) -> None:
         """Refuse bad options and a session with no calibrated camera, before any detection."""
@@ -137,12 +140,13 @@ class RefineOptions:
         return document
 
     def solve_settings(self) -> SolveSettings:
-        """The graph's settings: the loss and the self-calibration."""
+        """The graph's settings: the loss, the self-calibration and the frames composed out."""
         from qrgraph.graph.build import GraphSettings  # noqa: PLC0415
         from qrgraph.graph.solve import SolveSettings  # noqa: PLC0415
 
         return SolveSettings(
-            graph=GraphSettings(loss=self.loss, selfcal=self.selfcal)  # type: ignore[arg-type]
+            graph=GraphSettings(loss=self.loss, selfcal=self.selfcal),  # type: ignore[arg-type]
+            compose_codeless=self.compose_codeless,
         )
 
 
@@ -402,6 +406,7 @@ class RefineSummary:
                 "detections": len(problem.detections),
                 "detections_used": int(np.sum(solution.observations)),
                 "odometry_edges": len(problem.odometry),
+                "frames_solved": solution.frame_variables,
                 **motion_counts(problem),
                 "cameras": sorted(problem.cameras),
             },

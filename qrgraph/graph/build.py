@@ -23,7 +23,9 @@ take ``P`` out of the frames' separators):
 - per corner, ``ReferenceFrameFactorPoint3Pose3(Q, L, P)``: ``P = L.transformFrom(Q)``;
 - known size: a tight prior fixes ``Q`` on the square's corner; unknown size: a linear factor
   ``Q_k - S * c_k = 0`` with ``c_k`` the corners of the unit square;
-- ``BetweenFactorPose3`` odometry, landmark priors (full, translation or rotation), the anchor;
+- ``BetweenFactorPose3`` odometry (one per run of frames composed out of the graph, with its
+  full covariance: :mod:`qrgraph.graph.codeless`), landmark priors (full, translation or
+  rotation), the anchor;
 - with the motion prior, ``WnoaMotionFactorPose3`` (GTSAM's white-noise-on-acceleration
   prior, C++) on ``X(i), V(i), X(i+1), V(i+1)`` for each pair of frames it links.
 """
@@ -161,14 +163,12 @@ def build_graph(
     _add_priors(problem, initial, graph, settings)
     prior_factors = tuple(range(first_prior, graph.size()))
     for edge in problem.odometry:
-        graph.add(
-            gtsam.BetweenFactorPose3(
-                X(edge.i),
-                X(edge.j),
-                pose3(edge.T_bi_bj),
-                gtsam.noiseModel.Diagonal.Sigmas(edge.sigmas),
-            )
+        noise = (
+            gtsam.noiseModel.Diagonal.Sigmas(edge.sigmas)
+            if edge.information is None
+            else gtsam.noiseModel.Gaussian.Information(edge.information)
         )
+        graph.add(gtsam.BetweenFactorPose3(X(edge.i), X(edge.j), pose3(edge.T_bi_bj), noise))
     if problem.planar:
         _add_planar(problem, initial, graph, values, settings)
     if problem.motion_prior is not None:
@@ -270,6 +270,26 @@ def _add_priors(
 
 
 
+_FREE_SIGMA: Final = 1e4
+"""Sigma of the components a planar tie leaves free (x, y and yaw)."""
+
+
+def planar_tie_sigmas(settings: GraphSettings) -> F64:
+    """Sigmas (6,) of each base pose's tie to the level plane: roll, pitch and z held.
+
+    In GTSAM's tangent order (rotation, translation), in the frame's axes; the tie is a
+    ``BetweenFactorPose3(G, X(i))`` to the pose on the plane below the frame, at its yaw.
+    """
+    tilt = settings.planar_tilt_sigma_rad
+    free = _FREE_SIGMA
+    return np.array([tilt, tilt, free, free, free, settings.planar_z_sigma_m])
+
+
+def solved_plane(problem: Problem, result: Any) -> F64 | None:  # noqa: ANN401 - gtsam
+    """``T_map_plane`` (4, 4), the level plane of a planar problem's ``result``; else None."""
+    return np.asarray(result.atPose3(G()).matrix()) if problem.planar else None
+
+
 def _add_planar(
     problem: Problem,
     initial: Initial,
@@ -281,22 +301,26 @@ def _add_planar(
 
     ``G`` has a level prior (roll and pitch, ``planar_tilt_sigma_rad``); each ``X(i)`` is
     tied to it in z, roll and pitch (``planar_z_sigma_m``, ``planar_tilt_sigma_rad``) and
-    free in x, y and yaw. The plane's height is a variable, not the initial guess, so that a
-    wrong first guess (a camera height or focal length off) is not held.
+    free in x, y and yaw (a frame next to frames composed out of the graph also by their ties,
+    ``Problem.plane_ties``). The plane's height is a variable, not the initial guess, so that
+    a wrong first guess (a camera height or focal length off) is not held.
     """
-    tilt, free = settings.planar_tilt_sigma_rad, 1e4
+    tilt, free = settings.planar_tilt_sigma_rad, _FREE_SIGMA
     z0 = float(np.median(initial.T_map_base[:, 2, 3]))
     values.insert(G(), gtsam.Pose3(gtsam.Rot3(), _point3([0.0, 0.0, z0])))
     level = gtsam.noiseModel.Diagonal.Sigmas(np.array([tilt, tilt, 1.0, 1.0, 1.0, free]))
     graph.add(gtsam.PriorFactorPose3(G(), gtsam.Pose3(gtsam.Rot3(), _point3([0, 0, z0])), level))
-    noise = gtsam.noiseModel.Diagonal.Sigmas(
-        np.array([tilt, tilt, free, free, free, settings.planar_z_sigma_m])
-    )
+    sigmas = planar_tie_sigmas(settings)
+    noise = gtsam.noiseModel.Diagonal.Sigmas(sigmas)
+    ties = problem.plane_ties
     for i in range(problem.n_frames):
         T = initial.T_map_base[i]
         yaw = float(np.arctan2(T[1, 0], T[0, 0]))
         on_plane = gtsam.Pose3(gtsam.Rot3.Yaw(yaw), _point3([T[0, 3], T[1, 3], 0.0]))
-        graph.add(gtsam.BetweenFactorPose3(G(), X(i), on_plane, noise))
+        tie: Any = noise
+        if ties is not None and np.any(ties[i]):  # with the ties of frames composed into it
+            tie = gtsam.noiseModel.Gaussian.Information(np.diag(sigmas**-2.0) + ties[i])
+        graph.add(gtsam.BetweenFactorPose3(G(), X(i), on_plane, tie))
 
 
 def _add_motion(

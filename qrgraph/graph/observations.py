@@ -104,12 +104,15 @@ class OdometryEdge(NamedTuple):
     """Relative motion ``T_bi_bj`` (4, 4) from frame ``i`` to frame ``j``.
 
     ``sigmas`` (6,) are in GTSAM's Pose3 tangent order: rotation (rad) then translation (m).
+    ``information`` (6, 6), in the same order, replaces ``diag(sigmas**-2)`` where the noise
+    is correlated (odometry composed over several steps, :mod:`qrgraph.graph.codeless`).
     """
 
     i: int
     j: int
     T_bi_bj: F64
     sigmas: F64
+    information: F64 | None = None
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -153,6 +156,9 @@ class Problem:
       (:mod:`qrgraph.graph.motion`), or None.
     - ``unanchored``: the groups of frames and landmarks left out as nothing anchors them
       (:func:`~qrgraph.graph.observability.without_unanchored`).
+    - ``plane_ties`` (F, 6, 6) or None: with ``planar``, the information that frames composed
+      out of the graph add to each frame's tie to the level plane, in GTSAM's tangent order
+      and the frame's axes (:mod:`qrgraph.graph.codeless`).
     """
 
     frame_stamps_ns: I64
@@ -169,6 +175,7 @@ class Problem:
     findings: tuple[Finding, ...] = ()
     motion_prior: MotionPrior | None = None
     unanchored: tuple[UnanchoredGroup, ...] = ()
+    plane_ties: F64 | None = None
 
     def __post_init__(self) -> None:
         d = len(self.detections)
@@ -180,6 +187,9 @@ class Problem:
             raise ValueError(msg)
         if np.any(np.diff(self.frame_stamps_ns) <= 0):
             msg = "frame_stamps_ns must increase strictly"
+            raise ValueError(msg)
+        if self.plane_ties is not None and self.plane_ties.shape != (self.n_frames, 6, 6):
+            msg = f"plane_ties must be ({self.n_frames}, 6, 6), found {self.plane_ties.shape}"
             raise ValueError(msg)
         if self.T_odom_base is not None and self.T_odom_base.shape != (self.n_frames, 4, 4):
             msg = f"T_odom_base must be ({self.n_frames}, 4, 4), found {self.T_odom_base.shape}"

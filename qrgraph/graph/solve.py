@@ -14,7 +14,15 @@ import numpy.typing as npt
 
 from qrgraph.errors import GraphError
 from qrgraph.geometry import landmark_corners, project_points
-from qrgraph.graph.build import UNIT_CORNERS, Built, GraphSettings, build_graph
+from qrgraph.graph.build import (
+    UNIT_CORNERS,
+    Built,
+    GraphSettings,
+    build_graph,
+    planar_tie_sigmas,
+    solved_plane,
+)
+from qrgraph.graph.codeless import reduce_problem
 from qrgraph.graph.gauge import fit_gauge, moved, prior_error
 from qrgraph.graph.growth import TIE_CHI2
 from qrgraph.graph.init import Initial, datum, initialize, require_initialized
@@ -25,6 +33,7 @@ from qrgraph.graph.selfcal import estimated_cameras, solved_cameras
 from qrgraph.types import Finding, info, warning
 
 if TYPE_CHECKING:
+    from qrgraph.graph.codeless import Reduction
     from qrgraph.graph.observations import Problem
     from qrgraph.graph.selfcal import CameraEstimate
 
@@ -51,6 +60,9 @@ class SolveSettings:
     frame_sigmas: bool = True
     """With ``marginals``, also the pose sigmas of :func:`sampled_frames`."""
     reject_px: float = 5.0
+    compose_codeless: bool = True
+    """Compose the frames that see no code out of the graph (:mod:`qrgraph.graph.codeless`),
+    placing them from their odometry after the solve; False: every frame is a variable."""
     loose_corner_sigma_m: float | None = 0.01
     """Converge first with the corner geometry this soft (m), then tight; None: tight only.
     With the stiff geometry alone LM can stop while still crawling towards the optimum (a
@@ -98,6 +110,9 @@ class Solution:
     """1-sigma position (m, largest axis) of each of ``sigma_frames``."""
     frame_orientation_sigma_rad: F64 = field(default_factory=lambda: np.zeros(0))
     """1-sigma orientation (rad, largest axis) of each of ``sigma_frames``."""
+    frame_variables: int = 0
+    """Frames whose base pose was a variable of the graph; the others were placed from their
+    odometry after the solve (:mod:`qrgraph.graph.codeless`)."""
 
 
 _KEY_RE = re.compile(r"variable\s+(\d+)")
@@ -150,6 +165,9 @@ def elimination_ordering(problem: Problem, built: Built, settings: SolveSettings
     keys = [key for key in (base.at(n) for n in range(base.size())) if key not in moved]
     return gtsam.Ordering([*keys, *(key for key in last if built.values.exists(key))])
 
+
+_NONE: Final = np.zeros(0, dtype=np.int64)
+"""No frames."""
 
 SHRINKING: Final = 0.5
 """Largest ratio of consecutive LM decreases taken as fast, geometric convergence."""
@@ -592,7 +610,12 @@ def _marginal_sigmas(  # noqa: PLR0917 - a private step of solve
 def solve(
     problem: Problem, settings: SolveSettings | None = None, initial: Initial | None = None
 ) -> Solution:
-    """Diagnose, initialize, build, optimize and summarize ``problem``."""
+    """Diagnose, initialize, build, optimize and summarize ``problem``.
+
+    With ``settings.compose_codeless``, the frames that see no code and that odometry alone
+    places are composed out of the graph and placed again after the solve
+    (:mod:`qrgraph.graph.codeless`); the solution has a pose at every frame either way.
+    """
     settings = settings or SolveSettings()
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -601,32 +624,38 @@ def solve(
         initial = initialize(problem)
     require_initialized(problem, initial)
     diagnose(problem, initial.rejected)
+    frames = sampled_frames(problem) if settings.marginals and settings.frame_sigmas else _NONE
     t1 = time.perf_counter()
     timings["initialize_s"] = t1 - t0
-    built = build_graph(problem, initial, settings.graph)
+    solved, start, reduction = _composed_out(problem, initial, settings, frames)
     t2 = time.perf_counter()
-    timings["build_s"] = t2 - t1
-    result, built, initial, rejected, (iterations, e0, e1), ordering = _solve_robustly(
-        problem, initial, built, settings
-    )
+    timings["compose_s"] = t2 - t1
+    built = build_graph(solved, start, settings.graph)
     t3 = time.perf_counter()
-    timings["solve_s"] = t3 - t2
+    timings["build_s"] = t3 - t2
+    result, built, start, rejected, (iterations, e0, e1), ordering = _solve_robustly(
+        solved, start, built, settings
+    )
+    t4 = time.perf_counter()
+    timings["solve_s"] = t4 - t3
 
     M = problem.n_landmarks
-    T_map_base, T_map_landmark, size = _values_of(problem, result, initial)
-    warnings = [*problem.findings, *initial.findings, *diagnosis.findings]
+    T_map_base, T_map_landmark, size = _values_of(solved, result, start)
+    warnings = [*problem.findings, *start.findings, *diagnosis.findings]
     sigmas: tuple[F64, ...] = (np.full(M, np.nan),) * 3 + (np.zeros(0),) * 2
-    frames = np.zeros(0, dtype=np.int64)
     marginals = None
     if settings.marginals:
-        frames = sampled_frames(problem) if settings.frame_sigmas else frames
+        at = frames if reduction is None else reduction.index(frames)
         sigmas, marginals = _marginal_sigmas(
-            problem, built, result, ordering, T_map_landmark, warnings, frames
+            solved, built, result, ordering, T_map_landmark, warnings, at
         )
     cameras: tuple[CameraEstimate, ...] = ()
     if settings.graph.selfcal is not None:
         cameras = solved_cameras(problem, result, settings.graph.selfcal, marginals)
-    timings["marginals_s"] = time.perf_counter() - t3
+    timings["marginals_s"] = time.perf_counter() - t4
+    if reduction is not None:
+        T_map_base = _placed_again(reduction, result, T_map_base, settings, timings)
+        warnings.append(_composed_note(problem, reduction))
 
     rms = reprojection_rms(
         _calibrated(problem, result, settings), T_map_base, T_map_landmark, size, built.active
@@ -636,14 +665,14 @@ def solve(
         problem.det_landmark[built.active], weights=rms[built.active] ** 2, minlength=M
     )
     lm_rms = np.where(observations > 0, np.sqrt(sq / np.maximum(observations, 1)), np.nan)
-    flags = _flags(problem, T_map_landmark, lm_rms, diagnosis.seen_once, initial.anchor)
-    if initial.anchor is not None:
+    flags = _flags(problem, T_map_landmark, lm_rms, diagnosis.seen_once, start.anchor)
+    if start.anchor is not None:
         warnings.append(
             warning(
                 "local_frame",
                 f"no landmark position is known: the solution is in a local frame anchored on"
-                f" landmark {initial.anchor!r} (its position is the origin)",
-                initial.anchor,
+                f" landmark {start.anchor!r} (its position is the origin)",
+                start.anchor,
             )
         )
     held = datum(problem)
@@ -689,7 +718,7 @@ def solve(
         observations=observations,
         reprojection_rms_px=lm_rms,
         flags=flags,
-        anchor=initial.anchor,
+        anchor=start.anchor,
         iterations=iterations,
         initial_error=e0,
         final_error=e1,
@@ -700,6 +729,54 @@ def solve(
         sigma_frames=frames,
         frame_position_sigma_m=sigmas[3],
         frame_orientation_sigma_rad=sigmas[4],
+        frame_variables=solved.n_frames,
+    )
+
+
+def _composed_out(
+    problem: Problem, initial: Initial, settings: SolveSettings, frames: npt.NDArray[np.int64]
+) -> tuple[Problem, Initial, Reduction | None]:
+    """The problem to solve, its start and the reduction (None when there is none).
+
+    ``problem`` with the frames that need not be variables composed out, keeping ``frames``
+    (:func:`~qrgraph.graph.codeless.reduce_problem`), when ``settings`` ask for it.
+    """
+    reduction = None
+    if settings.compose_codeless:
+        reduction = reduce_problem(problem, frames.tolist(), planar_tie_sigmas(settings.graph))
+    if reduction is None:
+        return problem, initial, None
+    return reduction.problem, reduction.initial(initial), reduction
+
+
+def _placed_again(
+    reduction: Reduction,
+    result: Any,  # noqa: ANN401
+    T_map_base: F64,
+    settings: SolveSettings,
+    timings: dict[str, float],
+) -> F64:
+    """``T_map_base`` (F, 4, 4) of every frame from the solved ``T_map_base`` (K, 4, 4).
+
+    The time it takes is added to ``timings["compose_s"]``.
+    """
+    t = time.perf_counter()
+    plane = solved_plane(reduction.problem, result)
+    out = reduction.recover(T_map_base, plane, planar_tie_sigmas(settings.graph))
+    timings["compose_s"] += time.perf_counter() - t
+    return out
+
+
+def _composed_note(problem: Problem, reduction: Reduction) -> Finding:
+    """The information that frames were composed out of the graph, and how many."""
+    dropped = problem.n_frames - reduction.problem.n_frames
+    return info(
+        "frames_composed",
+        f"{dropped} of {problem.n_frames} frames see no code and are placed by odometry alone:"
+        f" the graph holds their odometry as {reduction.composed_edges} composed edges, and"
+        " they are placed from the solved frames around them",
+        frames=dropped,
+        composed_edges=reduction.composed_edges,
     )
 
 
