@@ -140,11 +140,15 @@ def synthetic_session(
     unknown_size_every: int = 3,
     odometry: bool = True,
     calibration: CameraCalibration | None = None,
+    blind: tuple[int, int] | None = None,
 ) -> tuple[Problem, SyntheticTruth]:
     """A Problem with ``n_frames`` frames and its truth.
 
     Landmarks listed in ``known_pose_ids`` get an exact map pose; every
-    ``unknown_size_every``-th landmark has an unknown size (0 for none).
+    ``unknown_size_every``-th landmark has an unknown size (0 for none). ``blind`` ``(block,
+    every)``: the camera sees nothing in the frames ``i`` with ``(i // block) % every`` not
+    1, so the session starts and ends without codes, and those frames get poses from the
+    odometry alone (with ``odometry``).
     """
     rng = np.random.default_rng(seed)
     cal = calibration or synthetic_calibration()
@@ -178,6 +182,10 @@ def synthetic_session(
     detections = _detections(
         rng, cal, T_map_base @ T_base_cam, p_map, T_map_landmark[:, :3, 2], stamps, ids, sigma_px
     )
+    if blind is not None:
+        block, every = blind
+        seeing = {int(stamps[i]) for i in range(n_frames) if (i // block) % every == 1}
+        detections = [d for d in detections if d.stamp_ns in seeing]
     priors: dict[str, LandmarkPrior] = {}
     for j in range(n_landmarks):
         unknown = unknown_size_every > 0 and j % unknown_size_every == 1
@@ -200,6 +208,7 @@ def synthetic_session(
         odometry_noise=OdometryNoise(translation_floor_m=0.002, rotation_floor_rad=0.003),
         priors=priors,
         default_size_m=0.18,
+        camera_stamps_ns=() if blind is None else stamps.tolist(),
     )
     seen = set(problem.frame_stamps_ns.tolist())
     keep = np.array([int(s) in seen for s in stamps])

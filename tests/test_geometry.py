@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 import cv2
+import gtsam
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -18,6 +19,9 @@ from qrgraph.geometry import (
     matrix_to_quat_xyzw,
     project_points,
     quat_xyzw_to_matrix,
+    se3_adjoint,
+    se3_exp,
+    se3_log,
 )
 from qrgraph.types import Trajectory
 
@@ -59,6 +63,29 @@ def test_composition_and_inverse(
     T_a_c = T_a_b @ T_b_c
     np.testing.assert_allclose(invert_T(T_a_b) @ T_a_c, T_b_c, atol=1e-9)
     np.testing.assert_allclose(invert_T(T_a_c) @ T_a_c, np.eye(4), atol=1e-9)
+
+
+twists = st.tuples(
+    st.floats(0.0, np.pi - 1e-6), st.tuples(finite, finite, finite), xyz
+).filter(lambda t: sum(v * v for v in t[1]) > 1e-3)
+
+
+@settings(derandomize=True, max_examples=200)
+@given(twists)
+def test_se3_exp_log_and_adjoint_are_gtsams(
+    twist: tuple[float, tuple[float, float, float], tuple[float, float, float]],
+) -> None:
+    """GTSAM's Pose3 Expmap, Logmap and AdjointMap, from none to nearly a half turn."""
+    angle, axis, v = twist
+    for scale in (angle, 1e-7 * angle):  # and the Taylor series near the identity
+        xi = np.r_[scale * np.asarray(axis) / np.linalg.norm(axis), v]
+        T = se3_exp(xi)
+        reference = gtsam.Pose3.Expmap(xi)
+        np.testing.assert_allclose(T, reference.matrix(), atol=1e-9 * (1 + np.linalg.norm(v)))
+        np.testing.assert_allclose(se3_log(T), gtsam.Pose3.Logmap(reference), atol=1e-6)
+        np.testing.assert_allclose(se3_adjoint(T), reference.AdjointMap(), atol=1e-9 * 50)
+    batch = np.stack([np.r_[angle * np.asarray(axis) / np.linalg.norm(axis), v]] * 3)
+    np.testing.assert_allclose(se3_log(se3_exp(batch)), batch, atol=1e-6)
 
 
 def test_interpolation_endpoints_and_midpoint() -> None:

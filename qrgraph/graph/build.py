@@ -311,6 +311,7 @@ def _add_planar(
     level = gtsam.noiseModel.Diagonal.Sigmas(np.array([tilt, tilt, 1.0, 1.0, 1.0, free]))
     graph.add(gtsam.PriorFactorPose3(G(), gtsam.Pose3(gtsam.Rot3(), _point3([0, 0, z0])), level))
     sigmas = planar_tie_sigmas(settings)
+    held = np.flatnonzero(sigmas < free)
     noise = gtsam.noiseModel.Diagonal.Sigmas(sigmas)
     ties = problem.plane_ties
     for i in range(problem.n_frames):
@@ -318,8 +319,14 @@ def _add_planar(
         yaw = float(np.arctan2(T[1, 0], T[0, 0]))
         on_plane = gtsam.Pose3(gtsam.Rot3.Yaw(yaw), _point3([T[0, 3], T[1, 3], 0.0]))
         tie: Any = noise
-        if ties is not None and np.any(ties[i]):  # with the ties of frames composed into it
-            tie = gtsam.noiseModel.Gaussian.Information(np.diag(sigmas**-2.0) + ties[i])
+        if ties is not None and np.any(ties.information[i]):  # with those of frames composed
+            information = np.diag(sigmas**-2.0) + ties.information[i]
+            mean = np.zeros(6)  # it moves what it holds (z, roll, pitch), never what it frees
+            mean[held] = np.linalg.solve(
+                information[np.ix_(held, held)], ties.information_vector[i][held]
+            )
+            on_plane = on_plane * gtsam.Pose3.Expmap(mean)
+            tie = gtsam.noiseModel.Gaussian.Information(information)
         graph.add(gtsam.BetweenFactorPose3(G(), X(i), on_plane, tie))
 
 

@@ -31,7 +31,7 @@ solved for all runs at once by block elimination along the runs (:func:`_solve_t
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Final
 
 import numpy as np
@@ -40,7 +40,7 @@ import numpy.typing as npt
 from qrgraph.geometry import invert_T, se3_adjoint, se3_exp, se3_log
 from qrgraph.graph.ippe import invert_many
 from qrgraph.graph.motion import motion_pairs
-from qrgraph.graph.observations import OdometryEdge
+from qrgraph.graph.observations import OdometryEdge, PlaneTies
 
 if TYPE_CHECKING:
     from collections.abc import Iterable
@@ -309,9 +309,8 @@ def reduce_problem(
     plane_ties = None
     if problem.planar and tie_sigmas is not None:
         information = np.diag(np.asarray(tie_sigmas, dtype=np.float64) ** -2.0)
-        between, ends, tied = _plane_terms(reduction, information)
-        plane_ties = np.zeros((kept.size, 6, 6))
-        np.add.at(plane_ties, reduced_of[ends], tied)
+        terms = _plane_terms(reduction, information)
+        between, plane_ties = terms.between, terms.ties(reduced_of, kept.size)
     edges = [
         e._replace(i=int(reduced_of[e.i]), j=int(reduced_of[e.j]))
         for e in problem.odometry
@@ -408,58 +407,85 @@ def _run_steps(runs: list[_Run], steps: dict[int, OdometryEdge], var_of: I64) ->
     )
 
 
-def _plane_terms(r: Reduction, tie_information: F64) -> tuple[dict[int, F64], I64, F64]:
+def _plane_terms(r: Reduction, tie_information: F64) -> _PlaneTerms:
     """Each run's steps and ties to the plane marginalized onto its kept ends.
 
-    Linearized along the odometry from the run's anchor, moved onto the level plane through
-    the anchor: the ties have no residual there, and ties and steps are relative, so this
-    holds wherever the solve moves the run in the plane (exactly, for level odometry).
-    Eliminating the dropped frames leaves a quadratic ``Q`` in the ends' perturbations
-    ``(d_a, d_b)``. Its off-diagonal block is ``-Ad(T_a_b^-1)^T K``: a composed edge of
-    information ``K``; what is left on ``a`` and ``b`` are ties to the plane. A run at an end
-    of the session leaves only a tie on its one kept frame. Returns ``K`` by run (by its
-    ``a``, full index), and the ends (E,, full indices) with the tie information (E, 6, 6)
-    each takes on.
+    Linearized along the odometry from the run's anchor, with the level plane through the
+    anchor: the steps have no residual there, the ties the odometry's own tilt and height
+    off that plane. Ties and steps are relative, so this holds wherever the solve moves the
+    run in the plane. Eliminating the dropped frames leaves a quadratic in the ends'
+    perturbations ``(d_a, d_b)``, of information ``Q`` and gradient ``g``. The off-diagonal
+    block of ``Q`` is ``-Ad(T_a_b^-1)^T K``: a composed edge of information ``K`` (with no
+    residual there); what is left on ``a`` and ``b`` are ties to the plane, of information
+    vectors ``-g``. A run at an end of the session leaves only a tie on its one kept frame.
     """
     s, dropped = r.steps, r.dropped
-    T_d = _level(r.T_anchor_frame)  # the odometry from each run's anchor, levelled
+    T_d = r.T_anchor_frame  # the odometry from each run's anchor
     held_i, held_j = s.i_var < 0, s.j_var < 0
     T_i, T_j = np.empty((s.i.size, 4, 4)), np.empty((s.i.size, 4, 4))
     T_i[~held_i], T_j[~held_j] = T_d[s.i_var[~held_i]], T_d[s.j_var[~held_j]]
-    T_i[held_i] = _level(T_j[held_i] @ invert_many(s.T_bi_bj[held_i]))  # the anchor, or b
-    T_j[held_j] = _level(T_i[held_j] @ s.T_bi_bj[held_j])
+    T_i[held_i] = T_j[held_i] @ invert_many(s.T_bi_bj[held_i])  # the anchor a, or b
+    T_j[held_j] = T_i[held_j] @ s.T_bi_bj[held_j]
     tie = (np.eye(4), tie_information)
-    diag, off, _, (to_i, to_j) = _normal_equations(T_i, T_j, s, T_d, tie)
-    columns = np.zeros((dropped.size, 6, 12))  # H_mm^-1 [H_m,a | H_m,b]
+    diag, off, rhs, (to_i, to_j) = _normal_equations(T_i, T_j, s, T_d, tie)
+    columns = np.zeros((dropped.size, 6, 13))  # H_mm^-1 [H_m,a | H_m,b | -g_m]
     np.add.at(columns[:, :, :6], s.j_var[held_i], to_i[held_i])
-    np.add.at(columns[:, :, 6:], s.i_var[held_j], to_j[held_j])
+    np.add.at(columns[:, :, 6:12], s.i_var[held_j], to_j[held_j])
+    columns[:, :, 12] = rhs
     X = _solve_tridiagonal(diag, off, columns, r.level_starts, r.level_counts)
     A = se3_adjoint(invert_many(T_j) @ T_i)
     n_runs = int(s.run.max()) + 1
     sa, sb = np.full(n_runs, -1), np.full(n_runs, -1)  # each run's step from a, and to b
     sa[s.run[held_i]] = np.flatnonzero(held_i)
     sb[s.run[held_j]] = np.flatnonzero(held_j)
-    between: dict[int, F64] = {}
-    ends, information = [], []
+    terms = _PlaneTerms()
     for a, b in zip(sa.tolist(), sb.tolist(), strict=True):
         Q_aa = Q_ab = Q_bb = np.zeros((6, 6))
         if a >= 0:
             H_am, X_m = to_i[a].T, X[s.j_var[a]]
             Q_aa = A[a].T @ s.information[a] @ A[a] - H_am @ X_m[:, :6]
-            Q_ab = -(H_am @ X_m[:, 6:])
-            ends.append(int(s.i[a]))
+            Q_ab = -(H_am @ X_m[:, 6:12])
+            terms.ends.append(int(s.i[a]))
+            terms.vectors.append(-(H_am @ X_m[:, 12]))
         if b >= 0:
             H_bm, X_m = to_j[b].T, X[s.i_var[b]]
-            Q_bb = s.information[b] - H_bm @ X_m[:, 6:]
-            ends.append(int(s.j[b]))
+            Q_bb = s.information[b] - H_bm @ X_m[:, 6:12]
+            terms.ends.append(int(s.j[b]))
+            terms.vectors.append(-(H_bm @ X_m[:, 12]))
         if a >= 0 and b >= 0:
             A_ab = se3_adjoint(invert_T(T_j[b]) @ T_i[a])
             K = _clamped(-np.asarray(np.linalg.solve(A_ab.T, Q_ab), dtype=np.float64), EDGE_FLOOR)
-            between[int(s.i[a])] = K
-            information.extend([_clamped(Q_aa - A_ab.T @ K @ A_ab), _clamped(Q_bb - K)])
+            terms.between[int(s.i[a])] = K
+            U_b = _clamped(Q_bb - K)
+            terms.information.extend([_clamped(Q_aa - A_ab.T @ K @ A_ab), U_b])
+            # b lies off the anchor's plane where the odometry ends: its tie is to the plane
+            off_plane = se3_log(invert_T(_level(T_j[b : b + 1])[0]) @ T_j[b])
+            terms.vectors[-1] = terms.vectors[-1] + U_b @ off_plane
         else:
-            information.append(_clamped(Q_aa if a >= 0 else Q_bb))
-    return between, np.array(ends, dtype=np.int64), np.reshape(np.array(information), (-1, 6, 6))
+            terms.information.append(_clamped(Q_aa if a >= 0 else Q_bb))
+    return terms
+
+
+@dataclass(frozen=True, slots=True)
+class _PlaneTerms:
+    """What :func:`_plane_terms` leaves.
+
+    ``K`` by run (by its ``a``, full index), and per end of a run its kept frame (full
+    index) with the tie information (6, 6) and information vector (6,) it takes on.
+    """
+
+    between: dict[int, F64] = field(default_factory=dict)
+    ends: list[int] = field(default_factory=list)
+    information: list[F64] = field(default_factory=list)
+    vectors: list[F64] = field(default_factory=list)
+
+    def ties(self, reduced_of: I64, n_kept: int) -> PlaneTies:
+        """The reduced problem's ties (:class:`~qrgraph.graph.observations.PlaneTies`)."""
+        information, vector = np.zeros((n_kept, 6, 6)), np.zeros((n_kept, 6))
+        at = reduced_of[np.array(self.ends, dtype=np.int64)]
+        np.add.at(information, at, np.reshape(np.array(self.information), (-1, 6, 6)))
+        np.add.at(vector, at, np.reshape(np.array(self.vectors), (-1, 6)))
+        return PlaneTies(information=information, information_vector=vector)
 
 
 def _clamped(M: F64, floor: float = 0.0) -> F64:

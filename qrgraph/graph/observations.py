@@ -115,6 +115,19 @@ class OdometryEdge(NamedTuple):
     information: F64 | None = None
 
 
+class PlaneTies(NamedTuple):
+    """What frames composed out of the graph add to the kept frames' ties to the level plane.
+
+    ``information`` (F, 6, 6) adds to each frame's tie, in GTSAM's tangent order and the
+    frame's axes, and ``information_vector`` (F, 6) is that information times its mean: the
+    ties of the frames in the runs next to it, carried to it through the odometry
+    (:mod:`qrgraph.graph.codeless`).
+    """
+
+    information: F64
+    information_vector: F64
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class OdometryNoise:
     """Noise of odometry between frames when the messages give no usable covariance.
@@ -156,9 +169,8 @@ class Problem:
       (:mod:`qrgraph.graph.motion`), or None.
     - ``unanchored``: the groups of frames and landmarks left out as nothing anchors them
       (:func:`~qrgraph.graph.observability.without_unanchored`).
-    - ``plane_ties`` (F, 6, 6) or None: with ``planar``, the information that frames composed
-      out of the graph add to each frame's tie to the level plane, in GTSAM's tangent order
-      and the frame's axes (:mod:`qrgraph.graph.codeless`).
+    - ``plane_ties``: with ``planar``, what frames composed out of the graph add to the kept
+      frames' ties to the level plane (:class:`PlaneTies`), or None.
     """
 
     frame_stamps_ns: I64
@@ -175,7 +187,7 @@ class Problem:
     findings: tuple[Finding, ...] = ()
     motion_prior: MotionPrior | None = None
     unanchored: tuple[UnanchoredGroup, ...] = ()
-    plane_ties: F64 | None = None
+    plane_ties: PlaneTies | None = None
 
     def __post_init__(self) -> None:
         d = len(self.detections)
@@ -188,8 +200,9 @@ class Problem:
         if np.any(np.diff(self.frame_stamps_ns) <= 0):
             msg = "frame_stamps_ns must increase strictly"
             raise ValueError(msg)
-        if self.plane_ties is not None and self.plane_ties.shape != (self.n_frames, 6, 6):
-            msg = f"plane_ties must be ({self.n_frames}, 6, 6), found {self.plane_ties.shape}"
+        ties = self.plane_ties
+        if ties is not None and ties.information.shape != (self.n_frames, 6, 6):
+            msg = f"plane ties must be ({self.n_frames}, 6, 6), found {ties.information.shape}"
             raise ValueError(msg)
         if self.T_odom_base is not None and self.T_odom_base.shape != (self.n_frames, 4, 4):
             msg = f"T_odom_base must be ({self.n_frames}, 4, 4), found {self.T_odom_base.shape}"

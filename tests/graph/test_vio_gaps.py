@@ -72,3 +72,29 @@ def test_the_session_noise_is_loosened_and_places_the_seen_frames(session: Path)
     assert held["loosened"] is False
     assert "odometry_noise_estimated" not in held_kinds
     assert held_m > SEEN_RMS_BOUND_M  # the bound is one the noise estimate is needed for
+
+
+def test_frames_without_codes_are_composed_out_and_placed_again(
+    session: Path, tmp_path: Path
+) -> None:
+    """Most frames see no code: the graph holds far fewer poses, the trajectory is the same."""
+    truth = load_truth(session)
+    composed = refine(session / "session.mcap", cache_dir=tmp_path)
+    every = refine(
+        session / "session.mcap",
+        options=RefineOptions(compose_codeless=False),
+        cache_dir=tmp_path,
+    )
+    est, all_frames = composed.trajectory, every.trajectory
+    assert len(est.stamps_ns) == len(truth.trajectory)  # a pose at every camera frame
+    np.testing.assert_array_equal(est.stamps_ns, all_frames.stamps_ns)
+    assert every.summary.counts["frames_solved"] == len(est.stamps_ns)
+    assert composed.summary.counts["frames_solved"] < len(est.stamps_ns) // 5
+    T = truth.trajectory.poses_at(est.stamps_ns)
+    ate = [
+        float(np.sqrt(np.mean(np.sum((T[:, :3, 3] - t.T_map_base[:, :3, 3]) ** 2, axis=1))))
+        for t in (est, all_frames)
+    ]
+    assert abs(ate[0] - ate[1]) < 0.01 * ate[1]
+    moved = np.linalg.norm(est.T_map_base[:, :3, 3] - all_frames.T_map_base[:, :3, 3], axis=1)
+    assert float(np.max(moved)) < 0.05 * ate[1]
