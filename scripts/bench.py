@@ -3,11 +3,12 @@
     .venv/bin/python scripts/bench.py read [--frames 3000] [--repeats 3] [--storage mcap sqlite3]
     .venv/bin/python scripts/bench.py simulate [--frames 30] [--repeats 3]
     .venv/bin/python scripts/bench.py solve [--frames 1000 10000 50000] [--landmarks 20]
+                                            [--blind 10 3] [--modes composed all]
     .venv/bin/python scripts/bench.py detect [--frames 200] [--long-frames 1000] [--repeats 3]
     .venv/bin/python scripts/bench.py detect --what decoders|accuracy|photos [--frames N]
     .venv/bin/python scripts/bench.py detect --what accuracy [--frames 200] [--seed-offset 0]
     .venv/bin/python scripts/bench.py detect --what jpeg [--frames 20] [--repeats 5]
-    .venv/bin/python scripts/bench.py scale [--frames 27000 216000] [--rate-hz 30]
+    .venv/bin/python scripts/bench.py scale [--frames 27000 216000] [--rate-hz 30] [--blind 10 3]
     .venv/bin/python scripts/bench.py motion [--frames 2000] [--repeats 3]
 
 ``read --storage mcap sqlite3`` also reads the session as a rosbag2 Humble ``.db3`` file (written
@@ -25,9 +26,15 @@ photos in tests/data/qr_photos, and ``--what jpeg`` times the JPEG decoders that
 installed (OpenCV, and PyTurboJPEG, simplejpeg, Pillow if importable) to grey on the rendered
 frames, grey and colour, and checks that they give OpenCV's pixels.
 
+``solve --blind BLOCK EVERY`` lets the camera see codes in one block of BLOCK frames in EVERY
+only, so that the other frames are placed by odometry alone; ``--modes composed all`` solves
+each size with those frames composed out of the graph (the default) and with every frame a
+variable, one after the other.
+
 ``scale`` writes a long synthetic session (the ``solve`` ring, recorded as AprilTag detections
 at ``--rate-hz`` with odometry, so no image is rendered) and runs ``qrgraph refine`` on it in a
-subprocess: wall time, the stage timings of its summary, and its peak RSS.
+subprocess: wall time, the stage timings of its summary, and its peak RSS (``--blind`` as for
+``solve``).
 
 ``motion`` measures the cost of ``--motion-prior`` (:mod:`qrgraph.graph.motion`): ``solve()``
 of the ``solve`` ring without odometry, and ``refine`` of the TagSLAM sessions without
@@ -623,25 +630,36 @@ def _bench_photos() -> None:
         print(f"| {folder.name} | {len(paths)} | " + " | ".join(cells) + " |")
 
 
-def _case_solve(frames: int, landmarks: int) -> dict[str, float]:
+def _blind_of(text: str) -> tuple[int, int] | None:
+    """``BLOCKxEVERY`` (``tests.synthetic``'s ``blind``), or None for ``-``."""
+    if text == "-":
+        return None
+    block, every = text.split("x")
+    return int(block), int(every)
+
+
+def _case_solve(frames: int, landmarks: int, mode: str = "-:composed") -> dict[str, float]:
     """Synthetic session (2-3 codes per frame, odometry): the whole ``solve()`` call.
 
     ``solve()`` initializes, builds, runs LM (with its outlier check and re-solve) and computes
     the landmark marginals; its own per-stage timings are reported. Peak RSS is taken before
-    the graph is built once more, only to count its factors.
+    the graph is built once more, only to count its factors. ``mode`` is ``BLIND:HOW``:
+    ``BLOCKxEVERY`` frames without codes (:func:`_blind_of`) or ``-``, and ``composed`` (the
+    default solve) or ``all`` (every frame a variable, ``compose_codeless`` off).
     """
     from qrgraph.graph.build import build_graph  # noqa: PLC0415
     from qrgraph.graph.init import Initial  # noqa: PLC0415
-    from qrgraph.graph.solve import solve  # noqa: PLC0415
+    from qrgraph.graph.solve import SolveSettings, solve  # noqa: PLC0415
     from tests.synthetic import synthetic_session  # noqa: PLC0415
 
+    blind, how = mode.split(":")
     start = time.perf_counter()
     known = tuple(range(0, landmarks, landmarks // 4))
     problem, truth = synthetic_session(
-        frames, seed=0, n_landmarks=landmarks, known_pose_ids=known
+        frames, seed=0, n_landmarks=landmarks, known_pose_ids=known, blind=_blind_of(blind)
     )
     made = time.perf_counter()
-    solution = solve(problem)
+    solution = solve(problem, SolveSettings(compose_codeless=how == "composed"))
     solved = time.perf_counter()
     peak = _peak_rss_mib()
     t = solution.timings_s
@@ -653,6 +671,7 @@ def _case_solve(frames: int, landmarks: int) -> dict[str, float]:
     )
     return {
         "frames": frames,
+        "pose_variables": solution.frame_variables,
         "detections": len(problem.detections),
         "factors": int(build_graph(problem, at_solution).graph.size()),
         "simulate_s": made - start,
@@ -796,10 +815,14 @@ def _add_detect_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore
                      help="--what accuracy: add this to the render seeds (another sample)")
 
 
-def _write_long_session(out: Path, frames: int, rate_hz: float) -> tuple[Path, Path, int]:
+def _write_long_session(
+    out: Path, frames: int, rate_hz: float, blind: tuple[int, int] | None = None
+) -> tuple[Path, Path, int]:
     """The ``solve`` ring as a recording of AprilTag detections and odometry, and its map.
 
-    Returns the recording, the map (4 fixed landmark poses, every size) and the detections.
+    With ``blind`` (``tests.synthetic``), the frames without codes get an empty detection
+    message. Returns the recording, the map (4 fixed landmark poses, every size) and the
+    detections.
     """
     from qrgraph.geometry import matrix_to_quat_xyzw  # noqa: PLC0415
     from qrgraph.io.mapfile import write_map  # noqa: PLC0415
@@ -810,7 +833,12 @@ def _write_long_session(out: Path, frames: int, rate_hz: float) -> tuple[Path, P
     landmarks = 20
     known = tuple(range(0, landmarks, landmarks // 4))
     problem, truth = synthetic_session(
-        frames, seed=0, n_landmarks=landmarks, known_pose_ids=known, unknown_size_every=0
+        frames,
+        seed=0,
+        n_landmarks=landmarks,
+        known_pose_ids=known,
+        unknown_size_every=0,
+        blind=blind,
     )
     camera = problem.cameras["camera"]
     period_ns = round(1e9 / rate_hz)
@@ -852,12 +880,16 @@ _CLI = "import sys; from qrgraph.cli import main; sys.exit(main())"
 
 def _bench_scale(args: argparse.Namespace) -> None:
     """``qrgraph refine`` on long sessions, each in its own subprocess: time and peak RSS."""
+    blind = None if args.blind is None else (args.blind[0], args.blind[1])
     print(f"scale: {args.rate_hz:g} Hz AprilTag detections of a ring of 20 codes (2-3 per"
-          " frame) + odometry, qrgraph refine --map in a subprocess, one run per size")
+          " frame) + odometry, qrgraph refine --map in a subprocess, one run per size;"
+          f" frames without codes: {blind or 'none'}")
     for frames in args.frames:
         with tempfile.TemporaryDirectory(dir=args.tmp) as tmp:
             started = time.perf_counter()
-            path, map_path, detections = _write_long_session(Path(tmp), frames, args.rate_hz)
+            path, map_path, detections = _write_long_session(
+                Path(tmp), frames, args.rate_hz, blind
+            )
             written_s = time.perf_counter() - started
             cmd = [sys.executable, "-c", _CLI, "refine", str(path), "--out", str(Path(tmp) / "out"),
                    "--map", str(map_path)]
@@ -879,6 +911,7 @@ def _bench_scale(args: argparse.Namespace) -> None:
                 summary = json.loads((Path(tmp) / "out" / "summary.json").read_text())
                 row |= {k: round(v, 1) for k, v in summary["timings_s"].items()}
                 row["iterations"] = summary["solver"]["iterations"]
+                row["frames_solved"] = summary["counts"].get("frames_solved")
             else:
                 row["stderr"] = stderr.strip().splitlines()[-3:]
             print("  " + json.dumps(row), flush=True)
@@ -900,6 +933,8 @@ def _add_scale(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-ar
     scale.add_argument("--frames", type=int, nargs="+", default=[27000, 216000])
     scale.add_argument("--rate-hz", type=float, default=30.0)
     scale.add_argument("--tmp", type=Path, help="folder for the sessions (default: system)")
+    scale.add_argument("--blind", type=int, nargs=2, metavar=("BLOCK", "EVERY"),
+                       help="codes seen only in one block of BLOCK frames in EVERY")
 
 
 def main() -> None:
@@ -917,6 +952,11 @@ def main() -> None:
     solve = sub.add_parser("solve", help="solve() synthetic sessions, per-stage timings")
     solve.add_argument("--frames", type=int, nargs="+", default=[1000, 10000, 50000])
     solve.add_argument("--landmarks", type=int, default=20)
+    solve.add_argument("--blind", type=int, nargs=2, metavar=("BLOCK", "EVERY"),
+                       help="codes seen only in one block of BLOCK frames in EVERY")
+    solve.add_argument("--modes", nargs="+", choices=["composed", "all"], default=["composed"],
+                       help="composed: frames without codes composed out (the default solve);"
+                       " all: every frame a variable; several run interleaved")
     _add_scale(sub)
     motion = sub.add_parser("motion", help="the cost of the motion prior, off against on")
     for name, default in (("--frames", 2000), ("--repeats", 3)):
@@ -933,7 +973,7 @@ def main() -> None:
             "read": lambda: _case_read(Path(args.arg)),
             "sqlite3": lambda: _case_sqlite3_copy(Path(args.arg), Path(args.out)),
             "detect": lambda: _case_detect(Path(args.arg), args.out, Path(args.extra)),
-            "solve": lambda: _case_solve(int(args.arg), int(args.out)),
+            "solve": lambda: _case_solve(int(args.arg), int(args.out), args.extra or "-:composed"),
             "motion": lambda: _case_motion(args.arg, args.out),
             "simulate": lambda: _case_simulate(int(args.arg), Path(args.out)),
         }
@@ -946,11 +986,13 @@ def main() -> None:
         benches[args.bench](args)
         return
     if args.bench == "solve":
+        blind = "-" if args.blind is None else "x".join(map(str, args.blind))
         print(f"solve: synthetic ring of {args.landmarks} codes, 2-3 per frame, odometry;"
-              " one run per size")
+              f" frames without codes {blind}; one run per size and mode")
         for frames in args.frames:
-            row = _run_case(["solve", str(frames), str(args.landmarks)])
-            print("  " + "  ".join(f"{key} {value:.4g}" for key, value in row.items()))
+            for how in args.modes:
+                row = _run_case(["solve", str(frames), str(args.landmarks), f"{blind}:{how}"])
+                print(f"  {how:>8}: " + "  ".join(f"{k} {v:.4g}" for k, v in row.items()))
         return
 
     with tempfile.TemporaryDirectory() as tmp:
