@@ -631,20 +631,20 @@ def _bench_photos() -> None:
 
 
 def _blind_of(text: str) -> tuple[int, int] | None:
-    """``BLOCKxEVERY`` (``tests.synthetic``'s ``blind``), or None for ``-``."""
-    if text == "-":
+    """``BLOCKxEVERY`` (``tests.synthetic``'s ``blind``), or None for ``none``."""
+    if text == "none":
         return None
     block, every = text.split("x")
     return int(block), int(every)
 
 
-def _case_solve(frames: int, landmarks: int, mode: str = "-:composed") -> dict[str, float]:
+def _case_solve(frames: int, landmarks: int, mode: str = "none:composed") -> dict[str, float]:
     """Synthetic session (2-3 codes per frame, odometry): the whole ``solve()`` call.
 
     ``solve()`` initializes, builds, runs LM (with its outlier check and re-solve) and computes
     the landmark marginals; its own per-stage timings are reported. Peak RSS is taken before
     the graph is built once more, only to count its factors. ``mode`` is ``BLIND:HOW``:
-    ``BLOCKxEVERY`` frames without codes (:func:`_blind_of`) or ``-``, and ``composed`` (the
+    ``BLOCKxEVERY`` frames without codes (:func:`_blind_of`) or ``none``, and ``composed`` (the
     default solve) or ``all`` (every frame a variable, ``compose_codeless`` off).
     """
     from qrgraph.graph.build import build_graph  # noqa: PLC0415
@@ -973,7 +973,8 @@ def main() -> None:
             "read": lambda: _case_read(Path(args.arg)),
             "sqlite3": lambda: _case_sqlite3_copy(Path(args.arg), Path(args.out)),
             "detect": lambda: _case_detect(Path(args.arg), args.out, Path(args.extra)),
-            "solve": lambda: _case_solve(int(args.arg), int(args.out), args.extra or "-:composed"),
+            "solve": lambda: _case_solve(int(args.arg), int(args.out), args.extra or "none:"
+                                         "composed"),
             "motion": lambda: _case_motion(args.arg, args.out),
             "simulate": lambda: _case_simulate(int(args.arg), Path(args.out)),
         }
@@ -986,7 +987,7 @@ def main() -> None:
         benches[args.bench](args)
         return
     if args.bench == "solve":
-        blind = "-" if args.blind is None else "x".join(map(str, args.blind))
+        blind = "none" if args.blind is None else "x".join(map(str, args.blind))
         print(f"solve: synthetic ring of {args.landmarks} codes, 2-3 per frame, odometry;"
               f" frames without codes {blind}; one run per size and mode")
         for frames in args.frames:

@@ -52,8 +52,8 @@ F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
 
 ITERATIONS: Final = 3
-"""Gauss-Newton iterations that place the dropped frames (the third changes them by less
-than a micrometre on the ``vio_gaps`` scenario's 19 s runs)."""
+"""Gauss-Newton iterations that place the dropped frames (on the ``vio_gaps`` scenario's
+19 s runs, two leave them within 5 um of where six put them, three within 0.1 um)."""
 EDGE_FLOOR: Final = 1e-9
 """Smallest eigenvalue of a composed edge's information, relative to its largest: where the
 ties to the plane hold a run's frames, its ends are all but independent out of the plane."""
@@ -66,7 +66,8 @@ class _Steps:
     ``i`` and ``j`` are the full-problem frames of each step; ``i_var`` and ``j_var`` their
     index among the dropped frames' variables (-1 for a kept frame, held); ``run`` the run it
     belongs to and ``anchor`` that run's anchor (full index); ``T_bi_bj`` (S, 4, 4) the
-    steps and ``information`` (S, 6, 6) their inverse covariances.
+    steps, ``covariance`` (S, 6, 6) their noise and ``information`` its inverse. The steps
+    of a run are consecutive rows.
     """
 
     i: I64
@@ -76,6 +77,7 @@ class _Steps:
     run: I64
     anchor: I64
     T_bi_bj: F64
+    covariance: F64
     information: F64
 
 
@@ -171,19 +173,16 @@ def _normal_equations(
     A = se3_adjoint(invert_many(T_j) @ T_i)
     At = np.swapaxes(A, 1, 2)
     info_r0 = np.einsum("sij,sj->si", s.information, r0)
-    diag, rhs = np.zeros((n + 1, 6, 6)), np.zeros((n + 1, 6))  # row n: the held frames
-    j = np.where(s.j_var >= 0, s.j_var, n)
-    i = np.where(s.i_var >= 0, s.i_var, n)
-    np.add.at(diag, j, s.information)
-    np.add.at(rhs, j, -info_r0)
-    np.add.at(diag, i, At @ s.information @ A)
-    np.add.at(rhs, i, np.einsum("sij,sj->si", At, info_r0))
-    off = np.zeros((n + 1, 6, 6))
-    both = (s.i_var >= 0) & (s.j_var >= 0)
-    np.add.at(off, s.i_var[both], -(At[both] @ s.information[both]))
-    to_held_i = np.where((s.i_var < 0)[:, None, None], -(s.information @ A), 0.0)
-    to_held_j = np.where((s.j_var < 0)[:, None, None], -(At @ s.information), 0.0)
-    diag, rhs, off = diag[:n], rhs[:n], off[:n]
+    diag, rhs, off = np.zeros((n, 6, 6)), np.zeros((n, 6)), np.zeros((n, 6, 6))
+    into, out_of = s.j_var >= 0, s.i_var >= 0  # a frame is the end of one step, the start of
+    diag[s.j_var[into]] += s.information[into]  # one: the indices do not repeat
+    rhs[s.j_var[into]] -= info_r0[into]
+    diag[s.i_var[out_of]] += (At @ s.information @ A)[out_of]
+    rhs[s.i_var[out_of]] += np.einsum("sij,sj->si", At, info_r0)[out_of]
+    both = into & out_of
+    off[s.i_var[both]] = -(At[both] @ s.information[both])
+    to_held_i = np.where(out_of[:, None, None], 0.0, -(s.information @ A))
+    to_held_j = np.where(into[:, None, None], 0.0, -(At @ s.information))
     if tie is not None:
         T_map_plane, information = tie
         t0 = se3_log(invert_many(T_map_plane @ _level(T_dropped)) @ T_dropped)
@@ -259,13 +258,16 @@ def _runs(n: int, needed: npt.NDArray[np.bool_], steps: dict[int, OdometryEdge])
     broken by a gap in the odometry, are marked ``needed``.
     """
     runs: list[_Run] = []
+    has_step = np.zeros(n, dtype=bool)
+    has_step[list(steps)] = True
     change = np.diff(np.concatenate([[0], (~needed).astype(np.int8), [0]]))
     for first, stop in zip(np.flatnonzero(change == 1), np.flatnonzero(change == -1), strict=True):
         last = int(stop) - 1
         a = int(first) - 1 if first > 0 else None
         b = last + 1 if last + 1 < n else None
         run = _Run(a, b, int(first), last)
-        if (a is not None or b is not None) and all(k in steps for k in run.steps):
+        span = run.steps
+        if (a is not None or b is not None) and has_step[span.start : span.stop].all():
             runs.append(run)
         else:
             needed[first:stop] = True
@@ -316,10 +318,10 @@ def reduce_problem(
         for e in problem.odometry
         if needed[e.i] and needed[e.j]
     ]
-    for run in runs:
-        if run.a is not None and run.b is not None:
-            edge = _composed_edge(steps, run.a, run.b, between.get(run.a))
-            edges.append(edge._replace(i=int(reduced_of[run.a]), j=int(reduced_of[run.b])))
+    edges.extend(
+        e._replace(i=int(reduced_of[e.i]), j=int(reduced_of[e.j]))
+        for e in _composed_edges(reduction, runs, between)
+    )
     reduced = replace(
         problem,
         frame_stamps_ns=problem.frame_stamps_ns[kept],
@@ -395,6 +397,11 @@ def _run_steps(runs: list[_Run], steps: dict[int, OdometryEdge], var_of: I64) ->
     of = [r for r, run in enumerate(runs) for _ in run.steps]
     i = np.array(ks, dtype=np.int64)
     run = np.array(of, dtype=np.int64)
+    edges = [steps[k] for k in ks]
+    covariance = np.einsum("sk,kl->skl", np.stack([e.sigmas for e in edges]) ** 2, np.eye(6))
+    for row, e in enumerate(edges):
+        if e.information is not None:  # an edge composed already
+            covariance[row] = _step_covariance(e)
     return _Steps(
         i=i,
         j=i + 1,
@@ -402,8 +409,9 @@ def _run_steps(runs: list[_Run], steps: dict[int, OdometryEdge], var_of: I64) ->
         j_var=var_of[i + 1],
         run=run,
         anchor=np.array([r.anchor for r in runs], dtype=np.int64)[run],
-        T_bi_bj=np.stack([steps[k].T_bi_bj for k in ks]),
-        information=np.linalg.inv(np.stack([_step_covariance(steps[k]) for k in ks])),
+        T_bi_bj=np.stack([e.T_bi_bj for e in edges]),
+        covariance=covariance,
+        information=np.linalg.inv(covariance),
     )
 
 
@@ -495,27 +503,36 @@ def _clamped(M: F64, floor: float = 0.0) -> F64:
     return np.asarray((V * w) @ V.T, dtype=np.float64)
 
 
-def _composed_edge(
-    steps: dict[int, OdometryEdge], a: int, b: int, information: F64 | None
-) -> OdometryEdge:
-    """The edge from ``a`` to ``b`` (full indices) that replaces the run between them.
+def _composed_edges(r: Reduction, runs: list[_Run], between: dict[int, F64]) -> list[OdometryEdge]:
+    """The edges (full indices) that replace the runs between two kept frames.
 
-    Its motion is the steps' product and its noise theirs carried along it (module
-    docstring); ``information``, when given, replaces the inverse of that covariance (the
-    run's ties to the plane took some of it: :func:`_plane_terms`). Its sigmas are the
-    composed covariance's.
+    An edge's motion is its steps' product and its noise theirs carried along it (module
+    docstring); ``between[a]``, when given, replaces the inverse of that covariance for the
+    run from ``a`` (the run's ties to the plane took some of it: :func:`_plane_terms`). Its
+    sigmas are the composed covariance's.
     """
-    T_a_s = np.empty((b - a, 4, 4))
-    T = np.eye(4)
-    for k in range(a, b):
-        T = T @ steps[k].T_bi_bj
-        T_a_s[k - a] = T
-    Sigma = np.stack([_step_covariance(steps[k]) for k in range(a, b)])
-    Ad = se3_adjoint(T_a_s)
-    P_b = np.sum(Ad @ Sigma @ np.swapaxes(Ad, 1, 2), axis=0)
-    Ad_b = se3_adjoint(invert_T(T_a_s[-1]))
-    covariance = Ad_b @ P_b @ Ad_b.T
-    covariance = 0.5 * (covariance + covariance.T)
-    if information is None:
-        information = _clamped(np.linalg.inv(covariance))
-    return OdometryEdge(a, b, T_a_s[-1], np.sqrt(np.diag(covariance)), information)
+    s = r.steps
+    T_d = r.T_anchor_frame
+    T_j = np.empty((s.i.size, 4, 4))  # each step's end, from its run's anchor
+    into = s.j_var >= 0
+    T_j[into] = T_d[s.j_var[into]]
+    T_j[~into] = T_d[s.i_var[~into]] @ s.T_bi_bj[~into]
+    Ad = se3_adjoint(T_j)
+    carried = Ad @ s.covariance @ np.swapaxes(Ad, 1, 2)
+    first = np.flatnonzero(np.r_[True, s.run[1:] != s.run[:-1]])  # each run's first step
+    P = np.add.reduceat(carried, first, axis=0)
+    last = np.r_[first[1:], s.run.size] - 1
+    edges = []
+    for q, run in enumerate(runs):
+        if run.a is None or run.b is None:
+            continue
+        T_a_b = T_j[last[q]]
+        Ad_b = se3_adjoint(invert_T(T_a_b))
+        covariance = Ad_b @ P[q] @ Ad_b.T
+        covariance = 0.5 * (covariance + covariance.T)
+        information = between.get(run.a)
+        if information is None:
+            information = _clamped(np.linalg.inv(covariance))
+        sigmas = np.sqrt(np.diag(covariance))
+        edges.append(OdometryEdge(run.a, run.b, T_a_b, sigmas, information))
+    return edges
