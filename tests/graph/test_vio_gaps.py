@@ -23,7 +23,7 @@ from qrgraph.sim.truth import load_truth
 pytestmark = pytest.mark.slow  # renders and detects a 110 s session
 
 SEEN_RMS_BOUND_M = 0.012
-"""Position RMS of the frames that see a code, seed 1: 8.3 mm loosened, 15.8 mm held to the
+"""Position RMS of the frames that see a code, seed 1: 8.3 mm loosened, 15.4 mm held to the
 floors (on seed 3 the floors do better: ``docs/accuracy.md``, "Long gaps")."""
 
 
