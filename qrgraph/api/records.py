@@ -81,6 +81,9 @@ class RefineOptions:
     ``auto``: on when the session has odometry, so that only frames outside its span (or a
     pair it skips) are tied by the prior; off without odometry, where the prior would tie
     every frame (``docs/accuracy.md``, "Motion prior")."""
+    compose_codeless: bool = True
+    """Compose the frames that see no code out of the graph and place them from their odometry
+    after the solve (:mod:`qrgraph.graph.codeless`); False: every frame is a variable."""
 
     def check(self, layout: SessionLayout) -> None:
         """Refuse bad options and a session with no calibrated camera, before any detection."""
@@ -146,7 +149,7 @@ class RefineOptions:
         return document
 
     def solve_settings(self, problem: Problem | None = None) -> SolveSettings:
-        """The graph's settings for ``problem``: the loss and the self-calibration.
+        """The graph's settings for ``problem``: loss, self-calibration, frames composed out.
 
         ``auto`` extrinsics on a rig (:attr:`extrinsics`) hold the mount of the camera with the
         most detections, which defines the base frame, and estimate the others' against it.
@@ -169,7 +172,10 @@ class RefineOptions:
             seen = Counter(d.camera for d in problem.detections)
             reference = max(sorted(problem.cameras), key=lambda name: seen[name])
             selfcal = replace(selfcal, reference_camera=reference)
-        return SolveSettings(graph=GraphSettings(loss=self.loss, selfcal=selfcal))  # type: ignore[arg-type]
+        return SolveSettings(
+            graph=GraphSettings(loss=self.loss, selfcal=selfcal),  # type: ignore[arg-type]
+            compose_codeless=self.compose_codeless,
+        )
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -431,6 +437,7 @@ class RefineSummary:
                 "detections": len(problem.detections),
                 "detections_used": int(np.sum(solution.observations)),
                 "odometry_edges": len(problem.odometry),
+                "frames_solved": solution.frame_variables,
                 **motion_counts(problem),
                 "cameras": sorted(problem.cameras),
             },

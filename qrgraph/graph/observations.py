@@ -104,12 +104,28 @@ class OdometryEdge(NamedTuple):
     """Relative motion ``T_bi_bj`` (4, 4) from frame ``i`` to frame ``j``.
 
     ``sigmas`` (6,) are in GTSAM's Pose3 tangent order: rotation (rad) then translation (m).
+    ``information`` (6, 6), in the same order, replaces ``diag(sigmas**-2)`` where the noise
+    is correlated (odometry composed over several steps, :mod:`qrgraph.graph.codeless`).
     """
 
     i: int
     j: int
     T_bi_bj: F64
     sigmas: F64
+    information: F64 | None = None
+
+
+class PlaneTies(NamedTuple):
+    """What frames composed out of the graph add to the kept frames' ties to the level plane.
+
+    ``information`` (F, 6, 6) adds to each frame's tie, in GTSAM's tangent order and the
+    frame's axes, and ``information_vector`` (F, 6) is that information times its mean: the
+    ties of the frames in the runs next to it, carried to it through the odometry
+    (:mod:`qrgraph.graph.codeless`).
+    """
+
+    information: F64
+    information_vector: F64
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -155,6 +171,8 @@ class Problem:
       (:func:`~qrgraph.graph.observability.without_unanchored`).
     - ``start_ns``: the session start, the origin of the times that messages and the
       report's plots give (:func:`~qrgraph.types.format_stamp`); None: the first frame's stamp.
+    - ``plane_ties``: with ``planar``, what frames composed out of the graph add to the kept
+      frames' ties to the level plane (:class:`PlaneTies`), or None.
     """
 
     frame_stamps_ns: I64
@@ -172,6 +190,7 @@ class Problem:
     motion_prior: MotionPrior | None = None
     unanchored: tuple[UnanchoredGroup, ...] = ()
     start_ns: int | None = None
+    plane_ties: PlaneTies | None = None
 
     def __post_init__(self) -> None:
         d = len(self.detections)
@@ -183,6 +202,10 @@ class Problem:
             raise ValueError(msg)
         if np.any(np.diff(self.frame_stamps_ns) <= 0):
             msg = "frame_stamps_ns must increase strictly"
+            raise ValueError(msg)
+        ties = self.plane_ties
+        if ties is not None and ties.information.shape != (self.n_frames, 6, 6):
+            msg = f"plane ties must be ({self.n_frames}, 6, 6), found {ties.information.shape}"
             raise ValueError(msg)
         if self.T_odom_base is not None and self.T_odom_base.shape != (self.n_frames, 4, 4):
             msg = f"T_odom_base must be ({self.n_frames}, 4, 4), found {self.T_odom_base.shape}"
