@@ -67,6 +67,39 @@ def render_survey_sessions(root: Path) -> list[Path]:
     return [root / "a" / "session.mcap", root / "b" / "session.mcap"]
 
 
+def rechunked(source: Path, out: Path, chunk_size: int) -> Path:
+    """A copy of the MCAP file ``source`` at ``out``, its messages in chunks of about
+    ``chunk_size`` bytes (as a recorder with that chunk size writes), in file order, their
+    bytes and log times unchanged; written with the ``mcap`` library, not with qrgraph."""
+    from mcap.reader import make_reader  # noqa: PLC0415
+    from mcap.writer import Writer  # noqa: PLC0415
+
+    with source.open("rb") as stream, out.open("wb") as copy:
+        writer = Writer(copy, chunk_size=chunk_size)
+        writer.start()
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        for schema, channel, message in make_reader(stream).iter_messages(log_time_order=False):
+            assert schema is not None
+            if schema.id not in schemas:
+                schemas[schema.id] = writer.register_schema(
+                    schema.name, schema.encoding, schema.data
+                )
+            if channel.id not in channels:
+                channels[channel.id] = writer.register_channel(
+                    channel.topic, channel.message_encoding, schemas[schema.id], channel.metadata
+                )
+            writer.add_message(
+                channels[channel.id],
+                message.log_time,
+                message.data,
+                message.publish_time,
+                message.sequence,
+            )
+        writer.finish()
+    return out
+
+
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 """The headless browser the report tests render pages in (skipped where it is missing)."""
 

@@ -21,10 +21,12 @@ from qrgraph.api.survey import (
     solve_site,
     survey,
 )
+from qrgraph.api.survey_tasks import detect_range
 from qrgraph.cli import main
 from qrgraph.io.digest import sha256_file
 from qrgraph.io.mapfile import load_map
 from tests.helpers import SURVEY_MOVE_M, SURVEY_MOVED
+from tests.test_survey_tasks import BROKEN_RANGE_FAILED, broken_range, die_once
 
 MOVED = SURVEY_MOVED
 MOVE_M = SURVEY_MOVE_M
@@ -202,11 +204,19 @@ def test_the_command_writes_the_site_map_and_its_report(
 
 
 @pytest.mark.slow
-def test_ray_gives_the_local_results(sessions: list[Path], reduced: SurveyResult) -> None:
+def test_ray_gives_the_local_results(
+    sessions: list[Path], reduced: SurveyResult, tmp_path: Path
+) -> None:
     ray = pytest.importorskip("ray", reason="ray is not installed (pip install qrgraph[ray])")
     ray.init(num_cpus=2, include_dashboard=False)
     try:
         found = survey(sessions, executor=RayExecutor())
+        # a task whose worker dies is retried; one that raises is named
+        marker = str(tmp_path / "died")
+        assert RayExecutor().map(die_once, [(marker, k) for k in range(3)]) == [0, 1, 4]
+        assert Path(marker).exists()
+        with pytest.raises(SurveyError, match=BROKEN_RANGE_FAILED):
+            RayExecutor().map(detect_range, [broken_range(tmp_path)])
     finally:
         ray.shutdown()
     assert [lm.landmark_id for lm in found.landmarks] == [

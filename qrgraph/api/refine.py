@@ -44,6 +44,7 @@ from qrgraph.graph.timeoffset import widening_findings
 from qrgraph.types import info
 
 if TYPE_CHECKING:
+    from qrgraph.detection.report import DetectReport
     from qrgraph.graph.estimate import Estimate
     from qrgraph.graph.observations import Problem
     from qrgraph.graph.solve import Solution, SolveSettings
@@ -58,6 +59,20 @@ R = TypeVar("R")
 
 DetectionSource = Callable[["Recording", "SessionLayout"], "Iterable[Detection]"]
 """A detection front end: ``(recording, layout) -> detections``."""
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class FrontEndRun:
+    """What the detection front end found in a recording, detected elsewhere (in tasks).
+
+    ``detections`` are those of one pass over the whole recording, in its order; ``report``
+    that pass's counts; ``findings`` what reading the recording found meanwhile (damage),
+    added to the recording's own.
+    """
+
+    detections: tuple[Detection, ...]
+    report: DetectReport
+    findings: tuple[Finding, ...] = ()
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -113,6 +128,7 @@ def refine(
     map: Path | str | LandmarkMap | None = None,  # noqa: A002 - the library's word for it
     options: RefineOptions | None = None,
     detections: DetectionSource | None = None,
+    detected: FrontEndRun | None = None,
     cache_dir: Path | None = None,
     workers: int = 1,
     command_line: Sequence[str] | None = None,
@@ -122,7 +138,9 @@ def refine(
     ``recording`` is an MCAP file or a rosbag2 folder, or :class:`SessionInputs` with the
     CLI's topic and calibration overrides. ``map`` is a map file or a
     :class:`~qrgraph.types.LandmarkMap`. ``detections`` replaces the detection front end
-    (tests feed truth corners); ``cache_dir`` keeps the detections there for a re-run.
+    (tests feed truth corners); ``detected`` is the front end's run made elsewhere, used as
+    if made here (the survey's detection tasks); ``cache_dir`` keeps the detections there for
+    a re-run.
     ``workers`` > 1 detects in that many spawned processes (then a script must guard its entry
     point with ``if __name__ == "__main__":``; the CLI uses one per core).
     ``command_line`` is the CLI's argv, for the summary's
@@ -147,6 +165,7 @@ def refine(
         landmark_map=landmark_map,
         map_name=map_name(source),
         detections=found,
+        detected=detected,
         cache_dir=cache_dir,
         workers=workers,
         timings=timings,
@@ -184,6 +203,7 @@ def refine_opened(
     landmark_map: LandmarkMap | None,
     map_name: str | None = None,
     detections: Iterable[Detection] | None = None,
+    detected: FrontEndRun | None = None,
     cache_dir: Path | None = None,
     workers: int = 1,
     timings: dict[str, float] | None = None,
@@ -205,7 +225,11 @@ def refine_opened(
     t = time.perf_counter()
     detection_counts = stamps = None
     if detections is None:  # the front end: every camera frame gets a pose
-        found_now, detection_counts = _detect(recording, layout, cache_dir, workers)
+        if detected is None:
+            found_now, detection_counts = _detect(recording, layout, cache_dir, workers)
+        else:
+            found_now, detection_counts = list(detected.detections), _counts(detected.report)
+            recording.findings.extend(f for f in detected.findings if f not in recording.findings)
         from qrgraph.api.session import ordered_camera_stamps  # noqa: PLC0415
 
         stamps, backwards = ordered_camera_stamps(recording, layout)
@@ -316,11 +340,15 @@ def _detect(
     images = any(camera.image_topic is not None for camera in layout.cameras)
     cache = cache_dir if images else None
     run = detect_cached(recording, layout, DetectSettings(), cache, workers=workers)
-    report = run.report.to_json()
+    return [row.detection for row in run.rows], _counts(run.report)
+
+
+def _counts(run: DetectReport) -> dict[str, object]:
+    """A detection run's counts, as ``summary.json``'s ``detection`` gives them."""
+    report = run.to_json()
     keys = ("frames", "frames_skipped", "codes_found", "detections", "cached")
     more = ("quad_rejections", "payload_rejections", "conflicts", "findings")
-    counts = {key: report[key] for key in (*keys, *more) if key in report}
-    return [row.detection for row in run.rows], counts
+    return {key: report[key] for key in (*keys, *more) if key in report}
 
 
 def _time_offsets(

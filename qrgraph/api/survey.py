@@ -21,6 +21,7 @@ import dataclasses
 import json
 import math
 import time
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final, Literal
@@ -42,6 +43,7 @@ from qrgraph.types import Finding, info, warning
 if TYPE_CHECKING:
     from collections.abc import Callable, Sequence
 
+    from qrgraph.api.refine import FrontEndRun
     from qrgraph.api.survey_changes import SessionCoverage
     from qrgraph.graph.fuse import SessionGaussian
     from qrgraph.graph.observations import LandmarkPrior, Problem
@@ -99,6 +101,13 @@ class SessionTask:
     landmark_map: LandmarkMap | Path | None
     options: RefineOptions
     keep_problem: bool = False
+    detected: FrontEndRun | None = None
+    """The session's detections, made by the detection tasks (None: detect in the task)."""
+
+    @property
+    def label(self) -> str:
+        """What an error calls this task."""
+        return f"session {self.name!r} ({self.recording}), refine and reduce"
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -161,7 +170,9 @@ def refine_session(task: SessionTask) -> SessionOutcome:
     from qrgraph.graph.fuse import reduce_session  # noqa: PLC0415
 
     t = time.perf_counter()
-    result = refine(task.recording, map=task.landmark_map, options=task.options)
+    result = refine(
+        task.recording, map=task.landmark_map, options=task.options, detected=task.detected
+    )
     problem = _at_estimated_cameras(result.problem, result.solution)
     gaussian = reduce_session(problem, result.solution, task.options.solve_settings())
     return SessionOutcome(
@@ -450,15 +461,21 @@ def survey(
     map: Path | str | LandmarkMap | None = None,  # noqa: A002 - the library's word for it
     options: SurveyOptions | None = None,
     executor: Executor | None = None,
+    cache_dir: Path | None = None,
     command_line: Sequence[str] | None = None,
 ) -> SurveyResult:
     """Refine ``recordings`` (sessions of one site) and solve the site map, in memory.
 
     ``map`` (a file or a :class:`~qrgraph.types.LandmarkMap`) is given to every session;
-    ``executor`` runs the per-session refines (default: :class:`LocalExecutor`);
-    ``command_line`` is the CLI's argv, for the provenance.
+    ``executor`` runs the tasks (default: :class:`LocalExecutor`): the detection of each
+    session's time ranges (:mod:`qrgraph.api.survey_tasks`), then each session's refine and
+    reduction; the site solve runs here, in the calling process. ``cache_dir`` keeps each
+    session's detections there, as refine does; ``command_line`` is the CLI's argv, for the
+    provenance.
     """
     from datetime import UTC, datetime  # noqa: PLC0415
+
+    from qrgraph.api.survey_tasks import detect_sessions  # noqa: PLC0415
 
     started = datetime.now(UTC)
     options = options or SurveyOptions()
@@ -470,19 +487,26 @@ def survey(
         if not path.exists():
             raise FileNotFoundError(path)
     source = Path(map) if isinstance(map, str) else map
-    tasks = [
-        SessionTask(
-            name=name,
-            recording=path,
-            landmark_map=source,
-            options=options.refine,
-            keep_problem=options.mode == "exact",
-        )
-        for name, path in zip(session_names(paths), paths, strict=True)
-    ]
+    names = session_names(paths)
+    executor = executor or LocalExecutor()
     t = time.perf_counter()
-    outcomes = (executor or LocalExecutor()).map(refine_session, tasks)
-    result = solve_site(outcomes, options, {"sessions_s": time.perf_counter() - t})
+    with executor if isinstance(executor, AbstractContextManager) else nullcontext():
+        detected = detect_sessions(paths, names, executor, cache_dir=cache_dir)
+        timings = {"detect_s": time.perf_counter() - t}
+        tasks = [
+            SessionTask(
+                name=name,
+                recording=path,
+                landmark_map=source,
+                options=options.refine,
+                keep_problem=options.mode == "exact",
+                detected=found,
+            )
+            for name, path, found in zip(names, paths, detected, strict=True)
+        ]
+        outcomes = executor.map(refine_session, tasks)
+    timings["sessions_s"] = time.perf_counter() - t - timings["detect_s"]
+    result = solve_site(outcomes, options, timings)
     provenance = _provenance(result.sessions, source, options, command_line, started)
     return replace(result, provenance=provenance)
 

@@ -31,6 +31,7 @@ def _run(args: argparse.Namespace) -> int:
         import_ray,
         survey,
     )
+    from qrgraph.detection.cache import CACHE_DIR_NAME  # noqa: PLC0415
 
     if args.ray is not None:
         import_ray()  # says how to install it before any work
@@ -44,6 +45,7 @@ def _run(args: argparse.Namespace) -> int:
         map=args.map,
         options=options,
         executor=executor,
+        cache_dir=args.out / CACHE_DIR_NAME,
         command_line=getattr(args, "command_line", None),
     )
     written = result.write(args.out, force=args.force, report=not args.no_report)

@@ -106,12 +106,15 @@ def detect_recording_rows(
     tags: Sequence[str] = (),
     start: int = 0,
     checkpoint: Callable[[int], None] | None = None,
+    start_ns: int | None = None,
+    end_ns: int | None = None,
 ) -> Iterator[DetectionRow]:
     """:func:`detect_recording`, with how each detection was measured.
 
     ``start`` messages (of the image and detection topics, in log-time order) are skipped;
     ``checkpoint(n)`` is called whenever the rows of the first ``n`` messages after them have
-    all been yielded.
+    all been yielded. Only messages of log time in ``[start_ns, end_ns)`` are read (None: no
+    bound).
     """
     tally = DetectTally() if tally is None else tally
     images, recorded = _topics(layout)
@@ -134,10 +137,10 @@ def detect_recording_rows(
     if images:
         messages = (
             m if m.topic in images else _converted(m, cameras[m.topic])
-            for m in recording.messages([*images, *recorded])
+            for m in recording.messages([*images, *recorded], start_ns=start_ns, end_ns=end_ns)
         )
     else:  # recorded detections only: read straight from their bytes
-        messages = recorded_frames(recording, cameras)
+        messages = recorded_frames(recording, cameras, start_ns=start_ns, end_ns=end_ns)
     yield from _batched(itertools.islice(messages, start, None), run, workers, on_frame, checkpoint)
 
 

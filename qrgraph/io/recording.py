@@ -143,6 +143,11 @@ class Recording:
             last_ns=max(lasts) if lasts else None,
         )
 
+    @property
+    def storages(self) -> tuple[Storage, ...]:
+        """The indexed files, in the order of :attr:`files` (how each divides, to plan reads)."""
+        return tuple(self._indexes)
+
     def __repr__(self) -> str:
         return f"Recording({str(self.path)!r}, files={len(self.files)}, topics={len(self.topics)})"
 

@@ -815,18 +815,25 @@ class RecordedFrame(NamedTuple):
     detections: list[Detection] | RecordingError
 
 
-def recorded_frames(recording: Recording, cameras: dict[str, str]) -> Iterator[RecordedFrame]:
+def recorded_frames(
+    recording: Recording,
+    cameras: dict[str, str],
+    *,
+    start_ns: int | None = None,
+    end_ns: int | None = None,
+) -> Iterator[RecordedFrame]:
     """The detection messages of the topics of ``cameras`` (topic -> camera), in log order.
 
     Messages are read through :func:`apriltag_detections_from_cdr`; from the first it cannot
     read on, through the generic decoder and :func:`detections_from_apriltag`, whose errors
-    come back in place of the detections.
+    come back in place of the detections. Only log times in ``[start_ns, end_ns)`` are read.
     """
     topics = list(cameras)
-    for k, raw in enumerate(recording.raw_messages(topics)):
+    bounds = {"start_ns": start_ns, "end_ns": end_ns}
+    for k, raw in enumerate(recording.raw_messages(topics, **bounds)):
         found = apriltag_detections_from_cdr(raw.data, cameras[raw.topic])
         if found is None:
-            for m in itertools.islice(recording.messages(topics), k, None):
+            for m in itertools.islice(recording.messages(topics, **bounds), k, None):
                 try:
                     yield RecordedFrame(
                         m.topic, detections_from_apriltag(m.message, m.topic, cameras[m.topic])
