@@ -23,6 +23,7 @@ from qrgraph.api.survey import (
 )
 from qrgraph.api.survey_tasks import detect_range
 from qrgraph.cli import main
+from qrgraph.detection.cache import CACHE_DIR_NAME
 from qrgraph.io.digest import sha256_file
 from qrgraph.io.mapfile import load_map
 from tests.helpers import SURVEY_MOVE_M, SURVEY_MOVED
@@ -194,9 +195,11 @@ def test_the_command_writes_the_site_map_and_its_report(
     assert provenance["command_line"] == ["qrgraph", *args]
     hashed = {f["name"]: f["sha256"] for f in provenance["input"]["files"]}
     assert hashed == {str(p): sha256_file(p) for p in sessions}
-    # without the report, a run leaves none of an earlier one behind
+    # without the report, a run leaves none of an earlier one behind; the detections are
+    # kept in the cache beside the outputs, as refine keeps them
     assert main([*args, "--force", "--no-report"]) == 0
     assert sorted(p.name for p in out.iterdir()) == [
+        CACHE_DIR_NAME,
         "landmarks.json",
         "survey.json",
         "trajectories",

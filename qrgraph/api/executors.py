@@ -109,7 +109,7 @@ class LocalExecutor:
 
     workers: int | None = None
     retries: int = RETRIES
-    _entered: bool = field(default=False, init=False, repr=False, compare=False)
+    _depth: int = field(default=0, init=False, repr=False, compare=False)
     _pool: ProcessPoolExecutor | None = field(default=None, init=False, repr=False, compare=False)
 
     def capacity(self) -> int:
@@ -117,7 +117,7 @@ class LocalExecutor:
         return self.workers or local_cores()
 
     def __enter__(self) -> Self:
-        self._entered = True
+        self._depth += 1
         return self
 
     def __exit__(
@@ -126,8 +126,9 @@ class LocalExecutor:
         error: BaseException | None,
         traceback: TracebackType | None,
     ) -> None:
-        self._entered = False
-        self._close(cancel=error is not None)
+        self._depth -= 1
+        if not self._depth:
+            self._close(cancel=error is not None)
 
     def map(self, function: Callable[[T], R], items: Sequence[T]) -> list[R]:
         """Run ``function`` over ``items`` in spawned processes, one core per worker.
@@ -137,6 +138,8 @@ class LocalExecutor:
         of a pool that broke (a worker died) run again on a fresh pool, at most ``retries``
         times; an error raised by a task is a :class:`SurveyError` naming it.
         """
+        if not items:
+            return []
         results: dict[int, R] = {}
         pending = list(range(len(items)))
         try:
@@ -145,7 +148,7 @@ class LocalExecutor:
                 if not pending:
                     return [results[k] for k in range(len(items))]
         finally:
-            if not self._entered:
+            if not self._depth:
                 self._close(cancel=True)
         raise workers_died([items[k] for k in pending], self.retries + 1)
 
@@ -162,7 +165,7 @@ class LocalExecutor:
         ones finish, and its error is raised, naming it.
         """
         if self._pool is None:
-            workers = self.capacity() if self._entered else min(self.capacity(), len(pending))
+            workers = self.capacity() if self._depth else min(self.capacity(), len(pending))
             self._pool = _new_pool(max(workers, 1))
         futures = {self._pool.submit(function, items[k]): k for k in pending}
         lost: list[int] = []
@@ -246,20 +249,18 @@ class RayExecutor:
         remote = ray.remote(max_retries=self.retries, retry_exceptions=False)(function)
         refs = [remote.remote(item) for item in items]
         results: list[R] = []
-        try:
-            for item, ref in zip(items, refs, strict=True):
-                try:
-                    results.append(ray.get(ref))
-                except ray.exceptions.RayTaskError as err:
-                    cause = err.cause if isinstance(err.cause, BaseException) else err
-                    raise task_failed(item, cause) from err
-                except ray.exceptions.RayError as err:
-                    lost = workers_died([item], self.retries + 1)
-                    raise SurveyError(f"{lost}: {type(err).__name__}") from err
-        except BaseException:
-            for ref in refs:
-                ray.cancel(ref)
-            raise
+        # On an error the tasks still running are left to finish: ray.cancel racing a task
+        # that completes can abort this process (Ray 2.61, task_manager.cc "Tried to
+        # complete task that was not pending").
+        for item, ref in zip(items, refs, strict=True):
+            try:
+                results.append(ray.get(ref))
+            except ray.exceptions.RayTaskError as err:
+                cause = err.cause if isinstance(err.cause, BaseException) else err
+                raise task_failed(item, cause) from err
+            except ray.exceptions.RayError as err:
+                lost = workers_died([item], self.retries + 1)
+                raise SurveyError(f"{lost}: {type(err).__name__}") from err
         return results
 
 

@@ -229,10 +229,11 @@ def refine_opened(
             found_now, detection_counts = _detect(recording, layout, cache_dir, workers)
         else:
             found_now, detection_counts = list(detected.detections), _counts(detected.report)
-            recording.findings.extend(f for f in detected.findings if f not in recording.findings)
         from qrgraph.api.session import ordered_camera_stamps  # noqa: PLC0415
 
         stamps, backwards = ordered_camera_stamps(recording, layout)
+        if detected is not None:  # after the stamps' pass, which finds damaged chunks again
+            recording.findings.extend(f for f in detected.findings if f not in recording.findings)
         detections = [d for d in found_now if d.stamp_ns not in backwards.get(d.camera, ())]
     session = read_session(
         recording,

@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING, Final
 
 from qrgraph.api.executors import SurveyError
 from qrgraph.errors import QrgraphError, RecordingError
-from qrgraph.io.ranges import WHOLE, TimeRange, plan_ranges, topics_extent
+from qrgraph.io.ranges import TimeRange, plan_ranges, topics_extent
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
@@ -218,20 +218,18 @@ def detect_sessions(
     settings = DetectSettings() if settings is None else settings
     sessions = [_open(n, p, settings, cache_dir) for n, p in zip(names, recordings, strict=True)]
     todo = [s for s in sessions if s.done is None]
-    spans = []
+    extents = []
     for session in todo:
         topics, images = camera_topics(session.layout)
-        extent = topics_extent(session.recording, topics) if images else None
-        spans.append(0 if extent is None else extent[1] - extent[0])
+        extents.append((topics, images, topics_extent(session.recording, topics)))
+    lengths = [e[1] - e[0] if images and e is not None else 0 for _, images, e in extents]
+    shares = allot(lengths, RANGES_PER_WORKER * executor.capacity())
     tasks: list[RangeTask] = []
     owners: list[int] = []
-    for k, (session, parts) in enumerate(
-        zip(todo, allot(spans, RANGES_PER_WORKER * executor.capacity()), strict=True)
+    for k, (session, (topics, images, extent), parts) in enumerate(
+        zip(todo, extents, shares, strict=True)
     ):
-        topics, images = camera_topics(session.layout)
-        extent = topics_extent(session.recording, topics)
-        ranges = plan_ranges(session.recording, topics, parts if images else 1)
-        for span in ranges or (WHOLE,):
+        for span in plan_ranges(session.recording, topics, parts if images else 1):
             tasks.append(
                 RangeTask(
                     session=session.name,

@@ -375,7 +375,11 @@ def survey_report(document: dict[str, Any], positions: Mapping[str, F64]) -> str
         _paths(sessions, positions, flags), None, marks, arrows=arrows, legend_texts=LEGEND_TEXTS
     )
     labels = len({(lm["family"], str(lm["id"])) for lm in landmarks})
-    said = {"sessions_s": "sessions refined", "site_s": "site solved"}
+    said = {
+        "detect_s": "sessions detected",
+        "sessions_s": "sessions refined",
+        "site_s": "site solved",
+    }
     timings = "; ".join(
         f"{said.get(k, k)} in {v:.2f} s" for k, v in document.get("timings_s", {}).items()
     )

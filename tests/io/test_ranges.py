@@ -74,13 +74,12 @@ def test_no_range_is_shorter_than_the_minimum(chunked: Path) -> None:
     assert plan_ranges(recording, [IMAGES], 1) == (WHOLE,)
 
 
-def test_a_recording_of_one_chunk_is_one_range() -> None:
+def test_a_recording_of_few_chunks_is_few_ranges() -> None:
     recording = open_recording(DEMO)
     starts = sorted(_chunk_starts(recording))
-    assert len(starts) == 2  # the 4 MiB chunks of qrgraph simulate
-    ranges = plan_ranges(recording, [IMAGES], 6)
-    assert len(ranges) <= 2
-    assert {r.end_ns for r in ranges[:-1]} <= set(starts)
+    assert len(starts) == 2  # the 4 MiB chunks of qrgraph simulate: the second 1.6 s long
+    assert (recording.end_ns or 0) - starts[1] < MIN_RANGE_S * 1e9
+    assert plan_ranges(recording, [IMAGES], 6) == (WHOLE,)
 
 
 def test_a_sqlite3_bag_is_cut_anywhere_into_equal_times(tmp_path: Path) -> None:
