@@ -67,15 +67,17 @@ def render_survey_sessions(root: Path) -> list[Path]:
     return [root / "a" / "session.mcap", root / "b" / "session.mcap"]
 
 
-def rechunked(source: Path, out: Path, chunk_size: int) -> Path:
+def rechunked(source: Path, out: Path, chunk_size: int, *, indexed: bool = True) -> Path:
     """A copy of the MCAP file ``source`` at ``out``, its messages in chunks of about
     ``chunk_size`` bytes (as a recorder with that chunk size writes), in file order, their
-    bytes and log times unchanged; written with the ``mcap`` library, not with qrgraph."""
+    bytes and log times unchanged; written with the ``mcap`` library, not with qrgraph.
+    Without ``indexed``, the file has no chunk or message indexes."""
     from mcap.reader import make_reader  # noqa: PLC0415
-    from mcap.writer import Writer  # noqa: PLC0415
+    from mcap.writer import IndexType, Writer  # noqa: PLC0415
 
     with source.open("rb") as stream, out.open("wb") as copy:
-        writer = Writer(copy, chunk_size=chunk_size)
+        index_types = IndexType.ALL if indexed else IndexType.NONE
+        writer = Writer(copy, chunk_size=chunk_size, index_types=index_types)
         writer.start()
         schemas: dict[int, int] = {}
         channels: dict[int, int] = {}

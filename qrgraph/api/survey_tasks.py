@@ -301,13 +301,14 @@ def _finished(
 ) -> FrontEndRun:
     """A session's detections from its ranges' runs, stored in the cache when there is one."""
     from qrgraph.api.refine import FrontEndRun  # noqa: PLC0415
-    from qrgraph.detection.cache import store_entry  # noqa: PLC0415
+    from qrgraph.detection.cache import journal_path, store_entry  # noqa: PLC0415
     from qrgraph.detection.records import detection_line  # noqa: PLC0415
 
     rows, report, read = merge_runs(runs, str(session.recording.path), settings, session.given)
     if cache_dir is not None and session.key is not None:
         jsonl = "".join(detection_line(row) for row in rows)
         store_entry(cache_dir, session.key, jsonl, report.to_json())
+        journal_path(cache_dir, session.key).unlink(missing_ok=True)  # an interrupted refine's
     return FrontEndRun(
         detections=tuple(row.detection for row in rows), report=report, findings=read
     )

@@ -65,6 +65,18 @@ def test_the_ranges_are_cut_at_chunk_starts_and_read_what_one_pass_reads(
     assert [m for span in ranges for m in _read(recording, span)] == whole
 
 
+def test_a_file_without_chunk_indexes_is_cut_at_the_chunks_its_scan_finds(
+    chunked: Path, tmp_path: Path
+) -> None:
+    bare = open_recording(rechunked(DEMO, tmp_path / "bare.mcap", 256 << 10, indexed=False))
+    storage = bare.storages[0]
+    assert isinstance(storage, McapFile)
+    assert storage.scanned
+    indexed = open_recording(chunked)
+    assert cut_points(bare, [IMAGES]) == cut_points(indexed, [IMAGES])
+    assert plan_ranges(bare, [IMAGES], 4) == plan_ranges(indexed, [IMAGES], 4)
+
+
 def test_no_range_is_shorter_than_the_minimum(chunked: Path) -> None:
     recording = open_recording(chunked)
     first, last = topics_extent(recording, [IMAGES]) or (0, 0)
