@@ -116,7 +116,7 @@ def test_a_session_that_cannot_be_opened_is_named(tmp_path: Path) -> None:
     broken = tmp_path / "site" / "b.mcap"
     broken.parent.mkdir()
     broken.write_bytes(b"\x89MCAP0\r\n")
-    with pytest.raises(SurveyError, match=r"^session 'b' \(.*b\.mcap\): "):
+    with pytest.raises(SurveyError, match=r"^session 'b' \(.*b\.mcap\), opening failed: "):
         survey([broken], executor=LocalExecutor(1))
 
 

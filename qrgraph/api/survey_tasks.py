@@ -1,7 +1,7 @@
 """The survey's detection tasks: each session's frames detected in time ranges, in parallel.
 
-Each session is opened once where the survey runs (its cameras and topics), and its camera
-messages are divided into time ranges on MCAP chunk boundaries (:mod:`qrgraph.io.ranges`):
+Each session is opened by a task (:func:`open_task`: its cameras, topics and chunks), and its
+camera messages are divided into time ranges on MCAP chunk boundaries (:mod:`qrgraph.io.ranges`):
 about :data:`RANGES_PER_WORKER` ranges per worker of the executor over all sessions, shared
 by their lengths, none shorter than :data:`~qrgraph.io.ranges.MIN_RANGE_S`, so that every
 worker is busy and a long recording is not left to one. Each range is a task
@@ -25,9 +25,8 @@ from collections import Counter
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Final
 
-from qrgraph.api.executors import SurveyError
 from qrgraph.errors import QrgraphError, RecordingError
-from qrgraph.io.ranges import TimeRange, plan_ranges, topics_extent
+from qrgraph.io.ranges import TimeRange, choose_ranges, topics_extent
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
@@ -38,7 +37,6 @@ if TYPE_CHECKING:
     from qrgraph.detection.records import DetectionRow
     from qrgraph.detection.report import DetectReport
     from qrgraph.detection.stream import DetectSettings
-    from qrgraph.io.recording import Recording
     from qrgraph.io.session import SessionLayout
     from qrgraph.types import Finding
 
@@ -166,17 +164,76 @@ def _add_finding(findings: list[Finding], finding: Finding, counted_kind: str) -
     )
 
 
-@dataclass(slots=True)
-class _Session:
-    """One session as planned where the survey runs."""
+@dataclass(frozen=True, slots=True, kw_only=True)
+class OpenTask:
+    """One session to open and plan: what a worker needs (picklable).
 
-    name: str
-    path: Path
-    recording: Recording
+    ``hash_files`` asks for the SHA-256 of the recording's files (the cache key's inputs).
+    """
+
+    session: str
+    recording: Path
+    settings: DetectSettings
+    hash_files: bool = False
+
+    @property
+    def label(self) -> str:
+        """``session 'a' (a/session.mcap), opening``."""
+        return f"session {self.session!r} ({self.recording}), opening"
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SessionPlan:
+    """What opening a session found: its cameras, what detection reads, where it may cut.
+
+    ``read_as`` is the recording as opened (a rosbag2 folder for its ``metadata.yaml``);
+    ``given`` are the findings a detection pass starts with (the recording's, the layout's,
+    the tag dictionaries'); ``extent`` the first and last log time of ``topics`` (None
+    without messages); ``cuts`` the recording's :func:`~qrgraph.io.ranges.cut_points`;
+    ``files`` the cache key's inputs (:func:`~qrgraph.detection.cache.files_fingerprint`),
+    None unless asked for.
+    """
+
+    session: str
+    recording: Path
+    read_as: str
     layout: SessionLayout
     given: tuple[Finding, ...]
-    key: str | None
-    done: FrontEndRun | None = None
+    topics: tuple[str, ...]
+    images: bool
+    extent: tuple[int, int] | None
+    cuts: tuple[int, ...] | None
+    files: list[list[object]] | None = None
+
+    @property
+    def length_ns(self) -> int:
+        """The log-time length of its camera images, 0 without any (nothing to divide)."""
+        return 0 if self.extent is None or not self.images else self.extent[1] - self.extent[0]
+
+
+def open_task(task: OpenTask) -> SessionPlan:
+    """Open a session's recording and find its cameras, topics and chunk boundaries."""
+    from qrgraph.api.session import SessionInputs, open_session  # noqa: PLC0415
+    from qrgraph.detection.cache import files_fingerprint  # noqa: PLC0415
+    from qrgraph.detection.tags import tag_warnings  # noqa: PLC0415
+    from qrgraph.io.ranges import cut_points  # noqa: PLC0415
+
+    recording, layout, _ = open_session(SessionInputs(recording_path=task.recording))
+    given = (*recording.findings, *layout.findings, *tag_warnings(task.settings.tags))
+    topics, images = camera_topics(layout)
+    cuts = cut_points(recording, topics)
+    return SessionPlan(
+        session=task.session,
+        recording=task.recording,
+        read_as=str(recording.path),
+        layout=layout,
+        given=given,
+        topics=tuple(topics),
+        images=images,
+        extent=topics_extent(recording, topics),
+        cuts=None if cuts is None else tuple(cuts),
+        files=files_fingerprint(recording.files) if task.hash_files else None,
+    )
 
 
 def camera_topics(layout: SessionLayout) -> tuple[list[str], bool]:
@@ -200,6 +257,35 @@ def allot(sizes: Sequence[int], total: int) -> list[int]:
     return [max(1, round(total * max(size, 0) / whole)) for size in sizes]
 
 
+def range_tasks(
+    plans: Sequence[SessionPlan], workers: int, settings: DetectSettings
+) -> list[list[RangeTask]]:
+    """Each session's detection tasks: :data:`RANGES_PER_WORKER` per worker over them all.
+
+    The ranges are shared by the sessions' lengths; a session without images (recorded
+    detections only, cheap to read) is one range.
+    """
+    shares = allot([plan.length_ns for plan in plans], RANGES_PER_WORKER * workers)
+    out = []
+    for plan, parts in zip(plans, shares, strict=True):
+        ranges = choose_ranges(plan.extent, plan.cuts, parts if plan.images else 1)
+        out.append(
+            [
+                RangeTask(
+                    session=plan.session,
+                    recording=plan.recording,
+                    layout=plan.layout,
+                    settings=settings,
+                    span=span,
+                    origin_ns=None if plan.extent is None else plan.extent[0],
+                    last_ns=None if plan.extent is None else plan.extent[1],
+                )
+                for span in ranges
+            ]
+        )
+    return out
+
+
 def detect_sessions(
     recordings: Sequence[Path],
     names: Sequence[str],
@@ -210,105 +296,78 @@ def detect_sessions(
 ) -> list[FrontEndRun]:
     """Each session's detections, detected in time ranges on ``executor`` (module docstring).
 
-    With ``cache_dir``, a session found in the detection cache is not detected again, and one
-    detected is stored there, as :func:`~qrgraph.detection.cache.detect_cached` stores it.
+    Opening each session is a task too (:func:`open_task`). With ``cache_dir``, a session
+    found in the detection cache is not detected again, and one detected is stored there,
+    as :func:`~qrgraph.detection.cache.detect_cached` stores it.
     """
     from qrgraph.detection.stream import DetectSettings  # noqa: PLC0415
 
     settings = DetectSettings() if settings is None else settings
-    sessions = [_open(n, p, settings, cache_dir) for n, p in zip(names, recordings, strict=True)]
-    todo = [s for s in sessions if s.done is None]
-    extents = []
-    for session in todo:
-        topics, images = camera_topics(session.layout)
-        extents.append((topics, images, topics_extent(session.recording, topics)))
-    lengths = [e[1] - e[0] if images and e is not None else 0 for _, images, e in extents]
-    shares = allot(lengths, RANGES_PER_WORKER * executor.capacity())
-    tasks: list[RangeTask] = []
-    owners: list[int] = []
-    for k, (session, (topics, images, extent), parts) in enumerate(
-        zip(todo, extents, shares, strict=True)
-    ):
-        for span in plan_ranges(session.recording, topics, parts if images else 1):
-            tasks.append(
-                RangeTask(
-                    session=session.name,
-                    recording=session.path,
-                    layout=session.layout,
-                    settings=settings,
-                    span=span,
-                    origin_ns=None if extent is None else extent[0],
-                    last_ns=None if extent is None else extent[1],
-                )
-            )
-            owners.append(k)
-    runs = executor.map(detect_range, tasks) if tasks else []
-    for k, session in enumerate(todo):
-        mine = [run for run, owner in zip(runs, owners, strict=True) if owner == k]
-        session.done = _finished(session, mine, settings, cache_dir)
-    return [s.done for s in sessions if s.done is not None]
+    opening = [
+        OpenTask(session=n, recording=p, settings=settings, hash_files=cache_dir is not None)
+        for n, p in zip(names, recordings, strict=True)
+    ]
+    plans = executor.map(open_task, opening)
+    found: list[FrontEndRun | None] = [_cached(plan, settings, cache_dir) for plan in plans]
+    todo = [k for k, run in enumerate(found) if run is None]
+    tasks = range_tasks([plans[k] for k in todo], executor.capacity(), settings)
+    runs = iter(executor.map(detect_range, [t for mine in tasks for t in mine]))
+    for k, mine in zip(todo, tasks, strict=True):
+        ranges = [next(runs) for _ in mine]
+        found[k] = _finished(plans[k], ranges, settings, cache_dir)
+    return [run for run in found if run is not None]
 
 
-def _open(name: str, path: Path, settings: DetectSettings, cache_dir: Path | None) -> _Session:
-    """Open a session's recording and find its cameras; look it up in the cache.
+def _key(plan: SessionPlan, settings: DetectSettings) -> str | None:
+    """The session's cache key, as :func:`~qrgraph.detection.cache.detect_cached` makes it."""
+    from qrgraph.detection.cache import cache_key, cameras_json  # noqa: PLC0415
 
-    An error names the session.
-    """
-    from qrgraph.api.refine import FrontEndRun  # noqa: PLC0415
-    from qrgraph.api.session import SessionInputs, open_session  # noqa: PLC0415
-    from qrgraph.detection.cache import (  # noqa: PLC0415
-        cache_key,
-        cameras_json,
-        files_fingerprint,
-        load_entry,
-    )
-    from qrgraph.detection.report import DetectReport  # noqa: PLC0415
-    from qrgraph.detection.tags import tag_warnings  # noqa: PLC0415
-
-    try:
-        recording, layout, _ = open_session(SessionInputs(recording_path=path))
-    except QrgraphError as err:
-        failed = SurveyError(f"session {name!r} ({path}): {err}")
-        failed.findings = err.findings
-        raise failed from err
-    given = (*recording.findings, *layout.findings, *tag_warnings(settings.tags))
-    session = _Session(
-        name=name, path=path, recording=recording, layout=layout, given=given, key=None
-    )
-    if cache_dir is None:
-        return session
+    if plan.files is None:
+        return None
     material = {
-        "inputs": files_fingerprint(recording.files),
-        "cameras": cameras_json(layout.cameras),
+        "inputs": plan.files,
+        "cameras": cameras_json(plan.layout.cameras),
         "settings": settings.to_json(),
     }
-    session.key = cache_key(material)
-    entry = load_entry(cache_dir, session.key)
-    if entry is not None:
-        try:
-            report = DetectReport.from_json(entry.report)
-        except (KeyError, TypeError, ValueError, QrgraphError):
-            return session
-        session.done = FrontEndRun(
-            detections=tuple(row.detection for row in entry.rows),
-            report=dataclasses.replace(report, cached=True),
-        )
-    return session
+    return cache_key(material)
+
+
+def _cached(
+    plan: SessionPlan, settings: DetectSettings, cache_dir: Path | None
+) -> FrontEndRun | None:
+    """The session's detections from the cache, None when it does not hold them."""
+    from qrgraph.api.refine import FrontEndRun  # noqa: PLC0415
+    from qrgraph.detection.cache import load_entry  # noqa: PLC0415
+    from qrgraph.detection.report import DetectReport  # noqa: PLC0415
+
+    key = _key(plan, settings)
+    entry = None if cache_dir is None or key is None else load_entry(cache_dir, key)
+    if entry is None:
+        return None
+    try:
+        report = DetectReport.from_json(entry.report)
+    except (KeyError, TypeError, ValueError, QrgraphError):
+        return None
+    return FrontEndRun(
+        detections=tuple(row.detection for row in entry.rows),
+        report=dataclasses.replace(report, cached=True),
+    )
 
 
 def _finished(
-    session: _Session, runs: Sequence[RangeRun], settings: DetectSettings, cache_dir: Path | None
+    plan: SessionPlan, runs: Sequence[RangeRun], settings: DetectSettings, cache_dir: Path | None
 ) -> FrontEndRun:
     """A session's detections from its ranges' runs, stored in the cache when there is one."""
     from qrgraph.api.refine import FrontEndRun  # noqa: PLC0415
     from qrgraph.detection.cache import journal_path, store_entry  # noqa: PLC0415
     from qrgraph.detection.records import detection_line  # noqa: PLC0415
 
-    rows, report, read = merge_runs(runs, str(session.recording.path), settings, session.given)
-    if cache_dir is not None and session.key is not None:
+    rows, report, read = merge_runs(runs, plan.read_as, settings, plan.given)
+    key = _key(plan, settings)
+    if cache_dir is not None and key is not None:
         jsonl = "".join(detection_line(row) for row in rows)
-        store_entry(cache_dir, session.key, jsonl, report.to_json())
-        journal_path(cache_dir, session.key).unlink(missing_ok=True)  # an interrupted refine's
+        store_entry(cache_dir, key, jsonl, report.to_json())
+        journal_path(cache_dir, key).unlink(missing_ok=True)  # an interrupted refine's
     return FrontEndRun(
         detections=tuple(row.detection for row in rows), report=report, findings=read
     )

@@ -19,7 +19,7 @@ from qrgraph.io.storage_sqlite3 import Db3File
 from qrgraph.types import format_span, format_stamp
 
 if TYPE_CHECKING:
-    from collections.abc import Iterable
+    from collections.abc import Iterable, Sequence
 
     from qrgraph.io.recording import Recording
 
@@ -99,13 +99,30 @@ def plan_ranges(
 ) -> tuple[TimeRange, ...]:
     """At most ``parts`` ranges over the log times of ``topics``, each at least ``min_s`` long.
 
-    The edges are the :func:`cut_points` nearest to equal divisions of the topics' log-time
-    extent (a camera records at a steady rate, so equal times are about equal frames); where
-    the chunks are too few or too long there are fewer ranges, at least one. The first range
-    starts and the last ends open (None); the ranges cover the recording exactly once.
+    :func:`choose_ranges` over the topics' extent and :func:`cut_points`.
     """
     wanted = list(topics)
     extent = topics_extent(recording, wanted)
+    if parts <= 1 or extent is None:
+        return (WHOLE,)
+    return choose_ranges(extent, cut_points(recording, wanted), parts, min_s=min_s)
+
+
+def choose_ranges(
+    extent: tuple[int, int] | None,
+    cuts: Sequence[int] | None,
+    parts: int,
+    *,
+    min_s: float = MIN_RANGE_S,
+) -> tuple[TimeRange, ...]:
+    """At most ``parts`` ranges over the log times ``extent`` (first, last), none under ``min_s``.
+
+    The edges are the ``cuts`` (:func:`cut_points`; None: anywhere) nearest to equal
+    divisions of the extent (a camera records at a steady rate, so equal times are about
+    equal frames); where the cuts are too few or too far apart there are fewer ranges, at
+    least one. The first range starts and the last ends open (None); the ranges cover the
+    recording exactly once.
+    """
     if parts <= 1 or extent is None:
         return (WHOLE,)
     first, last = extent
@@ -114,19 +131,18 @@ def plan_ranges(
     parts = min(parts, span // min_ns)
     if parts <= 1:
         return (WHOLE,)
-    allowed = cut_points(recording, wanted)
-    cuts: list[int] = []
+    chosen_cuts: list[int] = []
     previous = first
     for k in range(1, parts):
         ideal = first + span * k // parts
-        if allowed is None:
+        if cuts is None:
             chosen: int | None = ideal
         else:
-            fits = [c for c in allowed if c - previous >= min_ns and last + 1 - c >= min_ns]
+            fits = [c for c in cuts if c - previous >= min_ns and last + 1 - c >= min_ns]
             chosen = min(fits, key=lambda c: (abs(c - ideal), c), default=None)
         if chosen is None or chosen - previous < min_ns or last + 1 - chosen < min_ns:
             continue
-        cuts.append(chosen)
+        chosen_cuts.append(chosen)
         previous = chosen
-    edges: list[int | None] = [None, *cuts, None]
+    edges: list[int | None] = [None, *chosen_cuts, None]
     return tuple(TimeRange(a, b) for a, b in itertools.pairwise(edges))
