@@ -9,6 +9,7 @@
     .venv/bin/python scripts/bench.py detect --what jpeg [--frames 20] [--repeats 5]
     .venv/bin/python scripts/bench.py scale [--frames 27000 216000] [--rate-hz 30]
     .venv/bin/python scripts/bench.py motion [--frames 2000] [--repeats 3]
+    .venv/bin/python scripts/bench.py pipeline [--minutes 30] [--rate-hz 30] [--size 1280x720]
 
 ``read --storage mcap sqlite3`` also reads the session as a rosbag2 Humble ``.db3`` file (written
 by the tests' ``write_humble_bag``), alternating with the MCAP file, and gives the ratio.
@@ -33,6 +34,10 @@ subprocess: wall time, the stage timings of its summary, and its peak RSS.
 of the ``solve`` ring without odometry, and ``refine`` of the TagSLAM sessions without
 odometry (test_1, test_16, test_17), each with the prior off and on, interleaved.
 
+``pipeline`` (``scripts/bench_pipeline.py``) renders one lap of the demo room, drives it for
+``--minutes`` at ``--rate-hz`` with the same frames, and measures on it the JPEG-decode-only
+rate, a pyzbar loop, ``qrgraph detect`` and ``qrgraph refine`` end to end.
+
 Each case runs in a fresh subprocess so that its peak RSS is its own. Times are medians over
 the repeats; quote them together with ratios from the same run, since the machine is shared.
 """
@@ -55,6 +60,8 @@ import numpy as np
 # repository root goes on the path so that ``tests.synthetic`` imports (``python
 # scripts/bench.py`` puts only scripts/ on it; each case's subprocess runs this file again).
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import bench_pipeline  # beside this file: the script's folder is on the path
 
 
 def _peak_rss_mib() -> float:
@@ -426,8 +433,10 @@ def _bench_accuracy(frames: int, seed_offset: int = 0) -> None:
                 det = found.get(landmark_id)
                 err = None if det is None else np.linalg.norm(det.corners_px - view.corners_px,
                                                               axis=1)
+                within = None if det is None else np.mean(  # each coordinate, its own sigma
+                    np.abs(det.corners_px - view.corners_px) <= 2.0 * det.sigma_px)
                 rows.append((view.px_per_module, view.view_angle_deg, err,
-                             None if det is None else det.sigma_px))
+                             None if det is None else det.sigma_px, within))
                 if det is None and view.px_per_module >= 3.0 and view.view_angle_deg < 60:
                     reason = rejected.get(landmark_id, "not decoded")
                     why[reason] = why.get(reason, 0) + 1
@@ -435,15 +444,15 @@ def _bench_accuracy(frames: int, seed_offset: int = 0) -> None:
           f"{11 + seed_offset}-{13 + seed_offset}); corner error = distance to the renderer's"
           " truth, all four corners")
     print("| px/module | views | recall | median px | p95 px | max px | BR median"
-          " | median sigma_px |")
-    print("|---|---|---|---|---|---|---|---|")
+          " | median sigma_px | within 2 sigma |")
+    print("|---|---|---|---|---|---|---|---|---|")
     bins = [(1.8, 2.5), (2.5, 3.0), (3.0, 4.0), (4.0, 6.0), (6.0, 9.0), (3.0, 9.0)]
     for lo, hi in bins:
         sel = [r for r in rows if lo <= r[0] < hi]
         _print_bin(f"{lo:g}-{hi:g}", sel)
     print("| angle (>= 3 px/module) | views | recall | median px | p95 px | max px | BR median"
-          " | median sigma_px |")
-    print("|---|---|---|---|---|---|---|---|")
+          " | median sigma_px | within 2 sigma |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for lo, hi in ((0, 20), (20, 40), (40, 50), (50, 60), (60, 70), (0, 60)):
         sel = [r for r in rows if lo <= r[1] < hi and r[0] >= 3.0]
         _print_bin(f"{lo}-{hi} deg", sel)
@@ -580,13 +589,14 @@ def _bench_jpeg(frames: int, repeats: int) -> None:
 def _print_bin(label: str, sel: list) -> None:
     found = [r for r in sel if r[2] is not None]
     if not found:
-        print(f"| {label} | {len(sel)} | 0 | - | - | - | - | - |")
+        print(f"| {label} | {len(sel)} | 0 | - | - | - | - | - | - |")
         return
     errs = np.concatenate([r[2] for r in found])
     br = np.array([r[2][2] for r in found])
     print(f"| {label} | {len(sel)} | {100 * len(found) / len(sel):.1f}% | "
           f"{np.median(errs):.3f} | {np.percentile(errs, 95):.3f} | {errs.max():.2f} | "
-          f"{np.median(br):.3f} | {np.median([r[3] for r in found]):.3f} |")
+          f"{np.median(br):.3f} | {np.median([r[3] for r in found]):.3f} | "
+          f"{100 * np.mean([r[4] for r in found]):.1f}% |")
 
 
 def _bench_photos() -> None:
@@ -918,6 +928,7 @@ def main() -> None:
     solve.add_argument("--frames", type=int, nargs="+", default=[1000, 10000, 50000])
     solve.add_argument("--landmarks", type=int, default=20)
     _add_scale(sub)
+    bench_pipeline.add_parser(sub)
     motion = sub.add_parser("motion", help="the cost of the motion prior, off against on")
     for name, default in (("--frames", 2000), ("--repeats", 3)):
         motion.add_argument(name, type=int, default=default)
@@ -940,9 +951,9 @@ def main() -> None:
         print(json.dumps(cases[args.kind]()))
         return
 
-    if args.bench in ("read", "detect", "scale", "motion"):
+    if args.bench in ("read", "detect", "scale", "motion", "pipeline"):
         benches = {"read": _bench_read, "detect": _bench_detect, "scale": _bench_scale,
-                   "motion": _bench_motion}
+                   "motion": _bench_motion, "pipeline": bench_pipeline.run}
         benches[args.bench](args)
         return
     if args.bench == "solve":
