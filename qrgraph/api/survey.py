@@ -24,6 +24,7 @@ import dataclasses
 import json
 import math
 import time
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final, Literal
@@ -47,6 +48,7 @@ from qrgraph.types import Finding, info, warning
 if TYPE_CHECKING:
     from collections.abc import Callable, Sequence
 
+    from qrgraph.api.refine import FrontEndRun
     from qrgraph.api.survey_changes import SessionCoverage
     from qrgraph.api.survey_since import MapChanges, SetAside
     from qrgraph.graph.fuse import SessionGaussian
@@ -114,6 +116,13 @@ class SessionTask:
     keep_problem: bool = False
     moved: MovedTest = field(default_factory=MovedTest)
     set_aside: tuple[str, ...] = ()
+    detected: FrontEndRun | None = None
+    """The session's detections, made by the detection tasks (None: detect in the task)."""
+
+    @property
+    def label(self) -> str:
+        """What an error calls this task."""
+        return f"session {self.name!r} ({self.recording}), refine and reduce"
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -181,10 +190,15 @@ def refine_session(task: SessionTask) -> SessionOutcome:
     t = time.perf_counter()
     aside: tuple[SetAside, ...] = ()
     if task.landmark_map is None:
-        result = refine(task.recording, options=task.options)
+        result = refine(task.recording, options=task.options, detected=task.detected)
     else:
         result, aside = refine_against_map(
-            task.recording, task.landmark_map, task.options, test=task.moved, forced=task.set_aside
+            task.recording,
+            task.landmark_map,
+            task.options,
+            test=task.moved,
+            forced=task.set_aside,
+            detected=task.detected,
         )
     problem = _at_estimated_cameras(result.problem, result.solution)
     gaussian = reduce_session(problem, result.solution, task.options.solve_settings())
@@ -479,6 +493,7 @@ def survey(
     map: Path | str | LandmarkMap | None = None,  # noqa: A002 - the library's word for it
     options: SurveyOptions | None = None,
     executor: Executor | None = None,
+    cache_dir: Path | None = None,
     command_line: Sequence[str] | None = None,
 ) -> SurveyResult:
     """Refine ``recordings`` (sessions of one site) and solve the site map, in memory.
@@ -486,12 +501,16 @@ def survey(
     ``map`` (a file or a :class:`~qrgraph.types.LandmarkMap`, an earlier survey's
     ``landmarks.json``) is given to every session, and what changed since is found
     (:mod:`qrgraph.api.survey_since`): a session that saw a label another set aside is
-    refined again without it. ``executor`` runs the per-session refines (default:
-    :class:`LocalExecutor`); ``command_line`` is the CLI's argv, for the provenance.
+    refined again without it. ``executor`` runs the tasks (default: :class:`LocalExecutor`):
+    each session's opening and the detection of its time ranges
+    (:mod:`qrgraph.api.survey_tasks`), then each session's refine and reduction; the site
+    solve runs here, in the calling process. ``cache_dir`` keeps each session's detections
+    there, as refine does; ``command_line`` is the CLI's argv, for the provenance.
     """
     from datetime import UTC, datetime  # noqa: PLC0415
 
     from qrgraph.api.survey_since import forced_set_aside, keep_own  # noqa: PLC0415
+    from qrgraph.api.survey_tasks import detect_sessions  # noqa: PLC0415
     from qrgraph.io.mapfile import load_run_map, map_name  # noqa: PLC0415
 
     started = datetime.now(UTC)
@@ -505,28 +524,33 @@ def survey(
             raise FileNotFoundError(path)
     source = Path(map) if isinstance(map, str) else map
     since = load_run_map(source)  # refused here, before any session is refined
-    tasks = [
-        SessionTask(
-            name=name,
-            recording=path,
-            landmark_map=source,
-            options=options.refine,
-            keep_problem=options.mode == "exact",
-            moved=options.moved_test(),
-        )
-        for name, path in zip(session_names(paths), paths, strict=True)
-    ]
-    t = time.perf_counter()
+    names = session_names(paths)
     executor = executor or LocalExecutor()
-    outcomes = executor.map(refine_session, tasks)
-    for _ in tasks:  # until no session holds a label another one set aside
-        again = forced_set_aside(outcomes)
-        if not again:
-            break
-        redo = [replace(tasks[s], set_aside=labels) for s, labels in again.items()]
-        for s, outcome in zip(again, executor.map(refine_session, redo), strict=True):
-            outcomes[s] = keep_own(outcomes[s], outcome)
-    timings = {"sessions_s": time.perf_counter() - t}
+    t = time.perf_counter()
+    with executor if isinstance(executor, AbstractContextManager) else nullcontext():
+        detected = detect_sessions(paths, names, executor, cache_dir=cache_dir)
+        timings = {"detect_s": time.perf_counter() - t}
+        tasks = [
+            SessionTask(
+                name=name,
+                recording=path,
+                landmark_map=source,
+                options=options.refine,
+                keep_problem=options.mode == "exact",
+                moved=options.moved_test(),
+                detected=found,
+            )
+            for name, path, found in zip(names, paths, detected, strict=True)
+        ]
+        outcomes = executor.map(refine_session, tasks)
+        for _ in tasks:  # until no session holds a label another one set aside
+            again = forced_set_aside(outcomes)
+            if not again:
+                break
+            redo = [replace(tasks[s], set_aside=labels) for s, labels in again.items()]
+            for s, outcome in zip(again, executor.map(refine_session, redo), strict=True):
+                outcomes[s] = keep_own(outcomes[s], outcome)
+    timings["sessions_s"] = time.perf_counter() - t - timings["detect_s"]
     result = solve_site(outcomes, options, timings, since=since, since_name=map_name(source))
     provenance = _provenance(result.sessions, source, options, command_line, started)
     return replace(result, provenance=provenance)

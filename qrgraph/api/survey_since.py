@@ -35,7 +35,7 @@ if TYPE_CHECKING:
     from collections.abc import Mapping, Sequence
 
     from qrgraph.api.records import RefineOptions
-    from qrgraph.api.refine import RefineResult
+    from qrgraph.api.refine import FrontEndRun, RefineResult
     from qrgraph.api.survey import Place, SessionOutcome, SurveyLandmark
     from qrgraph.types import LandmarkMap, MapLandmark
 
@@ -178,6 +178,7 @@ def refine_against_map(
     *,
     test: MovedTest,
     forced: Sequence[str] = (),
+    detected: FrontEndRun | None = None,
 ) -> tuple[RefineResult, tuple[SetAside, ...]]:
     """Refine ``recording`` with the map ``source``, its moved labels' positions set aside.
 
@@ -186,7 +187,8 @@ def refine_against_map(
     are each refined without their map position; the one whose trial leaves the other labels
     fitting best (fewest views rejected, then least chi-square) is set aside if its views
     alone put it beyond ``test`` from the map, else the search stops. The detections are
-    cached in a temporary folder for the refines after the first.
+    ``detected`` (made by the survey's detection tasks), else cached in a temporary folder
+    for the refines after the first.
     """
     from qrgraph.api.refine import refine  # noqa: PLC0415
     from qrgraph.io.mapfile import load_run_map  # noqa: PLC0415
@@ -201,7 +203,7 @@ def refine_against_map(
 
         def run(aside: Sequence[str]) -> RefineResult:
             given = without_positions(landmark_map, aside) if aside else source
-            return refine(recording, map=given, options=options, cache_dir=cache)
+            return refine(recording, map=given, options=options, detected=detected, cache_dir=cache)
 
         aside = [lid for lid in dict.fromkeys(forced) if lid in entries]
         result = run(aside)
