@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import html
+import json
+import re
 import shutil
 import subprocess
 from dataclasses import replace
@@ -128,6 +131,31 @@ def run_chromium(args: list[str], profile: Path) -> subprocess.CompletedProcess[
         timeout=60,
         check=False,
     )
+
+
+def chromium_selftest(page: Path, width: int, profile: Path) -> dict[str, Any]:
+    """What a report's ``#selftest`` found when ``page`` ran in Chromium at ``width`` px.
+
+    The report hovers its first flagged landmark and writes what it saw (the first section,
+    the landmark, its fill, whether the tip showed and its text) into ``#selftest-out``; the
+    page logs nothing to the console.
+    """
+    dom = run_chromium(
+        [
+            f"--window-size={width},900",
+            "--virtual-time-budget=5000",
+            "--dump-dom",
+            page.as_uri() + "#selftest",
+        ],
+        profile,
+    )
+    assert dom.returncode == 0, dom.stderr[-2000:]
+    assert not console_lines(dom)  # no console message, no uncaught error
+    found = re.search(r'<pre id="selftest-out">(.*?)</pre>', dom.stdout)
+    assert found, dom.stdout[-2000:]
+    seen = json.loads(html.unescape(found.group(1)))
+    assert isinstance(seen, dict)
+    return seen
 
 
 def console_lines(run: subprocess.CompletedProcess[str]) -> list[str]:

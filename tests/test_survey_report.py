@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import html
-import json
 import re
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -19,6 +18,7 @@ from tests.helpers import (
     CHROMIUM,
     SURVEY_MOVE_M,
     SURVEY_MOVED,
+    chromium_selftest,
     console_lines,
     run_chromium,
 )
@@ -172,19 +172,7 @@ def test_the_verdict_ranks_moves_missing_new_then_sessions_that_fit_badly() -> N
 def test_the_report_renders_and_hovers_in_headless_chromium(
     page: Path, tmp_path: Path, width: int
 ) -> None:
-    dom = run_chromium(
-        [
-            f"--window-size={width},900",
-            "--virtual-time-budget=5000",
-            "--dump-dom",
-            page.as_uri() + "#selftest",
-        ],
-        tmp_path / "p1",
-    )
-    assert dom.returncode == 0, dom.stderr[-2000:]
-    found = re.search(r'<pre id="selftest-out">(.*?)</pre>', dom.stdout)
-    assert found, dom.stdout[-2000:]
-    seen = json.loads(html.unescape(found.group(1)))
+    seen = chromium_selftest(page, width, tmp_path / "p1")
     assert seen["first"] == "verdict"
     assert seen["landmark"] == SURVEY_MOVED  # the first flagged landmark
     assert seen["fill"] == "rgb(204, 34, 34)"  # red: flagged
@@ -203,4 +191,4 @@ def test_the_report_renders_and_hovers_in_headless_chromium(
     )
     assert run.returncode == 0, run.stderr[-2000:]
     assert shot.stat().st_size > 20_000
-    assert not console_lines(dom) + console_lines(run)
+    assert not console_lines(run)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import functools
 import html
-import json
 import re
 from dataclasses import replace
 from pathlib import Path
@@ -32,7 +31,7 @@ from qrgraph.evaluation.report_common import BIG_RING_PX, landmark_status, place
 from qrgraph.evaluation.report_verdict import verdict_section
 from qrgraph.graph.solve import solve
 from qrgraph.types import Trajectory
-from tests.helpers import CHROMIUM
+from tests.helpers import CHROMIUM, chromium_selftest
 from tests.helpers import console_lines as _console
 from tests.helpers import run_chromium as _chromium
 from tests.synthetic import synthetic_session
@@ -390,19 +389,7 @@ def test_both_reports_render_and_hover_at_desktop_and_laptop_width(
         text, flagged = make_report(), "7"
     page = tmp_path / "report.html"
     page.write_text(text, encoding="utf-8")
-    dom = _chromium(
-        [
-            f"--window-size={width},900",
-            "--virtual-time-budget=5000",
-            "--dump-dom",
-            page.as_uri() + "#selftest",
-        ],
-        tmp_path / "p1",
-    )
-    assert dom.returncode == 0, dom.stderr[-2000:]
-    found = re.search(r'<pre id="selftest-out">(.*?)</pre>', dom.stdout)
-    assert found, dom.stdout[-2000:]
-    seen = json.loads(html.unescape(found.group(1)))
+    seen = chromium_selftest(page, width, tmp_path / "p1")
     assert seen["first"] == "verdict"
     assert seen["landmark"] == flagged
     assert seen["fill"] == "rgb(204, 34, 34)"  # red: flagged
@@ -422,7 +409,7 @@ def test_both_reports_render_and_hover_at_desktop_and_laptop_width(
     )
     assert run.returncode == 0, run.stderr[-2000:]
     assert shot.stat().st_size > 20_000
-    assert not _console(dom) + _console(run)
+    assert not _console(run)
 
 
 @pytest.mark.slow

@@ -34,6 +34,24 @@ ROOT = Path(__file__).parents[2]
 DEMO = ROOT / "recordings" / "demo" / "session.mcap"
 
 
+def _with_odometry_glitch(
+    monkeypatch: pytest.MonkeyPatch, glitch: int, write: Callable[[], tuple[Path, Path]]
+) -> tuple[Path, Path]:
+    """What ``write()`` records, with the odometry message at ``glitch`` 1e9 m off in x."""
+    write_odometry = RecordingWriter.write_odometry
+
+    def with_glitch(self: RecordingWriter, topic: str, stamp_ns: int, *args: Any) -> None:
+        frame_id, child, T = args
+        if stamp_ns == glitch:
+            T = np.array(T, dtype=np.float64)
+            T[0, 3] = 1e9
+        write_odometry(self, topic, stamp_ns, frame_id, child, T)
+
+    with monkeypatch.context() as patch:
+        patch.setattr(RecordingWriter, "write_odometry", with_glitch)
+        return write()
+
+
 def test_a_failed_refine_prints_the_damage_that_caused_it(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -103,18 +121,9 @@ def test_one_odometry_glitch_is_dropped_and_counted_not_the_whole_run(
 ) -> None:
     problem, truth = synthetic_session(120, seed=6)
     glitch = int(problem.frame_stamps_ns[60])
-    write_odometry = RecordingWriter.write_odometry
-
-    def with_glitch(self: RecordingWriter, topic: str, stamp_ns: int, *args: Any) -> None:
-        frame_id, child, T = args
-        if stamp_ns == glitch:
-            T = np.array(T, dtype=np.float64)
-            T[0, 3] = 1e9
-        write_odometry(self, topic, stamp_ns, frame_id, child, T)
-
-    with monkeypatch.context() as patch:
-        patch.setattr(RecordingWriter, "write_odometry", with_glitch)
-        recording, map_path = tag_session(tmp_path, problem, truth, problem.detections)
+    recording, map_path = _with_odometry_glitch(
+        monkeypatch, glitch, lambda: tag_session(tmp_path, problem, truth, problem.detections)
+    )
     result = qrgraph.refine(recording, map=map_path)
     (found,) = of_kind(result.findings, "odometry_messages_dropped")
     assert found.subject == "/odom"
@@ -137,18 +146,11 @@ def test_messages_give_seconds_from_the_session_start_and_data_the_raw_stamps(
     stamps = problem.frame_stamps_ns
     glitch = int(stamps[60])
     repeat = next(d for d in problem.detections if d.stamp_ns == int(stamps[30]))
-    write_odometry = RecordingWriter.write_odometry
-
-    def with_glitch(self: RecordingWriter, topic: str, stamp_ns: int, *args: Any) -> None:
-        frame_id, child, T = args
-        if stamp_ns == glitch:
-            T = np.array(T, dtype=np.float64)
-            T[0, 3] = 1e9
-        write_odometry(self, topic, stamp_ns, frame_id, child, T)
-
-    with monkeypatch.context() as patch:
-        patch.setattr(RecordingWriter, "write_odometry", with_glitch)
-        recording, map_path = tag_session(tmp_path, problem, truth, [*problem.detections, repeat])
+    recording, map_path = _with_odometry_glitch(
+        monkeypatch,
+        glitch,
+        lambda: tag_session(tmp_path, problem, truth, [*problem.detections, repeat]),
+    )
     result = qrgraph.refine(recording, map=map_path)
     start = int(stamps[0])  # the first camera frame: the report's time axis starts there too
     assert start > 10**18
