@@ -16,11 +16,12 @@ from qrgraph.api.refine import refine
 from qrgraph.detection.cache import CACHE_DIR_NAME
 
 if TYPE_CHECKING:
+    from collections.abc import Mapping
     from pathlib import Path
 
     from qrgraph.api.refine import DetectionSource, RefineResult
     from qrgraph.api.session import SessionInputs
-    from qrgraph.types import LandmarkMap
+    from qrgraph.types import CameraCalibration, LandmarkMap
 
 
 def refine_into(
@@ -161,3 +162,32 @@ def chromium_selftest(page: Path, width: int, profile: Path) -> dict[str, Any]:
 def console_lines(run: subprocess.CompletedProcess[str]) -> list[str]:
     """The page's console messages and uncaught errors in a Chromium run's log."""
     return [line for line in run.stderr.splitlines() if "CONSOLE" in line or "Uncaught" in line]
+
+
+def refine_on_truth(
+    session: Path,
+    options: RefineOptions,
+    *,
+    calibrations: Mapping[str, CameraCalibration] | None = None,
+) -> RefineResult:
+    """Refine a rendered ``session`` on its true corners plus 0.5 px, with the truth map."""
+    from qrgraph.api.session import SessionInputs as Inputs  # noqa: PLC0415
+    from qrgraph.sim.truth import load_truth  # noqa: PLC0415
+
+    dets = load_truth(session).detections(sigma_px=0.5, seed=0)
+    return refine(
+        Inputs(recording_path=session / "session.mcap", calibrations=calibrations),
+        map=session / "truth" / "landmarks.json",
+        options=options,
+        detections=lambda _rec, _layout: dets,
+    )
+
+
+def truth_ate_m(session: Path, result: RefineResult) -> float:
+    """RMS position error against the truth interpolated at the estimate's stamps."""
+    import numpy as np  # noqa: PLC0415
+
+    from qrgraph.sim.truth import load_truth  # noqa: PLC0415
+
+    errors = load_truth(session).position_errors_m(result.trajectory.to_trajectory())
+    return float(np.sqrt(np.mean(errors**2)))

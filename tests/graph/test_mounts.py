@@ -14,8 +14,7 @@ import numpy as np
 import pytest
 
 from qrgraph.api.records import RefineOptions
-from qrgraph.api.refine import refine
-from qrgraph.api.session import SessionInputs, make_session_problem
+from qrgraph.api.session import make_session_problem
 from qrgraph.geometry import invert_T, rot_z
 from qrgraph.graph.estimate import estimate
 from qrgraph.graph.observations import OdometryNoise
@@ -24,11 +23,11 @@ from qrgraph.sim.scenarios import get_scenario
 from qrgraph.sim.session import simulate
 from qrgraph.sim.truth import load_truth
 from qrgraph.types import of_kind
+from tests.helpers import refine_on_truth, truth_ate_m
 
 if TYPE_CHECKING:
     from pathlib import Path
 
-    from qrgraph.api.refine import RefineResult
     from qrgraph.graph.estimate import Estimate
 
 pytestmark = pytest.mark.slow  # renders a session
@@ -41,19 +40,8 @@ def stereo(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def run(session: Path, options: RefineOptions) -> RefineResult:
-    dets = load_truth(session).detections(sigma_px=0.5, seed=0)
-    return refine(
-        SessionInputs(recording_path=session / "session.mcap"),
-        map=session / "truth" / "landmarks.json",
-        options=options,
-        detections=lambda _rec, _layout: dets,
-    )
-
-
-def ate_m(session: Path, result: RefineResult) -> float:
-    errors = load_truth(session).position_errors_m(result.trajectory.to_trajectory())
-    return float(np.sqrt(np.mean(errors**2)))
+run = refine_on_truth
+ate_m = truth_ate_m
 
 
 def test_a_rig_estimates_its_mounts_and_holds_those_the_session_confirms(stereo: Path) -> None:

@@ -30,6 +30,7 @@ from qrgraph.io.mapfile import load_map
 from qrgraph.sim.scenarios import CalibrationError, get_scenario
 from qrgraph.sim.session import simulate
 from qrgraph.sim.truth import load_truth
+from tests.helpers import refine_on_truth, truth_ate_m
 
 if TYPE_CHECKING:
     from pathlib import Path
@@ -51,21 +52,11 @@ def fx_session(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def run(session: Path, options: RefineOptions, *, true_calibration: bool = False) -> RefineResult:
-    truth = load_truth(session)
-    dets = truth.detections(sigma_px=0.5, seed=0)
-    calibrations = {"": truth.cameras[0].calibration} if true_calibration else None
-    return refine(
-        SessionInputs(recording_path=session / "session.mcap", calibrations=calibrations),
-        map=session / "truth" / "landmarks.json",
-        options=options,
-        detections=lambda _rec, _layout: dets,
-    )
+    truth = load_truth(session).cameras[0].calibration
+    return refine_on_truth(session, options, calibrations={"": truth} if true_calibration else None)
 
 
-def ate_m(session: Path, result: RefineResult) -> float:
-    """RMS position error against the truth interpolated at the estimate's stamps."""
-    errors = load_truth(session).position_errors_m(result.trajectory.to_trajectory())
-    return float(np.sqrt(np.mean(errors**2)))
+ate_m = truth_ate_m
 
 
 def test_published_calibration_is_what_the_simulator_says(fx_session: Path) -> None:
