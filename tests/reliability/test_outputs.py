@@ -29,7 +29,7 @@ from qrgraph.io.tum import read_tum
 from tests.synthetic import synthetic_session
 
 if TYPE_CHECKING:
-    from collections.abc import Callable
+    from collections.abc import Callable, Iterator
 
 ROOT = Path(__file__).parents[2]
 DEMO = ROOT / "recordings" / "demo" / "session.mcap"
@@ -39,6 +39,21 @@ TALKER = (
     ROOT / "tests" / "data" / "rosbag2" / "rosbag2_py" / "test" / "resources" / "mcap" / "talker"
 )
 CLI = "import sys; from qrgraph.cli import main; sys.exit(main())"
+
+
+@pytest.fixture(autouse=True)
+def _ctrl_c_not_ignored() -> Iterator[None]:
+    """SIGINT handled as at a terminal, for the commands these tests start and interrupt.
+
+    A shell that starts the tests in the background (``pytest &``) starts them with SIGINT
+    ignored, and the commands would inherit that (Python keeps an ignored SIGINT ignored).
+    """
+    previous = signal.getsignal(signal.SIGINT)
+    if previous == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    if previous == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, previous)
 
 
 def start(*args: str | Path) -> subprocess.Popen[str]:
